@@ -1,0 +1,190 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from torchmorph import Landmarks, Mesh
+from torchmorph.errors import FileFormatError, LandmarkError, MeshError, MissingFileError, ShapeError
+from torchmorph.io import load_landmarks, load_mesh, save_landmarks, save_mesh
+
+
+def _mesh(gen):
+    import trimesh
+
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    perm = torch.randperm(len(tm.vertices), generator=gen).numpy()     # a non-trivial vertex order
+    inv = np.argsort(perm)
+    return Mesh(torch.as_tensor(tm.vertices[perm]), torch.as_tensor(inv[tm.faces]))
+
+
+@pytest.mark.parametrize("ext,binary", [(".obj", True), (".ply", True), (".ply", False), (".off", True)])
+def test_mesh_round_trip_keeps_order(tmp_path, gen, ext, binary):
+    m = _mesh(gen)
+    path = tmp_path / f"m{ext}"
+    save_mesh(path, m, binary=binary)
+    back = load_mesh(path, dtype=torch.float64)
+    assert back.vertices.shape == m.vertices.shape
+    assert torch.allclose(back.vertices, m.vertices, atol=1e-6)
+    assert torch.equal(back.faces, m.faces)
+
+
+def test_stl_round_trip_keeps_triangles(tmp_path, gen):
+    m = _mesh(gen)
+    save_mesh(tmp_path / "m.stl", m)
+    back = load_mesh(tmp_path / "m.stl", dtype=torch.float64)
+    # STL stores each triangle's corners; the triangles themselves survive
+    assert torch.allclose(back.vertices[back.faces], m.vertices[m.faces], atol=1e-6)
+
+
+def test_trimesh_conversion(gen):
+    m = _mesh(gen)
+    back = Mesh.from_trimesh(m.to_trimesh(), dtype=torch.float64)
+    assert torch.equal(back.vertices, m.vertices) and torch.equal(back.faces, m.faces)
+    n = m.vertex_normals()
+    assert torch.allclose(n.norm(dim=-1), torch.ones(len(n), dtype=n.dtype))
+    # outward on a sphere centred at the origin
+    assert bool(((n * m.vertices).sum(-1) > 0.9).all())
+
+
+def test_save_is_atomic(tmp_path, gen, monkeypatch):
+    m = _mesh(gen)
+    path = tmp_path / "keep.ply"
+    save_mesh(path, m)
+    before = path.read_bytes()
+    import torchmorph.io.meshes as meshes
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(meshes.os, "fsync", boom, raising=False)
+    import torchmorph.io._atomic as atomic
+    monkeypatch.setattr(atomic.os, "fsync", boom)
+    with pytest.raises(OSError):
+        save_mesh(path, m.with_vertices(m.vertices * 2))
+    assert path.read_bytes() == before                  # the old file is intact
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.ply"]   # no temp file left behind
+
+
+def test_bad_mesh_files(tmp_path):
+    with pytest.raises(MissingFileError, match="nope.obj"):
+        load_mesh(tmp_path / "nope.obj")
+    (tmp_path / "a.xyz").write_text("1 2 3\n")
+    with pytest.raises(FileFormatError, match="unknown extension"):
+        load_mesh(tmp_path / "a.xyz")
+    (tmp_path / "empty.ply").write_bytes(b"")
+    with pytest.raises(FileFormatError, match="empty.ply: file is empty"):
+        load_mesh(tmp_path / "empty.ply")
+    (tmp_path / "junk.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\nend_header\n\x00")
+    with pytest.raises(FileFormatError, match="junk.ply"):
+        load_mesh(tmp_path / "junk.ply")
+    (tmp_path / "nov.obj").write_text("# nothing\n")
+    with pytest.raises(FileFormatError, match="nov.obj: mesh has no vertices"):
+        load_mesh(tmp_path / "nov.obj")
+    (tmp_path / "nan.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(FileFormatError, match="nan.obj.*NaN"):
+        load_mesh(tmp_path / "nan.obj")
+    (tmp_path / "range.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    with pytest.raises(FileFormatError, match="range.off.*(face index|face indices)"):
+        load_mesh(tmp_path / "range.off")
+    (tmp_path / "range.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\n"
+                                        "property float y\nproperty float z\nelement face 1\n"
+                                        "property list uchar int vertex_indices\nend_header\n"
+                                        "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")
+    with pytest.raises(FileFormatError, match="range.ply.*face indices"):
+        load_mesh(tmp_path / "range.ply")
+
+
+def test_mesh_validation():
+    with pytest.raises(MeshError, match="no vertices"):
+        Mesh(torch.zeros(0, 3), torch.zeros(0, 3, dtype=torch.long))
+    with pytest.raises(ShapeError):
+        Mesh(torch.zeros(4, 2), torch.zeros(0, 3, dtype=torch.long))
+    with pytest.raises(MeshError, match="face indices"):
+        Mesh(torch.zeros(3, 3), torch.tensor([[0, 1, 3]]))
+
+
+def _landmarks(gen, names=True):
+    pts = torch.randn(7, 3, generator=gen, dtype=torch.float64) * 50
+    return Landmarks(pts, tuple(f"eye_{i}" for i in range(7)) if names else None)
+
+
+@pytest.mark.parametrize("ext", [".npy", ".txt", ".csv", ".json", ".pp", ".ljson"])
+@pytest.mark.parametrize("names", [True, False])
+def test_landmark_round_trip(tmp_path, gen, ext, names):
+    lm = _landmarks(gen, names)
+    path = tmp_path / f"lm{ext}"
+    save_landmarks(path, lm)
+    back = load_landmarks(path, dtype=torch.float64)
+    assert torch.allclose(back.points, lm.points, atol=1e-12)
+    if ext == ".npy":
+        assert back.names is None
+    elif ext == ".pp" and not names:
+        assert back.names == tuple(str(i) for i in range(7))
+    else:
+        assert back.names == lm.names
+
+
+@pytest.mark.parametrize("ext", [".npy", ".txt", ".json"])
+def test_vertex_id_landmarks(tmp_path, gen, ext):
+    m = _mesh(gen)
+    lm = Landmarks.from_vertex_ids(m, [3, 10, 0, 41])
+    save_landmarks(tmp_path / f"ids{ext}", lm, as_vertex_ids=True)
+    back = load_landmarks(tmp_path / f"ids{ext}", mesh=m, dtype=m.vertices.dtype)
+    assert torch.equal(back.vertex_ids, torch.tensor([3, 10, 0, 41]))
+    assert torch.equal(back.points, m.vertices[[3, 10, 0, 41]])
+    with pytest.raises(FileFormatError, match="pass the mesh"):
+        load_landmarks(tmp_path / f"ids{ext}")
+    with pytest.raises(LandmarkError):
+        Landmarks.from_vertex_ids(m, [m.num_vertices])
+
+
+def test_landmark_selection(gen):
+    lm = _landmarks(gen)
+    sub = lm.select(["eye_3", 0])
+    assert sub.names == ("eye_3", "eye_0")
+    assert torch.equal(sub.points, lm.points[[3, 0]])
+    with pytest.raises(LandmarkError, match="no landmark named"):
+        lm.select(["nose"])
+    with pytest.raises(LandmarkError, match="out of range"):
+        lm.select([7])
+    with pytest.raises(LandmarkError, match="unique"):
+        Landmarks(torch.zeros(2, 3), ("a", "a"))
+
+
+def test_bad_landmark_files(tmp_path):
+    (tmp_path / "cols.txt").write_text("1 2 3\n4 5\n")
+    with pytest.raises(FileFormatError, match=r"cols.txt: line 2: .*2 column"):
+        load_landmarks(tmp_path / "cols.txt")
+    (tmp_path / "nan.csv").write_text("1,2,3\nnan,1,1\n")
+    with pytest.raises(FileFormatError, match="nan.csv.*NaN"):
+        load_landmarks(tmp_path / "nan.csv")
+    (tmp_path / "bad.json").write_text("{ not json")
+    with pytest.raises(FileFormatError, match="bad.json: cannot parse"):
+        load_landmarks(tmp_path / "bad.json")
+    (tmp_path / "two.json").write_text(json.dumps({"a": [1, 2]}))
+    with pytest.raises(FileFormatError, match="two.json.*'a'"):
+        load_landmarks(tmp_path / "two.json")
+    (tmp_path / "e.txt").write_text("# only a comment\n")
+    with pytest.raises(FileFormatError, match="e.txt: contains no landmarks"):
+        load_landmarks(tmp_path / "e.txt")
+    (tmp_path / "x.pp").write_text("<PickedPoints><point x='1' y='2'/></PickedPoints>")
+    with pytest.raises(FileFormatError, match="x.pp.*lacks attribute"):
+        load_landmarks(tmp_path / "x.pp")
+    np.save(tmp_path / "w.npy", np.zeros((4, 2)))
+    with pytest.raises(FileFormatError, match=r"w.npy.*\(4, 2\)"):
+        load_landmarks(tmp_path / "w.npy")
+    with pytest.raises(MissingFileError):
+        load_landmarks(tmp_path / "none.pp")
+    (tmp_path / "a.lmk").write_text("")
+    with pytest.raises(FileFormatError, match="unknown landmark extension"):
+        load_landmarks(tmp_path / "a.lmk")
+
+
+def test_menpo_ljson_reader(tmp_path):
+    obj = {"version": 2, "labels": [{"label": "chin", "mask": [0, 1]}, {"label": "nose", "mask": [2]}],
+           "landmarks": {"points": [[0, 0, 0], [1, 0, 0], [0, 1, 2]], "connectivity": [[0, 1]]}}
+    (tmp_path / "a.ljson").write_text(json.dumps(obj))
+    lm = load_landmarks(tmp_path / "a.ljson")
+    assert lm.names == ("chin_0", "chin_1", "nose_0")
+    assert lm.select(["nose_0"]).points.tolist() == [[0.0, 1.0, 2.0]]

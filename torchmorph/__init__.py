@@ -1,0 +1,13 @@
+"""torchmorph: 3D dense correspondence and morphable face shape models in PyTorch."""
+from . import errors
+from .align import SimilarityTransform, fit_tps, generalized_procrustes, procrustes
+from .errors import (ConfigError, DegenerateError, DegenerateWarning, FileFormatError, LandmarkError,
+                     MeshError, MissingFileError, NonFiniteError, ShapeError, TorchmorphError)
+from .structures import Landmarks, Mesh
+
+__version__ = "0.1.0"
+
+__all__ = ["Mesh", "Landmarks", "SimilarityTransform", "procrustes", "generalized_procrustes", "fit_tps",
+           "TorchmorphError", "ShapeError", "MeshError", "LandmarkError", "DegenerateError",
+           "FileFormatError", "MissingFileError", "NonFiniteError", "ConfigError", "DegenerateWarning",
+           "errors", "__version__"]

@@ -1,0 +1,59 @@
+"""Validation helpers used at the public boundary (see kornia's ``core/check.py``)."""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from .errors import NonFiniteError, ShapeError
+
+
+def check_points(x: Tensor, name: str, *, batched: Optional[bool] = None, dim: int = 3) -> Tensor:
+    """Check that ``x`` is a floating tensor of points ``(B, N, dim)`` or ``(N, dim)``.
+
+    Args:
+        x: the tensor.
+        name: its name in error messages.
+        batched: True requires ``(B, N, dim)``, False requires ``(N, dim)``, None accepts both.
+        dim: size of the last axis.
+
+    Returns:
+        ``x`` unchanged.
+
+    Raises:
+        ShapeError: wrong number of axes or wrong last axis; TypeError: not a float tensor.
+    """
+    if not isinstance(x, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got {x.dtype}")
+    ok_ndim = {True: (3,), False: (2,), None: (2, 3)}[batched]
+    expected = {True: f"(B, N, {dim})", False: f"(N, {dim})", None: f"(B, N, {dim}) or (N, {dim})"}[batched]
+    if x.ndim not in ok_ndim or x.shape[-1] != dim:
+        raise ShapeError(f"{name} has the wrong shape", expected, x.shape)
+    return x
+
+
+def check_finite(x: Tensor, name: str) -> Tensor:
+    """Raise :class:`NonFiniteError` if ``x`` holds NaN or inf, naming how many and where."""
+    bad = ~torch.isfinite(x)
+    if bool(bad.any()):
+        n = int(bad.sum())
+        first = [int(i) for i in torch.nonzero(bad)[0].tolist()]
+        raise NonFiniteError(f"{name} contains {n} NaN/inf value(s), first at index {tuple(first)}")
+    return x
+
+
+def check_same_shape(a: Tensor, b: Tensor, names: Sequence[str]) -> None:
+    """Raise :class:`ShapeError` unless ``a`` and ``b`` have the same shape."""
+    if a.shape != b.shape:
+        raise ShapeError(f"{names[0]} and {names[1]} must have the same shape",
+                         tuple(a.shape), b.shape)
+
+
+def as_batch(x: Tensor) -> tuple[Tensor, bool]:
+    """Return ``(x[None] if x is (N, 3) else x, was_unbatched)``."""
+    if x.ndim == 2:
+        return x.unsqueeze(0), True
+    return x, False

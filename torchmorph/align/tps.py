@@ -1,0 +1,337 @@
+"""3-D thin-plate splines with the paper's cubic kernel.
+
+The spline maps source points ``x`` to ``f(x) = sum_i w_i U(|x - p_i|) + a0 + A x`` and is
+fitted on control points ``p_i -> q_i`` by the block system (L control points)::
+
+    [ K + lambda I   P ] [ W ]   [ Q ]        K_ij = U(|p_i - p_j|)      K: (L, L)
+    [ P^T            0 ] [ a ] = [ 0 ]        P_i  = [1, p_i]            P: (L, 4)
+                                              W: (L, 3) kernel weights, a: (4, 3) affine
+
+Kernels: ``"cubic"`` ``U(r) = r^3`` (the paper's, default) and ``"linear"`` ``U(r) = r`` (the
+3-D biharmonic). Both are conditionally positive definite of order <= 2, so with a linear
+polynomial the system has a unique solution when the control points are distinct and not
+coplanar.
+
+Precision: coordinates are centred on the control points' centroid and divided by their
+RMS radius before anything else (scans come in mm, m or micrometres); the linear system is
+solved in float64; evaluation runs in the caller's dtype, in chunks bounded by a memory
+budget.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from .._checks import as_batch, check_finite, check_points, check_same_shape
+from ..errors import DegenerateError, LandmarkError, ShapeError
+
+KERNELS = ("cubic", "linear")
+#: Default memory budget for the ``(n, L)`` kernel matrix of one evaluation chunk. Small on
+#: purpose: a chunk that stays in the CPU cache evaluates ~1.7x faster than one huge matrix
+#: (measured: 600,000 points, 23 control points, 0.045 s vs 0.078 s).
+DEFAULT_CHUNK_BYTES = 2 * 2**20
+#: Minimum number of control points.
+MIN_CONTROL_POINTS = 5
+#: Relative thresholds (in normalised units) for coincident and coplanar control points.
+DUPLICATE_TOL = 1e-7
+COPLANAR_TOL = 1e-6
+
+
+def _kernel(d2: Tensor, kernel: str, inplace: bool) -> Tensor:
+    """``U`` as a function of the squared distance ``d2`` (gradient-safe at 0)."""
+    if kernel == "cubic":
+        if inplace:
+            d2.clamp_(min=0)
+            return d2.mul_(d2.sqrt())                              # r^2 * r
+        return d2.clamp(min=0).pow(1.5)
+    if inplace:
+        return d2.clamp_(min=0).sqrt_()
+    pos = d2 > 0
+    return torch.where(pos, d2, torch.ones_like(d2)).sqrt() * pos   # grad 0 at r = 0
+
+
+def _sq_dist(x: Tensor, p: Tensor) -> Tensor:
+    """Squared distances ``(B, n, L)`` between ``x (B, n, 3)`` and ``p (B, L, 3)``."""
+    p2 = p.square().sum(-1)[:, None, :]
+    x2 = x.square().sum(-1, keepdim=True)
+    return torch.baddbmm(p2, x, p.transpose(1, 2), alpha=-2.0).add_(x2) if not (
+        x.requires_grad or p.requires_grad) else torch.baddbmm(p2, x, p.transpose(1, 2), alpha=-2.0) + x2
+
+
+@dataclass
+class ThinPlateSpline:
+    """A fitted batch of 3-D thin-plate splines (see the module docstring).
+
+    Attributes:
+        control_points: ``(B, L, 3)`` source control points ``p`` (original units).
+        target_points: ``(B, L, 3)`` their images ``q``.
+        weights: ``(B, L, 3)`` kernel weights ``W`` (in normalised source coordinates).
+        affine: ``(B, 4, 3)`` affine part ``a`` (rows: constant, x, y, z of normalised coords).
+        center: ``(B, 3)`` and ``scale``: ``(B,)`` normalisation ``x' = (x - center) / scale``.
+        kernel: ``"cubic"`` or ``"linear"``.
+        regularization: the ``lambda`` used in the fit.
+        chunk_bytes: memory budget of one evaluation chunk's kernel matrix.
+    """
+
+    control_points: Tensor
+    target_points: Tensor
+    weights: Tensor
+    affine: Tensor
+    center: Tensor
+    scale: Tensor
+    kernel: str = "cubic"
+    regularization: float = 0.0
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES
+
+    @property
+    def num_control_points(self) -> int:
+        return int(self.control_points.shape[1])
+
+    def __call__(self, points: Tensor) -> Tensor:
+        """Evaluate ``f`` at ``points (B, N, 3)`` (or ``(N, 3)`` for ``B == 1``); same shape out."""
+        return tps_transform(self, points)
+
+    def jacobian(self, points: Tensor) -> Tensor:
+        """Jacobians ``df/dx`` ``(B, N, 3, 3)`` at ``points (B, N, 3)``."""
+        return tps_jacobian(self, points)
+
+    def inverse(self) -> "ThinPlateSpline":
+        """The spline fitted from the targets back to the sources (the paper's inverse TPS).
+
+        It interpolates ``q_i -> p_i`` but is only an approximate inverse between control points;
+        :meth:`invert` computes the exact one.
+        """
+        return fit_tps(self.target_points, self.control_points, kernel=self.kernel,
+                       regularization=self.regularization, chunk_bytes=self.chunk_bytes)
+
+    def invert(self, points: Tensor, **kwargs) -> "TPSInversion":
+        """Exact inverse images of ``points`` by Newton's method; see :func:`tps_invert`."""
+        return tps_invert(self, points, **kwargs)
+
+    def bending_energy(self) -> Tensor:
+        """``sigma * trace(W^T K W)`` per spline, ``(B,)``: >= 0, and zero exactly for affine maps.
+
+        ``sigma = +1`` for the cubic kernel (conditionally positive definite) and ``-1`` for the
+        linear one (conditionally negative definite), so the energy is the spline's squared
+        native-space semi-norm. Computed in normalised source coordinates (comparable across units).
+        """
+        p = (self.control_points.to(self.weights.dtype) - self.center[:, None]) / self.scale[:, None, None]
+        K = _kernel(_sq_dist(p, p), self.kernel, inplace=False)
+        sign = 1.0 if self.kernel == "cubic" else -1.0
+        return sign * torch.einsum("bli,blm,bmi->b", self.weights, K, self.weights)
+
+
+def _normalisation(p: Tensor) -> tuple[Tensor, Tensor]:
+    center = p.mean(1)                                              # (B, 3)
+    scale = (p - center[:, None]).square().sum(-1).mean(-1).sqrt()  # (B,) RMS radius
+    return center, scale
+
+
+def _check_control_points(pn: Tensor, regularization: float) -> None:
+    B, L, _ = pn.shape
+    sv = torch.linalg.svdvals(pn - pn.mean(1, keepdim=True))        # (B, 3)
+    bad = sv[:, 2] <= COPLANAR_TOL * sv[:, 0]
+    if bool(bad.any()):
+        b = int(torch.nonzero(bad)[0])
+        raise DegenerateError(
+            f"TPS control points of batch item {b} are coplanar or collinear (singular values "
+            f"{sv[b].tolist()}); the affine part is undetermined. Add control points off the plane.")
+    if regularization == 0.0:
+        d2 = _sq_dist(pn, pn) + torch.eye(L, dtype=pn.dtype, device=pn.device) * 1e30
+        m = d2.flatten(1).min(-1)
+        if bool((m.values <= DUPLICATE_TOL ** 2).any()):
+            b = int(torch.nonzero(m.values <= DUPLICATE_TOL ** 2)[0])
+            i, j = divmod(int(m.indices[b]), L)
+            raise DegenerateError(
+                f"TPS control points {i} and {j} of batch item {b} coincide; remove duplicates or "
+                f"fit with regularization > 0")
+
+
+def fit_tps(source: Tensor, target: Tensor, *, kernel: str = "cubic", regularization: float = 0.0,
+            chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> ThinPlateSpline:
+    """Fit the 3-D thin-plate spline ``f`` with ``f(source_i) ~= target_i``.
+
+    Args:
+        source: ``(B, L, 3)`` or ``(L, 3)`` control points ``p``.
+        target: same shape, their images ``q``.
+        kernel: ``"cubic"`` (``U(r) = r^3``, the paper's) or ``"linear"`` (``U(r) = r``).
+        regularization: ``lambda >= 0`` added to the diagonal of ``K`` (in normalised units):
+            0 interpolates exactly; larger values smooth noisy landmarks toward an affine map.
+        chunk_bytes: memory budget of the kernel matrix of one evaluation chunk.
+
+    Returns:
+        :class:`ThinPlateSpline` (differentiable w.r.t. ``source`` and ``target``).
+
+    Raises:
+        ShapeError: shapes differ or are not ``(B, L, 3)``; NonFiniteError: NaN/inf;
+        LandmarkError: fewer than 5 control points; DegenerateError: coplanar control points,
+        or coincident ones without regularization; ValueError: unknown kernel.
+    """
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown TPS kernel {kernel!r}; expected one of {KERNELS}")
+    if regularization < 0:
+        raise ValueError(f"regularization must be >= 0, got {regularization}")
+    check_points(source, "source")
+    check_points(target, "target")
+    check_same_shape(source, target, ("source", "target"))
+    check_finite(source, "source")
+    check_finite(target, "target")
+    p, _ = as_batch(source)
+    q, _ = as_batch(target)
+    B, L, _ = p.shape
+    if L < MIN_CONTROL_POINTS:
+        raise LandmarkError(f"a 3-D TPS needs at least {MIN_CONTROL_POINTS} control points, got {L}")
+    p64, q64 = p.double(), q.double()
+    center, scale = _normalisation(p64)
+    pn = (p64 - center[:, None]) / scale[:, None, None]
+    _check_control_points(pn.detach(), regularization)
+    K = _kernel(_sq_dist(pn, pn), kernel, inplace=False)           # (B, L, L)
+    if regularization:
+        K = K + regularization * torch.eye(L, dtype=K.dtype, device=K.device)
+    P = torch.cat([torch.ones(B, L, 1, dtype=pn.dtype, device=pn.device), pn], -1)  # (B, L, 4)
+    zeros = torch.zeros(B, 4, 4, dtype=pn.dtype, device=pn.device)
+    A = torch.cat([torch.cat([K, P], 2), torch.cat([P.transpose(1, 2), zeros], 2)], 1)  # (B, L+4, L+4)
+    rhs = torch.cat([q64, torch.zeros(B, 4, 3, dtype=q64.dtype, device=q64.device)], 1)
+    sol = torch.linalg.solve(A, rhs)                                 # (B, L+4, 3)
+    dt = source.dtype
+    return ThinPlateSpline(p, q, sol[:, :L].to(dt), sol[:, L:].to(dt), center.to(dt), scale.to(dt),
+                           kernel, float(regularization), int(chunk_bytes))
+
+
+def _chunk_rows(spline: ThinPlateSpline, B: int, elem: int) -> int:
+    return max(256, spline.chunk_bytes // max(1, B * spline.num_control_points * elem))
+
+
+def _params(spline: ThinPlateSpline, dtype):
+    c, s = spline.center.to(dtype), spline.scale.to(dtype)
+    pn = (spline.control_points.to(dtype) - c[:, None]) / s[:, None, None]
+    return c, s, pn, spline.weights.to(dtype), spline.affine.to(dtype)
+
+
+def _prepare(spline: ThinPlateSpline, points: Tensor):
+    check_points(points, "points")
+    x, single = as_batch(points)
+    B = spline.control_points.shape[0]
+    if x.shape[0] != B:
+        raise ShapeError("points must have the spline's batch size", f"({B}, N, 3)", points.shape)
+    return x, single, B
+
+
+def tps_transform(spline: ThinPlateSpline, points: Tensor) -> Tensor:
+    """Evaluate ``f(x) = U(|x' - p'|) W + a0 + x' A`` in chunks of the memory budget.
+
+    Args:
+        spline: the fitted spline (batch ``B``).
+        points: ``(B, N, 3)`` (or ``(N, 3)`` when ``B == 1``), any floating dtype.
+
+    Returns:
+        Warped points, same shape and dtype as ``points``.
+    """
+    x, single, B = _prepare(spline, points)
+    c, s, pn, W, a = _params(spline, x.dtype)
+    grad = torch.is_grad_enabled() and (x.requires_grad or W.requires_grad or pn.requires_grad)
+    step = _chunk_rows(spline, B, x.element_size())
+    outs = []
+    for i in range(0, x.shape[1], step):
+        xn = (x[:, i:i + step] - c[:, None]) / s[:, None, None]      # (B, n, 3)
+        U = _kernel(_sq_dist(xn, pn), spline.kernel, inplace=not grad)  # (B, n, L)
+        out = torch.baddbmm(a[:, :1], U, W)                           # U W + a0
+        outs.append(torch.baddbmm(out, xn, a[:, 1:]))                 # + x' A
+    y = torch.cat(outs, 1) if len(outs) != 1 else outs[0]
+    return y[0] if single else y
+
+
+def tps_jacobian(spline: ThinPlateSpline, points: Tensor) -> Tensor:
+    """Jacobians ``J[k, j] = df_k / dx_j`` ``(B, N, 3, 3)`` at ``points (B, N, 3)``.
+
+    With ``g(r) = U'(r) / r`` (``3 r`` cubic, ``1 / r`` linear):
+    ``J^T = (sum_i g(r_i) (x' - p_i) W_i^T + A) / scale``.
+    """
+    x, single, B = _prepare(spline, points)
+    c, s, pn, W, a = _params(spline, x.dtype)
+    L = pn.shape[1]
+    PW = (pn[:, :, :, None] * W[:, :, None, :]).reshape(B, L, 9)     # p_ij W_ik: (B, L, 9)
+    step = _chunk_rows(spline, B, x.element_size())
+    outs = []
+    for i in range(0, x.shape[1], step):
+        xn = (x[:, i:i + step] - c[:, None]) / s[:, None, None]
+        d2 = _sq_dist(xn, pn).clamp(min=0)
+        if spline.kernel == "cubic":
+            g = 3.0 * d2.sqrt()
+        else:
+            pos = d2 > 0
+            g = pos / torch.where(pos, d2, torch.ones_like(d2)).sqrt()
+        gW = g @ W                                                    # (B, n, 3)
+        Jt = xn[..., :, None] * gW[..., None, :] - (g @ PW).reshape(*xn.shape[:2], 3, 3)
+        Jt = Jt + a[:, None, 1:]
+        outs.append(Jt.transpose(-1, -2) / s[:, None, None, None])
+    J = torch.cat(outs, 1)
+    return J[0] if single else J
+
+
+@dataclass
+class TPSInversion:
+    """Result of :func:`tps_invert`.
+
+    Attributes:
+        points: ``(B, N, 3)`` (or ``(N, 3)``) preimages ``x`` with ``f(x) ~= y``.
+        residuals: ``(B, N)`` (or ``(N,)``) ``|f(x) - y|``.
+        converged: whether every residual fell below the tolerance.
+        iterations: Newton iterations run.
+        history: max residual after each iteration.
+    """
+
+    points: Tensor
+    residuals: Tensor
+    converged: bool
+    iterations: int
+    history: list
+
+
+def tps_invert(spline: ThinPlateSpline, points: Tensor, *, max_iter: int = 20, tol: float = 1e-9,
+               initial: Optional[Tensor] = None) -> TPSInversion:
+    """Solve ``f(x) = y`` for ``x`` by Newton's method, started from ``spline.inverse()(y)``.
+
+    Runs in float64 internally; the result has the dtype of ``points``.
+
+    Args:
+        spline: the spline ``f``.
+        points: ``y``, ``(B, N, 3)`` or ``(N, 3)``.
+        max_iter: Newton iteration cap.
+        tol: stop when ``max |f(x) - y|`` falls below ``tol * spline.scale`` (relative).
+        initial: optional starting points (default: the inverse spline's images).
+
+    Returns:
+        :class:`TPSInversion`.
+    """
+    y, single, B = _prepare(spline, points)
+    y64 = y.double()
+    f = _to_double(spline)
+    x = initial.double() if initial is not None else f.inverse()(y64)
+    x = x[None] if x.ndim == 2 else x
+    lim = tol * f.scale.max()
+    history, converged, it = [], False, 0
+    r = f(x) - y64
+    for it in range(1, max_iter + 1):
+        J = f.jacobian(x)
+        x = x - torch.linalg.solve(J, r[..., None])[..., 0]
+        r = f(x) - y64
+        err = float(r.norm(dim=-1).max()) if r.numel() else 0.0
+        history.append(err)
+        if err < lim:
+            converged = True
+            break
+    res = r.norm(dim=-1)
+    xo, ro = x.to(points.dtype), res.to(points.dtype)
+    if single:
+        xo, ro = xo[0], ro[0]
+    return TPSInversion(xo, ro, converged, it, history)
+
+
+def _to_double(s: ThinPlateSpline) -> ThinPlateSpline:
+    return ThinPlateSpline(s.control_points.double(), s.target_points.double(), s.weights.double(),
+                           s.affine.double(), s.center.double(), s.scale.double(), s.kernel,
+                           s.regularization, s.chunk_bytes)

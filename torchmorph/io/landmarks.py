@@ -1,0 +1,246 @@
+"""Landmark files: .npy, .txt/.csv, .json, MeshLab PickPoints .pp, menpo .ljson.
+
+Formats and what each holds:
+
+* ``.npy``: ``(L, 3)`` float positions, or ``(L,)`` integer vertex ids.
+* ``.txt`` / ``.csv``: one landmark a line, ``x y z`` or ``name x y z`` (whitespace or comma
+  separated; ``#`` comments and blank lines are skipped), or one integer vertex id a line.
+* ``.json``: ``{name: [x, y, z]}``, ``{name: vertex_id}``, ``[[x, y, z], ...]`` or ``[id, ...]``.
+* ``.pp``: MeshLab PickPoints XML (``<point x= y= z= name=/>``).
+* ``.ljson``: menpo's landmark JSON (``landmarks.points`` and ``labels`` with masks); a
+  point in group ``g`` at position ``k`` of its mask is named ``g_k``.
+
+Vertex-id landmarks need the ``mesh`` they index into.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..errors import FileFormatError, MissingFileError, TorchmorphError
+from ..structures import Landmarks, Mesh
+from ._atomic import atomic_path, atomic_write_text
+
+LANDMARK_EXTENSIONS = (".npy", ".txt", ".csv", ".json", ".pp", ".ljson")
+_NUM = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^[-+]?(nan|inf|infinity)$", re.I)
+
+
+def _is_number(tok: str) -> bool:
+    return bool(_NUM.match(tok))
+
+
+def _read_text(path: Path):
+    """Parse .txt/.csv into (points or ids, names)."""
+    rows, names, ids = [], [], []
+    for lineno, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        toks = [t for t in re.split(r"[,\s;]+", line) if t]
+        if lineno == 1 and not any(_is_number(t) for t in toks):
+            continue  # header row
+        if len(toks) == 1 and re.fullmatch(r"[+]?\d+", toks[0]):
+            ids.append(int(toks[0]))
+            continue
+        if len(toks) == 3 and all(_is_number(t) for t in toks):
+            names.append(None)
+        elif len(toks) == 4 and all(_is_number(t) for t in toks[1:]):
+            names.append(toks[0])
+            toks = toks[1:]
+        else:
+            raise FileFormatError(path, f"line {lineno}: expected 'x y z' or 'name x y z' "
+                                        f"(3 or 4 columns), got {len(toks)} column(s): {raw.strip()!r}")
+        rows.append([float(t) for t in toks])
+    if ids and rows:
+        raise FileFormatError(path, "mixes vertex ids (1 column) and coordinates (3-4 columns)")
+    if ids:
+        return None, np.asarray(ids, dtype=np.int64), None
+    if any(n is None for n in names) and any(n is not None for n in names):
+        raise FileFormatError(path, "some lines have a name column and some do not")
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 3), None, (None if not names or names[0] is None else names)
+
+
+def _read_json(path: Path):
+    data = json.loads(path.read_text(encoding="utf-8"))
+    if isinstance(data, dict):
+        names = list(data.keys())
+        vals = list(data.values())
+    elif isinstance(data, list):
+        names, vals = None, data
+    else:
+        raise FileFormatError(path, f"expected a JSON object or list, got {type(data).__name__}")
+    if vals and all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
+        return None, np.asarray(vals, dtype=np.int64), names
+    for i, v in enumerate(vals):
+        if not isinstance(v, (list, tuple)) or len(v) != 3:
+            label = names[i] if names else i
+            raise FileFormatError(path, f"landmark {label!r}: expected [x, y, z] (3 numbers), got {v!r}")
+    return np.asarray(vals, dtype=np.float64).reshape(-1, 3), None, names
+
+
+def _read_pp(path: Path):
+    root = ET.parse(str(path)).getroot()
+    pts, names = [], []
+    for i, p in enumerate(root.iter("point")):
+        try:
+            pts.append([float(p.attrib[k]) for k in ("x", "y", "z")])
+        except KeyError as e:
+            raise FileFormatError(path, f"<point> number {i} lacks attribute {e}") from None
+        names.append(p.attrib.get("name", str(i)))
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, names
+
+
+def _read_ljson(path: Path):
+    data = json.loads(path.read_text(encoding="utf-8"))
+    try:
+        pts = data["landmarks"]["points"]
+    except (KeyError, TypeError):
+        raise FileFormatError(path, "not a menpo .ljson file (no landmarks.points)") from None
+    pts = [[math.nan if c is None else c for c in p] for p in pts]  # menpo writes null for missing
+    for i, p in enumerate(pts):
+        if len(p) != 3:
+            raise FileFormatError(path, f"point {i}: expected 3 coordinates, got {len(p)}")
+    names: list = [None] * len(pts)
+    labels = data.get("labels", [])
+    if not (len(labels) == 1 and labels[0].get("label") == "all"):
+        for lab in labels:
+            for k, idx in enumerate(lab.get("mask", [])):
+                names[idx] = f"{lab['label']}_{k}"
+    if any(n is None for n in names):
+        names = None
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, names
+
+
+_READERS = {".npy": None, ".txt": _read_text, ".csv": _read_text, ".json": _read_json,
+            ".pp": _read_pp, ".ljson": _read_ljson}
+
+
+def load_landmarks(path, mesh: Optional[Mesh] = None, dtype: torch.dtype = torch.float32) -> Landmarks:
+    """Read landmarks (positions, or vertex ids into ``mesh``).
+
+    Args:
+        path: a file with one of :data:`LANDMARK_EXTENSIONS`.
+        mesh: the mesh that vertex-id landmarks index into (required for such files).
+        dtype: floating dtype of the returned points.
+
+    Returns:
+        :class:`Landmarks` with ``points (L, 3)``, ``names`` when the file has them and
+        ``vertex_ids (L,)`` when it stores ids.
+
+    Raises:
+        MissingFileError: no such file.
+        FileFormatError: unknown extension, unparsable content, wrong column count, no
+            landmarks, NaN/inf coordinates, vertex ids without a mesh or out of range.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in _READERS:
+        raise FileFormatError(path, f"unknown landmark extension {ext!r}; expected one of "
+                                    f"{', '.join(LANDMARK_EXTENSIONS)}")
+    if not path.is_file():
+        raise MissingFileError(path, "landmark file")
+    try:
+        if ext == ".npy":
+            arr = np.load(str(path), allow_pickle=False)
+            if arr.ndim == 1 and np.issubdtype(arr.dtype, np.integer):
+                pts, ids, names = None, arr.astype(np.int64), None
+            elif arr.ndim == 2 and arr.shape[1] == 3 and np.issubdtype(arr.dtype, np.number):
+                pts, ids, names = arr.astype(np.float64), None, None
+            else:
+                raise FileFormatError(path, f"expected an (L, 3) float or (L,) integer array, "
+                                            f"got shape {arr.shape} dtype {arr.dtype}")
+        else:
+            pts, ids, names = _READERS[ext](path)
+    except FileFormatError:
+        raise
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError, ET.ParseError, OSError, EOFError) as e:
+        raise FileFormatError(path, f"cannot parse ({type(e).__name__}: {e})") from e
+    n = len(ids) if ids is not None else len(pts)
+    if n == 0:
+        raise FileFormatError(path, "contains no landmarks")
+    try:
+        if ids is not None:
+            if mesh is None:
+                raise FileFormatError(path, "holds vertex ids; pass the mesh they index into (mesh=...)")
+            lm = Landmarks.from_vertex_ids(mesh, torch.from_numpy(ids), names)
+            return Landmarks(lm.points.to(dtype), lm.names, lm.vertex_ids)
+        return Landmarks(torch.from_numpy(pts).to(dtype), names)
+    except FileFormatError:
+        raise
+    except TorchmorphError as e:
+        raise FileFormatError(path, str(e)) from e
+
+
+def save_landmarks(path, landmarks: Landmarks, *, as_vertex_ids: bool = False) -> None:
+    """Write landmarks atomically; the format follows the extension.
+
+    Args:
+        path: target file (see :data:`LANDMARK_EXTENSIONS`).
+        landmarks: what to write.
+        as_vertex_ids: write ``landmarks.vertex_ids`` instead of positions (.npy, .txt,
+            .csv, .json only).
+
+    Raises:
+        FileFormatError: unknown extension, or ids requested where there are none.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in _READERS:
+        raise FileFormatError(path, f"unknown landmark extension {ext!r}")
+    pts = landmarks.points.detach().cpu().double().numpy()
+    names = landmarks.names
+    if as_vertex_ids:
+        if landmarks.vertex_ids is None or ext in (".pp", ".ljson"):
+            raise FileFormatError(path, "vertex ids cannot be written: none stored or format "
+                                        "holds positions only")
+        ids = landmarks.vertex_ids.cpu().numpy()
+    if ext == ".npy":
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.save(f, ids if as_vertex_ids else pts)
+        return
+    if ext in (".txt", ".csv"):
+        sep = "," if ext == ".csv" else " "
+        if as_vertex_ids:
+            lines = [str(int(i)) for i in ids]
+        else:
+            lines = [sep.join(([names[i]] if names else []) + [repr(float(c)) for c in p])
+                     for i, p in enumerate(pts)]
+        atomic_write_text(path, "\n".join(lines) + "\n")
+        return
+    if ext == ".json":
+        vals = [int(i) for i in ids] if as_vertex_ids else [[float(c) for c in p] for p in pts]
+        obj = dict(zip(names, vals)) if names else vals
+        atomic_write_text(path, json.dumps(obj, indent=1))
+        return
+    if ext == ".pp":
+        root = ET.Element("PickedPoints")
+        doc = ET.SubElement(root, "DocumentData")
+        ET.SubElement(doc, "DataFileName", name="")
+        ET.SubElement(doc, "templateName", name="")
+        for i, p in enumerate(pts):
+            ET.SubElement(root, "point", x=repr(float(p[0])), y=repr(float(p[1])), z=repr(float(p[2])),
+                          active="1", name=names[i] if names else str(i))
+        text = "<!DOCTYPE PickedPoints>\n" + ET.tostring(root, encoding="unicode")
+        atomic_write_text(path, text)
+        return
+    # .ljson: group names "g_k" into labels, else a single "all" label
+    labels: dict = {}
+    if names and all(re.fullmatch(r".+_\d+", n) for n in names):
+        for i, n in enumerate(names):
+            labels.setdefault(n.rsplit("_", 1)[0], []).append(i)
+        ok = all(names[idx] == f"{g}_{k}" for g, m in labels.items() for k, idx in enumerate(m))
+        if not ok:
+            labels = {}
+    if not labels:
+        labels = {"all": list(range(len(pts)))}
+    obj = {"version": 2, "labels": [{"label": g, "mask": m} for g, m in labels.items()],
+           "landmarks": {"points": [[float(c) for c in p] for p in pts], "connectivity": []}}
+    atomic_write_text(path, json.dumps(obj, indent=1))

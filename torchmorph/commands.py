@@ -27,3 +27,73 @@ def _info(args) -> int:
 _info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off)"),
                              p.add_argument("--landmarks", help="landmark file"))
 command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks)")(_info)
+
+
+def _parse_center(text):
+    if text is None:
+        return None
+    parts = text.split(",")
+    if len(parts) == 3:
+        return [float(p) for p in parts]
+    return int(text) if text.lstrip("-").isdigit() else text
+
+
+def _clean(args) -> int:
+    from pathlib import Path
+
+    from ._batch import find_landmark_file, run_batch
+    from .clean import clean_mesh
+    from .io import atomic_write_text, load_landmarks, load_mesh, save_landmarks, save_mesh
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    lm_dir = Path(args.landmarks) if args.landmarks else None
+    steps = dict(merge_tolerance=args.merge_tolerance or None, spike_threshold=args.spike_threshold or None,
+                 min_component_faces=args.min_component_faces or None,
+                 min_component_diameter=args.min_component_diameter or None, fill_holes=args.fill_holes,
+                 target_vertices=args.target_vertices, remesh=args.remesh, smooth_steps=args.smooth_steps,
+                 crop_radius=args.crop_radius, crop_center=_parse_center(args.crop_center))
+
+    def report_path(p: Path) -> Path:
+        return out / f"{p.stem}.report.json"
+
+    def work(p: Path):
+        mesh = load_mesh(p)
+        lm_file = find_landmark_file(p, lm_dir)
+        lm = load_landmarks(lm_file, mesh=mesh) if lm_file else None
+        res = clean_mesh(mesh, lm, **steps)
+        save_mesh(out / f"{p.stem}.ply", res.mesh)
+        if res.landmarks is not None:
+            save_landmarks(out / f"{p.stem}_landmarks.json" if res.landmarks.names else out / f"{p.stem}_landmarks.txt",
+                           res.landmarks)
+        rep = res.report.to_dict()
+        rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None)
+        atomic_write_text(report_path(p), json.dumps(rep, indent=1))   # written last: marks the file done
+
+    inputs = [Path(p) for p in args.inputs]
+    summary = run_batch(inputs, work, lambda p: not args.overwrite and report_path(p).is_file(), desc="clean",
+                        progress=not args.no_progress)
+    return summary.exit_code
+
+
+def _clean_configure(p):
+    p.add_argument("inputs", nargs="+", help="mesh files to clean")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--landmarks", help="folder of landmark files (default: next to each mesh, same stem)")
+    p.add_argument("--merge-tolerance", type=float, default=1e-6, help="relative to the bbox diagonal (0: off)")
+    p.add_argument("--spike-threshold", type=float, default=6.0, help="in median edge lengths (0: off)")
+    p.add_argument("--min-component-faces", type=int, default=25, help="(0: off)")
+    p.add_argument("--min-component-diameter", type=float, default=0.2,
+                   help="relative to the largest component (0: off)")
+    p.add_argument("--fill-holes", type=int, default=None, help="max hole size in edges")
+    p.add_argument("--target-vertices", type=int, default=None, help="decimate/remesh to about this many")
+    p.add_argument("--remesh", choices=["decimate", "isotropic"], default="decimate")
+    p.add_argument("--smooth-steps", type=int, default=0, help="Taubin smoothing steps")
+    p.add_argument("--crop-radius", type=float, default=None, help="keep within this radius of --crop-center")
+    p.add_argument("--crop-center", default=None, help="landmark name or index, or x,y,z")
+    p.add_argument("--overwrite", action="store_true", help="redo files already done")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+_clean.configure = _clean_configure
+command("clean", "clean raw scans (duplicates, non-manifold parts, spikes, small pieces, cropping)")(_clean)

@@ -1,0 +1,139 @@
+import numpy as np
+import pytest
+import torch
+
+from torchmorph import Landmarks, Mesh
+from torchmorph.clean import clean_mesh, spike_scores
+from torchmorph.data import procedural_faces, simulate_scan
+from torchmorph.errors import LandmarkError, MeshError
+from torchmorph.io import load_landmarks, load_mesh
+
+
+@pytest.fixture(scope="module")
+def dirty_scan():
+    pop = procedural_faces(1, seed=3)
+    return simulate_scan(pop.mesh(0), pop.landmarks(0), n_angles=256, n_heights=256, spikes=0.004,
+                         floating_pieces=3, holes=2, seed=5)
+
+
+def _with_duplicates(mesh: Mesh, k: int = 50) -> Mesh:
+    """Append exact copies of k vertices and re-point some faces to them."""
+    v, f = mesh.vertices.clone(), mesh.faces.clone()
+    ids = torch.arange(k) * 7
+    v2 = torch.cat([v, v[ids]])
+    remap = torch.arange(len(v))
+    remap[ids] = len(v) + torch.arange(k)
+    f[: len(f) // 2] = remap[f[: len(f) // 2]]
+    return Mesh(v2, f)
+
+
+def test_removes_spikes_floating_pieces_and_duplicates(dirty_scan):
+    s = dirty_scan
+    mesh = _with_duplicates(s.mesh)
+    res = clean_mesh(mesh, s.landmarks)
+    out = res.mesh
+    v_in = s.mesh.vertices.double()
+    # every cleaned vertex is an original good sample (spikes / floating pieces gone)
+    from torchmorph.ops import nearest_neighbors
+    nn = nearest_neighbors(out.vertices.double(), v_in)
+    assert float(nn.distances.max()) < 1e-9
+    kept_outliers = s.outlier[nn.indices].sum().item()
+    assert kept_outliers == 0
+    # duplicates merged: no two cleaned vertices coincide
+    self_nn = nearest_neighbors(out.vertices.double(), out.vertices.double())
+    from scipy.spatial import cKDTree
+    d, _ = cKDTree(out.vertices.double().numpy()).query(out.vertices.double().numpy(), k=2)
+    assert d[:, 1].min() > 1e-9
+    # the face is kept: nearly all good vertices survive
+    good = (~s.outlier).sum().item()
+    assert out.num_vertices >= 0.97 * good
+    # one piece
+    assert len(out.to_trimesh().split(only_watertight=False)) == 1
+    steps = [st.name for st in res.report.steps]
+    assert steps == ["merge_and_repair", "remove_spikes", "remove_small_components"]
+    assert res.report.steps[0].vertices_after < res.report.steps[0].vertices_before   # merged duplicates
+    assert all(st.seconds >= 0 for st in res.report.steps)
+
+
+def test_spike_score_singles_out_the_spike():
+    pop = procedural_faces(1, seed=0)
+    m = pop.mesh(0)
+    v = m.vertices.clone().double()
+    normals = m.vertex_normals().double()
+    i = 2000
+    v[i] += 10.0 * normals[i]
+    s = spike_scores(v, m.faces)
+    assert int(s.argmax()) == i
+    ring = torch.unique(m.faces[(m.faces == i).any(1)])
+    ring = ring[ring != i]
+    assert float(s[ring].max()) < 0.2 * float(s[i])
+
+
+def test_crop_radius_removes_what_lies_beyond(dirty_scan):
+    s = dirty_scan
+    names = s.landmarks.names
+    center = s.landmarks.points[names.index("nose_tip")].double()
+    res = clean_mesh(s.mesh, s.landmarks.select(["nose_tip", "nasion", "chin"]),
+                     crop_center="nose_tip", crop_radius=80.0)
+    d = (res.mesh.vertices.double() - center).norm(dim=-1)
+    assert float(d.max()) <= 80.0 + 1e-9
+    d_in = (s.mesh.vertices.double() - center).norm(dim=-1)
+    assert res.mesh.num_vertices < (d_in <= 80).sum() + 1      # nothing beyond was kept
+    assert res.mesh.num_vertices > 0.9 * (d_in[~s.outlier] <= 80).sum() * 0.9
+    assert [st.name for st in res.report.steps][1] == "crop"
+
+
+def test_crop_plane(dirty_scan):
+    s = dirty_scan
+    res = clean_mesh(s.mesh, crop_planes=[((0.0, -50.0, 0.0), (0.0, 1.0, 0.0))])   # keep y >= -50
+    assert float(res.mesh.vertices[:, 1].min()) >= -50.0
+
+
+def test_landmark_cropped_away_raises(dirty_scan):
+    s = dirty_scan
+    with pytest.raises(LandmarkError, match="'right_ear'.*crop"):
+        clean_mesh(s.mesh, s.landmarks, crop_center="nose_tip", crop_radius=60.0)
+
+
+def test_landmark_in_removed_part_raises(dirty_scan):
+    s = dirty_scan
+    far = s.landmarks.points.clone()
+    far[0] += torch.tensor([0.0, 0.0, 200.0])       # floating far off the face
+    with pytest.raises(LandmarkError, match="right_ear.*removed part"):
+        clean_mesh(s.mesh, Landmarks(far, s.landmarks.names))
+
+
+def test_vertex_id_landmarks_are_remapped(dirty_scan):
+    s = dirty_scan
+    mesh = _with_duplicates(s.mesh)
+    ids = torch.tensor([100, 2000, 5000])
+    lm = Landmarks.from_vertex_ids(mesh, ids)
+    res = clean_mesh(mesh, lm)
+    assert torch.allclose(res.mesh.vertices[res.landmarks.vertex_ids], mesh.vertices[ids])
+
+
+def test_all_removed_raises():
+    pop = procedural_faces(1, seed=0)
+    with pytest.raises(MeshError, match="removed all"):
+        clean_mesh(pop.mesh(0), crop_center=(0.0, 0.0, 1000.0), crop_radius=1.0)
+
+
+def test_optional_steps_run(dirty_scan):
+    res = clean_mesh(dirty_scan.mesh, fill_holes=200, target_vertices=8000, smooth_steps=3)
+    names = [st.name for st in res.report.steps]
+    assert names[-3:] == ["fill_holes", "decimate", "taubin_smooth"]
+    assert 6000 < res.mesh.num_vertices < 10000
+    res = clean_mesh(dirty_scan.mesh, target_vertices=8000, remesh="isotropic")
+    assert 4000 < res.mesh.num_vertices < 16000
+
+
+def test_real_scan_james_loses_fragments_keeps_landmarks(data):
+    mesh = load_mesh(data / "menpo3d" / "james.obj")
+    lm = load_landmarks(data / "menpo3d" / "james_landmarks_ibug68.npy")
+    res = clean_mesh(mesh, lm)
+    import trimesh
+    before = mesh.to_trimesh().split(only_watertight=False)
+    after = res.mesh.to_trimesh().split(only_watertight=False)
+    assert len(before) == 10 and len(after) == 1
+    assert res.mesh.num_faces == 12177                    # the head, as the data README counts it
+    assert max(res.report.landmark_displacement) < 0.5    # mm

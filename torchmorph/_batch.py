@@ -1,0 +1,64 @@
+"""Resumable batch jobs for the CLI: progress bar, skip what is done, report failures, go on."""
+from __future__ import annotations
+
+import sys
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Optional
+
+from .errors import TorchmorphError
+from .io import LANDMARK_EXTENSIONS
+
+
+@dataclass
+class BatchSummary:
+    done: list = field(default_factory=list)
+    skipped: list = field(default_factory=list)
+    failed: list = field(default_factory=list)   # (item, message)
+
+    @property
+    def exit_code(self) -> int:
+        return 1 if self.failed else 0
+
+
+def run_batch(items: Iterable, work: Callable, is_done: Callable, *, desc: str, verbose_errors: bool = False,
+              progress: bool = True) -> BatchSummary:
+    """Run ``work(item)`` for each item not ``is_done(item)``; a failing item is reported and skipped."""
+    from tqdm import tqdm
+
+    items = list(items)
+    summary = BatchSummary()
+    bar = tqdm(items, desc=desc, unit="file", disable=not progress, file=sys.stderr)
+    for item in bar:
+        if is_done(item):
+            summary.skipped.append(item)
+            continue
+        try:
+            work(item)
+            summary.done.append(item)
+        except (TorchmorphError, OSError, ValueError, RuntimeError, MemoryError) as e:
+            msg = f"{type(e).__name__}: {e}" if str(item) in str(e) else f"{item}: {type(e).__name__}: {e}"
+            summary.failed.append((item, msg))
+            tqdm.write(f"failed: {msg}", file=sys.stderr)
+            if verbose_errors:
+                traceback.print_exc()
+    bar.close()
+    print(f"{desc}: {len(summary.done)} done, {len(summary.skipped)} already done (skipped), "
+          f"{len(summary.failed)} failed", file=sys.stderr)
+    for _, msg in summary.failed:
+        print(f"  failed: {msg}", file=sys.stderr)
+    return summary
+
+
+def find_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Optional[Path]:
+    """The landmark file of ``mesh_path``: same stem, any landmark extension, next to it or in
+    ``folder`` (``<stem>_landmarks.<ext>`` is accepted too)."""
+    where = [folder] if folder is not None else [mesh_path.parent]
+    for d in where:
+        for stem in (mesh_path.stem, mesh_path.stem + "_landmarks"):
+            for ext in LANDMARK_EXTENSIONS:
+                p = d / (stem + ext)
+                if p.is_file() and p != mesh_path:
+                    return p
+    return None

@@ -1,0 +1,329 @@
+"""Scan cleaning: pymeshlab repairs plus torch steps (cropping, spikes, small pieces).
+
+Steps run in a fixed order; each is a keyword argument of :func:`clean_mesh` with a documented
+default, and each records vertex/face counts before and after and its time in the report.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Optional, Sequence, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..errors import LandmarkError, MeshError
+from ..ops import closest_point_on_mesh, nearest_neighbors
+from ..structures import Landmarks, Mesh
+from . import _meshlab as ml
+
+Plane = tuple  # (point (3,), normal (3,)): keep where (x - point) . normal >= 0
+
+
+@dataclass
+class StepReport:
+    """One cleaning step: name, counts before/after, seconds."""
+
+    name: str
+    vertices_before: int
+    faces_before: int
+    vertices_after: int
+    faces_after: int
+    seconds: float
+
+
+@dataclass
+class CleanReport:
+    """What :func:`clean_mesh` did.
+
+    Attributes:
+        steps: one :class:`StepReport` per step run.
+        landmark_displacement: per-landmark distance it moved when re-snapped (mesh units).
+        seconds: total time.
+    """
+
+    steps: list = field(default_factory=list)
+    landmark_displacement: Optional[list] = None
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def __str__(self) -> str:
+        lines = [f"{'step':<28}{'vertices':>20}{'faces':>20}{'s':>8}"]
+        for s in self.steps:
+            lines.append(f"{s.name:<28}{s.vertices_before:>9} -> {s.vertices_after:<8}"
+                         f"{s.faces_before:>9} -> {s.faces_after:<8}{s.seconds:>8.3f}")
+        return "\n".join(lines)
+
+
+@dataclass
+class CleanResult:
+    """Result of :func:`clean_mesh`: the cleaned mesh, moved landmarks (or None), the report."""
+
+    mesh: Mesh
+    landmarks: Optional[Landmarks]
+    report: CleanReport
+
+
+class _State:
+    """Vertices/faces as numpy arrays, with per-step bookkeeping."""
+
+    def __init__(self, v: np.ndarray, f: np.ndarray):
+        self.v, self.f = v, f
+        self.report = CleanReport()
+
+    def run(self, name: str, fn) -> None:
+        nv, nf = len(self.v), len(self.f)
+        t = time.perf_counter()
+        fn()
+        self.report.steps.append(StepReport(name, nv, nf, len(self.v), len(self.f), time.perf_counter() - t))
+        if len(self.v) == 0 or len(self.f) == 0:
+            raise MeshError(f"cleaning step {name!r} removed all of the mesh ({nv} vertices, {nf} faces before)")
+
+    def meshlab(self, *ops) -> None:
+        ms = ml.to_meshset(self.v, self.f)
+        for op in ops:
+            op(ms)
+        self.v, self.f = ml.from_meshset(ms)
+
+    def keep_vertices(self, keep: np.ndarray) -> None:
+        """Drop vertices where ``keep`` is False, faces that use them, and unreferenced vertices."""
+        fk = keep[self.f].all(1)
+        self.keep_faces(fk)
+
+    def keep_faces(self, fk: np.ndarray) -> None:
+        f = self.f[fk]
+        used = np.zeros(len(self.v), dtype=bool)
+        used[f.ravel()] = True
+        remap = np.cumsum(used) - 1
+        self.v, self.f = self.v[used], remap[f]
+
+
+def _median_edge(v: np.ndarray, f: np.ndarray) -> float:
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    return float(np.median(np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)))
+
+
+def spike_scores(vertices: Tensor, faces: Tensor) -> Tensor:
+    """Distance ``(N,)`` of every vertex from the component-wise median of its 1-ring.
+
+    A spike (a vertex shot out of the surface) is far from the median of its neighbours, while
+    the neighbours of a spike are not (a median ignores one outlier among ~6), so the score
+    singles out the spike itself. Isolated vertices score 0.
+    """
+    N = vertices.shape[0]
+    a = faces.reshape(-1)
+    b = faces.roll(-1, dims=1).reshape(-1)
+    key = torch.unique(torch.cat([a * N + b, b * N + a]))       # directed edges, sorted by source
+    src, dst = key // N, key % N
+    deg = torch.bincount(src, minlength=N)
+    start = torch.cumsum(deg, 0) - deg
+    slot = torch.arange(key.shape[0]) - start[src]
+    maxdeg = int(deg.max()) if N else 0
+    ring = torch.full((N, max(maxdeg, 1), 3), float("nan"), dtype=vertices.dtype)
+    ring[src, slot] = vertices[dst]
+    med = torch.nanmedian(ring, dim=1).values                    # (N, 3)
+    score = (vertices - med).norm(dim=-1)
+    return torch.nan_to_num(score, nan=0.0)
+
+
+def _components(f: np.ndarray, n: int) -> np.ndarray:
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    g = coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])), shape=(n, n))
+    return connected_components(g, directed=False)[1]
+
+
+def _resolve_point(spec, landmarks: Optional[Landmarks]) -> np.ndarray:
+    if isinstance(spec, (str, int)) and not isinstance(spec, bool):
+        if landmarks is None:
+            raise LandmarkError(f"crop centre {spec!r} names a landmark, but no landmarks were given")
+        return landmarks.select([spec]).points[0].detach().cpu().double().numpy()
+    return np.asarray(torch.as_tensor(spec).detach().cpu().double(), dtype=np.float64).reshape(3)
+
+
+def _landmark_label(landmarks: Landmarks, i: int) -> str:
+    return f"landmark {landmarks.names[i]!r} (index {i})" if landmarks.names else f"landmark {i}"
+
+
+def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
+               merge_tolerance: Optional[float] = 1e-6,
+               remove_duplicate_faces: bool = True,
+               remove_zero_area_faces: bool = True,
+               repair_non_manifold: bool = True,
+               crop_center: Union[None, str, int, Sequence[float], Tensor] = None,
+               crop_radius: Optional[float] = None,
+               crop_planes: Sequence[Plane] = (),
+               spike_threshold: Optional[float] = 6.0,
+               spike_iterations: int = 3,
+               min_component_faces: Optional[int] = 25,
+               min_component_diameter: Optional[float] = 0.2,
+               fill_holes: Optional[int] = None,
+               target_vertices: Optional[int] = None,
+               remesh: str = "decimate",
+               smooth_steps: int = 0,
+               landmark_tolerance: float = 0.02) -> CleanResult:
+    """Clean a raw scan and carry its landmarks along.
+
+    Steps, in order (``None``/``False``/0 switches a step off):
+
+    1. ``merge_tolerance``: merge vertices closer than this fraction of the bounding-box
+       diagonal (default 1e-6: exact duplicates).
+    2. ``remove_duplicate_faces``, ``remove_zero_area_faces``, ``repair_non_manifold`` (faces on
+       non-manifold edges removed, non-manifold vertices split), then unreferenced vertices.
+    3. Cropping (ears, hair, neck): keep vertices within ``crop_radius`` (mesh units) of
+       ``crop_center`` (a point, or a landmark name/index, e.g. the nose tip), and on the kept
+       side of every plane ``(point, normal)`` in ``crop_planes`` (``(x - point) . normal >= 0``).
+    4. Spikes: ``spike_iterations`` rounds removing vertices whose distance from the median of
+       their 1-ring exceeds ``spike_threshold`` times the median edge length (default 6).
+    5. Small pieces: remove connected components with fewer than ``min_component_faces``
+       faces (default 25) or whose bounding-box diagonal is below ``min_component_diameter``
+       times the largest component's (default 0.2).
+    6. ``fill_holes``: close holes of at most this many boundary edges (default off).
+    7. ``target_vertices``: reduce to about this many vertices, by ``remesh="decimate"``
+       (quadric edge collapse) or ``"isotropic"`` remeshing (default off).
+    8. ``smooth_steps``: Taubin smoothing iterations (default 0).
+
+    Landmarks: 3-D landmarks are re-snapped to the cleaned surface (closest point) and their
+    displacement reported; vertex-id landmarks are remapped to the nearest surviving vertex.
+    A landmark outside the crop region, or farther from the cleaned surface than
+    ``landmark_tolerance`` times the cleaned mesh's bounding-box diagonal (default 0.02, about
+    5 mm on a face: picked landmarks sit up to a few mm off the surface), lies in a removed part
+    and raises an error naming it.
+
+    Args:
+        mesh: the raw scan.
+        landmarks: optional landmarks on it.
+
+    Returns:
+        :class:`CleanResult`.
+
+    Raises:
+        MeshError: a step removed the whole mesh. LandmarkError: a landmark was removed.
+    """
+    t0 = time.perf_counter()
+    v = mesh.vertices.detach().cpu().double().numpy()
+    f = mesh.faces.detach().cpu().numpy().astype(np.int64)
+    if len(f) == 0:
+        raise MeshError("cannot clean a mesh without faces")
+    st = _State(v, f)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+
+    # pymeshlab repairs, in one MeshSet (building one costs ~1 s at 600,000 vertices)
+    ops = []
+    if merge_tolerance:
+        ops.append(lambda ms: ml.merge_close_vertices(ms, merge_tolerance * diag))
+    if remove_duplicate_faces:
+        ops.append(ml.remove_duplicate_faces)
+    if remove_zero_area_faces:
+        ops.append(ml.remove_zero_area_faces)
+    if repair_non_manifold:
+        ops.append(ml.repair_non_manifold)
+    ops.append(ml.remove_unreferenced_vertices)
+    st.run("merge_and_repair", lambda: st.meshlab(*ops))
+
+    if crop_radius is not None or crop_planes:
+        keep_pt = _crop_mask_fn(crop_center, crop_radius, crop_planes, landmarks, v)
+        if landmarks is not None:
+            inside = keep_pt(landmarks.points.detach().cpu().double().numpy())
+            if not inside.all():
+                i = int(np.nonzero(~inside)[0][0])
+                raise LandmarkError(f"{_landmark_label(landmarks, i)} lies outside the crop region "
+                                    f"and would be cropped away")
+        st.run("crop", lambda: st.keep_vertices(keep_pt(st.v)))
+
+    if spike_threshold:
+        def spikes():
+            for _ in range(spike_iterations):
+                h = _median_edge(st.v, st.f)
+                s = spike_scores(torch.from_numpy(st.v), torch.from_numpy(st.f)).numpy()
+                bad = s > spike_threshold * h
+                if not bad.any():
+                    break
+                st.keep_vertices(~bad)
+        st.run("remove_spikes", spikes)
+
+    if min_component_faces or min_component_diameter:
+        def components():
+            lab = _components(st.f, len(st.v))
+            flab = lab[st.f[:, 0]]
+            nfaces = np.bincount(flab, minlength=lab.max() + 1)
+            keep = np.ones(lab.max() + 1, dtype=bool)
+            if min_component_faces:
+                keep &= nfaces >= min_component_faces
+            if min_component_diameter:
+                lo = np.full((lab.max() + 1, 3), np.inf)
+                hi = np.full((lab.max() + 1, 3), -np.inf)
+                np.minimum.at(lo, lab, st.v)
+                np.maximum.at(hi, lab, st.v)
+                dia = np.linalg.norm(hi - lo, axis=1)
+                dia[nfaces == 0] = 0
+                keep &= dia >= min_component_diameter * dia.max()
+            st.keep_faces(keep[flab])
+        st.run("remove_small_components", components)
+
+    if fill_holes:
+        st.run("fill_holes", lambda: st.meshlab(lambda ms: ml.close_holes(ms, fill_holes)))
+    if target_vertices:
+        if remesh == "decimate":
+            st.run("decimate", lambda: st.meshlab(lambda ms: ml.decimate(ms, 2 * target_vertices)))
+        elif remesh == "isotropic":
+            area = _area(st.v, st.f)
+            edge = float(np.sqrt(4 * area / (np.sqrt(3) * 2 * target_vertices)))
+            st.run("isotropic_remesh", lambda: st.meshlab(lambda ms: ml.isotropic_remesh(ms, edge)))
+        else:
+            raise ValueError(f"remesh must be 'decimate' or 'isotropic', got {remesh!r}")
+    if smooth_steps:
+        st.run("taubin_smooth", lambda: st.meshlab(lambda ms: ml.taubin_smooth(ms, smooth_steps)))
+
+    out = Mesh(torch.from_numpy(st.v).to(mesh.vertices.dtype), torch.from_numpy(st.f))
+    new_lm = None
+    if landmarks is not None:
+        new_lm, disp = _carry_landmarks(landmarks, out, landmark_tolerance * out.bounding_box_diagonal())
+        st.report.landmark_displacement = disp
+    st.report.seconds = time.perf_counter() - t0
+    return CleanResult(out, new_lm, st.report)
+
+
+def _area(v, f) -> float:
+    t = v[f]
+    return float(0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1).sum())
+
+
+def _crop_mask_fn(center, radius, planes, landmarks, v):
+    c = _resolve_point(center, landmarks) if radius is not None else None
+    if radius is not None and center is None:
+        raise ValueError("crop_radius needs crop_center")
+    pl = [(_resolve_point(p, landmarks), np.asarray(torch.as_tensor(n).double(), dtype=np.float64).reshape(3))
+          for p, n in planes]
+
+    def keep(x: np.ndarray) -> np.ndarray:
+        m = np.ones(len(x), dtype=bool)
+        if c is not None:
+            m &= np.linalg.norm(x - c, axis=1) <= radius
+        for p, n in pl:
+            m &= (x - p) @ n >= 0
+        return m
+    return keep
+
+
+def _carry_landmarks(landmarks: Landmarks, mesh: Mesh, tol: float):
+    pts = landmarks.points.detach().to(mesh.vertices.dtype)
+    if landmarks.vertex_ids is not None:
+        nn = nearest_neighbors(pts, mesh.vertices)
+        disp = nn.distances
+        new = Landmarks(mesh.vertices[nn.indices], landmarks.names, nn.indices)
+    else:
+        sp = closest_point_on_mesh(pts, mesh.vertices, mesh.faces)
+        disp = sp.distances
+        new = Landmarks(sp.points, landmarks.names)
+    far = torch.nonzero(disp > tol).reshape(-1)
+    if far.numel():
+        i = int(far[0])
+        raise LandmarkError(f"{_landmark_label(landmarks, i)} lies in a removed part of the mesh "
+                            f"({float(disp[i]):.4g} units from the cleaned surface, tolerance {tol:.4g})")
+    return new, [float(d) for d in disp]

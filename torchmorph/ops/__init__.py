@@ -1,0 +1,6 @@
+"""Geometry kernels shared by every stage: nearest neighbours and closest points on surfaces."""
+from .closest_point import SurfacePoints, boundary_edges, closest_point_on_mesh, closest_point_on_triangles
+from .knn import NearestNeighbors, nearest_neighbors
+
+__all__ = ["nearest_neighbors", "NearestNeighbors", "closest_point_on_mesh", "closest_point_on_triangles",
+           "SurfacePoints", "boundary_edges"]

@@ -1,0 +1,124 @@
+"""Exact nearest neighbours of 3-D points, batched and ragged.
+
+Backends: on CPU a KD-tree (scipy's ``cKDTree``, float64, exact, multi-threaded); on CUDA a
+blocked exact distance computation + argmin that never leaves the GPU. Measured on the 2-core
+CPU (40,000 queries among 600,000 points): brute force ~100 s, a blocked torch search several
+seconds, the KD-tree ~0.4 s, so the KD-tree is the CPU backend. ``backend="torch"`` forces the
+blocked search on any device.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .._checks import as_batch, check_finite, check_points
+from ..errors import ShapeError
+
+#: Memory budget of one (queries x points) distance block of the torch backend.
+BLOCK_BYTES = 256 * 2**20
+
+
+@dataclass
+class NearestNeighbors:
+    """Result of :func:`nearest_neighbors`.
+
+    Attributes:
+        indices: ``(B, M)`` int64 index into ``points`` of each query's nearest neighbour
+            (-1 where none: an empty point set, a padded query, or beyond ``max_distance``).
+        distances: ``(B, M)`` Euclidean distances (``inf`` where ``indices == -1``).
+        found: ``(B, M)`` bool, ``indices >= 0``.
+    """
+
+    indices: Tensor
+    distances: Tensor
+    found: Tensor
+
+
+def _lengths(lengths: Optional[Tensor], B: int, n: int, device) -> Tensor:
+    if lengths is None:
+        return torch.full((B,), n, dtype=torch.int64, device=device)
+    lengths = torch.as_tensor(lengths, device=device).to(torch.int64)
+    if lengths.shape != (B,) or bool((lengths < 0).any()) or bool((lengths > n).any()):
+        raise ShapeError(f"lengths must be (B,) with values in [0, {n}]", f"({B},)", lengths.shape)
+    return lengths
+
+
+def nearest_neighbors(queries: Tensor, points: Tensor, *, query_lengths: Optional[Tensor] = None,
+                      point_lengths: Optional[Tensor] = None, max_distance: Optional[float] = None,
+                      backend: str = "auto") -> NearestNeighbors:
+    """Exact nearest neighbour in ``points`` of every query point.
+
+    Args:
+        queries: ``(B, M, 3)`` (or ``(M, 3)``).
+        points: ``(B, N, 3)`` (or ``(N, 3)``), same batch size.
+        query_lengths: optional ``(B,)`` valid queries per item (ragged batches; padding ignored).
+        point_lengths: optional ``(B,)`` valid points per item.
+        max_distance: optional; matches farther than this are reported as not found.
+        backend: ``"auto"`` (KD-tree on CPU, blocked search on CUDA), ``"kdtree"`` or ``"torch"``.
+
+    Returns:
+        :class:`NearestNeighbors` (unbatched input gives ``(M,)`` tensors).
+    """
+    check_points(queries, "queries")
+    check_points(points, "points")
+    q, single = as_batch(queries)
+    p, _ = as_batch(points)
+    if q.shape[0] != p.shape[0]:
+        raise ShapeError("queries and points need the same batch size", f"({p.shape[0]}, M, 3)", q.shape)
+    B, M, N = q.shape[0], q.shape[1], p.shape[1]
+    ql = _lengths(query_lengths, B, M, q.device)
+    pl = _lengths(point_lengths, B, N, q.device)
+    if backend == "auto":
+        backend = "torch" if q.is_cuda else "kdtree"
+    if backend not in ("kdtree", "torch"):
+        raise ValueError(f"unknown backend {backend!r}")
+    idx = torch.full((B, M), -1, dtype=torch.int64, device=q.device)
+    dist = torch.full((B, M), float("inf"), dtype=q.dtype, device=q.device)
+    for b in range(B):
+        m, n = int(ql[b]), int(pl[b])
+        if m == 0 or n == 0:
+            continue
+        qb, pb = q[b, :m], p[b, :n]
+        check_finite(qb, "queries")
+        check_finite(pb, "points")
+        if backend == "kdtree":
+            i, d = _kdtree(qb, pb)
+        else:
+            i, d = _blocked(qb, pb)
+        idx[b, :m], dist[b, :m] = i, d.to(q.dtype)
+    if max_distance is not None:
+        far = dist > max_distance
+        idx[far] = -1
+        dist[far] = float("inf")
+    found = idx >= 0
+    if single:
+        return NearestNeighbors(idx[0], dist[0], found[0])
+    return NearestNeighbors(idx, dist, found)
+
+
+def _kdtree(q: Tensor, p: Tensor):
+    from scipy.spatial import cKDTree
+
+    pn = p.detach().cpu().double().numpy()
+    tree = cKDTree(pn, balanced_tree=False, compact_nodes=False)
+    d, i = tree.query(q.detach().cpu().double().numpy(), k=1, workers=-1)
+    i = torch.from_numpy(i.astype(np.int64)).to(q.device)
+    # distances recomputed in torch so that they are differentiable w.r.t. the inputs
+    d = (q - p[i]).norm(dim=-1) if (q.requires_grad or p.requires_grad) else torch.from_numpy(d).to(q.device)
+    return i, d
+
+
+def _blocked(q: Tensor, p: Tensor):
+    """Exact blocked search: centred coordinates, direct differences (no |a|^2-2ab+|b|^2)."""
+    c = p.detach().mean(0)
+    qc, pc = (q.detach() - c), (p.detach() - c)
+    rows = max(1, BLOCK_BYTES // (4 * max(1, pc.shape[0])))
+    best_i = torch.empty(qc.shape[0], dtype=torch.int64, device=q.device)
+    for s in range(0, qc.shape[0], rows):
+        d = torch.cdist(qc[s:s + rows], pc, compute_mode="donot_use_mm_for_euclid_dist")
+        best_i[s:s + rows] = d.argmin(-1)
+    return best_i, (q - p[best_i]).norm(dim=-1)

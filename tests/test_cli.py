@@ -43,7 +43,8 @@ def test_clean_batch_resumable_and_reports_failures(scan_dir, tmp_path, capsys):
         assert len(lm) == 23 and len(rep["landmark_displacement"]) == 23
     assert not (out / "broken.report.json").exists()
     before = (out / "face0.ply").stat().st_mtime_ns
-    rc = main(["clean", *files[:2], "--out", str(out), "--no-progress"])
+    good = [f for f in files if "broken" not in f]
+    rc = main(["clean", *good, "--out", str(out), "--no-progress"])
     assert rc == 0 and "2 already done" in capsys.readouterr().err
     assert (out / "face0.ply").stat().st_mtime_ns == before
 

@@ -52,3 +52,26 @@ def test_clean_batch_resumable_and_reports_failures(scan_dir, tmp_path, capsys):
 def test_info_errors_name_the_file(tmp_path, capsys):
     assert main(["info", str(tmp_path / "missing.obj")]) == 2
     assert "missing.obj" in capsys.readouterr().err
+
+
+def test_correspond_cli(tmp_path, capsys):
+    pop = procedural_faces(3, seed=1, resolution=48)
+    ref_dir, scans = tmp_path / "ref", tmp_path / "scans"
+    save_mesh(ref_dir / "ref.ply", pop.mesh(0))
+    save_landmarks(ref_dir / "ref.json", pop.landmarks(0))
+    for i in (1, 2):
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
+        save_mesh(scans / f"s{i}.ply", s.mesh)
+        save_landmarks(scans / f"s{i}.json", s.landmarks)
+    save_mesh(scans / "nolm.ply", pop.mesh(1))                         # no landmark file: fails, others go on
+    out = tmp_path / "out"
+    rc = main(["correspond", "--reference", str(ref_dir / "ref.ply"), "--scans", str(scans), "--out", str(out),
+               "--refine", "--no-progress"])
+    assert rc == 1 and "nolm" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["scans"]) == {"s1", "s2"} and len(summary["failed"]) == 1
+    d = np.load(out / "s1.npz")
+    assert d["points"].shape == (pop.topology.num_vertices, 3) and d["valid"].mean() > 0.5
+    m = load_mesh(out / "s1_corresponded.ply")
+    assert m.num_vertices == pop.topology.num_vertices
+    assert np.isfinite(m.vertices.numpy()).all()

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 from .cli import command
+from .errors import MissingFileError
 
 
 def _info(args) -> int:
@@ -97,3 +98,98 @@ def _clean_configure(p):
 
 _clean.configure = _clean_configure
 command("clean", "clean raw scans (duplicates, non-manifold parts, spikes, small pieces, cropping)")(_clean)
+
+
+def save_correspondence(path, corr) -> None:
+    """Write a :class:`~torchmorph.correspond.Correspondence` as ``.npz`` (atomically)."""
+    import numpy as np
+
+    from .io import atomic_path
+
+    arrays = dict(points=corr.points, valid=corr.valid, distances=corr.distances, face_index=corr.face_index,
+                  barycentric=corr.barycentric, scale=corr.transform.scale, rotation=corr.transform.rotation,
+                  translation=corr.transform.translation)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **{k: v.detach().cpu().numpy() for k, v in arrays.items()})
+
+
+def _correspond(args) -> int:
+    import time
+    from pathlib import Path
+
+    import numpy as np
+    import torch
+
+    from ._batch import find_landmark_file, run_batch
+    from .correspond import RefineConfig, correspond, prepare_reference
+    from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh, save_mesh
+
+    ref = load_mesh(args.reference)
+    ref_lm_file = Path(args.reference_landmarks) if args.reference_landmarks else find_landmark_file(Path(args.reference))
+    if ref_lm_file is None:
+        raise MissingFileError(args.reference, "landmark file for the reference (pass --reference-landmarks)")
+    ref_lm = load_landmarks(ref_lm_file, mesh=ref)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scans = sorted(p for p in Path(args.scans).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
+    lm_dir = Path(args.landmarks) if args.landmarks else None
+    cfg = RefineConfig() if args.refine else None
+    prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
+    summary_path = out / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
+
+    def work(p: Path):
+        scan = load_mesh(p)
+        lm_file = find_landmark_file(p, lm_dir)
+        if lm_file is None:
+            raise MissingFileError(p.with_suffix(".*"), "landmark file (same stem as the scan)")
+        lm = load_landmarks(lm_file, mesh=scan)
+        if ref_lm.names and lm.names and set(ref_lm.names) == set(lm.names):
+            lm = lm.select(ref_lm.names)                           # same order as the reference
+        t = time.perf_counter()
+        c = correspond(ref, ref_lm, scan, lm, threshold=args.threshold, relative_threshold=args.relative_threshold,
+                       kernel=args.kernel, regularization=args.regularization, target=args.target,
+                       localize=args.localize, refine=cfg, prepared=prepared)
+        dt = time.perf_counter() - t
+        # the corresponded shape in the reference's topology; missing vertices are placed by the
+        # landmark warp and coloured red
+        guess = c.transform.inverse().apply(c.tps.inverse()(ref.vertices[None].to(c.points.dtype)))[0]
+        pts = torch.where(c.valid[:, None], c.points, guess)
+        colors = np.where(c.valid.numpy()[:, None], [[200, 200, 200, 255]], [[255, 0, 0, 255]]).astype(np.uint8)
+        save_mesh(out / f"{p.stem}_corresponded.ply", ref.with_vertices(pts), vertex_colors=colors)
+        save_correspondence(out / f"{p.stem}.npz", c)
+        summary["scans"][p.stem] = {"file": str(p), "coverage": c.coverage, "seconds": dt,
+                                    "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
+                                    "landmark_rms_tps": c.diagnostics["landmark_rms_tps"],
+                                    "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
+        atomic_write_text(summary_path, json.dumps(summary, indent=1))
+
+    res = run_batch(scans, work, lambda p: not args.overwrite and (out / f"{p.stem}.npz").is_file(),
+                    desc="correspond", progress=not args.no_progress)
+    summary["failed"] = [m for _, m in res.failed]
+    cov = [s["coverage"] for s in summary["scans"].values()]
+    summary["mean_coverage"] = float(np.mean(cov)) if cov else None
+    atomic_write_text(summary_path, json.dumps(summary, indent=1))
+    return res.exit_code
+
+
+def _correspond_configure(p):
+    p.add_argument("--reference", required=True, help="reference mesh")
+    p.add_argument("--reference-landmarks", help="its landmarks (default: same stem next to it)")
+    p.add_argument("--scans", required=True, help="folder of scans")
+    p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--threshold", type=float, default=None, help="acceptance distance, reference units")
+    p.add_argument("--relative-threshold", type=float, default=0.02, help="... or relative to the reference size")
+    p.add_argument("--kernel", choices=["cubic", "linear"], default="cubic")
+    p.add_argument("--regularization", type=float, default=0.0, help="landmark TPS regularization")
+    p.add_argument("--target", choices=["vertex", "surface"], default="vertex")
+    p.add_argument("--localize", choices=["barycentric", "inverse_tps"], default="barycentric")
+    p.add_argument("--refine", action="store_true", help="dense non-rigid refinement (recommended)")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+
+_correspond.configure = _correspond_configure
+command("correspond", "dense correspondence of a reference onto every scan in a folder")(_correspond)

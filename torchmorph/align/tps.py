@@ -335,3 +335,63 @@ def _to_double(s: ThinPlateSpline) -> ThinPlateSpline:
     return ThinPlateSpline(s.control_points.double(), s.target_points.double(), s.weights.double(),
                            s.affine.double(), s.center.double(), s.scale.double(), s.kernel,
                            s.regularization, s.chunk_bytes)
+
+
+def fit_tps_smoothing(nodes: Tensor, source: Tensor, target: Tensor, *, weights: Optional[Tensor] = None,
+                      kernel: str = "cubic", regularization: float = 1.0,
+                      chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> ThinPlateSpline:
+    """Least-squares TPS on fixed ``nodes``: many noisy pairs, few kernel centres.
+
+    Minimises ``sum_i w_i |f(x_i) - y_i|^2 + lambda' trace(W^T K W)`` subject to
+    ``P_nodes^T W = 0``, with ``f(x) = sum_m W_m U(|x - c_m|) + a0 + A x`` and
+    ``lambda' = regularization * sum_i w_i / M``, by the KKT system (``M`` nodes, ``n`` pairs)::
+
+        [ G^T Omega G + lambda' [K 0; 0 0]   C^T ] [theta]   [ G^T Omega Y ]
+        [ C                                   0  ] [ mu  ] = [ 0           ]
+
+    with ``G = [U(|x_i - c_m|), 1, x_i]`` ``(n, M + 4)`` and ``C = [P_nodes^T, 0]`` ``(4, M + 4)``.
+
+    Args:
+        nodes: ``(B, M, 3)`` kernel centres (``M >= 5``, not coplanar).
+        source, target: ``(B, n, 3)`` pairs ``x_i -> y_i``.
+        weights: optional ``(B, n)`` non-negative weights.
+        kernel: ``"cubic"`` or ``"linear"``.
+        regularization: stiffness ``lambda`` (0 = plain least squares; large -> affine).
+
+    Returns:
+        :class:`ThinPlateSpline` with ``control_points = nodes`` and ``target_points = f(nodes)``.
+    """
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown TPS kernel {kernel!r}; expected one of {KERNELS}")
+    for t, name in ((nodes, "nodes"), (source, "source"), (target, "target")):
+        check_points(t, name, batched=True)
+        check_finite(t, name)
+    check_same_shape(source, target, ("source", "target"))
+    B, M, _ = nodes.shape
+    if M < MIN_CONTROL_POINTS:
+        raise LandmarkError(f"a 3-D TPS needs at least {MIN_CONTROL_POINTS} nodes, got {M}")
+    c64, x64, y64 = nodes.double(), source.double(), target.double()
+    center, scale = _normalisation(c64)
+    cn = (c64 - center[:, None]) / scale[:, None, None]
+    _check_control_points(cn.detach(), 1.0)
+    xn = (x64 - center[:, None]) / scale[:, None, None]
+    n = xn.shape[1]
+    w = torch.ones(B, n, dtype=torch.float64, device=xn.device) if weights is None else weights.double()
+    G = torch.cat([_kernel(_sq_dist(xn, cn), kernel, inplace=False),
+                   torch.ones(B, n, 1, dtype=xn.dtype, device=xn.device), xn], -1)   # (B, n, M+4)
+    Gw = G * w[..., None]
+    H = Gw.transpose(1, 2) @ G                                                       # (B, M+4, M+4)
+    K = _kernel(_sq_dist(cn, cn), kernel, inplace=False)
+    lam = regularization * w.sum(-1) / M                                             # (B,)
+    H[:, :M, :M] = H[:, :M, :M] + lam[:, None, None] * K
+    C = torch.cat([torch.ones(B, M, 1, dtype=cn.dtype, device=cn.device), cn], -1).transpose(1, 2)  # (B, 4, M)
+    C = torch.cat([C, torch.zeros(B, 4, 4, dtype=cn.dtype, device=cn.device)], -1)  # (B, 4, M+4)
+    top = torch.cat([H, C.transpose(1, 2)], -1)
+    bot = torch.cat([C, torch.zeros(B, 4, 4, dtype=cn.dtype, device=cn.device)], -1)
+    rhs = torch.cat([Gw.transpose(1, 2) @ y64, torch.zeros(B, 4, 3, dtype=y64.dtype, device=y64.device)], 1)
+    sol = torch.linalg.solve(torch.cat([top, bot], 1), rhs)
+    dt = nodes.dtype
+    spline = ThinPlateSpline(nodes, nodes, sol[:, :M].to(dt), sol[:, M:M + 4].to(dt), center.to(dt), scale.to(dt),
+                             kernel, float(regularization), int(chunk_bytes))
+    spline.target_points = spline(nodes)
+    return spline

@@ -9,6 +9,7 @@ exactly against every triangle whose centroid lies within ``d + R``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import torch
@@ -110,71 +111,132 @@ def boundary_edges(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
     return edge_b, vb
 
 
-def _knn_centroids(q: Tensor, cent: Tensor, k: int):
-    if q.is_cuda:
-        d = torch.cdist(q, cent)
-        dist, idx = d.topk(k, dim=-1, largest=False)
-        return idx, dist
-    from scipy.spatial import cKDTree
+class SurfaceIndex:
+    """A reusable closest-point index over one triangle mesh (build once, query many times).
 
-    tree = cKDTree(cent.cpu().double().numpy())
-    dist, idx = tree.query(q.cpu().double().numpy(), k=k, workers=-1)
-    return (torch.from_numpy(np.asarray(idx).reshape(len(q), k).astype(np.int64)),
-            torch.from_numpy(np.asarray(dist).reshape(len(q), k)).to(q.dtype))
+    Args:
+        vertices: ``(V, 3)``. faces: ``(F, 3)`` int64 (at least one).
+        candidates: nearest-centroid triangles tried before the exact fallback.
+    """
 
+    def __init__(self, vertices: Tensor, faces: Tensor, candidates: int = DEFAULT_CANDIDATES):
+        check_points(vertices, "vertices", batched=False)
+        faces = faces.to(device=vertices.device, dtype=torch.int64)
+        if faces.ndim != 2 or faces.shape[0] == 0:
+            raise MeshError("closest_point_on_mesh needs a mesh with at least one face")
+        self.vertices, self.faces = vertices, faces
+        V = vertices.detach()
+        self.center = V.mean(0)
+        self.scale = (V - self.center).norm(dim=-1).max().clamp_min(1e-30)
+        self.tri = ((V - self.center) / self.scale)[faces]         # (F, 3, 3) unit-size coordinates
+        self.k = min(candidates, faces.shape[0])
+        self._build_sites()
+        self._tree = None
+        self.edge_boundary, self.vertex_boundary = boundary_edges(faces, vertices.shape[0])
 
-def _closest_single(q: Tensor, V: Tensor, faces: Tensor, k: int):
-    """One mesh: (points, dist, face, bary) for queries q (M, 3)."""
-    center = V.detach().mean(0)
-    scale = (V.detach() - center).norm(dim=-1).max().clamp_min(1e-30)
-    Vn, qn = (V - center) / scale, (q - center) / scale          # precision: unit-size coordinates
-    tri = Vn[faces]                                              # (F, 3, 3)
-    cent = tri.mean(1)
-    R = float((tri.detach() - cent.detach()[:, None]).norm(dim=-1).max())
-    k = min(k, faces.shape[0])
-    idx, dcent = _knn_centroids(qn.detach(), cent.detach(), k)
-    idx, dcent = idx.to(q.device), dcent.to(q.device)
-    t = tri[idx]                                                 # (M, k, 3, 3)
-    pt, bary = closest_point_on_triangles(qn[:, None], t[..., 0, :], t[..., 1, :], t[..., 2, :])
-    d = (pt - qn[:, None]).norm(dim=-1)                          # (M, k)
-    best = d.argmin(-1)
-    ar = torch.arange(q.shape[0], device=q.device)
-    face, bbest, dbest = idx[ar, best], bary[ar, best], d[ar, best]
-    if k < faces.shape[0]:
-        unsure = torch.nonzero(dbest.detach() > dcent[:, -1] - R).reshape(-1)
-        if unsure.numel():
-            face, bbest = face.clone(), bbest.clone()
-            f2, b2 = _resolve_exact(qn[unsure].detach(), tri.detach(), cent.detach(),
-                                    dbest[unsure].detach() + R)
-            face[unsure] = f2
-            bbest[unsure] = b2.to(bbest.dtype)
-    # recompute the point from (face, bary) in original units: differentiable in V
-    tri_o = V[faces[face]]
-    point = (bbest[:, :, None] * tri_o).sum(1)
-    return point, (point - q).norm(dim=-1), face, bbest
+    def _build_sites(self) -> None:
+        """Search sites: each triangle's centroid, and for triangles much larger than the
+        typical one, the centroids of an ``n x n`` split, so that every point of every triangle
+        lies within ``self.R`` of one of its sites (a long sliver cannot spoil the bound)."""
+        cent = self.tri.mean(1)
+        rad = (self.tri - cent[:, None]).norm(dim=-1).max(-1).values       # (F,)
+        self.R = float(2.0 * rad.median()) if rad.numel() else 0.0
+        big = torch.nonzero(rad > self.R).reshape(-1)
+        sites, owner = [cent], [torch.arange(self.tri.shape[0], device=cent.device)]
+        if big.numel() and self.R > 0:
+            n_split = torch.ceil(rad[big] / self.R).long()
+            for n in torch.unique(n_split).tolist():
+                tri = self.tri[big[n_split == n]]                          # (b, 3, 3)
+                bc = _sub_centroids(n, tri.dtype, tri.device)              # (n*n, 3)
+                sites.append(torch.einsum("sk,bkd->bsd", bc, tri).reshape(-1, 3))
+                owner.append(big[n_split == n].repeat_interleave(bc.shape[0]))
+        else:
+            self.R = float(rad.max()) if rad.numel() else 0.0
+        self.sites, self.site_owner = torch.cat(sites), torch.cat(owner)
 
+    def _knn(self, qn: Tensor, k: int):
+        """The ``k`` nearest sites: (owning triangle ids (m, k), site distances (m, k))."""
+        if qn.is_cuda:
+            dist, idx = torch.cdist(qn, self.sites).topk(k, dim=-1, largest=False)
+            return self.site_owner[idx], dist
+        dist, idx = self._cpu_tree().query(qn.cpu().double().numpy(), k=k, workers=-1)
+        idx = torch.from_numpy(np.asarray(idx).reshape(len(qn), k).astype(np.int64)).to(qn.device)
+        return (self.site_owner[idx],
+                torch.from_numpy(np.asarray(dist).reshape(len(qn), k)).to(device=qn.device, dtype=qn.dtype))
 
-def _resolve_exact(qn: Tensor, tri: Tensor, cent: Tensor, radius: Tensor):
-    """Exact search over all triangles whose centroid is within ``radius`` of each query."""
-    from scipy.spatial import cKDTree
+    def _cpu_tree(self):
+        if self._tree is None:
+            from scipy.spatial import cKDTree
 
-    tree = cKDTree(cent.cpu().double().numpy())
-    lists = tree.query_ball_point(qn.cpu().double().numpy(), r=radius.cpu().double().numpy() * (1 + 1e-9),
-                                  workers=-1)
-    counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
-    cand = torch.from_numpy(np.concatenate([np.asarray(x, dtype=np.int64) for x in lists]))
-    owner = torch.repeat_interleave(torch.arange(len(lists)), torch.from_numpy(counts))
-    cand, owner = cand.to(qn.device), owner.to(qn.device)
-    t = tri[cand]
-    pt, bary = closest_point_on_triangles(qn[owner], t[:, 0], t[:, 1], t[:, 2])
-    d = (pt - qn[owner]).norm(dim=-1)
-    # per-owner argmin: sort by (owner, d)
-    order = torch.argsort(owner.double() * 4.0 + d.double() / (d.max().double() + 1) , stable=True)
-    first = torch.ones_like(owner, dtype=torch.bool)
-    o_sorted = owner[order]
-    first[1:] = o_sorted[1:] != o_sorted[:-1]
-    sel = order[first]
-    return cand[sel], bary[sel]
+            self._tree = cKDTree(self.sites.cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
+        return self._tree
+
+    def _best_of_nearest(self, qn: Tensor, k: int):
+        """Best of the ``k`` nearest-centroid triangles: (face, bary, d, certified lower bound)."""
+        idx, dcent = self._knn(qn, k)
+        t = self.tri[idx]                                            # (m, k, 3, 3)
+        pt, bary = closest_point_on_triangles(qn[:, None], t[..., 0, :], t[..., 1, :], t[..., 2, :])
+        d = (pt - qn[:, None]).norm(dim=-1)                          # (m, k)
+        best = d.argmin(-1)
+        ar = torch.arange(qn.shape[0], device=qn.device)
+        # no triangle without a site among the k nearest can be closer than (k-th site distance - R)
+        bound = dcent[:, -1] - self.R if k < self.sites.shape[0] else torch.full_like(d[:, 0], float("inf"))
+        return idx[ar, best], bary[ar, best], d[ar, best], bound
+
+    def query(self, queries: Tensor, max_distance: Optional[float] = None) -> SurfacePoints:
+        """Closest surface points of ``queries`` ``(M, 3)`` (see :class:`SurfacePoints`).
+
+        Args:
+            queries: ``(M, 3)``.
+            max_distance: optional; a query certified to lie farther than this from the
+                surface gets a nearby (not necessarily the closest) surface point, whose distance
+                is then also beyond ``max_distance``. Saves time when far matches are discarded.
+        """
+        check_points(queries, "queries", batched=False)
+        check_finite(queries, "queries")
+        q = queries
+        if q.shape[0] == 0:
+            e = q.new_zeros(0)
+            return SurfacePoints(q, e, e.long(), q, e.bool())
+        qn = (q.detach() - self.center) / self.scale
+        far = None if max_distance is None else max_distance / float(self.scale)
+        face = torch.empty(q.shape[0], dtype=torch.int64, device=q.device)
+        bary = torch.empty(q.shape[0], 3, dtype=qn.dtype, device=q.device)
+        todo = torch.arange(q.shape[0], device=q.device)
+        for k in sorted({min(k, self.sites.shape[0]) for k in (self.k, 32, 128)}):
+            f, b, d, bound = self._best_of_nearest(qn[todo], k)
+            face[todo], bary[todo] = f, b
+            done = d <= bound
+            if far is not None:
+                done |= (d > far) & (bound > far)
+            todo = todo[~done]
+            if todo.numel() == 0:
+                break
+        if todo.numel():
+            f, b = self._resolve_exact(qn[todo], d[~done] + self.R)
+            face[todo], bary[todo] = f, b.to(bary.dtype)
+        # the point from (face, bary) in original units: differentiable in vertices and queries
+        point = (bary[:, :, None].to(self.vertices.dtype) * self.vertices[self.faces[face]]).sum(1)
+        on_b = _on_boundary(bary, self.faces[face], self.edge_boundary[face], self.vertex_boundary)
+        return SurfacePoints(point, (point - q).norm(dim=-1), face, bary.to(q.dtype), on_b)
+
+    def _resolve_exact(self, qn: Tensor, radius: Tensor):
+        """Exact search over all triangles whose centroid is within ``radius`` of each query."""
+        lists = self._cpu_tree().query_ball_point(qn.cpu().double().numpy(),
+                                                  r=radius.cpu().double().numpy() * (1 + 1e-9), workers=-1)
+        counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
+        sites = torch.from_numpy(np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])).to(qn.device)
+        cand = self.site_owner[sites]
+        owner = torch.repeat_interleave(torch.arange(len(lists)), torch.from_numpy(counts)).to(qn.device)
+        t = self.tri[cand]
+        pt, bary = closest_point_on_triangles(qn[owner], t[:, 0], t[:, 1], t[:, 2])
+        d = (pt - qn[owner]).norm(dim=-1)
+        best = torch.full((len(lists),), float("inf"), dtype=d.dtype, device=d.device)
+        best = best.scatter_reduce(0, owner, d, reduce="amin")
+        hit = d == best[owner]
+        sel = torch.zeros(len(lists), dtype=torch.int64, device=d.device)
+        sel[owner[hit]] = torch.nonzero(hit).reshape(-1)
+        return cand[sel], bary[sel]
 
 
 def closest_point_on_mesh(queries: Tensor, vertices: Tensor, faces: Tensor, *,
@@ -201,18 +263,10 @@ def closest_point_on_mesh(queries: Tensor, vertices: Tensor, faces: Tensor, *,
     if V.shape[0] == 1 and q.shape[0] > 1:
         V = V.expand(q.shape[0], -1, -1)
     faces = faces.to(device=q.device, dtype=torch.int64)
-    if faces.ndim != 2 or faces.shape[0] == 0:
-        raise MeshError("closest_point_on_mesh needs a mesh with at least one face")
-    check_finite(q, "queries")
-    edge_b, vert_b = boundary_edges(faces, V.shape[1])
     outs = []
     for b in range(q.shape[0]):
-        if q.shape[1] == 0:
-            e = q[b].new_zeros(0)
-            outs.append((q[b], e, e.long(), q[b], e.bool()))
-            continue
-        pt, d, f, bary = _closest_single(q[b], V[b], faces, candidates)
-        outs.append((pt, d, f, bary, _on_boundary(bary, faces[f], edge_b[f], vert_b)))
+        r = SurfaceIndex(V[b], faces, candidates).query(q[b])
+        outs.append((r.points, r.distances, r.face_index, r.barycentric, r.on_boundary))
     res = [torch.stack(x) for x in zip(*outs)]
     if single:
         res = [r[0] for r in res]
@@ -228,3 +282,15 @@ def _on_boundary(bary: Tensor, fv: Tensor, edge_b: Tensor, vert_b: Tensor, tol: 
     corner = bary.argmax(-1)
     on_vertex = (nz == 1) & vert_b[fv.gather(1, corner[:, None])[:, 0]]
     return on_edge | on_vertex
+
+
+def _sub_centroids(n: int, dtype, device) -> Tensor:
+    """Barycentric coordinates ``(n*n, 3)`` of the centroids of the ``n x n`` split of a triangle."""
+    out = []
+    for i in range(n):
+        for j in range(n - i):
+            out.append(((i + 1 / 3) / n, (j + 1 / 3) / n))
+            if i + j <= n - 2:
+                out.append(((i + 2 / 3) / n, (j + 2 / 3) / n))
+    uv = torch.tensor(out, dtype=dtype, device=device)
+    return torch.stack([1 - uv.sum(1), uv[:, 0], uv[:, 1]], 1)

@@ -1,0 +1,221 @@
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from torchmorph import Landmarks, Mesh
+from torchmorph.align import SimilarityTransform, fit_tps
+from torchmorph.correspond import (RefineConfig, closest_point_on_mesh, correspond, correspond_batch,
+                                   nearest_neighbors, select_reference)
+from torchmorph.data import procedural_faces
+from torchmorph.errors import LandmarkError, MeshError, NonFiniteError
+
+from conftest import random_rotation
+
+
+@pytest.mark.parametrize("backend", ["kdtree", "torch"])
+def test_nearest_neighbors_match_brute_force_and_ckdtree(gen, backend):
+    B, M, N = 3, 200, 500
+    q = torch.randn(B, M, 3, generator=gen, dtype=torch.float64) * 100 + 1e5   # far from the origin
+    p = torch.randn(B, N, 3, generator=gen, dtype=torch.float64) * 100 + 1e5
+    ql = torch.tensor([200, 50, 0])
+    pl = torch.tensor([500, 10, 300])
+    nn = nearest_neighbors(q, p, query_lengths=ql, point_lengths=pl, backend=backend)
+    for b in range(B):
+        m, n = int(ql[b]), int(pl[b])
+        assert bool((nn.indices[b, m:] == -1).all()) and bool(torch.isinf(nn.distances[b, m:]).all())
+        if m == 0:
+            continue
+        brute = torch.cdist(q[b, :m], p[b, :n], compute_mode="donot_use_mm_for_euclid_dist").argmin(-1)
+        d, i = cKDTree(p[b, :n].numpy()).query(q[b, :m].numpy())
+        assert torch.equal(nn.indices[b, :m], brute)
+        assert np.array_equal(nn.indices[b, :m].numpy(), i)
+        assert np.allclose(nn.distances[b, :m].numpy(), d, rtol=1e-12)
+
+
+def test_nearest_neighbors_max_distance_and_empty(gen):
+    q = torch.randn(100, 3, generator=gen)
+    p = torch.randn(50, 3, generator=gen)
+    nn = nearest_neighbors(q, p, max_distance=0.3)
+    full = nearest_neighbors(q, p)
+    assert torch.equal(nn.found, full.distances <= 0.3)
+    assert bool((nn.indices[~nn.found] == -1).all())
+    empty = nearest_neighbors(q[None], p[None], point_lengths=torch.tensor([0]))
+    assert not bool(empty.found.any())
+
+
+def _random_mesh(gen, n=12):
+    import trimesh
+
+    tm = trimesh.creation.icosphere(subdivisions=2)
+    v = torch.as_tensor(tm.vertices) + 0.05 * torch.randn(len(tm.vertices), 3, generator=gen, dtype=torch.float64)
+    f = torch.as_tensor(tm.faces)
+    keep = v[f].mean(1)[:, 2] < 0.6                  # an open surface, with a border
+    return Mesh(v, f[keep])
+
+
+def test_closest_point_matches_trimesh_brute_force(gen):
+    import trimesh
+
+    m = _random_mesh(gen)
+    q = torch.randn(300, 3, generator=gen, dtype=torch.float64) * 0.8
+    sp = closest_point_on_mesh(q, m.vertices, m.faces)
+    tri = m.vertices[m.faces].numpy()
+    best = np.full(len(q), np.inf)
+    for i in range(len(q)):
+        cp = trimesh.triangles.closest_point(tri, np.repeat(q[i:i + 1].numpy(), len(tri), 0))
+        best[i] = np.linalg.norm(cp - q[i].numpy(), axis=1).min()
+    assert np.allclose(sp.distances.numpy(), best, atol=1e-12)
+    rebuilt = (sp.barycentric[:, :, None] * m.vertices[m.faces[sp.face_index]]).sum(1)
+    assert torch.allclose(rebuilt, sp.points, atol=1e-12)
+    assert bool((sp.barycentric >= 0).all())
+
+
+def test_closest_point_boundary_flag():
+    # unit square in z = 0, two triangles
+    v = torch.tensor([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=torch.float64)
+    f = torch.tensor([[0, 1, 2], [0, 2, 3]])
+    q = torch.tensor([[0.5, 0.5, 1.0],      # above the interior
+                      [0.4, 0.6, -0.2],     # below the interior, near the shared (interior) edge
+                      [1.5, 0.5, 0.0],      # beyond the right border
+                      [-1.0, -1.0, 0.3]], dtype=torch.float64)  # beyond a corner
+    sp = closest_point_on_mesh(q, v, f)
+    assert sp.on_boundary.tolist() == [False, False, True, True]
+    assert torch.allclose(sp.points[2], torch.tensor([1.0, 0.5, 0.0], dtype=torch.float64))
+
+
+def test_closest_point_handles_slivers(gen):
+    # a long sliver among small triangles must not break exactness
+    m = _random_mesh(gen)
+    v = torch.cat([m.vertices, torch.tensor([[3.0, 0, 0], [3.0, 0.01, 0]], dtype=torch.float64)])
+    f = torch.cat([m.faces, torch.tensor([[0, len(v) - 2, len(v) - 1]])])
+    q = torch.tensor([[2.0, 0.3, 0.0], [0.1, 0.1, 0.1]], dtype=torch.float64)
+    sp = closest_point_on_mesh(q, v, f)
+    import trimesh
+    tri = v[f].numpy()
+    for i in range(2):
+        cp = trimesh.triangles.closest_point(tri, np.repeat(q[i:i + 1].numpy(), len(tri), 0))
+        assert abs(float(sp.distances[i]) - np.linalg.norm(cp - q[i].numpy(), axis=1).min()) < 1e-12
+
+
+@pytest.fixture(scope="module")
+def face():
+    pop = procedural_faces(2, seed=4, resolution=64, dtype=torch.float64)
+    return pop
+
+
+def _similar(mesh, lm, seed):
+    g = torch.Generator().manual_seed(seed)
+    T = SimilarityTransform(torch.tensor([0.001], dtype=torch.float64), random_rotation(1, g),
+                            torch.tensor([[0.3, -0.2, 1.0]], dtype=torch.float64))
+    return Mesh(T.apply(mesh.vertices), mesh.faces), T.apply(lm.points)
+
+
+@pytest.mark.parametrize("kw", [dict(target="vertex", localize="inverse_tps"),
+                                dict(target="vertex", localize="barycentric"),
+                                dict(target="surface", localize="barycentric"),
+                                dict(refine="tps")])
+def test_similarity_copy_has_zero_error(face, kw):
+    ref, lm = face.mesh(0), face.landmarks(0)
+    scan, scan_lm = _similar(ref, lm, seed=1)              # metres, rotated: same face
+    c = correspond(ref, lm, scan, scan_lm, **kw)
+    assert c.coverage == 1.0
+    assert float((c.points - scan.vertices).norm(dim=-1).max()) < 1e-9
+    assert float(c.transform.scale[0]) == pytest.approx(1000.0, rel=1e-9)
+
+
+def test_tps_warped_copy_has_zero_error(face):
+    ref, lm = face.mesh(0), face.landmarks(0)
+    g = torch.Generator().manual_seed(3)
+    scan_lm = lm.points + 0.7 * torch.randn(lm.points.shape, generator=g, dtype=torch.float64)
+    warp = fit_tps(scan_lm[None], lm.points[None])            # scan -> reference, as the pipeline fits it
+    inv = warp.invert(ref.vertices[None])
+    assert inv.converged
+    scan = Mesh(inv.points[0], ref.faces)                     # the scan that this TPS maps onto the reference
+    c = correspond(ref, lm, scan, scan_lm)                    # the landmark TPS undoes the warp
+    assert c.coverage == 1.0
+    assert float((c.points - scan.vertices).norm(dim=-1).max()) < 1e-6
+    # the paper's inverse-TPS localisation agrees with the exact one to the inversion residual
+    ci = correspond(ref, lm, scan, scan_lm, localize="inverse_tps")
+    W = c.tps(c.transform.apply(scan.vertices[None]))[0]
+    resid = (c.transform.inverse().apply(c.tps.inverse()(W[None]))[0] - scan.vertices).norm(dim=-1)
+    gap = (ci.points - c.points).norm(dim=-1)
+    assert float(gap.max()) <= float(resid.max()) + 1e-9
+    assert float(gap.max()) > 0                                # the inverse TPS is not exact
+
+
+def test_threshold_boundary_and_normal_rejections(face):
+    ref, lm = face.mesh(0), face.landmarks(0)
+    v = ref.vertices
+    # scan: the reference with its right half (x < -20) removed
+    keep_f = (v[ref.faces][:, :, 0] > -20).all(1)
+    scan = Mesh(v, ref.faces[keep_f])
+    used = torch.unique(scan.faces)
+    c = correspond(ref, lm, scan, lm.points, target="surface")
+    removed = torch.ones(len(v), dtype=torch.bool)
+    removed[used] = False
+    far = removed & (v[:, 0] < -25)
+    assert not bool(c.valid[far].any())                      # they project onto the cut: boundary
+    c_nob = correspond(ref, lm, scan, lm.points, target="surface", reject_boundary=False,
+                       threshold=1e6)
+    assert bool(c_nob.valid[far].all())                      # accepted when the rejection is off
+    # threshold: a small bump of 4 mm on the scan; threshold 2 mm rejects the bump's vertices
+    bump = v.clone()
+    idx = torch.nonzero((v[:, :2] - v[face.topology.nose_tip_id, :2]).norm(dim=-1) < 8).reshape(-1)
+    bump[idx, 2] += 4.0
+    c_thr = correspond(ref, lm, Mesh(bump, ref.faces), lm.points, threshold=2.0, target="vertex")
+    assert not bool(c_thr.valid[idx].any()) and float(c_thr.valid.float().mean()) > 0.9
+    # normals: a flipped copy of the scan has opposite normals everywhere
+    flipped = Mesh(v, ref.faces.flip(1))
+    c_n = correspond(ref, lm, flipped, lm.points, target="surface", max_normal_angle=60.0)
+    assert not bool(c_n.valid.any())
+    assert correspond(ref, lm, flipped, lm.points, target="surface").coverage == 1.0
+
+
+def test_refinement_beats_landmark_tps_on_a_different_face(face):
+    ref, lm = face.mesh(0), face.landmarks(0)
+    other, other_lm = face.mesh(1), face.landmarks(1)
+    g = torch.Generator().manual_seed(0)
+    noisy = other_lm.points + 1.0 * torch.randn(other_lm.points.shape, generator=g, dtype=torch.float64)
+    truth = other.vertices                                    # same topology: vertex i <-> vertex i
+    errs = {}
+    for name, kw in {"paper": dict(target="surface"), "refined": dict(refine=RefineConfig())}.items():
+        c = correspond(ref, lm, other, noisy, **kw)
+        errs[name] = float((c.points - truth).norm(dim=-1)[c.valid].mean())
+        assert c.coverage > 0.85
+    assert errs["refined"] < 0.8 * errs["paper"]
+
+
+def test_bad_input_raises(face):
+    ref, lm = face.mesh(0), face.landmarks(0)
+    with pytest.raises(LandmarkError, match="counts differ"):
+        correspond(ref, lm, ref, lm.points[:-1])
+    bad = lm.points.clone()
+    bad[2, 1] = float("nan")
+    with pytest.raises(NonFiniteError, match="scan landmarks"):
+        correspond(ref, lm, ref, bad)
+    with pytest.raises(MeshError, match="no faces"):
+        correspond(ref, lm, Mesh(ref.vertices, torch.zeros(0, 3, dtype=torch.long)), lm.points)
+    with pytest.raises(LandmarkError, match="at least 5"):
+        correspond(ref, lm.points[:4], ref, lm.points[:4])
+    with pytest.raises(ValueError, match="target"):
+        correspond(ref, lm, ref, lm.points, target="edges")
+
+
+def test_select_reference(face):
+    meshes = [face.mesh(0), Mesh(face.mesh(0).vertices[:-10], face.mesh(0).faces[:0]), face.mesh(1)]
+    assert select_reference(meshes) == 1
+    assert select_reference(meshes, 2) == 2
+    lms = [face.landmarks(0).points, face.landmarks(0).points * 1.01, face.landmarks(1).points * 3 + 7]
+    assert select_reference(meshes, "medoid", landmarks=lms) in (0, 1)
+    with pytest.raises(ValueError):
+        select_reference(meshes, "medoid")
+
+
+def test_correspond_batch_equals_single(face):
+    ref, lm = face.mesh(0), face.landmarks(0)
+    scans = [face.mesh(1), face.mesh(0)]
+    lms = [face.landmarks(1).points, face.landmarks(0).points]
+    batch = correspond_batch(ref, lm, scans, lms, refine="tps")
+    single = correspond(ref, lm, scans[0], lms[0], refine="tps")
+    assert torch.allclose(batch[0].points[batch[0].valid], single.points[single.valid])

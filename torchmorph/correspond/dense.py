@@ -1,0 +1,312 @@
+"""The paper's dense correspondence pipeline (section III), and its refined variant.
+
+For every vertex of a reference mesh, find its corresponding point on a scan:
+
+1. the reference and its landmarks are given;
+2. similarity Procrustes of the scan's landmarks onto the reference's (global alignment);
+3. the 3-D TPS of the landmarks warps the aligned scan onto the reference (local alignment);
+4. each reference vertex takes the nearest warped-scan vertex (``target="vertex"``, the
+   paper) or closest warped-surface point (``"surface"``) within ``threshold``, else it is
+   missing; matches on the scan's boundary or with incompatible normals can be rejected;
+5. found points are mapped back into the scan's own coordinates, by the paper's inverse TPS
+   (``localize="inverse_tps"``) or exactly through the barycentric coordinates of the hit.
+
+With ``refine=`` the landmark TPS is only the start: a dense non-rigid deformation of the
+reference onto the scan (:mod:`torchmorph.correspond.refine`) replaces step 3-4, and the
+correspondence is the closest scan-surface point to each deformed reference vertex, with the
+same thresholding, rejections and exact localisation.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Optional, Sequence, Union
+
+import torch
+from torch import Tensor
+
+from .._checks import check_finite
+from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
+from ..errors import LandmarkError, MeshError, ShapeError
+from ..ops import SurfaceIndex, boundary_edges, nearest_neighbors
+from ..structures import Landmarks, Mesh, compute_vertex_normals
+from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
+
+#: Default acceptance threshold, as a fraction of the reference's bounding-box diagonal.
+DEFAULT_RELATIVE_THRESHOLD = 0.02
+
+
+@dataclass
+class Correspondence:
+    """Dense correspondence of a reference onto one scan.
+
+    Attributes:
+        points: ``(N_ref, 3)`` corresponding points in the scan's ORIGINAL coordinates (NaN
+            where not valid).
+        valid: ``(N_ref,)`` bool, a correspondent was found.
+        distances: ``(N_ref,)`` match distance in the reference frame (reference units).
+        face_index: ``(N_ref,)`` scan triangle of each point (-1 where not valid).
+        barycentric: ``(N_ref, 3)`` its barycentric coordinates in that triangle (for vertex
+            matches, one-hot on the matched vertex).
+        transform: scan -> reference similarity (global alignment).
+        tps: the landmark TPS (globally aligned scan -> reference).
+        deformation: the refined deformation (reference -> aligned scan), when ``refine`` was used.
+        diagnostics: timings, landmark residuals, coverage, rejection counts, refinement history.
+    """
+
+    points: Tensor
+    valid: Tensor
+    distances: Tensor
+    face_index: Tensor
+    barycentric: Tensor
+    transform: SimilarityTransform
+    tps: ThinPlateSpline
+    deformation: Optional[ThinPlateSpline] = None
+    diagnostics: dict = field(default_factory=dict)
+
+    @property
+    def coverage(self) -> float:
+        return float(self.valid.float().mean())
+
+
+def _landmark_points(lm: Union[Landmarks, Tensor], name: str) -> Tensor:
+    pts = lm.points if isinstance(lm, Landmarks) else lm
+    if not isinstance(pts, Tensor) or pts.ndim != 2 or pts.shape[-1] != 3:
+        raise ShapeError(f"{name} must be (L, 3)", "(L, 3)", getattr(pts, "shape", None))
+    check_finite(pts, name)
+    return pts
+
+
+def _check_inputs(reference: Mesh, ref_lm: Tensor, scan: Mesh, scan_lm: Tensor) -> None:
+    if ref_lm.shape[0] != scan_lm.shape[0]:
+        raise LandmarkError(f"landmark counts differ: reference has {ref_lm.shape[0]}, scan has {scan_lm.shape[0]}")
+    if ref_lm.shape[0] < 5:
+        raise LandmarkError(f"correspondence needs at least 5 landmarks (the TPS), got {ref_lm.shape[0]}")
+    if scan.num_faces == 0:
+        raise MeshError("the scan has no faces")
+    if reference.num_faces == 0:
+        raise MeshError("the reference has no faces")
+
+
+def _vertex_incident_face(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
+    """One incident face per vertex and the vertex's corner in it (face -1 for isolated vertices)."""
+    slot = torch.full((num_vertices,), -1, dtype=torch.int64, device=faces.device)
+    slot[faces.reshape(-1)] = torch.arange(faces.numel(), device=faces.device)   # one occurrence each
+    face = torch.where(slot >= 0, slot // 3, slot)
+    return face, slot.clamp_min(0) % 3
+
+
+def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], scan: Mesh,
+               scan_landmarks: Union[Landmarks, Tensor], *, threshold: Optional[float] = None,
+               relative_threshold: float = DEFAULT_RELATIVE_THRESHOLD, kernel: str = "cubic",
+               regularization: float = 0.0, target: str = "vertex", localize: str = "barycentric",
+               reject_boundary: bool = True, max_normal_angle: Optional[float] = None,
+               refine: Union[None, str, RefineConfig] = None,
+               prepared: Optional[PreparedReference] = None) -> Correspondence:
+    """Dense correspondence of every reference vertex on ``scan`` (see the module docstring).
+
+    Args:
+        reference: ``(N_ref, 3)`` vertices and faces of the reference.
+        reference_landmarks: ``(L, 3)`` control points on the reference.
+        scan: the scan, in its own coordinates and units.
+        scan_landmarks: ``(L, 3)`` the same control points on the scan.
+        threshold: acceptance distance in reference units; default
+            ``relative_threshold`` times the reference's bounding-box diagonal.
+        kernel, regularization: the landmark TPS (``"cubic"`` is the paper's ``U(r) = r^3``).
+        target: ``"vertex"`` (nearest warped-scan vertex, the paper) or ``"surface"``.
+        localize: ``"barycentric"`` (exact) or ``"inverse_tps"`` (the paper's).
+        reject_boundary: reject matches on the scan's boundary (holes, borders), except for
+            reference vertices on the reference's own boundary.
+        max_normal_angle: reject matches whose normals differ by more (degrees); None: off.
+        refine: None (the paper), ``"tps"`` (dense refinement with defaults) or a
+            :class:`RefineConfig`; refinement implies ``target="surface"``.
+        prepared: reference precomputation from :func:`prepare_reference` (reused across scans).
+
+    Returns:
+        :class:`Correspondence`.
+
+    Raises:
+        LandmarkError: landmark counts differ, or fewer than 5. NonFiniteError: NaN/inf
+        landmarks. MeshError: empty scan or reference. ValueError: unknown option.
+    """
+    t0 = time.perf_counter()
+    if target not in ("vertex", "surface"):
+        raise ValueError(f"target must be 'vertex' or 'surface', got {target!r}")
+    if localize not in ("barycentric", "inverse_tps"):
+        raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
+    ref_lm = _landmark_points(reference_landmarks, "reference landmarks")
+    scan_lm = _landmark_points(scan_landmarks, "scan landmarks")
+    _check_inputs(reference, ref_lm, scan, scan_lm)
+    dt, dev = reference.vertices.dtype, reference.vertices.device
+    R = reference.vertices
+    size = float((R.max(0).values - R.min(0).values).norm())
+    thr = threshold if threshold is not None else relative_threshold * size
+    diag: dict = {"threshold": thr, "timings": {}}
+
+    # (2) global alignment: similarity Procrustes of the landmarks (scan -> reference)
+    T = procrustes(scan_lm.to(dt)[None], ref_lm.to(dt)[None])
+    S = T.apply(scan.vertices.to(dt)[None])[0]
+    lm_g = T.apply(scan_lm.to(dt)[None])[0]
+    diag["landmark_rms_procrustes"] = float((lm_g - ref_lm).norm(dim=-1).square().mean().sqrt())
+    # (3) local alignment: landmark TPS, aligned scan -> reference
+    tps = fit_tps(lm_g[None], ref_lm.to(dt)[None], kernel=kernel, regularization=regularization)
+    diag["landmark_rms_tps"] = float((tps(lm_g[None])[0] - ref_lm).norm(dim=-1).square().mean().sqrt())
+    diag["timings"]["align"] = time.perf_counter() - t0
+
+    if refine is not None:
+        cfg = RefineConfig() if refine == "tps" else refine
+        if not isinstance(cfg, RefineConfig):
+            raise ValueError(f"refine must be None, 'tps' or a RefineConfig, got {refine!r}")
+        return _correspond_refined(reference, ref_lm.to(dt), scan, S, lm_g, T, tps, thr, reject_boundary,
+                                   max_normal_angle, cfg, prepared, diag, t0)
+
+    t1 = time.perf_counter()
+    W = tps(S[None])[0]                                              # warped scan (N_scan, 3)
+    N = R.shape[0]
+    if target == "vertex":
+        nn = nearest_neighbors(R, W)
+        vidx, dist = nn.indices, nn.distances
+        face_of, corner_of = _vertex_incident_face(scan.faces.to(dev), scan.num_vertices)
+        face = face_of[vidx]
+        bary = torch.nn.functional.one_hot(corner_of[vidx], 3).to(dt)
+        hit = W[vidx]
+        valid = (dist <= thr) & (face >= 0)                          # isolated vertices never match
+        face = face.clamp_min(0)
+        if reject_boundary:
+            _, vb = boundary_edges(scan.faces.to(dev), scan.num_vertices)
+            on_b = vb[vidx]
+        hit_normal = compute_vertex_normals(W, scan.faces)[vidx] if max_normal_angle is not None else None
+    else:
+        sp = SurfaceIndex(W, scan.faces).query(R, max_distance=thr)
+        face, bary, dist, hit, on_b = sp.face_index, sp.barycentric, sp.distances, sp.points, sp.on_boundary
+        valid = dist <= thr
+        hit_normal = _face_normals(W, scan.faces)[face] if max_normal_angle is not None else None
+    diag["timings"]["match"] = time.perf_counter() - t1
+    diag["accepted_by_threshold"] = int(valid.sum())
+    if reject_boundary:
+        valid = _reject_boundary(valid, on_b, reference, diag)
+    if max_normal_angle is not None:
+        rn = compute_vertex_normals(R, reference.faces)
+        bad = (rn * hit_normal).sum(-1) < math.cos(math.radians(max_normal_angle))
+        diag["rejected_normal"] = int((valid & bad).sum())
+        valid = valid & ~bad
+
+    # (5) localisation in the scan's own coordinates
+    t2 = time.perf_counter()
+    if localize == "barycentric":
+        pts = (bary[:, :, None] * scan.vertices.to(dt)[scan.faces[face]]).sum(1)
+    else:
+        back = tps.inverse()(hit[None])[0]
+        pts = T.inverse().apply(back[None])[0]
+        exact = (bary[:, :, None] * scan.vertices.to(dt)[scan.faces[face]]).sum(1)
+        diag["inverse_tps_localization_error_mean"] = float((pts - exact)[valid].norm(dim=-1).mean()) \
+            if bool(valid.any()) else 0.0
+    diag["timings"]["localize"] = time.perf_counter() - t2
+    return _finish(pts, valid, dist, face, bary, T, tps, None, diag, t0)
+
+
+def _reject_boundary(valid: Tensor, hit_on_boundary: Tensor, reference: Mesh, diag: dict) -> Tensor:
+    """Reject matches on the scan's boundary (the true point is in a hole or beyond the border),
+    except for reference vertices that are on the reference's own boundary (border to border)."""
+    _, ref_b = boundary_edges(reference.faces, reference.num_vertices)
+    bad = valid & hit_on_boundary & ~ref_b
+    diag["rejected_boundary"] = int(bad.sum())
+    return valid & ~bad
+
+
+def _face_normals(V: Tensor, F: Tensor) -> Tensor:
+    t = V[F]
+    return torch.nn.functional.normalize(torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], dim=-1), dim=-1)
+
+
+def _finish(pts, valid, dist, face, bary, T, tps, deformation, diag, t0) -> Correspondence:
+    pts = torch.where(valid[:, None], pts, torch.full_like(pts, float("nan")))
+    face = torch.where(valid, face, torch.full_like(face, -1))
+    diag["coverage"] = float(valid.float().mean())
+    diag["timings"]["total"] = time.perf_counter() - t0
+    return Correspondence(pts, valid, dist, face, bary, T, tps, deformation, diag)
+
+
+def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_boundary, max_normal_angle, cfg,
+                        prepared, diag, t0) -> Correspondence:
+    t1 = time.perf_counter()
+    ref = prepared if prepared is not None else prepare_reference(reference.vertices, reference.faces, ref_lm, cfg)
+    index = SurfaceIndex(S, scan.faces)
+    fnorm = _face_normals(S, scan.faces)
+    initial = fit_tps(ref_lm[None], lm_g[None], kernel=cfg.kernel)      # reference -> aligned scan
+    diag["timings"]["prepare"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    res: RefineResult = refine_deformation(ref, S, scan.faces, index, fnorm, lm_g, initial, cfg)
+    diag["timings"]["refine"] = time.perf_counter() - t2
+    diag["refine_history"] = res.history
+    diag["refine_converged"] = res.converged
+    t3 = time.perf_counter()
+    D = res.deformation(reference.vertices[None])[0]
+    sp = index.query(D, max_distance=thr)
+    valid = sp.distances <= thr
+    diag["accepted_by_threshold"] = int(valid.sum())
+    if reject_boundary:
+        valid = _reject_boundary(valid, sp.on_boundary, reference, diag)
+    if max_normal_angle is not None:
+        dn = compute_vertex_normals(D, reference.faces)
+        bad = (dn * fnorm[sp.face_index]).sum(-1) < math.cos(math.radians(max_normal_angle))
+        diag["rejected_normal"] = int((valid & bad).sum())
+        valid = valid & ~bad
+    pts = (sp.barycentric[:, :, None] * scan.vertices.to(S.dtype)[scan.faces[sp.face_index]]).sum(1)
+    diag["timings"]["match"] = time.perf_counter() - t3
+    return _finish(pts, valid, sp.distances, sp.face_index, sp.barycentric, T, tps, res.deformation, diag, t0)
+
+
+def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_vertices",
+                     landmarks: Optional[Sequence[Union[Landmarks, Tensor]]] = None) -> int:
+    """Index of the reference scan.
+
+    Args:
+        meshes: the scans.
+        rule: ``"fewest_vertices"`` (the paper), ``"medoid"`` (the scan whose landmarks have
+            the smallest summed Procrustes distance to all others; needs ``landmarks``), or an
+            index.
+        landmarks: per-scan ``(L, 3)`` landmarks (for ``"medoid"``).
+
+    Raises:
+        ValueError: unknown rule, empty list, or an index out of range.
+    """
+    if not meshes:
+        raise ValueError("select_reference needs at least one mesh")
+    if isinstance(rule, int):
+        if not 0 <= rule < len(meshes):
+            raise ValueError(f"reference index {rule} out of range for {len(meshes)} meshes")
+        return rule
+    if rule == "fewest_vertices":
+        return min(range(len(meshes)), key=lambda i: meshes[i].num_vertices)
+    if rule == "medoid":
+        if landmarks is None or len(landmarks) != len(meshes):
+            raise ValueError("rule 'medoid' needs one landmark set per mesh")
+        P = torch.stack([_landmark_points(l, "landmarks").double() for l in landmarks])      # (S, L, 3)
+        P = P - P.mean(1, keepdim=True)
+        P = P / P.norm(dim=(1, 2), keepdim=True)
+        S = P.shape[0]
+        a = P.repeat_interleave(S, 0)
+        b = P.repeat(S, 1, 1)
+        Tr = procrustes(a, b, scaling=False)
+        d = (Tr.apply(a) - b).square().sum((1, 2)).reshape(S, S)
+        return int(d.sum(1).argmin())
+    raise ValueError(f"unknown reference rule {rule!r}")
+
+
+def correspond_batch(reference: Mesh, reference_landmarks, scans: Sequence[Mesh], scan_landmarks: Sequence,
+                     progress: bool = False, **kwargs) -> list:
+    """:func:`correspond` for many scans against one reference, sharing the reference-side
+    precomputation (normals, TPS nodes, samples). Returns a list of :class:`Correspondence`."""
+    if len(scans) != len(scan_landmarks):
+        raise LandmarkError(f"{len(scans)} scans but {len(scan_landmarks)} landmark sets")
+    refine = kwargs.get("refine")
+    if refine is not None and kwargs.get("prepared") is None:
+        cfg = RefineConfig() if refine == "tps" else refine
+        ref_lm = _landmark_points(reference_landmarks, "reference landmarks").to(reference.vertices.dtype)
+        kwargs["prepared"] = prepare_reference(reference.vertices, reference.faces, ref_lm, cfg)
+    from tqdm import tqdm
+
+    return [correspond(reference, reference_landmarks, s, l, **kwargs)
+            for s, l in tqdm(list(zip(scans, scan_landmarks)), desc="correspond", disable=not progress)]

@@ -5,3 +5,6 @@ from .meshes import MESH_EXTENSIONS, load_mesh, save_mesh
 
 __all__ = ["load_mesh", "save_mesh", "load_landmarks", "save_landmarks", "MESH_EXTENSIONS",
            "LANDMARK_EXTENSIONS", "atomic_path", "atomic_write_text", "atomic_write_bytes"]
+from .models import export_meshes, load_model, load_sfm_model, save_model
+
+__all__ += ["save_model", "load_model", "load_sfm_model", "export_meshes"]

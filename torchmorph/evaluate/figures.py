@@ -1,0 +1,125 @@
+"""Figures drawn offscreen with matplotlib (Agg): mode variations, metric curves, error heat maps.
+
+Each function writes one PNG atomically and returns its path. Meshes are shaded with a
+directional light; +y is up and the face looks along +z (the library's convention).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+import torch
+
+from ..io import atomic_path
+
+VIEWS = {"frontal": (0.0, -90.0), "profile": (0.0, 0.0)}   # (elevation, azimuth) in plot axes
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=fig.dpi, format="png", bbox_inches="tight")
+    _plt().close(fig)
+    return path
+
+
+def draw_mesh(ax, vertices, faces, values=None, view="frontal", vmin=None, vmax=None, cmap="jet", radius=None):
+    """Shaded render of a mesh on a 3-D axis; ``values (N,)`` colour it (heat map) instead."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    V = np.asarray(torch.as_tensor(vertices).detach().cpu(), dtype=float)
+    F = np.asarray(torch.as_tensor(faces).cpu())
+    P = V[:, [0, 2, 1]]                                  # plot axes: x, depth, up
+    tri = P[F]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    el, az = VIEWS[view] if isinstance(view, str) else view
+    light = np.array([np.cos(np.radians(az)) * 0.8, np.sin(np.radians(az)) * 0.8, 0.6])
+    shade = np.clip(np.abs(n @ light), 0.15, 1.0)[:, None]
+    if values is None:
+        col = np.concatenate([shade * [0.92, 0.78, 0.68], np.ones_like(shade)], 1)
+    else:
+        import matplotlib
+
+        val = np.asarray(values, dtype=float)[F].mean(1)
+        lo = np.nanmin(val) if vmin is None else vmin
+        hi = np.nanmax(val) if vmax is None else vmax
+        col = matplotlib.colormaps[cmap](np.clip((val - lo) / max(hi - lo, 1e-12), 0, 1))
+        col[:, :3] *= 0.55 + 0.45 * shade
+        col[np.isnan(val)] = [0.6, 0.6, 0.6, 1]
+    ax.add_collection3d(Poly3DCollection(tri, facecolors=col, edgecolor="none"))
+    c = 0.5 * (P.max(0) + P.min(0))
+    r = radius or 0.5 * (P.max(0) - P.min(0)).max()
+    ax.set_xlim(c[0] - r, c[0] + r)
+    ax.set_ylim(c[1] - r, c[1] + r)
+    ax.set_zlim(c[2] - r, c[2] + r)
+    ax.view_init(elev=el, azim=az)
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_axis_off()
+
+
+def plot_modes(path, model, n_modes: int = 3, sd: float = 3.0) -> Path:
+    """The mean and each of the first modes at ``-sd`` / ``+sd``, frontal and profile."""
+    plt = _plt()
+    n_modes = min(n_modes, model.num_components)
+    cols = 1 + 2 * n_modes
+    fig = plt.figure(figsize=(2.4 * cols, 5.0), dpi=80)
+    shapes = [("mean", model.mean)]
+    for k in range(n_modes):
+        for s in (-sd, sd):
+            c = torch.zeros(1, model.num_components, dtype=model.mean.dtype)
+            c[0, k] = s
+            shapes.append((f"mode {k + 1}: {s:+.0f} sd", model(c)[0]))
+    r = 0.5 * float((model.mean.max(0).values - model.mean.min(0).values).max()) * 1.1
+    for j, (title, x) in enumerate(shapes):
+        for i, view in enumerate(("frontal", "profile")):
+            ax = fig.add_subplot(2, cols, 1 + j + i * cols, projection="3d")
+            draw_mesh(ax, x, model.faces, view=view, radius=r)
+            if i == 0:
+                ax.set_title(title, fontsize=9)
+    return _save(fig, path)
+
+
+def plot_curves(path, curves: dict, xlabel: str = "number of components", title: str = "") -> Path:
+    """Line plots: ``curves = {panel title: (x, y, ylabel)}``, one panel each."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(curves), figsize=(4.2 * len(curves), 3.4), dpi=90, squeeze=False)
+    for ax, (name, (x, y, ylabel)) in zip(axes[0], curves.items()):
+        ax.plot(np.asarray(x), np.asarray(y), "o-", ms=3)
+        ax.set_title(name)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_error_map(path, vertices, faces, errors, title: str = "per-vertex error (mm)",
+                   vmax: Optional[float] = None) -> Path:
+    """Heat map of ``errors (N,)`` on a shape (NaN: grey), frontal and profile, with a colour bar."""
+    plt = _plt()
+    import matplotlib.cm as cm
+    from matplotlib.colors import Normalize
+
+    e = np.asarray(torch.as_tensor(errors).detach().cpu(), dtype=float)
+    hi = vmax if vmax is not None else float(np.nanpercentile(e, 98)) if np.isfinite(e).any() else 1.0
+    fig = plt.figure(figsize=(8.5, 4.2), dpi=90)
+    for i, view in enumerate(("frontal", "profile")):
+        ax = fig.add_subplot(1, 2, 1 + i, projection="3d")
+        draw_mesh(ax, vertices, faces, values=e, view=view, vmin=0.0, vmax=hi)
+    sm = cm.ScalarMappable(norm=Normalize(0, hi), cmap="jet")
+    fig.colorbar(sm, ax=fig.axes, shrink=0.7, label="mm")
+    fig.suptitle(title)
+    return _save(fig, path)

@@ -193,3 +193,112 @@ def _correspond_configure(p):
 
 _correspond.configure = _correspond_configure
 command("correspond", "dense correspondence of a reference onto every scan in a folder")(_correspond)
+
+
+def _demo(args) -> int:
+    from pathlib import Path
+
+    import torch
+
+    from .data import procedural_faces, sampled_points, simulate_scan
+    from .io import save_landmarks, save_mesh
+    from .ops import nearest_neighbors
+    from .workflow import BuildOptions, build_model
+
+    out = Path(args.out)
+    pop = procedural_faces(args.scans, seed=args.seed, resolution=args.face_resolution)
+    sims, names = [], []
+    raw = out / "raw_scans"
+    for i in range(args.scans):
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=args.resolution, n_heights=args.resolution,
+                          range_noise=0.1, holes=3, spikes=0.001, floating_pieces=2, rotation_deg=15,
+                          translation=30, landmark_noise=1.0, seed=args.seed * 1000 + i)
+        name = f"face_{i:03d}"
+        save_mesh(raw / f"{name}.ply", s.mesh)
+        save_landmarks(raw / f"{name}.json", s.landmarks)
+        sims.append(s)
+        names.append(name)
+    print(f"demo: {args.scans} simulated scans of procedural faces written to {raw} "
+          f"({min(s.mesh.num_vertices for s in sims)}-{max(s.mesh.num_vertices for s in sims)} vertices)")
+
+    def ground_truth(ref_name, ref_mesh, scan_name, scan_mesh):
+        ref_i, i = names.index(ref_name), names.index(scan_name)
+        raw_ref = sims[ref_i]
+        nn = nearest_neighbors(ref_mesh.vertices.double(), raw_ref.mesh.vertices.double())
+        face, bary = raw_ref.source_face[nn.indices], raw_ref.barycentric[nn.indices]
+        return sampled_points(pop.mesh(i), face, bary, sims[i].transform)
+
+    opts = BuildOptions(seed=args.seed, overwrite=args.overwrite)
+    metrics = build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], out, opts,
+                          ground_truth=ground_truth, progress=not args.no_progress)
+    print((out / "summary.txt").read_text())
+    print(f"wrote {out / 'model.pt'}, {out / 'metrics.json'}, {out / 'summary.txt'}, {out / 'figures'}/")
+    return 0
+
+
+def _demo_configure(p):
+    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    p.add_argument("--scans", type=int, default=20, help="number of simulated scans")
+    p.add_argument("--resolution", type=int, default=320, help="scanner rays per 360 degrees and rows")
+    p.add_argument("--face-resolution", type=int, default=96, help="procedural face grid columns")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="redo finished stages")
+    p.add_argument("--no-progress", action="store_true")
+
+
+_demo.configure = _demo_configure
+command("demo", "the main job on embedded data: simulate, clean, correspond, build and evaluate a model")(_demo)
+
+
+def _build(args) -> int:
+    from pathlib import Path
+
+    from ._batch import find_landmark_file
+    from .io import MESH_EXTENSIONS, load_landmarks, load_mesh
+    from .workflow import BuildOptions, build_model
+
+    files = sorted(p for p in Path(args.scans).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
+    if len(files) < 3:
+        raise MissingFileError(args.scans, f"folder with at least 3 scans (found {len(files)})")
+    lm_dir = Path(args.landmarks) if args.landmarks else None
+    meshes, lms = [], []
+    for p in files:
+        m = load_mesh(p)
+        lf = find_landmark_file(p, lm_dir)
+        if lf is None:
+            raise MissingFileError(p.with_suffix(".*"), "landmark file (same stem as the scan)")
+        meshes.append(m)
+        lms.append(load_landmarks(lf, mesh=m))
+    ref = args.reference
+    if ref not in (None, "fewest_vertices", "medoid"):
+        stems = [p.stem for p in files]
+        if ref not in stems:
+            raise MissingFileError(ref, f"reference scan among {len(stems)} scans")
+        ref = stems.index(ref)
+    opts = BuildOptions(clean=not args.no_clean, reference=ref or "fewest_vertices", refine=not args.no_refine,
+                        n_components=args.components, overwrite=args.overwrite)
+    build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress)
+    print((Path(args.out) / "summary.txt").read_text())
+    return 0
+
+
+def _components(text):
+    v = float(text)
+    return int(v) if v >= 1 else v
+
+
+def _build_configure(p):
+    p.add_argument("--scans", required=True, help="folder of scans with landmark files (same stems)")
+    p.add_argument("--landmarks", help="folder of landmark files (default: next to the scans)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--reference", default=None, help="reference scan stem, or fewest_vertices / medoid")
+    p.add_argument("--components", type=_components, default=0.98,
+                   help="number of components, or a variance fraction below 1 (default 0.98)")
+    p.add_argument("--no-clean", action="store_true")
+    p.add_argument("--no-refine", action="store_true", help="the paper's landmark TPS only")
+    p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--no-progress", action="store_true")
+
+
+_build.configure = _build_configure
+command("build", "build and evaluate a model from a folder of landmarked scans")(_build)

@@ -289,9 +289,10 @@ def _add_floating(pts, faces, tri, bary, outlier, grid, dirs, n, h, rng):
     """Copy ``n`` small patches of the scan and float them 20-60 spacings off the surface."""
     if n == 0:
         return pts, faces, tri, bary, outlier, grid
+    n0 = len(dirs)                                                  # pick seeds among real samples
     for _ in range(n):
-        seed_v = rng.integers(len(pts))
-        d = np.linalg.norm(pts - pts[seed_v], axis=1)
+        seed_v = rng.integers(n0)
+        d = np.linalg.norm(pts[:n0] - pts[seed_v], axis=1)
         sel = np.nonzero(d < rng.uniform(2, 5) * h)[0]
         remap = np.full(len(pts), -1)
         remap[sel] = np.arange(len(sel)) + len(pts)

@@ -1,0 +1,217 @@
+"""End-to-end model building: clean -> reference -> correspond -> PCA -> evaluate -> files.
+
+:func:`build_model` is what ``torchmorph build`` and ``torchmorph demo`` run. It calls the
+stages with plain arguments, writes every result atomically, and resumes: a stage whose
+output file exists is not redone (delete the file, or pass ``overwrite=True``, to redo it).
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Optional, Sequence
+
+import numpy as np
+import torch
+
+from .clean import clean_mesh
+from .correspond import RefineConfig, correspond, prepare_reference, select_reference
+from .evaluate import compactness, generalization, per_vertex_error, specificity
+from .evaluate.figures import plot_curves, plot_error_map, plot_modes
+from .errors import TorchmorphError
+from .io import atomic_write_text, load_mesh, save_landmarks, save_mesh, save_model
+from .model import PCAModel, fit_pca
+from .structures import Landmarks, Mesh
+
+
+@dataclass
+class BuildOptions:
+    """Options of :func:`build_model` (each maps to a stage's keyword arguments)."""
+
+    clean: bool = True
+    clean_steps: dict = field(default_factory=dict)
+    reference: object = "fewest_vertices"        # rule or index (see select_reference)
+    refine: bool = True
+    relative_threshold: float = 0.02
+    target: str = "surface"
+    n_components: object = 0.98                  # int, variance fraction, or None
+    align: str = "gpa"
+    metric_ks: Sequence[int] = (1, 2, 3, 5, 8, 12, 16)
+    specificity_samples: int = 100
+    modes_in_figure: int = 3
+    seed: int = 0
+    overwrite: bool = False
+
+
+def _progress(items, desc, enabled):
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, disable=not enabled, unit="scan")
+
+
+def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequence[Landmarks], out: Path,
+                options: Optional[BuildOptions] = None, ground_truth: Optional[Callable] = None,
+                progress: bool = True, log: Callable = print) -> dict:
+    """Build, evaluate and save a shape model from landmarked scans.
+
+    Args:
+        names: one unique name per scan (file stems). meshes, landmarks: the scans.
+        out: output folder (``cleaned/``, ``correspondence/``, ``model.pt``, ``metrics.json``,
+            ``figures/``, ``summary.txt``).
+        options: :class:`BuildOptions`.
+        ground_truth: optional ``f(reference_name, reference_mesh, scan_name, scan_mesh) ->
+            (N_ref, 3)`` true correspondents (NaN where unknown), to score the correspondence.
+
+    A scan that fails cleaning (e.g. a landmark fell in a hole) is reported, left out and
+    listed under ``skipped`` in the metrics; the others go on.
+
+    Returns:
+        The metrics dict (also written to ``metrics.json``).
+    """
+    opt = options or BuildOptions()
+    out = Path(out)
+    (out / "cleaned").mkdir(parents=True, exist_ok=True)
+    (out / "correspondence").mkdir(exist_ok=True)
+    t0 = time.perf_counter()
+    timings = {}
+
+    # 1. clean (resumable per scan)
+    t = time.perf_counter()
+    cleaned, lms, kept, skipped = [], [], [], {}
+    for name, mesh, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
+        mp, lp = out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"
+        if opt.clean and mp.is_file() and lp.is_file() and not opt.overwrite:
+            cleaned.append(load_mesh(mp, dtype=mesh.vertices.dtype))
+            lms.append(Landmarks(torch.from_numpy(np.load(lp)).to(mesh.vertices.dtype), lm.names))
+            kept.append(name)
+            continue
+        if opt.clean:
+            try:
+                r = clean_mesh(mesh, lm, **opt.clean_steps)
+            except TorchmorphError as e:
+                log(f"skipped {name}: {e}")
+                skipped[name] = str(e)
+                continue
+            mesh, lm = r.mesh, r.landmarks
+            save_mesh(mp, mesh)
+            save_landmarks(lp, lm)
+        cleaned.append(mesh)
+        lms.append(lm)
+        kept.append(name)
+    names = kept
+    if len(names) < 3:
+        raise TorchmorphError(f"only {len(names)} scans survived cleaning; a model needs at least 3")
+    timings["clean"] = time.perf_counter() - t
+
+    # 2. reference
+    ref_i = select_reference(cleaned, opt.reference, landmarks=[l.points for l in lms])
+    ref, ref_lm = cleaned[ref_i], lms[ref_i]
+    log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, rule {opt.reference!r})")
+
+    # 3. correspond every scan (resumable)
+    t = time.perf_counter()
+    cfg = RefineConfig(seed=opt.seed) if opt.refine else None
+    prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
+    pts, masks, corr_diag = [], [], {}
+    for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
+        path = out / "correspondence" / f"{name}.npz"
+        if path.is_file() and not opt.overwrite:
+            d = np.load(path)
+            pts.append(torch.from_numpy(d["points"]))
+            masks.append(torch.from_numpy(d["valid"]))
+            continue
+        c = correspond(ref, ref_lm, scan, lm, relative_threshold=opt.relative_threshold, target=opt.target,
+                       refine=cfg, prepared=prepared)
+        from .commands import save_correspondence
+        save_correspondence(path, c)
+        pts.append(c.points)
+        masks.append(c.valid)
+        corr_diag[name] = {"coverage": c.coverage, "seconds": c.diagnostics["timings"]["total"]}
+    timings["correspond"] = time.perf_counter() - t
+    shapes = torch.stack(pts).to(ref.vertices.dtype)
+    mask = torch.stack(masks)
+
+    # 4. model (vertices never observed in two scans cannot be modelled: drop them)
+    t = time.perf_counter()
+    keep = mask.sum(0) >= 2
+    model_ref = ref if bool(keep.all()) else _restrict(ref, keep)
+    model = fit_pca(shapes[:, keep], model_ref.faces, mask[:, keep], n_components=opt.n_components, align=opt.align)
+    timings["fit"] = time.perf_counter() - t
+    save_model(out / "model.pt", model, {"reference": names[ref_i], "scans": list(names),
+                                        "reference_vertex_ids": torch.nonzero(keep).reshape(-1).tolist()})
+
+    # 5. evaluation on the aligned shapes, missing vertices filled by the model's reconstruction
+    t = time.perf_counter()
+    from .model.pca import _gpa_weighted
+    aligned, _ = _gpa_weighted(shapes[:, keep], mask[:, keep], False)
+    filled = torch.where(mask[:, keep, None], aligned, model.project(aligned, mask=mask[:, keep]))
+    S = shapes.shape[0]
+    ks = [k for k in opt.metric_ks if k <= min(model.num_components, S - 2)] or [1]
+    comp = compactness(model)
+    gen = generalization(filled, ks)
+    spec = specificity(model, filled, ks, n_samples=opt.specificity_samples, seed=opt.seed)
+    metrics = {"scans": S, "skipped": skipped, "reference": names[ref_i], "reference_vertices": ref.num_vertices,
+               "model_vertices": model.num_vertices, "components": model.num_components,
+               "missing_fraction": model.fit_report["missing_fraction"], "coverage_per_scan": mask.float().mean(1).tolist(),
+               "ks": ks, "compactness": comp.tolist(), "generalization_mm": gen.tolist(),
+               "specificity_mm": spec.tolist(), "fit_report": {k: v for k, v in model.fit_report.items() if k != "history"}}
+    if ground_truth is not None:
+        metrics["correspondence_error"], err_map = _score(ground_truth, names, ref_i, ref, cleaned, shapes, mask)
+    timings["evaluate"] = time.perf_counter() - t
+
+    # 6. figures
+    t = time.perf_counter()
+    fig = out / "figures"
+    plot_modes(fig / "modes.png", model, opt.modes_in_figure)
+    plot_curves(fig / "metrics.png", {
+        "compactness": (np.arange(1, len(comp) + 1), comp.numpy(), "cumulative variance ratio"),
+        "generalization": (ks, gen.numpy(), "mm (leave-one-out)"),
+        "specificity": (ks, spec.numpy(), "mm")})
+    if ground_truth is not None:
+        plot_error_map(fig / "correspondence_error.png", model.mean, model.faces, err_map[keep],
+                       title="mean correspondence error per vertex (mm), on the model mean")
+    timings["figures"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    metrics["timings_s"] = timings
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
+    atomic_write_text(out / "summary.txt", _summary(metrics))
+    return metrics
+
+
+def _restrict(mesh: Mesh, keep: torch.Tensor) -> Mesh:
+    remap = torch.full((mesh.num_vertices,), -1, dtype=torch.int64)
+    remap[keep] = torch.arange(int(keep.sum()))
+    f = remap[mesh.faces]
+    return Mesh(mesh.vertices[keep], f[(f >= 0).all(1)])
+
+
+def _score(ground_truth, names, ref_i, ref, scans, shapes, mask):
+    errs, per_vertex = [], []
+    for i, scan in enumerate(scans):
+        if i == ref_i:
+            continue
+        truth = ground_truth(names[ref_i], ref, names[i], scan)          # (N_ref, 3) in mm, scan frame
+        e = (shapes[i].double() - truth.double()).norm(dim=-1)
+        ok = mask[i] & torch.isfinite(e)
+        errs.append(e[ok])
+        per_vertex.append(torch.where(ok, e, torch.full_like(e, float("nan"))))
+    e = torch.cat(errs).numpy()
+    pv = torch.nanmean(torch.stack(per_vertex), 0)
+    return ({"mean_mm": float(e.mean()), "median_mm": float(np.median(e)), "p90_mm": float(np.percentile(e, 90)),
+             "p99_mm": float(np.percentile(e, 99))}, pv)
+
+
+def _summary(m: dict) -> str:
+    lines = [f"torchmorph model: {m['scans']} scans, reference {m['reference']} ({m['reference_vertices']} vertices)",
+             f"model: {m['model_vertices']} vertices, {m['components']} components; "
+             f"missing correspondences {100 * m['missing_fraction']:.1f}%"]
+    if "correspondence_error" in m:
+        c = m["correspondence_error"]
+        lines.append(f"correspondence error vs ground truth: mean {c['mean_mm']:.2f} mm, median {c['median_mm']:.2f}, "
+                     f"p90 {c['p90_mm']:.2f}, p99 {c['p99_mm']:.2f}")
+    lines.append("k  compactness  generalization(mm)  specificity(mm)")
+    for j, k in enumerate(m["ks"]):
+        lines.append(f"{k:<3}{m['compactness'][k - 1]:>11.3f}{m['generalization_mm'][j]:>20.3f}{m['specificity_mm'][j]:>17.3f}")
+    lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in m["timings_s"].items()))
+    return "\n".join(lines) + "\n"

@@ -10,6 +10,10 @@ from torch import Tensor
 from ..model import PCAModel
 
 
+#: Vertices per block in :func:`specificity` (keeps the temporaries cache-sized).
+VERTEX_BLOCK = 256
+
+
 def compactness(model: PCAModel) -> Tensor:
     """Cumulative explained-variance ratio ``(K,)``: entry ``k-1`` is the share of the first ``k``."""
     return torch.cumsum(model.explained_variance_ratio(), 0)
@@ -79,14 +83,17 @@ def specificity(model: PCAModel, shapes: Tensor, ks: Sequence[int], n_samples: i
     """
     g = torch.Generator().manual_seed(seed)
     c_all = torch.randn(n_samples, model.num_components, generator=g, dtype=model.mean.dtype).to(model.mean.device)
+    Y = shapes.to(model.mean.dtype)
     out = []
     for k in ks:
         total = 0.0
         for s in range(0, n_samples, chunk):
             x = model(c_all[s:s + chunk, :k])                              # (b, N, 3)
-            best = torch.full((x.shape[0],), float("inf"), dtype=x.dtype, device=x.device)
-            for y in shapes:                                               # (b, N, 3) at a time
-                best = torch.minimum(best, (x - y).norm(dim=-1).mean(-1))
-            total += float(best.sum())
+            d = torch.zeros(x.shape[0], Y.shape[0], dtype=x.dtype, device=x.device)
+            # blocks of vertices: the (b, S, block, 3) differences stay in the CPU cache
+            for v in range(0, x.shape[1], VERTEX_BLOCK):
+                xb, yb = x[:, None, v:v + VERTEX_BLOCK], Y[None, :, v:v + VERTEX_BLOCK]
+                d += torch.linalg.vector_norm(xb - yb, dim=-1).sum(-1)
+            total += float((d / x.shape[1]).min(1).values.sum())
         out.append(total / n_samples)
     return torch.tensor(out, dtype=model.mean.dtype)

@@ -1,0 +1,214 @@
+import math
+import os
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from torchmorph.errors import ModelFileError
+from torchmorph.evaluate import compactness, generalization, specificity
+from torchmorph.io import load_model, load_sfm_model, save_model
+from torchmorph.model import PCAModel, fit_pca
+
+
+def _random_model(gen, N=40, K=8, dtype=torch.float64):
+    A = torch.randn(3 * N, K, generator=gen, dtype=dtype)
+    Q, _ = torch.linalg.qr(A)
+    comps = Q.T.reshape(K, N, 3)
+    sd = torch.sort(torch.rand(K, generator=gen, dtype=dtype) * 5 + 0.5, descending=True).values
+    mean = torch.randn(N, 3, generator=gen, dtype=dtype) * 10
+    faces = torch.tensor([[0, 1, 2], [1, 2, 3]])
+    return PCAModel(mean, comps, sd, faces, torch.tensor([0, 5]), ["a", "b"])
+
+
+def _cov(m):
+    B = (m.components * m.stddev[:, None, None]).reshape(m.num_components, -1)
+    return B.T @ B
+
+
+def test_decode_encode_round_trip(gen):
+    m = _random_model(gen)
+    c = torch.randn(5, m.num_components, generator=gen, dtype=torch.float64)
+    x = m(c)
+    assert torch.allclose(m.encode(x), c, atol=1e-10)
+    mask = torch.rand(5, m.num_vertices, generator=gen) > 0.5          # a vertex subset suffices
+    assert torch.allclose(m.encode(x, mask=mask), c, atol=1e-8)
+    assert torch.allclose(m.project(x), x, atol=1e-10)
+    assert m(c[:, :3]).shape == (5, m.num_vertices, 3)                  # K' < K: the rest are zero
+    assert torch.allclose(m(c[:, :3]), m(torch.cat([c[:, :3], torch.zeros(5, 5, dtype=c.dtype)], 1)))
+
+
+def test_log_prob_and_variance(gen):
+    m = _random_model(gen)
+    c = torch.randn(4, m.num_components, generator=gen, dtype=torch.float64)
+    ref = torch.distributions.Normal(0.0, 1.0).log_prob(c).sum(-1)
+    assert torch.allclose(m.log_prob(c), ref)
+    assert float(m.explained_variance_ratio().sum()) == pytest.approx(1.0)
+    assert float(compactness(m)[-1]) == pytest.approx(1.0)
+
+
+def test_full_rank_model_explains_everything(gen):
+    X = torch.randn(12, 30, 3, generator=gen, dtype=torch.float64)
+    m = fit_pca(X)
+    assert m.num_components == 11
+    assert float(m.explained_variance_ratio().sum()) == pytest.approx(1.0)
+    assert torch.allclose(m.project(X), X, atol=1e-9)                   # every training shape is in the span
+    flat = m.components.reshape(m.num_components, -1)
+    assert torch.allclose(flat @ flat.T, torch.eye(11, dtype=flat.dtype), atol=1e-10)
+    # variances equal the sample covariance's eigenvalues
+    Xc = X.reshape(12, -1) - X.reshape(12, -1).mean(0)
+    ev = torch.linalg.eigvalsh(Xc.T @ Xc / 11).flip(0)[:11]
+    assert torch.allclose(m.variance, ev, rtol=1e-8)
+
+
+def test_randomized_svd_path_agrees(gen):
+    X = torch.randn(60, 50, 3, generator=gen, dtype=torch.float64) * torch.linspace(3, 0.1, 50)[None, :, None]
+    a = fit_pca(X, n_components=5, randomized=False)
+    b = fit_pca(X, n_components=5, randomized=True)
+    assert torch.allclose(a.stddev, b.stddev, rtol=1e-2)
+
+
+def test_pca_of_sfm_samples_recovers_subspace(data):
+    sfm = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz").double()
+    S, k = 2000, 5
+    X = sfm.sample(S, generator=torch.Generator().manual_seed(0))
+    m = fit_pca(X, n_components=k)
+    A = sfm.components[:k].reshape(k, -1)
+    B = m.components.reshape(k, -1)
+    angles = torch.arccos(torch.linalg.svdvals(A @ B.T).clamp(max=1))
+    # first-order sampling error of the subspace angle (Anderson 1963): it grows as the eigengap
+    # after component k closes; allow four times it
+    lam = sfm.variance
+    spread = torch.sqrt((lam[k - 1] * lam[k:] / (S * (lam[k - 1] - lam[k:]) ** 2)).sum())
+    assert float(angles.max()) < 4 * float(spread)
+    assert float(torch.rad2deg(angles.max())) < 10.0
+    rel = (m.variance / sfm.variance[:k] - 1).abs()
+    assert bool((rel < 4 * math.sqrt(2 / S)).all())                   # within sampling error
+
+
+def test_posterior_matches_direct_gaussian_conditioning(gen):
+    m = _random_model(gen, N=10, K=6)
+    ids = torch.tensor([1, 4, 7])
+    y = m.mean[ids] + torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    s2 = 0.3
+    post = m.posterior(ids, y, s2)
+    # direct: joint Gaussian over all 3N coordinates
+    C = _cov(m)
+    o = (ids[:, None] * 3 + torch.arange(3)).reshape(-1)
+    Coo = C[o][:, o] + s2 * torch.eye(len(o), dtype=C.dtype)
+    gain = C[:, o] @ torch.linalg.inv(Coo)
+    mean = m.mean.reshape(-1) + gain @ (y.reshape(-1) - m.mean.reshape(-1)[o])
+    cov = C - gain @ C[o, :]
+    assert torch.allclose(post.mean.reshape(-1), mean, atol=1e-9)
+    assert torch.allclose(_cov(post), cov, atol=1e-9)
+    flat = post.components.reshape(post.num_components, -1)
+    assert torch.allclose(flat @ flat.T, torch.eye(post.num_components, dtype=flat.dtype), atol=1e-9)
+    assert bool((post.stddev <= m.stddev.max() + 1e-12).all())           # variance shrinks
+    assert float(torch.diagonal(_cov(post)).sum()) < float(torch.diagonal(C).sum())
+
+
+def test_posterior_interpolates_as_noise_vanishes(gen):
+    m = _random_model(gen, N=30, K=12)
+    ids = torch.tensor([2, 9, 20])                                       # 9 constraints < 12 components
+    y = m.mean[ids] + 2.0 * torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    errs = [float((m.posterior(ids, y, s2).mean[ids] - y).norm(dim=-1).max()) for s2 in (1.0, 1e-2, 1e-6)]
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-4
+
+
+def test_truncate_and_marginal(gen):
+    m = _random_model(gen)
+    t = m.truncate(3)
+    assert t.num_components == 3 and torch.equal(t.stddev, m.stddev[:3])
+    ids = torch.tensor([3, 0, 1, 2, 7])
+    mg = m.marginal(ids)
+    C = _cov(m)
+    o = (ids[:, None] * 3 + torch.arange(3)).reshape(-1)
+    assert torch.allclose(_cov(mg), C[o][:, o], atol=1e-10)
+    assert torch.equal(mg.mean, m.mean[ids])
+    assert mg.faces.tolist() == [[1, 2, 3], [2, 3, 0]]                   # remapped to the new ids
+    assert mg.landmark_names == ("a",)
+
+
+def test_missing_data_estimator_beats_mean_filling(data):
+    sfm = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz")
+    g = torch.Generator().manual_seed(3)
+    X = sfm.truncate(20).sample(60, generator=g) + 0.3 * torch.randn(60, 3448, 3, generator=g)
+    mask = torch.rand(60, 3448, generator=g) > 0.1                     # 10% missing at random
+    full = fit_pca(X, n_components=10)
+    em = fit_pca(torch.where(mask[..., None], X, torch.full_like(X, float("nan"))), mask=mask, n_components=10)
+    col = (X * mask[..., None]).sum(0) / mask.sum(0)[:, None]
+    filled = fit_pca(torch.where(mask[..., None], X, col), n_components=10)
+    assert em.fit_report["missing_fraction"] == pytest.approx(0.1, abs=0.01)
+
+    def dist(a):   # covariance distance (Frobenius), via the low-rank factors
+        A = (a.components * a.stddev[:, None, None]).reshape(10, -1).double()
+        B = (full.components * full.stddev[:, None, None]).reshape(10, -1).double()
+        return float(((A @ A.T).square().sum() + (B @ B.T).square().sum() - 2 * (A @ B.T).square().sum()).sqrt())
+
+    assert dist(em) < 0.5 * dist(filled)
+    assert float((em.mean - full.mean).norm(dim=-1).mean()) < float((filled.mean - full.mean).norm(dim=-1).mean())
+
+
+def test_metrics_agree_with_naive_loops(gen):
+    X = torch.randn(8, 20, 3, generator=gen, dtype=torch.float64) * torch.linspace(2, 0.2, 20)[None, :, None]
+    ks = [1, 3, 5]
+    naive = []
+    for k in ks:
+        e = 0.0
+        for i in range(8):
+            others = torch.cat([X[:i], X[i + 1:]])
+            m = fit_pca(others, n_components=k)
+            e += float((m.project(X[i:i + 1]) - X[i:i + 1]).norm(dim=-1).mean())
+        naive.append(e / 8)
+    assert torch.allclose(generalization(X, ks), torch.tensor(naive, dtype=torch.float64), atol=1e-9)
+    m = fit_pca(X)
+    spec = specificity(m, X, [2], n_samples=10, seed=5)
+    c = torch.randn(10, m.num_components, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    samples = m(c[:, :2])
+    naive_s = np.mean([min(float((s - x).norm(dim=-1).mean()) for x in X) for s in samples])
+    assert float(spec[0]) == pytest.approx(naive_s, rel=1e-9)
+
+
+def test_model_file_round_trip(tmp_path, gen):
+    m = _random_model(gen)
+    m.fit_report = {"missing_fraction": 0.1}
+    save_model(tmp_path / "m.pt", m, {"note": "x"})
+    back = load_model(tmp_path / "m.pt")
+    for k, v in m.state_dict().items():
+        assert torch.equal(back.state_dict()[k], v)
+    assert back.landmark_names == ("a", "b") and back.metadata == {"note": "x"}
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("touch PWNED_BY_MODEL_FILE",))
+
+
+def test_tampered_model_file_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "evil.pt"
+    torch.save({"format": "torchmorph.PCAModel", "version": 1, "payload": _Evil()}, path)
+    with pytest.raises(ModelFileError, match="evil.pt.*refused"):
+        load_model(path)
+    assert not (tmp_path / "PWNED_BY_MODEL_FILE").exists()
+    path.write_bytes(b"not a zip")
+    with pytest.raises(ModelFileError):
+        load_model(path)
+
+
+def test_module_behaviour(gen):
+    m = _random_model(gen, dtype=torch.float32)
+    m64 = m.to(torch.float64)
+    assert m64.mean.dtype == torch.float64 and m64.faces.dtype == torch.int64
+    sd = m.state_dict()
+    assert set(sd) == {"mean", "components", "stddev", "faces", "landmark_ids"}
+    fresh = PCAModel(torch.zeros_like(m.mean), torch.zeros_like(m.components), torch.ones_like(m.stddev),
+                     torch.zeros_like(m.faces), torch.zeros_like(m.landmark_ids))
+    fresh.load_state_dict(sd)
+    assert torch.equal(fresh.mean, m.mean)
+    compiled = torch.compile(m, backend="aot_eager", fullgraph=True)
+    c = torch.randn(3, m.num_components, generator=gen)
+    assert torch.allclose(compiled(c), m(c), atol=1e-5)
+    c64 = torch.randn(2, 4, generator=gen, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x: m64(x), (c64,))

@@ -23,6 +23,9 @@ from .morphable import PCAModel
 
 #: Variance fraction that sets the rank of the missing-data model when ``n_components`` is None.
 IMPUTATION_VARIANCE = 0.98
+#: Over-relaxation of the imputation updates (1 = plain EM; larger converges faster on the
+#: correlated, border-shaped gaps that correspondence leaves).
+RELAX = 1.8
 #: Above this many shapes (and when fewer components are asked for) PCA uses randomized SVD.
 RANDOMIZED_MIN_SHAPES = 500
 
@@ -188,7 +191,7 @@ def _impute(X: Tensor, M: Tensor, n_components, max_iter: int, tol: float, repor
         Xhat = mean + c @ B
         change = float(((Xhat - X) * (1 - obs)).square().sum().sqrt() / ((X - mean) * (1 - obs)).square().sum()
                        .sqrt().clamp_min(1e-30))
-        X = torch.where(M, X, Xhat)
+        X = torch.where(M, X, X + RELAX * (Xhat - X))                  # over-relaxed update
         history.append(change)
         if change < tol:
             converged = True

@@ -198,39 +198,11 @@ command("correspond", "dense correspondence of a reference onto every scan in a 
 def _demo(args) -> int:
     from pathlib import Path
 
-    import torch
-
-    from .data import procedural_faces, sampled_points, simulate_scan
-    from .io import save_landmarks, save_mesh
-    from .ops import nearest_neighbors
-    from .workflow import BuildOptions, build_model
+    from .workflow import run_demo
 
     out = Path(args.out)
-    pop = procedural_faces(args.scans, seed=args.seed, resolution=args.face_resolution)
-    sims, names = [], []
-    raw = out / "raw_scans"
-    for i in range(args.scans):
-        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=args.resolution, n_heights=args.resolution,
-                          range_noise=0.1, holes=3, spikes=0.001, floating_pieces=2, rotation_deg=15,
-                          translation=30, landmark_noise=1.0, seed=args.seed * 1000 + i)
-        name = f"face_{i:03d}"
-        save_mesh(raw / f"{name}.ply", s.mesh)
-        save_landmarks(raw / f"{name}.json", s.landmarks)
-        sims.append(s)
-        names.append(name)
-    print(f"demo: {args.scans} simulated scans of procedural faces written to {raw} "
-          f"({min(s.mesh.num_vertices for s in sims)}-{max(s.mesh.num_vertices for s in sims)} vertices)")
-
-    def ground_truth(ref_name, ref_mesh, scan_name, scan_mesh):
-        ref_i, i = names.index(ref_name), names.index(scan_name)
-        raw_ref = sims[ref_i]
-        nn = nearest_neighbors(ref_mesh.vertices.double(), raw_ref.mesh.vertices.double())
-        face, bary = raw_ref.source_face[nn.indices], raw_ref.barycentric[nn.indices]
-        return sampled_points(pop.mesh(i), face, bary, sims[i].transform)
-
-    opts = BuildOptions(seed=args.seed, overwrite=args.overwrite)
-    metrics = build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], out, opts,
-                          ground_truth=ground_truth, progress=not args.no_progress)
+    run_demo(out, args.scans, args.resolution, args.face_resolution, args.seed, overwrite=args.overwrite,
+             progress=not args.no_progress)
     print((out / "summary.txt").read_text())
     print(f"wrote {out / 'model.pt'}, {out / 'metrics.json'}, {out / 'summary.txt'}, {out / 'figures'}/")
     return 0
@@ -302,3 +274,23 @@ def _build_configure(p):
 
 _build.configure = _build_configure
 command("build", "build and evaluate a model from a folder of landmarked scans")(_build)
+
+
+def _run(args) -> int:
+    from .config import load_config
+    from .runs import run_config
+
+    cfg = load_config(args.config, args.overrides)          # validated before any work
+    run_config(cfg, resume=args.resume, progress=not args.no_progress)
+    return 0
+
+
+def _run_configure(p):
+    p.add_argument("config", help="YAML config (merged over base.yaml in its folder)")
+    p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. demo.scans=8 seed=1")
+    p.add_argument("--resume", action="store_true", help="continue the newest unfinished run of this name")
+    p.add_argument("--no-progress", action="store_true")
+
+
+_run.configure = _run_configure
+command("run", "run an experiment from a config file (runs/<name>/<timestamp>/)")(_run)

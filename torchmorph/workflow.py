@@ -215,3 +215,39 @@ def _summary(m: dict) -> str:
         lines.append(f"{k:<3}{m['compactness'][k - 1]:>11.3f}{m['generalization_mm'][j]:>20.3f}{m['specificity_mm'][j]:>17.3f}")
     lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in m["timings_s"].items()))
     return "\n".join(lines) + "\n"
+
+
+def run_demo(out: Path, scans: int = 20, resolution: int = 320, face_resolution: int = 96, seed: int = 0,
+             overwrite: bool = False, progress: bool = True, log: Callable = print) -> dict:
+    """The main job on generated data: procedural faces -> simulated raw scans (written to
+    ``out/raw_scans``) -> :func:`build_model`, scored against the simulator's ground truth."""
+    from .data import procedural_faces, sampled_points, simulate_scan
+    from .ops import nearest_neighbors
+
+    out = Path(out)
+    pop = procedural_faces(scans, seed=seed, resolution=face_resolution)
+    sims, names = [], []
+    raw = out / "raw_scans"
+    for i in range(scans):
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=resolution, n_heights=resolution,
+                          range_noise=0.1, holes=3, spikes=0.001, floating_pieces=2, rotation_deg=15,
+                          translation=30, landmark_noise=1.0, seed=seed * 1000 + i)
+        name = f"face_{i:03d}"
+        if overwrite or not (raw / f"{name}.ply").is_file():
+            save_mesh(raw / f"{name}.ply", s.mesh)
+            save_landmarks(raw / f"{name}.json", s.landmarks)
+        sims.append(s)
+        names.append(name)
+    log(f"demo: {scans} simulated scans of procedural faces in {raw} "
+        f"({min(s.mesh.num_vertices for s in sims)}-{max(s.mesh.num_vertices for s in sims)} vertices)")
+
+    def ground_truth(ref_name, ref_mesh, scan_name, scan_mesh):
+        ref_i, i = names.index(ref_name), names.index(scan_name)
+        raw_ref = sims[ref_i]
+        nn = nearest_neighbors(ref_mesh.vertices.double(), raw_ref.mesh.vertices.double())
+        face, bary = raw_ref.source_face[nn.indices], raw_ref.barycentric[nn.indices]
+        return sampled_points(pop.mesh(i), face, bary, sims[i].transform)
+
+    opts = BuildOptions(seed=seed, overwrite=overwrite)
+    return build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], out, opts,
+                       ground_truth=ground_truth, progress=progress, log=log)

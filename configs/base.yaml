@@ -1,0 +1,4 @@
+# Shared defaults for every run; each config file below is merged over this one.
+seed: 0
+out_root: runs
+data_dir: null          # null: $TORCHMORPH_DATA, else ../shared/data beside the repository

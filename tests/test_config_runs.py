@@ -1,0 +1,84 @@
+import json
+from pathlib import Path
+
+import pytest
+
+from torchmorph.cli import main
+from torchmorph.config import load_config
+from torchmorph.errors import ConfigError
+
+CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
+
+#: overrides that make each experiment small enough for CI
+SMALL = {
+    "demo": ["demo.scans=5", "demo.resolution=140", "demo.face_resolution=40"],
+    "correspondence_benchmark": ["correspondence.scans=1", "correspondence.resolution=128",
+                                 "correspondence.subdivision_levels=0", "correspondence.methods=[paper,refined]"],
+    "model_quality": ["model.shapes=20", "model.components=5", "model.ks=[1,3]", "model.specificity_samples=10"],
+    "partial_reconstruction": ["partial.faces=1", "partial.components=10", "partial.cuts=[left_half]",
+                               "partial.max_iter=5"],
+    "registration": ["registration.refine=false"],
+}
+
+
+def test_there_are_the_required_configs():
+    names = {p.stem for p in CONFIGS}
+    assert {"base", "demo", "sfm_correspondence", "model_quality", "partial_reconstruction",
+            "template_to_james"} <= names
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_every_config_loads(path):
+    cfg = load_config(path)
+    assert cfg.seed == 0 and cfg.out_root == "runs"
+
+
+@pytest.mark.parametrize("path", [p for p in CONFIGS if p.stem != "base"], ids=lambda p: p.stem)
+def test_small_run_of_each_config(path, tmp_path, request):
+    cfg = load_config(path)
+    if cfg.experiment != "demo":
+        request.getfixturevalue("data")                    # skips where the shared data is absent
+    args = ["run", str(path), f"out_root={tmp_path}", *SMALL[cfg.experiment], "--no-progress"]
+    assert main(args) == 0
+    run_dir = next((tmp_path / cfg.name).iterdir())
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics and (run_dir / "config.yaml").is_file() and (run_dir / "DONE").is_file()
+    assert "stage" in (run_dir / "log.txt").read_text() or cfg.experiment == "demo"
+
+
+def test_interrupted_run_resumes(tmp_path, data, capsys):
+    path = [p for p in CONFIGS if p.stem == "model_quality"][0]
+    args = ["run", str(path), f"out_root={tmp_path}", *SMALL["model_quality"], "--no-progress"]
+    assert main(args) == 0
+    run_dir = next((tmp_path / "model_quality").iterdir())
+    (run_dir / "DONE").unlink()                           # as if interrupted before the end
+    (run_dir / "stages" / "missing.json").unlink()
+    assert main(args + ["--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "stage complete: reused" in out and "stage missing: reused" not in out
+    assert len(list((tmp_path / "model_quality").iterdir())) == 1
+
+
+def test_bad_configs_fail_before_work(tmp_path):
+    (tmp_path / "base.yaml").write_text("seed: 0\n")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nexperiment: demo\ndemo:\n  scanz: 3\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml.*'demo.scanz'"):
+        load_config(bad)
+    bad.write_text("name: x\nexperiment: demo\ndemo:\n  scans: many\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml.*'demo.scans' must be int"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="missing.yaml.*does not exist"):
+        load_config(tmp_path / "missing.yaml")
+    bad.write_text("name: x\nexperiment: demo\ndata_dir: /no/such/folder\n")
+    with pytest.raises(ConfigError, match="'data_dir'"):
+        load_config(bad)
+    bad.write_text("name: x\nexperiment: dance\n")
+    with pytest.raises(ConfigError, match="'experiment'"):
+        load_config(bad)
+    ok = tmp_path / "ok.yaml"
+    ok.write_text("name: x\nexperiment: demo\n")
+    with pytest.raises(ConfigError, match="'demo.nope'"):
+        load_config(ok, ["demo.nope=1"])
+    assert main(["run", str(bad), f"out_root={tmp_path / 'runs'}"]) == 2
+    assert not (tmp_path / "runs").exists()                # nothing was started

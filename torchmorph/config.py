@@ -1,0 +1,178 @@
+"""Typed run configurations: YAML -> dataclasses, shared defaults, dotted overrides.
+
+A config file is merged over ``base.yaml`` from the same folder (when it exists), then the
+command-line overrides ``key.sub=value`` are applied. Unknown keys and wrongly typed values are
+errors that name the key and the file, raised before any work starts.
+"""
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+from .errors import ConfigError
+
+EXPERIMENTS = ("demo", "correspondence_benchmark", "model_quality", "partial_reconstruction", "registration")
+
+
+@dataclass
+class DemoConfig:
+    scans: int = 20
+    resolution: int = 320
+    face_resolution: int = 96
+
+
+@dataclass
+class CorrespondenceConfig:
+    scans: int = 40
+    resolution: int = 512
+    methods: list = field(default_factory=lambda: ["paper", "surface", "refined"])
+    relative_threshold: float = 0.02
+    subdivision_levels: int = 2
+
+
+@dataclass
+class ModelConfig:
+    shapes: int = 100
+    components: int = 20
+    ks: list = field(default_factory=lambda: [1, 2, 5, 10, 20])
+    missing_fraction: float = 0.1
+    specificity_samples: int = 100
+
+
+@dataclass
+class PartialConfig:
+    faces: int = 10
+    components: int = 30
+    cuts: list = field(default_factory=lambda: ["left_half", "right_half", "lower_face"])
+    noise_std: float = 0.5
+    max_iter: int = 20
+
+
+@dataclass
+class RegistrationConfig:
+    control_landmarks: list = field(default_factory=list)    # empty: the 23-point iBUG set
+    refine: bool = True
+
+
+@dataclass
+class RunConfig:
+    """A run: which experiment, its parameters, where data and outputs go."""
+
+    name: str = "run"
+    experiment: str = "demo"
+    seed: int = 0
+    out_root: str = "runs"
+    data_dir: Optional[str] = None
+    demo: DemoConfig = field(default_factory=DemoConfig)
+    correspondence: CorrespondenceConfig = field(default_factory=CorrespondenceConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    partial: PartialConfig = field(default_factory=PartialConfig)
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+
+
+def _yaml_load(path: Path) -> dict:
+    import yaml
+
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file does not exist")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _coerce(value: Any, tp, key: str, source: str):
+    origin = typing.get_origin(tp)
+    if origin is typing.Union:                                  # Optional[X]
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if value is None:
+            return None
+        return _coerce(value, args[0], key, source)
+    if tp is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if tp in (int, str, bool) and isinstance(value, tp) and not (tp is int and isinstance(value, bool)):
+        return value
+    if tp is list and isinstance(value, list):
+        return value
+    raise ConfigError(f"{source}: key {key!r} must be {getattr(tp, '__name__', tp)}, got {value!r} "
+                      f"({type(value).__name__})")
+
+
+def _build(cls, data: dict, prefix: str, source: str):
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            raise ConfigError(f"{source}: unknown key {prefix + k!r} (known: {', '.join(sorted(names))})")
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        tp = hints[f.name]
+        v = data[f.name]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(v, dict):
+                raise ConfigError(f"{source}: key {prefix + f.name!r} must be a mapping, got {v!r}")
+            kwargs[f.name] = _build(tp, v, prefix + f.name + ".", source)
+        else:
+            kwargs[f.name] = _coerce(v, tp, prefix + f.name, source)
+    return cls(**kwargs)
+
+
+def _parse_override(text: str) -> tuple[list, Any]:
+    import yaml
+
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected key=value")
+    key, raw = text.split("=", 1)
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError as e:
+        raise ConfigError(f"override {text!r}: bad value ({e})") from e
+    return key.strip().split("."), value
+
+
+def load_config(path, overrides: Sequence[str] = ()) -> RunConfig:
+    """Read ``path`` over ``base.yaml`` (same folder), apply ``overrides``; validate everything.
+
+    Raises:
+        ConfigError: missing file, bad YAML, unknown key, wrong type, unknown experiment, or a
+            ``data_dir`` that does not exist (naming the key and the file).
+    """
+    path = Path(path)
+    data = _yaml_load(path)
+    base = path.parent / "base.yaml"
+    if base.is_file() and base.resolve() != path.resolve():
+        data = _merge(_yaml_load(base), data)
+    for ov in overrides:
+        keys, value = _parse_override(ov)
+        d = data
+        for k in keys[:-1]:
+            d = d.setdefault(k, {})
+            if not isinstance(d, dict):
+                raise ConfigError(f"override {ov!r}: {k!r} is not a section")
+        d[keys[-1]] = value
+    source = f"{path}" + (f" (with overrides {list(overrides)})" if overrides else "")
+    cfg = _build(RunConfig, data, "", source)
+    if cfg.experiment not in EXPERIMENTS:
+        raise ConfigError(f"{source}: key 'experiment' must be one of {EXPERIMENTS}, got {cfg.experiment!r}")
+    if cfg.data_dir is not None and not Path(cfg.data_dir).is_dir():
+        raise ConfigError(f"{source}: key 'data_dir': folder {cfg.data_dir!r} does not exist")
+    return cfg
+
+
+def to_dict(cfg: RunConfig) -> dict:
+    return dataclasses.asdict(cfg)

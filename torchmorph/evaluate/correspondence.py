@@ -1,0 +1,86 @@
+"""Ground-truth scoring of dense correspondence on simulated scans (used by the benchmark
+script and by ``torchmorph run`` configs).
+
+Error: distance from each found point to the true correspondent, in source units (mm), over
+reference vertices whose true correspondent lies on the scan. Coverage: accepted among those.
+False accepts: accepted where the true point is not on the scan (a hole or beyond the border),
+as a share of all accepted matches (``fa_accepted``) and of the uncovered vertices (``fa_uncovered``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from ..clean import clean_mesh
+from ..ops import SurfaceIndex, nearest_neighbors
+from ..structures import Mesh
+
+#: Scanner corruptions of the benchmark (range noise 0.1 mm, holes, spikes, floating pieces,
+#: a random similarity, 1 mm landmark picking noise).
+BENCHMARK_SCAN = dict(range_noise=0.1, holes=6, spikes=0.001, floating_pieces=3, rotation_deg=30, scale=(0.9, 1.1),
+                      translation=50, landmark_noise=1.0)
+
+
+@dataclass
+class ScanCase:
+    """A cleaned simulated scan with what scoring needs: the true source vertices ``face``
+    (model topology, source units) and ``transform`` (source -> scan)."""
+
+    scan: Mesh
+    landmarks: object
+    face: Tensor
+    transform: object
+    true_surface: SurfaceIndex
+    spacing: float
+
+
+def make_case(source_vertices: Tensor, faces: Tensor, landmarks, resolution: int, seed: int, **scan_kw) -> ScanCase:
+    """Simulate (``BENCHMARK_SCAN`` unless given), clean, and keep the ground truth."""
+    from ..data import simulate_scan
+
+    src = Mesh(source_vertices, faces)
+    kw = dict(BENCHMARK_SCAN, **scan_kw)
+    s = simulate_scan(src, landmarks, n_angles=resolution, n_heights=resolution, seed=seed, **kw)
+    cleaned = clean_mesh(s.mesh, s.landmarks)
+    nn = nearest_neighbors(cleaned.mesh.vertices.double(), s.mesh.vertices.double())   # cleaning only removes
+    true_pts = s.true_points(src)[nn.indices]
+    f, v = s.mesh.faces, s.mesh.vertices.double()
+    spacing = float((v[f[:, 0]] - v[f[:, 1]]).norm(dim=-1).median())
+    return ScanCase(cleaned.mesh, cleaned.landmarks, source_vertices, s.transform,
+                    SurfaceIndex(torch.nan_to_num(true_pts).float(), cleaned.mesh.faces), spacing)
+
+
+def score(case: ScanCase, corr, num_reference: int) -> dict:
+    """Per-scan tallies of one correspondence (see the module docstring)."""
+    T = case.transform.to(torch.float64)
+    truth = T.apply(case.face[:num_reference].double()[None])[0]
+    d_cov = case.true_surface.query(truth.float()).distances.double()
+    covered = d_cov <= 0.5 * case.spacing
+    err = (corr.points.double() - truth).norm(dim=-1) / float(T.scale[0])
+    acc = corr.valid
+    return dict(err=err[acc & covered].numpy(), covered=int(covered.sum()), accepted_cov=int((acc & covered).sum()),
+                false=int((acc & ~covered).sum()), uncovered=int((~covered).sum()), accepted=int(acc.sum()))
+
+
+def summarize(rows: list, times: list) -> dict:
+    """Aggregate :func:`score` rows: error statistics (mm), coverage, false accepts, seconds per scan."""
+    e = np.concatenate([r["err"] for r in rows]) if rows else np.zeros(0)
+    n = lambda key: sum(r[key] for r in rows)  # noqa: E731
+    return {"mean": float(e.mean()) if e.size else float("nan"), "median": float(np.median(e)) if e.size else float("nan"),
+            "p90": float(np.percentile(e, 90)) if e.size else float("nan"),
+            "p99": float(np.percentile(e, 99)) if e.size else float("nan"),
+            "coverage": n("accepted_cov") / max(1, n("covered")), "fa_accepted": n("false") / max(1, n("accepted")),
+            "fa_uncovered": n("false") / max(1, n("uncovered")), "seconds_per_scan": float(np.mean(times)) if times else 0.0}
+
+
+def format_row(name: str, s: dict) -> str:
+    return (f"{name:<32} {s['mean']:7.3f} {s['median']:7.3f} {s['p90']:7.3f} {s['p99']:7.3f} "
+            f"{100 * s['coverage']:8.2f}% {100 * s['fa_accepted']:7.2f}% {100 * s['fa_uncovered']:7.2f}% "
+            f"{s['seconds_per_scan']:8.2f}")
+
+
+HEADER = (f"{'method':<32} {'mean':>7} {'median':>7} {'p90':>7} {'p99':>7} {'coverage':>9} {'FA/acc':>8} "
+          f"{'FA/unc':>8} {'s/scan':>8}   (errors in mm)")

@@ -222,10 +222,9 @@ def _partial(run: Run, progress: bool) -> dict:
 
 def _registration(run: Run, progress: bool) -> dict:
     from .clean import clean_mesh
-    from .correspond import correspond
     from .data import IBUG_CONTROL_23
+    from .evaluate.correspondence import held_out_landmark_error
     from .io import load_landmarks, load_mesh
-    from .ops import SurfaceIndex
 
     d = _data(run.cfg)
     c = run.cfg.registration
@@ -234,22 +233,12 @@ def _registration(run: Run, progress: bool) -> dict:
     lt = load_landmarks(d / "menpo3d" / "template_landmarks_ibug68.npy").points
     lj = load_landmarks(d / "menpo3d" / "james_landmarks_ibug68.npy").points
     ctrl = torch.tensor(c.control_landmarks or list(IBUG_CONTROL_23))
-    held = torch.tensor([i for i in range(68) if i not in set(ctrl.tolist())])
 
     def one():
-        t = time.perf_counter()
-        corr = correspond(template, lt[ctrl].float(), james, lj[ctrl].float(), refine="tps" if c.refine else None,
-                          target="surface")
-        sp = SurfaceIndex(template.vertices, template.faces).query(lt[held].float())
-        fv = template.faces[sp.face_index]
-        ok = corr.valid[fv].all(1)
-        pred = (sp.barycentric[:, :, None].double() * corr.points[fv].double()).sum(1)
-        err = (pred - lj[held])[ok].norm(dim=-1)
-        return {"held_out_mean_mm": float(err.mean()), "held_out_median_mm": float(err.median()),
-                "held_out_max_mm": float(err.max()), "found": int(ok.sum()), "held_out": len(held),
-                "coverage": corr.coverage, "seconds": time.perf_counter() - t}
+        return held_out_landmark_error(template, lt, james, lj, ctrl.tolist(), target="surface",
+                                       refine="tps" if c.refine else None)
 
     res = run.stage("register", one)
-    run.log(f"template -> james: held-out landmark error mean {res['held_out_mean_mm']:.2f} mm "
+    run.log(f"template -> james: held-out landmark error mean {res['mean']:.2f} mm "
             f"({res['found']}/{res['held_out']} found), {res['seconds']:.1f} s")
     return res

@@ -84,3 +84,30 @@ def format_row(name: str, s: dict) -> str:
 
 HEADER = (f"{'method':<32} {'mean':>7} {'median':>7} {'p90':>7} {'p99':>7} {'coverage':>9} {'FA/acc':>8} "
           f"{'FA/unc':>8} {'s/scan':>8}   (errors in mm)")
+
+
+def held_out_landmark_error(reference: Mesh, reference_landmarks: Tensor, scan: Mesh, scan_landmarks: Tensor,
+                            control, **correspond_kw) -> dict:
+    """Correspond with the ``control`` rows of the landmarks, score the other rows.
+
+    A held-out reference landmark is carried through its reference triangle: the barycentric
+    combination of its three vertices' correspondents; its error is the distance to the scan's
+    own landmark (scan units).
+    """
+    import time
+
+    from ..correspond import correspond
+
+    L = reference_landmarks.shape[0]
+    ctrl = torch.as_tensor(list(control))
+    held = torch.tensor([i for i in range(L) if i not in set(ctrl.tolist())])
+    t = time.perf_counter()
+    corr = correspond(reference, reference_landmarks[ctrl].float(), scan, scan_landmarks[ctrl].float(), **correspond_kw)
+    dt = time.perf_counter() - t
+    sp = SurfaceIndex(reference.vertices, reference.faces).query(reference_landmarks[held].to(reference.vertices.dtype))
+    fv = reference.faces[sp.face_index]
+    ok = corr.valid[fv].all(1)
+    pred = (sp.barycentric[:, :, None].double() * corr.points[fv].double()).sum(1)
+    err = (pred - scan_landmarks[held].double())[ok].norm(dim=-1)
+    return {"mean": float(err.mean()), "median": float(err.median()), "max": float(err.max()), "found": int(ok.sum()),
+            "held_out": len(held), "coverage": corr.coverage, "seconds": dt}

@@ -87,7 +87,7 @@ def _gpa_weighted(shapes: Tensor, mask: Tensor, scaling: bool, max_iter: int = 5
 
 def fit_pca(shapes: Tensor, faces: Optional[Tensor] = None, mask: Optional[Tensor] = None, *,
             n_components: Union[None, int, float] = None, align: str = "none", align_scaling: bool = False,
-            max_iter: int = 200, tol: float = 1e-4, randomized: Optional[bool] = None,
+            max_iter: int = 300, tol: float = 1e-3, randomized: Optional[bool] = None,
             landmark_ids: Optional[Tensor] = None, landmark_names: Optional[Sequence[str]] = None) -> PCAModel:
     """Fit a PCA shape model to corresponded shapes.
 

@@ -1,0 +1,58 @@
+"""Reconstruction of partial scans with fit_scan, and its speed at scale.
+
+    python experiments/reconstruct_partial.py [key=value ...]   (overrides of configs/partial_reconstruction.yaml)
+
+Table: per cut, the mean error (mm) of fit_scan on the observed and on the missing part against
+the ground truth, next to the oracle posterior with known correspondences and the mean shape.
+Speed: one fit of a subdivided SFM model (~54k vertices) to a simulated ~100k-vertex half scan.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from _common import REPO, require_data
+from torchmorph import Mesh
+from torchmorph.config import load_config
+from torchmorph.data import load_sfm, midpoint_subdivision, simulate_scan
+from torchmorph.fit import fit_scan
+from torchmorph.model import PCAModel
+from torchmorph.model.morphable import _orthonormal_basis
+from torchmorph.runs import run_config
+
+
+def speed(d: Path):
+    sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
+    sub = midpoint_subdivision(sfm.faces, sfm.mean.shape[0], levels=2)
+    k = 30
+    comps, sd = _orthonormal_basis((sub(sfm.components[:k]) * sfm.stddev[:k, None, None]).double())
+    ids = sfm.control_vertex_ids()
+    model = PCAModel(sub(sfm.mean[None])[0], comps.float(), sd.float(), sub.faces, ids)
+    face = sub(sfm.sample(1, seed=3, n_components=k))[0]
+    s = simulate_scan(Mesh(face, sub.faces), sfm.control_landmarks(face), n_angles=720, n_heights=720, seed=3,
+                      range_noise=0.1)
+    keep = (s.mesh.vertices[s.mesh.faces][:, :, 0] < 0).all(1)           # subject's left half missing
+    half = Mesh(s.mesh.vertices, s.mesh.faces[keep])
+    lm_ok = s.landmarks.points[:, 0] < 0
+    t = time.perf_counter()
+    r = fit_scan(model, half, s.landmarks.points[lm_ok], ids[lm_ok], noise_std=0.3, max_iter=20)
+    dt = time.perf_counter() - t
+    err = (r.reconstruction - face).norm(dim=-1)
+    print(f"fit_scan speed: model {model.num_vertices:,} vertices / {k} components, half scan "
+          f"{int(torch.unique(half.faces).numel()):,} vertices: {dt:.2f} s ({len(r.history)} iterations); "
+          f"error observed half {err[face[:, 0] < 0].mean():.2f} mm, missing half {err[face[:, 0] > 10].mean():.2f} mm")
+
+
+def main():
+    d = require_data()
+    cfg = load_config(REPO / "configs" / "partial_reconstruction.yaml", sys.argv[1:] + [f"data_dir={d}"])
+    run_dir = run_config(cfg, progress=False)
+    print(f"(table and per-stage results in {run_dir})")
+    speed(d)
+
+
+if __name__ == "__main__":
+    main()

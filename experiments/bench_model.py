@@ -59,10 +59,10 @@ def main():
     ks = [1, 2, 5, 10, 20, 38]
     t = time.perf_counter()
     compactness(m)
-    gen = generalization(X, ks)
+    generalization(X, ks)
     t_gen = time.perf_counter() - t
     t = time.perf_counter()
-    spec = specificity(m, X, ks, n_samples=100)
+    specificity(m, X, ks, n_samples=100)
     t_spec = time.perf_counter() - t
     print(f"metrics at 40 x 40,000: generalization (leave-one-out, {len(ks)} k) {t_gen:.2f} s, "
           f"specificity (100 samples, {len(ks)} k) {t_spec:.2f} s, total {t_gen + t_spec:.2f} s")

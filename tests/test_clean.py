@@ -1,4 +1,3 @@
-import numpy as np
 import pytest
 import torch
 
@@ -40,7 +39,6 @@ def test_removes_spikes_floating_pieces_and_duplicates(dirty_scan):
     kept_outliers = s.outlier[nn.indices].sum().item()
     assert kept_outliers == 0
     # duplicates merged: no two cleaned vertices coincide
-    self_nn = nearest_neighbors(out.vertices.double(), out.vertices.double())
     from scipy.spatial import cKDTree
     d, _ = cKDTree(out.vertices.double().numpy()).query(out.vertices.double().numpy(), k=2)
     assert d[:, 1].min() > 1e-9
@@ -131,7 +129,6 @@ def test_real_scan_james_loses_fragments_keeps_landmarks(data):
     mesh = load_mesh(data / "menpo3d" / "james.obj")
     lm = load_landmarks(data / "menpo3d" / "james_landmarks_ibug68.npy")
     res = clean_mesh(mesh, lm)
-    import trimesh
     before = mesh.to_trimesh().split(only_watertight=False)
     after = res.mesh.to_trimesh().split(only_watertight=False)
     assert len(before) == 10 and len(after) == 1

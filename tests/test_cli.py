@@ -2,7 +2,6 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from torchmorph.cli import main
 from torchmorph.data import procedural_faces, simulate_scan

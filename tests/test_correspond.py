@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from torchmorph import Landmarks, Mesh
+from torchmorph import Mesh
 from torchmorph.align import SimilarityTransform, fit_tps
 from torchmorph.correspond import (RefineConfig, closest_point_on_mesh, correspond, correspond_batch,
                                    nearest_neighbors, select_reference)

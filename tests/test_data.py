@@ -3,8 +3,7 @@ import pytest
 import torch
 
 from torchmorph import Mesh
-from torchmorph.data import (CONTROL_POINTS, load_sfm, midpoint_subdivision, procedural_faces, sampled_points,
-                             simulate_scan)
+from torchmorph.data import CONTROL_POINTS, load_sfm, midpoint_subdivision, procedural_faces, simulate_scan
 from torchmorph.errors import FileFormatError, MeshError, MissingFileError
 from torchmorph.ops import closest_point_on_mesh
 

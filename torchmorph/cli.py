@@ -28,7 +28,7 @@ def _build_parser() -> argparse.ArgumentParser:
         description="3D dense correspondence and morphable face shape models (Seol, Chung, Cho), in PyTorch.")
     parser.add_argument("--version", action="version", version=f"torchmorph {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    from . import commands  # noqa: F401  (registers the commands)
+    from . import commands  # noqa: F401  (importing it registers the commands)
     for name, (help_, fn) in _COMMANDS.items():
         p = sub.add_parser(name, help=help_, description=help_)
         fn.configure(p)

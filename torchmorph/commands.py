@@ -100,20 +100,6 @@ _clean.configure = _clean_configure
 command("clean", "clean raw scans (duplicates, non-manifold parts, spikes, small pieces, cropping)")(_clean)
 
 
-def save_correspondence(path, corr) -> None:
-    """Write a :class:`~torchmorph.correspond.Correspondence` as ``.npz`` (atomically)."""
-    import numpy as np
-
-    from .io import atomic_path
-
-    arrays = dict(points=corr.points, valid=corr.valid, distances=corr.distances, face_index=corr.face_index,
-                  barycentric=corr.barycentric, scale=corr.transform.scale, rotation=corr.transform.rotation,
-                  translation=corr.transform.translation)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **{k: v.detach().cpu().numpy() for k, v in arrays.items()})
-
-
 def _correspond(args) -> int:
     import time
     from pathlib import Path
@@ -123,7 +109,7 @@ def _correspond(args) -> int:
 
     from ._batch import find_landmark_file, run_batch
     from .correspond import RefineConfig, correspond, prepare_reference
-    from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh, save_mesh
+    from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh, save_correspondence, save_mesh
 
     ref = load_mesh(args.reference)
     ref_lm_file = Path(args.reference_landmarks) if args.reference_landmarks else find_landmark_file(Path(args.reference))

@@ -5,7 +5,7 @@ between devices on their own, and convert to and from ``trimesh``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Optional, Sequence, Union
 
 import numpy as np

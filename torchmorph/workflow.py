@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -17,11 +17,11 @@ import torch
 
 from .clean import clean_mesh
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
-from .evaluate import compactness, generalization, per_vertex_error, specificity
+from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
 from .errors import TorchmorphError
-from .io import atomic_write_text, load_mesh, save_landmarks, save_mesh, save_model
-from .model import PCAModel, fit_pca
+from .io import atomic_write_text, load_mesh, save_correspondence, save_landmarks, save_mesh, save_model
+from .model import align_shapes, fit_pca
 from .structures import Landmarks, Mesh
 
 
@@ -123,7 +123,6 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
             continue
         c = correspond(ref, ref_lm, scan, lm, relative_threshold=opt.relative_threshold, target=opt.target,
                        refine=cfg, prepared=prepared)
-        from .commands import save_correspondence
         save_correspondence(path, c)
         pts.append(c.points)
         masks.append(c.valid)
@@ -143,8 +142,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
 
     # 5. evaluation on the aligned shapes, missing vertices filled by the model's reconstruction
     t = time.perf_counter()
-    from .model.pca import _gpa_weighted
-    aligned, _ = _gpa_weighted(shapes[:, keep], mask[:, keep], False)
+    aligned, _ = align_shapes(shapes[:, keep], mask[:, keep], scaling=False)
     filled = torch.where(mask[:, keep, None], aligned, model.project(aligned, mask=mask[:, keep]))
     S = shapes.shape[0]
     ks = [k for k in opt.metric_ks if k <= min(model.num_components, S - 2)] or [1]

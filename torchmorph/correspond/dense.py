@@ -163,7 +163,6 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
 
     t1 = time.perf_counter()
     W = tps(S[None])[0]                                              # warped scan (N_scan, 3)
-    N = R.shape[0]
     if target == "vertex":
         nn = nearest_neighbors(R, W)
         vidx, dist = nn.indices, nn.distances

@@ -147,7 +147,6 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
     n_it = max(cfg.iterations, 1)
     lam_w = cfg.landmark_weight
     deform, history = initial, []
-    prev = None
     for it in range(cfg.iterations):
         lam = lo * (hi / lo) ** (it / max(n_it - 1, 1))
         D = deform(ref.vertices[None])[0]                              # deformed reference (N_ref, 3)
@@ -178,7 +177,6 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         mean_d = float(torch.cat(dists).mean()) if n_pairs else float("nan")
         history.append({"iteration": it, "stiffness": lam, "pairs": n_pairs, "mean_distance": mean_d})
         lam_w *= cfg.landmark_decay
-        prev = mean_d
     converged = len(history) >= 2 and abs(history[-1]["mean_distance"] - history[-2]["mean_distance"]) \
         < 0.05 * max(history[-1]["mean_distance"], 1e-12)
     return RefineResult(deform, bool(converged), history)

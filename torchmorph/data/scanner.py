@@ -78,10 +78,9 @@ def _candidates(V: np.ndarray, F: np.ndarray, axis, n_angles: int, n_heights: in
     with a margin; front-facing triangles only."""
     ax, az = axis
     th = np.arctan2(V[:, 0] - ax, V[:, 2] - az)
-    rho = np.hypot(V[:, 0] - ax, V[:, 2] - az)
     u = (th + np.pi) / (2 * np.pi) * n_angles - 0.5                # column coordinate
     w = (V[:, 1] - y0) / (y1 - y0) * (n_heights - 1)               # row coordinate
-    tu, tw, tr = u[F], w[F], rho[F]                                # (F, 3)
+    tu, tw = u[F], w[F]                                            # (F, 3)
     wrap = tu.max(1) - tu.min(1) > n_angles / 2
     tu[wrap] = np.where(tu[wrap] < n_angles / 2, tu[wrap] + n_angles, tu[wrap])
     # front-facing only: triangle normal against the ray (ray direction -radial)

@@ -6,7 +6,7 @@ directional light; +y is up and the face looks along +z (the library's conventio
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 import torch

@@ -4,13 +4,12 @@ Vertex order is always the file's: nothing is merged, no seams are split.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..errors import FileFormatError, MeshError, MissingFileError, TorchmorphError
+from ..errors import FileFormatError, MissingFileError, TorchmorphError
 from ..structures import Mesh
 from ._atomic import atomic_path
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import FileFormatError, MissingFileError, ModelFileError
+from ..errors import MissingFileError, ModelFileError
 from ._atomic import atomic_path
 
 FORMAT = "torchmorph.PCAModel"

@@ -1,5 +1,5 @@
 """Statistical shape models: the PCA decoder module and its estimators."""
 from .morphable import PCAModel
-from .pca import fit_pca
+from .pca import align_shapes, fit_pca
 
-__all__ = ["PCAModel", "fit_pca"]
+__all__ = ["PCAModel", "fit_pca", "align_shapes"]

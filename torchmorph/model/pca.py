@@ -65,8 +65,12 @@ def _n_components(spec, sd_full: Tensor) -> int:
     return int(spec)
 
 
-def _gpa_weighted(shapes: Tensor, mask: Tensor, scaling: bool, max_iter: int = 50, tol: float = 1e-8):
-    """Align shapes (observed vertices only) to their mean; returns aligned shapes."""
+def align_shapes(shapes: Tensor, mask: Tensor, scaling: bool = False, max_iter: int = 50, tol: float = 1e-8):
+    """Generalized Procrustes of shapes ``(S, N, 3)`` on their observed vertices (``mask (S, N)``).
+
+    The mean is kept in the frame of ``shapes[0]``. Returns ``(aligned (S, N, 3), transforms)``;
+    unobserved vertices are carried along by each shape's transform (their NaNs become 0 first).
+    """
     w = mask.to(shapes.dtype)
     x = torch.nan_to_num(shapes)
     mean = x[0]
@@ -127,7 +131,7 @@ def fit_pca(shapes: Tensor, faces: Optional[Tensor] = None, mask: Optional[Tenso
         raise ValueError(f"{int((seen < 2).sum())} vertices are observed in fewer than 2 shapes; drop them "
                          f"from the reference or add shapes")
     if align == "gpa":
-        shapes, _ = _gpa_weighted(shapes, mask, align_scaling)
+        shapes, _ = align_shapes(shapes, mask, align_scaling)
     elif align != "none":
         raise ValueError(f"align must be 'gpa' or 'none', got {align!r}")
     missing = float((~mask).float().mean())

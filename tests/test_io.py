@@ -52,12 +52,9 @@ def test_save_is_atomic(tmp_path, gen, monkeypatch):
     path = tmp_path / "keep.ply"
     save_mesh(path, m)
     before = path.read_bytes()
-    import torchmorph.io.meshes as meshes
-
     def boom(*a, **k):
         raise OSError("disk full")
 
-    monkeypatch.setattr(meshes.os, "fsync", boom, raising=False)
     import torchmorph.io._atomic as atomic
     monkeypatch.setattr(atomic.os, "fsync", boom)
     with pytest.raises(OSError):

@@ -151,14 +151,14 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         lam = lo * (hi / lo) ** (it / max(n_it - 1, 1))
         D = deform(ref.vertices[None])[0]                              # deformed reference (N_ref, 3)
         Dn = compute_vertex_normals(D, ref.faces)
-        fwd = scan_index.query(D[ref.samples], max_distance=max_d)
+        fwd = scan_index.query(D[ref.samples], max_distance=max_d, exact=False)   # pairing: approximate is enough
         ok = (fwd.distances < max_d) & ~fwd.on_boundary & _angle_ok(Dn[ref.samples],
                                                                       scan_face_normals[fwd.face_index],
                                                                       cfg.max_normal_angle)
         src, dst = [u[ok]], [fwd.points[ok]]
         dists = [fwd.distances[ok]]
         if cfg.symmetric:
-            bwd = SurfaceIndex(D, ref.faces).query(s_pts, max_distance=max_d)
+            bwd = SurfaceIndex(D, ref.faces).query(s_pts, max_distance=max_d, exact=False)
             fn = Dn[ref.faces[bwd.face_index]].mean(1)
             okb = (bwd.distances < max_d) & ~bwd.on_boundary & _angle_ok(torch.nn.functional.normalize(fn, dim=-1),
                                                                          s_nrm, cfg.max_normal_angle)

@@ -18,8 +18,13 @@ from torch import Tensor
 from .._checks import as_batch, check_finite, check_points
 from ..errors import MeshError
 
-#: Number of nearest-centroid candidate triangles tried first.
-DEFAULT_CANDIDATES = 8
+#: Number of nearest-site candidate triangles tried first.
+DEFAULT_CANDIDATES = 16
+#: Candidate counts tried in turn before the exact ball-query fallback.
+CANDIDATE_STAGES = (16, 64, 256)
+#: Triangles with a centroid-to-corner radius above this multiple of the median are split into
+#: extra search sites; the certified bound then uses this multiple of the median radius.
+SITE_RADIUS_FACTOR = 1.2
 
 
 @dataclass
@@ -140,7 +145,7 @@ class SurfaceIndex:
         lies within ``self.R`` of one of its sites (a long sliver cannot spoil the bound)."""
         cent = self.tri.mean(1)
         rad = (self.tri - cent[:, None]).norm(dim=-1).max(-1).values       # (F,)
-        self.R = float(2.0 * rad.median()) if rad.numel() else 0.0
+        self.R = float(SITE_RADIUS_FACTOR * rad.median()) if rad.numel() else 0.0
         big = torch.nonzero(rad > self.R).reshape(-1)
         sites, owner = [cent], [torch.arange(self.tri.shape[0], device=cent.device)]
         if big.numel() and self.R > 0:
@@ -183,7 +188,7 @@ class SurfaceIndex:
         bound = dcent[:, -1] - self.R if k < self.sites.shape[0] else torch.full_like(d[:, 0], float("inf"))
         return idx[ar, best], bary[ar, best], d[ar, best], bound
 
-    def query(self, queries: Tensor, max_distance: Optional[float] = None) -> SurfacePoints:
+    def query(self, queries: Tensor, max_distance: Optional[float] = None, exact: bool = True) -> SurfacePoints:
         """Closest surface points of ``queries`` ``(M, 3)`` (see :class:`SurfacePoints`).
 
         Args:
@@ -191,6 +196,8 @@ class SurfaceIndex:
             max_distance: optional; a query certified to lie farther than this from the
                 surface gets a nearby (not necessarily the closest) surface point, whose distance
                 is then also beyond ``max_distance``. Saves time when far matches are discarded.
+            exact: False takes the best of the first candidate stage without certifying it
+                (approximate, much faster off the surface; for iterative pairing).
         """
         check_points(queries, "queries", batched=False)
         check_finite(queries, "queries")
@@ -203,16 +210,16 @@ class SurfaceIndex:
         face = torch.empty(q.shape[0], dtype=torch.int64, device=q.device)
         bary = torch.empty(q.shape[0], 3, dtype=qn.dtype, device=q.device)
         todo = torch.arange(q.shape[0], device=q.device)
-        for k in sorted({min(k, self.sites.shape[0]) for k in (self.k, 32, 128)}):
+        for k in sorted({min(k, self.sites.shape[0]) for k in (self.k, *CANDIDATE_STAGES[1:])}):
             f, b, d, bound = self._best_of_nearest(qn[todo], k)
             face[todo], bary[todo] = f, b
             done = d <= bound
             if far is not None:
                 done |= (d > far) & (bound > far)
             todo = todo[~done]
-            if todo.numel() == 0:
+            if todo.numel() == 0 or not exact:
                 break
-        if todo.numel():
+        if todo.numel() and exact:
             f, b = self._resolve_exact(qn[todo], d[~done] + self.R)
             face[todo], bary[todo] = f, b.to(bary.dtype)
         # the point from (face, bary) in original units: differentiable in vertices and queries

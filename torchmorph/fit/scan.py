@@ -141,7 +141,7 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         x = model(c.to(dt)[None])[0]                                     # model frame
         Tinv = T.inverse()
         Sm = Tinv.apply(S[None])[0]                                      # scan samples in the model frame
-        sp = SurfaceIndex(x, model.faces).query(Sm, max_distance=outlier_threshold)
+        sp = SurfaceIndex(x, model.faces).query(Sm, max_distance=outlier_threshold, exact=False)
         ok = (sp.distances <= outlier_threshold) & ~sp.on_boundary
         if Sn is not None:
             xn = compute_vertex_normals(x, model.faces)

@@ -21,9 +21,9 @@ def test_regressor_learns_through_the_decoder(data):
     assert not any(p.requires_grad for p in model.parameters())
     # gradients reach the network through the decoder
     net = out["net"]
+    ids = model.landmark_ids
     x = model(torch.randn(4, 10))
-    loss = (model(net(x[:, model.landmark_ids].flatten(1) * 0 + x[:, model.landmark_ids].flatten(1) / 100))
-            - x).square().mean()
+    loss = (model(net((x[:, ids] - model.mean[ids]) / float(model.stddev[0]))) - x).square().mean()
     net.zero_grad()
     loss.backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters())

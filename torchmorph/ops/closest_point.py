@@ -1,10 +1,12 @@
 """Exact closest point on a triangle mesh (point-to-triangle, not point-to-vertex).
 
-Candidates come from the triangles with the ``k`` nearest centroids; a query is certified
-exact when its best distance ``d`` satisfies ``d <= d_k - R`` (``d_k``: distance to the
-``k``-th nearest centroid, ``R``: the largest centroid-to-corner distance of any triangle),
-since no other triangle can then come closer. Queries that are not certified are resolved
-exactly against every triangle whose centroid lies within ``d + R``.
+Every triangle is represented by search sites (its centroid; triangles much larger than the
+median also by the centroids of an ``n x n`` split) such that each of its points lies within
+``R`` of one of its sites. Candidates are the triangles owning the ``k`` nearest sites; a query
+is certified exact when its best distance ``d`` satisfies ``d <= d_k - R`` (``d_k``: distance
+to the ``k``-th nearest site), since no other triangle can then come closer. Uncertified
+queries try larger ``k`` (:data:`CANDIDATE_STAGES`), then are resolved exactly against every
+triangle with a site within ``d + R``.
 """
 from __future__ import annotations
 

@@ -1,10 +1,11 @@
 """Exact nearest neighbours of 3-D points, batched and ragged.
 
 Backends: on CPU a KD-tree (scipy's ``cKDTree``, float64, exact, multi-threaded); on CUDA a
-blocked exact distance computation + argmin that never leaves the GPU. Measured on the 2-core
-CPU (40,000 queries among 600,000 points): brute force ~100 s, a blocked torch search several
-seconds, the KD-tree ~0.4 s, so the KD-tree is the CPU backend. ``backend="torch"`` forces the
-blocked search on any device.
+blocked exact distance computation + argmin that never leaves the GPU. On the 2-core CPU,
+brute force over 40,000 x 600,000 points costs about 100 s while the KD-tree (built with
+``balanced_tree=False``, which builds far faster on scan grids) answers 54,000 x 580,000 in
+0.2 s, so the KD-tree is the CPU backend. ``backend="torch"`` forces the blocked search on any
+device (it is what tests compare against the KD-tree).
 """
 from __future__ import annotations
 

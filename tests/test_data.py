@@ -103,14 +103,15 @@ def test_scanner_corruptions(source64):
     clean = simulate_scan(src, lm, n_angles=256, n_heights=256, seed=1)
     s = simulate_scan(src, lm, n_angles=256, n_heights=256, range_noise=0.2, holes=5, spikes=0.01,
                       floating_pieces=2, landmark_noise=1.0, seed=1)
-    assert s.mesh.num_vertices < clean.mesh.num_vertices + 200             # holes removed samples
+    assert s.mesh.num_vertices < clean.mesh.num_vertices + 200
+    assert int((s.source_face >= 0).sum()) < clean.mesh.num_vertices      # holes removed real samples
     n_float = int((s.source_face < 0).sum())
     assert n_float > 0 and bool(s.outlier[s.source_face < 0].all())
     spikes = s.outlier & (s.source_face >= 0)
     err = (s.true_points(src) - s.mesh.vertices).norm(dim=-1)
     good = ~s.outlier
-    assert 0.1 < float(err[good].std() / 0.2 * 1.0) < 2.0                  # noise of the set size
-    assert float(err[spikes].min()) > 3 * float(err[good].max() / 3)
+    assert 0.1 < float(err[good].std()) / 0.2 < 2.0                       # noise of the set size (0.2)
+    assert float(err[spikes].min()) > float(err[good].max())              # spikes stand out of the noise
     d = (s.landmarks.points - s.true_landmarks.points).norm(dim=-1)
     assert 0.5 < float(d.mean()) < 3.0                                     # ~1 mm picking noise
     # reproducible

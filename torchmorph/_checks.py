@@ -52,6 +52,15 @@ def check_same_shape(a: Tensor, b: Tensor, names: Sequence[str]) -> None:
                          tuple(a.shape), b.shape)
 
 
+def check_point_pair(source: Tensor, target: Tensor, *, batched: Optional[bool] = None) -> None:
+    """``source`` and ``target``: float point tensors of one shape, finite (see :func:`check_points`)."""
+    check_points(source, "source", batched=batched)
+    check_points(target, "target", batched=batched)
+    check_same_shape(source, target, ("source", "target"))
+    check_finite(source, "source")
+    check_finite(target, "target")
+
+
 def as_batch(x: Tensor) -> tuple[Tensor, bool]:
     """Return ``(x[None] if x is (N, 3) else x, was_unbatched)``."""
     if x.ndim == 2:

@@ -111,6 +111,13 @@ class Mesh:
                                self.faces.detach().cpu().numpy(), process=False)
 
 
+def compute_face_normals(vertices: Tensor, faces: Tensor, normalize: bool = True) -> Tensor:
+    """Face normals ``(F, 3)``: unit (default) or scaled by twice the triangle area."""
+    tri = vertices[faces]                                        # (F, 3, 3)
+    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+    return torch.nn.functional.normalize(n, dim=-1) if normalize else n
+
+
 def compute_vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
     """Area-weighted unit vertex normals.
 
@@ -121,8 +128,7 @@ def compute_vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
     Returns:
         ``(N, 3)`` unit normals (zero for vertices in no face).
     """
-    tri = vertices[faces]                                        # (F, 3, 3)
-    fn = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)  # 2*area*n
+    fn = compute_face_normals(vertices, faces, normalize=False)  # 2 * area * n
     vn = torch.zeros_like(vertices).index_add_(0, faces.reshape(-1), fn.repeat_interleave(3, 0))
     return torch.nn.functional.normalize(vn, dim=-1)
 

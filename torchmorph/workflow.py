@@ -135,14 +135,17 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     t = time.perf_counter()
     keep = mask.sum(0) >= 2
     model_ref = ref if bool(keep.all()) else _restrict(ref, keep)
-    model = fit_pca(shapes[:, keep], model_ref.faces, mask[:, keep], n_components=opt.n_components, align=opt.align)
+    if opt.align == "gpa":                                              # aligned once, for the fit and the metrics
+        aligned, _ = align_shapes(shapes[:, keep], mask[:, keep], scaling=False)
+    else:
+        aligned = torch.nan_to_num(shapes[:, keep])
+    model = fit_pca(aligned, model_ref.faces, mask[:, keep], n_components=opt.n_components, align="none")
     timings["fit"] = time.perf_counter() - t
     save_model(out / "model.pt", model, {"reference": names[ref_i], "scans": list(names),
                                         "reference_vertex_ids": torch.nonzero(keep).reshape(-1).tolist()})
 
     # 5. evaluation on the aligned shapes, missing vertices filled by the model's reconstruction
     t = time.perf_counter()
-    aligned, _ = align_shapes(shapes[:, keep], mask[:, keep], scaling=False)
     filled = torch.where(mask[:, keep, None], aligned, model.project(aligned, mask=mask[:, keep]))
     S = shapes.shape[0]
     ks = [k for k in opt.metric_ks if k <= min(model.num_components, S - 2)] or [1]

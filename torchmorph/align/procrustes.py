@@ -8,7 +8,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .._checks import as_batch, check_finite, check_points, check_same_shape
+from .._checks import as_batch, check_finite, check_point_pair, check_points
 from ..errors import DegenerateWarning, LandmarkError, ShapeError
 from .transforms import SimilarityTransform
 
@@ -46,11 +46,7 @@ def procrustes(source: Tensor, target: Tensor, weights: Optional[Tensor] = None,
     Warns:
         DegenerateWarning: coincident or collinear source/target points (ill-posed rotation).
     """
-    check_points(source, "source")
-    check_points(target, "target")
-    check_same_shape(source, target, ("source", "target"))
-    check_finite(source, "source")
-    check_finite(target, "target")
+    check_point_pair(source, target)
     X, _ = as_batch(source)
     Y, _ = as_batch(target)
     B, L, _ = X.shape

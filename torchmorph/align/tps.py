@@ -25,7 +25,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .._checks import as_batch, check_finite, check_points, check_same_shape
+from .._checks import as_batch, check_finite, check_point_pair, check_points
 from ..errors import DegenerateError, LandmarkError, ShapeError
 
 KERNELS = ("cubic", "linear")
@@ -174,11 +174,7 @@ def fit_tps(source: Tensor, target: Tensor, *, kernel: str = "cubic", regulariza
         raise ValueError(f"unknown TPS kernel {kernel!r}; expected one of {KERNELS}")
     if regularization < 0:
         raise ValueError(f"regularization must be >= 0, got {regularization}")
-    check_points(source, "source")
-    check_points(target, "target")
-    check_same_shape(source, target, ("source", "target"))
-    check_finite(source, "source")
-    check_finite(target, "target")
+    check_point_pair(source, target)
     p, _ = as_batch(source)
     q, _ = as_batch(target)
     B, L, _ = p.shape
@@ -363,10 +359,9 @@ def fit_tps_smoothing(nodes: Tensor, source: Tensor, target: Tensor, *, weights:
     """
     if kernel not in KERNELS:
         raise ValueError(f"unknown TPS kernel {kernel!r}; expected one of {KERNELS}")
-    for t, name in ((nodes, "nodes"), (source, "source"), (target, "target")):
-        check_points(t, name, batched=True)
-        check_finite(t, name)
-    check_same_shape(source, target, ("source", "target"))
+    check_points(nodes, "nodes", batched=True)
+    check_finite(nodes, "nodes")
+    check_point_pair(source, target, batched=True)
     B, M, _ = nodes.shape
     if M < MIN_CONTROL_POINTS:
         raise LandmarkError(f"a 3-D TPS needs at least {MIN_CONTROL_POINTS} nodes, got {M}")

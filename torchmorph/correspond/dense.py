@@ -30,7 +30,7 @@ from .._checks import check_finite
 from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
 from ..errors import LandmarkError, MeshError, ShapeError
 from ..ops import SurfaceIndex, boundary_edges, nearest_neighbors
-from ..structures import Landmarks, Mesh, compute_vertex_normals
+from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
 
 #: Default acceptance threshold, as a fraction of the reference's bounding-box diagonal.
@@ -180,7 +180,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         sp = SurfaceIndex(W, scan.faces).query(R, max_distance=thr)
         face, bary, dist, hit, on_b = sp.face_index, sp.barycentric, sp.distances, sp.points, sp.on_boundary
         valid = dist <= thr
-        hit_normal = _face_normals(W, scan.faces)[face] if max_normal_angle is not None else None
+        hit_normal = compute_face_normals(W, scan.faces)[face] if max_normal_angle is not None else None
     diag["timings"]["match"] = time.perf_counter() - t1
     diag["accepted_by_threshold"] = int(valid.sum())
     if reject_boundary:
@@ -214,11 +214,6 @@ def _reject_boundary(valid: Tensor, hit_on_boundary: Tensor, reference: Mesh, di
     return valid & ~bad
 
 
-def _face_normals(V: Tensor, F: Tensor) -> Tensor:
-    t = V[F]
-    return torch.nn.functional.normalize(torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], dim=-1), dim=-1)
-
-
 def _finish(pts, valid, dist, face, bary, T, tps, deformation, diag, t0) -> Correspondence:
     pts = torch.where(valid[:, None], pts, torch.full_like(pts, float("nan")))
     face = torch.where(valid, face, torch.full_like(face, -1))
@@ -232,7 +227,7 @@ def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_bo
     t1 = time.perf_counter()
     ref = prepared if prepared is not None else prepare_reference(reference.vertices, reference.faces, ref_lm, cfg)
     index = SurfaceIndex(S, scan.faces)
-    fnorm = _face_normals(S, scan.faces)
+    fnorm = compute_face_normals(S, scan.faces)
     initial = fit_tps(ref_lm[None], lm_g[None], kernel=cfg.kernel)      # reference -> aligned scan
     diag["timings"]["prepare"] = time.perf_counter() - t1
     t2 = time.perf_counter()

@@ -48,11 +48,17 @@ class SurreyFaceModel:
     def stddev(self) -> Tensor:
         return self.eigenvalues.sqrt()
 
+    def model(self):
+        """The shape model as a :class:`~torchmorph.model.PCAModel` (with its 50 landmarks)."""
+        from ..model import PCAModel
+
+        rows = torch.nonzero(self.landmarks_ibug68 >= 0).reshape(-1)
+        return PCAModel(self.mean, self.components, self.stddev, self.faces, self.landmarks_ibug68[rows],
+                        [f"ibug_{int(r)}" for r in rows])
+
     def decode(self, coefficients: Tensor) -> Tensor:
         """Shapes ``(B, N, 3)`` from standardised coefficients ``(B, K')``, ``K' <= K``."""
-        k = coefficients.shape[-1]
-        c = coefficients.to(self.mean.dtype) * self.stddev[:k]
-        return self.mean + torch.einsum("bk,knd->bnd", c, self.components[:k])
+        return self.model()(coefficients.to(self.mean.dtype))
 
     def sample(self, n: int, seed: Optional[int] = None, n_components: Optional[int] = None) -> Tensor:
         """``n`` random faces ``(n, N, 3)`` with ``c ~ N(0, I)`` (reproducible by ``seed``)."""

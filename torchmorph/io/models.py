@@ -77,12 +77,8 @@ def load_sfm_model(path):
     """The Surrey Face Model ``.npz`` as a :class:`~torchmorph.model.PCAModel` (stddev =
     sqrt(eigenvalues); landmarks: the iBUG-68 rows it defines, named ``ibug_<row>``)."""
     from ..data.sfm import load_sfm
-    from ..model import PCAModel
 
-    sfm = load_sfm(path)
-    rows = torch.nonzero(sfm.landmarks_ibug68 >= 0).reshape(-1)
-    return PCAModel(sfm.mean, sfm.components, sfm.eigenvalues.sqrt(), sfm.faces, sfm.landmarks_ibug68[rows],
-                    [f"ibug_{int(r)}" for r in rows])
+    return load_sfm(path).model()
 
 
 def export_meshes(folder, model, n_samples: int = 0, seed: int = 0, ext: str = ".ply") -> list:

@@ -15,8 +15,10 @@ SMALL = {
     "correspondence_benchmark": ["correspondence.scans=1", "correspondence.resolution=128",
                                  "correspondence.subdivision_levels=0", "correspondence.methods=[paper,refined]"],
     "model_quality": ["model.shapes=20", "model.components=5", "model.ks=[1,3]", "model.specificity_samples=10"],
-    "partial_reconstruction": ["partial.faces=1", "partial.components=10", "partial.cuts=[left_half]",
-                               "partial.max_iter=5"],
+    "partial_reconstruction": ["partial.faces=1", "partial.train_scans=5", "partial.train_resolution=160",
+                               "partial.test_resolution=160", "partial.frontal_resolution=80",
+                               "partial.subdivision_levels=0", "partial.components=4",
+                               "partial.cuts=[left_half,frontal]", "partial.max_iter=5"],
     "registration": ["registration.refine=false"],
 }
 

@@ -133,3 +133,41 @@ def test_scanner_resolution_and_sfm_size(data):
 def test_scanner_rejects_bad_source():
     with pytest.raises(MeshError):
         simulate_scan(Mesh(torch.zeros(3, 3), torch.zeros(0, 3, dtype=torch.long)))
+
+
+def test_frontal_view_sees_the_front_only(data):
+    from torchmorph.data import frontal_view
+    from torchmorph.structures import compute_face_normals
+
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    src = Mesh(sfm.mean, sfm.faces)
+    nz = compute_face_normals(src.vertices.double(), src.faces)[:, 2]
+    front = simulate_scan(src, **frontal_view(sfm.mean, 128), seed=0)
+    ring = simulate_scan(src, n_angles=512, n_heights=128, seed=0)
+    # every ray of the single view arrives within a few degrees of -z: no surface seen beyond
+    # the incidence limit, and the sides of the head (seen by the turntable) are not captured
+    assert float(nz[front.source_face].min()) > np.cos(np.radians(80 + 5))
+    assert float((nz[ring.source_face] < 0.3).float().mean()) > 3 * float((nz[front.source_face] < 0.3).float().mean())
+    cols = torch.unique(front.grid_index[:, 1]).numel()
+    assert 100 <= cols <= 135                                             # ~128 columns across the face
+
+
+def test_cut_scan(data):
+    from torchmorph.evaluate.reconstruction import cut_scan
+
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    src = Mesh(sfm.mean, sfm.faces)
+    s = simulate_scan(src, n_angles=256, n_heights=256, seed=0)
+    p = s.true_points(src)
+    for cut, test in (("left_half", lambda q: q[:, 0] < 0), ("right_half", lambda q: q[:, 0] > 0),
+                      ("lower_face", lambda q: q[:, 1] > -30)):
+        part, ids, info = cut_scan(s.mesh, p, cut)
+        assert bool(test(p[ids]).all()) and 0.2 < info["missing_fraction"] < 0.8
+        assert torch.equal(torch.unique(part.faces), torch.arange(part.num_vertices))   # compact
+        assert torch.equal(part.vertices, s.mesh.vertices[ids])
+    fractions = [cut_scan(s.mesh, p, "blobs", seed=k)[2]["missing_fraction"] for k in range(5)]
+    assert all(0.08 < f < 0.45 for f in fractions) and len(set(fractions)) == 5
+    part, _, info = cut_scan(s.mesh, p, "complete")
+    assert info["missing_fraction"] < 0.01 and part.num_faces == s.mesh.num_faces   # (isolated vertices go)
+    with pytest.raises(ValueError, match="unknown cut"):
+        cut_scan(s.mesh, p, "top")

@@ -1,8 +1,12 @@
+import pytest
 import torch
 
 from torchmorph import Mesh
 from torchmorph.align import SimilarityTransform
-from torchmorph.fit import coefficient_posterior, fit_scan
+from torchmorph.data import load_sfm, simulate_scan
+from torchmorph.errors import LandmarkError, MeshError, NonFiniteError
+from torchmorph.evaluate.reconstruction import cut_scan, observed_vertices, split_errors
+from torchmorph.fit import coefficient_posterior, fit_points, fit_scan
 from torchmorph.io import load_sfm_model
 
 from conftest import random_rotation
@@ -27,20 +31,77 @@ def test_coefficient_posterior_with_vertex_observations_matches_model_posterior(
     assert torch.allclose(m(mu[None])[0], post.mean, atol=1e-8)
 
 
+def test_fit_points_without_pose_is_the_model_posterior(data):
+    """Known correspondences, pose fixed: one Gauss-Newton step is the exact linear posterior."""
+    m = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz").truncate(10).double()
+    ids = torch.tensor([3, 100, 500, 2000, 3000])
+    y = m.mean[ids] + torch.randn(5, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    r = fit_points(m, ids, y, noise_std=0.7, update_pose=False)
+    post = m.posterior(ids, y, 0.49)
+    assert torch.allclose(r.reconstruction, post.mean, atol=1e-8)
+    # the posterior spread: stddev of each vertex's position, summed over the coordinates
+    var = post.components.square().mul(post.stddev[:, None, None].square()).sum(0).sum(-1)
+    assert torch.allclose(r.reconstruction_stddev, var.sqrt(), atol=1e-8)
+
+
+def test_fit_points_recovers_pose_and_shape(data):
+    m, x, T, c = _scan_of_model_face(data)
+    y = T.apply(x[None])[0]
+    ids = torch.arange(0, m.num_vertices, 7)
+    r = fit_points(m.double(), ids, y[ids].double(), noise_std=1e-3)
+    assert float((r.reconstruction - y.double()).norm(dim=-1).max()) / 0.001 < 1e-3      # mm
+    assert torch.allclose(r.transform.scale.double(), T.scale.double(), rtol=1e-6)
+    with pytest.raises(LandmarkError, match="points for"):
+        fit_points(m, ids, y[:5])
+
+
 def test_fit_complete_and_half_scans(data):
     m, x, T, c = _scan_of_model_face(data)
     scan = Mesh(T.apply(x[None])[0], m.faces)
     lm = T.apply(x[m.landmark_ids][None])[0]
     r = fit_scan(m, scan, lm, noise_std=0.1, max_iter=20)
     err = (r.reconstruction - scan.vertices).norm(dim=-1) / 0.001           # mm
-    assert float(err.mean()) < 1.0
+    assert float(err.max()) < 0.1 and r.converged
+    assert torch.allclose(r.coefficients, c, atol=1e-2)
     assert r.reconstruction_stddev.shape == (m.num_vertices,)
-    # half scan (subject's left removed): the missing half is reconstructed better than the mean
+    # half scan (subject's left removed, its vertices too): the missing half is recovered
     keep = (x[m.faces][:, :, 0] < 0).all(1)
-    half = Mesh(scan.vertices, m.faces[keep])
-    r2 = fit_scan(m, half, lm, noise_std=0.5, max_iter=20)
+    half, _, _ = cut_scan(scan, x, "left_half")
+    lm_ok = x[m.landmark_ids][:, 0] < 0
+    r2 = fit_scan(m, half, lm[lm_ok], m.landmark_ids[lm_ok], noise_std=0.5, max_iter=20)
     miss = x[:, 0] > 10
     e_fit = ((r2.reconstruction - scan.vertices).norm(dim=-1) / 0.001)[miss].mean()
     mean_shape = r2.transform.apply(m.mean[None])[0]
     e_mean = ((mean_shape - scan.vertices).norm(dim=-1) / 0.001)[miss].mean()
-    assert float(e_fit) < 0.5 * float(e_mean)
+    assert float(e_fit) < 0.1 < float(e_mean)
+    # uncertainty: larger where nothing was seen
+    assert float(r2.reconstruction_stddev[miss].mean()) > 1.1 * float(r2.reconstruction_stddev[x[:, 0] < -10].mean())
+    assert bool(keep.any())
+
+
+def test_fit_scan_of_a_resampled_surface(data):
+    """A scanner samples the face anew (correspondence unknown): still recovered < 0.1 mm."""
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    m = sfm.model().truncate(20)
+    x = sfm.sample(1, seed=4, n_components=20)[0]
+    s = simulate_scan(Mesh(x, sfm.faces), sfm.control_landmarks(x), n_angles=256, n_heights=256, seed=1,
+                      rotation_deg=20, scale=(0.9, 1.1), translation=30)
+    ids = sfm.control_vertex_ids()
+    r = fit_scan(m, s.mesh, s.landmarks.points, ids, noise_std=0.1)
+    truth = s.transform.apply(x.double()[None])[0]
+    seen = observed_vertices(truth, Mesh(s.true_points(Mesh(x, sfm.faces)), s.mesh.faces), 1.0)
+    e = split_errors(r.reconstruction, truth, seen, s.transform)
+    assert e["observed_mean"] < 0.1 and e["missing_mean"] < 0.2
+
+
+def test_fit_scan_bad_input(data):
+    m, x, T, _ = _scan_of_model_face(data, k=5)
+    lm = x[m.landmark_ids].clone()
+    lm[2, 1] = float("nan")
+    with pytest.raises(NonFiniteError, match="scan landmarks contains 1 NaN"):
+        fit_scan(m, Mesh(x, m.faces), lm)
+    with pytest.raises(LandmarkError, match="scan landmarks for"):
+        fit_scan(m, Mesh(x, m.faces), x[:3])
+    far = Mesh(x + 1e4, m.faces)
+    with pytest.raises(MeshError, match="match the model"):
+        fit_scan(m, far, x[m.landmark_ids], outlier_threshold=1.0)

@@ -44,11 +44,18 @@ class ModelConfig:
 
 @dataclass
 class PartialConfig:
-    faces: int = 10
-    components: int = 30
-    cuts: list = field(default_factory=lambda: ["left_half", "right_half", "lower_face"])
-    noise_std: float = 0.5
-    max_iter: int = 20
+    faces: int = 10                       # held-out faces, each scanned and cut in every way
+    train_scans: int = 100                # training faces: simulated scans -> correspondence -> model
+    train_resolution: int = 256
+    test_resolution: int = 512            # ~100k-vertex cylindrical scans
+    frontal_resolution: int = 200         # columns across the face of the frontal depth view
+    subdivision_levels: int = 1           # reference/model topology: the SFM mesh subdivided
+    components: int = 60
+    cuts: list = field(default_factory=lambda: ["complete", "left_half", "right_half", "lower_face", "blobs",
+                                                "frontal"])
+    noise_std: float = 1.0                # fit_scan's and the oracle's observation noise (mm)
+    max_iter: int = 30
+    james: bool = True                    # also the real scan with half of the face cut away
 
 
 @dataclass

@@ -16,8 +16,9 @@ from typing import Callable
 import numpy as np
 import torch
 
+from .align import procrustes
 from .config import RunConfig, to_dict
-from .errors import MissingFileError
+from .errors import MissingFileError, TorchmorphError
 from .io import atomic_write_text
 from .structures import Mesh
 
@@ -168,56 +169,192 @@ def _model_quality(run: Run, progress: bool) -> dict:
     return {"complete": complete, "missing": missing}
 
 
-def _cut_faces(x: torch.Tensor, faces: torch.Tensor, cut: str) -> torch.Tensor:
-    """Observed faces of a partial scan of shape ``x`` (model frame: +x subject's left, +y up)."""
-    fx = x[faces].mean(1)
-    if cut == "left_half":
-        return faces[fx[:, 0] < 0]
-    if cut == "right_half":
-        return faces[fx[:, 0] > 0]
-    if cut == "lower_face":
-        return faces[fx[:, 1] > -30]
-    raise ValueError(f"unknown cut {cut!r}; expected left_half, right_half or lower_face")
-
-
 def _partial(run: Run, progress: bool) -> dict:
+    """Partial-scan reconstruction: models from simulated training scans (the full pipeline, and
+    ground-truth correspondences), fitted to cut scans of held-out faces; then the real scan."""
+    from .correspond import RefineConfig, correspond, prepare_reference
+    from .data import midpoint_subdivision
+    from .evaluate.correspondence import make_case
+    from .evaluate.reconstruction import cut_scan, observed_vertices, oracle_posterior, posed_mean, split_errors
     from .fit import fit_scan
-    from .io import load_sfm_model
-    from .structures import Mesh
+    from .io import load_model, save_model
+    from .model import fit_pca
+    from .workflow import model_from_correspondences
 
     c, seed = run.cfg.partial, run.cfg.seed
-    model = load_sfm_model(_data(run.cfg) / "sfm" / "sfm_shape_3448.npz").truncate(c.components)
+    sfm = _sfm(run)
+    sub = midpoint_subdivision(sfm.faces, sfm.mean.shape[0], levels=c.subdivision_levels)
+    ref_v = sub(sfm.sample(1, seed=seed + 999_999)[0])
+    reference = Mesh(ref_v, sub.faces)
+    ref_lm = sfm.control_landmarks(ref_v).points
+    lm_ref_ids = sfm.control_vertex_ids()               # subdivision keeps the original vertices first
+    mdir = run.dir / "models"
+
+    def build():
+        prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig(seed=seed))
+        pts, masks, truths, errs, secs, skipped = [], [], [], [], [], {}
+        for j in range(c.train_scans):
+            face = sub(sfm.sample(1, seed=seed + 1000 + j)[0])
+            # one scanner, one unit: training scans differ by a rigid motion only
+            try:
+                case = make_case(face, sub.faces, sfm.control_landmarks(face), c.train_resolution,
+                                 seed=20_000 + seed + j, scale=(1.0, 1.0))
+            except TorchmorphError as e:                                # as build_model: report, skip
+                run.log(f"training scan {j} skipped: {e}")
+                skipped[j] = str(e)
+                continue
+            t = time.perf_counter()
+            corr = correspond(reference, ref_lm, case.scan, case.landmarks, refine="tps", prepared=prepared)
+            secs.append(time.perf_counter() - t)
+            truth = case.transform.to(torch.float64).apply(face.double()[None])[0]
+            errs.append(float((corr.points.double() - truth).norm(dim=-1)[corr.valid].mean()))
+            pts.append(corr.points)
+            masks.append(corr.valid)
+            truths.append(face)
+        pipeline, keep, _ = model_from_correspondences(reference, torch.stack(pts).float(), torch.stack(masks),
+                                                       c.components)
+        truth_model = fit_pca(torch.stack(truths)[:, keep], pipeline.faces, n_components=c.components, align="gpa")
+        mdir.mkdir(exist_ok=True)
+        save_model(mdir / "pipeline.pt", pipeline)
+        save_model(mdir / "ground_truth.pt", truth_model)
+        return {"keep": torch.nonzero(keep).reshape(-1).tolist(), "scans": len(pts), "coverage": float(torch.stack(masks).float().mean()),
+                "correspondence_error_mm": float(np.mean(errs)), "correspond_seconds": float(np.mean(secs)),
+                "model_vertices": pipeline.num_vertices, "components": pipeline.num_components, "skipped": skipped}
+
+    built = run.stage("models", build)
+    run.log(f"models: {built['scans']} training scans corresponded (coverage {built['coverage']:.1%}, error "
+            f"{built['correspondence_error_mm']:.2f} mm, {built['correspond_seconds']:.1f} s/scan); "
+            f"{built['model_vertices']} vertices, {built['components']} components")
+    models = {"pipeline": load_model(mdir / "pipeline.pt"), "ground_truth": load_model(mdir / "ground_truth.pt")}
+    keep = torch.tensor(built["keep"])
+    remap = torch.full((reference.num_vertices,), -1, dtype=torch.int64)
+    remap[keep] = torch.arange(keep.numel())
+    lm_ids = remap[lm_ref_ids]
+
+    def one(cut: str) -> dict:
+        rows = []
+        for i in range(c.faces):
+            face = sub(sfm.sample(1, seed=seed + 5000 + i)[0])
+            frontal = cut == "frontal"
+            for attempt in range(10):                   # a landmark in a scanner hole: scan again
+                try:
+                    case = make_case(face, sub.faces, sfm.control_landmarks(face),
+                                     c.frontal_resolution if frontal else c.test_resolution,
+                                     seed=30_000 + seed + i + 1000 * attempt, view="frontal" if frontal else "cylindrical")
+                    break
+                except TorchmorphError as e:
+                    run.log(f"held-out face {i} ({cut}): scan rejected ({e}); scanning again")
+            else:
+                raise TorchmorphError(f"held-out face {i}: no usable scan in 10 attempts")
+            T = case.transform.to(torch.float64)
+            part, ids, info = cut_scan(case.scan, T.inverse().apply(case.true_points), "complete" if frontal else cut,
+                                       seed=seed + i)
+            truth = T.apply(face.double()[keep][None])[0]
+            observed = observed_vertices(truth, Mesh(torch.nan_to_num(case.true_points[ids]), part.faces), case.spacing)
+            obs_ids = torch.nonzero(observed).reshape(-1)
+            # landmarks picked where the scan still is (those of a cut-away part are unknown)
+            lm = case.landmarks.points
+            lm_ok = (lm_ids >= 0) & observed_vertices(lm.double(), part, 2 * case.spacing)
+            row = {"scan_vertices": part.num_vertices, "missing_fraction": info["missing_fraction"],
+                   "observed_model_vertices": float(observed.float().mean())}
+            for name, model in models.items():
+                t = time.perf_counter()
+                r = fit_scan(model, part, lm[lm_ok], lm_ids[lm_ok], noise_std=c.noise_std, max_iter=c.max_iter,
+                             seed=seed + i)
+                row[f"{name}_seconds"] = time.perf_counter() - t
+                row[f"{name}_iterations"] = len(r.history)
+                for k, v in split_errors(r.reconstruction, truth, observed, T).items():
+                    row[f"{name}_fit_{k}"] = v
+                for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], c.noise_std)),
+                                ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
+                    for k, v in split_errors(x, truth, observed, T).items():
+                        row[f"{name}_{base}_{k}"] = v
+            rows.append(row)
+        return {"rows": rows}
+
     results = {}
     for cut in c.cuts:
-        def one(cut=cut):
-            out = {"fit_observed": [], "fit_missing": [], "mean_missing": [], "oracle_missing": [], "seconds": []}
-            for i in range(c.faces):
-                g = torch.Generator().manual_seed(seed + 100 + i)
-                x = model(torch.randn(1, model.num_components, generator=g))[0]
-                obs_faces = _cut_faces(x, model.faces, cut)
-                obs = torch.zeros(model.num_vertices, dtype=torch.bool)
-                obs[obs_faces.reshape(-1)] = True
-                scan = Mesh(x + c.noise_std * torch.randn(x.shape, generator=g), obs_faces)
-                lm_ok = obs[model.landmark_ids]
-                t = time.perf_counter()
-                r = fit_scan(model, scan, scan.vertices[model.landmark_ids[lm_ok]], model.landmark_ids[lm_ok],
-                             noise_std=c.noise_std, max_iter=c.max_iter)
-                out["seconds"].append(time.perf_counter() - t)
-                e = (r.reconstruction - x).norm(dim=-1)
-                out["fit_observed"].append(float(e[obs].mean()))
-                out["fit_missing"].append(float(e[~obs].mean()))
-                out["mean_missing"].append(float((model.mean - x).norm(dim=-1)[~obs].mean()))
-                ids = torch.nonzero(obs).reshape(-1)
-                post = model.posterior(ids, scan.vertices[ids], c.noise_std ** 2)
-                out["oracle_missing"].append(float((post.mean - x).norm(dim=-1)[~obs].mean()))
-            return out
-        res = run.stage(f"cut_{cut}", one)
-        results[cut] = {k: float(np.mean(v)) for k, v in res.items()}
-        r = results[cut]
-        run.log(f"{cut:<12} fit: observed {r['fit_observed']:.2f} mm, missing {r['fit_missing']:.2f} mm | "
-                f"oracle posterior {r['oracle_missing']:.2f} | mean shape {r['mean_missing']:.2f} | "
-                f"{r['seconds']:.2f} s/fit")
-    return {"cuts": results}
+        rows = run.stage(f"cut_{cut}", lambda cut=cut: one(cut))["rows"]
+        results[cut] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    run.log(_partial_table(results))
+    if c.james:
+        results["james"] = run.stage("james", lambda: _partial_james(run))
+        j = results["james"]
+        run.log(f"james, subject's left half cut away ({j['missing_fraction']:.0%} of the scan; SFM, "
+                f"{j['components']} components, {j['fit_landmarks']} landmarks in the fit):\n"
+                f"  cut-away half, distance to the real surface: fit to the cut scan {j['cut_fit_mean']:.2f} mm "
+                f"(p95 {j['cut_fit_p95']:.2f}) | fit to the complete scan {j['complete_fit_mean']:.2f} "
+                f"(p95 {j['complete_fit_p95']:.2f}) | landmark-posed mean {j['mean_shape_mean']:.2f} "
+                f"(p95 {j['mean_shape_p95']:.2f})\n"
+                f"  its {j['held_out_landmarks']} annotated landmarks: {j['cut_fit_landmark_mean']:.2f} | "
+                f"{j['complete_fit_landmark_mean']:.2f} | {j['mean_shape_landmark_mean']:.2f} mm; "
+                f"{j['seconds']:.1f} s/fit")
+    return {"cuts": results, "models": built}
+
+
+def _partial_table(results: dict) -> str:
+    head = (f"{'cut':<11} {'model':<12} {'fit obs':>8} {'fit miss':>9} {'p95':>6} {'oracle':>7} {'p95':>6} "
+            f"{'mean':>6} {'fit/orc':>8} {'mean/fit':>9} {'s/fit':>6}   (mm; missing part unless 'obs')")
+    lines = [head]
+    for cut, r in results.items():
+        for m in ("pipeline", "ground_truth"):
+            miss = "missing" if r.get(f"{m}_fit_missing_mean") == r.get(f"{m}_fit_missing_mean") else "observed"
+            f, o, mn = (r[f"{m}_{b}_{miss}_mean"] for b in ("fit", "oracle", "mean"))
+            lines.append(f"{cut:<11} {m:<12} {r[f'{m}_fit_observed_mean']:8.2f} {f:9.2f} "
+                         f"{r[f'{m}_fit_{miss}_p95']:6.2f} {o:7.2f} {r[f'{m}_oracle_{miss}_p95']:6.2f} {mn:6.2f} "
+                         f"{f / o:8.2f} {mn / f:9.2f} {r[f'{m}_seconds']:6.2f}")
+    return "\n".join(lines)
+
+
+def _partial_james(run: Run) -> dict:
+    """The real scan james, with the subject's left half of the face cut away, reconstructed by
+    the SFM; scored at the annotated iBUG landmarks of the cut-away half (not used in the fit)
+    and by the distance of the reconstructed cut-away half to the real (uncut) surface."""
+    from .clean import clean_mesh
+    from .data import IBUG_CONTROL_23
+    from .evaluate.reconstruction import cut_scan
+    from .fit import fit_scan
+    from .io import load_landmarks, load_mesh
+    from .ops import SurfaceIndex
+
+    c, d = run.cfg.partial, _data(run.cfg)
+    sfm = _sfm(run)
+    model = sfm.model()
+    james = clean_mesh(load_mesh(d / "menpo3d" / "james.obj")).mesh
+    lj = load_landmarks(d / "menpo3d" / "james_landmarks_ibug68.npy").points.to(james.vertices.dtype)
+    ctrl = torch.tensor(IBUG_CONTROL_23)
+    # james -> SFM frame from the control landmarks decides the cut (x > 0: the subject's left)
+    T0 = procrustes(lj[ctrl].double()[None], model.mean[sfm.control_vertex_ids()].double()[None])
+    part, _, info = cut_scan(james, T0.apply(james.vertices.double()[None])[0], "right_half")
+    lm_x = T0.apply(lj.double()[None])[0][:, 0]
+    fit_ctrl = ctrl[lm_x[ctrl] < 0]                                     # landmarks still on the scan
+    defined = sfm.landmarks_ibug68 >= 0
+    held = torch.tensor([r for r in range(68) if defined[r] and lm_x[r] > 5 and r not in set(ctrl.tolist())])
+    ids_all, ids_fit = sfm.landmarks_ibug68, sfm.control_vertex_ids()[lm_x[ctrl] < 0]
+    surface = SurfaceIndex(james.vertices, james.faces)
+    out = {"components": model.num_components, "missing_fraction": info["missing_fraction"],
+           "held_out_landmarks": len(held), "fit_landmarks": len(fit_ctrl)}
+    fits = {}
+    for name, scan, lm_rows, lm_ids in (("complete", james, ctrl, sfm.control_vertex_ids()),
+                                        ("cut", part, fit_ctrl, ids_fit)):
+        t = time.perf_counter()
+        fits[name] = fit_scan(model, scan, lj[lm_rows], lm_ids, noise_std=c.noise_std, max_iter=c.max_iter)
+        out[f"{name}_seconds"] = time.perf_counter() - t
+    out["seconds"] = out["cut_seconds"]
+    mean_posed = procrustes(model.mean[ids_fit].double()[None], lj[fit_ctrl].double()[None]).apply(
+        model.mean.double()[None])[0]
+    # the cut-away half of the face: model vertices on the subject's left, where the complete
+    # fit lies on the real surface (not beyond the scan, e.g. under the chin)
+    rec_c = fits["complete"].reconstruction
+    d_c = surface.query(rec_c).distances
+    region = (model.mean[:, 0] > 5) & (d_c < 5.0)
+    out["region_vertices"] = int(region.sum())
+    for name, x in (("complete_fit", rec_c), ("cut_fit", fits["cut"].reconstruction), ("mean_shape", mean_posed)):
+        dist = surface.query(x[region].to(james.vertices.dtype)).distances.double()
+        lm_err = (x[ids_all[held]].double() - lj[held].double()).norm(dim=-1)
+        out[f"{name}_mean"], out[f"{name}_p95"] = float(dist.mean()), float(torch.quantile(dist, 0.95))
+        out[f"{name}_landmark_mean"] = float(lm_err.mean())
+    return out
 
 
 def _registration(run: Run, progress: bool) -> dict:

@@ -131,15 +131,9 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     shapes = torch.stack(pts).to(ref.vertices.dtype)
     mask = torch.stack(masks)
 
-    # 4. model (vertices never observed in two scans cannot be modelled: drop them)
+    # 4. model
     t = time.perf_counter()
-    keep = mask.sum(0) >= 2
-    model_ref = ref if bool(keep.all()) else _restrict(ref, keep)
-    if opt.align == "gpa":                                              # aligned once, for the fit and the metrics
-        aligned, _ = align_shapes(shapes[:, keep], mask[:, keep], scaling=False)
-    else:
-        aligned = torch.nan_to_num(shapes[:, keep])
-    model = fit_pca(aligned, model_ref.faces, mask[:, keep], n_components=opt.n_components, align="none")
+    model, keep, aligned = model_from_correspondences(ref, shapes, mask, opt.n_components, opt.align)
     timings["fit"] = time.perf_counter() - t
     save_model(out / "model.pt", model, {"reference": names[ref_i], "scans": list(names),
                                         "reference_vertex_ids": torch.nonzero(keep).reshape(-1).tolist()})
@@ -178,6 +172,26 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
     atomic_write_text(out / "summary.txt", _summary(metrics))
     return metrics
+
+
+def model_from_correspondences(reference: Mesh, shapes: torch.Tensor, mask: torch.Tensor, n_components=0.98,
+                               align: str = "gpa"):
+    """The PCA model of corresponded shapes ``(S, N_ref, 3)`` with found-masks ``(S, N_ref)``.
+
+    Reference vertices found in fewer than two scans cannot be modelled and are dropped (with
+    the faces using them). With ``align="gpa"`` the shapes are aligned once (rigidly, size kept)
+    on their found vertices; the model's missing data are imputed (:func:`fit_pca`).
+
+    Returns:
+        ``(model, keep (N_ref,) bool: the reference vertices the model has, aligned shapes)``.
+    """
+    keep = mask.sum(0) >= 2
+    model_ref = reference if bool(keep.all()) else _restrict(reference, keep)
+    if align == "gpa":
+        aligned, _ = align_shapes(shapes[:, keep], mask[:, keep], scaling=False)
+    else:
+        aligned = torch.nan_to_num(shapes[:, keep])
+    return fit_pca(aligned, model_ref.faces, mask[:, keep], n_components=n_components, align="none"), keep, aligned
 
 
 def _restrict(mesh: Mesh, keep: torch.Tensor) -> Mesh:

@@ -173,6 +173,26 @@ def _blob_mask(valid: np.ndarray, n: int, radius: Sequence[float], rng) -> np.nd
     return out
 
 
+def frontal_view(vertices: Tensor, resolution: int, distance: float = 1000.0) -> dict:
+    """:func:`simulate_scan` settings of a single frontal depth view (a structured-light or
+    time-of-flight camera in front of the face) instead of an ear-to-ear turntable scan.
+
+    The scanner's vertical axis is put ``distance`` (source units) behind the face, so its rays
+    cross the face nearly parallel (within ``atan(width / 2 distance)``, 4 degrees for a 150 mm
+    face at 1 m): one viewpoint, the nose occludes what is behind it, the sides of the head are
+    seen at grazing angles and dropped by ``max_incidence_deg``. ``resolution`` columns span
+    the face's width.
+
+    Returns:
+        ``{"axis": (x, z), "n_angles": int}`` to pass to :func:`simulate_scan`.
+    """
+    V = vertices.detach().double()
+    lo, hi = V.min(0).values, V.max(0).values
+    width = float(hi[0] - lo[0])
+    axis = (float(0.5 * (lo[0] + hi[0])), float(lo[2]) - distance)
+    return {"axis": axis, "n_angles": int(math.ceil(resolution * 2 * math.pi * distance / width))}
+
+
 def simulate_scan(source: Mesh, landmarks: Optional[Landmarks] = None, *, n_angles: int = 512,
                   n_heights: int = 512, axis: Optional[Sequence[float]] = None,
                   height_range: Optional[Sequence[float]] = None, max_incidence_deg: float = 80.0,

@@ -27,7 +27,9 @@ BENCHMARK_SCAN = dict(range_noise=0.1, holes=6, spikes=0.001, floating_pieces=3,
 @dataclass
 class ScanCase:
     """A cleaned simulated scan with what scoring needs: the true source vertices ``face``
-    (model topology, source units) and ``transform`` (source -> scan)."""
+    (model topology, source units), ``transform`` (source -> scan) and ``true_points`` ``(N, 3)``
+    float64, the source surface point each scan vertex sampled, in scan coordinates (NaN for
+    floating pieces)."""
 
     scan: Mesh
     landmarks: object
@@ -35,22 +37,37 @@ class ScanCase:
     transform: object
     true_surface: SurfaceIndex
     spacing: float
+    true_points: Tensor
 
 
-def make_case(source_vertices: Tensor, faces: Tensor, landmarks, resolution: int, seed: int, **scan_kw) -> ScanCase:
-    """Simulate (``BENCHMARK_SCAN`` unless given), clean, and keep the ground truth."""
-    from ..data import simulate_scan
+def make_case(source_vertices: Tensor, faces: Tensor, landmarks, resolution: int, seed: int, view: str = "cylindrical",
+              **scan_kw) -> ScanCase:
+    """Simulate (``BENCHMARK_SCAN`` unless given), clean, and keep the ground truth.
+
+    ``view``: ``"cylindrical"`` (ear to ear, ``resolution`` columns per 360 degrees) or
+    ``"frontal"`` (one depth view from the front, ``resolution`` columns across the face; see
+    :func:`~torchmorph.data.frontal_view`).
+    """
+    from ..data import frontal_view, simulate_scan
 
     src = Mesh(source_vertices, faces)
     kw = dict(BENCHMARK_SCAN, **scan_kw)
-    s = simulate_scan(src, landmarks, n_angles=resolution, n_heights=resolution, seed=seed, **kw)
+    if view == "frontal":
+        kw.update(frontal_view(source_vertices, resolution))
+    elif view != "cylindrical":
+        raise ValueError(f"unknown view {view!r}; expected 'cylindrical' or 'frontal'")
+    else:
+        kw["n_angles"] = resolution
+        # holes keep their physical size (radius in pixels, defined at 512 columns)
+        kw.setdefault("hole_radius", (3.0 * resolution / 512, 12.0 * resolution / 512))
+    s = simulate_scan(src, landmarks, n_heights=resolution, seed=seed, **kw)
     cleaned = clean_mesh(s.mesh, s.landmarks)
     nn = nearest_neighbors(cleaned.mesh.vertices.double(), s.mesh.vertices.double())   # cleaning only removes
     true_pts = s.true_points(src)[nn.indices]
     f, v = s.mesh.faces, s.mesh.vertices.double()
     spacing = float((v[f[:, 0]] - v[f[:, 1]]).norm(dim=-1).median())
     return ScanCase(cleaned.mesh, cleaned.landmarks, source_vertices, s.transform,
-                    SurfaceIndex(torch.nan_to_num(true_pts).float(), cleaned.mesh.faces), spacing)
+                    SurfaceIndex(torch.nan_to_num(true_pts).float(), cleaned.mesh.faces), spacing, true_pts)
 
 
 def score(case: ScanCase, corr, num_reference: int) -> dict:

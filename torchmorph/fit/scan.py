@@ -15,11 +15,12 @@ from typing import Optional, Union
 import torch
 from torch import Tensor
 
+from .._checks import check_finite
 from ..align import SimilarityTransform, procrustes
 from ..errors import LandmarkError, MeshError
 from ..model import PCAModel
 from ..ops import SurfaceIndex
-from ..structures import Landmarks, Mesh, compute_vertex_normals
+from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
 
 
 @dataclass
@@ -82,6 +83,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids) ->
         ids = torch.as_tensor(model_landmark_ids, dtype=torch.int64)
         if pts.shape[0] != ids.shape[0]:
             raise LandmarkError(f"{pts.shape[0]} scan landmarks for {ids.shape[0]} model landmarks")
+        check_finite(pts, "scan landmarks")
         return procrustes(model.mean[ids][None], pts.to(dt)[None])
     # coarse rigid alignment: centroids and scale only (the model's frame is kept)
     v = scan.vertices.to(dt)
@@ -90,93 +92,246 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids) ->
     return SimilarityTransform(s[None], torch.eye(3, dtype=dt)[None], t[None])
 
 
+#: Scan points sampled per iteration. Measured on simulated 100k-vertex SFM scans against a
+#: 60-component model (complete / half scan, mean error mm): 8000 -> 0.58 / 1.51,
+#: 16000 -> 0.52 / 1.30, 20000 -> 0.46 / 1.03, 32000 -> 0.49 / 1.12; cost grows in proportion.
+NUM_SAMPLES = 20000
+#: Weight of a landmark (3 rows) relative to one sampled surface point (landmarks with 1 mm
+#: picking noise; measured at 8000 samples: 10 -> 0.69 / 2.27 mm, 3 -> 0.57 / 1.72, 1 -> 0.58 / 1.51).
+LANDMARK_WEIGHT = 1.0
+
+
+def _axis_angle(w: Tensor) -> Tensor:
+    """Rotation matrix ``(3, 3)`` of the rotation vector ``w`` (Rodrigues)."""
+    a = w.norm()
+    K = torch.zeros(3, 3, dtype=w.dtype, device=w.device)
+    K[0, 1], K[0, 2], K[1, 2] = -w[2], w[1], -w[0]
+    K = K - K.T
+    if float(a) < 1e-12:
+        return torch.eye(3, dtype=w.dtype, device=w.device) + K
+    return torch.eye(3, dtype=w.dtype, device=w.device) + torch.sin(a) / a * K + (1 - torch.cos(a)) / a ** 2 * K @ K
+
+
+def _pose_step(delta: Tensor, c0: Tensor) -> SimilarityTransform:
+    """The similarity ``y -> e^s R(w) (y - c0) + c0 + t`` of a Gauss-Newton step ``(s, w, t)``."""
+    s, R = torch.exp(delta[0]), _axis_angle(delta[1:4])
+    t = c0 + delta[4:7] - s * (R @ c0)
+    return SimilarityTransform(s[None], R[None], t[None])
+
+
+def _skew(v: Tensor) -> Tensor:
+    """``(M, 3, 3)`` matrices ``[v]_x`` with ``[v]_x u = v x u``."""
+    z = torch.zeros_like(v[:, 0])
+    return torch.stack([torch.stack([z, -v[:, 2], v[:, 1]], -1), torch.stack([v[:, 2], z, -v[:, 0]], -1),
+                        torch.stack([-v[:, 1], v[:, 0], z], -1)], 1)
+
+
+class _GaussNewton:
+    """Joint Gauss-Newton steps of a similarity pose and standardised coefficients.
+
+    The state is ``(T, c)``: ``T`` model -> data similarity, ``c`` coefficients. Data points are
+    mapped into the model frame (``y = T^-1(data)``); a step moves them by the small similarity
+    ``y -> y + s (y - c0) + w x (y - c0) + t`` and the model by ``dc``. Residual rows are
+    point-to-plane (1 per point) or point-to-point (3 per point); the coefficients carry the
+    Gaussian prior ``regularization * |c|^2`` against rows weighted by ``1 / noise_variance``.
+    """
+
+    def __init__(self, model: PCAModel, noise_variance: float, regularization: float, update_pose: bool):
+        f64 = torch.float64
+        self.Q = (model.components * model.stddev[:, None, None]).to(f64)     # (K, N, 3)
+        self.mean = model.mean.to(f64)
+        self.c0 = self.mean.mean(0)                                          # pose steps about the centroid
+        self.radius = float((self.mean - self.c0).norm(dim=-1).max())
+        self.K, self.s2, self.reg, self.update_pose = model.num_components, noise_variance, regularization, update_pose
+        self.rows = []
+
+    def shape(self, c: Tensor) -> Tensor:
+        return self.mean + torch.einsum("k,knd->nd", c, self.Q)
+
+    def plane_rows(self, y: Tensor, p: Tensor, n: Tensor, A: Tensor, weight: float = 1.0) -> Tensor:
+        """Rows ``n . (y - p)`` for points ``y`` matched to model points ``p`` (normals ``n``,
+        ``A = d p / d c`` ``(M, 3, K)``); returns the residuals."""
+        v = y - self.c0
+        r = (n * (y - p)).sum(-1)
+        self.rows.append((torch.cat([(n * v).sum(-1, keepdim=True), torch.linalg.cross(v, n, dim=-1), n,
+                                     -torch.einsum("md,mdk->mk", n, A)], 1), r, weight))
+        return r
+
+    def point_rows(self, y: Tensor, p: Tensor, A: Tensor, weight: float = 1.0) -> Tensor:
+        """Rows ``y - p`` (3 per point); returns the residual vectors."""
+        v = y - self.c0
+        eye = torch.eye(3, dtype=v.dtype, device=v.device).expand(v.shape[0], 3, 3)
+        self.rows.append((torch.cat([v[:, :, None], -_skew(v), eye, -A], 2).reshape(-1, 7 + self.K),
+                          (y - p).reshape(-1), weight))
+        return y - p
+
+    def step(self, T: SimilarityTransform, c: Tensor):
+        """Solve the normal equations of the collected rows; returns ``(T, c, H, max move)``."""
+        J = torch.cat([j for j, _, _ in self.rows])
+        r = torch.cat([r for _, r, _ in self.rows])
+        w = torch.cat([torch.full_like(r_, float(w_)) for _, r_, w_ in self.rows]) / self.s2
+        self.rows = []
+        if not self.update_pose:
+            J = J[:, 7:]
+        K = self.K
+        Jw = J * w[:, None]
+        H = Jw.T @ J
+        grad = Jw.T @ r
+        H[-K:, -K:] += self.reg * torch.eye(K, dtype=H.dtype, device=H.device)
+        grad[-K:] += self.reg * c
+        delta = -torch.linalg.solve(H, grad)
+        dc = delta[-K:]
+        move = float(torch.einsum("k,knd->nd", dc, self.Q).norm(dim=-1).max())
+        if self.update_pose:
+            D = _pose_step(delta[:7], self.c0)
+            T = D.inverse().compose(T)                                    # new T^-1 = D o T^-1
+            move += float(delta[0].abs() + delta[1:4].norm()) * self.radius + float(delta[4:7].norm())
+        return T, c + dc, H, move
+
+    def stddev(self, H: Tensor, T: SimilarityTransform) -> Tensor:
+        """Per-vertex posterior standard deviation ``(N,)`` in data units, pose marginalised."""
+        K = self.K
+        Sigma = torch.linalg.inv(H)[-K:, -K:]
+        Sigma = 0.5 * (Sigma + Sigma.T)
+        B = self.Q.reshape(K, -1)
+        var = torch.einsum("kd,kj,jd->d", B, Sigma, B).reshape(-1, 3).sum(-1).clamp_min(0)
+        return var.sqrt() * float(T.scale[0])
+
+
+def _landmark_ids(model: PCAModel, model_landmark_ids) -> Tensor:
+    ids = model.landmark_ids if model_landmark_ids is None else model_landmark_ids
+    return torch.as_tensor(ids, dtype=torch.int64, device=model.mean.device)
+
+
+def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std: float = 1.0,
+               regularization: float = 1.0, max_iter: int = 20, tol: float = 1e-6,
+               update_pose: bool = True) -> FitResult:
+    """Fit ``model`` to known correspondences: model vertex ``vertex_ids[i]`` is at ``points[i]``
+    (data coordinates). Joint Gauss-Newton of pose and coefficients on the point-to-point
+    residuals with the coefficient prior; the oracle of :func:`fit_scan` (and a landmark fit).
+
+    Args:
+        vertex_ids: ``(M,)``. points: ``(M, 3)``. noise_std: per-coordinate noise (model units).
+        tol: stop when a step moves no model point by more than this (model units).
+
+    Returns:
+        :class:`FitResult`.
+    """
+    ids = torch.as_tensor(vertex_ids, dtype=torch.int64, device=model.mean.device)
+    if points.shape != (ids.shape[0], 3):
+        raise LandmarkError(f"{tuple(points.shape)} points for {ids.shape[0]} vertex ids; expected ({ids.shape[0]}, 3)")
+    if ids.shape[0] < 3:
+        raise LandmarkError(f"fit_points needs at least 3 corresponding points, got {ids.shape[0]}")
+    dt, f64 = model.mean.dtype, torch.float64
+    gn = _GaussNewton(model, noise_std ** 2, regularization, update_pose)
+    y_data = points.to(f64)
+    T = procrustes(gn.mean[ids][None], y_data[None]) if update_pose else SimilarityTransform.identity(dtype=f64)
+    c = torch.zeros(gn.K, dtype=f64, device=gn.mean.device)
+    A = gn.Q[:, ids].permute(1, 2, 0)
+    history, converged = [], False
+    for it in range(max_iter):
+        x = gn.shape(c)
+        res = gn.point_rows(T.inverse().apply(y_data[None])[0], x[ids], A)
+        T, c, H, move = gn.step(T, c)
+        history.append({"iteration": it, "rms": float(res.square().sum(-1).mean().sqrt()), "max_step": move})
+        if move < tol:
+            converged = True
+            break
+    x = gn.shape(c)
+    return FitResult(c.to(dt), T.to(dt), T.apply(x[None])[0].to(dt), gn.stddev(H, T).to(dt), converged, history)
+
+
 def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tensor] = None,
              model_landmark_ids: Optional[Tensor] = None, *, max_iter: int = 30, noise_std: float = 1.0,
              outlier_threshold: float = 10.0, regularization: float = 1.0, max_normal_angle: float = 60.0,
-             num_samples: int = 8000, tol: float = 1e-3, landmark_weight: float = 10.0,
-             update_pose: bool = True, relaxation: float = 1.5, seed: int = 0) -> FitResult:
+             num_samples: int = NUM_SAMPLES, tol: float = 1e-3, landmark_weight: float = LANDMARK_WEIGHT,
+             point_weight: float = 0.0, update_pose: bool = True, seed: int = 0) -> FitResult:
     """Fit ``model`` to ``scan``: pose and shape, robust to partial scans and outliers.
+
+    Each iteration pairs every sampled scan point with its closest point on the current model
+    surface (so a partial scan constrains only what it covers), rejects pairs beyond
+    ``outlier_threshold``, on the model's boundary or with incompatible normals, and takes one
+    Gauss-Newton step of the joint pose (similarity) and coefficients on the point-to-plane
+    residuals ``n . (T^-1 s - x(c))`` (plus landmark and optional point-to-point terms) with
+    the Gaussian prior on the coefficients. Point-to-plane lets the surfaces slide along each
+    other, which plain closest-point alternation cannot, so it converges in a few iterations
+    where alternation creeps (an in-span scan: 0.0001 mm after 5 iterations, against 0.5 mm
+    after 30 alternations).
 
     Args:
         model: the shape model (model units, e.g. mm).
         scan: the scan (its own coordinates).
         landmarks: optional ``(L, 3)`` scan landmarks for the pose initialisation (and as extra
             observations), matching ``model_landmark_ids`` (default: the model's landmarks).
-        max_iter: iteration cap. tol: stop when the coefficient change (max abs) falls below it.
-        noise_std: observation noise (model units).
+        max_iter: iteration cap. tol: stop when the RMS point-to-plane residual changes by
+            less than this fraction between iterations.
+        noise_std: observation noise (model units) of a sampled scan point along the normal.
         outlier_threshold: reject matches farther than this (model units).
         regularization: prior precision multiplier (1: the Bayesian posterior).
         max_normal_angle: reject matches whose normals differ by more (degrees).
         num_samples: scan points used per iteration.
         landmark_weight: weight of each landmark observation relative to a surface point.
-        update_pose: refine the similarity transform each iteration.
-        relaxation: step factor of the coefficient updates (1: plain alternation; measured on an
-            in-span SFM scan, 30 iterations: 1.0 -> 0.60 mm, 1.5 -> 0.49 mm, 2.0 -> 0.42 mm, 3.0 diverges).
+        point_weight: weight of the point-to-point term (0: point-to-plane only).
+        update_pose: refine the similarity transform jointly with the coefficients.
 
     Returns:
-        :class:`FitResult`.
+        :class:`FitResult`; ``reconstruction_stddev`` comes from the coefficients' posterior
+        covariance with the pose marginalised.
 
     Raises:
-        MeshError: empty scan or model without faces; LandmarkError: landmark count mismatch.
+        MeshError: empty scan, model without faces, or too few matches;
+        LandmarkError: landmark count mismatch.
     """
     if model.faces.numel() == 0:
         raise MeshError("fit_scan needs a model with faces (closest points on its surface)")
     if scan.num_vertices == 0:
         raise MeshError("empty scan")
-    dt = model.mean.dtype
-    T = _initial_pose(model, scan, landmarks, model_landmark_ids)
+    dt, dev, f64 = model.mean.dtype, model.mean.device, torch.float64
+    T = _initial_pose(model, scan, landmarks, model_landmark_ids).to(f64)
     g = torch.Generator().manual_seed(seed)
-    sel = torch.randperm(scan.num_vertices, generator=g)[:num_samples]
-    S = scan.vertices.to(dt)[sel]
-    Sn = compute_vertex_normals(scan.vertices.to(dt), scan.faces)[sel] if scan.num_faces else None
-    lm_obs = None
+    # sample the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
+    cand = torch.unique(scan.faces.reshape(-1)).cpu() if scan.num_faces else torch.arange(scan.num_vertices)
+    sel = cand[torch.randperm(cand.numel(), generator=g)[:num_samples]].to(scan.vertices.device)
+    S = scan.vertices.to(f64)[sel].to(dev)
+    Sn = compute_vertex_normals(scan.vertices.to(f64), scan.faces)[sel].to(dev) if scan.num_faces else None
+    lm = None
     if landmarks is not None:
-        ids = torch.as_tensor(model_landmark_ids if model_landmark_ids is not None else model.landmark_ids)
-        lm_pts = (landmarks.points if isinstance(landmarks, Landmarks) else landmarks).to(dt)
-        lm_obs = (ids, lm_pts)
-    s2 = noise_std ** 2
-    c = torch.zeros(model.num_components, dtype=torch.float64)
-    Sigma = torch.eye(model.num_components, dtype=torch.float64)
-    history, converged = [], False
+        lm = (_landmark_ids(model, model_landmark_ids),
+              (landmarks.points if isinstance(landmarks, Landmarks) else landmarks).to(f64).to(dev))
+    gn = _GaussNewton(model, noise_std ** 2, regularization, update_pose)
+    c = torch.zeros(gn.K, dtype=f64, device=dev)
+    history, converged, prev = [], False, None
     cos_max = math.cos(math.radians(max_normal_angle))
     for it in range(max_iter):
-        x = model(c.to(dt)[None])[0]                                     # model frame
-        Tinv = T.inverse()
-        Sm = Tinv.apply(S[None])[0]                                      # scan samples in the model frame
-        sp = SurfaceIndex(x, model.faces).query(Sm, max_distance=outlier_threshold, exact=False)
+        x = gn.shape(c)
+        Sm = T.inverse().apply(S[None])[0]                               # scan samples in the model frame
+        sp = SurfaceIndex(x.to(dt), model.faces).query(Sm.to(dt), max_distance=outlier_threshold, exact=False)
         ok = (sp.distances <= outlier_threshold) & ~sp.on_boundary
+        fid = sp.face_index
         if Sn is not None:
             xn = compute_vertex_normals(x, model.faces)
-            fnrm = torch.nn.functional.normalize((sp.barycentric[:, :, None] * xn[model.faces[sp.face_index]]).sum(1), dim=-1)
-            ok &= (fnrm * (Sn @ T.rotation[0].to(dt))).sum(-1) >= cos_max   # scan normals into the model frame
+            vn = torch.nn.functional.normalize((sp.barycentric.to(f64)[:, :, None] * xn[model.faces[fid]]).sum(1), dim=-1)
+            ok &= (vn * (Sn @ T.rotation[0])).sum(-1) >= cos_max           # scan normals into the model frame
         if int(ok.sum()) < 10:
             raise MeshError(f"fit_scan: only {int(ok.sum())} scan points match the model within "
                             f"{outlier_threshold} units; check the pose/landmarks or the threshold")
-        vid, bw, obs = model.faces[sp.face_index[ok]], sp.barycentric[ok], Sm[ok]
-        w = torch.ones(obs.shape[0], dtype=dt)
-        if lm_obs is not None:
-            lid, lp = lm_obs
-            vid = torch.cat([vid, lid[:, None].expand(-1, 3)])
-            bw = torch.cat([bw, torch.tensor([[1.0, 0.0, 0.0]], dtype=bw.dtype).expand(len(lid), 3)])
-            obs = torch.cat([obs, Tinv.apply(lp[None])[0]])
-            w = torch.cat([w, torch.full((len(lid),), landmark_weight, dtype=dt)])
-        if update_pose and it > 0:
-            # similarity from the matched model points to the scan points (scan coordinates)
-            scan_pts = T.apply(obs[None])[0]
-            mp = (bw[:, :, None] * x[vid]).sum(1)
-            T = procrustes(mp[None], scan_pts[None], w[None])
-            obs = T.inverse().apply(scan_pts[None])[0]
-        mu, Sigma = coefficient_posterior(model, bw, vid, obs, s2, w, regularization)
-        change = float((mu - c).abs().max())
-        # over-relaxed step: closest points lag behind the true correspondents, so plain
-        # alternation creeps; extrapolating the step converges several times faster
-        c = mu if it == 0 else c + relaxation * (mu - c)
-        history.append({"iteration": it, "matches": int(ok.sum()), "mean_distance": float(sp.distances[ok].mean()),
-                        "coefficient_change": change})
-        if change < tol and it > 0:
+        vid, bw, y = model.faces[fid[ok]], sp.barycentric[ok].to(f64), Sm[ok]
+        p = (bw[:, :, None] * x[vid]).sum(1)
+        A = torch.einsum("mj,kmjd->mdk", bw, gn.Q[:, vid])                 # (M, 3, K) d p / d c
+        # the matched triangles' planes
+        res = gn.plane_rows(y, p, compute_face_normals(x, model.faces[fid[ok]]), A)
+        if point_weight > 0:
+            gn.point_rows(y, p, A, point_weight)
+        if lm is not None:
+            lid, lp = lm
+            gn.point_rows(T.inverse().apply(lp[None])[0], x[lid], gn.Q[:, lid].permute(1, 2, 0), landmark_weight)
+        T, c, H, move = gn.step(T, c)
+        rms = float(res.square().mean().sqrt())
+        history.append({"iteration": it, "matches": int(ok.sum()), "rms": rms,
+                        "mean_distance": float(sp.distances[ok].mean()), "max_step": move})
+        if prev is not None and abs(prev - rms) <= tol * prev + 1e-9 * gn.radius:
             converged = True
             break
-    x = model(c.to(dt)[None])[0]
-    B = (model.components * model.stddev[:, None, None]).double().reshape(model.num_components, -1)
-    var = torch.einsum("kd,kj,jd->d", B, Sigma, B).reshape(-1, 3).sum(-1).clamp_min(0)
-    return FitResult(c.to(dt), T, T.apply(x[None])[0], (var.sqrt() * float(T.scale[0])).to(dt), converged, history)
+        prev = rms
+    x = gn.shape(c)
+    return FitResult(c.to(dt), T.to(dt), T.apply(x[None])[0].to(dt), gn.stddev(H, T).to(dt), converged, history)

@@ -2,8 +2,13 @@
 
     python experiments/reconstruct_partial.py [key=value ...]   (overrides of configs/partial_reconstruction.yaml)
 
-Table: per cut, the mean error (mm) of fit_scan on the observed and on the missing part against
-the ground truth, next to the oracle posterior with known correspondences and the mean shape.
+Table (``torchmorph run configs/partial_reconstruction.yaml``): two models from the same simulated
+training scans, one through the full pipeline (clean, refined correspondence, PCA with missing
+data), one from ground-truth correspondences; per cut of held-out scans (complete, halves, lower
+face, random blobs, a frontal depth view), the error (mm) of fit_scan on the observed and the
+missing part against the ground truth, next to the oracle (pose and posterior from the true
+positions of the observed vertices) and the posed mean shape; then the real scan james with half
+of the face cut away.
 Speed: one fit of a subdivided SFM model (~54k vertices) to a simulated ~100k-vertex half scan.
 """
 from __future__ import annotations
@@ -38,7 +43,7 @@ def speed(d: Path):
     half = Mesh(s.mesh.vertices, s.mesh.faces[keep])
     lm_ok = s.landmarks.points[:, 0] < 0
     t = time.perf_counter()
-    r = fit_scan(model, half, s.landmarks.points[lm_ok], ids[lm_ok], noise_std=0.3, max_iter=20)
+    r = fit_scan(model, half, s.landmarks.points[lm_ok], ids[lm_ok])
     dt = time.perf_counter() - t
     err = (r.reconstruction - face).norm(dim=-1)
     print(f"fit_scan speed: model {model.num_vertices:,} vertices / {k} components, half scan "

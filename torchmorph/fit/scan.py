@@ -144,29 +144,40 @@ class _GaussNewton:
         self.radius = float((self.mean - self.c0).norm(dim=-1).max())
         self.K, self.s2, self.reg, self.update_pose = model.num_components, noise_variance, regularization, update_pose
         self.rows = []
+        self.scale_ratio = 1.0                # current pose scale / the first pose's scale
 
     def shape(self, c: Tensor) -> Tensor:
         return self.mean + torch.einsum("k,knd->nd", c, self.Q)
 
+    def _add(self, J: Tensor, r: Tensor, weight: float) -> None:
+        # Residuals are measured in data units (relative to the first pose's scale): in the
+        # model frame alone, growing the pose's scale would shrink every residual and the fit
+        # could collapse onto a small patch of a cluttered scan (measured on james). A step's
+        # scale change e^-s rescales them too: d(rho r)/ds = rho (dr/ds - r).
+        rho = self.scale_ratio
+        J = J * rho
+        J[:, 0] -= rho * r
+        self.rows.append((J, r * rho, weight))
+
     def plane_rows(self, y: Tensor, p: Tensor, n: Tensor, A: Tensor, weight: float = 1.0) -> Tensor:
         """Rows ``n . (y - p)`` for points ``y`` matched to model points ``p`` (normals ``n``,
-        ``A = d p / d c`` ``(M, 3, K)``); returns the residuals."""
+        ``A = d p / d c`` ``(M, 3, K)``); returns the residuals (model frame)."""
         v = y - self.c0
         r = (n * (y - p)).sum(-1)
-        self.rows.append((torch.cat([(n * v).sum(-1, keepdim=True), torch.linalg.cross(v, n, dim=-1), n,
-                                     -torch.einsum("md,mdk->mk", n, A)], 1), r, weight))
+        self._add(torch.cat([(n * v).sum(-1, keepdim=True), torch.linalg.cross(v, n, dim=-1), n,
+                             -torch.einsum("md,mdk->mk", n, A)], 1), r, weight)
         return r
 
     def point_rows(self, y: Tensor, p: Tensor, A: Tensor, weight: float = 1.0) -> Tensor:
-        """Rows ``y - p`` (3 per point); returns the residual vectors."""
+        """Rows ``y - p`` (3 per point); returns the residual vectors (model frame)."""
         v = y - self.c0
         eye = torch.eye(3, dtype=v.dtype, device=v.device).expand(v.shape[0], 3, 3)
-        self.rows.append((torch.cat([v[:, :, None], -_skew(v), eye, -A], 2).reshape(-1, 7 + self.K),
-                          (y - p).reshape(-1), weight))
+        self._add(torch.cat([v[:, :, None], -_skew(v), eye, -A], 2).reshape(-1, 7 + self.K),
+                  (y - p).reshape(-1), weight)
         return y - p
 
-    def step(self, T: SimilarityTransform, c: Tensor):
-        """Solve the normal equations of the collected rows; returns ``(T, c, H, max move)``."""
+    def normal_equations(self, c: Tensor):
+        """``(H, grad)`` of the collected rows and the prior at ``c`` (the rows are consumed)."""
         J = torch.cat([j for j, _, _ in self.rows])
         r = torch.cat([r for _, r, _ in self.rows])
         w = torch.cat([torch.full_like(r_, float(w_)) for _, r_, w_ in self.rows]) / self.s2
@@ -179,14 +190,24 @@ class _GaussNewton:
         grad = Jw.T @ r
         H[-K:, -K:] += self.reg * torch.eye(K, dtype=H.dtype, device=H.device)
         grad[-K:] += self.reg * c
-        delta = -torch.linalg.solve(H, grad)
-        dc = delta[-K:]
+        return H, grad
+
+    def solve(self, T: SimilarityTransform, c: Tensor, H: Tensor, grad: Tensor, damping: float = 0.0):
+        """The (Levenberg-Marquardt damped) step from ``(T, c)``; returns ``(T, c, max move)``."""
+        A = H + damping * torch.diag(H.diagonal()) if damping else H
+        delta = -torch.linalg.solve(A, grad)
+        dc = delta[-self.K:]
         move = float(torch.einsum("k,knd->nd", dc, self.Q).norm(dim=-1).max())
         if self.update_pose:
             D = _pose_step(delta[:7], self.c0)
             T = D.inverse().compose(T)                                    # new T^-1 = D o T^-1
             move += float(delta[0].abs() + delta[1:4].norm()) * self.radius + float(delta[4:7].norm())
-        return T, c + dc, H, move
+        return T, c + dc, move
+
+    def step(self, T: SimilarityTransform, c: Tensor):
+        """One undamped step of the collected rows; returns ``(T, c, H, max move)``."""
+        H, grad = self.normal_equations(c)
+        return (*self.solve(T, c, H, grad)[:2], H, self.solve(T, c, H, grad)[2])
 
     def stddev(self, H: Tensor, T: SimilarityTransform) -> Tensor:
         """Per-vertex posterior standard deviation ``(N,)`` in data units, pose marginalised."""
@@ -229,8 +250,10 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
     c = torch.zeros(gn.K, dtype=f64, device=gn.mean.device)
     A = gn.Q[:, ids].permute(1, 2, 0)
     history, converged = [], False
+    s_init = float(T.scale[0])
     for it in range(max_iter):
         x = gn.shape(c)
+        gn.scale_ratio = float(T.scale[0]) / s_init
         res = gn.point_rows(T.inverse().apply(y_data[None])[0], x[ids], A)
         T, c, H, move = gn.step(T, c)
         history.append({"iteration": it, "rms": float(res.square().sum(-1).mean().sqrt()), "max_step": move})
@@ -302,8 +325,10 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
     c = torch.zeros(gn.K, dtype=f64, device=dev)
     history, converged, prev = [], False, None
     cos_max = math.cos(math.radians(max_normal_angle))
+    s_init = float(T.scale[0])
     for it in range(max_iter):
         x = gn.shape(c)
+        gn.scale_ratio = float(T.scale[0]) / s_init
         Sm = T.inverse().apply(S[None])[0]                               # scan samples in the model frame
         sp = SurfaceIndex(x.to(dt), model.faces).query(Sm.to(dt), max_distance=outlier_threshold, exact=False)
         ok = (sp.distances <= outlier_threshold) & ~sp.on_boundary
@@ -319,7 +344,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         p = (bw[:, :, None] * x[vid]).sum(1)
         A = torch.einsum("mj,kmjd->mdk", bw, gn.Q[:, vid])                 # (M, 3, K) d p / d c
         # the matched triangles' planes
-        res = gn.plane_rows(y, p, compute_face_normals(x, model.faces[fid[ok]]), A)
+        n = compute_face_normals(x, model.faces[fid[ok]])
+        res = gn.plane_rows(y, p, n, A)
         if point_weight > 0:
             gn.point_rows(y, p, A, point_weight)
         if lm is not None:

@@ -54,12 +54,13 @@ def _random_mesh(gen, n=12):
     return Mesh(v, f[keep])
 
 
-def test_closest_point_matches_trimesh_brute_force(gen):
+@pytest.mark.parametrize("backend", ["aabb", "sites"])
+def test_closest_point_matches_trimesh_brute_force(gen, backend):
     import trimesh
 
     m = _random_mesh(gen)
     q = torch.randn(300, 3, generator=gen, dtype=torch.float64) * 0.8
-    sp = closest_point_on_mesh(q, m.vertices, m.faces)
+    sp = closest_point_on_mesh(q, m.vertices, m.faces, backend=backend)
     tri = m.vertices[m.faces].numpy()
     best = np.full(len(q), np.inf)
     for i in range(len(q)):
@@ -71,7 +72,8 @@ def test_closest_point_matches_trimesh_brute_force(gen):
     assert bool((sp.barycentric >= 0).all())
 
 
-def test_closest_point_boundary_flag():
+@pytest.mark.parametrize("backend", ["aabb", "sites"])
+def test_closest_point_boundary_flag(backend):
     # unit square in z = 0, two triangles
     v = torch.tensor([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=torch.float64)
     f = torch.tensor([[0, 1, 2], [0, 2, 3]])
@@ -79,18 +81,19 @@ def test_closest_point_boundary_flag():
                       [0.4, 0.6, -0.2],     # below the interior, near the shared (interior) edge
                       [1.5, 0.5, 0.0],      # beyond the right border
                       [-1.0, -1.0, 0.3]], dtype=torch.float64)  # beyond a corner
-    sp = closest_point_on_mesh(q, v, f)
+    sp = closest_point_on_mesh(q, v, f, backend=backend)
     assert sp.on_boundary.tolist() == [False, False, True, True]
     assert torch.allclose(sp.points[2], torch.tensor([1.0, 0.5, 0.0], dtype=torch.float64))
 
 
-def test_closest_point_handles_slivers(gen):
+@pytest.mark.parametrize("backend", ["aabb", "sites"])
+def test_closest_point_handles_slivers(gen, backend):
     # a long sliver among small triangles must not break exactness
     m = _random_mesh(gen)
     v = torch.cat([m.vertices, torch.tensor([[3.0, 0, 0], [3.0, 0.01, 0]], dtype=torch.float64)])
     f = torch.cat([m.faces, torch.tensor([[0, len(v) - 2, len(v) - 1]])])
     q = torch.tensor([[2.0, 0.3, 0.0], [0.1, 0.1, 0.1]], dtype=torch.float64)
-    sp = closest_point_on_mesh(q, v, f)
+    sp = closest_point_on_mesh(q, v, f, backend=backend)
     import trimesh
     tri = v[f].numpy()
     for i in range(2):

@@ -293,16 +293,20 @@ def _partial(run: Run, progress: bool) -> dict:
 
 
 def _partial_table(results: dict) -> str:
-    head = (f"{'cut':<11} {'model':<12} {'fit obs':>8} {'fit miss':>9} {'p95':>6} {'oracle':>7} {'p95':>6} "
-            f"{'mean':>6} {'fit/orc':>8} {'mean/fit':>9} {'s/fit':>6}   (mm; missing part unless 'obs')")
+    """Observed and missing part: fit_scan, the oracle posterior, the posed mean; mean (p95) mm."""
+    head = (f"{'cut':<11} {'model':<13}| {'observed: fit':>13} {'oracle':>7} {'fit/orc':>7} | {'missing: fit':>12} "
+            f"{'p95':>6} {'oracle':>7} {'p95':>6} {'mean':>6} {'fit/orc':>7} {'mean/fit':>8} | {'s/fit':>5}  (mm)")
     lines = [head]
     for cut, r in results.items():
+        if cut == "james":
+            continue
         for m in ("pipeline", "ground_truth"):
-            miss = "missing" if r.get(f"{m}_fit_missing_mean") == r.get(f"{m}_fit_missing_mean") else "observed"
-            f, o, mn = (r[f"{m}_{b}_{miss}_mean"] for b in ("fit", "oracle", "mean"))
-            lines.append(f"{cut:<11} {m:<12} {r[f'{m}_fit_observed_mean']:8.2f} {f:9.2f} "
-                         f"{r[f'{m}_fit_{miss}_p95']:6.2f} {o:7.2f} {r[f'{m}_oracle_{miss}_p95']:6.2f} {mn:6.2f} "
-                         f"{f / o:8.2f} {mn / f:9.2f} {r[f'{m}_seconds']:6.2f}")
+            g = lambda k: r.get(f"{m}_{k}", float("nan"))          # noqa: E731
+            lines.append(f"{cut:<11} {m:<13}| {g('fit_observed_mean'):13.2f} {g('oracle_observed_mean'):7.2f} "
+                         f"{g('fit_observed_mean') / g('oracle_observed_mean'):7.2f} | {g('fit_missing_mean'):12.2f} "
+                         f"{g('fit_missing_p95'):6.2f} {g('oracle_missing_mean'):7.2f} {g('oracle_missing_p95'):6.2f} "
+                         f"{g('mean_missing_mean'):6.2f} {g('fit_missing_mean') / g('oracle_missing_mean'):7.2f} "
+                         f"{g('mean_missing_mean') / g('fit_missing_mean'):8.2f} | {g('seconds'):5.2f}")
     return "\n".join(lines)
 
 

@@ -118,15 +118,35 @@ def boundary_edges(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
     return edge_b, vb
 
 
+def _igl():
+    """The ``igl`` module (libigl's Python bindings), or None where it is not installed."""
+    global _IGL
+    if _IGL is False:
+        try:
+            import igl as _mod
+            _IGL = _mod
+        except ImportError:                     # pragma: no cover - a declared dependency
+            _IGL = None
+    return _IGL
+
+
+_IGL = False
+
+
 class SurfaceIndex:
     """A reusable closest-point index over one triangle mesh (build once, query many times).
 
     Args:
         vertices: ``(V, 3)``. faces: ``(F, 3)`` int64 (at least one).
         candidates: nearest-centroid triangles tried before the exact fallback.
+        backend: ``"aabb"`` (libigl's AABB tree: exact, CPU only; ``exact`` and
+            ``max_distance`` of :meth:`query` then change nothing), ``"sites"`` (the torch
+            search below, on any device) or ``"auto"`` (AABB on CPU, sites on CUDA). Measured
+            on 40,000 queries against a 1.5M-triangle scan: AABB build 2.4 s + query 0.5 s,
+            sites build 1.6 s + exact query 14.8 s (both while another job ran).
     """
 
-    def __init__(self, vertices: Tensor, faces: Tensor, candidates: int = DEFAULT_CANDIDATES):
+    def __init__(self, vertices: Tensor, faces: Tensor, candidates: int = DEFAULT_CANDIDATES, backend: str = "auto"):
         check_points(vertices, "vertices", batched=False)
         faces = faces.to(device=vertices.device, dtype=torch.int64)
         if faces.ndim != 2 or faces.shape[0] == 0:
@@ -137,8 +157,14 @@ class SurfaceIndex:
         self.scale = (V - self.center).norm(dim=-1).max().clamp_min(1e-30)
         self.tri = ((V - self.center) / self.scale)[faces]         # (F, 3, 3) unit-size coordinates
         self.k = min(candidates, faces.shape[0])
-        self._build_sites()
-        self._tree = None
+        self._tree = self._aabb = None
+        self.sites = None                       # search sites, built on first use (not on the AABB path)
+        # on CPU, libigl's AABB tree answers exact queries several times faster than the sites
+        if backend not in ("auto", "aabb", "sites"):
+            raise ValueError(f"unknown backend {backend!r}; expected 'auto', 'aabb' or 'sites'")
+        if backend == "aabb" and (vertices.is_cuda or _igl() is None):
+            raise ValueError("backend 'aabb' needs CPU tensors and libigl")
+        self.use_aabb = backend == "aabb" or (backend == "auto" and _igl() is not None and not vertices.is_cuda)
         self.edge_boundary, self.vertex_boundary = boundary_edges(faces, vertices.shape[0])
 
     def _build_sites(self) -> None:
@@ -208,6 +234,11 @@ class SurfaceIndex:
             e = q.new_zeros(0)
             return SurfacePoints(q, e, e.long(), q, e.bool())
         qn = (q.detach() - self.center) / self.scale
+        if self.use_aabb:
+            face, bary = self._query_aabb(qn)
+            return self._result(q, face, bary)
+        if self.sites is None:
+            self._build_sites()
         far = None if max_distance is None else max_distance / float(self.scale)
         face = torch.empty(q.shape[0], dtype=torch.int64, device=q.device)
         bary = torch.empty(q.shape[0], 3, dtype=qn.dtype, device=q.device)
@@ -224,10 +255,28 @@ class SurfaceIndex:
         if todo.numel() and exact:
             f, b = self._resolve_exact(qn[todo], d[~done] + self.R)
             face[todo], bary[todo] = f, b.to(bary.dtype)
+        return self._result(q, face, bary)
+
+    def _result(self, q: Tensor, face: Tensor, bary: Tensor) -> SurfacePoints:
         # the point from (face, bary) in original units: differentiable in vertices and queries
         point = (bary[:, :, None].to(self.vertices.dtype) * self.vertices[self.faces[face]]).sum(1)
         on_b = _on_boundary(bary, self.faces[face], self.edge_boundary[face], self.vertex_boundary)
         return SurfacePoints(point, (point - q).norm(dim=-1), face, bary.to(q.dtype), on_b)
+
+    def _query_aabb(self, qn: Tensor):
+        """Exact closest triangles from libigl's AABB tree (float64, unit-size coordinates); the
+        barycentrics are recomputed here so that edge and corner hits have exact zeros."""
+        if self._aabb is None:
+            igl = _igl()
+            self._V64 = np.ascontiguousarray(((self.vertices.detach() - self.center) / self.scale).cpu().double().numpy())
+            self._F64 = np.ascontiguousarray(self.faces.cpu().numpy().astype(np.int64))
+            self._aabb = igl.AABB()
+            self._aabb.init(self._V64, self._F64)
+        _, idx, _ = self._aabb.squared_distance(self._V64, self._F64, np.ascontiguousarray(qn.cpu().double().numpy()))
+        face = torch.from_numpy(np.asarray(idx).reshape(-1).astype(np.int64)).to(qn.device)
+        t = self.tri[face]
+        _, bary = closest_point_on_triangles(qn.to(t.dtype), t[:, 0], t[:, 1], t[:, 2])
+        return face, bary
 
     def _resolve_exact(self, qn: Tensor, radius: Tensor):
         """Exact search over all triangles whose centroid is within ``radius`` of each query."""
@@ -249,7 +298,7 @@ class SurfaceIndex:
 
 
 def closest_point_on_mesh(queries: Tensor, vertices: Tensor, faces: Tensor, *,
-                          candidates: int = DEFAULT_CANDIDATES) -> SurfacePoints:
+                          candidates: int = DEFAULT_CANDIDATES, backend: str = "auto") -> SurfacePoints:
     """Exact closest point on a triangle mesh for every query point.
 
     Args:
@@ -257,6 +306,7 @@ def closest_point_on_mesh(queries: Tensor, vertices: Tensor, faces: Tensor, *,
         vertices: ``(B, V, 3)`` or ``(V, 3)``: one mesh per batch item, same ``faces``.
         faces: ``(F, 3)`` int64.
         candidates: nearest-centroid triangles tried before the exact fallback.
+        backend: see :class:`SurfaceIndex`.
 
     Returns:
         :class:`SurfacePoints`; ``points`` and ``distances`` are differentiable w.r.t. the
@@ -274,7 +324,7 @@ def closest_point_on_mesh(queries: Tensor, vertices: Tensor, faces: Tensor, *,
     faces = faces.to(device=q.device, dtype=torch.int64)
     outs = []
     for b in range(q.shape[0]):
-        r = SurfaceIndex(V[b], faces, candidates).query(q[b])
+        r = SurfaceIndex(V[b], faces, candidates, backend).query(q[b])
         outs.append((r.points, r.distances, r.face_index, r.barycentric, r.on_boundary))
     res = [torch.stack(x) for x in zip(*outs)]
     if single:

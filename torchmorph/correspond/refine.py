@@ -158,7 +158,9 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         src, dst = [u[ok]], [fwd.points[ok]]
         dists = [fwd.distances[ok]]
         if cfg.symmetric:
-            bwd = SurfaceIndex(D, ref.faces).query(s_pts, max_distance=max_d, exact=False)
+            # a new mesh each iteration, few queries: the site search beats building an AABB
+            # tree here (measured on a 108k-triangle reference: 0.08 s against 0.28 s per iteration)
+            bwd = SurfaceIndex(D, ref.faces, backend="sites").query(s_pts, max_distance=max_d, exact=False)
             fn = Dn[ref.faces[bwd.face_index]].mean(1)
             okb = (bwd.distances < max_d) & ~bwd.on_boundary & _angle_ok(torch.nn.functional.normalize(fn, dim=-1),
                                                                          s_nrm, cfg.max_normal_angle)

@@ -263,15 +263,24 @@ class SurfaceIndex:
         on_b = _on_boundary(bary, self.faces[face], self.edge_boundary[face], self.vertex_boundary)
         return SurfacePoints(point, (point - q).norm(dim=-1), face, bary.to(q.dtype), on_b)
 
+    def build(self) -> "SurfaceIndex":
+        """Build the search structure now (otherwise on the first query); thread-safe to run in
+        the background on the AABB backend (libigl releases the GIL while building)."""
+        if self.use_aabb and self._aabb is None:
+            igl = _igl()
+            V = np.ascontiguousarray(((self.vertices.detach() - self.center) / self.scale).cpu().double().numpy())
+            F = np.ascontiguousarray(self.faces.cpu().numpy().astype(np.int64))
+            tree = igl.AABB()
+            tree.init(V, F)
+            self._V64, self._F64, self._aabb = V, F, tree
+        elif not self.use_aabb and self.sites is None:
+            self._build_sites()
+        return self
+
     def _query_aabb(self, qn: Tensor):
         """Exact closest triangles from libigl's AABB tree (float64, unit-size coordinates); the
         barycentrics are recomputed here so that edge and corner hits have exact zeros."""
-        if self._aabb is None:
-            igl = _igl()
-            self._V64 = np.ascontiguousarray(((self.vertices.detach() - self.center) / self.scale).cpu().double().numpy())
-            self._F64 = np.ascontiguousarray(self.faces.cpu().numpy().astype(np.int64))
-            self._aabb = igl.AABB()
-            self._aabb.init(self._V64, self._F64)
+        self.build()
         _, idx, _ = self._aabb.squared_distance(self._V64, self._F64, np.ascontiguousarray(qn.cpu().double().numpy()))
         face = torch.from_numpy(np.asarray(idx).reshape(-1).astype(np.int64)).to(qn.device)
         t = self.tri[face]

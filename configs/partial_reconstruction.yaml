@@ -16,3 +16,4 @@ partial:
   noise_std: 1.0
   max_iter: 30
   james: true
+  james_noise_std: 4.0

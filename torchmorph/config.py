@@ -56,6 +56,9 @@ class PartialConfig:
     noise_std: float = 1.0                # fit_scan's and the oracle's observation noise (mm)
     max_iter: int = 30
     james: bool = True                    # also the real scan with half of the face cut away
+    # fit_scan's noise on james: the SFM's own residual there (its landmark RMS after Procrustes
+    # is 4.0 mm); with 1 mm the fit overfits the kept half and extrapolates worse than the mean
+    james_noise_std: float = 4.0
 
 
 @dataclass

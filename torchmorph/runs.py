@@ -217,7 +217,8 @@ def _partial(run: Run, progress: bool) -> dict:
         mdir.mkdir(exist_ok=True)
         save_model(mdir / "pipeline.pt", pipeline)
         save_model(mdir / "ground_truth.pt", truth_model)
-        return {"keep": torch.nonzero(keep).reshape(-1).tolist(), "scans": len(pts), "coverage": float(torch.stack(masks).float().mean()),
+        return {"keep": torch.nonzero(keep).reshape(-1).tolist(), "scans": len(pts),
+                "coverage": float(torch.stack(masks).float().mean()),
                 "correspondence_error_mm": float(np.mean(errs)), "correspond_seconds": float(np.mean(secs)),
                 "model_vertices": pipeline.num_vertices, "components": pipeline.num_components, "skipped": skipped}
 
@@ -240,7 +241,8 @@ def _partial(run: Run, progress: bool) -> dict:
                 try:
                     case = make_case(face, sub.faces, sfm.control_landmarks(face),
                                      c.frontal_resolution if frontal else c.test_resolution,
-                                     seed=30_000 + seed + i + 1000 * attempt, view="frontal" if frontal else "cylindrical")
+                                     seed=30_000 + seed + i + 1000 * attempt,
+                                     view="frontal" if frontal else "cylindrical")
                     break
                 except TorchmorphError as e:
                     run.log(f"held-out face {i} ({cut}): scan rejected ({e}); scanning again")
@@ -329,9 +331,12 @@ def _partial_james(run: Run) -> dict:
     ctrl = torch.tensor(IBUG_CONTROL_23)
     # james -> SFM frame from the control landmarks decides the cut (x > 0: the subject's left)
     T0 = procrustes(lj[ctrl].double()[None], model.mean[sfm.control_vertex_ids()].double()[None])
-    part, _, info = cut_scan(james, T0.apply(james.vertices.double()[None])[0], "right_half")
+    part, _, info = cut_scan(james, T0.apply(james.vertices.double()[None])[0], "left_half")   # x > 0 goes
     lm_x = T0.apply(lj.double()[None])[0][:, 0]
     fit_ctrl = ctrl[lm_x[ctrl] < 0]                                     # landmarks still on the scan
+    gap = SurfaceIndex(part.vertices, part.faces).query(lj[fit_ctrl]).distances
+    if bool((gap > 10.0).any()):                                        # the cut and the landmarks disagree
+        raise TorchmorphError(f"james: fit landmarks up to {float(gap.max()):.1f} mm off the cut scan")
     defined = sfm.landmarks_ibug68 >= 0
     held = torch.tensor([r for r in range(68) if defined[r] and lm_x[r] > 5 and r not in set(ctrl.tolist())])
     ids_all, ids_fit = sfm.landmarks_ibug68, sfm.control_vertex_ids()[lm_x[ctrl] < 0]
@@ -342,7 +347,7 @@ def _partial_james(run: Run) -> dict:
     for name, scan, lm_rows, lm_ids in (("complete", james, ctrl, sfm.control_vertex_ids()),
                                         ("cut", part, fit_ctrl, ids_fit)):
         t = time.perf_counter()
-        fits[name] = fit_scan(model, scan, lj[lm_rows], lm_ids, noise_std=c.noise_std, max_iter=c.max_iter)
+        fits[name] = fit_scan(model, scan, lj[lm_rows], lm_ids, noise_std=c.james_noise_std, max_iter=c.max_iter)
         out[f"{name}_seconds"] = time.perf_counter() - t
     out["seconds"] = out["cut_seconds"]
     mean_posed = procrustes(model.mean[ids_fit].double()[None], lj[fit_ctrl].double()[None]).apply(

@@ -192,22 +192,18 @@ class _GaussNewton:
         grad[-K:] += self.reg * c
         return H, grad
 
-    def solve(self, T: SimilarityTransform, c: Tensor, H: Tensor, grad: Tensor, damping: float = 0.0):
-        """The (Levenberg-Marquardt damped) step from ``(T, c)``; returns ``(T, c, max move)``."""
-        A = H + damping * torch.diag(H.diagonal()) if damping else H
-        delta = -torch.linalg.solve(A, grad)
+    def step(self, T: SimilarityTransform, c: Tensor):
+        """One Gauss-Newton step of the collected rows; returns ``(T, c, H, max move)`` where
+        the move bounds how far any model point went (model units)."""
+        H, grad = self.normal_equations(c)
+        delta = -torch.linalg.solve(H, grad)
         dc = delta[-self.K:]
         move = float(torch.einsum("k,knd->nd", dc, self.Q).norm(dim=-1).max())
         if self.update_pose:
             D = _pose_step(delta[:7], self.c0)
             T = D.inverse().compose(T)                                    # new T^-1 = D o T^-1
             move += float(delta[0].abs() + delta[1:4].norm()) * self.radius + float(delta[4:7].norm())
-        return T, c + dc, move
-
-    def step(self, T: SimilarityTransform, c: Tensor):
-        """One undamped step of the collected rows; returns ``(T, c, H, max move)``."""
-        H, grad = self.normal_equations(c)
-        return (*self.solve(T, c, H, grad)[:2], H, self.solve(T, c, H, grad)[2])
+        return T, c + dc, H, move
 
     def stddev(self, H: Tensor, T: SimilarityTransform) -> Tensor:
         """Per-vertex posterior standard deviation ``(N,)`` in data units, pose marginalised."""
@@ -246,7 +242,10 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
     dt, f64 = model.mean.dtype, torch.float64
     gn = _GaussNewton(model, noise_std ** 2, regularization, update_pose)
     y_data = points.to(f64)
-    T = procrustes(gn.mean[ids][None], y_data[None]) if update_pose else SimilarityTransform.identity(dtype=f64)
+    if update_pose:
+        T = procrustes(gn.mean[ids][None], y_data[None])
+    else:
+        T = SimilarityTransform.identity(dtype=f64, device=gn.mean.device)
     c = torch.zeros(gn.K, dtype=f64, device=gn.mean.device)
     A = gn.Q[:, ids].permute(1, 2, 0)
     history, converged = [], False

@@ -185,3 +185,29 @@ def test_menpo_ljson_reader(tmp_path):
     lm = load_landmarks(tmp_path / "a.ljson")
     assert lm.names == ("chin_0", "chin_1", "nose_0")
     assert lm.select(["nose_0"]).points.tolist() == [[0.0, 1.0, 2.0]]
+
+
+def test_mesh_too_large_for_memory_is_refused_before_loading(tmp_path, gen, monkeypatch):
+    from torchmorph.errors import MeshTooLargeError
+    from torchmorph.io import meshes
+
+    # a header that promises 3 billion vertices (a corrupt or absurd file): refused, file named
+    (tmp_path / "huge.ply").write_text("ply\nformat binary_little_endian 1.0\nelement vertex 3000000000\n"
+                                       "property float x\nproperty float y\nproperty float z\nend_header\n")
+    with pytest.raises(MeshTooLargeError, match=r"huge.ply: too large to load: 3,000,000,000 vertices"):
+        load_mesh(tmp_path / "huge.ply")
+    with pytest.raises(MemoryError):                                   # also a MemoryError
+        load_mesh(tmp_path / "huge.ply")
+    # a real file against a machine with little memory left: the estimate decides, per format
+    m = _mesh(gen)
+    for ext in (".ply", ".off", ".obj", ".stl"):
+        p = tmp_path / f"m{ext}"
+        save_mesh(p, m)
+        meshes.check_mesh_fits_in_memory(p)                            # fits here
+        with pytest.raises(MeshTooLargeError, match=f"m{ext}"):
+            meshes.check_mesh_fits_in_memory(p, available=1000)
+    monkeypatch.setattr(meshes, "available_memory", lambda: 1000)
+    with pytest.raises(MeshTooLargeError, match="0.0 GiB available"):
+        load_mesh(tmp_path / "m.obj")
+    assert meshes.available_memory() == 1000 and meshes._header_counts(tmp_path / "m.off", ".off") == \
+        (m.num_vertices, m.num_faces)

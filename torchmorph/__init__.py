@@ -2,12 +2,13 @@
 from . import errors
 from .align import SimilarityTransform, fit_tps, generalized_procrustes, procrustes
 from .errors import (ConfigError, DegenerateError, DegenerateWarning, FileFormatError, LandmarkError,
-                     MeshError, MissingFileError, NonFiniteError, ShapeError, TorchmorphError)
+                     MeshError, MeshTooLargeError, MissingFileError, NonFiniteError, ShapeError, TorchmorphError)
 from .structures import Landmarks, Mesh
 
 __version__ = "0.1.0"
 
 __all__ = ["Mesh", "Landmarks", "SimilarityTransform", "procrustes", "generalized_procrustes", "fit_tps",
            "TorchmorphError", "ShapeError", "MeshError", "LandmarkError", "DegenerateError",
-           "FileFormatError", "MissingFileError", "NonFiniteError", "ConfigError", "DegenerateWarning",
+           "FileFormatError", "MeshTooLargeError", "MissingFileError", "NonFiniteError", "ConfigError",
+           "DegenerateWarning",
            "errors", "__version__"]

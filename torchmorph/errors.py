@@ -68,6 +68,19 @@ class MissingFileError(TorchmorphError, FileNotFoundError):
         super().__init__(f"{self.path}: {what} does not exist")
 
 
+class MeshTooLargeError(FileFormatError, MemoryError):
+    """A mesh file would need more memory to load than the machine has available.
+
+    Attributes:
+        path: the file. needed, available: estimated and available bytes.
+    """
+
+    def __init__(self, path: Any, needed: int, available: int, counts: str):
+        self.needed, self.available = needed, available
+        super().__init__(path, f"too large to load: {counts} need about {needed / 2**30:.1f} GiB, "
+                               f"{available / 2**30:.1f} GiB available")
+
+
 class ModelFileError(FileFormatError):
     """A model file is corrupt, of an unknown version, or contains executable payload."""
 

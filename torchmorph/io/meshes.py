@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import FileFormatError, MissingFileError, TorchmorphError
+from ..errors import FileFormatError, MeshTooLargeError, MissingFileError, TorchmorphError
 from ..structures import Mesh
 from ._atomic import atomic_path
 
@@ -21,6 +21,74 @@ def _extension(path: Path, allowed) -> str:
     if ext not in allowed:
         raise FileFormatError(path, f"unknown extension {ext!r}; expected one of {', '.join(allowed)}")
     return ext
+
+
+#: Peak bytes of loading, per vertex + face of a header's counts (PLY, OFF) or per byte of the
+#: file (OBJ, STL): the peaks traced while loading a 580k-vertex, 1.15M-face mesh (PLY 134,
+#: OFF 423 per element; OBJ 6.3, STL 9.4 per byte), with a third more as margin.
+LOAD_BYTES_PER_ELEMENT = {".ply": 180, ".off": 560}
+LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 12.5}
+
+
+def available_memory() -> int:
+    """Bytes of memory available to this process (``MemAvailable``; the physical size where
+    that is unknown)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        import os
+
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):      # pragma: no cover - non-POSIX
+        return 2 ** 62
+
+
+def _header_counts(path: Path, ext: str):
+    """``(vertices, faces)`` from a PLY or OFF header, or None where the format has none."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return None
+    if ext == ".ply":
+        text = head.split(b"end_header")[0].decode("latin-1")
+        counts = {}
+        for line in text.splitlines():
+            parts = line.split()
+            if len(parts) == 3 and parts[0] == "element" and parts[2].isdigit():
+                counts[parts[1]] = int(parts[2])
+        return (counts["vertex"], counts.get("face", 0)) if "vertex" in counts else None
+    if ext == ".off":
+        lines = [ln.strip() for ln in head.decode("latin-1").splitlines()]
+        lines = [ln for ln in lines if ln and not ln.startswith("#")]
+        if lines and lines[0].upper().startswith("OFF"):
+            rest = lines[0][3:].split() or (lines[1].split() if len(lines) > 1 else [])
+            if len(rest) >= 2 and rest[0].isdigit() and rest[1].isdigit():
+                return int(rest[0]), int(rest[1])
+    return None
+
+
+def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
+    """Raise :class:`MeshTooLargeError` (naming the file) when loading ``path`` would need more
+    memory than is available: from the header's counts (PLY, OFF) or the file size (OBJ, STL)."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    counts = _header_counts(path, ext)
+    if counts is not None:
+        needed = int((counts[0] + counts[1]) * LOAD_BYTES_PER_ELEMENT[ext])
+        what = f"{counts[0]:,} vertices and {counts[1]:,} faces"
+    else:
+        size = path.stat().st_size
+        needed = int(size * LOAD_BYTES_PER_FILE_BYTE.get(ext, max(LOAD_BYTES_PER_FILE_BYTE.values())))
+        what = f"{size / 2**20:,.0f} MiB of {ext[1:].upper()}"
+    avail = available_memory() if available is None else available
+    if needed > avail:
+        raise MeshTooLargeError(path, needed, avail, what)
 
 
 def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
@@ -37,6 +105,8 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
         MissingFileError: the file does not exist.
         FileFormatError: unknown extension, unreadable/corrupt or empty file, NaN/inf
             coordinates or face indices out of range (the message names the file).
+        MeshTooLargeError: the file would not fit in the available memory (checked before
+            anything is read beyond the header).
     """
     import trimesh
 
@@ -46,6 +116,7 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
         raise MissingFileError(path, "mesh file")
     if path.stat().st_size == 0:
         raise FileFormatError(path, "file is empty")
+    check_mesh_fits_in_memory(path)
     try:
         loaded = trimesh.load(str(path), file_type=ext[1:], process=False, maintain_order=True,
                               force="mesh", skip_materials=True)

@@ -81,26 +81,32 @@ def real_pair(d):
 
 
 def speed(d):
-    """The paper's method and the refined one on a ~600,000-vertex scan (files not counted)."""
+    """The paper's method and the refined one on a ~600,000-vertex scan (files not counted),
+    against the 54k-vertex subdivided SFM reference and a ~40k-vertex cleaned scan as reference
+    (the size the issue states)."""
     sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
     sub = midpoint_subdivision(sfm.faces, sfm.mean.shape[0], levels=2)
     ref_v = sub(sfm.sample(1, seed=999_999)[0])
     reference = Mesh(ref_v, sub.faces)
     ref_lm = sfm.control_landmarks(ref_v).points
+    r = simulate_scan(reference, sfm.control_landmarks(ref_v), n_angles=330, n_heights=330, seed=1)
+    rc = clean_mesh(r.mesh, r.landmarks)
     face = sub(sfm.sample(1, seed=5)[0])
     s = simulate_scan(Mesh(face, sub.faces), sfm.control_landmarks(face), n_angles=1260, n_heights=1260,
                       seed=5, **BENCHMARK_SCAN)
-    print(f"speed: scan {s.mesh.num_vertices:,} vertices, reference {reference.num_vertices:,} vertices "
-          f"({torch.get_num_threads()} threads)")
-    prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig())
-    for name, kw in METHODS.items():
-        extra = {"prepared": prepared} if "refine" in kw else {}
-        correspond(reference, ref_lm, s.mesh, s.landmarks, **kw, **extra)             # warm-up
-        t = time.perf_counter()
-        c = correspond(reference, ref_lm, s.mesh, s.landmarks, **kw, **extra)
-        dt = time.perf_counter() - t
-        tim = ", ".join(f"{k} {v:.2f}" for k, v in c.diagnostics["timings"].items())
-        print(f"  {name:<32} {dt:.2f} s  ({tim})")
+    for ref_name, ref_mesh, lm in (("subdivided SFM face", reference, ref_lm),
+                                   ("cleaned 330x330 scan", rc.mesh, rc.landmarks.points)):
+        print(f"speed: scan {s.mesh.num_vertices:,} vertices, reference ({ref_name}) {ref_mesh.num_vertices:,} "
+              f"vertices ({torch.get_num_threads()} threads)")
+        prepared = prepare_reference(ref_mesh.vertices, ref_mesh.faces, lm, RefineConfig())
+        for name, kw in METHODS.items():
+            extra = {"prepared": prepared} if "refine" in kw else {}
+            correspond(ref_mesh, lm, s.mesh, s.landmarks, **kw, **extra)                 # warm-up
+            t = time.perf_counter()
+            c = correspond(ref_mesh, lm, s.mesh, s.landmarks, **kw, **extra)
+            dt = time.perf_counter() - t
+            tim = ", ".join(f"{k} {v:.2f}" for k, v in c.diagnostics["timings"].items())
+            print(f"  {name:<32} {dt:.2f} s  ({tim})")
     from scipy.spatial import cKDTree
     q, p = reference.vertices.double().numpy(), s.mesh.vertices.double().numpy()
     t = time.perf_counter()

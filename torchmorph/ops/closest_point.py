@@ -264,8 +264,8 @@ class SurfaceIndex:
         return SurfacePoints(point, (point - q).norm(dim=-1), face, bary.to(q.dtype), on_b)
 
     def build(self) -> "SurfaceIndex":
-        """Build the search structure now (otherwise on the first query); thread-safe to run in
-        the background on the AABB backend (libigl releases the GIL while building)."""
+        """Build the search structure now (otherwise it is built on the first query). libigl
+        holds the GIL while it builds, so a background thread gains nothing (measured)."""
         if self.use_aabb and self._aabb is None:
             igl = _igl()
             V = np.ascontiguousarray(((self.vertices.detach() - self.center) / self.scale).cpu().double().numpy())

@@ -20,9 +20,9 @@ from _common import require_data
 from torchmorph import Mesh
 from torchmorph.clean import clean_mesh
 from torchmorph.correspond import RefineConfig, correspond, nearest_neighbors, prepare_reference
-from torchmorph.data import IBUG_CONTROL_23, load_sfm, midpoint_subdivision, simulate_scan
+from torchmorph.data import IBUG_CONTROL_23, load_sfm, simulate_scan
 from torchmorph.evaluate.correspondence import (BENCHMARK_SCAN, HEADER, format_row, held_out_landmark_error,
-                                                 make_case, score, summarize)
+                                                 make_case, score, sfm_reference, summarize)
 from torchmorph.io import load_landmarks, load_mesh
 
 METHODS = {
@@ -34,10 +34,7 @@ METHODS = {
 
 def sfm_benchmark(d, n_scans, resolution):
     sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
-    sub = midpoint_subdivision(sfm.faces, sfm.mean.shape[0], levels=2)
-    ref_v = sub(sfm.sample(1, seed=999_999)[0])
-    reference = Mesh(ref_v, sub.faces)
-    ref_lm = sfm.control_landmarks(ref_v).points
+    sub, reference, ref_lm = sfm_reference(sfm, levels=2)
     print(f"reference: SFM face, {reference.num_vertices:,} vertices; {n_scans} scans at {resolution} x {resolution}")
     t = time.perf_counter()
     cases = []
@@ -85,11 +82,8 @@ def speed(d):
     against the 54k-vertex subdivided SFM reference and a ~40k-vertex cleaned scan as reference
     (the size the issue states)."""
     sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
-    sub = midpoint_subdivision(sfm.faces, sfm.mean.shape[0], levels=2)
-    ref_v = sub(sfm.sample(1, seed=999_999)[0])
-    reference = Mesh(ref_v, sub.faces)
-    ref_lm = sfm.control_landmarks(ref_v).points
-    r = simulate_scan(reference, sfm.control_landmarks(ref_v), n_angles=330, n_heights=330, seed=1)
+    sub, reference, ref_lm = sfm_reference(sfm, levels=2)
+    r = simulate_scan(reference, sfm.control_landmarks(reference.vertices), n_angles=330, n_heights=330, seed=1)
     rc = clean_mesh(r.mesh, r.landmarks)
     face = sub(sfm.sample(1, seed=5)[0])
     s = simulate_scan(Mesh(face, sub.faces), sfm.control_landmarks(face), n_angles=1260, n_heights=1260,

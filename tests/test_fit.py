@@ -65,8 +65,7 @@ def test_fit_complete_and_half_scans(data):
     assert torch.allclose(r.coefficients, c, atol=1e-2)
     assert r.reconstruction_stddev.shape == (m.num_vertices,)
     # half scan (subject's left removed, its vertices too): the missing half is recovered
-    keep = (x[m.faces][:, :, 0] < 0).all(1)
-    half, _, _ = cut_scan(scan, x, "left_half")
+    half, kept, _ = cut_scan(scan, x, "left_half")
     lm_ok = x[m.landmark_ids][:, 0] < 0
     r2 = fit_scan(m, half, lm[lm_ok], m.landmark_ids[lm_ok], noise_std=0.5, max_iter=20)
     miss = x[:, 0] > 10
@@ -76,7 +75,7 @@ def test_fit_complete_and_half_scans(data):
     assert float(e_fit) < 0.1 < float(e_mean)
     # uncertainty: larger where nothing was seen
     assert float(r2.reconstruction_stddev[miss].mean()) > 1.1 * float(r2.reconstruction_stddev[x[:, 0] < -10].mean())
-    assert bool(keep.any())
+    assert bool((x[kept][:, 0] < 0).all()) and half.num_vertices < 0.6 * m.num_vertices   # the scan really is half
 
 
 def test_fit_scan_of_a_resampled_surface(data):

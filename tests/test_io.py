@@ -211,3 +211,14 @@ def test_mesh_too_large_for_memory_is_refused_before_loading(tmp_path, gen, monk
         load_mesh(tmp_path / "m.obj")
     assert meshes.available_memory() == 1000 and meshes._header_counts(tmp_path / "m.off", ".off") == \
         (m.num_vertices, m.num_faces)
+
+
+def test_mesh_submesh_keeps_order_and_drops_cut_faces():
+    v = torch.arange(15, dtype=torch.float64).reshape(5, 3)
+    m = Mesh(v, torch.tensor([[0, 1, 2], [1, 2, 3], [2, 3, 4]]))
+    keep = torch.tensor([True, True, True, True, False])
+    sub, ids = m.submesh(keep)
+    assert ids.tolist() == [0, 1, 2, 3] and sub.faces.tolist() == [[0, 1, 2], [1, 2, 3]]
+    assert torch.equal(sub.vertices, v[:4])
+    sub, ids = m.submesh(torch.tensor([True, False, True, True, True]), drop_unreferenced=True)
+    assert ids.tolist() == [2, 3, 4] and sub.faces.tolist() == [[0, 1, 2]]          # vertex 0 lost its faces

@@ -95,15 +95,11 @@ def _sfm(run: Run):
 
 def _correspondence(run: Run, progress: bool) -> dict:
     from .correspond import RefineConfig, correspond, prepare_reference
-    from .data import midpoint_subdivision
-    from .evaluate.correspondence import HEADER, format_row, make_case, score, summarize
+    from .evaluate.correspondence import HEADER, format_row, make_case, score, sfm_reference, summarize
 
     c, seed = run.cfg.correspondence, run.cfg.seed
     sfm = _sfm(run)
-    sub = midpoint_subdivision(sfm.faces, sfm.mean.shape[0], levels=c.subdivision_levels)
-    ref_v = sub(sfm.sample(1, seed=seed + 999_999)[0])
-    reference = Mesh(ref_v, sub.faces)
-    ref_lm = sfm.control_landmarks(ref_v).points
+    sub, reference, ref_lm = sfm_reference(sfm, c.subdivision_levels, seed)
     methods = {"paper": dict(target="vertex", localize="inverse_tps"),
                "surface": dict(target="surface", localize="barycentric"), "refined": dict(refine="tps")}
     prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig(seed=seed))
@@ -173,8 +169,7 @@ def _partial(run: Run, progress: bool) -> dict:
     """Partial-scan reconstruction: models from simulated training scans (the full pipeline, and
     ground-truth correspondences), fitted to cut scans of held-out faces; then the real scan."""
     from .correspond import RefineConfig, correspond, prepare_reference
-    from .data import midpoint_subdivision
-    from .evaluate.correspondence import make_case
+    from .evaluate.correspondence import make_case, sfm_reference
     from .evaluate.reconstruction import cut_scan, observed_vertices, oracle_posterior, posed_mean, split_errors
     from .fit import fit_scan
     from .io import load_model, save_model
@@ -183,10 +178,7 @@ def _partial(run: Run, progress: bool) -> dict:
 
     c, seed = run.cfg.partial, run.cfg.seed
     sfm = _sfm(run)
-    sub = midpoint_subdivision(sfm.faces, sfm.mean.shape[0], levels=c.subdivision_levels)
-    ref_v = sub(sfm.sample(1, seed=seed + 999_999)[0])
-    reference = Mesh(ref_v, sub.faces)
-    ref_lm = sfm.control_landmarks(ref_v).points
+    sub, reference, ref_lm = sfm_reference(sfm, c.subdivision_levels, seed)
     lm_ref_ids = sfm.control_vertex_ids()               # subdivision keeps the original vertices first
     mdir = run.dir / "models"
 
@@ -303,7 +295,8 @@ def _partial_table(results: dict) -> str:
         if cut == "james":
             continue
         for m in ("pipeline", "ground_truth"):
-            g = lambda k: r.get(f"{m}_{k}", float("nan"))          # noqa: E731
+            def g(k, m=m):
+                return r.get(f"{m}_{k}", float("nan"))
             lines.append(f"{cut:<11} {m:<13}| {g('fit_observed_mean'):13.2f} {g('oracle_observed_mean'):7.2f} "
                          f"{g('fit_observed_mean') / g('oracle_observed_mean'):7.2f} | {g('fit_missing_mean'):12.2f} "
                          f"{g('fit_missing_p95'):6.2f} {g('oracle_missing_mean'):7.2f} {g('oracle_missing_p95'):6.2f} "

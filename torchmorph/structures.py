@@ -85,6 +85,26 @@ class Mesh:
         """The same topology with new vertex positions ``(N, 3)`` (normals dropped)."""
         return Mesh(vertices, self.faces)
 
+    def submesh(self, keep: Tensor, drop_unreferenced: bool = False) -> tuple["Mesh", Tensor]:
+        """The mesh of the vertices where ``keep`` ``(N,)`` is True and the faces whose three
+        corners are all kept (normals dropped).
+
+        Args:
+            drop_unreferenced: also drop kept vertices that no kept face uses.
+
+        Returns:
+            ``(mesh, ids)``: ``ids`` the old index of each new vertex, in the old order.
+        """
+        keep = torch.as_tensor(keep, dtype=torch.bool, device=self.faces.device)
+        faces = self.faces[keep[self.faces].all(1)] if self.num_faces else self.faces
+        if drop_unreferenced:
+            keep = torch.zeros_like(keep)
+            keep[faces.reshape(-1)] = True
+        ids = torch.nonzero(keep).reshape(-1)
+        remap = torch.full((self.num_vertices,), -1, dtype=torch.int64, device=self.faces.device)
+        remap[ids] = torch.arange(ids.numel(), device=self.faces.device)
+        return Mesh(self.vertices[ids], remap[faces]), ids
+
     def vertex_normals(self) -> Tensor:
         """Area-weighted unit vertex normals ``(N, 3)`` (the stored ones if present)."""
         if self.normals is not None:

@@ -186,19 +186,12 @@ def model_from_correspondences(reference: Mesh, shapes: torch.Tensor, mask: torc
         ``(model, keep (N_ref,) bool: the reference vertices the model has, aligned shapes)``.
     """
     keep = mask.sum(0) >= 2
-    model_ref = reference if bool(keep.all()) else _restrict(reference, keep)
+    model_ref = reference if bool(keep.all()) else reference.submesh(keep)[0]
     if align == "gpa":
         aligned, _ = align_shapes(shapes[:, keep], mask[:, keep], scaling=False)
     else:
         aligned = torch.nan_to_num(shapes[:, keep])
     return fit_pca(aligned, model_ref.faces, mask[:, keep], n_components=n_components, align="none"), keep, aligned
-
-
-def _restrict(mesh: Mesh, keep: torch.Tensor) -> Mesh:
-    remap = torch.full((mesh.num_vertices,), -1, dtype=torch.int64)
-    remap[keep] = torch.arange(int(keep.sum()))
-    f = remap[mesh.faces]
-    return Mesh(mesh.vertices[keep], f[(f >= 0).all(1)])
 
 
 def _score(ground_truth, names, ref_i, ref, scans, shapes, mask):

@@ -115,12 +115,6 @@ def prepare_reference(vertices: Tensor, faces: Tensor, landmarks: Tensor, config
                              vertices[nodes], samples)
 
 
-def _nearest_vertex(points: Tensor, queries: Tensor):
-    """Nearest of ``points`` to each query: (indices, distances)."""
-    nn = nearest_neighbors(queries, points)
-    return nn.indices, nn.distances
-
-
 def _angle_ok(n1: Tensor, n2: Tensor, max_deg: float) -> Tensor:
     return (n1 * n2).sum(-1) >= math.cos(math.radians(max_deg))
 
@@ -169,7 +163,8 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
             # deformed reference vertex (a k-d tree over the vertices builds in milliseconds; a
             # triangle index cost 0.08 s per iteration, with the same accuracy, measured on the
             # 40-scan benchmark: 1.883 against 1.881 mm mean)
-            v, d_b = _nearest_vertex(D, s_pts)
+            nn = nearest_neighbors(s_pts, D)
+            v, d_b = nn.indices, nn.distances
             okb = (d_b < max_d) & ~ref_vb[v] & _angle_ok(Dn[v], s_nrm, cfg.max_normal_angle)
             ub, d_ok = ref.vertices[v[okb]], d_b[okb]
             src.append(ub)

@@ -40,6 +40,24 @@ class ScanCase:
     true_points: Tensor
 
 
+#: Seed of the reference face of the SFM benchmarks (a face no benchmark scan is drawn from).
+REFERENCE_SEED = 999_999
+
+
+def sfm_reference(sfm, levels: int, seed: int = 0):
+    """The SFM topology subdivided ``levels`` times and, on it, the face of ``REFERENCE_SEED +
+    seed`` as the reference of a benchmark.
+
+    Returns:
+        ``(subdivision, reference Mesh, its 23 control landmarks (23, 3))``.
+    """
+    from ..data import midpoint_subdivision
+
+    sub = midpoint_subdivision(sfm.faces, sfm.mean.shape[0], levels=levels)
+    ref_v = sub(sfm.sample(1, seed=seed + REFERENCE_SEED)[0])
+    return sub, Mesh(ref_v, sub.faces), sfm.control_landmarks(ref_v).points      # original vertices come first
+
+
 def make_case(source_vertices: Tensor, faces: Tensor, landmarks, resolution: int, seed: int, view: str = "cylindrical",
               **scan_kw) -> ScanCase:
     """Simulate (``BENCHMARK_SCAN`` unless given), clean, and keep the ground truth.

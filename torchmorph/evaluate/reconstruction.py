@@ -24,15 +24,6 @@ from ..structures import Mesh
 CUTS = ("complete", "left_half", "right_half", "lower_face", "blobs")
 
 
-def _keep_faces(mesh: Mesh, keep_vertex: Tensor) -> tuple[Mesh, Tensor]:
-    """The sub-mesh of faces whose three vertices are kept, compacted; and the old vertex ids."""
-    faces = mesh.faces[keep_vertex[mesh.faces].all(1)]
-    ids = torch.unique(faces.reshape(-1))
-    remap = torch.full((mesh.num_vertices,), -1, dtype=torch.int64)
-    remap[ids] = torch.arange(ids.numel())
-    return Mesh(mesh.vertices[ids], remap[faces]), ids
-
-
 def cut_scan(scan: Mesh, source_points: Tensor, cut: str, seed: int = 0,
              blob_fraction: tuple = (0.1, 0.4), max_blobs: int = 3) -> tuple[Mesh, Tensor, dict]:
     """Cut part of a scan away.
@@ -70,7 +61,7 @@ def cut_scan(scan: Mesh, source_points: Tensor, cut: str, seed: int = 0,
         keep = finite & (d > radius)
     else:
         raise ValueError(f"unknown cut {cut!r}; expected one of {CUTS}")
-    part, ids = _keep_faces(scan, keep)
+    part, ids = scan.submesh(keep, drop_unreferenced=True)
     return part, ids, {"missing_fraction": 1.0 - ids.numel() / max(int(finite.sum()), 1)}
 
 

@@ -19,7 +19,7 @@ from .._checks import check_finite
 from ..align import SimilarityTransform, procrustes
 from ..errors import LandmarkError, MeshError
 from ..model import PCAModel
-from ..ops import SurfaceIndex
+from ..ops import SurfaceIndex, boundary_edges
 from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
 
 
@@ -285,8 +285,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         scan: the scan (its own coordinates).
         landmarks: optional ``(L, 3)`` scan landmarks for the pose initialisation (and as extra
             observations), matching ``model_landmark_ids`` (default: the model's landmarks).
-        max_iter: iteration cap. tol: stop when the RMS point-to-plane residual changes by
-            less than this fraction between iterations.
+        max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
+            residual by less than this fraction.
         noise_std: observation noise (model units) of a sampled scan point along the normal.
         outlier_threshold: reject matches farther than this (model units).
         regularization: prior precision multiplier (1: the Bayesian posterior).
@@ -325,11 +325,13 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
     history, converged, prev = [], False, None
     cos_max = math.cos(math.radians(max_normal_angle))
     s_init = float(T.scale[0])
+    boundary = boundary_edges(model.faces, model.num_vertices)          # one topology, many shapes
     for it in range(max_iter):
         x = gn.shape(c)
         gn.scale_ratio = float(T.scale[0]) / s_init
         Sm = T.inverse().apply(S[None])[0]                               # scan samples in the model frame
-        sp = SurfaceIndex(x.to(dt), model.faces).query(Sm.to(dt), max_distance=outlier_threshold, exact=False)
+        sp = SurfaceIndex(x.to(dt), model.faces, boundary=boundary).query(Sm.to(dt), max_distance=outlier_threshold,
+                                                                          exact=False)
         ok = (sp.distances <= outlier_threshold) & ~sp.on_boundary
         fid = sp.face_index
         if Sn is not None:
@@ -354,7 +356,9 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         rms = float(res.square().mean().sqrt())
         history.append({"iteration": it, "matches": int(ok.sum()), "rms": rms,
                         "mean_distance": float(sp.distances[ok].mean()), "max_step": move})
-        if prev is not None and abs(prev - rms) <= tol * prev + 1e-9 * gn.radius:
+        # converged once an iteration no longer lowers the residual: near the optimum a few
+        # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
+        if prev is not None and rms >= (1 - tol) * prev - 1e-9 * gn.radius:
             converged = True
             break
         prev = rms

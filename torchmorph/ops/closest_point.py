@@ -144,9 +144,11 @@ class SurfaceIndex:
             search below, on any device) or ``"auto"`` (AABB on CPU, sites on CUDA). Measured
             on 40,000 queries against a 1.5M-triangle scan: AABB build 2.4 s + query 0.5 s,
             sites build 1.6 s + exact query 14.8 s (both while another job ran).
+        boundary: optional precomputed ``boundary_edges(faces, V)`` of this topology.
     """
 
-    def __init__(self, vertices: Tensor, faces: Tensor, candidates: int = DEFAULT_CANDIDATES, backend: str = "auto"):
+    def __init__(self, vertices: Tensor, faces: Tensor, candidates: int = DEFAULT_CANDIDATES, backend: str = "auto",
+                 boundary: Optional[tuple[Tensor, Tensor]] = None):
         check_points(vertices, "vertices", batched=False)
         faces = faces.to(device=vertices.device, dtype=torch.int64)
         if faces.ndim != 2 or faces.shape[0] == 0:
@@ -165,7 +167,10 @@ class SurfaceIndex:
         if backend == "aabb" and (vertices.is_cuda or _igl() is None):
             raise ValueError("backend 'aabb' needs CPU tensors and libigl")
         self.use_aabb = backend == "aabb" or (backend == "auto" and _igl() is not None and not vertices.is_cuda)
-        self.edge_boundary, self.vertex_boundary = boundary_edges(faces, vertices.shape[0])
+        # the topology's boundary: pass ``boundary_edges(faces, V)`` when one topology is indexed
+        # with many vertex positions (a model being fitted), so it is not recomputed each time
+        self.edge_boundary, self.vertex_boundary = boundary if boundary is not None else \
+            boundary_edges(faces, vertices.shape[0])
 
     def _build_sites(self) -> None:
         """Search sites: each triangle's centroid, and for triangles much larger than the

@@ -94,7 +94,8 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids) ->
 
 #: Scan points sampled per iteration. Measured on simulated 100k-vertex SFM scans against a
 #: 60-component model (complete / half scan, mean error mm): 8000 -> 0.58 / 1.51,
-#: 16000 -> 0.52 / 1.30, 20000 -> 0.46 / 1.03, 32000 -> 0.49 / 1.12; cost grows in proportion.
+#: 16000 -> 0.52 / 1.30, 20000 -> 0.46 / 1.03, 32000 -> 0.49 / 1.12; cost grows in proportion
+#: (measured before residuals were taken in data units; with them, 20000 -> 0.49 / 1.11).
 NUM_SAMPLES = 20000
 #: Weight of a landmark (3 rows) relative to one sampled surface point (landmarks with 1 mm
 #: picking noise; measured at 8000 samples: 10 -> 0.69 / 2.27 mm, 3 -> 0.57 / 1.72, 1 -> 0.58 / 1.51).
@@ -277,7 +278,7 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
     residuals ``n . (T^-1 s - x(c))`` (plus landmark and optional point-to-point terms) with
     the Gaussian prior on the coefficients. Point-to-plane lets the surfaces slide along each
     other, which plain closest-point alternation cannot, so it converges in a few iterations
-    where alternation creeps (an in-span scan: 0.0001 mm after 5 iterations, against 0.5 mm
+    where alternation creeps (an in-span scan: 0.0002 mm after 8 iterations, against 0.5 mm
     after 30 alternations).
 
     Args:

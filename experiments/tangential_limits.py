@@ -1,0 +1,145 @@
+"""Where the remaining error of dense correspondence and of model fitting comes from.
+
+    python experiments/tangential_limits.py [--scans 5] [--faces 4]
+
+Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmark noise):
+
+* the refined correspondence's error split into its component along the true surface normal
+  and its tangential component (sliding along the surface);
+* the floor of the deformation class: the refinement's smoothing TPS fitted to the TRUE
+  correspondences (100, 300, 1000 nodes), then localised on the scan as the refinement is;
+* how much the true deformation between two SFM faces stretches the surface (log area ratio
+  of each reference triangle, its standard deviation) against the refined deformation.
+
+Part 2, fitting a model built from ground-truth correspondences (100 SFM faces, 60 components)
+to complete 512 x 512 scans of held-out faces: fit_scan and the oracle posterior (known
+correspondences), each with its distance to the scan surface and its normal / tangential error.
+"""
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from _common import require_data
+from torchmorph import Mesh
+from torchmorph.align import fit_tps_smoothing
+from torchmorph.correspond import RefineConfig, correspond, prepare_reference
+from torchmorph.correspond.refine import farthest_point_sampling
+from torchmorph.data import load_sfm
+from torchmorph.evaluate.correspondence import make_case, sfm_reference
+from torchmorph.evaluate.reconstruction import observed_vertices, oracle_posterior
+from torchmorph.fit import fit_scan
+from torchmorph.model import fit_pca
+from torchmorph.ops import SurfaceIndex
+from torchmorph.structures import compute_vertex_normals
+
+
+def split_normal_tangential(x: torch.Tensor, truth: torch.Tensor, faces: torch.Tensor) -> tuple:
+    """Per-vertex ``(|normal component|, |tangential component|)`` of ``x - truth``, the normal
+    being the true surface's."""
+    n = compute_vertex_normals(truth, faces)
+    d = x - truth
+    dn = (d * n).sum(-1, keepdim=True)
+    return dn.abs()[:, 0], (d - dn * n).norm(dim=-1)
+
+
+def log_area_std(v: torch.Tensor, v0: torch.Tensor, faces: torch.Tensor) -> float:
+    def area(x):
+        return torch.linalg.cross(x[faces[:, 1]] - x[faces[:, 0]], x[faces[:, 2]] - x[faces[:, 0]], dim=-1).norm(dim=-1)
+    return float(torch.log(area(v) / area(v0)).std())
+
+
+def correspondence_part(sfm, n_scans: int) -> None:
+    sub, reference, ref_lm = sfm_reference(sfm, levels=2)
+    N, F = reference.num_vertices, reference.faces
+    R = reference.vertices.double()
+    prep = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig())
+    node_counts = (100, 300, 1000)
+    nodes = {k: R[farthest_point_sampling(R, k)] for k in node_counts}
+    err, nerr, terr, floor, a_true, a_est = [], [], [], {k: [] for k in node_counts}, [], []
+    for i in range(n_scans):
+        face = sub(sfm.sample(1, seed=i)[0])
+        c = make_case(face, sub.faces, sfm.control_landmarks(face), 512, seed=10_000 + i)
+        corr = correspond(reference, ref_lm, c.scan, c.landmarks, refine="tps", prepared=prep)
+        T = c.transform.to(torch.float64)
+        s = float(T.scale[0])
+        truth = T.apply(c.face[:N].double()[None])[0]                        # scan coordinates
+        covered = c.true_surface.query(truth.float()).distances.double() <= 0.5 * c.spacing
+        m = corr.valid & covered
+        dn, dt = split_normal_tangential(corr.points.double().nan_to_num(), truth, F)
+        err.append(((corr.points.double() - truth).norm(dim=-1)[m] / s).numpy())
+        nerr.append((dn[m] / s).numpy())
+        terr.append((dt[m] / s).numpy())
+        # deformation-class floor: the smoothing TPS fitted to the true pairs (reference -> aligned scan)
+        A = corr.transform.to(torch.float64)
+        truth_aligned = A.apply(truth[None])[0]
+        S = A.apply(c.scan.vertices.double()[None])[0]
+        index = SurfaceIndex(S, c.scan.faces)
+        pairs = torch.nonzero(covered).reshape(-1)
+        pairs = pairs[torch.randperm(pairs.numel(), generator=torch.Generator().manual_seed(i))[:4000]]
+        for k in node_counts:
+            g = fit_tps_smoothing(nodes[k][None], R[pairs][None], truth_aligned[pairs][None], regularization=0.01)
+            sp = index.query(g(R[None])[0])
+            pts = (sp.barycentric[:, :, None].double() * c.scan.vertices.double()[c.scan.faces[sp.face_index]]).sum(1)
+            ok = covered & (sp.distances < RefineConfig().max_distance * prep.size)
+            floor[k].append(((pts - truth).norm(dim=-1)[ok] / s).numpy())
+        a_true.append(log_area_std(truth_aligned, R, F))
+        D = corr.deformation(R[None].to(corr.deformation.weights.dtype))[0].double()
+        a_est.append(log_area_std(D, R, F))
+    e = np.concatenate(err)
+    print(f"correspondence, {n_scans} scans (refined, default settings), errors in mm:")
+    print(f"  error mean {e.mean():.3f}: normal component {np.concatenate(nerr).mean():.3f}, "
+          f"tangential component {np.concatenate(terr).mean():.3f}")
+    for k in node_counts:
+        f = np.concatenate(floor[k])
+        print(f"  the smoothing TPS on {k:>4} nodes fitted to the TRUE pairs: mean {f.mean():.3f}, "
+              f"p90 {np.percentile(f, 90):.3f}")
+    print(f"  surface stretch, std of the log area ratio per triangle: true deformation {np.mean(a_true):.3f}, "
+          f"refined deformation {np.mean(a_est):.3f}")
+
+
+def fitting_part(sfm, n_faces: int) -> None:
+    sub, _, _ = sfm_reference(sfm, levels=1)
+    train = torch.stack([sub(sfm.sample(1, seed=1000 + j)[0]) for j in range(100)])
+    ids = sfm.control_vertex_ids()
+    model = fit_pca(train, sub.faces, n_components=60, align="gpa")
+    print(f"fitting: model from 100 faces' true correspondences, {model.num_vertices:,} vertices, "
+          f"{model.num_components} components; complete 512 x 512 scans of {n_faces} held-out faces (mm):")
+    print(f"  {'':<8} {'error':>7} {'normal':>7} {'tangential':>10} {'scan -> surface':>16}")
+    rows = {"fit": [], "oracle": [], "truth": []}
+    for i in range(n_faces):
+        face = sub(sfm.sample(1, seed=5000 + i)[0])
+        c = make_case(face, sub.faces, sfm.control_landmarks(face), 512, seed=30_000 + i)
+        T = c.transform.to(torch.float64)
+        s = float(T.scale[0])
+        truth = T.apply(face.double()[None])[0]
+        observed = observed_vertices(truth, Mesh(torch.nan_to_num(c.true_points), c.scan.faces), c.spacing)
+        obs = torch.nonzero(observed).reshape(-1)
+        fit = fit_scan(model, c.scan, c.landmarks.points, ids, noise_std=1.0)
+        orc = oracle_posterior(model, obs, truth[obs], 1.0)
+        sel = torch.randperm(c.scan.num_vertices, generator=torch.Generator().manual_seed(i))[:20000]
+        for name, x in (("fit", fit.reconstruction.double()), ("oracle", orc.double()), ("truth", truth)):
+            dn, dt = split_normal_tangential(x, truth, model.faces)
+            d = SurfaceIndex(x, model.faces).query(c.scan.vertices.double()[sel]).distances
+            rows[name].append([float((x - truth).norm(dim=-1)[observed].mean()) / s, float(dn[observed].mean()) / s,
+                               float(dt[observed].mean()) / s, float(d[d < 5].mean()) / s])
+    for name, r in rows.items():
+        m = np.mean(r, 0)
+        print(f"  {name:<8} {m[0]:7.3f} {m[1]:7.3f} {m[2]:10.3f} {m[3]:16.3f}")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--scans", type=int, default=5)
+    ap.add_argument("--faces", type=int, default=4)
+    a = ap.parse_args()
+    sfm = load_sfm(require_data() / "sfm" / "sfm_shape_3448.npz")
+    torch.manual_seed(0)
+    correspondence_part(sfm, a.scans)
+    fitting_part(sfm, a.faces)
+
+
+if __name__ == "__main__":
+    main()

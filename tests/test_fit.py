@@ -104,3 +104,36 @@ def test_fit_scan_bad_input(data):
     far = Mesh(x + 1e4, m.faces)
     with pytest.raises(MeshError, match="match the model"):
         fit_scan(m, far, x[m.landmark_ids], outlier_threshold=1.0)
+
+
+def test_coarse_align_recovers_a_similarity_in_any_pose(data):
+    """No landmarks: a face turned by any rotation, scaled and moved is found again."""
+    from torchmorph.align import coarse_align, cube_rotations
+
+    G = cube_rotations()
+    assert G.shape == (24, 3, 3) and torch.allclose(torch.linalg.det(G), torch.ones(24, dtype=G.dtype))
+    assert torch.unique(G.reshape(24, 9), dim=0).shape[0] == 24
+    m = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz").truncate(5).double()
+    g = torch.Generator().manual_seed(3)
+    for trial in range(3):
+        R = random_rotation(1, g)
+        T = SimilarityTransform(torch.tensor([1.7], dtype=torch.float64), R, torch.randn(1, 3, generator=g, dtype=torch.float64) * 100)
+        y = T.apply(m.mean[None])[0]
+        est = coarse_align(m.mean, y, seed=trial)
+        assert float((est.apply(m.mean[None])[0] - y).norm(dim=-1).max()) < 1e-6 * 1.7 * 200
+        assert abs(float(est.scale[0]) - 1.7) < 1e-8
+
+
+def test_fit_scan_without_landmarks_in_any_pose(data):
+    """A complete scan in a random pose and scale, no landmarks: coarse alignment, then the fit
+    recovers the face as with landmarks."""
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    m = sfm.model().truncate(20)
+    x = sfm.sample(1, seed=6, n_components=20)[0]
+    s = simulate_scan(Mesh(x, sfm.faces), sfm.control_landmarks(x), n_angles=256, n_heights=256, seed=2,
+                      rotation_deg=180, scale=(0.5, 2.0), translation=300)
+    r = fit_scan(m, s.mesh, noise_std=0.1)
+    truth = s.transform.apply(x.double()[None])[0]
+    seen = observed_vertices(truth, Mesh(s.true_points(Mesh(x, sfm.faces)), s.mesh.faces), 1.0)
+    e = split_errors(r.reconstruction, truth, seen, s.transform)
+    assert e["observed_mean"] < 0.1 and e["missing_mean"] < 0.2

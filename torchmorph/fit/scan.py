@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_finite
-from ..align import SimilarityTransform, procrustes
+from ..align import SimilarityTransform, coarse_align, procrustes
 from ..errors import LandmarkError, MeshError
 from ..model import PCAModel
 from ..ops import SurfaceIndex, boundary_edges
@@ -85,11 +85,12 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids) ->
             raise LandmarkError(f"{pts.shape[0]} scan landmarks for {ids.shape[0]} model landmarks")
         check_finite(pts, "scan landmarks")
         return procrustes(model.mean[ids][None], pts.to(dt)[None])
-    # coarse rigid alignment: centroids and scale only (the model's frame is kept)
-    v = scan.vertices.to(dt)
-    s = (v - v.mean(0)).norm(dim=-1).mean() / (model.mean - model.mean.mean(0)).norm(dim=-1).mean()
-    t = v.mean(0) - s * model.mean.mean(0)
-    return SimilarityTransform(s[None], torch.eye(3, dtype=dt)[None], t[None])
+    # no landmarks: trimmed similarity ICP from the 24 principal-axis starts, scan -> model mean
+    used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else torch.arange(scan.num_vertices)
+    v = scan.vertices.to(torch.float64)
+    vn = compute_vertex_normals(v, scan.faces)[used] if scan.num_faces else None
+    mn = compute_vertex_normals(model.mean.to(torch.float64), model.faces) if vn is not None else None
+    return coarse_align(model.mean, v[used], template_normals=mn, data_normals=vn).to(dt)
 
 
 #: Scan points sampled per iteration. Measured on simulated 100k-vertex SFM scans against a
@@ -286,6 +287,9 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         scan: the scan (its own coordinates).
         landmarks: optional ``(L, 3)`` scan landmarks for the pose initialisation (and as extra
             observations), matching ``model_landmark_ids`` (default: the model's landmarks).
+            Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
+            (trimmed ICP from 24 starts) finds it: reliable for complete and single-view scans,
+            not for half faces (measured; pass landmarks for those).
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction.
         noise_std: observation noise (model units) of a sampled scan point along the normal.
@@ -322,11 +326,22 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         lm = (_landmark_ids(model, model_landmark_ids),
               (landmarks.points if isinstance(landmarks, Landmarks) else landmarks).to(f64).to(dev))
     gn = _GaussNewton(model, noise_std ** 2, regularization, update_pose)
-    c = torch.zeros(gn.K, dtype=f64, device=dev)
-    history, converged, prev = [], False, None
-    cos_max = math.cos(math.radians(max_normal_angle))
-    s_init = float(T.scale[0])
     boundary = boundary_edges(model.faces, model.num_vertices)          # one topology, many shapes
+    run = dict(outlier_threshold=outlier_threshold, cos_max=math.cos(math.radians(max_normal_angle)),
+               point_weight=point_weight, landmark_weight=landmark_weight, tol=tol)
+    c = torch.zeros(gn.K, dtype=f64, device=dev)
+    T, c, H, history, converged = _iterate(gn, model, boundary, S, Sn, lm, T, c, max_iter, **run)
+    x = gn.shape(c)
+    return FitResult(c.to(dt), T.to(dt), T.apply(x[None])[0].to(dt), gn.stddev(H, T).to(dt), converged, history)
+
+
+def _iterate(gn: _GaussNewton, model: PCAModel, boundary, S: Tensor, Sn: Optional[Tensor], lm, T: SimilarityTransform,
+             c: Tensor, max_iter: int, *, outlier_threshold: float, cos_max: float, point_weight: float,
+             landmark_weight: float, tol: float):
+    """Gauss-Newton iterations of :func:`fit_scan` from ``(T, c)``; returns ``(T, c, H, history, converged)``."""
+    dt, f64 = model.mean.dtype, torch.float64
+    history, converged, prev, H = [], False, None, None
+    s_init = float(T.scale[0])
     for it in range(max_iter):
         x = gn.shape(c)
         gn.scale_ratio = float(T.scale[0]) / s_init
@@ -363,5 +378,4 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             converged = True
             break
         prev = rms
-    x = gn.shape(c)
-    return FitResult(c.to(dt), T.to(dt), T.apply(x[None])[0].to(dt), gn.stddev(H, T).to(dt), converged, history)
+    return T, c, H, history, converged

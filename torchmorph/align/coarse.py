@@ -1,0 +1,147 @@
+"""Landmark-free coarse alignment: trimmed similarity ICP from the 24 principal-axis starts.
+
+With no landmarks, the pose of a scan relative to a template (a model's mean, a reference) is
+unknown up to any rotation. The principal axes of both point sets give a frame each; the 24
+proper rotations of the cube (every signed permutation of the axes with determinant +1) cover
+the ambiguity of axis order and sign (a partial scan can order its axes differently from the
+whole template). From each start, a trimmed ICP pairs every data point with its nearest
+template vertex (data -> template, so a partial scan only constrains what it covers), drops the
+worst pairs and the pairs whose normals face away from each other, and refits the similarity
+by weighted Procrustes, template -> data, so the residuals are in data units and shrinking the
+template cannot lower them. The start with the lowest trimmed residual wins. All 24 run as one
+batch: one nearest-neighbour search and one batched Procrustes per iteration.
+"""
+from __future__ import annotations
+
+import itertools
+import warnings
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from .._checks import check_finite, check_points
+from ..errors import DegenerateWarning, ShapeError
+from .procrustes import procrustes
+from .transforms import SimilarityTransform
+
+
+def cube_rotations(dtype=torch.float64, device=None) -> Tensor:
+    """The 24 proper rotations of the cube ``(24, 3, 3)``: signed permutation matrices, det +1."""
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            m = torch.zeros(3, 3, dtype=dtype, device=device)
+            for r, c in enumerate(perm):
+                m[r, c] = signs[r]
+            if torch.linalg.det(m) > 0:
+                mats.append(m)
+    return torch.stack(mats)
+
+
+def _take(T: SimilarityTransform, rows: Tensor) -> SimilarityTransform:
+    return SimilarityTransform(T.scale[rows], T.rotation[rows], T.translation[rows])
+
+
+def _principal_frame(x: Tensor) -> Tensor:
+    """Columns: principal axes of ``x`` ``(N, 3)``, largest variance first, right-handed."""
+    c = x - x.mean(0)
+    _, vecs = torch.linalg.eigh(c.T @ c)
+    e = vecs.flip(-1)
+    if torch.linalg.det(e) < 0:
+        e = e.clone()
+        e[:, 2] = -e[:, 2]
+    return e
+
+
+def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[Tensor] = None,
+                 data_normals: Optional[Tensor] = None, num_samples: int = 1000, iterations: int = 60,
+                 keep: float = 0.95, candidates: int = 1, prune_after: int = 30,
+                 survivors: int = 6, seed: int = 0) -> SimilarityTransform:
+    """Similarity ``template -> data`` without landmarks (see the module docstring).
+
+    Args:
+        template: ``(N, 3)`` template vertices (complete: a model's mean, a reference).
+        data: ``(M, 3)`` data points (possibly a partial scan), any pose and scale.
+        template_normals, data_normals: optional unit normals ``(N, 3)`` / ``(M, 3)``; pairs
+            facing away from each other (negative dot product) are dropped and count as misses.
+        num_samples: data points used (random subset).
+        iterations: ICP iterations per start.
+        keep: fraction of the pairs kept (the nearest ones) in each Procrustes refit.
+        candidates: how many of the best final poses to return, best first.
+        prune_after, survivors: after ``prune_after`` iterations only the ``survivors`` best
+            starts go on (the others have settled far from any fit by then).
+        seed: sampling seed.
+
+    Returns:
+        :class:`SimilarityTransform` template -> data, float64, batch ``candidates`` (at most
+        the number of survivors), best first.
+
+    Raises:
+        ShapeError: fewer than 3 points on either side, or normals of the wrong shape.
+        NonFiniteError: NaN/inf coordinates.
+    """
+    from ..ops import nearest_neighbors
+
+    check_points(template, "template")
+    check_points(data, "data")
+    if template.ndim != 2 or data.ndim != 2 or template.shape[0] < 3 or data.shape[0] < 3:
+        raise ShapeError("coarse_align needs (N, 3) template and data with at least 3 points each", "(N, 3)",
+                         (tuple(template.shape), tuple(data.shape)))
+    for n, x, name in ((template_normals, template, "template_normals"), (data_normals, data, "data_normals")):
+        if n is not None and n.shape != x.shape:
+            raise ShapeError(f"{name} must match its points", tuple(x.shape), tuple(n.shape))
+    check_finite(template, "template")
+    check_finite(data, "data")
+    f64, dev = torch.float64, template.device
+    X = template.to(f64)
+    g = torch.Generator().manual_seed(seed)
+    sel = torch.randperm(data.shape[0], generator=g)[:num_samples].to(data.device)
+    P = data.to(f64)[sel].to(dev)
+    Pn = data_normals.to(f64)[sel].to(dev) if data_normals is not None else None
+    Xn = template_normals.to(f64).to(dev) if template_normals is not None else None
+    if X.is_cuda:
+        def nearest(q):
+            nn = nearest_neighbors(q, X)
+            return nn.indices, nn.distances
+    else:                                                # the template is fixed: one k-d tree for all
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(X.numpy())
+
+        def nearest(q):
+            d, i = tree.query(q.numpy(), workers=-1)
+            return torch.from_numpy(i).to(torch.int64), torch.from_numpy(d)
+    G = cube_rotations(f64, dev)
+    rot = _principal_frame(P) @ G @ _principal_frame(X).T                   # template axes -> data axes
+    mx, mp = X.mean(0), P.mean(0)
+    s0 = (P - mp).norm(dim=-1).mean() / (X - mx).norm(dim=-1).mean()
+    T = SimilarityTransform(s0.expand(G.shape[0]).clone(), rot, mp - s0 * (rot @ mx))
+    miss = float((P - mp).norm(dim=-1).max())                               # cost of a dropped pair
+    M = P.shape[0]
+    k = max(3, int(round(keep * M)))
+    for it in range(iterations + 1):
+        B = T.batch_size
+        data_b = P.expand(B, M, 3)
+        idx, d = nearest(T.inverse().apply(data_b).reshape(-1, 3))            # data in the template frame
+        idx, d = idx.reshape(B, M), d.reshape(B, M) * T.scale[:, None]       # data units
+        if Xn is not None and Pn is not None:
+            facing = (torch.einsum("bij,bmj->bmi", T.rotation, Xn[idx]) * Pn).sum(-1) >= 0
+            d = torch.where(facing, d, torch.full_like(d, miss))
+        w = (d <= d.kthvalue(k, dim=1, keepdim=True).values) & (d < miss)
+        score = torch.where(w, d, torch.full_like(d, miss)).sort(dim=1).values[:, :k].mean(1)
+        if it == iterations:
+            break
+        if it == prune_after and B > survivors:                              # go on with the best starts only
+            top = score.argsort()[:survivors]
+            T, idx, w, data_b = _take(T, top), idx[top], w[top], data_b[top]
+        w = w.to(f64)
+        w[w.sum(1) < 3] = 1.0                                                # a hopeless start: keep it solvable
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DegenerateWarning)               # a collapsed start stays as it was
+            new = procrustes(X[idx], data_b, w)                              # template -> data
+        ok = torch.isfinite(new.scale) & (new.scale > 0) & torch.isfinite(new.rotation).all((1, 2)) \
+            & torch.isfinite(new.translation).all(1)
+        T = SimilarityTransform(torch.where(ok, new.scale, T.scale), torch.where(ok[:, None, None], new.rotation,
+                                T.rotation), torch.where(ok[:, None], new.translation, T.translation))
+    return _take(T, score.argsort()[:candidates])

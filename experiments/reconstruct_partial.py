@@ -9,7 +9,8 @@ face, random blobs, a frontal depth view), the error (mm) of fit_scan on the obs
 missing part against the ground truth, next to the oracle (pose and posterior from the true
 positions of the observed vertices) and the posed mean shape; then the real scan james with half
 of the face cut away.
-Speed: one fit of a subdivided SFM model (~54k vertices) to a simulated ~100k-vertex half scan.
+Speed: one fit of a subdivided SFM model (~54k vertices) to a simulated ~100k-vertex half scan; the
+complete scan in a random pose without landmarks; a batch of 4 half scans (fit_scans) against a loop.
 """
 from __future__ import annotations
 
@@ -18,12 +19,14 @@ import time
 from pathlib import Path
 
 import torch
+from scipy.spatial.transform import Rotation
 
 from _common import REPO, require_data
 from torchmorph import Mesh
 from torchmorph.config import load_config
 from torchmorph.data import load_sfm, midpoint_subdivision, simulate_scan
-from torchmorph.fit import fit_scan
+from torchmorph.align import SimilarityTransform
+from torchmorph.fit import fit_scan, fit_scans
 from torchmorph.model import PCAModel
 from torchmorph.model.morphable import _orthonormal_basis
 from torchmorph.runs import run_config
@@ -49,6 +52,36 @@ def speed(d: Path):
     print(f"fit_scan speed: model {model.num_vertices:,} vertices / {k} components, half scan "
           f"{int(torch.unique(half.faces).numel()):,} vertices: {dt:.2f} s ({len(r.history)} iterations); "
           f"error observed half {err[face[:, 0] < 0].mean():.2f} mm, missing half {err[face[:, 0] > 10].mean():.2f} mm")
+    # no landmarks: the complete scan turned by 152 degrees, scaled and moved
+    rot = Rotation.from_rotvec([0.0, 2.6, 0.5])
+    R = torch.tensor(rot.as_matrix(), dtype=torch.float32)
+    T = SimilarityTransform(torch.tensor([1.6]), R[None], torch.tensor([[300.0, -200.0, 100.0]]))
+    t = time.perf_counter()
+    r = fit_scan(model, Mesh(T.apply(s.mesh.vertices[None])[0], s.mesh.faces))
+    dt = time.perf_counter() - t
+    err = (r.reconstruction - T.apply(face[None])[0]).norm(dim=-1) / 1.6
+    print(f"fit_scan without landmarks, the complete scan ({s.mesh.num_vertices:,} vertices) turned by "
+          f"{rot.magnitude() * 180 / 3.141592653589793:.0f} degrees, scale 1.6: {dt:.2f} s; "
+          f"error {err.mean():.2f} mm (max {err.max():.2f})")
+    # a batch of 4 half scans: fit_scans (lockstep, one batched solve per iteration) against a loop
+    halves, lms = [], []
+    for j in range(4):
+        f = sub(sfm.sample(1, seed=10 + j, n_components=k))[0]
+        sj = simulate_scan(Mesh(f, sub.faces), sfm.control_landmarks(f), n_angles=720, n_heights=720, seed=10 + j,
+                           range_noise=0.1)
+        kj = (sj.mesh.vertices[sj.mesh.faces][:, :, 0] < 0).all(1)
+        halves.append(Mesh(sj.mesh.vertices, sj.mesh.faces[kj]))
+        ok = sj.landmarks.points[:, 0] < 0
+        lms.append((sj.landmarks.points[ok], ids[ok]))
+    t = time.perf_counter()
+    fit_scans(model, halves, [p for p, _ in lms], [i for _, i in lms])
+    t_batch = time.perf_counter() - t
+    t = time.perf_counter()
+    for j, (h, (p, i)) in enumerate(zip(halves, lms)):
+        fit_scan(model, h, p, i, seed=j)
+    t_loop = time.perf_counter() - t
+    print(f"4 half scans: fit_scans {t_batch:.2f} s, a loop of fit_scan {t_loop:.2f} s "
+          f"({torch.get_num_threads()} CPU threads; the surface queries run per scan either way)")
 
 
 def main():

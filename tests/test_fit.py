@@ -6,7 +6,7 @@ from torchmorph.align import SimilarityTransform
 from torchmorph.data import load_sfm, simulate_scan
 from torchmorph.errors import LandmarkError, MeshError, NonFiniteError
 from torchmorph.evaluate.reconstruction import cut_scan, observed_vertices, split_errors
-from torchmorph.fit import coefficient_posterior, fit_points, fit_scan
+from torchmorph.fit import coefficient_posterior, fit_points, fit_scan, fit_scans
 from torchmorph.io import load_sfm_model
 
 from conftest import random_rotation
@@ -137,3 +137,32 @@ def test_fit_scan_without_landmarks_in_any_pose(data):
     seen = observed_vertices(truth, Mesh(s.true_points(Mesh(x, sfm.faces)), s.mesh.faces), 1.0)
     e = split_errors(r.reconstruction, truth, seen, s.transform)
     assert e["observed_mean"] < 0.1 and e["missing_mean"] < 0.2
+
+
+def test_fit_scans_batch_equals_each_scan_alone(data):
+    """Lockstep batch: scans that stop at different iterations, with different landmark sets
+    (one without any), give what each gives alone; errors name the scan."""
+    m, x, T, c = _scan_of_model_face(data, seed=1)
+    scan = Mesh(T.apply(x[None])[0], m.faces)
+    lm = T.apply(x[m.landmark_ids][None])[0]
+    half, _, _ = cut_scan(scan, x, "left_half")
+    keep = x[m.landmark_ids][:, 0] < 0
+    m2, x2, T2, _ = _scan_of_model_face(data, seed=2)
+    other = Mesh(T2.apply(x2[None])[0], m2.faces)
+    scans, lms, ids = [scan, half, other], [lm, lm[keep], None], [m.landmark_ids, m.landmark_ids[keep], None]
+    batch = fit_scans(m, scans, lms, ids, noise_std=0.2, max_iter=15, seed=5)
+    assert len({len(r.history) for r in batch}) > 1                      # they stop at different iterations
+    for i, (s_, l_, id_) in enumerate(zip(scans, lms, ids)):
+        alone = fit_scan(m, s_, l_, id_, noise_std=0.2, max_iter=15, seed=5 + i)
+        assert len(alone.history) == len(batch[i].history)
+        assert torch.allclose(alone.reconstruction, batch[i].reconstruction, atol=1e-9, rtol=0)
+        assert torch.allclose(alone.reconstruction_stddev, batch[i].reconstruction_stddev, atol=1e-9, rtol=0)
+    with pytest.raises(LandmarkError, match="scan 1: "):
+        fit_scans(m, [scan, half], [lm, lm[:3]])
+    with pytest.raises(LandmarkError, match="2 scans but 1 landmark sets"):
+        fit_scans(m, [scan, half], [lm])
+    far = Mesh(x + 1e4, m.faces)
+    with pytest.raises(MeshError, match="scan 1: fit_scan: only 0 scan points match"):
+        fit_scans(m, [Mesh(x, m.faces), far], [x[m.landmark_ids]] * 2, outlier_threshold=1.0)
+    with pytest.raises(ValueError, match="max_iter"):
+        fit_scan(m, scan, lm, max_iter=0)

@@ -55,7 +55,8 @@ def _principal_frame(x: Tensor) -> Tensor:
 
 
 def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[Tensor] = None,
-                 data_normals: Optional[Tensor] = None, num_samples: int = 1000, iterations: int = 60,
+                 data_normals: Optional[Tensor] = None, num_samples: int = 1000, template_samples: int = 4000,
+                 iterations: int = 60,
                  keep: float = 0.95, candidates: int = 1, prune_after: int = 30,
                  survivors: int = 6, seed: int = 0) -> SimilarityTransform:
     """Similarity ``template -> data`` without landmarks (see the module docstring).
@@ -65,7 +66,7 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
         data: ``(M, 3)`` data points (possibly a partial scan), any pose and scale.
         template_normals, data_normals: optional unit normals ``(N, 3)`` / ``(M, 3)``; pairs
             facing away from each other (negative dot product) are dropped and count as misses.
-        num_samples: data points used (random subset).
+        num_samples: data points used (random subset). template_samples: template vertices used.
         iterations: ICP iterations per start.
         keep: fraction of the pairs kept (the nearest ones) in each Procrustes refit.
         candidates: how many of the best final poses to return, best first.
@@ -94,12 +95,13 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     check_finite(template, "template")
     check_finite(data, "data")
     f64, dev = torch.float64, template.device
-    X = template.to(f64)
     g = torch.Generator().manual_seed(seed)
+    tsel = torch.randperm(template.shape[0], generator=g)[:template_samples].to(template.device)
+    X = template.to(f64)[tsel]                                  # a pose needs no full-resolution template
     sel = torch.randperm(data.shape[0], generator=g)[:num_samples].to(data.device)
     P = data.to(f64)[sel].to(dev)
     Pn = data_normals.to(f64)[sel].to(dev) if data_normals is not None else None
-    Xn = template_normals.to(f64).to(dev) if template_normals is not None else None
+    Xn = template_normals.to(f64).to(dev)[tsel] if template_normals is not None else None
     if X.is_cuda:
         def nearest(q):
             nn = nearest_neighbors(q, X)

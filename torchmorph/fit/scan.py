@@ -8,16 +8,17 @@ incompatible normals are rejected.
 """
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
-from typing import Optional, Union
+from typing import Optional, Sequence, Union
 
 import torch
 from torch import Tensor
 
 from .._checks import check_finite
 from ..align import SimilarityTransform, coarse_align, procrustes
-from ..errors import LandmarkError, MeshError
+from ..errors import LandmarkError, MeshError, NonFiniteError
 from ..model import PCAModel
 from ..ops import SurfaceIndex, boundary_edges
 from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
@@ -198,14 +199,24 @@ class _GaussNewton:
         """One Gauss-Newton step of the collected rows; returns ``(T, c, H, max move)`` where
         the move bounds how far any model point went (model units)."""
         H, grad = self.normal_equations(c)
-        delta = -torch.linalg.solve(H, grad)
+        T, c, move = self.apply(T, c, -torch.linalg.solve(H, grad))
+        return T, c, H, move
+
+    def for_another_problem(self) -> "_GaussNewton":
+        """A solver for another scan sharing this one's model tensors (own rows and scale)."""
+        other = copy.copy(self)
+        other.rows, other.scale_ratio = [], 1.0
+        return other
+
+    def apply(self, T: SimilarityTransform, c: Tensor, delta: Tensor):
+        """The state after the step ``delta`` (pose block first); returns ``(T, c, max move)``."""
         dc = delta[-self.K:]
         move = float(torch.einsum("k,knd->nd", dc, self.Q).norm(dim=-1).max())
         if self.update_pose:
             D = _pose_step(delta[:7], self.c0)
             T = D.inverse().compose(T)                                    # new T^-1 = D o T^-1
             move += float(delta[0].abs() + delta[1:4].norm()) * self.radius + float(delta[4:7].norm())
-        return T, c + dc, H, move
+        return T, c + dc, move
 
     def stddev(self, H: Tensor, T: SimilarityTransform) -> Tensor:
         """Per-vertex posterior standard deviation ``(N,)`` in data units, pose marginalised."""
@@ -309,73 +320,146 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         MeshError: empty scan, model without faces, or too few matches;
         LandmarkError: landmark count mismatch.
     """
+    return fit_scans(model, [scan], None if landmarks is None else [landmarks], model_landmark_ids,
+                     max_iter=max_iter, noise_std=noise_std, outlier_threshold=outlier_threshold,
+                     regularization=regularization, max_normal_angle=max_normal_angle, num_samples=num_samples, tol=tol,
+                     landmark_weight=landmark_weight, point_weight=point_weight, update_pose=update_pose, seed=seed)[0]
+
+
+@dataclass
+class _Problem:
+    """The state of one scan in :func:`fit_scans`."""
+
+    gn: _GaussNewton
+    S: Tensor
+    Sn: Optional[Tensor]
+    lm: Optional[tuple]
+    T: SimilarityTransform
+    c: Tensor
+    s_init: float
+    history: list = field(default_factory=list)
+    H: Optional[Tensor] = None
+    prev: Optional[float] = None
+    done: bool = False
+    converged: bool = False
+
+
+def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequence] = None,
+              model_landmark_ids=None, *, max_iter: int = 30, noise_std: float = 1.0, outlier_threshold: float = 10.0,
+              regularization: float = 1.0, max_normal_angle: float = 60.0, num_samples: int = NUM_SAMPLES,
+              tol: float = 1e-3, landmark_weight: float = LANDMARK_WEIGHT, point_weight: float = 0.0,
+              update_pose: bool = True, seed: int = 0) -> list:
+    """:func:`fit_scan` of many scans in lockstep: each iteration queries every unfinished scan
+    against its own model shape, then solves all their Gauss-Newton systems as one batch (on the
+    model's device). Each scan stops on its own; every result equals fitting that scan alone.
+
+    Args:
+        scans: the scans. landmarks: None, or one entry per scan (``(L_i, 3)`` or None).
+        model_landmark_ids: one id tensor for all scans, or one per scan (partial scans keep
+            different landmarks); default the model's landmarks.
+        Other arguments as :func:`fit_scan`; ``seed`` seeds scan ``i``'s sampling as ``seed + i``.
+
+    Returns:
+        a list of :class:`FitResult`, one per scan.
+
+    Raises:
+        MeshError: a model without faces, an empty scan or too few matches (naming the scan);
+        LandmarkError: landmark count mismatch (naming the scan).
+    """
     if model.faces.numel() == 0:
         raise MeshError("fit_scan needs a model with faces (closest points on its surface)")
-    if scan.num_vertices == 0:
-        raise MeshError("empty scan")
+    if max_iter < 1:
+        raise ValueError(f"max_iter must be at least 1, got {max_iter}")
+    if landmarks is not None and len(landmarks) != len(scans):
+        raise LandmarkError(f"{len(scans)} scans but {len(landmarks)} landmark sets")
+    per_scan_ids = isinstance(model_landmark_ids, (list, tuple))
+    if per_scan_ids and len(model_landmark_ids) != len(scans):
+        raise LandmarkError(f"{len(scans)} scans but {len(model_landmark_ids)} model landmark id sets")
     dt, dev, f64 = model.mean.dtype, model.mean.device, torch.float64
-    T = _initial_pose(model, scan, landmarks, model_landmark_ids).to(f64)
-    g = torch.Generator().manual_seed(seed)
-    # sample the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
-    cand = torch.unique(scan.faces.reshape(-1)).cpu() if scan.num_faces else torch.arange(scan.num_vertices)
-    sel = cand[torch.randperm(cand.numel(), generator=g)[:num_samples]].to(scan.vertices.device)
-    S = scan.vertices.to(f64)[sel].to(dev)
-    Sn = compute_vertex_normals(scan.vertices.to(f64), scan.faces)[sel].to(dev) if scan.num_faces else None
-    lm = None
-    if landmarks is not None:
-        lm = (_landmark_ids(model, model_landmark_ids),
-              (landmarks.points if isinstance(landmarks, Landmarks) else landmarks).to(f64).to(dev))
-    gn = _GaussNewton(model, noise_std ** 2, regularization, update_pose)
+    proto = _GaussNewton(model, noise_std ** 2, regularization, update_pose)
     boundary = boundary_edges(model.faces, model.num_vertices)          # one topology, many shapes
     run = dict(outlier_threshold=outlier_threshold, cos_max=math.cos(math.radians(max_normal_angle)),
-               point_weight=point_weight, landmark_weight=landmark_weight, tol=tol)
-    c = torch.zeros(gn.K, dtype=f64, device=dev)
-    T, c, H, history, converged = _iterate(gn, model, boundary, S, Sn, lm, T, c, max_iter, **run)
-    x = gn.shape(c)
-    return FitResult(c.to(dt), T.to(dt), T.apply(x[None])[0].to(dt), gn.stddev(H, T).to(dt), converged, history)
-
-
-def _iterate(gn: _GaussNewton, model: PCAModel, boundary, S: Tensor, Sn: Optional[Tensor], lm, T: SimilarityTransform,
-             c: Tensor, max_iter: int, *, outlier_threshold: float, cos_max: float, point_weight: float,
-             landmark_weight: float, tol: float):
-    """Gauss-Newton iterations of :func:`fit_scan` from ``(T, c)``; returns ``(T, c, H, history, converged)``."""
-    dt, f64 = model.mean.dtype, torch.float64
-    history, converged, prev, H = [], False, None, None
-    s_init = float(T.scale[0])
+               point_weight=point_weight, landmark_weight=landmark_weight)
+    name = (lambda i: "") if len(scans) == 1 else (lambda i: f"scan {i}: ")  # noqa: E731
+    probs = []
+    for i, scan in enumerate(scans):
+        lm_i = None if landmarks is None else landmarks[i]
+        ids_i = model_landmark_ids[i] if per_scan_ids else model_landmark_ids
+        try:
+            if scan.num_vertices == 0:
+                raise MeshError("empty scan")
+            T = _initial_pose(model, scan, lm_i, ids_i).to(f64)
+        except (MeshError, LandmarkError, NonFiniteError) as e:
+            raise type(e)(f"{name(i)}{e}") from e
+        g = torch.Generator().manual_seed(seed + i)
+        # sample the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
+        cand = torch.unique(scan.faces.reshape(-1)).cpu() if scan.num_faces else torch.arange(scan.num_vertices)
+        sel = cand[torch.randperm(cand.numel(), generator=g)[:num_samples]].to(scan.vertices.device)
+        S = scan.vertices.to(f64)[sel].to(dev)
+        Sn = compute_vertex_normals(scan.vertices.to(f64), scan.faces)[sel].to(dev) if scan.num_faces else None
+        lm = None
+        if lm_i is not None:
+            lm = (_landmark_ids(model, ids_i), (lm_i.points if isinstance(lm_i, Landmarks) else lm_i).to(f64).to(dev))
+        probs.append(_Problem(proto.for_another_problem(), S, Sn, lm, T, torch.zeros(proto.K, dtype=f64, device=dev),
+                              float(T.scale[0])))
     for it in range(max_iter):
-        x = gn.shape(c)
-        gn.scale_ratio = float(T.scale[0]) / s_init
-        Sm = T.inverse().apply(S[None])[0]                               # scan samples in the model frame
-        sp = SurfaceIndex(x.to(dt), model.faces, boundary=boundary).query(Sm.to(dt), max_distance=outlier_threshold,
-                                                                          exact=False)
-        ok = (sp.distances <= outlier_threshold) & ~sp.on_boundary
-        fid = sp.face_index
-        if Sn is not None:
-            xn = compute_vertex_normals(x, model.faces)
-            vn = torch.nn.functional.normalize((sp.barycentric.to(f64)[:, :, None] * xn[model.faces[fid]]).sum(1), dim=-1)
-            ok &= (vn * (Sn @ T.rotation[0])).sum(-1) >= cos_max           # scan normals into the model frame
-        if int(ok.sum()) < 10:
-            raise MeshError(f"fit_scan: only {int(ok.sum())} scan points match the model within "
-                            f"{outlier_threshold} units; check the pose/landmarks or the threshold")
-        vid, bw, y = model.faces[fid[ok]], sp.barycentric[ok].to(f64), Sm[ok]
-        p = (bw[:, :, None] * x[vid]).sum(1)
-        A = torch.einsum("mj,kmjd->mdk", bw, gn.Q[:, vid])                 # (M, 3, K) d p / d c
-        # the matched triangles' planes
-        n = compute_face_normals(x, model.faces[fid[ok]])
-        res = gn.plane_rows(y, p, n, A)
-        if point_weight > 0:
-            gn.point_rows(y, p, A, point_weight)
-        if lm is not None:
-            lid, lp = lm
-            gn.point_rows(T.inverse().apply(lp[None])[0], x[lid], gn.Q[:, lid].permute(1, 2, 0), landmark_weight)
-        T, c, H, move = gn.step(T, c)
-        rms = float(res.square().mean().sqrt())
-        history.append({"iteration": it, "matches": int(ok.sum()), "rms": rms,
-                        "mean_distance": float(sp.distances[ok].mean()), "max_step": move})
-        # converged once an iteration no longer lowers the residual: near the optimum a few
-        # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
-        if prev is not None and rms >= (1 - tol) * prev - 1e-9 * gn.radius:
-            converged = True
+        active = [(i, p) for i, p in enumerate(probs) if not p.done]
+        if not active:
             break
-        prev = rms
-    return T, c, H, history, converged
+        stats = []
+        for i, p in active:
+            try:
+                stats.append(_add_rows(p, model, boundary, **run))
+            except MeshError as e:
+                raise MeshError(f"{name(i)}{e}") from e
+        systems = [p.gn.normal_equations(p.c) for _, p in active]
+        H = torch.stack([h for h, _ in systems])
+        delta = -torch.linalg.solve(H, torch.stack([gr for _, gr in systems])[..., None])[..., 0]
+        for (_, p), H_b, d_b, (rms, matches, mean_d) in zip(active, H, delta, stats):
+            p.T, p.c, move = p.gn.apply(p.T, p.c, d_b)
+            p.H = H_b
+            p.history.append({"iteration": it, "matches": matches, "rms": rms, "mean_distance": mean_d,
+                              "max_step": move})
+            # converged once an iteration no longer lowers the residual: near the optimum a few
+            # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
+            if p.prev is not None and rms >= (1 - tol) * p.prev - 1e-9 * p.gn.radius:
+                p.done = p.converged = True
+            p.prev = rms
+    out = []
+    for p in probs:
+        x = p.gn.shape(p.c)
+        out.append(FitResult(p.c.to(dt), p.T.to(dt), p.T.apply(x[None])[0].to(dt), p.gn.stddev(p.H, p.T).to(dt),
+                             p.converged, p.history))
+    return out
+
+
+def _add_rows(p: _Problem, model: PCAModel, boundary, *, outlier_threshold: float, cos_max: float,
+              point_weight: float, landmark_weight: float) -> tuple:
+    """Pair ``p``'s scan samples with its current model surface and add the Gauss-Newton rows;
+    returns ``(rms point-to-plane residual, matches, mean match distance)``."""
+    dt, f64 = model.mean.dtype, torch.float64
+    gn, T = p.gn, p.T
+    x = gn.shape(p.c)
+    gn.scale_ratio = float(T.scale[0]) / p.s_init
+    Sm = T.inverse().apply(p.S[None])[0]                                 # scan samples in the model frame
+    sp = SurfaceIndex(x.to(dt), model.faces, boundary=boundary).query(Sm.to(dt), max_distance=outlier_threshold,
+                                                                      exact=False)
+    ok = (sp.distances <= outlier_threshold) & ~sp.on_boundary
+    fid = sp.face_index
+    if p.Sn is not None:
+        xn = compute_vertex_normals(x, model.faces)
+        vn = torch.nn.functional.normalize((sp.barycentric.to(f64)[:, :, None] * xn[model.faces[fid]]).sum(1), dim=-1)
+        ok &= (vn * (p.Sn @ T.rotation[0])).sum(-1) >= cos_max              # scan normals into the model frame
+    if int(ok.sum()) < 10:
+        raise MeshError(f"fit_scan: only {int(ok.sum())} scan points match the model within "
+                        f"{outlier_threshold} units; check the pose/landmarks or the threshold")
+    vid, bw, y = model.faces[fid[ok]], sp.barycentric[ok].to(f64), Sm[ok]
+    pt = (bw[:, :, None] * x[vid]).sum(1)
+    A = torch.einsum("mj,kmjd->mdk", bw, gn.Q[:, vid])                     # (M, 3, K) d p / d c
+    res = gn.plane_rows(y, pt, compute_face_normals(x, model.faces[fid[ok]]), A)     # the matched triangles' planes
+    if point_weight > 0:
+        gn.point_rows(y, pt, A, point_weight)
+    if p.lm is not None:
+        lid, lp = p.lm
+        gn.point_rows(T.inverse().apply(lp[None])[0], x[lid], gn.Q[:, lid].permute(1, 2, 0), landmark_weight)
+    return float(res.square().mean().sqrt()), int(ok.sum()), float(sp.distances[ok].mean())

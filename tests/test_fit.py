@@ -164,5 +164,9 @@ def test_fit_scans_batch_equals_each_scan_alone(data):
     far = Mesh(x + 1e4, m.faces)
     with pytest.raises(MeshError, match="scan 1: fit_scan: only 0 scan points match"):
         fit_scans(m, [Mesh(x, m.faces), far], [x[m.landmark_ids]] * 2, outlier_threshold=1.0)
+    # a flat list of ints is one id set for every scan
+    flat = fit_scans(m, [scan, scan], [lm, lm], m.landmark_ids.tolist(), noise_std=0.2, max_iter=3)
+    assert torch.allclose(flat[0].reconstruction, fit_scan(m, scan, lm, m.landmark_ids.tolist(), noise_std=0.2,
+                                                           max_iter=3).reconstruction, atol=1e-9, rtol=0)
     with pytest.raises(ValueError, match="max_iter"):
         fit_scan(m, scan, lm, max_iter=0)

@@ -320,7 +320,7 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         MeshError: empty scan, model without faces, or too few matches;
         LandmarkError: landmark count mismatch.
     """
-    return fit_scans(model, [scan], None if landmarks is None else [landmarks], model_landmark_ids,
+    return fit_scans(model, [scan], None if landmarks is None else [landmarks], [model_landmark_ids],
                      max_iter=max_iter, noise_std=noise_std, outlier_threshold=outlier_threshold,
                      regularization=regularization, max_normal_angle=max_normal_angle, num_samples=num_samples, tol=tol,
                      landmark_weight=landmark_weight, point_weight=point_weight, update_pose=update_pose, seed=seed)[0]
@@ -372,7 +372,9 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         raise ValueError(f"max_iter must be at least 1, got {max_iter}")
     if landmarks is not None and len(landmarks) != len(scans):
         raise LandmarkError(f"{len(scans)} scans but {len(landmarks)} landmark sets")
-    per_scan_ids = isinstance(model_landmark_ids, (list, tuple))
+    # one id set per scan: a list/tuple of id tensors (or None); a flat list of ints is one set for all
+    per_scan_ids = isinstance(model_landmark_ids, (list, tuple)) and len(model_landmark_ids) > 0 and all(
+        i is None or (isinstance(i, Tensor) and i.ndim == 1) or isinstance(i, (list, tuple)) for i in model_landmark_ids)
     if per_scan_ids and len(model_landmark_ids) != len(scans):
         raise LandmarkError(f"{len(scans)} scans but {len(model_landmark_ids)} model landmark id sets")
     dt, dev, f64 = model.mean.dtype, model.mean.device, torch.float64

@@ -8,7 +8,7 @@ from torchmorph.align import SimilarityTransform, fit_tps
 from torchmorph.correspond import (RefineConfig, closest_point_on_mesh, correspond, correspond_batch,
                                    nearest_neighbors, select_reference)
 from torchmorph.data import procedural_faces
-from torchmorph.errors import LandmarkError, MeshError, NonFiniteError
+from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
 
 from conftest import random_rotation
 
@@ -203,6 +203,12 @@ def test_bad_input_raises(face):
         correspond(ref, lm.points[:4], ref, lm.points[:4])
     with pytest.raises(ValueError, match="target"):
         correspond(ref, lm, ref, lm.points, target="edges")
+    same = lm.points[:1].expand_as(lm.points).clone()
+    with pytest.raises(DegenerateError, match="scan landmarks: all .* points coincide"):
+        correspond(ref, lm, ref, same)
+    line = lm.points[:1] + torch.arange(lm.points.shape[0], dtype=lm.points.dtype)[:, None] * torch.tensor([1.0, 2.0, 0.5])
+    with pytest.raises(DegenerateError, match="reference landmarks: .* lie on a line"):
+        correspond(ref, line, ref, lm.points)
 
 
 def test_select_reference(face):

@@ -4,7 +4,7 @@ import torch
 from torchmorph import Mesh
 from torchmorph.align import SimilarityTransform
 from torchmorph.data import load_sfm, simulate_scan
-from torchmorph.errors import LandmarkError, MeshError, NonFiniteError
+from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
 from torchmorph.evaluate.reconstruction import cut_scan, observed_vertices, split_errors
 from torchmorph.fit import coefficient_posterior, fit_points, fit_scan, fit_scans
 from torchmorph.io import load_sfm_model
@@ -101,6 +101,8 @@ def test_fit_scan_bad_input(data):
         fit_scan(m, Mesh(x, m.faces), lm)
     with pytest.raises(LandmarkError, match="scan landmarks for"):
         fit_scan(m, Mesh(x, m.faces), x[:3])
+    with pytest.raises(DegenerateError, match="scan landmarks: all"):
+        fit_scan(m, Mesh(x, m.faces), x[m.landmark_ids[:1]].expand(m.landmark_ids.shape[0], 3))
     far = Mesh(x + 1e4, m.faces)
     with pytest.raises(MeshError, match="match the model"):
         fit_scan(m, far, x[m.landmark_ids], outlier_threshold=1.0)

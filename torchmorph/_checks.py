@@ -6,7 +6,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-from .errors import NonFiniteError, ShapeError
+from .errors import DegenerateError, NonFiniteError, ShapeError
 
 
 def check_points(x: Tensor, name: str, *, batched: Optional[bool] = None, dim: int = 3) -> Tensor:
@@ -66,3 +66,15 @@ def as_batch(x: Tensor) -> tuple[Tensor, bool]:
     if x.ndim == 2:
         return x.unsqueeze(0), True
     return x, False
+
+
+def check_spread(points: Tensor, name: str, rel_tol: float = 1e-6) -> None:
+    """Raise :class:`DegenerateError` when ``points`` ``(L, 3)`` coincide or lie on a line (a
+    similarity between such landmark sets is undetermined)."""
+    c = points.detach().double() - points.detach().double().mean(0)
+    sv = torch.linalg.svdvals(c) if c.shape[0] >= 2 else torch.zeros(3, dtype=torch.float64)
+    if float(sv[0]) <= 1e-12 * max(1.0, float(points.detach().double().abs().max())):
+        raise DegenerateError(f"{name}: all {points.shape[0]} points coincide; the pose is undetermined")
+    if float(sv[1]) <= rel_tol * float(sv[0]):
+        raise DegenerateError(f"{name}: the {points.shape[0]} points lie on a line; the rotation about it is "
+                              "undetermined")

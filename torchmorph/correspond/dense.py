@@ -26,7 +26,7 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from .._checks import check_finite
+from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
 from ..errors import LandmarkError, MeshError, ShapeError
 from ..ops import SurfaceIndex, boundary_edges, nearest_neighbors
@@ -83,6 +83,8 @@ def _check_inputs(reference: Mesh, ref_lm: Tensor, scan: Mesh, scan_lm: Tensor) 
         raise LandmarkError(f"landmark counts differ: reference has {ref_lm.shape[0]}, scan has {scan_lm.shape[0]}")
     if ref_lm.shape[0] < 5:
         raise LandmarkError(f"correspondence needs at least 5 landmarks (the TPS), got {ref_lm.shape[0]}")
+    check_spread(ref_lm, "reference landmarks")
+    check_spread(scan_lm, "scan landmarks")
     if scan.num_faces == 0:
         raise MeshError("the scan has no faces")
     if reference.num_faces == 0:

@@ -16,7 +16,7 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from .._checks import check_finite
+from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, coarse_align, procrustes
 from ..errors import LandmarkError, MeshError, NonFiniteError
 from ..model import PCAModel
@@ -85,6 +85,9 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids) ->
         if pts.shape[0] != ids.shape[0]:
             raise LandmarkError(f"{pts.shape[0]} scan landmarks for {ids.shape[0]} model landmarks")
         check_finite(pts, "scan landmarks")
+        if pts.shape[0] < 3:
+            raise LandmarkError(f"the pose needs at least 3 scan landmarks, got {pts.shape[0]}")
+        check_spread(pts, "scan landmarks")
         return procrustes(model.mean[ids][None], pts.to(dt)[None])
     # no landmarks: trimmed similarity ICP from the 24 principal-axis starts, scan -> model mean
     used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else torch.arange(scan.num_vertices)

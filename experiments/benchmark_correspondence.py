@@ -74,7 +74,8 @@ def real_pair(d):
         r = held_out_landmark_error(template, lt, james, lj, IBUG_CONTROL_23, **kw)
         print(f"  {name:<32} held-out landmark error mean {r['mean']:.2f} mm, median {r['median']:.2f}, "
               f"max {r['max']:.2f} ({r['found']}/{r['held_out']} found), coverage {100 * r['coverage']:.1f}%, "
-              f"{r['seconds']:.2f} s")
+              f"{r['seconds']:.2f} s; jaw contour ({r['jaw_contour_found']}) {r['jaw_contour_mean']:.2f}, "
+              f"the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}")
 
 
 def speed(d):

@@ -172,3 +172,24 @@ def test_fit_scans_batch_equals_each_scan_alone(data):
                                                            max_iter=3).reconstruction, atol=1e-9, rtol=0)
     with pytest.raises(ValueError, match="max_iter"):
         fit_scan(m, scan, lm, max_iter=0)
+
+
+def test_split_errors_surface_distance_ignores_sliding():
+    """Vertices slid along a plane: vertex error = the slide, surface error = 0 (away from the
+    border, where nothing slides off); lifted off the plane, both see the lift."""
+    n = 11
+    u, v = torch.meshgrid(torch.arange(n, dtype=torch.float64), torch.arange(n, dtype=torch.float64), indexing="ij")
+    truth = torch.stack([u.reshape(-1), v.reshape(-1), torch.zeros(n * n, dtype=torch.float64)], -1)
+    i = torch.arange(n - 1)
+    a = (i[:, None] * n + i[None, :]).reshape(-1)
+    faces = torch.cat([torch.stack([a, a + n, a + 1], -1), torch.stack([a + 1, a + n, a + n + 1], -1)])
+    inner = (truth[:, :2] > 0.5).all(-1) & (truth[:, :2] < n - 1.5).all(-1)
+    T = SimilarityTransform(torch.tensor([2.0], dtype=torch.float64), torch.eye(3, dtype=torch.float64)[None],
+                            torch.zeros(1, 3, dtype=torch.float64))
+    slid = truth + torch.tensor([0.3, 0.4, 0.0], dtype=torch.float64)
+    e = split_errors(slid, truth, inner, T, faces)
+    assert abs(e["observed_mean"] - 0.25) < 1e-9 and e["observed_surface_mean"] < 1e-9
+    lifted = truth + torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64)
+    e = split_errors(lifted, truth, inner, T, faces)
+    assert abs(e["observed_surface_mean"] - 0.3) < 1e-9 and abs(e["missing_surface_mean"] - 0.3) < 1e-9
+    assert "observed_surface_mean" not in split_errors(lifted, truth, inner, T)

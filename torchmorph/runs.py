@@ -257,11 +257,11 @@ def _partial(run: Run, progress: bool) -> dict:
                              seed=seed + i)
                 row[f"{name}_seconds"] = time.perf_counter() - t
                 row[f"{name}_iterations"] = len(r.history)
-                for k, v in split_errors(r.reconstruction, truth, observed, T).items():
+                for k, v in split_errors(r.reconstruction, truth, observed, T, model.faces).items():
                     row[f"{name}_fit_{k}"] = v
                 for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], c.noise_std)),
                                 ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
-                    for k, v in split_errors(x, truth, observed, T).items():
+                    for k, v in split_errors(x, truth, observed, T, model.faces).items():
                         row[f"{name}_{base}_{k}"] = v
             rows.append(row)
         return {"rows": rows}
@@ -287,9 +287,11 @@ def _partial(run: Run, progress: bool) -> dict:
 
 
 def _partial_table(results: dict) -> str:
-    """Observed and missing part: fit_scan, the oracle posterior, the posed mean; mean (p95) mm."""
+    """Observed and missing part: fit_scan, the oracle posterior, the posed mean; mean (p95) mm
+    to the true vertices; then, on the missing part, the distance to the true surface."""
     head = (f"{'cut':<11} {'model':<13}| {'observed: fit':>13} {'oracle':>7} {'fit/orc':>7} | {'missing: fit':>12} "
-            f"{'p95':>6} {'oracle':>7} {'p95':>6} {'mean':>6} {'fit/orc':>7} {'mean/fit':>8} | {'s/fit':>5}  (mm)")
+            f"{'p95':>6} {'oracle':>7} {'p95':>6} {'mean':>6} {'fit/orc':>7} {'mean/fit':>8} | "
+            f"{'to surface: fit':>15} {'oracle':>7} {'mean':>6} {'mean/fit':>8} | {'s/fit':>5}  (mm)")
     lines = [head]
     for cut, r in results.items():
         if cut == "james":
@@ -301,7 +303,10 @@ def _partial_table(results: dict) -> str:
                          f"{g('fit_observed_mean') / g('oracle_observed_mean'):7.2f} | {g('fit_missing_mean'):12.2f} "
                          f"{g('fit_missing_p95'):6.2f} {g('oracle_missing_mean'):7.2f} {g('oracle_missing_p95'):6.2f} "
                          f"{g('mean_missing_mean'):6.2f} {g('fit_missing_mean') / g('oracle_missing_mean'):7.2f} "
-                         f"{g('mean_missing_mean') / g('fit_missing_mean'):8.2f} | {g('seconds'):5.2f}")
+                         f"{g('mean_missing_mean') / g('fit_missing_mean'):8.2f} | "
+                         f"{g('fit_missing_surface_mean'):15.2f} {g('oracle_missing_surface_mean'):7.2f} "
+                         f"{g('mean_missing_surface_mean'):6.2f} "
+                         f"{g('mean_missing_surface_mean') / g('fit_missing_surface_mean'):8.2f} | {g('seconds'):5.2f}")
     return "\n".join(lines)
 
 

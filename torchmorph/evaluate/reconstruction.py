@@ -12,6 +12,8 @@ true positions of the observed vertices).
 """
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -87,12 +89,24 @@ def posed_mean(model, vertex_ids: Tensor, points: Tensor) -> Tensor:
     return procrustes(x[vertex_ids][None], points.double()[None]).apply(x[None])[0]
 
 
-def split_errors(reconstruction: Tensor, truth: Tensor, observed: Tensor, transform: SimilarityTransform) -> dict:
-    """Mean and 95th percentile error (source units) on the observed and the missing vertices."""
+def split_errors(reconstruction: Tensor, truth: Tensor, observed: Tensor, transform: SimilarityTransform,
+                 faces: Optional[Tensor] = None) -> dict:
+    """Mean and 95th percentile error (source units) on the observed and the missing vertices.
+
+    ``{part}_mean`` / ``{part}_p95``: distance of each reconstructed vertex to its own true
+    position (sensitive to sliding along the surface). With ``faces``, also
+    ``{part}_surface_mean``: distance of each reconstructed vertex to the true surface (the
+    shape alone, whatever the vertex's place on it).
+    """
     e = (reconstruction.double() - truth.double()).norm(dim=-1) / float(transform.scale[0])
+    d = None
+    if faces is not None:
+        d = SurfaceIndex(truth.double(), faces).query(reconstruction.double()).distances / float(transform.scale[0])
     out = {}
     for name, m in (("observed", observed), ("missing", ~observed)):
         v = e[m]
         out[f"{name}_mean"] = float(v.mean()) if v.numel() else float("nan")
         out[f"{name}_p95"] = float(torch.quantile(v, 0.95)) if v.numel() else float("nan")
+        if d is not None:
+            out[f"{name}_surface_mean"] = float(d[m].mean()) if bool(m.any()) else float("nan")
     return out

@@ -124,6 +124,8 @@ def test_coarse_align_recovers_a_similarity_in_any_pose(data):
         est = coarse_align(m.mean, y, seed=trial)
         assert float((est.apply(m.mean[None])[0] - y).norm(dim=-1).max()) < 1e-6 * 1.7 * 200
         assert abs(float(est.scale[0]) - 1.7) < 1e-8
+    with pytest.raises(DegenerateError, match="coarse_align data: all"):
+        coarse_align(m.mean, torch.ones(50, 3, dtype=torch.float64))
 
 
 def test_fit_scan_without_landmarks_in_any_pose(data):

@@ -20,7 +20,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_points
+from .._checks import check_finite, check_points, check_spread
 from ..errors import DegenerateWarning, ShapeError
 from .procrustes import procrustes
 from .transforms import SimilarityTransform
@@ -80,7 +80,8 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
 
     Raises:
         ShapeError: fewer than 3 points on either side, or normals of the wrong shape.
-        NonFiniteError: NaN/inf coordinates.
+        NonFiniteError: NaN/inf coordinates. DegenerateError: either side's points coincide or
+        lie on a line.
     """
     from ..ops import nearest_neighbors
 
@@ -102,6 +103,8 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     P = data.to(f64)[sel].to(dev)
     Pn = data_normals.to(f64)[sel].to(dev) if data_normals is not None else None
     Xn = template_normals.to(f64).to(dev)[tsel] if template_normals is not None else None
+    check_spread(X, "coarse_align template")
+    check_spread(P, "coarse_align data")
     if X.is_cuda:
         def nearest(q):
             nn = nearest_neighbors(q, X)

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, coarse_align, procrustes
-from ..errors import LandmarkError, MeshError, NonFiniteError
+from ..errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
 from ..model import PCAModel
 from ..ops import SurfaceIndex, boundary_edges
 from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
@@ -394,7 +394,7 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
             if scan.num_vertices == 0:
                 raise MeshError("empty scan")
             T = _initial_pose(model, scan, lm_i, ids_i).to(f64)
-        except (MeshError, LandmarkError, NonFiniteError) as e:
+        except (MeshError, LandmarkError, NonFiniteError, DegenerateError) as e:
             raise type(e)(f"{name(i)}{e}") from e
         g = torch.Generator().manual_seed(seed + i)
         # sample the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)

@@ -128,7 +128,7 @@ def held_out_landmark_error(reference: Mesh, reference_landmarks: Tensor, scan: 
     A held-out reference landmark is carried through its reference triangle: the barycentric
     combination of its three vertices' correspondents; its error is the distance to the scan's
     own landmark (scan units). ``jaw_contour_mean`` and ``other_mean`` split the held-out rows
-    into iBUG's jaw contour (rows 0-16: the face outline of the 2-D scheme) and the others.
+    into iBUG's jaw contour (rows 0-16 of 68: the face outline of the 2-D scheme) and the others.
     """
     import time
 
@@ -145,8 +145,8 @@ def held_out_landmark_error(reference: Mesh, reference_landmarks: Tensor, scan: 
     ok = corr.valid[fv].all(1)
     pred = (sp.barycentric[:, :, None].double() * corr.points[fv].double()).sum(1)
     err = (pred - scan_landmarks[held].double())[ok].norm(dim=-1)
-    # iBUG rows 0-16 are the jaw contour (a 2-D silhouette convention), the others anatomical
-    contour = (held < 17)[ok]
+    # iBUG-68 rows 0-16 are the jaw contour (a 2-D silhouette convention), the others anatomical
+    contour = ((held < 17) if L == 68 else torch.zeros(len(held), dtype=torch.bool))[ok]
     part = lambda m: float(err[m].mean()) if bool(m.any()) else float("nan")  # noqa: E731
     return {"mean": float(err.mean()), "median": float(err.median()), "max": float(err.max()), "found": int(ok.sum()),
             "held_out": len(held), "coverage": corr.coverage, "seconds": dt, "jaw_contour_mean": part(contour),

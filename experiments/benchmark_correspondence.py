@@ -1,6 +1,7 @@
 """Ground-truth benchmark of dense correspondence on simulated SFM scans, and the real pair.
 
     python experiments/benchmark_correspondence.py [--scans 40] [--resolution 512] [--skip-real] [--skip-speed]
+        [--skip-sfm] [--device cuda]
 
 Scans: SFM faces (subdivided twice, ~54k vertices) scanned by the Cyberware-style simulator
 (range noise 0.1 mm, holes, spikes, floating pieces, a random similarity, 1 mm landmark
@@ -78,10 +79,10 @@ def real_pair(d):
               f"the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}")
 
 
-def speed(d):
+def speed(d, device="cpu"):
     """The paper's method and the refined one on a ~600,000-vertex scan (files not counted),
     against the 54k-vertex subdivided SFM reference and a ~40k-vertex cleaned scan as reference
-    (the size the issue states)."""
+    (the size the issue states); on ``device`` (e.g. ``cuda``)."""
     sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
     sub, reference, ref_lm = sfm_reference(sfm, levels=2)
     r = simulate_scan(reference, sfm.control_landmarks(reference.vertices), n_angles=330, n_heights=330, seed=1)
@@ -89,16 +90,20 @@ def speed(d):
     face = sub(sfm.sample(1, seed=5)[0])
     s = simulate_scan(Mesh(face, sub.faces), sfm.control_landmarks(face), n_angles=1260, n_heights=1260,
                       seed=5, **BENCHMARK_SCAN)
-    for ref_name, ref_mesh, lm in (("subdivided SFM face", reference, ref_lm),
-                                   ("cleaned 330x330 scan", rc.mesh, rc.landmarks.points)):
-        print(f"speed: scan {s.mesh.num_vertices:,} vertices, reference ({ref_name}) {ref_mesh.num_vertices:,} "
-              f"vertices ({torch.get_num_threads()} threads)")
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    scan_mesh, scan_lm = s.mesh.to(device), s.landmarks.points.to(device)
+    for ref_name, ref_mesh, lm in (("subdivided SFM face", reference.to(device), ref_lm.to(device)),
+                                   ("cleaned 330x330 scan", rc.mesh.to(device), rc.landmarks.points.to(device))):
+        print(f"speed ({device}): scan {s.mesh.num_vertices:,} vertices, reference ({ref_name}) "
+              f"{ref_mesh.num_vertices:,} vertices ({torch.get_num_threads()} CPU threads)")
         prepared = prepare_reference(ref_mesh.vertices, ref_mesh.faces, lm, RefineConfig())
         for name, kw in METHODS.items():
             extra = {"prepared": prepared} if "refine" in kw else {}
-            correspond(ref_mesh, lm, s.mesh, s.landmarks, **kw, **extra)                 # warm-up
+            correspond(ref_mesh, lm, scan_mesh, scan_lm, **kw, **extra)                  # warm-up
+            sync()
             t = time.perf_counter()
-            c = correspond(ref_mesh, lm, s.mesh, s.landmarks, **kw, **extra)
+            c = correspond(ref_mesh, lm, scan_mesh, scan_lm, **kw, **extra)
+            sync()
             dt = time.perf_counter() - t
             tim = ", ".join(f"{k} {v:.2f}" for k, v in c.diagnostics["timings"].items())
             print(f"  {name:<32} {dt:.2f} s  ({tim})")
@@ -121,6 +126,7 @@ def main():
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-sfm", action="store_true")
+    ap.add_argument("--device", default="cpu", help="device of the speed part (e.g. cuda)")
     a = ap.parse_args()
     d = require_data()
     torch.manual_seed(0)
@@ -129,7 +135,7 @@ def main():
     if not a.skip_real:
         real_pair(d)
     if not a.skip_speed:
-        speed(d)
+        speed(d, a.device)
 
 
 if __name__ == "__main__":

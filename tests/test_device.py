@@ -1,0 +1,96 @@
+"""The accelerator path against the CPU path (run where CUDA is available).
+
+On CUDA the geometry takes other backends (blocked exact search instead of the k-d tree,
+the site search instead of libigl's AABB tree); these tests check that the results agree with
+the CPU's. Without a GPU they are skipped; ``TORCHMORPH_TEST_DEVICE=cpu`` runs them on the CPU
+(which checks the tests themselves).
+"""
+import os
+
+import pytest
+import torch
+
+from torchmorph import Mesh
+from torchmorph.align import coarse_align, fit_tps, procrustes
+from torchmorph.correspond import correspond, nearest_neighbors
+from torchmorph.data import procedural_faces
+from torchmorph.fit import fit_scans
+from torchmorph.model import fit_pca
+from torchmorph.ops import SurfaceIndex
+
+from conftest import random_rotation
+
+DEVICE = os.environ.get("TORCHMORPH_TEST_DEVICE") or ("cuda" if torch.cuda.is_available() else None)
+pytestmark = pytest.mark.skipif(DEVICE is None, reason="no CUDA device (TORCHMORPH_TEST_DEVICE=cpu runs these "
+                                                        "checks on the CPU)")
+
+
+@pytest.fixture(scope="module")
+def faces():
+    return procedural_faces(6, seed=7, resolution=48, dtype=torch.float64)
+
+
+def test_nearest_neighbors_on_device_equal_cpu(gen):
+    q = torch.randn(2, 3000, 3, generator=gen, dtype=torch.float64)
+    p = torch.randn(2, 5000, 3, generator=gen, dtype=torch.float64)
+    ql, pl = torch.tensor([3000, 1200]), torch.tensor([5000, 4000])
+    cpu = nearest_neighbors(q, p, query_lengths=ql, point_lengths=pl)
+    dev = nearest_neighbors(q.to(DEVICE), p.to(DEVICE), query_lengths=ql.to(DEVICE), point_lengths=pl.to(DEVICE))
+    assert dev.indices.device.type == torch.device(DEVICE).type
+    assert torch.equal(dev.indices.cpu(), cpu.indices)
+    assert torch.allclose(dev.distances.cpu(), cpu.distances, atol=1e-12)
+
+
+def test_closest_points_on_device_equal_cpu(faces, gen):
+    m = faces.mesh(0)
+    q = m.vertices[torch.randperm(m.num_vertices, generator=gen)[:1500]] + \
+        torch.randn(1500, 3, generator=gen, dtype=torch.float64)            # mm, off the surface
+    cpu = SurfaceIndex(m.vertices, m.faces).query(q)
+    dev = SurfaceIndex(m.vertices.to(DEVICE), m.faces.to(DEVICE)).query(q.to(DEVICE))
+    assert torch.allclose(dev.distances.cpu(), cpu.distances, atol=1e-10)
+    assert torch.allclose(dev.points.cpu(), cpu.points, atol=1e-9)
+    assert torch.equal(dev.on_boundary.cpu(), cpu.on_boundary)
+
+
+def test_procrustes_and_tps_on_device_equal_cpu(faces, gen):
+    lm = faces.landmarks(0).points
+    R = random_rotation(1, gen)[0]
+    y = 1.3 * lm @ R.T + 0.2
+    T_cpu, T_dev = procrustes(lm, y), procrustes(lm.to(DEVICE), y.to(DEVICE))
+    assert torch.allclose(T_dev.rotation.cpu(), T_cpu.rotation, atol=1e-12)
+    warp = fit_tps(lm[None], faces.landmarks(1).points[None])
+    warp_dev = fit_tps(lm[None].to(DEVICE), faces.landmarks(1).points[None].to(DEVICE))
+    x = faces.mesh(0).vertices[None]
+    assert torch.allclose(warp_dev(x.to(DEVICE)).cpu(), warp(x), atol=1e-9)
+
+
+@pytest.mark.parametrize("kw", [dict(target="vertex", localize="inverse_tps"), dict(target="surface"),
+                                dict(refine="tps")])
+def test_correspond_on_device_agrees_with_cpu(faces, kw):
+    ref, lm, scan, slm = faces.mesh(0), faces.landmarks(0), faces.mesh(1), faces.landmarks(1)
+    cpu = correspond(ref, lm, scan, slm, **kw)
+    dev = correspond(ref.to(DEVICE), lm.points.to(DEVICE), scan.to(DEVICE), slm.points.to(DEVICE), **kw)
+    assert dev.points.device.type == torch.device(DEVICE).type
+    both = cpu.valid & dev.valid.cpu()
+    assert float(both.float().mean()) > 0.99 * float(cpu.valid.float().mean())
+    size = float((ref.vertices.max(0).values - ref.vertices.min(0).values).norm())
+    # the refinement pairs approximately (another backend may pick another near-equal point)
+    tol = 1e-3 * size if "refine" in kw else 1e-9
+    assert float((dev.points.cpu() - cpu.points)[both].norm(dim=-1).mean()) < tol
+
+
+def test_fit_scans_and_coarse_align_on_device_agree_with_cpu(faces):
+    shapes = torch.stack([faces.mesh(i).vertices for i in range(1, 6)])
+    model = fit_pca(shapes, faces.mesh(0).faces, n_components=3, align="gpa")
+    scan = faces.mesh(0)
+    lm_ids = torch.tensor([0, 50, 400, 900, 1500])
+    lm = scan.vertices[lm_ids]
+    cpu = fit_scans(model, [scan], [lm], [lm_ids], noise_std=0.01, max_iter=5)[0]
+    dev = fit_scans(model.to(DEVICE), [scan.to(DEVICE)], [lm.to(DEVICE)], [lm_ids.to(DEVICE)], noise_std=0.01,
+                    max_iter=5)[0]
+    assert dev.reconstruction.device.type == torch.device(DEVICE).type
+    assert float((dev.reconstruction.cpu() - cpu.reconstruction).norm(dim=-1).max()) < 1e-3 * float(
+        (scan.vertices.max(0).values - scan.vertices.min(0).values).norm())
+    T = coarse_align(model.mean.to(DEVICE), scan.vertices.to(DEVICE))
+    Tc = coarse_align(model.mean, scan.vertices)
+    assert torch.allclose(T.rotation.cpu(), Tc.rotation, atol=1e-6)

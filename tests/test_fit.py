@@ -8,6 +8,7 @@ from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFini
 from torchmorph.evaluate.reconstruction import cut_scan, observed_vertices, split_errors
 from torchmorph.fit import coefficient_posterior, fit_points, fit_scan, fit_scans
 from torchmorph.io import load_sfm_model
+from torchmorph.ops import SurfaceIndex
 
 from conftest import random_rotation
 
@@ -189,9 +190,10 @@ def test_split_errors_surface_distance_ignores_sliding():
     T = SimilarityTransform(torch.tensor([2.0], dtype=torch.float64), torch.eye(3, dtype=torch.float64)[None],
                             torch.zeros(1, 3, dtype=torch.float64))
     slid = truth + torch.tensor([0.3, 0.4, 0.0], dtype=torch.float64)
-    e = split_errors(slid, truth, inner, T, faces)
+    surface = SurfaceIndex(truth, faces)
+    e = split_errors(slid, truth, inner, T, surface)
     assert abs(e["observed_mean"] - 0.25) < 1e-9 and e["observed_surface_mean"] < 1e-9
     lifted = truth + torch.tensor([0.0, 0.0, 0.6], dtype=torch.float64)
-    e = split_errors(lifted, truth, inner, T, faces)
+    e = split_errors(lifted, truth, inner, T, surface)
     assert abs(e["observed_surface_mean"] - 0.3) < 1e-9 and abs(e["missing_surface_mean"] - 0.3) < 1e-9
     assert "observed_surface_mean" not in split_errors(lifted, truth, inner, T)

@@ -174,6 +174,7 @@ def _partial(run: Run, progress: bool) -> dict:
     from .fit import fit_scan
     from .io import load_model, save_model
     from .model import fit_pca
+    from .ops import SurfaceIndex
     from .workflow import model_from_correspondences
 
     c, seed = run.cfg.partial, run.cfg.seed
@@ -251,17 +252,18 @@ def _partial(run: Run, progress: bool) -> dict:
             lm_ok = (lm_ids >= 0) & observed_vertices(lm.double(), part, 2 * case.spacing)
             row = {"scan_vertices": part.num_vertices, "missing_fraction": info["missing_fraction"],
                    "observed_model_vertices": float(observed.float().mean())}
+            truth_surface = SurfaceIndex(truth, models["pipeline"].faces)   # both models share the topology
             for name, model in models.items():
                 t = time.perf_counter()
                 r = fit_scan(model, part, lm[lm_ok], lm_ids[lm_ok], noise_std=c.noise_std, max_iter=c.max_iter,
                              seed=seed + i)
                 row[f"{name}_seconds"] = time.perf_counter() - t
                 row[f"{name}_iterations"] = len(r.history)
-                for k, v in split_errors(r.reconstruction, truth, observed, T, model.faces).items():
+                for k, v in split_errors(r.reconstruction, truth, observed, T, truth_surface).items():
                     row[f"{name}_fit_{k}"] = v
                 for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], c.noise_std)),
                                 ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
-                    for k, v in split_errors(x, truth, observed, T, model.faces).items():
+                    for k, v in split_errors(x, truth, observed, T, truth_surface).items():
                         row[f"{name}_{base}_{k}"] = v
             rows.append(row)
         return {"rows": rows}
@@ -316,7 +318,7 @@ def _partial_james(run: Run) -> dict:
     and by the distance of the reconstructed cut-away half to the real (uncut) surface."""
     from .clean import clean_mesh
     from .data import IBUG_CONTROL_23
-    from .evaluate.reconstruction import cut_scan
+    from .evaluate.reconstruction import cut_scan, posed_mean
     from .fit import fit_scan
     from .io import load_landmarks, load_mesh
     from .ops import SurfaceIndex
@@ -348,8 +350,7 @@ def _partial_james(run: Run) -> dict:
         fits[name] = fit_scan(model, scan, lj[lm_rows], lm_ids, noise_std=c.james_noise_std, max_iter=c.max_iter)
         out[f"{name}_seconds"] = time.perf_counter() - t
     out["seconds"] = out["cut_seconds"]
-    mean_posed = procrustes(model.mean[ids_fit].double()[None], lj[fit_ctrl].double()[None]).apply(
-        model.mean.double()[None])[0]
+    mean_posed = posed_mean(model, ids_fit, lj[fit_ctrl])
     # the cut-away half of the face: model vertices on the subject's left, where the complete
     # fit lies on the real surface (not beyond the scan, e.g. under the chin)
     rec_c = fits["complete"].reconstruction

@@ -103,16 +103,17 @@ class PreparedReference:
     size: float
     nodes: Tensor
     samples: Tensor
+    vertex_boundary: Tensor
 
 
 def prepare_reference(vertices: Tensor, faces: Tensor, landmarks: Tensor, config: RefineConfig) -> PreparedReference:
-    """Normals, size, TPS nodes and forward samples of the reference, computed once."""
+    """Normals, size, TPS nodes, forward samples and boundary vertices of the reference, computed once."""
     size = float((vertices.max(0).values - vertices.min(0).values).norm())
     g = torch.Generator().manual_seed(config.seed)
     nodes = farthest_point_sampling(vertices.detach(), config.num_nodes)
     samples = torch.randperm(vertices.shape[0], generator=g)[: config.num_samples].to(vertices.device)
     return PreparedReference(vertices, faces, landmarks, compute_vertex_normals(vertices, faces), size,
-                             vertices[nodes], samples)
+                             vertices[nodes], samples, boundary_edges(faces, vertices.shape[0])[1])
 
 
 def _angle_ok(n1: Tensor, n2: Tensor, max_deg: float) -> Tensor:
@@ -147,7 +148,6 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
     n_it = max(cfg.iterations, 1)
     lam_w = cfg.landmark_weight
     deform, history = initial, []
-    _, ref_vb = boundary_edges(ref.faces, ref.vertices.shape[0])
     for it in range(cfg.iterations):
         lam = lo * (hi / lo) ** (it / max(n_it - 1, 1))
         D = deform(ref.vertices[None])[0]                              # deformed reference (N_ref, 3)
@@ -165,7 +165,7 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
             # 40-scan benchmark: 1.883 against 1.881 mm mean)
             nn = nearest_neighbors(s_pts, D)
             v, d_b = nn.indices, nn.distances
-            okb = (d_b < max_d) & ~ref_vb[v] & _angle_ok(Dn[v], s_nrm, cfg.max_normal_angle)
+            okb = (d_b < max_d) & ~ref.vertex_boundary[v] & _angle_ok(Dn[v], s_nrm, cfg.max_normal_angle)
             ub, d_ok = ref.vertices[v[okb]], d_b[okb]
             src.append(ub)
             dst.append(s_pts[okb])

@@ -90,18 +90,20 @@ def posed_mean(model, vertex_ids: Tensor, points: Tensor) -> Tensor:
 
 
 def split_errors(reconstruction: Tensor, truth: Tensor, observed: Tensor, transform: SimilarityTransform,
-                 faces: Optional[Tensor] = None) -> dict:
+                 truth_surface: Optional[SurfaceIndex] = None) -> dict:
     """Mean and 95th percentile error (source units) on the observed and the missing vertices.
 
     ``{part}_mean`` / ``{part}_p95``: distance of each reconstructed vertex to its own true
-    position (sensitive to sliding along the surface). With ``faces``, also
-    ``{part}_surface_mean``: distance of each reconstructed vertex to the true surface (the
-    shape alone, whatever the vertex's place on it).
+    position (sensitive to sliding along the surface). With ``truth_surface`` (a
+    :class:`SurfaceIndex` of the true shape, built once for all the reconstructions of one
+    face), also ``{part}_surface_mean``: distance of each reconstructed vertex to the true
+    surface (the shape alone, whatever the vertex's place on it).
     """
     e = (reconstruction.double() - truth.double()).norm(dim=-1) / float(transform.scale[0])
     d = None
-    if faces is not None:
-        d = SurfaceIndex(truth.double(), faces).query(reconstruction.double()).distances / float(transform.scale[0])
+    if truth_surface is not None:
+        d = truth_surface.query(reconstruction.to(truth_surface.vertices.dtype)).distances.double() \
+            / float(transform.scale[0])
     out = {}
     for name, m in (("observed", observed), ("missing", ~observed)):
         v = e[m]

@@ -1,10 +1,11 @@
 """Fitting a shape model to a new (possibly partial) scan whose correspondence is unknown.
 
-Alternates (1) closest points from every (sampled) scan point to the current model surface,
-so a partial scan constrains only what it covers; (2) a similarity update of the pose; (3)
-the model posterior given those points, through their barycentric coordinates on the model's
-triangles. Matches farther than ``outlier_threshold``, on the model's boundary, or with
-incompatible normals are rejected.
+The pose starts from the landmarks (or, without them, from :func:`~torchmorph.align.coarse_align`).
+Each iteration pairs every sampled scan point with its closest point on the current model
+surface, so a partial scan constrains only what it covers, rejects matches farther than
+``outlier_threshold``, on the model's boundary or with incompatible normals, and takes one
+joint Gauss-Newton step of the similarity pose and the coefficients on the point-to-plane
+residuals, under the coefficients' Gaussian prior.
 """
 from __future__ import annotations
 
@@ -33,8 +34,9 @@ class FitResult:
         transform: model -> scan similarity.
         reconstruction: ``(N, 3)`` the fitted model shape in scan coordinates.
         reconstruction_stddev: ``(N,)`` posterior standard deviation per vertex (scan units).
-        converged: whether the coefficient change fell below the tolerance.
-        history: per iteration: matches used, mean match distance, coefficient change.
+        converged: whether an iteration stopped lowering the residual before ``max_iter``.
+        history: per iteration: matches used, RMS point-to-plane residual (model units), mean
+            match distance, and ``max_step`` (how far the step moved any model point).
     """
 
     coefficients: Tensor
@@ -73,7 +75,11 @@ def coefficient_posterior(model: PCAModel, vertex_weights: Tensor, vertex_ids: T
     return Sigma @ b, 0.5 * (Sigma + Sigma.T)
 
 
-def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids) -> SimilarityTransform:
+def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, used: Tensor,
+                  scan_normals: Optional[Tensor], mean_normals) -> SimilarityTransform:
+    """Model -> scan pose from the landmarks, else from :func:`coarse_align` of the scan's
+    vertices in faces ``used`` (with ``scan_normals`` of all vertices, and ``mean_normals()``
+    of the model's mean)."""
     dt = model.mean.dtype
     if landmarks is not None:
         if model_landmark_ids is None:
@@ -90,11 +96,10 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids) ->
         check_spread(pts, "scan landmarks")
         return procrustes(model.mean[ids][None], pts.to(dt)[None])
     # no landmarks: trimmed similarity ICP from the 24 principal-axis starts, scan -> model mean
-    used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else torch.arange(scan.num_vertices)
-    v = scan.vertices.to(torch.float64)
-    vn = compute_vertex_normals(v, scan.faces)[used] if scan.num_faces else None
-    mn = compute_vertex_normals(model.mean.to(torch.float64), model.faces) if vn is not None else None
-    return coarse_align(model.mean, v[used], template_normals=mn, data_normals=vn).to(dt)
+    v = scan.vertices.to(torch.float64)[used]
+    if scan_normals is None:
+        return coarse_align(model.mean, v).to(dt)
+    return coarse_align(model.mean, v, template_normals=mean_normals(), data_normals=scan_normals[used]).to(dt)
 
 
 #: Scan points sampled per iteration. Measured on simulated 100k-vertex SFM scans against a
@@ -320,7 +325,7 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         covariance with the pose marginalised.
 
     Raises:
-        MeshError: empty scan, model without faces, or too few matches;
+        MeshError: model without faces, or too few matches;
         LandmarkError: landmark count mismatch.
     """
     return fit_scans(model, [scan], None if landmarks is None else [landmarks], [model_landmark_ids],
@@ -366,8 +371,9 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         a list of :class:`FitResult`, one per scan.
 
     Raises:
-        MeshError: a model without faces, an empty scan or too few matches (naming the scan);
-        LandmarkError: landmark count mismatch (naming the scan).
+        MeshError: a model without faces, or too few matches (naming the scan);
+        LandmarkError: landmark count mismatch (naming the scan); DegenerateError: coincident
+        or collinear landmarks (naming the scan); ValueError: ``max_iter < 1``.
     """
     if model.faces.numel() == 0:
         raise MeshError("fit_scan needs a model with faces (closest points on its surface)")
@@ -386,22 +392,29 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
     run = dict(outlier_threshold=outlier_threshold, cos_max=math.cos(math.radians(max_normal_angle)),
                point_weight=point_weight, landmark_weight=landmark_weight)
     name = (lambda i: "") if len(scans) == 1 else (lambda i: f"scan {i}: ")  # noqa: E731
+    mean_normals_cache = []
+
+    def mean_normals():                                    # the model mean's normals, once if needed
+        if not mean_normals_cache:
+            mean_normals_cache.append(compute_vertex_normals(model.mean.to(f64), model.faces))
+        return mean_normals_cache[0]
+
     probs = []
     for i, scan in enumerate(scans):
         lm_i = None if landmarks is None else landmarks[i]
         ids_i = model_landmark_ids[i] if per_scan_ids else model_landmark_ids
-        try:
-            if scan.num_vertices == 0:
-                raise MeshError("empty scan")
-            T = _initial_pose(model, scan, lm_i, ids_i).to(f64)
+        # the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
+        used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else \
+            torch.arange(scan.num_vertices, device=scan.vertices.device)
+        normals = compute_vertex_normals(scan.vertices.to(f64), scan.faces) if scan.num_faces else None
+        try:                                           # (a Mesh always has vertices: it checks)
+            T = _initial_pose(model, scan, lm_i, ids_i, used, normals, mean_normals).to(f64)
         except (MeshError, LandmarkError, NonFiniteError, DegenerateError) as e:
             raise type(e)(f"{name(i)}{e}") from e
         g = torch.Generator().manual_seed(seed + i)
-        # sample the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
-        cand = torch.unique(scan.faces.reshape(-1)).cpu() if scan.num_faces else torch.arange(scan.num_vertices)
-        sel = cand[torch.randperm(cand.numel(), generator=g)[:num_samples]].to(scan.vertices.device)
+        sel = used.cpu()[torch.randperm(used.numel(), generator=g)[:num_samples]].to(scan.vertices.device)
         S = scan.vertices.to(f64)[sel].to(dev)
-        Sn = compute_vertex_normals(scan.vertices.to(f64), scan.faces)[sel].to(dev) if scan.num_faces else None
+        Sn = normals[sel].to(dev) if normals is not None else None
         lm = None
         if lm_i is not None:
             lm = (_landmark_ids(model, ids_i), (lm_i.points if isinstance(lm_i, Landmarks) else lm_i).to(f64).to(dev))

@@ -1,7 +1,7 @@
 """Ground-truth benchmark of dense correspondence on simulated SFM scans, and the real pair.
 
     python experiments/benchmark_correspondence.py [--scans 40] [--resolution 512] [--skip-real] [--skip-speed]
-        [--skip-sfm] [--device cuda]
+        [--skip-sfm] [--device cuda] [--trimesh]
 
 Scans: SFM faces (subdivided twice, ~54k vertices) scanned by the Cyberware-style simulator
 (range noise 0.1 mm, holes, spikes, floating pieces, a random similarity, 1 mm landmark
@@ -13,18 +13,22 @@ accepts: accepted where the true point is not on the scan (a hole or beyond the 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import time
 
 import torch
+import trimesh
 
 from _common import require_data
 from torchmorph import Mesh
+from torchmorph.align import procrustes
 from torchmorph.clean import clean_mesh
 from torchmorph.correspond import RefineConfig, correspond, nearest_neighbors, prepare_reference
 from torchmorph.data import IBUG_CONTROL_23, load_sfm, simulate_scan
 from torchmorph.evaluate.correspondence import (BENCHMARK_SCAN, HEADER, format_row, held_out_landmark_error,
-                                                 make_case, score, sfm_reference, summarize)
+                                                 make_case, score, score_held_out, sfm_reference, summarize)
 from torchmorph.io import load_landmarks, load_mesh
+from torchmorph.ops import SurfaceIndex
 
 METHODS = {
     "paper (vertex, inverse TPS)": dict(target="vertex", localize="inverse_tps"),
@@ -63,8 +67,9 @@ def sfm_benchmark(d, n_scans, resolution):
     print(f"refined / paper mean error: {means[names[2]] / means[names[0]]:.3f}")
 
 
-def real_pair(d):
-    """Template (reference, ~micrometres) onto james (mm) with 23 of the 68 landmarks."""
+def real_pair(d, with_trimesh=False):
+    """Template (reference, ~micrometres) onto james (mm) with 23 of the 68 landmarks; with
+    ``with_trimesh``, trimesh's ``nricp_sumner`` under the same protocol too (minutes)."""
     template = load_mesh(d / "menpo3d" / "template.ply")
     james = clean_mesh(load_mesh(d / "menpo3d" / "james.obj")).mesh
     lt = load_landmarks(d / "menpo3d" / "template_landmarks_ibug68.npy").points
@@ -77,6 +82,31 @@ def real_pair(d):
               f"max {r['max']:.2f} ({r['found']}/{r['held_out']} found), coverage {100 * r['coverage']:.1f}%, "
               f"{r['seconds']:.2f} s; jaw contour ({r['jaw_contour_found']}) {r['jaw_contour_mean']:.2f}, "
               f"the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}")
+    if with_trimesh:
+        trimesh_sumner(template, lt, james, lj)
+
+
+def trimesh_sumner(template, lt, james, lj):
+    """trimesh's ``nricp_sumner`` (default steps and threshold) on the real pair, scored as ours:
+    the template posed onto james by Procrustes of the 23 control landmarks, which it is also
+    given (as triangle + barycentric), the deformed template's vertices carry the held-out ones."""
+    if importlib.util.find_spec("rtree") is None:
+        print("  trimesh nricp_sumner: skipped, it needs the rtree package (pip install rtree)")
+        return
+    ctrl = torch.tensor(IBUG_CONTROL_23)
+    lt64, lj64 = lt.double(), lj.double()
+    pose = procrustes(lt64[ctrl][None], lj64[ctrl][None])
+    src = trimesh.Trimesh(pose.apply(template.vertices.double()[None])[0].numpy(), template.faces.numpy(), process=False)
+    tgt = trimesh.Trimesh(james.vertices.double().numpy(), james.faces.numpy(), process=False)
+    sp = SurfaceIndex(template.vertices.double(), template.faces).query(lt64[ctrl])
+    t = time.perf_counter()
+    deformed = trimesh.registration.nricp_sumner(src, tgt, (sp.face_index.numpy(), sp.barycentric.double().numpy()),
+                                                 lj64[ctrl].numpy())
+    dt = time.perf_counter() - t
+    r = score_held_out(template, lt, lj, IBUG_CONTROL_23, torch.as_tensor(deformed))
+    print(f"  {'trimesh nricp_sumner (same setup)':<32} held-out landmark error mean {r['mean']:.2f} mm, "
+          f"median {r['median']:.2f}, max {r['max']:.2f}, {dt:.0f} s; jaw contour ({r['jaw_contour_found']}) "
+          f"{r['jaw_contour_mean']:.2f}, the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}")
 
 
 def speed(d, device="cpu"):
@@ -127,13 +157,15 @@ def main():
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-sfm", action="store_true")
     ap.add_argument("--device", default="cpu", help="device of the speed part (e.g. cuda)")
+    ap.add_argument("--trimesh", action="store_true",
+                    help="also run trimesh's nricp_sumner on the real pair (about 7 minutes; needs rtree)")
     a = ap.parse_args()
     d = require_data()
     torch.manual_seed(0)
     if not a.skip_sfm:
         sfm_benchmark(d, a.scans, a.resolution)
     if not a.skip_real:
-        real_pair(d)
+        real_pair(d, a.trimesh)
     if not a.skip_speed:
         speed(d, a.device)
 

@@ -1,6 +1,6 @@
 """Where the remaining error of dense correspondence and of model fitting comes from.
 
-    python experiments/tangential_limits.py [--scans 5] [--faces 4]
+    python experiments/tangential_limits.py [--scans 5] [--reference-scans 10] [--faces 4]
 
 Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmark noise):
 
@@ -11,7 +11,12 @@ Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmar
 * how much the true deformation between two SFM faces stretches the surface (log area ratio
   of each reference triangle, its standard deviation) against the refined deformation.
 
-Part 2, fitting a model built from ground-truth correspondences (100 SFM faces, 60 components)
+Part 2, the reference: the same scans corresponded to references between the SFM mean and
+the benchmark's reference face (``mean + t (face - mean)``, t = 0, 0.5, 1, 1.5); for each, the
+error and its systematic part, the error vector averaged over the scans per reference vertex
+(a share of the mean squared error; with n scans, independent errors alone give about 1/n).
+
+Part 3, fitting a model built from ground-truth correspondences (100 SFM faces, 60 components)
 to complete 512 x 512 scans of held-out faces: fit_scan and the oracle posterior (known
 correspondences), each with its distance to the scan surface and its normal / tangential error.
 """
@@ -100,6 +105,31 @@ def correspondence_part(sfm, n_scans: int) -> None:
           f"refined deformation {np.mean(a_est):.3f}")
 
 
+def reference_part(sfm, n_scans: int) -> None:
+    sub, reference, _ = sfm_reference(sfm, levels=2)
+    N, mean_face, face = reference.num_vertices, sub(sfm.mean), reference.vertices
+    cases = [make_case(f, sub.faces, sfm.control_landmarks(f), 512, seed=10_000 + i)
+             for i, f in enumerate(sub(sfm.sample(1, seed=i)[0]) for i in range(n_scans))]
+    print(f"reference choice, {n_scans} scans (refined), errors in mm; systematic share: |mean error vector per "
+          f"vertex|^2 / mean |error|^2 (about {1 / n_scans:.2f} if the scans' errors were independent):")
+    for t in (0.0, 0.5, 1.0, 1.5):
+        ref = Mesh(mean_face + t * (face - mean_face), sub.faces)
+        lm = sfm.control_landmarks(ref.vertices).points
+        prep = prepare_reference(ref.vertices, ref.faces, lm, RefineConfig())
+        E = torch.full((n_scans, N, 3), float("nan"), dtype=torch.float64)      # error vectors, SFM frame
+        for i, c in enumerate(cases):
+            corr = correspond(ref, lm, c.scan, c.landmarks, refine="tps", prepared=prep)
+            T = c.transform.to(torch.float64)
+            truth = T.apply(c.face[:N].double()[None])[0]
+            m = corr.valid & (c.true_surface.query(truth.float()).distances.double() <= 0.5 * c.spacing)
+            E[i][m] = (T.inverse().apply(corr.points.double()[None])[0] - c.face[:N].double())[m]
+        seen = (~E[..., 0].isnan()).sum(0) >= max(2, n_scans // 2)
+        bias = E.nanmean(0)[seen].square().sum(-1).mean()
+        mse = E.square().sum(-1).nanmean(0)[seen].mean()
+        print(f"  t = {t:3.1f} ({float((ref.vertices - mean_face).norm(dim=-1).mean()):4.2f} mm from the mean): "
+              f"error mean {float(E.norm(dim=-1).nanmean()):.3f}, systematic share {float(bias / mse):.2f}")
+
+
 def fitting_part(sfm, n_faces: int) -> None:
     sub, _, _ = sfm_reference(sfm, levels=1)
     train = torch.stack([sub(sfm.sample(1, seed=1000 + j)[0]) for j in range(100)])
@@ -133,11 +163,13 @@ def fitting_part(sfm, n_faces: int) -> None:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--scans", type=int, default=5)
+    ap.add_argument("--reference-scans", type=int, default=10)
     ap.add_argument("--faces", type=int, default=4)
     a = ap.parse_args()
     sfm = load_sfm(require_data() / "sfm" / "sfm_shape_3448.npz")
     torch.manual_seed(0)
     correspondence_part(sfm, a.scans)
+    reference_part(sfm, a.reference_scans)
     fitting_part(sfm, a.faces)
 
 

@@ -9,6 +9,8 @@ from torchmorph.correspond import (RefineConfig, closest_point_on_mesh, correspo
                                    nearest_neighbors, select_reference)
 from torchmorph.data import procedural_faces
 from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
+from torchmorph.evaluate.correspondence import held_out_landmark_error, score_held_out
+from torchmorph.ops import SurfaceIndex
 
 from conftest import random_rotation
 
@@ -228,3 +230,22 @@ def test_correspond_batch_equals_single(face):
     batch = correspond_batch(ref, lm, scans, lms, refine="tps")
     single = correspond(ref, lm, scans[0], lms[0], refine="tps")
     assert torch.allclose(batch[0].points[batch[0].valid], single.points[single.valid])
+
+
+def test_held_out_landmark_scoring(face):
+    ref, lm = face.mesh(0), face.landmarks(0)
+    scan, scan_lm = _similar(ref, lm, seed=2)
+    L = lm.points.shape[0]
+    control = list(range(0, L, 2))
+    r = held_out_landmark_error(ref, lm.points, scan, scan_lm, control)     # the same face, moved: exact
+    assert r["held_out"] == L - len(control) and r["found"] == r["held_out"]
+    assert r["mean"] < 1e-6 and r["max"] < 1e-6
+    # a registration that lands every vertex 2 units off, scored against the true landmarks
+    off = torch.tensor([0.0, 2.0, 0.0], dtype=torch.float64)
+    s = score_held_out(ref, lm.points, lm.points, control, ref.vertices + off)
+    assert s["errors"] == pytest.approx([2.0] * s["held_out"], abs=1e-9)
+    # a held-out landmark whose triangle has an unfound vertex is not scored
+    sp = SurfaceIndex(ref.vertices, ref.faces).query(lm.points[1:2])
+    valid = torch.ones(ref.num_vertices, dtype=torch.bool)
+    valid[ref.faces[sp.face_index[0], 0]] = False
+    assert score_held_out(ref, lm.points, lm.points, control, ref.vertices, valid)["found"] == s["held_out"] - 1

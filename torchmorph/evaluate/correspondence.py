@@ -9,6 +9,7 @@ as a share of all accepted matches (``fa_accepted``) and of the uncovered vertic
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import torch
@@ -123,31 +124,45 @@ HEADER = (f"{'method':<32} {'mean':>7} {'median':>7} {'p90':>7} {'p99':>7} {'cov
 
 def held_out_landmark_error(reference: Mesh, reference_landmarks: Tensor, scan: Mesh, scan_landmarks: Tensor,
                             control, **correspond_kw) -> dict:
-    """Correspond with the ``control`` rows of the landmarks, score the other rows.
-
-    A held-out reference landmark is carried through its reference triangle: the barycentric
-    combination of its three vertices' correspondents; its error is the distance to the scan's
-    own landmark (scan units). ``jaw_contour_mean`` and ``other_mean`` split the held-out rows
-    into iBUG's jaw contour (rows 0-16 of 68: the face outline of the 2-D scheme) and the others.
-    """
+    """Correspond with the ``control`` rows of the landmarks, score the other rows
+    (:func:`score_held_out`); ``seconds`` is the time :func:`~torchmorph.correspond.correspond` took."""
     import time
 
     from ..correspond import correspond
 
-    L = reference_landmarks.shape[0]
     ctrl = torch.as_tensor(list(control))
-    held = torch.tensor([i for i in range(L) if i not in set(ctrl.tolist())])
     t = time.perf_counter()
     corr = correspond(reference, reference_landmarks[ctrl].float(), scan, scan_landmarks[ctrl].float(), **correspond_kw)
     dt = time.perf_counter() - t
+    out = score_held_out(reference, reference_landmarks, scan_landmarks, control, corr.points, corr.valid)
+    out.update(coverage=corr.coverage, seconds=dt)
+    return out
+
+
+def score_held_out(reference: Mesh, reference_landmarks: Tensor, scan_landmarks: Tensor, control,
+                   points: Tensor, valid: Optional[Tensor] = None) -> dict:
+    """Held-out landmark error of a registration of ``reference`` onto a scan.
+
+    ``points`` ``(N_ref, 3)``: where each reference vertex lands on the scan (scan coordinates;
+    a :class:`~torchmorph.correspond.Correspondence`'s points, or the deformed vertices of any
+    other registration), ``valid`` ``(N_ref,)`` which were found (default all). A held-out
+    reference landmark (a row not in ``control``) is carried through its reference triangle: the
+    barycentric combination of its three vertices' points; its error is the distance to the
+    scan's own landmark (scan units), scored where all three were found. ``jaw_contour_mean`` and
+    ``other_mean`` split the rows into iBUG's jaw contour (rows 0-16 of 68: the face outline of
+    the 2-D scheme) and the others.
+    """
+    L = reference_landmarks.shape[0]
+    ctrl = set(int(i) for i in control)
+    held = torch.tensor([i for i in range(L) if i not in ctrl])
     sp = SurfaceIndex(reference.vertices, reference.faces).query(reference_landmarks[held].to(reference.vertices.dtype))
     fv = reference.faces[sp.face_index]
-    ok = corr.valid[fv].all(1)
-    pred = (sp.barycentric[:, :, None].double() * corr.points[fv].double()).sum(1)
+    ok = torch.ones(len(held), dtype=torch.bool) if valid is None else valid[fv].all(1)
+    pred = (sp.barycentric[:, :, None].double() * points[fv].double()).sum(1)
     err = (pred - scan_landmarks[held].double())[ok].norm(dim=-1)
     # iBUG-68 rows 0-16 are the jaw contour (a 2-D silhouette convention), the others anatomical
     contour = ((held < 17) if L == 68 else torch.zeros(len(held), dtype=torch.bool))[ok]
     part = lambda m: float(err[m].mean()) if bool(m.any()) else float("nan")  # noqa: E731
     return {"mean": float(err.mean()), "median": float(err.median()), "max": float(err.max()), "found": int(ok.sum()),
-            "held_out": len(held), "coverage": corr.coverage, "seconds": dt, "jaw_contour_mean": part(contour),
-            "jaw_contour_found": int(contour.sum()), "other_mean": part(~contour)}
+            "held_out": len(held), "jaw_contour_mean": part(contour), "jaw_contour_found": int(contour.sum()),
+            "other_mean": part(~contour), "errors": err.tolist()}

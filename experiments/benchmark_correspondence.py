@@ -81,7 +81,8 @@ def real_pair(d, with_trimesh=False):
         print(f"  {name:<32} held-out landmark error mean {r['mean']:.2f} mm, median {r['median']:.2f}, "
               f"max {r['max']:.2f} ({r['found']}/{r['held_out']} found), coverage {100 * r['coverage']:.1f}%, "
               f"{r['seconds']:.2f} s; jaw contour ({r['jaw_contour_found']}) {r['jaw_contour_mean']:.2f}, "
-              f"the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}")
+              f"the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}; at the controls "
+              f"{r['control_mean']:.2f}, all 68 {r['all_mean']:.2f}")
     if with_trimesh:
         trimesh_sumner(template, lt, james, lj)
 
@@ -106,7 +107,8 @@ def trimesh_sumner(template, lt, james, lj):
     r = score_held_out(template, lt, lj, IBUG_CONTROL_23, torch.as_tensor(deformed))
     print(f"  {'trimesh nricp_sumner (same setup)':<32} held-out landmark error mean {r['mean']:.2f} mm, "
           f"median {r['median']:.2f}, max {r['max']:.2f}, {dt:.0f} s; jaw contour ({r['jaw_contour_found']}) "
-          f"{r['jaw_contour_mean']:.2f}, the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}")
+          f"{r['jaw_contour_mean']:.2f}, the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}; at the "
+          f"controls {r['control_mean']:.2f}, all 68 {r['all_mean']:.2f}")
 
 
 def speed(d, device="cpu"):

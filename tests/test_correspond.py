@@ -249,3 +249,10 @@ def test_held_out_landmark_scoring(face):
     valid = torch.ones(ref.num_vertices, dtype=torch.bool)
     valid[ref.faces[sp.face_index[0], 0]] = False
     assert score_held_out(ref, lm.points, lm.points, control, ref.vertices, valid)["found"] == s["held_out"] - 1
+    # control rows are scored apart, and all rows together: only the held-out landmarks moved
+    moved = lm.points.clone()
+    held = [i for i in range(L) if i not in control]
+    moved[held] += off
+    c = score_held_out(ref, lm.points, moved, control, ref.vertices)
+    assert c["control_mean"] < 1e-9 and c["mean"] == pytest.approx(2.0, abs=1e-9)
+    assert c["all_mean"] == pytest.approx(2.0 * len(held) / L, abs=1e-9)

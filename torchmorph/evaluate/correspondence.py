@@ -150,19 +150,24 @@ def score_held_out(reference: Mesh, reference_landmarks: Tensor, scan_landmarks:
     barycentric combination of its three vertices' points; its error is the distance to the
     scan's own landmark (scan units), scored where all three were found. ``jaw_contour_mean`` and
     ``other_mean`` split the rows into iBUG's jaw contour (rows 0-16 of 68: the face outline of
-    the 2-D scheme) and the others.
+    the 2-D scheme) and the others. ``control_mean`` and ``all_mean``: the same error at the
+    control rows and over every row (controls included).
     """
     L = reference_landmarks.shape[0]
-    ctrl = set(int(i) for i in control)
-    held = torch.tensor([i for i in range(L) if i not in ctrl])
-    sp = SurfaceIndex(reference.vertices, reference.faces).query(reference_landmarks[held].to(reference.vertices.dtype))
+    is_ctrl = torch.zeros(L, dtype=torch.bool)
+    is_ctrl[torch.as_tensor([int(i) for i in control], dtype=torch.int64)] = True
+    sp = SurfaceIndex(reference.vertices, reference.faces).query(reference_landmarks.to(reference.vertices.dtype))
     fv = reference.faces[sp.face_index]
-    ok = torch.ones(len(held), dtype=torch.bool) if valid is None else valid[fv].all(1)
+    ok = torch.ones(L, dtype=torch.bool) if valid is None else valid[fv].all(1).cpu()
     pred = (sp.barycentric[:, :, None].double() * points[fv].double()).sum(1)
-    err = (pred - scan_landmarks[held].double())[ok].norm(dim=-1)
+    every = (pred - scan_landmarks.double()).norm(dim=-1).cpu()
+    held = ~is_ctrl
+    err = every[held & ok]
     # iBUG-68 rows 0-16 are the jaw contour (a 2-D silhouette convention), the others anatomical
-    contour = ((held < 17) if L == 68 else torch.zeros(len(held), dtype=torch.bool))[ok]
-    part = lambda m: float(err[m].mean()) if bool(m.any()) else float("nan")  # noqa: E731
-    return {"mean": float(err.mean()), "median": float(err.median()), "max": float(err.max()), "found": int(ok.sum()),
-            "held_out": len(held), "jaw_contour_mean": part(contour), "jaw_contour_found": int(contour.sum()),
-            "other_mean": part(~contour), "errors": err.tolist()}
+    contour = ((torch.arange(L) < 17) if L == 68 else torch.zeros(L, dtype=torch.bool))[held & ok]
+    part = lambda x: float(x.mean()) if x.numel() else float("nan")  # noqa: E731
+    return {"mean": part(err), "median": float(err.median()) if err.numel() else float("nan"),
+            "max": float(err.max()) if err.numel() else float("nan"), "found": int(err.numel()),
+            "held_out": int(held.sum()), "jaw_contour_mean": part(err[contour]), "jaw_contour_found": int(contour.sum()),
+            "other_mean": part(err[~contour]), "errors": err.tolist(), "control_mean": part(every[is_ctrl & ok]),
+            "all_mean": part(every[ok])}

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import time
+from types import SimpleNamespace
 
 import torch
 import trimesh
@@ -24,6 +25,7 @@ from torchmorph import Mesh
 from torchmorph.align import procrustes
 from torchmorph.clean import clean_mesh
 from torchmorph.correspond import RefineConfig, correspond, nearest_neighbors, prepare_reference
+from torchmorph.correspond.dense import DEFAULT_RELATIVE_THRESHOLD
 from torchmorph.data import IBUG_CONTROL_23, load_sfm, simulate_scan
 from torchmorph.evaluate.correspondence import (BENCHMARK_SCAN, HEADER, format_row, held_out_landmark_error,
                                                  make_case, score, score_held_out, sfm_reference, summarize)
@@ -37,7 +39,7 @@ METHODS = {
 }
 
 
-def sfm_benchmark(d, n_scans, resolution):
+def sfm_benchmark(d, n_scans, resolution, with_trimesh=False):
     sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
     sub, reference, ref_lm = sfm_reference(sfm, levels=2)
     print(f"reference: SFM face, {reference.num_vertices:,} vertices; {n_scans} scans at {resolution} x {resolution}")
@@ -65,6 +67,8 @@ def sfm_benchmark(d, n_scans, resolution):
         means[name] = s["mean"]
     names = list(METHODS)
     print(f"refined / paper mean error: {means[names[2]] / means[names[0]]:.3f}")
+    if with_trimesh:
+        sumner_on_first_scan(reference, ref_lm, cases[0], prepared)
 
 
 def real_pair(d, with_trimesh=False):
@@ -87,28 +91,62 @@ def real_pair(d, with_trimesh=False):
         trimesh_sumner(template, lt, james, lj)
 
 
-def trimesh_sumner(template, lt, james, lj):
-    """trimesh's ``nricp_sumner`` (default steps and threshold) on the real pair, scored as ours:
-    the template posed onto james by Procrustes of the 23 control landmarks, which it is also
-    given (as triangle + barycentric), the deformed template's vertices carry the held-out ones."""
+def have_rtree() -> bool:
     if importlib.util.find_spec("rtree") is None:
         print("  trimesh nricp_sumner: skipped, it needs the rtree package (pip install rtree)")
-        return
-    ctrl = torch.tensor(IBUG_CONTROL_23)
-    lt64, lj64 = lt.double(), lj.double()
-    pose = procrustes(lt64[ctrl][None], lj64[ctrl][None])
-    src = trimesh.Trimesh(pose.apply(template.vertices.double()[None])[0].numpy(), template.faces.numpy(), process=False)
-    tgt = trimesh.Trimesh(james.vertices.double().numpy(), james.faces.numpy(), process=False)
-    sp = SurfaceIndex(template.vertices.double(), template.faces).query(lt64[ctrl])
+        return False
+    return True
+
+
+def nricp_sumner(reference, reference_landmarks, scan, scan_landmarks):
+    """trimesh's ``nricp_sumner`` (default steps and threshold) of ``reference`` onto ``scan``:
+    the reference posed by Procrustes of the landmarks, which it is also given (as triangle +
+    barycentric). Returns the deformed reference vertices (scan coordinates), the seconds taken
+    and the pose (reference -> scan similarity)."""
+    rl, sl = reference_landmarks.double(), scan_landmarks.double()
+    pose = procrustes(rl[None], sl[None])
+    src = trimesh.Trimesh(pose.apply(reference.vertices.double()[None])[0].numpy(), reference.faces.numpy(),
+                          process=False)
+    tgt = trimesh.Trimesh(scan.vertices.double().numpy(), scan.faces.numpy(), process=False)
+    sp = SurfaceIndex(reference.vertices.double(), reference.faces).query(rl)
     t = time.perf_counter()
     deformed = trimesh.registration.nricp_sumner(src, tgt, (sp.face_index.numpy(), sp.barycentric.double().numpy()),
-                                                 lj64[ctrl].numpy())
-    dt = time.perf_counter() - t
-    r = score_held_out(template, lt, lj, IBUG_CONTROL_23, torch.as_tensor(deformed))
+                                                 sl.numpy())
+    return torch.as_tensor(deformed), time.perf_counter() - t, pose
+
+
+def trimesh_sumner(template, lt, james, lj):
+    """nricp_sumner on the real pair, scored as ours (the deformed template's vertices carry the
+    held-out landmarks)."""
+    if not have_rtree():
+        return
+    ctrl = torch.tensor(IBUG_CONTROL_23)
+    deformed, dt, _ = nricp_sumner(template, lt[ctrl], james, lj[ctrl])
+    r = score_held_out(template, lt, lj, IBUG_CONTROL_23, deformed)
     print(f"  {'trimesh nricp_sumner (same setup)':<32} held-out landmark error mean {r['mean']:.2f} mm, "
           f"median {r['median']:.2f}, max {r['max']:.2f}, {dt:.0f} s; jaw contour ({r['jaw_contour_found']}) "
           f"{r['jaw_contour_mean']:.2f}, the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}; at the "
           f"controls {r['control_mean']:.2f}, all 68 {r['all_mean']:.2f}")
+
+
+def sumner_on_first_scan(reference, ref_lm, case, prepared):
+    """nricp_sumner and the refined method on the benchmark's first scan; sumner's deformed
+    vertices are localised and rejected as the refined method's are (closest scan point within
+    the default threshold, not on the scan's boundary unless on the reference's)."""
+    if not have_rtree():
+        return
+    deformed, dt, pose = nricp_sumner(reference, ref_lm, case.scan, case.landmarks.points)
+    sp = SurfaceIndex(case.scan.vertices.double(), case.scan.faces).query(deformed)
+    size = float((reference.vertices.max(0).values - reference.vertices.min(0).values).norm())
+    thr = DEFAULT_RELATIVE_THRESHOLD * size * float(pose.scale[0])            # in scan units
+    valid = (sp.distances <= thr) & ~(sp.on_boundary & ~prepared.vertex_boundary)
+    t = time.perf_counter()
+    ours = correspond(reference, ref_lm, case.scan, case.landmarks, refine="tps", prepared=prepared)
+    t_ours = time.perf_counter() - t
+    print("the first scan alone:")
+    print(format_row("refined (dense TPS, default)", summarize([score(case, ours, reference.num_vertices)], [t_ours])))
+    print(format_row("trimesh nricp_sumner", summarize([score(case, SimpleNamespace(points=sp.points, valid=valid),
+                                                                reference.num_vertices)], [dt])))
 
 
 def speed(d, device="cpu"):
@@ -160,12 +198,13 @@ def main():
     ap.add_argument("--skip-sfm", action="store_true")
     ap.add_argument("--device", default="cpu", help="device of the speed part (e.g. cuda)")
     ap.add_argument("--trimesh", action="store_true",
-                    help="also run trimesh's nricp_sumner on the real pair (about 7 minutes; needs rtree)")
+                    help="also run trimesh's nricp_sumner on the first SFM scan and on the real pair "
+                         "(about 6 + 7 minutes; needs rtree)")
     a = ap.parse_args()
     d = require_data()
     torch.manual_seed(0)
     if not a.skip_sfm:
-        sfm_benchmark(d, a.scans, a.resolution)
+        sfm_benchmark(d, a.scans, a.resolution, a.trimesh)
     if not a.skip_real:
         real_pair(d, a.trimesh)
     if not a.skip_speed:

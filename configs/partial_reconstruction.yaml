@@ -13,7 +13,8 @@ partial:
   subdivision_levels: 1
   components: 60
   cuts: [complete, left_half, right_half, lower_face, blobs, frontal]
-  noise_std: 1.0
+  noise_std: 0.3            # fit_scan's and the oracle's, ground-truth model (see torchmorph/config.py)
+  pipeline_noise_std: 4.0   # the pipeline model's
   max_iter: 30
   james: true
   james_noise_std: 4.0

@@ -255,13 +255,14 @@ def _partial(run: Run, progress: bool) -> dict:
             truth_surface = SurfaceIndex(truth, models["pipeline"].faces)   # both models share the topology
             for name, model in models.items():
                 t = time.perf_counter()
-                r = fit_scan(model, part, lm[lm_ok], lm_ids[lm_ok], noise_std=c.noise_std, max_iter=c.max_iter,
+                noise = c.pipeline_noise_std if name == "pipeline" else c.noise_std
+                r = fit_scan(model, part, lm[lm_ok], lm_ids[lm_ok], noise_std=noise, max_iter=c.max_iter,
                              seed=seed + i)
                 row[f"{name}_seconds"] = time.perf_counter() - t
                 row[f"{name}_iterations"] = len(r.history)
                 for k, v in split_errors(r.reconstruction, truth, observed, T, truth_surface).items():
                     row[f"{name}_fit_{k}"] = v
-                for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], c.noise_std)),
+                for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], noise)),
                                 ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
                     for k, v in split_errors(x, truth, observed, T, truth_surface).items():
                         row[f"{name}_{base}_{k}"] = v

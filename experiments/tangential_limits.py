@@ -14,7 +14,9 @@ Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmar
 Part 2, the reference: the same scans corresponded to references between the SFM mean and
 the benchmark's reference face (``mean + t (face - mean)``, t = 0, 0.5, 1, 1.5); for each, the
 error and its systematic part, the error vector averaged over the scans per reference vertex
-(a share of the mean squared error; with n scans, independent errors alone give about 1/n).
+(a share of the mean squared error; with n scans, independent errors alone give about 1/n), and
+the scan-specific part: each scan's error vector minus the other scans' mean at that vertex (the
+common part is one reparameterisation of the reference, shared by every scan).
 
 Part 3, fitting a model built from ground-truth correspondences (100 SFM faces, 60 components)
 to complete 512 x 512 scans of held-out faces: fit_scan and the oracle posterior (known
@@ -123,11 +125,17 @@ def reference_part(sfm, n_scans: int) -> None:
             truth = T.apply(c.face[:N].double()[None])[0]
             m = corr.valid & (c.true_surface.query(truth.float()).distances.double() <= 0.5 * c.spacing)
             E[i][m] = (T.inverse().apply(corr.points.double()[None])[0] - c.face[:N].double())[m]
-        seen = (~E[..., 0].isnan()).sum(0) >= max(2, n_scans // 2)
+        found = ~E[..., 0].isnan()
+        seen = found.sum(0) >= max(2, n_scans // 2)
         bias = E.nanmean(0)[seen].square().sum(-1).mean()
         mse = E.square().sum(-1).nanmean(0)[seen].mean()
+        # the scan-specific part: each scan's error minus the other scans' mean error at that vertex
+        total, count = torch.nan_to_num(E).sum(0), found.sum(0)
+        own = [(E[i] - (total - torch.nan_to_num(E[i])) / (count - 1).clamp_min(1)[:, None])[found[i] & (count > 2)]
+               for i in range(n_scans)]
         print(f"  t = {t:3.1f} ({float((ref.vertices - mean_face).norm(dim=-1).mean()):4.2f} mm from the mean): "
-              f"error mean {float(E.norm(dim=-1).nanmean()):.3f}, systematic share {float(bias / mse):.2f}")
+              f"error mean {float(E.norm(dim=-1).nanmean()):.3f}, systematic share {float(bias / mse):.2f}, "
+              f"scan-specific part {float(torch.cat(own).norm(dim=-1).mean()):.3f}")
 
 
 def fitting_part(sfm, n_faces: int) -> None:

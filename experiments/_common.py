@@ -23,6 +23,19 @@ def require_data() -> Path:
     return d
 
 
+def truth_model(sfm, faces: int = 100, components: int = 60):
+    """``(subdivision, model)``: a PCA model of ``faces`` SFM faces at their true vertices (the
+    SFM topology subdivided once; seeds 1000 + j, which no test face uses), ``components`` modes."""
+    import torch
+
+    from torchmorph.evaluate.correspondence import sfm_reference
+    from torchmorph.model import fit_pca
+
+    sub, _, _ = sfm_reference(sfm, levels=1)
+    shapes = torch.stack([sub(sfm.sample(1, seed=1000 + j)[0]) for j in range(faces)])
+    return sub, fit_pca(shapes, sub.faces, n_components=components, align="gpa")
+
+
 def best_time(fn, repeat: int = 5, warmup: int = 1) -> float:
     """Best wall time of ``repeat`` calls, after ``warmup`` untimed ones."""
     for _ in range(warmup):

@@ -82,13 +82,17 @@ def real_pair(d, with_trimesh=False):
           f"23 control / 45 held-out landmarks")
     for name, kw in METHODS.items():
         r = held_out_landmark_error(template, lt, james, lj, IBUG_CONTROL_23, **kw)
-        print(f"  {name:<32} held-out landmark error mean {r['mean']:.2f} mm, median {r['median']:.2f}, "
-              f"max {r['max']:.2f} ({r['found']}/{r['held_out']} found), coverage {100 * r['coverage']:.1f}%, "
-              f"{r['seconds']:.2f} s; jaw contour ({r['jaw_contour_found']}) {r['jaw_contour_mean']:.2f}, "
-              f"the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}; at the controls "
-              f"{r['control_mean']:.2f}, all 68 {r['all_mean']:.2f}")
+        print_held_out(name, r, f"coverage {100 * r['coverage']:.1f}%, {r['seconds']:.2f} s")
     if with_trimesh:
         trimesh_sumner(template, lt, james, lj)
+
+
+def print_held_out(name: str, r: dict, extra: str) -> None:
+    """One line of the real pair: a :func:`score_held_out` result and ``extra`` (coverage, time)."""
+    print(f"  {name:<32} held-out landmark error mean {r['mean']:.2f} mm, median {r['median']:.2f}, "
+          f"max {r['max']:.2f} ({r['found']}/{r['held_out']} found), {extra}; jaw contour ({r['jaw_contour_found']}) "
+          f"{r['jaw_contour_mean']:.2f}, the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}; at the "
+          f"controls {r['control_mean']:.2f}, all 68 {r['all_mean']:.2f}")
 
 
 def have_rtree() -> bool:
@@ -122,11 +126,8 @@ def trimesh_sumner(template, lt, james, lj):
         return
     ctrl = torch.tensor(IBUG_CONTROL_23)
     deformed, dt, _ = nricp_sumner(template, lt[ctrl], james, lj[ctrl])
-    r = score_held_out(template, lt, lj, IBUG_CONTROL_23, deformed)
-    print(f"  {'trimesh nricp_sumner (same setup)':<32} held-out landmark error mean {r['mean']:.2f} mm, "
-          f"median {r['median']:.2f}, max {r['max']:.2f}, {dt:.0f} s; jaw contour ({r['jaw_contour_found']}) "
-          f"{r['jaw_contour_mean']:.2f}, the other {r['found'] - r['jaw_contour_found']} {r['other_mean']:.2f}; at the "
-          f"controls {r['control_mean']:.2f}, all 68 {r['all_mean']:.2f}")
+    print_held_out("trimesh nricp_sumner (same setup)", score_held_out(template, lt, lj, IBUG_CONTROL_23, deformed),
+                   f"{dt:.0f} s")
 
 
 def sumner_on_first_scan(reference, ref_lm, case, prepared):

@@ -15,15 +15,14 @@ import time
 import torch
 from scipy.spatial.transform import Rotation
 
-from _common import require_data
+from _common import require_data, truth_model
 from torchmorph import Mesh
 from torchmorph.align import SimilarityTransform
 from torchmorph.data import load_sfm
 from torchmorph.errors import TorchmorphError
-from torchmorph.evaluate.correspondence import make_case, sfm_reference
+from torchmorph.evaluate.correspondence import make_case
 from torchmorph.evaluate.reconstruction import cut_scan, observed_vertices, split_errors
 from torchmorph.fit import fit_scan
-from torchmorph.model import fit_pca
 
 CUTS = ("complete", "left_half", "right_half", "lower_face", "blobs", "frontal")
 
@@ -34,9 +33,7 @@ def main():
     ap.add_argument("--resolution", type=int, default=256)
     a = ap.parse_args()
     sfm = load_sfm(require_data() / "sfm" / "sfm_shape_3448.npz")
-    sub, _, _ = sfm_reference(sfm, levels=1)
-    model = fit_pca(torch.stack([sub(sfm.sample(1, seed=1000 + j)[0]) for j in range(100)]), sub.faces,
-                    n_components=60, align="gpa")
+    sub, model = truth_model(sfm)
     ids = sfm.control_vertex_ids()
     f64 = torch.float64
     print(f"model: {model.num_vertices:,} vertices, {model.num_components} components; scans at {a.resolution}^2 "

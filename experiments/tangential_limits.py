@@ -29,7 +29,7 @@ import argparse
 import numpy as np
 import torch
 
-from _common import require_data
+from _common import require_data, truth_model
 from torchmorph import Mesh
 from torchmorph.align import fit_tps_smoothing
 from torchmorph.correspond import RefineConfig, correspond, prepare_reference
@@ -38,8 +38,7 @@ from torchmorph.data import load_sfm
 from torchmorph.evaluate.correspondence import make_case, sfm_reference
 from torchmorph.evaluate.reconstruction import observed_vertices, oracle_posterior
 from torchmorph.fit import fit_scan
-from torchmorph.model import fit_pca
-from torchmorph.ops import SurfaceIndex
+from torchmorph.ops import SurfaceIndex, barycentric_interpolate
 from torchmorph.structures import compute_vertex_normals
 
 
@@ -70,10 +69,8 @@ def correspondence_part(sfm, n_scans: int) -> None:
         face = sub(sfm.sample(1, seed=i)[0])
         c = make_case(face, sub.faces, sfm.control_landmarks(face), 512, seed=10_000 + i)
         corr = correspond(reference, ref_lm, c.scan, c.landmarks, refine="tps", prepared=prep)
-        T = c.transform.to(torch.float64)
-        s = float(T.scale[0])
-        truth = T.apply(c.face[:N].double()[None])[0]                        # scan coordinates
-        covered = c.true_surface.query(truth.float()).distances.double() <= 0.5 * c.spacing
+        s = float(c.transform.scale[0])
+        truth, covered = c.truth(N)                                           # scan coordinates
         m = corr.valid & covered
         dn, dt = split_normal_tangential(corr.points.double().nan_to_num(), truth, F)
         err.append(((corr.points.double() - truth).norm(dim=-1)[m] / s).numpy())
@@ -89,7 +86,7 @@ def correspondence_part(sfm, n_scans: int) -> None:
         for k in node_counts:
             g = fit_tps_smoothing(nodes[k][None], R[pairs][None], truth_aligned[pairs][None], regularization=0.01)
             sp = index.query(g(R[None])[0])
-            pts = (sp.barycentric[:, :, None].double() * c.scan.vertices.double()[c.scan.faces[sp.face_index]]).sum(1)
+            pts = barycentric_interpolate(c.scan.vertices.double(), c.scan.faces, sp.face_index, sp.barycentric)
             ok = covered & (sp.distances < RefineConfig().max_distance * prep.size)
             floor[k].append(((pts - truth).norm(dim=-1)[ok] / s).numpy())
         a_true.append(log_area_std(truth_aligned, R, F))
@@ -110,8 +107,8 @@ def correspondence_part(sfm, n_scans: int) -> None:
 def reference_part(sfm, n_scans: int) -> None:
     sub, reference, _ = sfm_reference(sfm, levels=2)
     N, mean_face, face = reference.num_vertices, sub(sfm.mean), reference.vertices
-    cases = [make_case(f, sub.faces, sfm.control_landmarks(f), 512, seed=10_000 + i)
-             for i, f in enumerate(sub(sfm.sample(1, seed=i)[0]) for i in range(n_scans))]
+    faces = [sub(sfm.sample(1, seed=i)[0]) for i in range(n_scans)]
+    cases = [make_case(f, sub.faces, sfm.control_landmarks(f), 512, seed=10_000 + i) for i, f in enumerate(faces)]
     print(f"reference choice, {n_scans} scans (refined), errors in mm; systematic share: |mean error vector per "
           f"vertex|^2 / mean |error|^2 (about {1 / n_scans:.2f} if the scans' errors were independent):")
     for t in (0.0, 0.5, 1.0, 1.5):
@@ -121,17 +118,16 @@ def reference_part(sfm, n_scans: int) -> None:
         E = torch.full((n_scans, N, 3), float("nan"), dtype=torch.float64)      # error vectors, SFM frame
         for i, c in enumerate(cases):
             corr = correspond(ref, lm, c.scan, c.landmarks, refine="tps", prepared=prep)
-            T = c.transform.to(torch.float64)
-            truth = T.apply(c.face[:N].double()[None])[0]
-            m = corr.valid & (c.true_surface.query(truth.float()).distances.double() <= 0.5 * c.spacing)
-            E[i][m] = (T.inverse().apply(corr.points.double()[None])[0] - c.face[:N].double())[m]
+            m = corr.valid & c.truth(N)[1]
+            back = c.transform.to(torch.float64).inverse().apply(corr.points.double()[None])[0]   # SFM frame
+            E[i][m] = (back - c.face[:N].double())[m]
         found = ~E[..., 0].isnan()
         seen = found.sum(0) >= max(2, n_scans // 2)
         bias = E.nanmean(0)[seen].square().sum(-1).mean()
         mse = E.square().sum(-1).nanmean(0)[seen].mean()
         # the scan-specific part: each scan's error minus the other scans' mean error at that vertex
         total, count = torch.nan_to_num(E).sum(0), found.sum(0)
-        own = [(E[i] - (total - torch.nan_to_num(E[i])) / (count - 1).clamp_min(1)[:, None])[found[i] & (count > 2)]
+        own = [(E[i] - (total - torch.nan_to_num(E[i])) / (count - 1).clamp_min(1)[:, None])[found[i] & (count >= 2)]
                for i in range(n_scans)]
         print(f"  t = {t:3.1f} ({float((ref.vertices - mean_face).norm(dim=-1).mean()):4.2f} mm from the mean): "
               f"error mean {float(E.norm(dim=-1).nanmean()):.3f}, systematic share {float(bias / mse):.2f}, "
@@ -139,10 +135,8 @@ def reference_part(sfm, n_scans: int) -> None:
 
 
 def fitting_part(sfm, n_faces: int) -> None:
-    sub, _, _ = sfm_reference(sfm, levels=1)
-    train = torch.stack([sub(sfm.sample(1, seed=1000 + j)[0]) for j in range(100)])
+    sub, model = truth_model(sfm)
     ids = sfm.control_vertex_ids()
-    model = fit_pca(train, sub.faces, n_components=60, align="gpa")
     print(f"fitting: model from 100 faces' true correspondences, {model.num_vertices:,} vertices, "
           f"{model.num_components} components; complete 512 x 512 scans of {n_faces} held-out faces (mm):")
     print(f"  {'':<8} {'error':>7} {'normal':>7} {'tangential':>10} {'scan -> surface':>16}")

@@ -10,7 +10,6 @@ import os
 import pytest
 import torch
 
-from torchmorph import Mesh
 from torchmorph.align import coarse_align, fit_tps, procrustes
 from torchmorph.correspond import correspond, nearest_neighbors
 from torchmorph.data import procedural_faces

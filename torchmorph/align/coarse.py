@@ -9,8 +9,8 @@ template vertex (data -> template, so a partial scan only constrains what it cov
 worst pairs and the pairs whose normals face away from each other, and refits the similarity
 by weighted Procrustes, template -> data, so the residuals are in data units and shrinking the
 template cannot lower them. The start with the lowest trimmed residual wins. All 24 run as one
-batch (one nearest-neighbour search against a k-d tree of 4,000 template vertices and one batched
-Procrustes per iteration); after 30 iterations only the best 6 go on.
+batch (one nearest-neighbour search against 4,000 template vertices, a k-d tree built once on
+CPU, and one batched Procrustes per iteration); after 30 iterations only the best 6 go on.
 
 Measured (``experiments/fit_without_landmarks.py``, scans in random poses): complete, frontal
 and blob-occluded scans 3/3 found, half faces and lower faces 2/3; pass landmarks for those.

@@ -29,7 +29,7 @@ from torch import Tensor
 from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
 from ..errors import LandmarkError, MeshError, ShapeError
-from ..ops import SurfaceIndex, boundary_edges, nearest_neighbors
+from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, nearest_neighbors
 from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
 
@@ -195,12 +195,12 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
 
     # (5) localisation in the scan's own coordinates
     t2 = time.perf_counter()
+    exact = barycentric_interpolate(scan.vertices.to(dt), scan.faces, face, bary)
     if localize == "barycentric":
-        pts = (bary[:, :, None] * scan.vertices.to(dt)[scan.faces[face]]).sum(1)
+        pts = exact
     else:
         back = tps.inverse()(hit[None])[0]
         pts = T.inverse().apply(back[None])[0]
-        exact = (bary[:, :, None] * scan.vertices.to(dt)[scan.faces[face]]).sum(1)
         diag["inverse_tps_localization_error_mean"] = float((pts - exact)[valid].norm(dim=-1).mean()) \
             if bool(valid.any()) else 0.0
     diag["timings"]["localize"] = time.perf_counter() - t2
@@ -248,7 +248,7 @@ def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_bo
         bad = (dn * fnorm[sp.face_index]).sum(-1) < math.cos(math.radians(max_normal_angle))
         diag["rejected_normal"] = int((valid & bad).sum())
         valid = valid & ~bad
-    pts = (sp.barycentric[:, :, None] * scan.vertices.to(S.dtype)[scan.faces[sp.face_index]]).sum(1)
+    pts = barycentric_interpolate(scan.vertices.to(S.dtype), scan.faces, sp.face_index, sp.barycentric)
     diag["timings"]["match"] = time.perf_counter() - t3
     return _finish(pts, valid, sp.distances, sp.face_index, sp.barycentric, T, tps, res.deformation, diag, t0)
 

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 
 from ..clean import clean_mesh
-from ..ops import SurfaceIndex, nearest_neighbors
+from ..ops import SurfaceIndex, barycentric_interpolate, nearest_neighbors
 from ..structures import Mesh
 
 #: Scanner corruptions of the benchmark (range noise 0.1 mm, holes, spikes, floating pieces,
@@ -39,6 +39,13 @@ class ScanCase:
     true_surface: SurfaceIndex
     spacing: float
     true_points: Tensor
+
+    def truth(self, num_reference: int) -> tuple[Tensor, Tensor]:
+        """The true correspondents of the first ``num_reference`` source vertices in scan
+        coordinates ``(N, 3)`` float64, and ``(N,)`` whether each lies on the scan (within half
+        the sampling spacing of the surface the scan sampled)."""
+        truth = self.transform.to(torch.float64).apply(self.face[:num_reference].double()[None])[0]
+        return truth, self.true_surface.query(truth.float()).distances.double() <= 0.5 * self.spacing
 
 
 #: Seed of the reference face of the SFM benchmarks (a face no benchmark scan is drawn from).
@@ -91,11 +98,8 @@ def make_case(source_vertices: Tensor, faces: Tensor, landmarks, resolution: int
 
 def score(case: ScanCase, corr, num_reference: int) -> dict:
     """Per-scan tallies of one correspondence (see the module docstring)."""
-    T = case.transform.to(torch.float64)
-    truth = T.apply(case.face[:num_reference].double()[None])[0]
-    d_cov = case.true_surface.query(truth.float()).distances.double()
-    covered = d_cov <= 0.5 * case.spacing
-    err = (corr.points.double() - truth).norm(dim=-1) / float(T.scale[0])
+    truth, covered = case.truth(num_reference)
+    err = (corr.points.double() - truth).norm(dim=-1) / float(case.transform.scale[0])
     acc = corr.valid
     return dict(err=err[acc & covered].numpy(), covered=int(covered.sum()), accepted_cov=int((acc & covered).sum()),
                 false=int((acc & ~covered).sum()), uncovered=int((~covered).sum()), accepted=int(acc.sum()))
@@ -159,7 +163,7 @@ def score_held_out(reference: Mesh, reference_landmarks: Tensor, scan_landmarks:
     sp = SurfaceIndex(reference.vertices, reference.faces).query(reference_landmarks.to(reference.vertices.dtype))
     fv = reference.faces[sp.face_index]
     ok = torch.ones(L, dtype=torch.bool) if valid is None else valid[fv].all(1).cpu()
-    pred = (sp.barycentric[:, :, None].double() * points[fv].double()).sum(1)
+    pred = barycentric_interpolate(points.double(), reference.faces, sp.face_index, sp.barycentric)
     every = (pred - scan_landmarks.double()).norm(dim=-1).cpu()
     held = ~is_ctrl
     err = every[held & ok]

@@ -76,10 +76,10 @@ def coefficient_posterior(model: PCAModel, vertex_weights: Tensor, vertex_ids: T
 
 
 def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, used: Tensor,
-                  scan_normals: Optional[Tensor], mean_normals) -> SimilarityTransform:
+                  scan_normals: Optional[Tensor], mean_normals: Optional[Tensor]) -> SimilarityTransform:
     """Model -> scan pose from the landmarks, else from :func:`coarse_align` of the scan's
-    vertices in faces ``used`` (with ``scan_normals`` of all vertices, and ``mean_normals()``
-    of the model's mean)."""
+    vertices in faces ``used`` (with ``scan_normals`` of all vertices, and ``mean_normals`` of
+    the model's mean)."""
     dt = model.mean.dtype
     if landmarks is not None:
         if model_landmark_ids is None:
@@ -99,7 +99,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
     v = scan.vertices.to(torch.float64)[used]
     if scan_normals is None:
         return coarse_align(model.mean, v).to(dt)
-    return coarse_align(model.mean, v, template_normals=mean_normals(), data_normals=scan_normals[used]).to(dt)
+    return coarse_align(model.mean, v, template_normals=mean_normals, data_normals=scan_normals[used]).to(dt)
 
 
 #: Scan points sampled per iteration. Measured on simulated 100k-vertex SFM scans against a
@@ -396,13 +396,9 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
     run = dict(outlier_threshold=outlier_threshold, cos_max=math.cos(math.radians(max_normal_angle)),
                point_weight=point_weight, landmark_weight=landmark_weight)
     name = (lambda i: "") if len(scans) == 1 else (lambda i: f"scan {i}: ")  # noqa: E731
-    mean_normals_cache = []
-
-    def mean_normals():                                    # the model mean's normals, once if needed
-        if not mean_normals_cache:
-            mean_normals_cache.append(compute_vertex_normals(model.mean.to(f64), model.faces))
-        return mean_normals_cache[0]
-
+    # the model mean's normals, for the scans without landmarks (their landmark-free start)
+    mean_normals = compute_vertex_normals(model.mean.to(f64), model.faces) \
+        if landmarks is None or any(lm is None for lm in landmarks) else None
     probs = []
     for i, scan in enumerate(scans):
         lm_i = None if landmarks is None else landmarks[i]

@@ -1,7 +1,7 @@
 """Geometry kernels shared by every stage: nearest neighbours and closest points on surfaces."""
-from .closest_point import (SurfaceIndex, SurfacePoints, boundary_edges, closest_point_on_mesh,
-                            closest_point_on_triangles)
+from .closest_point import (SurfaceIndex, SurfacePoints, barycentric_interpolate, boundary_edges,
+                            closest_point_on_mesh, closest_point_on_triangles)
 from .knn import NearestNeighbors, nearest_neighbors
 
 __all__ = ["nearest_neighbors", "NearestNeighbors", "SurfaceIndex", "closest_point_on_mesh", "closest_point_on_triangles",
-           "SurfacePoints", "boundary_edges"]
+           "SurfacePoints", "barycentric_interpolate", "boundary_edges"]

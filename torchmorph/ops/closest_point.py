@@ -100,6 +100,13 @@ def closest_point_on_triangles(p: Tensor, a: Tensor, b: Tensor, c: Tensor):
     return point, bary
 
 
+def barycentric_interpolate(values: Tensor, faces: Tensor, face_index: Tensor, barycentric: Tensor) -> Tensor:
+    """Per-vertex ``values`` ``(V, C)`` at points given by triangle ``face_index`` ``(M,)`` and
+    ``barycentric`` ``(M, 3)`` coordinates: ``(M, C)`` in the dtype of ``values`` (e.g. the
+    point on a mesh's original vertices of a hit found on a warped copy)."""
+    return (barycentric[:, :, None].to(values.dtype) * values[faces[face_index]]).sum(1)
+
+
 def boundary_edges(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
     """Boundary structure of a triangle mesh.
 
@@ -264,7 +271,7 @@ class SurfaceIndex:
 
     def _result(self, q: Tensor, face: Tensor, bary: Tensor) -> SurfacePoints:
         # the point from (face, bary) in original units: differentiable in vertices and queries
-        point = (bary[:, :, None].to(self.vertices.dtype) * self.vertices[self.faces[face]]).sum(1)
+        point = barycentric_interpolate(self.vertices, self.faces, face, bary)
         on_b = _on_boundary(bary, self.faces[face], self.edge_boundary[face], self.vertex_boundary)
         return SurfacePoints(point, (point - q).norm(dim=-1), face, bary.to(q.dtype), on_b)
 

@@ -1,6 +1,6 @@
 """Where the remaining error of dense correspondence and of model fitting comes from.
 
-    python experiments/tangential_limits.py [--scans 5] [--reference-scans 10] [--faces 4]
+    python experiments/tangential_limits.py [--scans 5] [--reference-scans 10] [--faces 4] [--parts 123]
 
 Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmark noise):
 
@@ -8,6 +8,10 @@ Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmar
   and its tangential component (sliding along the surface);
 * the floor of the deformation class: the refinement's smoothing TPS fitted to the TRUE
   correspondences (100, 300, 1000 nodes), then localised on the scan as the refinement is;
+* whether the truth is a fixed point of the refinement: the refinement started at that 100-node
+  fit (stiffness held at its 0.01), with the noisy landmarks and without landmarks. Closest
+  points see only the normal offset, so each refit lets the smoothing slide the surface: the
+  error grows back toward the refined figure (the smoothest map onto the scan is not the true one);
 * how much the true deformation between two SFM faces stretches the surface (log area ratio
   of each reference triangle, its standard deviation) against the refined deformation.
 
@@ -19,12 +23,16 @@ the scan-specific part: each scan's error vector minus the other scans' mean at 
 common part is one reparameterisation of the reference, shared by every scan).
 
 Part 3, fitting a model built from ground-truth correspondences (100 SFM faces, 60 components)
-to complete 512 x 512 scans of held-out faces: fit_scan and the oracle posterior (known
-correspondences), each with its distance to the scan surface and its normal / tangential error.
+to complete 512 x 512 scans of held-out faces: fit_scan, the oracle posterior (known
+correspondences) and the surface oracle (the true surface's normal offsets alone: a noise-free,
+hole-free scan with exact closest points, started at the true pose; the bound of any fit that
+sees only the surface), each with its distance to the scan surface and its normal / tangential
+error; observation noise as in the partial-scan experiment (``PartialConfig.noise_std``).
 """
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -32,14 +40,15 @@ import torch
 from _common import require_data, truth_model
 from torchmorph import Mesh
 from torchmorph.align import fit_tps_smoothing
+from torchmorph.config import PartialConfig
 from torchmorph.correspond import RefineConfig, correspond, prepare_reference
-from torchmorph.correspond.refine import farthest_point_sampling
+from torchmorph.correspond.refine import farthest_point_sampling, refine_deformation
 from torchmorph.data import load_sfm
 from torchmorph.evaluate.correspondence import make_case, sfm_reference
-from torchmorph.evaluate.reconstruction import observed_vertices, oracle_posterior
+from torchmorph.evaluate.reconstruction import observed_vertices, oracle_posterior, surface_oracle_posterior
 from torchmorph.fit import fit_scan
 from torchmorph.ops import SurfaceIndex, barycentric_interpolate
-from torchmorph.structures import compute_vertex_normals
+from torchmorph.structures import compute_face_normals, compute_vertex_normals
 
 
 def split_normal_tangential(x: torch.Tensor, truth: torch.Tensor, faces: torch.Tensor) -> tuple:
@@ -64,7 +73,7 @@ def correspondence_part(sfm, n_scans: int) -> None:
     prep = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig())
     node_counts = (100, 300, 1000)
     nodes = {k: R[farthest_point_sampling(R, k)] for k in node_counts}
-    err, nerr, terr, floor, a_true, a_est = [], [], [], {k: [] for k in node_counts}, [], []
+    err, nerr, terr, floor, a_true, a_est, drift = [], [], [], {k: [] for k in node_counts}, [], [], {}
     for i in range(n_scans):
         face = sub(sfm.sample(1, seed=i)[0])
         c = make_case(face, sub.faces, sfm.control_landmarks(face), 512, seed=10_000 + i)
@@ -83,12 +92,25 @@ def correspondence_part(sfm, n_scans: int) -> None:
         index = SurfaceIndex(S, c.scan.faces)
         pairs = torch.nonzero(covered).reshape(-1)
         pairs = pairs[torch.randperm(pairs.numel(), generator=torch.Generator().manual_seed(i))[:4000]]
-        for k in node_counts:
-            g = fit_tps_smoothing(nodes[k][None], R[pairs][None], truth_aligned[pairs][None], regularization=0.01)
-            sp = index.query(g(R[None])[0])
+        def localised_error(g):                     # closest scan point of each deformed vertex, as refined
+            sp = index.query(g(R[None].to(g.weights.dtype))[0].double())
             pts = barycentric_interpolate(c.scan.vertices.double(), c.scan.faces, sp.face_index, sp.barycentric)
             ok = covered & (sp.distances < RefineConfig().max_distance * prep.size)
-            floor[k].append(((pts - truth).norm(dim=-1)[ok] / s).numpy())
+            return ((pts - truth).norm(dim=-1)[ok] / s).numpy()
+
+        for k in node_counts:
+            g = fit_tps_smoothing(nodes[k][None], R[pairs][None], truth_aligned[pairs][None], regularization=0.01)
+            floor[k].append(localised_error(g))
+            if k == 100:                            # is the truth a fixed point of the refinement?
+                Sf = S.float()
+                g32 = fit_tps_smoothing(nodes[k][None].float(), R[pairs][None].float(),
+                                        truth_aligned[pairs][None].float(), regularization=0.01)
+                lm_g = A.apply(c.landmarks.points.double()[None])[0].float()
+                for name, lw in (("noisy landmarks", RefineConfig().landmark_weight), ("no landmarks", 0.0)):
+                    cfg = replace(RefineConfig(), stiffness=(0.01, 0.01), landmark_weight=lw)
+                    r = refine_deformation(prep, Sf, c.scan.faces, SurfaceIndex(Sf, c.scan.faces),
+                                           compute_face_normals(Sf, c.scan.faces), lm_g, g32, cfg)
+                    drift.setdefault(name, []).append(localised_error(r.deformation))
         a_true.append(log_area_std(truth_aligned, R, F))
         D = corr.deformation(R[None].to(corr.deformation.weights.dtype))[0].double()
         a_est.append(log_area_std(D, R, F))
@@ -99,6 +121,10 @@ def correspondence_part(sfm, n_scans: int) -> None:
     for k in node_counts:
         f = np.concatenate(floor[k])
         print(f"  the smoothing TPS on {k:>4} nodes fitted to the TRUE pairs: mean {f.mean():.3f}, "
+              f"p90 {np.percentile(f, 90):.3f}")
+    for name, v in drift.items():
+        f = np.concatenate(v)
+        print(f"  the refinement started at that 100-node fit, at stiffness 0.01, {name}: mean {f.mean():.3f}, "
               f"p90 {np.percentile(f, 90):.3f}")
     print(f"  surface stretch, std of the log area ratio per triangle: true deformation {np.mean(a_true):.3f}, "
           f"refined deformation {np.mean(a_est):.3f}")
@@ -139,8 +165,9 @@ def fitting_part(sfm, n_faces: int) -> None:
     ids = sfm.control_vertex_ids()
     print(f"fitting: model from 100 faces' true correspondences, {model.num_vertices:,} vertices, "
           f"{model.num_components} components; complete 512 x 512 scans of {n_faces} held-out faces (mm):")
-    print(f"  {'':<8} {'error':>7} {'normal':>7} {'tangential':>10} {'scan -> surface':>16}")
-    rows = {"fit": [], "oracle": [], "truth": []}
+    print(f"  {'':<14} {'error':>7} {'normal':>7} {'tangential':>10} {'scan -> surface':>16}")
+    noise = PartialConfig().noise_std
+    rows = {"fit": [], "oracle": [], "surface oracle": [], "truth": []}
     for i in range(n_faces):
         face = sub(sfm.sample(1, seed=5000 + i)[0])
         c = make_case(face, sub.faces, sfm.control_landmarks(face), 512, seed=30_000 + i)
@@ -149,17 +176,19 @@ def fitting_part(sfm, n_faces: int) -> None:
         truth = T.apply(face.double()[None])[0]
         observed = observed_vertices(truth, Mesh(torch.nan_to_num(c.true_points), c.scan.faces), c.spacing)
         obs = torch.nonzero(observed).reshape(-1)
-        fit = fit_scan(model, c.scan, c.landmarks.points, ids, noise_std=1.0)
-        orc = oracle_posterior(model, obs, truth[obs], 1.0)
+        fit = fit_scan(model, c.scan, c.landmarks.points, ids, noise_std=noise)
+        orc = oracle_posterior(model, obs, truth[obs], noise)
+        surf = surface_oracle_posterior(model, obs, truth, noise)
         sel = torch.randperm(c.scan.num_vertices, generator=torch.Generator().manual_seed(i))[:20000]
-        for name, x in (("fit", fit.reconstruction.double()), ("oracle", orc.double()), ("truth", truth)):
+        for name, x in (("fit", fit.reconstruction.double()), ("oracle", orc.double()),
+                        ("surface oracle", surf.double()), ("truth", truth)):
             dn, dt = split_normal_tangential(x, truth, model.faces)
             d = SurfaceIndex(x, model.faces).query(c.scan.vertices.double()[sel]).distances
             rows[name].append([float((x - truth).norm(dim=-1)[observed].mean()) / s, float(dn[observed].mean()) / s,
                                float(dt[observed].mean()) / s, float(d[d < 5].mean()) / s])
     for name, r in rows.items():
         m = np.mean(r, 0)
-        print(f"  {name:<8} {m[0]:7.3f} {m[1]:7.3f} {m[2]:10.3f} {m[3]:16.3f}")
+        print(f"  {name:<14} {m[0]:7.3f} {m[1]:7.3f} {m[2]:10.3f} {m[3]:16.3f}")
 
 
 def main():
@@ -167,12 +196,16 @@ def main():
     ap.add_argument("--scans", type=int, default=5)
     ap.add_argument("--reference-scans", type=int, default=10)
     ap.add_argument("--faces", type=int, default=4)
+    ap.add_argument("--parts", default="123", help="which parts to run, e.g. 3")
     a = ap.parse_args()
     sfm = load_sfm(require_data() / "sfm" / "sfm_shape_3448.npz")
     torch.manual_seed(0)
-    correspondence_part(sfm, a.scans)
-    reference_part(sfm, a.reference_scans)
-    fitting_part(sfm, a.faces)
+    if "1" in a.parts:
+        correspondence_part(sfm, a.scans)
+    if "2" in a.parts:
+        reference_part(sfm, a.reference_scans)
+    if "3" in a.parts:
+        fitting_part(sfm, a.faces)
 
 
 if __name__ == "__main__":

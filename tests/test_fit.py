@@ -56,6 +56,45 @@ def test_fit_points_recovers_pose_and_shape(data):
         fit_points(m, ids, y[:5])
 
 
+def test_fit_points_with_normals_observes_only_normal_offsets(data):
+    """Point-to-plane, pose fixed: one step is the closed-form posterior of the normal offsets,
+    and sliding the points along their planes changes nothing."""
+    m = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz").truncate(10).double()
+    g = torch.Generator().manual_seed(1)
+    ids = torch.arange(0, m.num_vertices, 11)
+    y = m.mean[ids] + torch.randn(ids.numel(), 3, generator=g, dtype=torch.float64)
+    n = torch.nn.functional.normalize(torch.randn(ids.numel(), 3, generator=g, dtype=torch.float64), dim=-1)
+    r = fit_points(m, ids, y, noise_std=0.5, update_pose=False, normals=n)
+    Q = m.components * m.stddev[:, None, None]
+    a = torch.einsum("kmd,md->mk", Q[:, ids], n)
+    rhs = a.T @ ((y - m.mean[ids]) * n).sum(-1) / 0.25
+    c = torch.linalg.solve(torch.eye(10, dtype=torch.float64) + a.T @ a / 0.25, rhs)
+    assert torch.allclose(r.coefficients, c, atol=1e-8)
+    slide = torch.linalg.cross(n, torch.randn(ids.numel(), 3, generator=g, dtype=torch.float64), dim=-1)
+    r2 = fit_points(m, ids, y + 5.0 * slide, noise_std=0.5, update_pose=False, normals=n)
+    assert torch.allclose(r2.reconstruction, r.reconstruction, atol=1e-8)
+    with pytest.raises(LandmarkError, match="normals for"):
+        fit_points(m, ids, y, normals=n[:5])
+
+
+def test_surface_oracle_recovers_a_face_in_the_span(data):
+    """The true surface of an in-span face, its normal offsets alone, pins pose and shape; a
+    face outside the span is recovered no better than with known correspondences."""
+    from torchmorph.evaluate.reconstruction import oracle_posterior, surface_oracle_posterior
+
+    m, x, T, c = _scan_of_model_face(data)
+    m = m.double()
+    y = T.apply(x.double()[None])[0]
+    ids = torch.arange(m.num_vertices)
+    rec = surface_oracle_posterior(m, ids, y, noise_std=1e-3)
+    assert float((rec - y).norm(dim=-1).max()) / 0.001 < 1e-2                     # mm
+    # outside the span (a 5-component model of the 20-component face)
+    m5 = m.truncate(5)
+    e_point = (oracle_posterior(m5, ids, y, 0.3 * 0.001) - y).norm(dim=-1).mean()
+    e_plane = (surface_oracle_posterior(m5, ids, y, 0.3 * 0.001) - y).norm(dim=-1).mean()
+    assert e_plane >= e_point
+
+
 def test_fit_complete_and_half_scans(data):
     m, x, T, c = _scan_of_model_face(data)
     scan = Mesh(T.apply(x[None])[0], m.faces)

@@ -170,7 +170,8 @@ def _partial(run: Run, progress: bool) -> dict:
     ground-truth correspondences), fitted to cut scans of held-out faces; then the real scan."""
     from .correspond import RefineConfig, correspond, prepare_reference
     from .evaluate.correspondence import make_case, sfm_reference
-    from .evaluate.reconstruction import cut_scan, observed_vertices, oracle_posterior, posed_mean, split_errors
+    from .evaluate.reconstruction import (cut_scan, observed_vertices, oracle_posterior, posed_mean, split_errors,
+                                         surface_oracle_posterior)
     from .fit import fit_scan
     from .io import load_model, save_model
     from .model import fit_pca
@@ -263,6 +264,7 @@ def _partial(run: Run, progress: bool) -> dict:
                 for k, v in split_errors(r.reconstruction, truth, observed, T, truth_surface).items():
                     row[f"{name}_fit_{k}"] = v
                 for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], noise)),
+                                ("surface_oracle", surface_oracle_posterior(model, obs_ids, truth, noise)),
                                 ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
                     for k, v in split_errors(x, truth, observed, T, truth_surface).items():
                         row[f"{name}_{base}_{k}"] = v
@@ -290,11 +292,13 @@ def _partial(run: Run, progress: bool) -> dict:
 
 
 def _partial_table(results: dict) -> str:
-    """Observed and missing part: fit_scan, the oracle posterior, the posed mean; mean (p95) mm
-    to the true vertices; then, on the missing part, the distance to the true surface."""
-    head = (f"{'cut':<11} {'model':<13}| {'observed: fit':>13} {'oracle':>7} {'fit/orc':>7} | {'missing: fit':>12} "
-            f"{'p95':>6} {'oracle':>7} {'p95':>6} {'mean':>6} {'fit/orc':>7} {'mean/fit':>8} | "
-            f"{'to surface: fit':>15} {'oracle':>7} {'mean':>6} {'mean/fit':>8} | {'s/fit':>5}  (mm)")
+    """Observed and missing part: fit_scan, the oracle posterior (known correspondences), the
+    surface oracle (the true surface, unknown correspondences), the posed mean; mean (p95) mm to
+    the true vertices; then, on the missing part, the distance to the true surface."""
+    head = (f"{'cut':<11} {'model':<13}| {'observed: fit':>13} {'oracle':>7} {'s-orc':>6} {'fit/orc':>7} "
+            f"{'fit/s-orc':>9} | {'missing: fit':>12} {'p95':>6} {'oracle':>7} {'p95':>6} {'s-orc':>6} {'mean':>6} "
+            f"{'fit/orc':>7} {'fit/s-orc':>9} {'mean/fit':>8} | {'to surface: fit':>15} {'oracle':>7} {'mean':>6} "
+            f"{'mean/fit':>8} | {'s/fit':>5}  (mm)")
     lines = [head]
     for cut, r in results.items():
         if cut == "james":
@@ -302,11 +306,14 @@ def _partial_table(results: dict) -> str:
         for m in ("pipeline", "ground_truth"):
             def g(k, m=m):
                 return r.get(f"{m}_{k}", float("nan"))
-            lines.append(f"{cut:<11} {m:<13}| {g('fit_observed_mean'):13.2f} {g('oracle_observed_mean'):7.2f} "
-                         f"{g('fit_observed_mean') / g('oracle_observed_mean'):7.2f} | {g('fit_missing_mean'):12.2f} "
-                         f"{g('fit_missing_p95'):6.2f} {g('oracle_missing_mean'):7.2f} {g('oracle_missing_p95'):6.2f} "
-                         f"{g('mean_missing_mean'):6.2f} {g('fit_missing_mean') / g('oracle_missing_mean'):7.2f} "
-                         f"{g('mean_missing_mean') / g('fit_missing_mean'):8.2f} | "
+            fo, fm = g("fit_observed_mean"), g("fit_missing_mean")
+            lines.append(f"{cut:<11} {m:<13}| {fo:13.2f} {g('oracle_observed_mean'):7.2f} "
+                         f"{g('surface_oracle_observed_mean'):6.2f} {fo / g('oracle_observed_mean'):7.2f} "
+                         f"{fo / g('surface_oracle_observed_mean'):9.2f} | {fm:12.2f} {g('fit_missing_p95'):6.2f} "
+                         f"{g('oracle_missing_mean'):7.2f} {g('oracle_missing_p95'):6.2f} "
+                         f"{g('surface_oracle_missing_mean'):6.2f} {g('mean_missing_mean'):6.2f} "
+                         f"{fm / g('oracle_missing_mean'):7.2f} {fm / g('surface_oracle_missing_mean'):9.2f} "
+                         f"{g('mean_missing_mean') / fm:8.2f} | "
                          f"{g('fit_missing_surface_mean'):15.2f} {g('oracle_missing_surface_mean'):7.2f} "
                          f"{g('mean_missing_surface_mean'):6.2f} "
                          f"{g('mean_missing_surface_mean') / g('fit_missing_surface_mean'):8.2f} | {g('seconds'):5.2f}")

@@ -8,7 +8,8 @@ scan is cut away (:func:`cut_scan`), and a model is fitted to what is left. The 
 distances between the reconstruction and those true positions, on the observed and on the
 missing vertices, next to two baselines that know the correspondence: the mean shape posed by
 Procrustes on the observed vertices, and the oracle posterior (pose and coefficients from the
-true positions of the observed vertices).
+true positions of the observed vertices). A third, the surface oracle, sees the true surface of
+the observed part but not where each vertex lies on it: the bound of any surface-based fit.
 """
 from __future__ import annotations
 
@@ -81,6 +82,26 @@ def oracle_posterior(model, vertex_ids: Tensor, points: Tensor, noise_std: float
     from ..fit import fit_points
 
     return fit_points(model, vertex_ids, points.to(model.mean.dtype), noise_std=noise_std).reconstruction
+
+
+def surface_oracle_posterior(model, vertex_ids: Tensor, truth: Tensor, noise_std: float) -> Tensor:
+    """Reconstruction ``(N, 3)`` from the true surface alone: the joint pose and coefficient
+    posterior given only the offsets along the true surface's normals of the true positions of
+    ``vertex_ids`` (point-to-plane at the true vertices; :func:`~torchmorph.fit.fit_points` with
+    normals). ``truth`` ``(N, 3)``: the true shape in the model's topology (its normals are used).
+
+    It is what a fit that sees the surface, but not where each model vertex lies on it, can do
+    at best: :func:`~torchmorph.fit.fit_scan` with a noise-free scan, exact closest points and the
+    true pose as its start. Its gap to :func:`oracle_posterior` is the cost of not knowing the
+    correspondence.
+    """
+    from ..fit import fit_points
+    from ..structures import compute_vertex_normals
+
+    ids = torch.as_tensor(vertex_ids, dtype=torch.int64)
+    n = compute_vertex_normals(truth.double(), model.faces)[ids]
+    return fit_points(model, ids, truth[ids].to(model.mean.dtype), noise_std=noise_std,
+                      normals=n.to(model.mean.dtype)).reconstruction
 
 
 def posed_mean(model, vertex_ids: Tensor, points: Tensor) -> Tensor:

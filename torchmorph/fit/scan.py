@@ -243,14 +243,20 @@ def _landmark_ids(model: PCAModel, model_landmark_ids) -> Tensor:
 
 def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std: float = 1.0,
                regularization: float = 1.0, max_iter: int = 20, tol: float = 1e-6,
-               update_pose: bool = True) -> FitResult:
+               update_pose: bool = True, normals: Optional[Tensor] = None) -> FitResult:
     """Fit ``model`` to known correspondences: model vertex ``vertex_ids[i]`` is at ``points[i]``
     (data coordinates). Joint Gauss-Newton of pose and coefficients on the point-to-point
     residuals with the coefficient prior; the oracle of :func:`fit_scan` (and a landmark fit).
 
+    With ``normals`` (``(M, 3)`` unit normals at ``points``, data frame) the residuals are
+    point-to-plane, ``n_i . (T^-1 points[i] - x[vertex_ids[i]])``: only each point's offset along
+    the surface normal is observed, as in :func:`fit_scan`, and the model may slide along the
+    surface (the start pose still comes from the known correspondences).
+
     Args:
         vertex_ids: ``(M,)``. points: ``(M, 3)``. noise_std: per-coordinate noise (model units).
         tol: stop when a step moves no model point by more than this (model units).
+        normals: optional ``(M, 3)``: observe only the normal offsets.
 
     Returns:
         :class:`FitResult`.
@@ -260,6 +266,8 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
         raise LandmarkError(f"{tuple(points.shape)} points for {ids.shape[0]} vertex ids; expected ({ids.shape[0]}, 3)")
     if ids.shape[0] < 3:
         raise LandmarkError(f"fit_points needs at least 3 corresponding points, got {ids.shape[0]}")
+    if normals is not None and normals.shape != points.shape:
+        raise LandmarkError(f"{tuple(normals.shape)} normals for {tuple(points.shape)} points")
     dt, f64 = model.mean.dtype, torch.float64
     gn = _GaussNewton(model, noise_std ** 2, regularization, update_pose)
     y_data = points.to(f64)
@@ -274,9 +282,14 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
     for it in range(max_iter):
         x = gn.shape(c)
         gn.scale_ratio = float(T.scale[0]) / s_init
-        res = gn.point_rows(T.inverse().apply(y_data[None])[0], x[ids], A)
+        y = T.inverse().apply(y_data[None])[0]
+        if normals is None:
+            res = gn.point_rows(y, x[ids], A).square().sum(-1)
+        else:                                   # data-frame normals into the model frame: n R
+            n = normals.to(f64) @ T.rotation[0].to(f64)
+            res = gn.plane_rows(y, x[ids], n, A).square()
         T, c, H, move = gn.step(T, c)
-        history.append({"iteration": it, "rms": float(res.square().sum(-1).mean().sqrt()), "max_step": move})
+        history.append({"iteration": it, "rms": float(res.mean().sqrt()), "max_step": move})
         if move < tol:
             converged = True
             break

@@ -25,8 +25,8 @@ common part is one reparameterisation of the reference, shared by every scan).
 Part 3, fitting a model built from ground-truth correspondences (100 SFM faces, 60 components)
 to complete 512 x 512 scans of held-out faces: fit_scan, the oracle posterior (known
 correspondences) and the surface oracle (the true surface's normal offsets alone: a noise-free,
-hole-free scan with exact closest points, started at the true pose; the bound of any fit that
-sees only the surface), each with its distance to the scan surface and its normal / tangential
+hole-free scan with exact closest points, started at the true pose, no landmarks: what a fit
+that sees only the surface gets), each with its distance to the scan surface and its normal / tangential
 error; observation noise as in the partial-scan experiment (``PartialConfig.noise_std``).
 """
 from __future__ import annotations

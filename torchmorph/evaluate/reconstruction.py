@@ -9,7 +9,8 @@ distances between the reconstruction and those true positions, on the observed a
 missing vertices, next to two baselines that know the correspondence: the mean shape posed by
 Procrustes on the observed vertices, and the oracle posterior (pose and coefficients from the
 true positions of the observed vertices). A third, the surface oracle, sees the true surface of
-the observed part but not where each vertex lies on it: the bound of any surface-based fit.
+the observed part but not where each vertex lies on it: what the fit's posterior gives from a
+perfect scan without landmarks.
 """
 from __future__ import annotations
 
@@ -90,10 +91,11 @@ def surface_oracle_posterior(model, vertex_ids: Tensor, truth: Tensor, noise_std
     ``vertex_ids`` (point-to-plane at the true vertices; :func:`~torchmorph.fit.fit_points` with
     normals). ``truth`` ``(N, 3)``: the true shape in the model's topology (its normals are used).
 
-    It is what a fit that sees the surface, but not where each model vertex lies on it, can do
-    at best: :func:`~torchmorph.fit.fit_scan` with a noise-free scan, exact closest points and the
-    true pose as its start. Its gap to :func:`oracle_posterior` is the cost of not knowing the
-    correspondence.
+    It is :func:`~torchmorph.fit.fit_scan`'s posterior from a perfect scan (noise-free, exact
+    closest points, the true pose as its start) without landmarks: the reference for a fit that
+    sees the surface but not where each model vertex lies on it. Its gap to
+    :func:`oracle_posterior` is the cost of not knowing the correspondence; landmarks, which
+    carry some of it, can take a fit below it.
     """
     from ..fit import fit_points
     from ..structures import compute_vertex_normals

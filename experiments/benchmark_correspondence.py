@@ -1,7 +1,7 @@
 """Ground-truth benchmark of dense correspondence on simulated SFM scans, and the real pair.
 
     python experiments/benchmark_correspondence.py [--scans 40] [--resolution 512] [--skip-real] [--skip-speed]
-        [--skip-sfm] [--device cuda] [--trimesh]
+        [--skip-sfm] [--landmark-noise 1.0] [--device cuda] [--trimesh]
 
 Scans: SFM faces (subdivided twice, ~54k vertices) scanned by the Cyberware-style simulator
 (range noise 0.1 mm, holes, spikes, floating pieces, a random similarity, 1 mm landmark
@@ -39,15 +39,17 @@ METHODS = {
 }
 
 
-def sfm_benchmark(d, n_scans, resolution, with_trimesh=False):
+def sfm_benchmark(d, n_scans, resolution, with_trimesh=False, landmark_noise=BENCHMARK_SCAN["landmark_noise"]):
     sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
     sub, reference, ref_lm = sfm_reference(sfm, levels=2)
-    print(f"reference: SFM face, {reference.num_vertices:,} vertices; {n_scans} scans at {resolution} x {resolution}")
+    print(f"reference: SFM face, {reference.num_vertices:,} vertices; {n_scans} scans at {resolution} x {resolution}, "
+          f"landmark picking noise {landmark_noise:g} mm")
     t = time.perf_counter()
     cases = []
     for i in range(n_scans):
         face = sub(sfm.sample(1, seed=i)[0])
-        cases.append(make_case(face, sub.faces, sfm.control_landmarks(face), resolution, seed=10_000 + i))
+        cases.append(make_case(face, sub.faces, sfm.control_landmarks(face), resolution, seed=10_000 + i,
+                               landmark_noise=landmark_noise))
     nv = [c.scan.num_vertices for c in cases]
     print(f"simulated + cleaned {n_scans} scans in {time.perf_counter() - t:.1f} s "
           f"({min(nv):,} - {max(nv):,} vertices after cleaning)")
@@ -197,6 +199,8 @@ def main():
     ap.add_argument("--skip-real", action="store_true")
     ap.add_argument("--skip-speed", action="store_true")
     ap.add_argument("--skip-sfm", action="store_true")
+    ap.add_argument("--landmark-noise", type=float, default=BENCHMARK_SCAN["landmark_noise"],
+                    help="landmark picking noise of the SFM scans, mm (0: exact landmarks)")
     ap.add_argument("--device", default="cpu", help="device of the speed part (e.g. cuda)")
     ap.add_argument("--trimesh", action="store_true",
                     help="also run trimesh's nricp_sumner on the first SFM scan and on the real pair "
@@ -205,7 +209,7 @@ def main():
     d = require_data()
     torch.manual_seed(0)
     if not a.skip_sfm:
-        sfm_benchmark(d, a.scans, a.resolution, a.trimesh)
+        sfm_benchmark(d, a.scans, a.resolution, a.trimesh, a.landmark_noise)
     if not a.skip_real:
         real_pair(d, a.trimesh)
     if not a.skip_speed:

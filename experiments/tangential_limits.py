@@ -26,8 +26,10 @@ Part 3, fitting a model built from ground-truth correspondences (100 SFM faces, 
 to complete 512 x 512 scans of held-out faces: fit_scan, the oracle posterior (known
 correspondences) and the surface oracle (the true surface's normal offsets alone: a noise-free,
 hole-free scan with exact closest points, started at the true pose, no landmarks: what a fit
-that sees only the surface gets), each with its distance to the scan surface and its normal / tangential
-error; observation noise as in the partial-scan experiment (``PartialConfig.noise_std``).
+that sees only the surface gets), each with its distance to the scan surface and its normal /
+tangential error; observation noise as in the partial-scan experiment
+(``PartialConfig.noise_std``); and the share of the model's variance that moves the surface
+along its normals.
 """
 from __future__ import annotations
 
@@ -165,6 +167,10 @@ def fitting_part(sfm, n_faces: int) -> None:
     ids = sfm.control_vertex_ids()
     print(f"fitting: model from 100 faces' true correspondences, {model.num_vertices:,} vertices, "
           f"{model.num_components} components; complete 512 x 512 scans of {n_faces} held-out faces (mm):")
+    Q = (model.components * model.stddev[:, None, None]).double()
+    normal_var = torch.einsum("knd,nd->kn", Q, compute_vertex_normals(model.mean.double(), model.faces)).square().sum()
+    print(f"  share of the model's variance along the mean's normals: {float(normal_var / Q.square().sum()):.3f} "
+          f"(the rest moves vertices along the surface: a scan sees it only through the same modes' normal part)")
     print(f"  {'':<14} {'error':>7} {'normal':>7} {'tangential':>10} {'scan -> surface':>16}")
     noise = PartialConfig().noise_std
     rows = {"fit": [], "oracle": [], "surface oracle": [], "truth": []}

@@ -38,6 +38,11 @@ class RefineConfig:
     within 2% and 45 degrees 1.75 (4000 samples, 10 iterations) or 1.79 (2000 samples, 8
     iterations, 35% faster: the default). Softer final stiffness lets smooth regions (forehead,
     cheeks toward the ears) slide along the surface; stiffer ones cannot follow the face.
+    Rechecked later on 8 benchmark scans / 10 other simulated scans (mean mm, coverage): 8
+    iterations 1.820 / 1.850 (93.3% / 94.5%), 12 iterations 1.785 / 1.796 (94.1% / 95.1%), 16 or
+    20 no better; but 12 take 3.14 s instead of 2.86 s on a 580k-vertex scan (the budget is 3 s),
+    so 8 stay the default: set ``iterations=12`` where that time does not matter. The landmark
+    weight is at its best at 1 (0.3: 1.85 -> 2.14 mm; 3: 1.79 mm with coverage 92.4%; 10: 1.99).
 
     Attributes:
         iterations: closest-point / refit rounds.

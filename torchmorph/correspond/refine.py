@@ -42,7 +42,8 @@ class RefineConfig:
     iterations 1.820 / 1.850 (93.3% / 94.5%), 12 iterations 1.785 / 1.796 (94.1% / 95.1%), 16 or
     20 no better; but 12 take 3.14 s instead of 2.86 s on a 580k-vertex scan (the budget is 3 s),
     so 8 stay the default: set ``iterations=12`` where that time does not matter. The landmark
-    weight is at its best at 1 (on the 8 scans, 1.82 mm: 0.3 gives 2.14; 3 gives 1.79 with coverage 92.4%; 10 gives 1.99).
+    weight is at its best at 1 (on the 8 scans, 1.82 mm; 0.3 gives 2.14; 3 gives 1.79 but
+    coverage 92.4%; 10 gives 1.99).
 
     Attributes:
         iterations: closest-point / refit rounds.

@@ -69,6 +69,8 @@ def test_correspond_cli(tmp_path, capsys):
     assert rc == 1 and "nolm" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["scans"]) == {"s1", "s2"} and len(summary["failed"]) == 1
+    fail = summary["failed"][0]
+    assert fail["file"].endswith("nolm.ply") and fail["error"] == "MissingFileError" and "landmark" in fail["message"]
     d = np.load(out / "s1.npz")
     assert d["points"].shape == (pop.topology.num_vertices, 3) and d["valid"].mean() > 0.5
     m = load_mesh(out / "s1_corresponded.ply")

@@ -15,7 +15,11 @@ from .io import LANDMARK_EXTENSIONS
 class BatchSummary:
     done: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
-    failed: list = field(default_factory=list)   # (item, message)
+    failed: list = field(default_factory=list)   # (item, message, error type name, error text)
+
+    def failure_records(self) -> list:
+        """The failures as JSON-ready records: ``{"file", "error", "message"}``."""
+        return [{"file": str(item), "error": kind, "message": text} for item, _, kind, text in self.failed]
 
     @property
     def exit_code(self) -> int:
@@ -39,14 +43,14 @@ def run_batch(items: Iterable, work: Callable, is_done: Callable, *, desc: str, 
             summary.done.append(item)
         except (TorchmorphError, OSError, ValueError, RuntimeError, MemoryError) as e:
             msg = f"{type(e).__name__}: {e}" if str(item) in str(e) else f"{item}: {type(e).__name__}: {e}"
-            summary.failed.append((item, msg))
+            summary.failed.append((item, msg, type(e).__name__, str(e)))
             tqdm.write(f"failed: {msg}", file=sys.stderr)
             if verbose_errors:
                 traceback.print_exc()
     bar.close()
     print(f"{desc}: {len(summary.done)} done, {len(summary.skipped)} already done (skipped), "
           f"{len(summary.failed)} failed", file=sys.stderr)
-    for _, msg in summary.failed:
+    for _, msg, _, _ in summary.failed:
         print(f"  failed: {msg}", file=sys.stderr)
     return summary
 

@@ -153,7 +153,7 @@ def _correspond(args) -> int:
 
     res = run_batch(scans, work, lambda p: not args.overwrite and (out / f"{p.stem}.npz").is_file(),
                     desc="correspond", progress=not args.no_progress)
-    summary["failed"] = [m for _, m in res.failed]
+    summary["failed"] = res.failure_records()
     cov = [s["coverage"] for s in summary["scans"].values()]
     summary["mean_coverage"] = float(np.mean(cov)) if cov else None
     atomic_write_text(summary_path, json.dumps(summary, indent=1))

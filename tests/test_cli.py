@@ -65,7 +65,7 @@ def test_correspond_cli(tmp_path, capsys):
     save_mesh(scans / "nolm.ply", pop.mesh(1))                         # no landmark file: fails, others go on
     out = tmp_path / "out"
     rc = main(["correspond", "--reference", str(ref_dir / "ref.ply"), "--scans", str(scans), "--out", str(out),
-               "--refine", "--no-progress"])
+               "--no-progress"])                                   # refinement is the default
     assert rc == 1 and "nolm" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["scans"]) == {"s1", "s2"} and len(summary["failed"]) == 1
@@ -76,3 +76,12 @@ def test_correspond_cli(tmp_path, capsys):
     m = load_mesh(out / "s1_corresponded.ply")
     assert m.num_vertices == pop.topology.num_vertices
     assert np.isfinite(m.vertices.numpy()).all()
+
+
+def test_correspond_cli_refines_by_default():
+    from torchmorph.cli import _build_parser
+
+    base = ["correspond", "--reference", "r.ply", "--scans", "s", "--out", "o"]
+    assert _build_parser().parse_args(base).refine is True
+    assert _build_parser().parse_args(base + ["--refine"]).refine is True
+    assert _build_parser().parse_args(base + ["--no-refine"]).refine is False

@@ -1,6 +1,7 @@
 """The CLI sub-commands (registered into :mod:`torchmorph.cli`)."""
 from __future__ import annotations
 
+import argparse
 import json
 
 from .cli import command
@@ -172,7 +173,9 @@ def _correspond_configure(p):
     p.add_argument("--regularization", type=float, default=0.0, help="landmark TPS regularization")
     p.add_argument("--target", choices=["vertex", "surface"], default="vertex")
     p.add_argument("--localize", choices=["barycentric", "inverse_tps"], default="barycentric")
-    p.add_argument("--refine", action="store_true", help="dense non-rigid refinement (recommended)")
+    p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                   help="dense non-rigid refinement (default; --no-refine: the paper's landmark TPS only, "
+                        "then --target and --localize apply)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
 

@@ -75,6 +75,9 @@ def test_bad_mesh_files(tmp_path):
     (tmp_path / "junk.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\nend_header\n\x00")
     with pytest.raises(FileFormatError, match="junk.ply"):
         load_mesh(tmp_path / "junk.ply")
+    (tmp_path / "noy.ply").write_text("ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n")
+    with pytest.raises(FileFormatError, match="noy.ply: cannot parse as PLY \\(missing element or property 'y'\\)"):
+        load_mesh(tmp_path / "noy.ply")
     (tmp_path / "nov.obj").write_text("# nothing\n")
     with pytest.raises(FileFormatError, match="nov.obj: mesh has no vertices"):
         load_mesh(tmp_path / "nov.obj")

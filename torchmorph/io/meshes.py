@@ -121,7 +121,8 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
         loaded = trimesh.load(str(path), file_type=ext[1:], process=False, maintain_order=True,
                               force="mesh", skip_materials=True)
     except Exception as e:  # trimesh raises many types on corrupt input
-        raise FileFormatError(path, f"cannot parse as {ext[1:].upper()} ({type(e).__name__}: {e})") from e
+        why = f"missing element or property {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
+        raise FileFormatError(path, f"cannot parse as {ext[1:].upper()} ({why})") from e
     vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
     if vertices.size == 0:

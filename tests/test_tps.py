@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.interpolate import RBFInterpolator
 
-from torchmorph.align import fit_tps
+from torchmorph.align import fit_tps, fit_tps_smoothing
 from torchmorph.errors import DegenerateError, LandmarkError, NonFiniteError, ShapeError
 
 
@@ -58,17 +58,68 @@ def test_matches_scipy_rbf_interpolator(gen, kernel):
         assert rel < 1e-8
 
 
-def test_regularization_matches_scipy_smoothing(gen):
-    # scipy's smoothing adds lambda to K's diagonal in raw units; with the unit-scale data here
-    # (normalisation scale taken out) the two agree.
+@pytest.mark.parametrize("kernel", ["cubic", "linear"])
+def test_regularization_matches_scipy_smoothing(gen, kernel):
+    # scipy's smoothing adds lambda to K's diagonal in raw units, with its kernels r^3 and -r
+    # (both with a positive bending energy); with the normalisation scale taken out the two agree.
     p, q = _pair(gen, B=1, L=25)
-    f = fit_tps(p, q, regularization=0.5)
+    f = fit_tps(p, q, regularization=0.5, kernel=kernel)
     s = f.scale[0].item()
     x = torch.randn(1, 200, 3, generator=gen, dtype=torch.float64)
-    ref = RBFInterpolator(((p[0] - f.center[0]) / s).numpy(), q[0].numpy(), kernel="cubic", degree=1,
+    ref = RBFInterpolator(((p[0] - f.center[0]) / s).numpy(), q[0].numpy(), kernel=kernel, degree=1,
                           smoothing=0.5)(((x[0] - f.center[0]) / s).numpy())
     assert np.abs(f(x)[0].numpy() - ref).max() < 1e-8
     assert (f(p) - q).norm(dim=-1).max() > 1e-3        # no longer interpolates
+
+
+def _affine_lstsq(x, y, w):
+    X = torch.cat([torch.ones_like(x[..., :1]), x], -1)
+    sw = w.sqrt()[..., None]
+    return torch.linalg.lstsq(X * sw, y * sw).solution                   # (B, 4, 3)
+
+
+@pytest.mark.parametrize("kernel", ["cubic", "linear"])
+def test_regularization_smooths_toward_the_affine_fit(gen, kernel):
+    """More regularization, less bending, for both kernels; at the limit the (weighted) affine
+    least-squares fit, for fit_tps and for fit_tps_smoothing."""
+    p, q = _pair(gen, B=2, L=30)
+    energies = [float(fit_tps(p, q, regularization=lam, kernel=kernel).bending_energy().sum())
+                for lam in (0.0, 0.1, 1.0, 10.0)]
+    assert all(a > b for a, b in zip(energies, energies[1:]))
+    x = torch.randn(2, 300, 3, generator=gen, dtype=torch.float64)
+    y = x + 0.3 * torch.sin(2 * x)
+    w = torch.rand(2, 300, generator=gen, dtype=torch.float64) + 0.1
+    nodes = x[:, :40]
+    smooth = [float(fit_tps_smoothing(nodes, x, y, weights=w, kernel=kernel, regularization=lam)
+                    .bending_energy().sum()) for lam in (0.01, 0.1, 1.0, 10.0)]
+    assert all(a > b for a, b in zip(smooth, smooth[1:]))
+    X = torch.cat([torch.ones_like(x[..., :1]), x], -1)
+    stiff = fit_tps_smoothing(nodes, x, y, weights=w, kernel=kernel, regularization=1e9)
+    assert (stiff(x) - X @ _affine_lstsq(x, y, w)).abs().max() < 1e-5
+    stiff = fit_tps(x, y, regularization=1e9, kernel=kernel)
+    assert (stiff(x) - X @ _affine_lstsq(x, y, torch.ones_like(w))).abs().max() < 1e-5
+
+
+@pytest.mark.parametrize("kernel", ["cubic", "linear"])
+def test_smoothing_tps_on_its_own_pairs_is_the_regularized_tps(gen, kernel):
+    """Nodes at the pairs' sources with unit weights: the same problem as fit_tps."""
+    p, q = _pair(gen, B=2, L=20)
+    x = torch.randn(2, 50, 3, generator=gen, dtype=torch.float64)
+    for lam in (0.0, 0.3):
+        a = fit_tps_smoothing(p, p, q, kernel=kernel, regularization=lam)
+        b = fit_tps(p, q, kernel=kernel, regularization=lam)
+        assert torch.allclose(a(x), b(x), atol=1e-8)
+
+
+def test_smoothing_tps_ignores_zero_weight_pairs(gen):
+    x = torch.randn(1, 200, 3, generator=gen, dtype=torch.float64)
+    y = x + 0.2 * torch.randn(1, 200, 3, generator=gen, dtype=torch.float64)
+    w = torch.ones(1, 200, dtype=torch.float64)
+    w[:, 150:] = 0
+    nodes = x[:, :30]
+    a = fit_tps_smoothing(nodes, x, y, weights=w, regularization=0.2)
+    b = fit_tps_smoothing(nodes, x[:, :150], y[:, :150], regularization=0.2)
+    assert torch.allclose(a(x), b(x), atol=1e-9)
 
 
 def test_chunked_evaluation_equals_one_chunk(gen):

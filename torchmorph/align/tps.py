@@ -8,9 +8,12 @@ fitted on control points ``p_i -> q_i`` by the block system (L control points)::
                                               W: (L, 3) kernel weights, a: (4, 3) affine
 
 Kernels: ``"cubic"`` ``U(r) = r^3`` (the paper's, default) and ``"linear"`` ``U(r) = r`` (the
-3-D biharmonic). Both are conditionally positive definite of order <= 2, so with a linear
-polynomial the system has a unique solution when the control points are distinct and not
-coplanar.
+3-D biharmonic). ``r^3`` is conditionally positive definite of order 2 and ``-r`` of order 1,
+so with a linear polynomial the system has a unique solution when the control points are
+distinct and not coplanar. The bending energy is ``sigma trace(W^T K W)`` with ``sigma = +1``
+(cubic) or ``-1`` (linear), and regularization penalises it: ``lambda`` enters as
+``K + sigma lambda I`` (and ``sigma lambda K`` in :func:`fit_tps_smoothing`), so that larger
+values always smooth toward an affine map.
 
 Precision: coordinates are centred on the control points' centroid and divided by their
 RMS radius before anything else (scans come in mm, m or micrometres); the linear system is
@@ -33,6 +36,8 @@ KERNELS = ("cubic", "linear")
 #: purpose: a chunk that stays in the CPU cache evaluates ~1.7x faster than one huge matrix
 #: (measured: 600,000 points, 23 control points, 0.045 s vs 0.078 s).
 DEFAULT_CHUNK_BYTES = 2 * 2**20
+#: Sign of each kernel's bending energy ``sigma trace(W^T K W)`` (see the module docstring).
+ENERGY_SIGN = {"cubic": 1.0, "linear": -1.0}
 #: Minimum number of control points.
 MIN_CONTROL_POINTS = 5
 #: Relative thresholds (in normalised units) for coincident and coplanar control points.
@@ -120,8 +125,7 @@ class ThinPlateSpline:
         """
         p = (self.control_points.to(self.weights.dtype) - self.center[:, None]) / self.scale[:, None, None]
         K = _kernel(_sq_dist(p, p), self.kernel, inplace=False)
-        sign = 1.0 if self.kernel == "cubic" else -1.0
-        return sign * torch.einsum("bli,blm,bmi->b", self.weights, K, self.weights)
+        return ENERGY_SIGN[self.kernel] * torch.einsum("bli,blm,bmi->b", self.weights, K, self.weights)
 
 
 def _normalisation(p: Tensor) -> tuple[Tensor, Tensor]:
@@ -158,8 +162,10 @@ def fit_tps(source: Tensor, target: Tensor, *, kernel: str = "cubic", regulariza
         source: ``(B, L, 3)`` or ``(L, 3)`` control points ``p``.
         target: same shape, their images ``q``.
         kernel: ``"cubic"`` (``U(r) = r^3``, the paper's) or ``"linear"`` (``U(r) = r``).
-        regularization: ``lambda >= 0`` added to the diagonal of ``K`` (in normalised units):
-            0 interpolates exactly; larger values smooth noisy landmarks toward an affine map.
+        regularization: ``lambda >= 0`` (in normalised units), the weight of the bending energy
+            against the residuals: ``K + sigma lambda I`` (``sigma = -1`` for the linear kernel,
+            whose ``K`` is negative on the weights' space); 0 interpolates exactly; larger
+            values smooth noisy landmarks toward an affine map.
         chunk_bytes: memory budget of the kernel matrix of one evaluation chunk.
 
     Returns:
@@ -186,7 +192,7 @@ def fit_tps(source: Tensor, target: Tensor, *, kernel: str = "cubic", regulariza
     _check_control_points(pn.detach(), regularization)
     K = _kernel(_sq_dist(pn, pn), kernel, inplace=False)           # (B, L, L)
     if regularization:
-        K = K + regularization * torch.eye(L, dtype=K.dtype, device=K.device)
+        K = K + ENERGY_SIGN[kernel] * regularization * torch.eye(L, dtype=K.dtype, device=K.device)
     P = torch.cat([torch.ones(B, L, 1, dtype=pn.dtype, device=pn.device), pn], -1)  # (B, L, 4)
     zeros = torch.zeros(B, 4, 4, dtype=pn.dtype, device=pn.device)
     A = torch.cat([torch.cat([K, P], 2), torch.cat([P.transpose(1, 2), zeros], 2)], 1)  # (B, L+4, L+4)
@@ -338,12 +344,12 @@ def fit_tps_smoothing(nodes: Tensor, source: Tensor, target: Tensor, *, weights:
                       chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> ThinPlateSpline:
     """Least-squares TPS on fixed ``nodes``: many noisy pairs, few kernel centres.
 
-    Minimises ``sum_i w_i |f(x_i) - y_i|^2 + lambda' trace(W^T K W)`` subject to
+    Minimises ``sum_i w_i |f(x_i) - y_i|^2 + lambda' sigma trace(W^T K W)`` subject to
     ``P_nodes^T W = 0``, with ``f(x) = sum_m W_m U(|x - c_m|) + a0 + A x`` and
     ``lambda' = regularization * sum_i w_i / M``, by the KKT system (``M`` nodes, ``n`` pairs)::
 
-        [ G^T Omega G + lambda' [K 0; 0 0]   C^T ] [theta]   [ G^T Omega Y ]
-        [ C                                   0  ] [ mu  ] = [ 0           ]
+        [ G^T Omega G + sigma lambda' [K 0; 0 0]   C^T ] [theta]   [ G^T Omega Y ]
+        [ C                                         0  ] [ mu  ] = [ 0           ]
 
     with ``G = [U(|x_i - c_m|), 1, x_i]`` ``(n, M + 4)`` and ``C = [P_nodes^T, 0]`` ``(4, M + 4)``.
 
@@ -378,7 +384,7 @@ def fit_tps_smoothing(nodes: Tensor, source: Tensor, target: Tensor, *, weights:
     H = Gw.transpose(1, 2) @ G                                                       # (B, M+4, M+4)
     K = _kernel(_sq_dist(cn, cn), kernel, inplace=False)
     lam = regularization * w.sum(-1) / M                                             # (B,)
-    H[:, :M, :M] = H[:, :M, :M] + lam[:, None, None] * K
+    H[:, :M, :M] = H[:, :M, :M] + ENERGY_SIGN[kernel] * lam[:, None, None] * K     # the bending energy
     C = torch.cat([torch.ones(B, M, 1, dtype=cn.dtype, device=cn.device), cn], -1).transpose(1, 2)  # (B, 4, M)
     C = torch.cat([C, torch.zeros(B, 4, 4, dtype=cn.dtype, device=cn.device)], -1)  # (B, 4, M+4)
     top = torch.cat([H, C.transpose(1, 2)], -1)

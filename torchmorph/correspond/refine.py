@@ -9,10 +9,10 @@ the landmark TPS ``g0`` (reference landmarks -> scan landmarks), each iteration
    undeformed position (backward);
 2. drops pairs that are too far, hit a boundary, or whose normals disagree;
 3. refits ``g`` as a least-squares TPS on ``M`` farthest-point nodes (:func:`fit_tps_smoothing`)
-   with the landmark pairs, at the next, smaller stiffness.
+   with the landmark pairs, at the next stiffness of a geometric schedule (by default one
+   stiffness throughout).
 
-Symmetric pairs keep the deformation from collapsing onto part of the scan; the schedule
-moves from near-affine to detailed.
+Symmetric pairs keep the deformation from collapsing onto part of the scan.
 """
 from __future__ import annotations
 
@@ -32,18 +32,26 @@ from ..structures import compute_vertex_normals
 class RefineConfig:
     """Parameters of :func:`refine_deformation`.
 
-    Defaults: the best of the settings measured on 3 simulated SFM scans (mean ground-truth error,
-    lower is better): 400 nodes, stiffness 3 -> 0.003, decaying landmarks 2.88 mm; stiffness
-    3 -> 0.3 and constant landmarks 2.28; 150 nodes 1.97; 100 nodes, stiffness 3 -> 0.1, pairs
-    within 2% and 45 degrees 1.75 (4000 samples, 10 iterations) or 1.79 (2000 samples, 8
-    iterations, 35% faster: the default). Softer final stiffness lets smooth regions (forehead,
-    cheeks toward the ears) slide along the surface; stiffer ones cannot follow the face.
-    Rechecked later on 8 benchmark scans / 10 other simulated scans (mean mm, coverage): 8
-    iterations 1.820 / 1.850 (93.3% / 94.5%), 12 iterations 1.785 / 1.796 (94.1% / 95.1%), 16 or
-    20 no better; but 12 take 3.14 s instead of 2.86 s on a 580k-vertex scan (the budget is 3 s),
-    so 8 stay the default: set ``iterations=12`` where that time does not matter. The landmark
-    weight is at its best at 1 (on the 8 scans, 1.82 mm; 0.3 gives 2.14; 3 gives 1.79 but
-    coverage 92.4%; 10 gives 1.99).
+    Defaults: linear kernel (``U(r) = r``, the 3-D biharmonic), 150 nodes, stiffness 0.1
+    throughout, landmark weight 0.5, 6 iterations, 2000 samples, pairs within 2% and 45 degrees:
+    the best measured on 10 simulated SFM scans that are not benchmark scans (seeds 500+; mean
+    ground-truth error mm / coverage / false accepts):
+
+    * the earlier default (cubic, 100 nodes, stiffness 3 -> 0.1, landmark weight 1, 8
+      iterations): 1.850 / 94.5% / 0.78%; 12 iterations 1.796 / 95.1%, but over the 3 s budget
+      on a 580k-vertex scan;
+    * linear, 100 nodes: stiffness 0.3 -> 0.01 1.959, 0.3 -> 0.03 1.866, 0.3 -> 0.1 1.806,
+      0.3 -> 0.3 1.926, 0.1 -> 0.1 1.772 (coverage 96.4%, false accepts 0.88%);
+    * linear, 0.1 -> 0.1: 150 nodes 1.758, 300 nodes 1.762; with 150 nodes, landmark weight 0.3
+      1.733, 0.5 1.735, 2 1.792; with weight 0.5, 4 / 6 / 8 iterations 1.743 / 1.738 / 1.735
+      (6: the default, 96.5% / 0.84%), 4000 samples 1.729 (50% slower).
+
+    On the first 8 benchmark scans the default gives 1.660 mm / 95.9% / 0.68% against the earlier
+    1.820 / 93.3% / 0.58%. Away from its nodes the linear kernel's non-affine part falls off
+    (like ``1 / r``) where the cubic one's grows (like ``r``). Until the sign of the linear
+    kernel's bending energy was fixed (see :mod:`torchmorph.align.tps`), its stiffness pushed
+    the wrong way and the kernel could not be compared. Stiffer maps cannot follow the face;
+    softer ones let smooth regions (forehead, cheeks toward the ears) slide along the surface.
 
     Attributes:
         iterations: closest-point / refit rounds.
@@ -61,16 +69,16 @@ class RefineConfig:
         seed: sampling seed.
     """
 
-    iterations: int = 8
-    num_nodes: int = 100
+    iterations: int = 6
+    num_nodes: int = 150
     num_samples: int = 2000
-    stiffness: tuple = (3.0, 0.1)
-    landmark_weight: float = 1.0
+    stiffness: tuple = (0.1, 0.1)
+    landmark_weight: float = 0.5
     landmark_decay: float = 1.0
     max_distance: float = 0.02
     max_normal_angle: float = 45.0
     symmetric: bool = True
-    kernel: str = "cubic"
+    kernel: str = "linear"
     seed: int = 0
 
 

@@ -6,10 +6,11 @@ Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmar
 
 * the refined correspondence's error split into its component along the true surface normal
   and its tangential component (sliding along the surface);
-* the floor of the deformation class: the refinement's smoothing TPS fitted to the TRUE
-  correspondences (100, 300, 1000 nodes), then localised on the scan as the refinement is;
-* whether the truth is a fixed point of the refinement: the refinement started at that 100-node
-  fit (stiffness held at its 0.01), with the noisy landmarks and without landmarks. Closest
+* the floor of the deformation class: the refinement's smoothing TPS (its kernel and final
+  stiffness) fitted to the TRUE correspondences (its node count, 300, 1000 nodes), then
+  localised on the scan as the refinement is;
+* whether the truth is a fixed point of the refinement: the default refinement started at that
+  fit on its own node count, with the noisy landmarks and without landmarks. Closest
   points see only the normal offset, so each refit lets the smoothing slide the surface: the
   error grows back toward the refined figure (the smoothest map onto the scan is not the true one);
 * how much the true deformation between two SFM faces stretches the surface (log area ratio
@@ -72,8 +73,10 @@ def correspondence_part(sfm, n_scans: int) -> None:
     sub, reference, ref_lm = sfm_reference(sfm, levels=2)
     N, F = reference.num_vertices, reference.faces
     R = reference.vertices.double()
-    prep = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig())
-    node_counts = (100, 300, 1000)
+    default = RefineConfig()
+    prep = prepare_reference(reference.vertices, reference.faces, ref_lm, default)
+    node_counts = (default.num_nodes, 300, 1000)
+    smooth = dict(kernel=default.kernel, regularization=default.stiffness[-1])   # the refinement's last fit
     nodes = {k: R[farthest_point_sampling(R, k)] for k in node_counts}
     err, nerr, terr, floor, a_true, a_est, drift = [], [], [], {k: [] for k in node_counts}, [], [], {}
     for i in range(n_scans):
@@ -97,19 +100,19 @@ def correspondence_part(sfm, n_scans: int) -> None:
         def localised_error(g):                     # closest scan point of each deformed vertex, as refined
             sp = index.query(g(R[None].to(g.weights.dtype))[0].double())
             pts = barycentric_interpolate(c.scan.vertices.double(), c.scan.faces, sp.face_index, sp.barycentric)
-            ok = covered & (sp.distances < RefineConfig().max_distance * prep.size)
+            ok = covered & (sp.distances < default.max_distance * prep.size)
             return ((pts - truth).norm(dim=-1)[ok] / s).numpy()
 
         for k in node_counts:
-            g = fit_tps_smoothing(nodes[k][None], R[pairs][None], truth_aligned[pairs][None], regularization=0.01)
+            g = fit_tps_smoothing(nodes[k][None], R[pairs][None], truth_aligned[pairs][None], **smooth)
             floor[k].append(localised_error(g))
-            if k == 100:                            # is the truth a fixed point of the refinement?
+            if k == default.num_nodes:              # is the truth a fixed point of the refinement?
                 Sf = S.float()
                 g32 = fit_tps_smoothing(nodes[k][None].float(), R[pairs][None].float(),
-                                        truth_aligned[pairs][None].float(), regularization=0.01)
+                                        truth_aligned[pairs][None].float(), **smooth)
                 lm_g = A.apply(c.landmarks.points.double()[None])[0].float()
-                for name, lw in (("noisy landmarks", RefineConfig().landmark_weight), ("no landmarks", 0.0)):
-                    cfg = replace(RefineConfig(), stiffness=(0.01, 0.01), landmark_weight=lw)
+                for name, lw in (("noisy landmarks", default.landmark_weight), ("no landmarks", 0.0)):
+                    cfg = replace(default, landmark_weight=lw)
                     r = refine_deformation(prep, Sf, c.scan.faces, SurfaceIndex(Sf, c.scan.faces),
                                            compute_face_normals(Sf, c.scan.faces), lm_g, g32, cfg)
                     drift.setdefault(name, []).append(localised_error(r.deformation))
@@ -122,11 +125,11 @@ def correspondence_part(sfm, n_scans: int) -> None:
           f"tangential component {np.concatenate(terr).mean():.3f}")
     for k in node_counts:
         f = np.concatenate(floor[k])
-        print(f"  the smoothing TPS on {k:>4} nodes fitted to the TRUE pairs: mean {f.mean():.3f}, "
+        print(f"  the refinement's smoothing TPS on {k:>4} nodes fitted to the TRUE pairs: mean {f.mean():.3f}, "
               f"p90 {np.percentile(f, 90):.3f}")
     for name, v in drift.items():
         f = np.concatenate(v)
-        print(f"  the refinement started at that 100-node fit, at stiffness 0.01, {name}: mean {f.mean():.3f}, "
+        print(f"  the refinement started at that {default.num_nodes}-node fit, {name}: mean {f.mean():.3f}, "
               f"p90 {np.percentile(f, 90):.3f}")
     print(f"  surface stretch, std of the log area ratio per triangle: true deformation {np.mean(a_true):.3f}, "
           f"refined deformation {np.mean(a_est):.3f}")

@@ -14,7 +14,7 @@ partial:
   components: 60
   cuts: [complete, left_half, right_half, lower_face, blobs, frontal]
   noise_std: 0.3            # fit_scan's and the oracle's, ground-truth model (see torchmorph/config.py)
-  pipeline_noise_std: 4.0   # the pipeline model's
+  pipeline_noise_std: 3.0   # the pipeline model's
   max_iter: 30
   james: true
   james_noise_std: 4.0

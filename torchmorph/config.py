@@ -55,12 +55,15 @@ class PartialConfig:
                                                 "frontal"])
     # fit_scan's and the oracle's observation noise (mm), per model: about each model's mismatch
     # with a scan. The ground-truth model spans a held-out face to ~0.2 mm; the pipeline model's
-    # vertices slide by its ~1.9 mm correspondence error. Chosen on 6 tuning faces (seeds 7000+,
+    # vertices slide by its ~1.7 mm correspondence error. Chosen on 6 tuning faces (seeds 7000+,
     # neither training nor test faces): missing half of half scans, fit / oracle and mean / fit,
     # ground truth at 1.0 / 0.5 / 0.3 / 0.2 mm: 1.45 / 1.15 / 1.09 / 1.07 and 5.6 / 7.3 / 7.8 / 7.9
-    # (left half); pipeline at 1 / 2 / 4 / 6 / 8 mm: mean / fit 1.72 / 1.81 / 1.95 / 1.91 / 1.84.
+    # (left half); pipeline (the refinement's defaults) at 2 / 3 / 4 / 6 mm: mean / fit
+    # 1.98 / 2.10 / 2.06 / 2.00 (left half), 3 / 4 mm: 2.22 / 2.15 (right half). With the earlier
+    # refinement (1.9 mm correspondences) 4 mm was best: 1 / 2 / 4 / 6 / 8 mm gave 1.72 / 1.81 /
+    # 1.95 / 1.91 / 1.84.
     noise_std: float = 0.3                # the ground-truth model's
-    pipeline_noise_std: float = 4.0       # the pipeline model's
+    pipeline_noise_std: float = 3.0       # the pipeline model's
     max_iter: int = 30
     james: bool = True                    # also the real scan with half of the face cut away
     # fit_scan's noise on james: the SFM's own residual there (its landmark RMS after Procrustes

@@ -327,7 +327,7 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         noise_std: observation noise (model units) of a sampled scan point along the normal: set
             it to the model's mismatch with such scans, not only the scanner's noise. Measured on
             the partial-scan experiment (mm): 0.3 for a model from true correspondences (it spans
-            a held-out face to ~0.2 mm), 4 for one from the pipeline's ~1.9 mm correspondences,
+            a held-out face to ~0.2 mm), 3 for one from the pipeline's ~1.7 mm correspondences,
             4 for those SFM-trained models fitted to the real scan james.
         outlier_threshold: reject matches farther than this (model units).
         regularization: prior precision multiplier (1: the Bayesian posterior).

@@ -169,7 +169,8 @@ def _correspond_configure(p):
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--threshold", type=float, default=None, help="acceptance distance, reference units")
     p.add_argument("--relative-threshold", type=float, default=0.02, help="... or relative to the reference size")
-    p.add_argument("--kernel", choices=["cubic", "linear"], default="cubic")
+    p.add_argument("--kernel", choices=["cubic", "linear"], default="cubic",
+                   help="kernel of the landmark TPS (the paper's cubic; the refinement has its own)")
     p.add_argument("--regularization", type=float, default=0.0, help="landmark TPS regularization")
     p.add_argument("--target", choices=["vertex", "surface"], default="vertex")
     p.add_argument("--localize", choices=["barycentric", "inverse_tps"], default="barycentric")

@@ -25,7 +25,7 @@ from torchmorph import Mesh
 from torchmorph.align import procrustes
 from torchmorph.clean import clean_mesh
 from torchmorph.correspond import RefineConfig, correspond, nearest_neighbors, prepare_reference
-from torchmorph.correspond.dense import DEFAULT_RELATIVE_THRESHOLD
+from torchmorph.correspond.dense import DEFAULT_RELATIVE_THRESHOLD, reject_boundary_hits
 from torchmorph.data import IBUG_CONTROL_23, load_sfm, simulate_scan
 from torchmorph.evaluate.correspondence import (BENCHMARK_SCAN, HEADER, format_row, held_out_landmark_error,
                                                  make_case, score, score_held_out, sfm_reference, summarize)
@@ -142,7 +142,7 @@ def sumner_on_first_scan(reference, ref_lm, case, prepared):
     sp = SurfaceIndex(case.scan.vertices.double(), case.scan.faces).query(deformed)
     size = float((reference.vertices.max(0).values - reference.vertices.min(0).values).norm())
     thr = DEFAULT_RELATIVE_THRESHOLD * size * float(pose.scale[0])            # in scan units
-    valid = (sp.distances <= thr) & ~(sp.on_boundary & ~prepared.vertex_boundary)
+    valid = reject_boundary_hits(sp.distances <= thr, sp.on_boundary, prepared.vertex_boundary)
     t = time.perf_counter()
     ours = correspond(reference, ref_lm, case.scan, case.landmarks, refine="tps", prepared=prepared)
     t_ours = time.perf_counter() - t

@@ -8,9 +8,9 @@ data), one from ground-truth correspondences; per cut of held-out scans (complet
 face, random blobs, a frontal depth view), the error (mm) of fit_scan on the observed and the
 missing part against the ground truth, next to the oracle (pose and posterior from the true
 positions of the observed vertices), the surface oracle (the same from the true surface alone:
-each observed vertex's offset along the true normal, the correspondence unknown: what the
-fit's posterior gives from a perfect scan without landmarks) and the posed mean shape; then the real scan james with
-half of the face cut away.
+each observed vertex's offset along the true normal, the correspondence unknown: what the fit's
+posterior gives from a perfect scan without landmarks) and the posed mean shape; then the real
+scan james with half of the face cut away.
 Speed: one fit of a subdivided SFM model (~54k vertices) to a simulated ~100k-vertex half scan; the
 complete scan in a random pose without landmarks; a batch of 4 half scans (fit_scans) against a loop.
 """

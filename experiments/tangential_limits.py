@@ -103,18 +103,17 @@ def correspondence_part(sfm, n_scans: int) -> None:
             ok = covered & (sp.distances < default.max_distance * prep.size)
             return ((pts - truth).norm(dim=-1)[ok] / s).numpy()
 
-        for k in node_counts:
-            g = fit_tps_smoothing(nodes[k][None], R[pairs][None], truth_aligned[pairs][None], **smooth)
+        for k in node_counts:                       # fitted in the refinement's dtype (float32)
+            g = fit_tps_smoothing(nodes[k][None].float(), R[pairs][None].float(), truth_aligned[pairs][None].float(),
+                                  **smooth)
             floor[k].append(localised_error(g))
             if k == default.num_nodes:              # is the truth a fixed point of the refinement?
                 Sf = S.float()
-                g32 = fit_tps_smoothing(nodes[k][None].float(), R[pairs][None].float(),
-                                        truth_aligned[pairs][None].float(), **smooth)
+                index_f, normals_f = SurfaceIndex(Sf, c.scan.faces), compute_face_normals(Sf, c.scan.faces)
                 lm_g = A.apply(c.landmarks.points.double()[None])[0].float()
                 for name, lw in (("noisy landmarks", default.landmark_weight), ("no landmarks", 0.0)):
-                    cfg = replace(default, landmark_weight=lw)
-                    r = refine_deformation(prep, Sf, c.scan.faces, SurfaceIndex(Sf, c.scan.faces),
-                                           compute_face_normals(Sf, c.scan.faces), lm_g, g32, cfg)
+                    r = refine_deformation(prep, Sf, c.scan.faces, index_f, normals_f, lm_g, g,
+                                           replace(default, landmark_weight=lw))
                     drift.setdefault(name, []).append(localised_error(r.deformation))
         a_true.append(log_area_std(truth_aligned, R, F))
         D = corr.deformation(R[None].to(corr.deformation.weights.dtype))[0].double()

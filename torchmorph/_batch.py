@@ -15,11 +15,16 @@ from .io import LANDMARK_EXTENSIONS
 class BatchSummary:
     done: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
-    failed: list = field(default_factory=list)   # (item, message, error type name, error text)
+    failed: list = field(default_factory=list)   # (item, error type name, error text)
 
     def failure_records(self) -> list:
         """The failures as JSON-ready records: ``{"file", "error", "message"}``."""
-        return [{"file": str(item), "error": kind, "message": text} for item, _, kind, text in self.failed]
+        return [{"file": str(item), "error": kind, "message": text} for item, kind, text in self.failed]
+
+    def failure_lines(self) -> list:
+        """One line per failure, naming the item first unless the message already does."""
+        return [f"{kind}: {text}" if str(item) in text else f"{item}: {kind}: {text}"
+                for item, kind, text in self.failed]
 
     @property
     def exit_code(self) -> int:
@@ -42,16 +47,15 @@ def run_batch(items: Iterable, work: Callable, is_done: Callable, *, desc: str, 
             work(item)
             summary.done.append(item)
         except (TorchmorphError, OSError, ValueError, RuntimeError, MemoryError) as e:
-            msg = f"{type(e).__name__}: {e}" if str(item) in str(e) else f"{item}: {type(e).__name__}: {e}"
-            summary.failed.append((item, msg, type(e).__name__, str(e)))
-            tqdm.write(f"failed: {msg}", file=sys.stderr)
+            summary.failed.append((item, type(e).__name__, str(e)))
+            tqdm.write(f"failed: {summary.failure_lines()[-1]}", file=sys.stderr)
             if verbose_errors:
                 traceback.print_exc()
     bar.close()
     print(f"{desc}: {len(summary.done)} done, {len(summary.skipped)} already done (skipped), "
           f"{len(summary.failed)} failed", file=sys.stderr)
-    for _, msg, _, _ in summary.failed:
-        print(f"  failed: {msg}", file=sys.stderr)
+    for line in summary.failure_lines():
+        print(f"  failed: {line}", file=sys.stderr)
     return summary
 
 

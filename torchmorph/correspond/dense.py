@@ -186,7 +186,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     diag["timings"]["match"] = time.perf_counter() - t1
     diag["accepted_by_threshold"] = int(valid.sum())
     if reject_boundary:
-        valid = _reject_boundary(valid, on_b, boundary_edges(reference.faces, reference.num_vertices)[1], diag)
+        valid = reject_boundary_hits(valid, on_b, boundary_edges(reference.faces, reference.num_vertices)[1], diag)
     if max_normal_angle is not None:
         rn = compute_vertex_normals(R, reference.faces)
         bad = (rn * hit_normal).sum(-1) < math.cos(math.radians(max_normal_angle))
@@ -207,11 +207,15 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     return _finish(pts, valid, dist, face, bary, T, tps, None, diag, t0)
 
 
-def _reject_boundary(valid: Tensor, hit_on_boundary: Tensor, reference_boundary: Tensor, diag: dict) -> Tensor:
-    """Reject matches on the scan's boundary (the true point is in a hole or beyond the border),
-    except for reference vertices that are on the reference's own boundary (border to border)."""
+def reject_boundary_hits(valid: Tensor, hit_on_boundary: Tensor, reference_boundary: Tensor,
+                         diag: Optional[dict] = None) -> Tensor:
+    """``valid`` without the matches on the scan's boundary (the true point is in a hole or
+    beyond the border), except for reference vertices on the reference's own boundary (border to
+    border); ``diag["rejected_boundary"]`` counts them. The rule of :func:`correspond`, for
+    scoring other registrations the same way."""
     bad = valid & hit_on_boundary & ~reference_boundary
-    diag["rejected_boundary"] = int(bad.sum())
+    if diag is not None:
+        diag["rejected_boundary"] = int(bad.sum())
     return valid & ~bad
 
 
@@ -242,7 +246,7 @@ def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_bo
     valid = sp.distances <= thr
     diag["accepted_by_threshold"] = int(valid.sum())
     if reject_boundary:
-        valid = _reject_boundary(valid, sp.on_boundary, ref.vertex_boundary, diag)
+        valid = reject_boundary_hits(valid, sp.on_boundary, ref.vertex_boundary, diag)
     if max_normal_angle is not None:
         dn = compute_vertex_normals(D, reference.faces)
         bad = (dn * fnorm[sp.face_index]).sum(-1) < math.cos(math.radians(max_normal_angle))

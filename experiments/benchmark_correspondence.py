@@ -28,7 +28,8 @@ from torchmorph.correspond import RefineConfig, correspond, nearest_neighbors, p
 from torchmorph.correspond.dense import DEFAULT_RELATIVE_THRESHOLD, reject_boundary_hits
 from torchmorph.data import IBUG_CONTROL_23, load_sfm, simulate_scan
 from torchmorph.evaluate.correspondence import (BENCHMARK_SCAN, HEADER, format_row, held_out_landmark_error,
-                                                 make_case, score, score_held_out, sfm_reference, summarize)
+                                                 make_case, region_means, score, score_held_out, sfm_reference,
+                                                 summarize)
 from torchmorph.io import load_landmarks, load_mesh
 from torchmorph.ops import SurfaceIndex
 
@@ -55,6 +56,10 @@ def sfm_benchmark(d, n_scans, resolution, with_trimesh=False, landmark_noise=BEN
           f"({min(nv):,} - {max(nv):,} vertices after cleaning)")
     print(HEADER)
     means = {}
+    # the band above the control points (upper forehead, toward the face's top border): the
+    # landmarks do not reach it and the surface there is smooth
+    above = reference.vertices[:, 1] > ref_lm[:, 1].max()
+    regions = {"above the brows": above, "brows to chin": ~above}
     prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig())
     for name, kw in METHODS.items():
         rows, times = [], []
@@ -66,6 +71,8 @@ def sfm_benchmark(d, n_scans, resolution, with_trimesh=False, landmark_noise=BEN
             rows.append(score(c, corr, reference.num_vertices))
         s = summarize(rows, times)
         print(format_row(name, s))
+        print("    by region: " + " | ".join(f"{k} ({100 * v['share']:.0f}% of the scored) {v['mean']:.2f} mm"
+                                          for k, v in region_means(rows, regions).items()))
         means[name] = s["mean"]
     names = list(METHODS)
     print(f"refined / paper mean error: {means[names[2]] / means[names[0]]:.3f}")

@@ -116,6 +116,7 @@ def _correspondence(run: Run, progress: bool) -> dict:
                                   prepared=prepared if m == "refined" else None, **methods[m])
                 r = score(case, corr, reference.num_vertices)
                 r["err"] = r["err"].tolist()
+                r.pop("ids")                            # not used by the run; keeps the stage file small
                 out[m] = dict(r, seconds=time.perf_counter() - t)
             return out
         res = run.stage(f"scan_{i:03d}", one)

@@ -101,7 +101,9 @@ def score(case: ScanCase, corr, num_reference: int) -> dict:
     truth, covered = case.truth(num_reference)
     err = (corr.points.double() - truth).norm(dim=-1) / float(case.transform.scale[0])
     acc = corr.valid
-    return dict(err=err[acc & covered].numpy(), covered=int(covered.sum()), accepted_cov=int((acc & covered).sum()),
+    scored = acc & covered
+    return dict(err=err[scored].numpy(), ids=torch.nonzero(scored).reshape(-1).numpy(), covered=int(covered.sum()),
+                accepted_cov=int(scored.sum()),
                 false=int((acc & ~covered).sum()), uncovered=int((~covered).sum()), accepted=int(acc.sum()))
 
 
@@ -114,6 +116,19 @@ def summarize(rows: list, times: list) -> dict:
             "p99": float(np.percentile(e, 99)) if e.size else float("nan"),
             "coverage": n("accepted_cov") / max(1, n("covered")), "fa_accepted": n("false") / max(1, n("accepted")),
             "fa_uncovered": n("false") / max(1, n("uncovered")), "seconds_per_scan": float(np.mean(times)) if times else 0.0}
+
+
+def region_means(rows: list, regions: dict) -> dict:
+    """Mean error (mm) and share of the scored matches in each region: ``regions`` maps a name
+    to an ``(N_ref,)`` bool mask of reference vertices; ``rows`` are :func:`score` rows."""
+    e = np.concatenate([r["err"] for r in rows]) if rows else np.zeros(0)
+    ids = np.concatenate([r["ids"] for r in rows]) if rows else np.zeros(0, dtype=np.int64)
+    out = {}
+    for name, mask in regions.items():
+        m = np.asarray(mask)[ids]
+        out[name] = {"mean": float(e[m].mean()) if m.any() else float("nan"),
+                     "share": float(m.mean()) if m.size else float("nan")}
+    return out
 
 
 def format_row(name: str, s: dict) -> str:

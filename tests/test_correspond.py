@@ -9,7 +9,7 @@ from torchmorph.correspond import (RefineConfig, closest_point_on_mesh, correspo
                                    nearest_neighbors, select_reference)
 from torchmorph.data import procedural_faces
 from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
-from torchmorph.evaluate.correspondence import held_out_landmark_error, score_held_out
+from torchmorph.evaluate.correspondence import held_out_landmark_error, region_means, score_held_out
 from torchmorph.ops import SurfaceIndex
 
 from conftest import random_rotation
@@ -256,3 +256,14 @@ def test_held_out_landmark_scoring(face):
     c = score_held_out(ref, lm.points, moved, control, ref.vertices)
     assert c["control_mean"] < 1e-9 and c["mean"] == pytest.approx(2.0, abs=1e-9)
     assert c["all_mean"] == pytest.approx(2.0 * len(held) / L, abs=1e-9)
+
+
+def test_region_means_split_the_scored_errors_by_reference_vertex():
+    # two scans: errors of reference vertices 0, 1, 3 and 1, 2 (vertex 4 never scored)
+    rows = [{"err": np.array([1.0, 2.0, 4.0]), "ids": np.array([0, 1, 3])},
+            {"err": np.array([6.0, 8.0]), "ids": np.array([1, 2])}]
+    upper = np.array([True, True, False, False, True])
+    r = region_means(rows, {"upper": upper, "lower": ~upper})
+    assert r["upper"]["mean"] == pytest.approx((1 + 2 + 6) / 3) and r["upper"]["share"] == pytest.approx(3 / 5)
+    assert r["lower"]["mean"] == pytest.approx((4 + 8) / 2) and r["lower"]["share"] == pytest.approx(2 / 5)
+    assert np.isnan(region_means(rows, {"none": np.zeros(5, dtype=bool)})["none"]["mean"])

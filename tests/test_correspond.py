@@ -8,9 +8,9 @@ from torchmorph.align import SimilarityTransform, fit_tps
 from torchmorph.correspond import (RefineConfig, closest_point_on_mesh, correspond, correspond_batch,
                                    nearest_neighbors, select_reference)
 from torchmorph.data import procedural_faces
-from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
+from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError, ShapeError
 from torchmorph.evaluate.correspondence import held_out_landmark_error, region_means, score_held_out
-from torchmorph.ops import SurfaceIndex
+from torchmorph.ops import PointIndex, SurfaceIndex
 
 from conftest import random_rotation
 
@@ -44,6 +44,27 @@ def test_nearest_neighbors_max_distance_and_empty(gen):
     assert bool((nn.indices[~nn.found] == -1).all())
     empty = nearest_neighbors(q[None], p[None], point_lengths=torch.tensor([0]))
     assert not bool(empty.found.any())
+
+
+@pytest.mark.parametrize("dim", [1, 6])
+def test_nearest_neighbors_in_other_dimensions_and_point_index(gen, dim):
+    q = torch.randn(300, dim, generator=gen, dtype=torch.float64)
+    p = torch.randn(700, dim, generator=gen, dtype=torch.float64)
+    brute = torch.cdist(q, p, compute_mode="donot_use_mm_for_euclid_dist")
+    d_ref, i_ref = cKDTree(p.numpy()).query(q.numpy())
+    index = PointIndex(p)
+    for nn in (nearest_neighbors(q, p), nearest_neighbors(q, p, backend="torch"), index.query(q), index.query(q)):
+        assert torch.equal(nn.indices, brute.argmin(-1)) and np.array_equal(nn.indices.numpy(), i_ref)
+        assert np.allclose(nn.distances.numpy(), d_ref, rtol=1e-12)
+    near = index.query(q, max_distance=0.5)
+    assert torch.equal(near.found, brute.min(-1).values <= 0.5)
+    assert bool((near.indices[~near.found] == -1).all()) and bool(torch.isinf(near.distances[~near.found]).all())
+    assert index.query(q[:0]).indices.shape == (0,)
+    assert not bool(PointIndex(p[:0]).query(q).found.any())
+    with pytest.raises(ShapeError):
+        nearest_neighbors(q, torch.randn(10, dim + 1, dtype=torch.float64))
+    with pytest.raises(ShapeError):
+        index.query(torch.randn(10, dim + 1, dtype=torch.float64))
 
 
 def _random_mesh(gen, n=12):
@@ -177,14 +198,16 @@ def test_threshold_boundary_and_normal_rejections(face):
     assert correspond(ref, lm, flipped, lm.points, target="surface").coverage == 1.0
 
 
-def test_refinement_beats_landmark_tps_on_a_different_face(face):
+@pytest.mark.parametrize("normal_weight", [RefineConfig().normal_weight, 0.0])   # (x, w n) pairs; position alone
+def test_refinement_beats_landmark_tps_on_a_different_face(face, normal_weight):
     ref, lm = face.mesh(0), face.landmarks(0)
     other, other_lm = face.mesh(1), face.landmarks(1)
     g = torch.Generator().manual_seed(0)
     noisy = other_lm.points + 1.0 * torch.randn(other_lm.points.shape, generator=g, dtype=torch.float64)
     truth = other.vertices                                    # same topology: vertex i <-> vertex i
     errs = {}
-    for name, kw in {"paper": dict(target="surface"), "refined": dict(refine=RefineConfig())}.items():
+    for name, kw in {"paper": dict(target="surface"),
+                     "refined": dict(refine=RefineConfig(normal_weight=normal_weight))}.items():
         c = correspond(ref, lm, other, noisy, **kw)
         errs[name] = float((c.points - truth).norm(dim=-1)[c.valid].mean())
         assert c.coverage > 0.85

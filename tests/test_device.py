@@ -15,7 +15,7 @@ from torchmorph.correspond import correspond, nearest_neighbors
 from torchmorph.data import procedural_faces
 from torchmorph.fit import fit_scans
 from torchmorph.model import fit_pca
-from torchmorph.ops import SurfaceIndex
+from torchmorph.ops import PointIndex, SurfaceIndex
 
 from conftest import random_rotation
 
@@ -35,6 +35,15 @@ def test_nearest_neighbors_on_device_equal_cpu(gen):
     ql, pl = torch.tensor([3000, 1200]), torch.tensor([5000, 4000])
     cpu = nearest_neighbors(q, p, query_lengths=ql, point_lengths=pl)
     dev = nearest_neighbors(q.to(DEVICE), p.to(DEVICE), query_lengths=ql.to(DEVICE), point_lengths=pl.to(DEVICE))
+    assert dev.indices.device.type == torch.device(DEVICE).type
+    assert torch.equal(dev.indices.cpu(), cpu.indices)
+    assert torch.allclose(dev.distances.cpu(), cpu.distances, atol=1e-12)
+
+
+def test_point_index_on_device_equals_cpu(gen):
+    q = torch.randn(2000, 6, generator=gen, dtype=torch.float64)        # 6-D: position + scaled normal
+    p = torch.randn(4000, 6, generator=gen, dtype=torch.float64)
+    cpu, dev = PointIndex(p).query(q), PointIndex(p.to(DEVICE)).query(q.to(DEVICE))
     assert dev.indices.device.type == torch.device(DEVICE).type
     assert torch.equal(dev.indices.cpu(), cpu.indices)
     assert torch.allclose(dev.distances.cpu(), cpu.distances, atol=1e-12)

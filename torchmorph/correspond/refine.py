@@ -4,9 +4,10 @@ closest-point pairs under a stiffness schedule (beyond the paper's landmark-only
 The deformation ``g`` maps the reference into the scan's globally aligned frame. Starting from
 the landmark TPS ``g0`` (reference landmarks -> scan landmarks), each iteration
 
-1. pairs reference samples ``u_i`` with their closest points on the scan (forward), and scan
-   samples ``s_j`` with their nearest deformed reference vertex, pulled back to that vertex's
-   undeformed position (backward);
+1. pairs reference samples ``u_i`` with their nearest scan vertex (forward), and scan samples
+   ``s_j`` with their nearest deformed reference vertex, pulled back to that vertex's
+   undeformed position (backward); "nearest" in position and normal together (6-D points
+   ``(x, w n)``, so that pairs agree in orientation as well as place);
 2. drops pairs that are too far, hit a boundary, or whose normals disagree;
 3. refits ``g`` as a least-squares TPS on ``M`` farthest-point nodes (:func:`fit_tps_smoothing`)
    with the landmark pairs, at the next stiffness of a geometric schedule (by default one
@@ -24,33 +25,45 @@ import torch
 from torch import Tensor
 
 from ..align import ThinPlateSpline, fit_tps_smoothing
-from ..ops import SurfaceIndex, boundary_edges, nearest_neighbors
+from ..ops import PointIndex, SurfaceIndex, boundary_edges, nearest_neighbors
 from ..structures import compute_vertex_normals
+
+
+#: The forward pairing indexes at most this many scan vertices per reference vertex.
+PAIRING_DENSITY = 4
 
 
 @dataclass
 class RefineConfig:
     """Parameters of :func:`refine_deformation`.
 
-    Defaults: linear kernel (``U(r) = r``, the 3-D biharmonic), 150 nodes, stiffness 0.1
-    throughout, landmark weight 0.5, 6 iterations, 2000 samples, pairs within 2% and 45 degrees:
-    the best measured on 10 simulated SFM scans that are not benchmark scans (seeds 500+; mean
-    ground-truth error mm / coverage / false accepts):
+    Defaults: linear kernel (``U(r) = r``, the 3-D biharmonic), 200 nodes, stiffness 0.1
+    throughout, landmark weight 0.5, 6 iterations, 2000 samples, pairs by position and normal
+    (normal weight 0.1 of the reference size), within 2% and 45 degrees: the best measured on 10
+    simulated SFM scans that are not benchmark scans (seeds 500+; mean ground-truth error mm /
+    coverage / false accepts):
 
     * the earlier default (cubic, 100 nodes, stiffness 3 -> 0.1, landmark weight 1, 8
       iterations): 1.850 / 94.5% / 0.78%; 12 iterations 1.796 / 95.1%, but over the 3 s budget
       on a 580k-vertex scan;
     * linear, 100 nodes: stiffness 0.3 -> 0.01 1.959, 0.3 -> 0.03 1.866, 0.3 -> 0.1 1.806,
       0.3 -> 0.3 1.926, 0.1 -> 0.1 1.772 (coverage 96.4%, false accepts 0.88%);
-    * linear, 0.1 -> 0.1: 150 nodes 1.758, 300 nodes 1.762; with 150 nodes, landmark weight 0.3
-      1.733, 0.5 1.735, 2 1.792; with weight 0.5, 4 / 6 / 8 iterations 1.743 / 1.738 / 1.735
-      (6: the default, 96.5% / 0.84%), 4000 samples 1.729 (50% slower).
+    * linear, 0.1 -> 0.1, pairs by position alone: 150 nodes 1.758, 300 nodes 1.762; with 150
+      nodes, landmark weight 0.3 1.733, 0.5 1.735, 2 1.792; with weight 0.5, 4 / 6 / 8
+      iterations 1.743 / 1.738 / 1.735 (96.5% / 0.84%), 4000 samples 1.729 (50% slower);
+    * pairs by position and normal, 150 nodes: normal weight 0.0375 / 0.075 / 0.1 / 0.125 /
+      0.15 / 0.225 (10 / 20 / 27 / 33 / 40 / 60 mm) 1.674 / 1.657 / 1.651 / 1.669 / 1.691 /
+      1.715; then 200 / 250 / 300 nodes 1.637 / 1.628 / 1.631 (200: the default, 96.7% /
+      0.79%); stiffness 0.05 1.678, 0.2 1.698; landmark weight 0.3 1.660; 8 iterations 1.648;
+      normal angle 30 or 60 degrees no change. On 40 other scans (seeds 600+) 1.690 mm against
+      1.759 for the position-only default before it. Matching the reference's outer border to
+      the scan's (a simulation's scans end where the model does; real crops do not) gained
+      less (1.658 at best) and was not kept.
 
-    On the first 8 benchmark scans the default gives 1.660 mm / 95.9% / 0.68% against the earlier
-    1.820 / 93.3% / 0.58%. Away from its nodes the linear kernel's non-affine part falls off
-    (like ``1 / r``) where the cubic one's grows (like ``r``). Until the sign of the linear
-    kernel's bending energy was fixed (see :mod:`torchmorph.align.tps`), its stiffness pushed
-    the wrong way and the kernel could not be compared. Stiffer maps cannot follow the face;
+    Away from its nodes the linear kernel's non-affine part falls off (like ``1 / r``) where the
+    cubic one's grows (like ``r``). Until the sign of the linear kernel's bending energy was fixed
+    (see :mod:`torchmorph.align.tps`), its stiffness pushed the wrong way and the kernel could
+    not be compared. Stiffer maps cannot follow the face;
     softer ones let smooth regions (forehead, cheeks toward the ears) slide along the surface.
 
     Attributes:
@@ -64,19 +77,24 @@ class RefineConfig:
         landmark_decay: factor applied to the landmark weight after each iteration.
         max_distance: pairs farther than this fraction of the reference size are dropped.
         max_normal_angle: pairs whose normals differ by more than this (degrees) are dropped.
+        normal_weight: pairs are nearest neighbours among the 6-D points ``(x, w n)`` (position,
+            unit normal), ``w`` this fraction of the reference size: a normal that differs by
+            ``theta`` costs as much as ``2 w sin(theta / 2)`` of distance. 0: position alone, with
+            the forward pairs on the scan surface (the closest point) instead of its vertices.
         symmetric: use backward (scan -> reference) pairs too.
         kernel: TPS kernel of the deformation.
         seed: sampling seed.
     """
 
     iterations: int = 6
-    num_nodes: int = 150
+    num_nodes: int = 200
     num_samples: int = 2000
     stiffness: tuple = (0.1, 0.1)
     landmark_weight: float = 0.5
     landmark_decay: float = 1.0
     max_distance: float = 0.02
     max_normal_angle: float = 45.0
+    normal_weight: float = 0.1
     symmetric: bool = True
     kernel: str = "linear"
     seed: int = 0
@@ -155,9 +173,24 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
     g = torch.Generator().manual_seed(cfg.seed + 1)
     scan_samples = torch.randperm(scan_vertices.shape[0], generator=g)[: cfg.num_samples].to(scan_vertices.device)
     s_pts = scan_vertices[scan_samples]
-    s_nrm = compute_vertex_normals(scan_vertices, scan_faces)[scan_samples]
+    s_vn = compute_vertex_normals(scan_vertices, scan_faces)
+    s_nrm = s_vn[scan_samples]
     u = ref.vertices[ref.samples]
     max_d = cfg.max_distance * ref.size
+    wn = cfg.normal_weight * ref.size
+
+    def feat(x: Tensor, n: Tensor) -> Tensor:                      # the pairing space (x, w n)
+        return torch.cat([x, wn * n], -1) if wn > 0 else x
+
+    scan_feat = pool = None
+    if wn > 0:                                                     # the scan does not move: index it once
+        # forward pairs need the scan at about the reference's density: index at most
+        # PAIRING_DENSITY x as many scan vertices (a 580k-vertex scan's 6-D tree builds in 0.16 s,
+        # 160k vertices' in 0.04 s)
+        cap = PAIRING_DENSITY * ref.vertices.shape[0]
+        if scan_vertices.shape[0] > cap:
+            pool = torch.randperm(scan_vertices.shape[0], generator=g)[:cap].to(scan_vertices.device)
+        scan_feat = PointIndex(feat(scan_vertices, s_vn) if pool is None else feat(scan_vertices[pool], s_vn[pool]))
     lo, hi = cfg.stiffness
     n_it = max(cfg.iterations, 1)
     lam_w = cfg.landmark_weight
@@ -166,19 +199,25 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         lam = lo * (hi / lo) ** (it / max(n_it - 1, 1))
         D = deform(ref.vertices[None])[0]                              # deformed reference (N_ref, 3)
         Dn = compute_vertex_normals(D, ref.faces)
-        fwd = scan_index.query(D[ref.samples], max_distance=max_d, exact=False)   # pairing: approximate is enough
-        ok = (fwd.distances < max_d) & ~fwd.on_boundary & _angle_ok(Dn[ref.samples],
-                                                                      scan_face_normals[fwd.face_index],
-                                                                      cfg.max_normal_angle)
-        src, dst = [u[ok]], [fwd.points[ok]]
-        dists = [fwd.distances[ok]]
+        Ds, Dsn = D[ref.samples], Dn[ref.samples]
+        if scan_feat is not None:                                      # forward: nearest scan vertex
+            j = scan_feat.query(feat(Ds, Dsn)).indices
+            j = j if pool is None else pool[j]
+            f_pts, f_nrm, f_bnd = scan_vertices[j], s_vn[j], scan_index.vertex_boundary[j]
+        else:                                                          # forward: closest surface point
+            fwd = scan_index.query(Ds, max_distance=max_d, exact=False)    # pairing: approximate is enough
+            f_pts, f_nrm, f_bnd = fwd.points, scan_face_normals[fwd.face_index], fwd.on_boundary
+        f_d = (f_pts - Ds).norm(dim=-1)
+        ok = (f_d < max_d) & ~f_bnd & _angle_ok(Dsn, f_nrm, cfg.max_normal_angle)
+        src, dst = [u[ok]], [f_pts[ok]]
+        dists = [f_d[ok]]
         if cfg.symmetric:
             # a new mesh every iteration and few queries: pair each scan sample with the nearest
             # deformed reference vertex (a k-d tree over the vertices builds in milliseconds; a
             # triangle index cost 0.08 s per iteration, with the same accuracy, measured on the
             # 40-scan benchmark: 1.883 against 1.881 mm mean)
-            nn = nearest_neighbors(s_pts, D)
-            v, d_b = nn.indices, nn.distances
+            v = nearest_neighbors(feat(s_pts, s_nrm), feat(D, Dn)).indices
+            d_b = (D[v] - s_pts).norm(dim=-1)
             okb = (d_b < max_d) & ~ref.vertex_boundary[v] & _angle_ok(Dn[v], s_nrm, cfg.max_normal_angle)
             ub, d_ok = ref.vertices[v[okb]], d_b[okb]
             src.append(ub)

@@ -1,11 +1,15 @@
-"""Exact nearest neighbours of 3-D points, batched and ragged.
+"""Exact nearest neighbours of points, batched and ragged.
+
+Points are usually 3-D; any dimension ``D`` works the same (e.g. 6-D: a position and its
+scaled normal, so that the nearest neighbour is close in place and in orientation).
 
 Backends: on CPU a KD-tree (scipy's ``cKDTree``, float64, exact, multi-threaded); on CUDA a
 blocked exact distance computation + argmin that never leaves the GPU. On the 2-core CPU,
 brute force over 40,000 x 600,000 points costs about 100 s while the KD-tree (built with
 ``balanced_tree=False``, which builds far faster on scan grids) answers 54,000 x 580,000 in
 0.2 s, so the KD-tree is the CPU backend. ``backend="torch"`` forces the blocked search on any
-device (it is what tests compare against the KD-tree).
+device (it is what tests compare against the KD-tree). :class:`PointIndex` keeps the KD-tree of
+one point set for many queries.
 """
 from __future__ import annotations
 
@@ -54,8 +58,8 @@ def nearest_neighbors(queries: Tensor, points: Tensor, *, query_lengths: Optiona
     """Exact nearest neighbour in ``points`` of every query point.
 
     Args:
-        queries: ``(B, M, 3)`` (or ``(M, 3)``).
-        points: ``(B, N, 3)`` (or ``(N, 3)``), same batch size.
+        queries: ``(B, M, D)`` (or ``(M, D)``); usually ``D = 3``.
+        points: ``(B, N, D)`` (or ``(N, D)``), same batch size and dimension.
         query_lengths: optional ``(B,)`` valid queries per item (ragged batches; padding ignored).
         point_lengths: optional ``(B,)`` valid points per item.
         max_distance: optional; matches farther than this are reported as not found.
@@ -64,8 +68,9 @@ def nearest_neighbors(queries: Tensor, points: Tensor, *, query_lengths: Optiona
     Returns:
         :class:`NearestNeighbors` (unbatched input gives ``(M,)`` tensors).
     """
-    check_points(queries, "queries")
-    check_points(points, "points")
+    dim = _dimension(points)
+    check_points(queries, "queries", dim=dim)
+    check_points(points, "points", dim=dim)
     q, single = as_batch(queries)
     p, _ = as_batch(points)
     if q.shape[0] != p.shape[0]:
@@ -101,11 +106,62 @@ def nearest_neighbors(queries: Tensor, points: Tensor, *, query_lengths: Optiona
     return NearestNeighbors(idx, dist, found)
 
 
-def _kdtree(q: Tensor, p: Tensor):
+def _dimension(points) -> int:
+    """The dimension ``D`` of ``(B, N, D)`` or ``(N, D)`` points (3 where the shape says nothing,
+    so that the shape check reports it)."""
+    return int(points.shape[-1]) if isinstance(points, Tensor) and points.ndim in (2, 3) else 3
+
+
+class PointIndex:
+    """Nearest-neighbour index of one fixed point set ``(N, D)``, queried many times (the
+    KD-tree is built once, on the first CPU query; on CUDA each query is the blocked search).
+
+    Example::
+
+        index = PointIndex(scan_vertices)
+        nn = index.query(queries)          # as nearest_neighbors(queries, scan_vertices)
+    """
+
+    def __init__(self, points: Tensor):
+        check_points(points, "points", batched=False, dim=_dimension(points))
+        check_finite(points, "points")
+        self.points = points
+        self._tree = None
+
+    def query(self, queries: Tensor, max_distance: Optional[float] = None) -> NearestNeighbors:
+        """Nearest indexed point of each of ``queries`` ``(M, D)``: :class:`NearestNeighbors`
+        of ``(M,)`` tensors, as :func:`nearest_neighbors` gives."""
+        check_points(queries, "queries", batched=False, dim=self.points.shape[-1])
+        check_finite(queries, "queries")
+        M, p = queries.shape[0], self.points
+        if M == 0 or p.shape[0] == 0:
+            idx = torch.full((M,), -1, dtype=torch.int64, device=queries.device)
+            return NearestNeighbors(idx, torch.full((M,), float("inf"), dtype=queries.dtype, device=queries.device),
+                                    idx >= 0)
+        if queries.is_cuda:
+            i, d = _blocked(queries, p)
+        else:
+            if self._tree is None:
+                self._tree = _build_tree(p)
+            i, d = _tree_query(self._tree, queries, p)
+        d = d.to(queries.dtype)
+        if max_distance is not None:
+            far = d > max_distance
+            i, d = i.masked_fill(far, -1), d.masked_fill(far, float("inf"))
+        return NearestNeighbors(i, d, i >= 0)
+
+
+def _build_tree(p: Tensor):
     from scipy.spatial import cKDTree
 
-    pn = p.detach().cpu().double().numpy()
-    tree = cKDTree(pn, balanced_tree=False, compact_nodes=False)
+    return cKDTree(p.detach().cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
+
+
+def _kdtree(q: Tensor, p: Tensor):
+    return _tree_query(_build_tree(p), q, p)
+
+
+def _tree_query(tree, q: Tensor, p: Tensor):
     d, i = tree.query(q.detach().cpu().double().numpy(), k=1, workers=-1)
     i = torch.from_numpy(i.astype(np.int64)).to(q.device)
     # distances recomputed in torch so that they are differentiable w.r.t. the inputs

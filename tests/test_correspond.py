@@ -234,6 +234,10 @@ def test_bad_input_raises(face):
     line = lm.points[:1] + torch.arange(lm.points.shape[0], dtype=lm.points.dtype)[:, None] * torch.tensor([1.0, 2.0, 0.5])
     with pytest.raises(DegenerateError, match="reference landmarks: .* lie on a line"):
         correspond(ref, line, ref, lm.points)
+    flat = ref.faces.clone()
+    flat[:, 2] = flat[:, 1]                                       # every triangle has zero area
+    with pytest.raises(MeshError, match="no triangle of non-zero area"):
+        correspond(ref, lm, Mesh(ref.vertices, flat), lm.points, refine="tps")
 
 
 def test_select_reference(face):

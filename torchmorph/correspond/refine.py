@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from ..align import ThinPlateSpline, fit_tps_smoothing
+from ..errors import MeshError
 from ..ops import PointIndex, SurfaceIndex, boundary_edges, nearest_neighbors
 from ..structures import compute_vertex_normals
 
@@ -184,13 +185,16 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
 
     scan_feat = pool = None
     if wn > 0:                                                     # the scan does not move: index it once
-        # forward pairs need the scan at about the reference's density: index at most
-        # PAIRING_DENSITY x as many scan vertices (a 580k-vertex scan's 6-D tree builds in 0.16 s,
-        # 160k vertices' in 0.04 s)
+        # the vertices on the surface (a unit normal; a vertex in no face has none), and of those
+        # at most PAIRING_DENSITY per reference vertex: forward pairs need the scan at about the
+        # reference's density (a 580k-vertex scan's 6-D tree builds in 0.16 s, 160k vertices' in 0.04 s)
+        pool = torch.nonzero(s_vn.square().sum(-1) > 0.5).reshape(-1)
+        if pool.numel() == 0:
+            raise MeshError("refine: the scan has no triangle of non-zero area")
         cap = PAIRING_DENSITY * ref.vertices.shape[0]
-        if scan_vertices.shape[0] > cap:
-            pool = torch.randperm(scan_vertices.shape[0], generator=g)[:cap].to(scan_vertices.device)
-        scan_feat = PointIndex(feat(scan_vertices, s_vn) if pool is None else feat(scan_vertices[pool], s_vn[pool]))
+        if pool.numel() > cap:
+            pool = pool[torch.randperm(pool.numel(), generator=g)[:cap].to(pool.device)]
+        scan_feat = PointIndex(feat(scan_vertices[pool], s_vn[pool]))
     lo, hi = cfg.stiffness
     n_it = max(cfg.iterations, 1)
     lam_w = cfg.landmark_weight
@@ -201,8 +205,7 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         Dn = compute_vertex_normals(D, ref.faces)
         Ds, Dsn = D[ref.samples], Dn[ref.samples]
         if scan_feat is not None:                                      # forward: nearest scan vertex
-            j = scan_feat.query(feat(Ds, Dsn)).indices
-            j = j if pool is None else pool[j]
+            j = pool[scan_feat.query(feat(Ds, Dsn)).indices]
             f_pts, f_nrm, f_bnd = scan_vertices[j], s_vn[j], scan_index.vertex_boundary[j]
         else:                                                          # forward: closest surface point
             fwd = scan_index.query(Ds, max_distance=max_d, exact=False)    # pairing: approximate is enough

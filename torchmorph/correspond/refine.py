@@ -1,5 +1,5 @@
 """Dense non-rigid refinement: a smoothing TPS on reference nodes, fitted to symmetric
-closest-point pairs under a stiffness schedule (beyond the paper's landmark-only TPS).
+nearest-point pairs under a stiffness schedule (beyond the paper's landmark-only TPS).
 
 The deformation ``g`` maps the reference into the scan's globally aligned frame. Starting from
 the landmark TPS ``g0`` (reference landmarks -> scan landmarks), each iteration
@@ -64,8 +64,8 @@ class RefineConfig:
     Away from its nodes the linear kernel's non-affine part falls off (like ``1 / r``) where the
     cubic one's grows (like ``r``). Until the sign of the linear kernel's bending energy was fixed
     (see :mod:`torchmorph.align.tps`), its stiffness pushed the wrong way and the kernel could
-    not be compared. Stiffer maps cannot follow the face;
-    softer ones let smooth regions (forehead, cheeks toward the ears) slide along the surface.
+    not be compared. Stiffer maps cannot follow the face; softer ones let smooth regions
+    (forehead, cheeks toward the ears) slide along the surface.
 
     Attributes:
         iterations: closest-point / refit rounds.

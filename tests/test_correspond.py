@@ -198,8 +198,12 @@ def test_threshold_boundary_and_normal_rejections(face):
     assert correspond(ref, lm, flipped, lm.points, target="surface").coverage == 1.0
 
 
-@pytest.mark.parametrize("normal_weight", [RefineConfig().normal_weight, 0.0])   # (x, w n) pairs; position alone
-def test_refinement_beats_landmark_tps_on_a_different_face(face, normal_weight):
+@pytest.mark.parametrize("normal_weight, density", [(RefineConfig().normal_weight, None),   # (x, w n) pairs
+                                                     (RefineConfig().normal_weight, 0.5),    # a subsampled scan index
+                                                     (0.0, None)])                           # position alone
+def test_refinement_beats_landmark_tps_on_a_different_face(face, normal_weight, density, monkeypatch):
+    if density is not None:              # index only half as many scan vertices as the reference has
+        monkeypatch.setattr("torchmorph.correspond.refine.PAIRING_DENSITY", density)
     ref, lm = face.mesh(0), face.landmarks(0)
     other, other_lm = face.mesh(1), face.landmarks(1)
     g = torch.Generator().manual_seed(0)

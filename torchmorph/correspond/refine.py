@@ -191,7 +191,7 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         pool = torch.nonzero(s_vn.square().sum(-1) > 0.5).reshape(-1)
         if pool.numel() == 0:
             raise MeshError("refine: the scan has no triangle of non-zero area")
-        cap = PAIRING_DENSITY * ref.vertices.shape[0]
+        cap = max(1, int(PAIRING_DENSITY * ref.vertices.shape[0]))
         if pool.numel() > cap:
             pool = pool[torch.randperm(pool.numel(), generator=g)[:cap].to(pool.device)]
         scan_feat = PointIndex(feat(scan_vertices[pool], s_vn[pool]))

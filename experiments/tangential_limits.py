@@ -13,6 +13,9 @@ Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmar
   fit on its own node count, with the noisy landmarks and without landmarks. Closest
   points see only the normal offset, so each refit lets the smoothing slide the surface: the
   error grows back toward the refined figure (the smoothest map onto the scan is not the true one);
+  and the refinement's objective at both ends (bending energy, mean pair distance): where the
+  refined map bends less for the same pair distance, the objective itself prefers it to the one
+  near the truth, and no better optimiser would help;
 * how much the true deformation between two SFM faces stretches the surface (log area ratio
   of each reference triangle, its standard deviation) against the refined deformation.
 
@@ -69,6 +72,11 @@ def log_area_std(v: torch.Tensor, v0: torch.Tensor, faces: torch.Tensor) -> floa
     return float(torch.log(area(v) / area(v0)).std())
 
 
+def _objective(deformation, history) -> tuple:
+    """(objective, bending energy, mean pair distance) of a refinement's last iteration."""
+    return history[-1]["objective"], float(deformation.bending_energy()[0]), history[-1]["mean_distance"]
+
+
 def correspondence_part(sfm, n_scans: int) -> None:
     sub, reference, ref_lm = sfm_reference(sfm, levels=2)
     N, F = reference.num_vertices, reference.faces
@@ -79,6 +87,7 @@ def correspondence_part(sfm, n_scans: int) -> None:
     smooth = dict(kernel=default.kernel, regularization=default.stiffness[-1])   # the refinement's last fit
     nodes = {k: R[farthest_point_sampling(R, k)] for k in node_counts}
     err, nerr, terr, floor, a_true, a_est, drift = [], [], [], {k: [] for k in node_counts}, [], [], {}
+    energy = {"refined": [], "started at the truth": []}         # (objective, bending energy, mean pair distance)
     for i in range(n_scans):
         face = sub(sfm.sample(1, seed=i)[0])
         c = make_case(face, sub.faces, sfm.control_landmarks(face), 512, seed=10_000 + i)
@@ -115,6 +124,9 @@ def correspondence_part(sfm, n_scans: int) -> None:
                     r = refine_deformation(prep, Sf, c.scan.faces, index_f, normals_f, lm_g, g,
                                            replace(default, landmark_weight=lw))
                     drift.setdefault(name, []).append(localised_error(r.deformation))
+                    if lw > 0:
+                        energy["started at the truth"].append(_objective(r.deformation, r.history))
+        energy["refined"].append(_objective(corr.deformation, corr.diagnostics["refine_history"]))
         a_true.append(log_area_std(truth_aligned, R, F))
         D = corr.deformation(R[None].to(corr.deformation.weights.dtype))[0].double()
         a_est.append(log_area_std(D, R, F))
@@ -130,6 +142,11 @@ def correspondence_part(sfm, n_scans: int) -> None:
         f = np.concatenate(v)
         print(f"  the refinement started at that {default.num_nodes}-node fit, {name}: mean {f.mean():.3f}, "
               f"p90 {np.percentile(f, 90):.3f}")
+    (o_r, be_r, d_r), (o_t, be_t, d_t) = (np.mean(energy[k], 0) for k in ("refined", "started at the truth"))
+    lower = sum(a[0] < b[0] for a, b in zip(energy["refined"], energy["started at the truth"]))
+    print(f"  the refinement's objective (last iteration, its own pairs): refined {o_r:.0f} against {o_t:.0f} for "
+          f"the map started at the truth (noisy landmarks), lower on {lower} of {n_scans} scans; bending energy "
+          f"{be_r:.0f} against {be_t:.0f}, mean pair distance {d_r:.3f} against {d_t:.3f}")
     print(f"  surface stretch, std of the log area ratio per triangle: true deformation {np.mean(a_true):.3f}, "
           f"refined deformation {np.mean(a_est):.3f}")
 

@@ -104,7 +104,9 @@ class RefineConfig:
 @dataclass
 class RefineResult:
     """Result of :func:`refine_deformation`: the deformation ``g`` (reference -> scan frame),
-    whether it converged, and per-iteration history (mean pair distance, pairs used)."""
+    whether it converged, and per-iteration history (pairs used, their mean distance, and the
+    fit's objective on them: weighted squared residuals plus the bending term, as
+    :func:`~torchmorph.align.fit_tps_smoothing` minimises it)."""
 
     deformation: ThinPlateSpline
     converged: bool
@@ -235,7 +237,12 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         deform = fit_tps_smoothing(ref.nodes[None], src[None], dst[None], weights=w[None], kernel=cfg.kernel,
                                    regularization=lam)
         mean_d = float(torch.cat(dists).mean()) if n_pairs else float("nan")
-        history.append({"iteration": it, "stiffness": lam, "pairs": n_pairs, "mean_distance": mean_d})
+        # the fit's objective on its pairs: weighted squared residuals + the bending term
+        r2 = (deform(src[None])[0] - dst).square().sum(-1)
+        objective = float((w * r2).sum()) + lam * float(w.sum()) / ref.nodes.shape[0] * \
+            float(deform.bending_energy()[0])
+        history.append({"iteration": it, "stiffness": lam, "pairs": n_pairs, "mean_distance": mean_d,
+                        "objective": objective})
         lam_w *= cfg.landmark_decay
     converged = len(history) >= 2 and abs(history[-1]["mean_distance"] - history[-2]["mean_distance"]) \
         < 0.05 * max(history[-1]["mean_distance"], 1e-12)

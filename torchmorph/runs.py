@@ -100,9 +100,10 @@ def _correspondence(run: Run, progress: bool) -> dict:
     c, seed = run.cfg.correspondence, run.cfg.seed
     sfm = _sfm(run)
     sub, reference, ref_lm = sfm_reference(sfm, c.subdivision_levels, seed)
+    refine = RefineConfig(seed=seed)                    # the run's seed for the reference's and the scans' samples
     methods = {"paper": dict(target="vertex", localize="inverse_tps"),
-               "surface": dict(target="surface", localize="barycentric"), "refined": dict(refine="tps")}
-    prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig(seed=seed))
+               "surface": dict(target="surface", localize="barycentric"), "refined": dict(refine=refine)}
+    prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, refine)
     rows = {m: [] for m in c.methods}
     times = {m: [] for m in c.methods}
     for i in range(c.scans):
@@ -186,7 +187,8 @@ def _partial(run: Run, progress: bool) -> dict:
     mdir = run.dir / "models"
 
     def build():
-        prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, RefineConfig(seed=seed))
+        refine = RefineConfig(seed=seed)
+        prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, refine)
         pts, masks, truths, errs, secs, skipped = [], [], [], [], [], {}
         for j in range(c.train_scans):
             face = sub(sfm.sample(1, seed=seed + 1000 + j)[0])
@@ -199,7 +201,7 @@ def _partial(run: Run, progress: bool) -> dict:
                 skipped[j] = str(e)
                 continue
             t = time.perf_counter()
-            corr = correspond(reference, ref_lm, case.scan, case.landmarks, refine="tps", prepared=prepared)
+            corr = correspond(reference, ref_lm, case.scan, case.landmarks, refine=refine, prepared=prepared)
             secs.append(time.perf_counter() - t)
             truth = case.transform.to(torch.float64).apply(face.double()[None])[0]
             errs.append(float((corr.points.double() - truth).norm(dim=-1)[corr.valid].mean()))

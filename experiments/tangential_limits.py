@@ -13,9 +13,9 @@ Part 1, correspondence (the SFM benchmark's setup, 512 x 512 scans, 1 mm landmar
   fit on its own node count, with the noisy landmarks and without landmarks. Closest
   points see only the normal offset, so each refit lets the smoothing slide the surface: the
   error grows back toward the refined figure (the smoothest map onto the scan is not the true one);
-  and the refinement's objective at both ends (bending energy, mean pair distance): where the
-  refined map bends less for the same pair distance, the objective itself prefers it to the one
-  near the truth, and no better optimiser would help;
+  and the refinement's objective at both ends (its last fit's, on that map's own pairs; with
+  the bending energy and mean pair distance): where it is lower for the refined map, the
+  objective itself prefers that map to the one near the truth, and no better optimiser helps;
 * how much the true deformation between two SFM faces stretches the surface (log area ratio
   of each reference triangle, its standard deviation) against the refined deformation.
 

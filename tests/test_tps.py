@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.interpolate import RBFInterpolator
 
-from torchmorph.align import fit_tps, fit_tps_smoothing
+from torchmorph.align import fit_tps, fit_tps_smoothing, smoothing_objective
 from torchmorph.errors import DegenerateError, LandmarkError, NonFiniteError, ShapeError
 
 
@@ -198,3 +198,25 @@ def test_bad_input(gen):
         fit_tps(p, q, kernel="gaussian")
     with pytest.raises(ShapeError, match="batch"):
         fit_tps(p, q)(torch.randn(2, 5, 3, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("kernel", ["cubic", "linear"])
+def test_smoothing_objective_is_minimal_at_the_smoothing_fit(gen, kernel):
+    """fit_tps_smoothing minimises smoothing_objective: any other spline on the same nodes (fits at
+    other stiffnesses, a shifted affine part) scores higher at the fit's own stiffness."""
+    from dataclasses import replace
+
+    x = torch.randn(2, 300, 3, generator=gen, dtype=torch.float64)
+    y = x + 0.3 * torch.sin(2 * x)
+    w = torch.rand(2, 300, generator=gen, dtype=torch.float64) + 0.1
+    nodes = x[:, :40]
+    best = fit_tps_smoothing(nodes, x, y, weights=w, kernel=kernel, regularization=0.1)
+    e = smoothing_objective(best, x, y, w)
+    for lam in (0.03, 0.3):
+        other = replace(fit_tps_smoothing(nodes, x, y, weights=w, kernel=kernel, regularization=lam), regularization=0.1)
+        assert bool((smoothing_objective(other, x, y, w) > e).all())
+    shifted = replace(best, affine=best.affine + 1e-3)
+    assert bool((smoothing_objective(shifted, x, y, w) > e).all())
+    # unit weights by default; with no bending term the objective is the squared residual sum
+    plain = replace(best, regularization=0.0)
+    assert torch.allclose(smoothing_objective(plain, x, y), (best(x) - y).square().sum((-1, -2)))

@@ -87,7 +87,7 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
         NonFiniteError: NaN/inf coordinates. DegenerateError: either side's points coincide or
         lie on a line.
     """
-    from ..ops import nearest_neighbors
+    from ..ops import PointIndex
 
     check_points(template, "template")
     check_points(data, "data")
@@ -109,18 +109,7 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     Xn = template_normals.to(f64).to(dev)[tsel] if template_normals is not None else None
     check_spread(X, "coarse_align template")
     check_spread(P, "coarse_align data")
-    if X.is_cuda:
-        def nearest(q):
-            nn = nearest_neighbors(q, X)
-            return nn.indices, nn.distances
-    else:                                                # the template is fixed: one k-d tree for all
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(X.numpy())
-
-        def nearest(q):
-            d, i = tree.query(q.numpy(), workers=-1)
-            return torch.from_numpy(i).to(torch.int64), torch.from_numpy(d)
+    index = PointIndex(X)                              # the template is fixed: one index for all queries
     G = cube_rotations(f64, dev)
     rot = _principal_frame(P) @ G @ _principal_frame(X).T                   # template axes -> data axes
     mx, mp = X.mean(0), P.mean(0)
@@ -132,8 +121,8 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     for it in range(iterations + 1):
         B = T.batch_size
         data_b = P.expand(B, M, 3)
-        idx, d = nearest(T.inverse().apply(data_b).reshape(-1, 3))            # data in the template frame
-        idx, d = idx.reshape(B, M), d.reshape(B, M) * T.scale[:, None]       # data units
+        nn = index.query(T.inverse().apply(data_b).reshape(-1, 3))          # data in the template frame
+        idx, d = nn.indices.reshape(B, M), nn.distances.reshape(B, M) * T.scale[:, None]   # data units
         if Xn is not None and Pn is not None:
             facing = (torch.einsum("bij,bmj->bmi", T.rotation, Xn[idx]) * Pn).sum(-1) >= 0
             d = torch.where(facing, d, torch.full_like(d, miss))

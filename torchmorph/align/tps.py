@@ -383,7 +383,7 @@ def fit_tps_smoothing(nodes: Tensor, source: Tensor, target: Tensor, *, weights:
     Gw = G * w[..., None]
     H = Gw.transpose(1, 2) @ G                                                       # (B, M+4, M+4)
     K = _kernel(_sq_dist(cn, cn), kernel, inplace=False)
-    lam = regularization * w.sum(-1) / M                                             # (B,)
+    lam = _smoothing_lambda(regularization, w, M)                                    # (B,)
     H[:, :M, :M] = H[:, :M, :M] + ENERGY_SIGN[kernel] * lam[:, None, None] * K     # the bending energy
     C = torch.cat([torch.ones(B, M, 1, dtype=cn.dtype, device=cn.device), cn], -1).transpose(1, 2)  # (B, 4, M)
     C = torch.cat([C, torch.zeros(B, 4, 4, dtype=cn.dtype, device=cn.device)], -1)  # (B, 4, M+4)
@@ -396,3 +396,19 @@ def fit_tps_smoothing(nodes: Tensor, source: Tensor, target: Tensor, *, weights:
                              kernel, float(regularization), int(chunk_bytes))
     spline.target_points = spline(nodes)
     return spline
+
+
+def _smoothing_lambda(regularization: float, weights: Tensor, num_nodes: int) -> Tensor:
+    """``lambda' = regularization * sum_i w_i / M`` of :func:`fit_tps_smoothing`, ``(B,)``."""
+    return regularization * weights.sum(-1) / num_nodes
+
+
+def smoothing_objective(spline: ThinPlateSpline, source: Tensor, target: Tensor,
+                        weights: Optional[Tensor] = None) -> Tensor:
+    """The objective :func:`fit_tps_smoothing` minimises, at ``spline`` (its nodes and
+    regularization): ``sum_i w_i |f(x_i) - y_i|^2 + lambda' bending_energy`` per batch item
+    ``(B,)``, for pairs ``source -> target`` ``(B, n, 3)`` with optional weights ``(B, n)``."""
+    r2 = (spline(source) - target).square().sum(-1).double()
+    w = torch.ones_like(r2) if weights is None else weights.double()
+    lam = _smoothing_lambda(spline.regularization, w, spline.num_control_points)
+    return (w * r2).sum(-1) + lam * spline.bending_energy().double()

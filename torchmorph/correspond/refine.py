@@ -7,7 +7,8 @@ the landmark TPS ``g0`` (reference landmarks -> scan landmarks), each iteration
 1. pairs reference samples ``u_i`` with their nearest scan vertex (forward), and scan samples
    ``s_j`` with their nearest deformed reference vertex, pulled back to that vertex's
    undeformed position (backward); "nearest" in position and normal together (6-D points
-   ``(x, w n)``, so that pairs agree in orientation as well as place);
+   ``(x, w n)``, so that pairs agree in orientation as well as place; with ``normal_weight=0``,
+   in position alone, the forward pairs on the scan surface);
 2. drops pairs that are too far, hit a boundary, or whose normals disagree;
 3. refits ``g`` as a least-squares TPS on ``M`` farthest-point nodes (:func:`fit_tps_smoothing`)
    with the landmark pairs, at the next stiffness of a geometric schedule (by default one
@@ -24,7 +25,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from ..align import ThinPlateSpline, fit_tps_smoothing
+from ..align import ThinPlateSpline, fit_tps_smoothing, smoothing_objective
 from ..errors import MeshError
 from ..ops import PointIndex, SurfaceIndex, boundary_edges, nearest_neighbors
 from ..structures import compute_vertex_normals
@@ -105,8 +106,7 @@ class RefineConfig:
 class RefineResult:
     """Result of :func:`refine_deformation`: the deformation ``g`` (reference -> scan frame),
     whether it converged, and per-iteration history (pairs used, their mean distance, and the
-    fit's objective on them: weighted squared residuals plus the bending term, as
-    :func:`~torchmorph.align.fit_tps_smoothing` minimises it)."""
+    fit's objective on them, :func:`~torchmorph.align.smoothing_objective`)."""
 
     deformation: ThinPlateSpline
     converged: bool
@@ -237,12 +237,8 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         deform = fit_tps_smoothing(ref.nodes[None], src[None], dst[None], weights=w[None], kernel=cfg.kernel,
                                    regularization=lam)
         mean_d = float(torch.cat(dists).mean()) if n_pairs else float("nan")
-        # the fit's objective on its pairs: weighted squared residuals + the bending term
-        r2 = (deform(src[None])[0] - dst).square().sum(-1)
-        objective = float((w * r2).sum()) + lam * float(w.sum()) / ref.nodes.shape[0] * \
-            float(deform.bending_energy()[0])
         history.append({"iteration": it, "stiffness": lam, "pairs": n_pairs, "mean_distance": mean_d,
-                        "objective": objective})
+                        "objective": float(smoothing_objective(deform, src[None], dst[None], w[None])[0])})
         lam_w *= cfg.landmark_decay
     converged = len(history) >= 2 and abs(history[-1]["mean_distance"] - history[-2]["mean_distance"]) \
         < 0.05 * max(history[-1]["mean_distance"], 1e-12)

@@ -78,28 +78,12 @@ def nearest_neighbors(queries: Tensor, points: Tensor, *, query_lengths: Optiona
     B, M, N = q.shape[0], q.shape[1], p.shape[1]
     ql = _lengths(query_lengths, B, M, q.device)
     pl = _lengths(point_lengths, B, N, q.device)
-    if backend == "auto":
-        backend = "torch" if q.is_cuda else "kdtree"
-    if backend not in ("kdtree", "torch"):
-        raise ValueError(f"unknown backend {backend!r}")
     idx = torch.full((B, M), -1, dtype=torch.int64, device=q.device)
     dist = torch.full((B, M), float("inf"), dtype=q.dtype, device=q.device)
     for b in range(B):
         m, n = int(ql[b]), int(pl[b])
-        if m == 0 or n == 0:
-            continue
-        qb, pb = q[b, :m], p[b, :n]
-        check_finite(qb, "queries")
-        check_finite(pb, "points")
-        if backend == "kdtree":
-            i, d = _kdtree(qb, pb)
-        else:
-            i, d = _blocked(qb, pb)
-        idx[b, :m], dist[b, :m] = i, d.to(q.dtype)
-    if max_distance is not None:
-        far = dist > max_distance
-        idx[far] = -1
-        dist[far] = float("inf")
+        nn = PointIndex(p[b, :n], backend=backend).query(q[b, :m], max_distance=max_distance)
+        idx[b, :m], dist[b, :m] = nn.indices, nn.distances
     found = idx >= 0
     if single:
         return NearestNeighbors(idx[0], dist[0], found[0])
@@ -113,8 +97,9 @@ def _dimension(points) -> int:
 
 
 class PointIndex:
-    """Nearest-neighbour index of one fixed point set ``(N, D)``, queried many times (the
-    KD-tree is built once, on the first CPU query; on CUDA each query is the blocked search).
+    """Nearest-neighbour index of one fixed point set ``(N, D)``, queried many times: the search
+    of :func:`nearest_neighbors` (on CPU the KD-tree, built once on the first query; on CUDA, or
+    with ``backend="torch"``, the blocked search).
 
     Example::
 
@@ -122,23 +107,25 @@ class PointIndex:
         nn = index.query(queries)          # as nearest_neighbors(queries, scan_vertices)
     """
 
-    def __init__(self, points: Tensor):
+    def __init__(self, points: Tensor, backend: str = "auto"):
+        if backend not in ("auto", "kdtree", "torch"):
+            raise ValueError(f"unknown backend {backend!r}")
         check_points(points, "points", batched=False, dim=_dimension(points))
         check_finite(points, "points")
-        self.points = points
+        self.points, self.backend = points, backend
         self._tree = None
 
     def query(self, queries: Tensor, max_distance: Optional[float] = None) -> NearestNeighbors:
         """Nearest indexed point of each of ``queries`` ``(M, D)``: :class:`NearestNeighbors`
         of ``(M,)`` tensors, as :func:`nearest_neighbors` gives."""
         check_points(queries, "queries", batched=False, dim=self.points.shape[-1])
-        check_finite(queries, "queries")
         M, p = queries.shape[0], self.points
         if M == 0 or p.shape[0] == 0:
             idx = torch.full((M,), -1, dtype=torch.int64, device=queries.device)
             return NearestNeighbors(idx, torch.full((M,), float("inf"), dtype=queries.dtype, device=queries.device),
                                     idx >= 0)
-        if queries.is_cuda:
+        check_finite(queries, "queries")
+        if self.backend == "torch" or (self.backend == "auto" and queries.is_cuda):
             i, d = _blocked(queries, p)
         else:
             if self._tree is None:
@@ -155,10 +142,6 @@ def _build_tree(p: Tensor):
     from scipy.spatial import cKDTree
 
     return cKDTree(p.detach().cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
-
-
-def _kdtree(q: Tensor, p: Tensor):
-    return _tree_query(_build_tree(p), q, p)
 
 
 def _tree_query(tree, q: Tensor, p: Tensor):

@@ -85,3 +85,73 @@ def test_correspond_cli_refines_by_default():
     assert _build_parser().parse_args(base).refine is True
     assert _build_parser().parse_args(base + ["--refine"]).refine is True
     assert _build_parser().parse_args(base + ["--no-refine"]).refine is False
+
+
+def test_fit_cli_reconstructs_scans_reports_failures_and_resumes(tmp_path, capsys):
+    """A model of procedural faces (exact correspondences) fitted by ``torchmorph fit`` to a half
+    scan posed by its landmarks and to a complete scan without landmarks (coarse alignment):
+    the whole faces come back far closer to the truth than the mean shape is."""
+    import torch
+
+    from torchmorph.evaluate.reconstruction import cut_scan
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(14, seed=3, resolution=40)
+    t = pop.topology
+    model = fit_pca(pop.vertices[:12], t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                    landmark_names=t.landmark_names)
+    save_model(tmp_path / "model.pt", model)
+    scans, sims = tmp_path / "scans", {}
+    for i in (12, 13):
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=160, n_heights=160, seed=i)
+        mesh = s.mesh if i == 13 else cut_scan(s.mesh, s.true_points(pop.mesh(i)), "left_half")[0]
+        save_mesh(scans / f"f{i}.ply", mesh)
+        sims[i] = s
+    save_landmarks(scans / "f12.json", sims[12].landmarks)             # f13 has none: coarse alignment
+    (scans / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2")
+    out = tmp_path / "fit"
+    files = [str(p) for p in sorted(scans.glob("*.ply"))]
+    rc = main(["fit", *files, "--model", str(tmp_path / "model.pt"), "--out", str(out), "--no-progress"])
+    assert rc == 1 and "broken.ply" in capsys.readouterr().err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scans"]["f12"]["pose"] == "landmarks" and summary["scans"]["f13"]["pose"] == "coarse_align"
+    assert [f["file"].endswith("broken.ply") for f in summary["failed"]] == [True]
+    for i in (12, 13):
+        d = np.load(out / f"f{i}.npz")
+        truth = pop.vertices[i]
+        back = sims[i].transform.inverse().apply(torch.from_numpy(d["reconstruction"])[None])[0]
+        err = (back - truth).norm(dim=-1)
+        missing = truth[:, 0] > 0 if i == 12 else torch.ones(len(truth), dtype=torch.bool)
+        mean_err = (model.mean - truth).norm(dim=-1)
+        assert float(err[missing].mean()) < 0.2 * float(mean_err[missing].mean())
+        assert d["reconstruction_stddev"].shape == (model.num_vertices,) and (d["reconstruction_stddev"] > 0).all()
+        assert load_mesh(out / f"f{i}_fit.ply").num_vertices == model.num_vertices
+    before = (out / "f12.npz").stat().st_mtime_ns
+    rc = main(["fit", *files[1:], "--model", str(tmp_path / "model.pt"), "--out", str(out), "--no-progress"])
+    assert rc == 0 and "2 already done" in capsys.readouterr().err
+    assert (out / "f12.npz").stat().st_mtime_ns == before
+
+
+def test_fit_cli_landmark_errors_name_the_file(tmp_path, capsys):
+    import torch
+
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(5, seed=4, resolution=24)
+    t = pop.topology
+    named = fit_pca(pop.vertices[:4], t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                    landmark_names=t.landmark_names)
+    save_model(tmp_path / "named.pt", named)
+    save_model(tmp_path / "bare.pt", fit_pca(pop.vertices[:4], t.faces))
+    save_mesh(tmp_path / "s" / "f.ply", pop.mesh(4))
+    lm = pop.landmarks(4)
+    save_landmarks(tmp_path / "s" / "f.json", lm.select(list(lm.names[:-1])))     # one landmark short
+    rc = main(["fit", str(tmp_path / "s" / "f.ply"), "--model", str(tmp_path / "named.pt"), "--out",
+               str(tmp_path / "o"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "f.json" in err and repr(lm.names[-1]) in err
+    rc = main(["fit", str(tmp_path / "s" / "f.ply"), "--model", str(tmp_path / "bare.pt"), "--out",
+               str(tmp_path / "o2"), "--landmarks", str(tmp_path / "s"), "--no-progress"])
+    assert rc == 2 and "bare.pt" in capsys.readouterr().err and not (tmp_path / "o2").exists()

@@ -1,10 +1,11 @@
 """The main job, run small: simulate, clean, correspond, build, evaluate, write files; then resume."""
 import json
 
+import numpy as np
 import torch
 
 from torchmorph.cli import main
-from torchmorph.io import load_model
+from torchmorph.io import load_mesh, load_model
 
 
 def test_demo_small_end_to_end_and_resume(tmp_path, capsys):
@@ -21,6 +22,16 @@ def test_demo_small_end_to_end_and_resume(tmp_path, capsys):
     for f in ("modes.png", "metrics.png", "correspondence_error.png"):
         assert (out / "figures" / f).stat().st_size > 1000
     assert "correspondence error" in (out / "summary.txt").read_text()
+    # the model carries the reference's landmarks, each at the model vertex nearest to it
+    ref_name = model.metadata["reference"]
+    ref = load_mesh(out / "cleaned" / f"{ref_name}.ply")
+    ref_lm = torch.from_numpy(np.load(out / "cleaned" / f"{ref_name}_landmarks.npy"))
+    kept = torch.tensor(model.metadata["reference_vertex_ids"])
+    at = ref.vertices[kept[model.landmark_ids]]
+    assert len(model.landmark_ids) == len(ref_lm) == 23
+    assert torch.equal((ref_lm[:, None].float() - ref.vertices[kept][None]).norm(dim=-1).argmin(1), model.landmark_ids)
+    edge = float((ref.vertices[ref.faces[:, 0]] - ref.vertices[ref.faces[:, 1]]).norm(dim=-1).median())
+    assert float((at - ref_lm.float()).norm(dim=-1).max()) < 3 * edge
     # resumable: a second run redoes no cleaning or correspondence (their files are reused)
     stamp = {p.name: p.stat().st_mtime_ns for p in (out / "correspondence").iterdir()}
     assert main(args) == 0

@@ -185,6 +185,101 @@ _correspond.configure = _correspond_configure
 command("correspond", "dense correspondence of a reference onto every scan in a folder")(_correspond)
 
 
+def _fit(args) -> int:
+    import time
+    from pathlib import Path
+
+    import numpy as np
+
+    from ._batch import find_landmark_file, run_batch
+    from .errors import LandmarkError
+    from .fit import fit_scan
+    from .io import atomic_write_text, load_landmarks, load_mesh, load_model, save_fit, save_mesh
+    from .structures import Mesh
+
+    model = load_model(args.model)
+    if args.components:
+        model = model.truncate(min(args.components, model.num_components))
+    has_lm = model.landmark_ids.numel() > 0
+    lm_dir = Path(args.landmarks) if args.landmarks else None
+    if lm_dir is not None and (args.no_landmarks or not has_lm):
+        raise LandmarkError(f"{args.model}: the model has no landmarks, so --landmarks cannot be used"
+                            if not has_lm else "--landmarks and --no-landmarks exclude each other")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary_path = out / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
+    summary.update(model=str(args.model), components=model.num_components)
+
+    def landmarks_of(p: Path, scan):
+        """The scan's landmarks in the model's order, or None (pose by coarse alignment)."""
+        lm_file = find_landmark_file(p, lm_dir) if has_lm and not args.no_landmarks else None
+        if lm_file is None:
+            if lm_dir is not None:
+                raise MissingFileError(lm_dir / f"{p.stem}.*", "landmark file of the scan")
+            return None, None
+        lm = load_landmarks(lm_file, mesh=scan)
+        try:
+            if model.landmark_names and lm.names:
+                lm = lm.select(model.landmark_names)                 # the model's order
+            elif len(lm) != model.landmark_ids.numel():
+                raise LandmarkError(f"{len(lm)} landmarks for the model's {model.landmark_ids.numel()}")
+        except LandmarkError as e:
+            raise LandmarkError(f"{lm_file}: {e}") from e
+        return lm, lm_file
+
+    def work(p: Path):
+        scan = load_mesh(p)
+        lm, lm_file = landmarks_of(p, scan)
+        t = time.perf_counter()
+        r = fit_scan(model, scan, None if lm is None else lm.points, noise_std=args.noise_std, max_iter=args.max_iter,
+                     outlier_threshold=args.outlier_threshold)
+        dt = time.perf_counter() - t
+        sd = r.reconstruction_stddev.detach().cpu().numpy()
+        heat = sd / max(float(sd.max()), 1e-12)                       # posterior spread: blue (sure) -> red
+        colors = np.stack([255 * heat, np.full_like(heat, 64), 255 * (1 - heat), np.full_like(heat, 255)], 1)
+        save_mesh(out / f"{p.stem}_fit.ply", Mesh(r.reconstruction.detach().cpu(), model.faces.cpu()),
+                  vertex_colors=colors.astype(np.uint8))
+        save_fit(out / f"{p.stem}.npz", r)                            # written last: marks the scan done
+        last = r.history[-1] if r.history else {}
+        summary["scans"][p.stem] = {"file": str(p), "landmarks": str(lm_file) if lm_file else None,
+                                    "pose": "landmarks" if lm is not None else "coarse_align",
+                                    "converged": r.converged, "iterations": len(r.history),
+                                    "rms_residual": last.get("rms"), "matches": last.get("matches"),
+                                    "scale": float(r.transform.scale[0]), "seconds": dt,
+                                    "mean_stddev": float(sd.mean())}
+        atomic_write_text(summary_path, json.dumps(summary, indent=1))
+
+    inputs = [Path(p) for p in args.inputs]
+    res = run_batch(inputs, work, lambda p: not args.overwrite and (out / f"{p.stem}.npz").is_file(),
+                    desc="fit", progress=not args.no_progress)
+    summary["failed"] = res.failure_records()
+    atomic_write_text(summary_path, json.dumps(summary, indent=1))
+    return res.exit_code
+
+
+def _fit_configure(p):
+    p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial)")
+    p.add_argument("--model", required=True, help="model file (.pt, e.g. runs/demo/model.pt)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan; a scan "
+                                       "without one is posed by coarse alignment)")
+    p.add_argument("--no-landmarks", action="store_true", help="pose every scan by coarse alignment")
+    p.add_argument("--components", type=int, default=None, help="use the first K components")
+    p.add_argument("--noise-std", type=float, default=1.0,
+                   help="the model's mismatch with a scan along the normal, model units (default 1; "
+                        "about 3 for a model from ~1.7 mm correspondences, see fit_scan)")
+    p.add_argument("--max-iter", type=int, default=30)
+    p.add_argument("--outlier-threshold", type=float, default=10.0, help="reject matches farther (model units)")
+    p.add_argument("--overwrite", action="store_true", help="redo scans already done")
+    p.add_argument("--no-progress", action="store_true")
+
+
+_fit.configure = _fit_configure
+command("fit", "fit a model to scans (complete or partial): pose, coefficients, the whole face and its "
+               "uncertainty")(_fit)
+
+
 def _demo(args) -> int:
     from pathlib import Path
 

@@ -22,6 +22,7 @@ from .evaluate.figures import plot_curves, plot_error_map, plot_modes
 from .errors import TorchmorphError
 from .io import atomic_write_text, load_mesh, save_correspondence, save_landmarks, save_mesh, save_model
 from .model import align_shapes, fit_pca
+from .ops import nearest_neighbors
 from .structures import Landmarks, Mesh
 
 
@@ -133,7 +134,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
 
     # 4. model
     t = time.perf_counter()
-    model, keep, aligned = model_from_correspondences(ref, shapes, mask, opt.n_components, opt.align)
+    model, keep, aligned = model_from_correspondences(ref, shapes, mask, opt.n_components, opt.align, landmarks=ref_lm)
     timings["fit"] = time.perf_counter() - t
     save_model(out / "model.pt", model, {"reference": names[ref_i], "scans": list(names),
                                         "reference_vertex_ids": torch.nonzero(keep).reshape(-1).tolist()})
@@ -175,12 +176,15 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
 
 
 def model_from_correspondences(reference: Mesh, shapes: torch.Tensor, mask: torch.Tensor, n_components=0.98,
-                               align: str = "gpa"):
+                               align: str = "gpa", landmarks: Optional[Landmarks] = None):
     """The PCA model of corresponded shapes ``(S, N_ref, 3)`` with found-masks ``(S, N_ref)``.
 
     Reference vertices found in fewer than two scans cannot be modelled and are dropped (with
     the faces using them). With ``align="gpa"`` the shapes are aligned once (rigidly, size kept)
     on their found vertices; the model's missing data are imputed (:func:`fit_pca`).
+    ``landmarks`` (the reference's) become the model's landmarks, each at the model vertex
+    nearest to it (names kept), so that :func:`~torchmorph.fit.fit_scan` can pose new scans by
+    their landmarks.
 
     Returns:
         ``(model, keep (N_ref,) bool: the reference vertices the model has, aligned shapes)``.
@@ -191,7 +195,13 @@ def model_from_correspondences(reference: Mesh, shapes: torch.Tensor, mask: torc
         aligned, _ = align_shapes(shapes[:, keep], mask[:, keep], scaling=False)
     else:
         aligned = torch.nan_to_num(shapes[:, keep])
-    return fit_pca(aligned, model_ref.faces, mask[:, keep], n_components=n_components, align="none"), keep, aligned
+    lm_ids = lm_names = None
+    if landmarks is not None:
+        lm_ids = nearest_neighbors(landmarks.points.to(model_ref.vertices.dtype), model_ref.vertices).indices
+        lm_names = landmarks.names
+    model = fit_pca(aligned, model_ref.faces, mask[:, keep], n_components=n_components, align="none",
+                    landmark_ids=lm_ids, landmark_names=lm_names)
+    return model, keep, aligned
 
 
 def _score(ground_truth, names, ref_i, ref, scans, shapes, mask):

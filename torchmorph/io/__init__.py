@@ -8,6 +8,6 @@ __all__ = ["load_mesh", "save_mesh", "load_landmarks", "save_landmarks", "MESH_E
 from .models import export_meshes, load_model, load_sfm_model, save_model
 
 __all__ += ["save_model", "load_model", "load_sfm_model", "export_meshes"]
-from .correspondences import save_correspondence
+from .correspondences import save_correspondence, save_fit
 
-__all__ += ["save_correspondence"]
+__all__ += ["save_correspondence", "save_fit"]

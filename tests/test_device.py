@@ -102,3 +102,13 @@ def test_fit_scans_and_coarse_align_on_device_agree_with_cpu(faces):
     T = coarse_align(model.mean.to(DEVICE), scan.vertices.to(DEVICE))
     Tc = coarse_align(model.mean, scan.vertices)
     assert torch.allclose(T.rotation.cpu(), Tc.rotation, atol=1e-6)
+
+
+def test_fit_pca_with_missing_data_on_device_equals_cpu(faces, gen):
+    shapes = torch.stack([faces.mesh(i).vertices for i in range(6)])
+    mask = torch.rand(shapes.shape[:2], generator=gen) > 0.1                  # 10% missing: imputed
+    cpu = fit_pca(shapes, mask=mask, n_components=3, align="gpa")
+    dev = fit_pca(shapes.to(DEVICE), mask=mask.to(DEVICE), n_components=3, align="gpa")
+    assert dev.mean.device.type == torch.device(DEVICE).type and cpu.fit_report["missing_fraction"] > 0.05
+    assert torch.allclose(dev.mean.cpu(), cpu.mean, atol=1e-8)
+    assert torch.allclose(dev.stddev.cpu(), cpu.stddev, rtol=1e-6)

@@ -190,7 +190,7 @@ def _impute(X: Tensor, M: Tensor, n_components, max_iter: int, tol: float, repor
         rec = X - mean
         resid = ((rec - (rec @ comps.T) @ comps) * obs).square().sum() / obs.sum()
         s2 = float(resid.clamp_min(1e-12))
-        G = G + s2 * torch.eye(q, dtype=G.dtype)
+        G = G + s2 * torch.eye(q, dtype=G.dtype, device=G.device)
         c = torch.linalg.solve(G, (d @ B.T).double()[..., None])[..., 0].to(X.dtype)
         Xhat = mean + c @ B
         change = float(((Xhat - X) * (1 - obs)).square().sum().sqrt() / ((X - mean) * (1 - obs)).square().sum()

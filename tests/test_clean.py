@@ -93,12 +93,57 @@ def test_landmark_cropped_away_raises(dirty_scan):
         clean_mesh(s.mesh, s.landmarks, crop_center="nose_tip", crop_radius=60.0)
 
 
-def test_landmark_in_removed_part_raises(dirty_scan):
+def test_landmark_off_the_scan_raises(dirty_scan):
     s = dirty_scan
     far = s.landmarks.points.clone()
-    far[0] += torch.tensor([0.0, 0.0, 200.0])       # floating far off the face
-    with pytest.raises(LandmarkError, match="right_ear.*removed part"):
+    far[0] += torch.tensor([0.0, 0.0, 200.0])       # floating far off the face: not this scan's
+    with pytest.raises(LandmarkError, match="right_ear.*off the scan's surface"):
         clean_mesh(s.mesh, Landmarks(far, s.landmarks.names))
+
+
+def _patch_copy(mesh: Mesh, center, n_faces: int, shift) -> tuple:
+    """The mesh with a copy of the ``n_faces`` faces nearest ``center`` moved by ``shift`` (a
+    separate small piece), and the centroid of the copied face nearest ``center``."""
+    v, f = mesh.vertices.double(), mesh.faces
+    cen = v[f].mean(1)
+    near = (cen - center).norm(dim=-1).argsort()[:n_faces]
+    used, local = torch.unique(f[near], return_inverse=True)
+    piece_v = v[used] + torch.as_tensor(shift, dtype=v.dtype)
+    out = Mesh(torch.cat([v, piece_v]).to(mesh.vertices.dtype), torch.cat([f, local.reshape(-1, 3) + len(v)]))
+    return out, cen[near[0]] + torch.as_tensor(shift, dtype=v.dtype)
+
+
+def test_landmark_on_a_removed_piece_raises(dirty_scan):
+    s = dirty_scan
+    nose = s.landmarks.points[s.landmarks.names.index("nose_tip")].double()
+    mesh, on_piece = _patch_copy(s.mesh, nose, 10, [0.0, 0.0, 40.0])     # 10 faces < 25: removed
+    lm = s.landmarks.points.clone()
+    lm[0] = on_piece.float()
+    with pytest.raises(LandmarkError, match="right_ear.*removed part.*farther from it"):
+        clean_mesh(mesh, Landmarks(lm, s.landmarks.names))
+
+
+def test_landmark_in_a_hole_keeps_its_place_others_are_snapped(dirty_scan):
+    """A landmark where the scan has a hole (the nose tip, 9 mm around it cut out) is off the
+    surface through no fault of cleaning: it stays where it was picked, no error; landmarks on
+    the surface are snapped onto it."""
+    from torchmorph.ops import closest_point_on_mesh
+
+    s = dirty_scan
+    i = s.landmarks.names.index("nose_tip")
+    v, f = s.mesh.vertices, s.mesh.faces
+    hole = (v[f].mean(1) - s.landmarks.points[i]).norm(dim=-1) < 9.0
+    mesh = Mesh(v, f[~hole])
+    res = clean_mesh(mesh, s.landmarks)
+    d = closest_point_on_mesh(s.landmarks.points.double(), mesh.vertices.double(), mesh.faces).distances
+    tol = 0.02 * res.mesh.bounding_box_diagonal()
+    assert float(d[i]) > tol                                               # off the surface ...
+    assert torch.allclose(res.landmarks.points[i], s.landmarks.points[i], atol=1e-5)   # ... kept
+    assert res.report.landmark_displacement[i] < 1e-5
+    on = d <= tol
+    after = closest_point_on_mesh(res.landmarks.points.double(), res.mesh.vertices.double(), res.mesh.faces)
+    assert float(after.distances[on].max()) < 1e-5                          # the others: on the surface
+    assert torch.allclose(torch.tensor(res.report.landmark_displacement, dtype=torch.float64)[on], d[on], atol=1e-4)
 
 
 def test_vertex_id_landmarks_are_remapped(dirty_scan):
@@ -134,3 +179,18 @@ def test_real_scan_james_loses_fragments_keeps_landmarks(data):
     assert len(before) == 10 and len(after) == 1
     assert res.mesh.num_faces == 12177                    # the head, as the data README counts it
     assert max(res.report.landmark_displacement) < 0.5    # mm
+
+
+def test_landmark_distance_to_the_raw_scan_searches_only_nearby_faces_exactly(dirty_scan, gen):
+    """The landmark check's point-to-triangle distance to the raw scan, searched among the faces
+    that can hold the closest point, equals the search over every face (spikes and floating
+    pieces included; points on, near and far off the surface)."""
+    from torchmorph.clean.pipeline import _distance_to_raw
+    from torchmorph.ops import closest_point_on_mesh
+
+    m = dirty_scan.mesh
+    base = m.vertices[torch.randint(0, m.num_vertices, (60,), generator=gen)].double()
+    q = base + torch.randn(60, 3, generator=gen, dtype=torch.float64) * torch.logspace(-2, 1.5, 60)[:, None]
+    got = _distance_to_raw(q, m.vertices.double().numpy(), m.faces.numpy())
+    full = closest_point_on_mesh(q, m.vertices.double(), m.faces).distances
+    assert torch.allclose(got, full, atol=1e-9)

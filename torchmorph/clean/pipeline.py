@@ -166,7 +166,8 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
                target_vertices: Optional[int] = None,
                remesh: str = "decimate",
                smooth_steps: int = 0,
-               landmark_tolerance: float = 0.02) -> CleanResult:
+               landmark_tolerance: float = 0.02,
+               landmark_max_offset: float = 0.1) -> CleanResult:
     """Clean a raw scan and carry its landmarks along.
 
     Steps, in order (``None``/``False``/0 switches a step off):
@@ -188,12 +189,14 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
        (quadric edge collapse) or ``"isotropic"`` remeshing (default off).
     8. ``smooth_steps``: Taubin smoothing iterations (default 0).
 
-    Landmarks: 3-D landmarks are re-snapped to the cleaned surface (closest point) and their
-    displacement reported; vertex-id landmarks are remapped to the nearest surviving vertex.
-    A landmark outside the crop region, or farther from the cleaned surface than
-    ``landmark_tolerance`` times the cleaned mesh's bounding-box diagonal (default 0.02, about
-    5 mm on a face: picked landmarks sit up to a few mm off the surface), lies in a removed part
-    and raises an error naming it.
+    Landmarks: a 3-D landmark within ``landmark_tolerance`` times the cleaned mesh's
+    bounding-box diagonal of the raw surface (default 0.02, about 5 mm on a face: picked
+    landmarks sit up to a few mm off the surface) is snapped onto the cleaned surface (closest
+    point); one farther off (in a hole of the scan, e.g. an eye or the nose tip) keeps its place.
+    Vertex-id landmarks are remapped to the nearest surviving vertex. The displacements are
+    reported. A landmark outside the crop region, or that cleaning left farther from the surface
+    by more than the tolerance, lies in a removed part; one farther than ``landmark_max_offset`` times the diagonal (default 0.1) from the raw
+    surface is not on this scan. Either raises an error naming it.
 
     Args:
         mesh: the raw scan.
@@ -283,7 +286,8 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
     out = Mesh(torch.from_numpy(st.v).to(mesh.vertices.dtype), torch.from_numpy(st.f))
     new_lm = None
     if landmarks is not None:
-        new_lm, disp = _carry_landmarks(landmarks, out, landmark_tolerance * out.bounding_box_diagonal())
+        d = out.bounding_box_diagonal()
+        new_lm, disp = _carry_landmarks(landmarks, v, f, out, landmark_tolerance * d, landmark_max_offset * d)
         st.report.landmark_displacement = disp
     st.report.seconds = time.perf_counter() - t0
     return CleanResult(out, new_lm, st.report)
@@ -311,19 +315,55 @@ def _crop_mask_fn(center, radius, planes, landmarks, v):
     return keep
 
 
-def _carry_landmarks(landmarks: Landmarks, mesh: Mesh, tol: float):
+def _distance_to_raw(pts: Tensor, v: np.ndarray, f: np.ndarray) -> Tensor:
+    """Distances ``(L,)`` of ``pts`` to the raw mesh ``(v, f)`` (point to triangle),
+    searched among the faces that can hold them (a full triangle tree of a 600k-vertex scan
+    costs seconds): the closest point lies in a face with a vertex within ``d_nn + e`` of the
+    landmark, ``d_nn`` its nearest-vertex distance and ``e`` that face's longest edge."""
+    V = torch.from_numpy(v)
+    F = torch.from_numpy(f)
+    q = pts.double()
+    d_lm = torch.full((V.shape[0],), float("inf"), dtype=torch.float64)   # (N,): each vertex to its nearest landmark
+    d_nn = []                                                             # (L,): each landmark to its nearest vertex
+    for chunk in q.split(8):                                              # brute force: 8 x N distances at a time
+        D = torch.cdist(chunk, V, compute_mode="donot_use_mm_for_euclid_dist")
+        d_nn.append(D.min(1).values)
+        d_lm = torch.minimum(d_lm, D.min(0).values)
+    d_nn = torch.cat(d_nn)
+    t = V[F]
+    longest = (t - t.roll(1, 1)).norm(dim=-1).max(1).values
+    cand = F[d_lm[F].min(1).values <= float(d_nn.max()) + longest]
+    used, local = torch.unique(cand, return_inverse=True)
+    return closest_point_on_mesh(q, V[used], local.reshape(-1, 3)).distances
+
+
+def _carry_landmarks(landmarks: Landmarks, raw_v: np.ndarray, raw_f: np.ndarray, mesh: Mesh, tol: float,
+                     max_offset: float):
+    """The landmarks on the cleaned ``mesh``, and how far each moved (see :func:`clean_mesh`)."""
     pts = landmarks.points.detach().to(mesh.vertices.dtype)
-    if landmarks.vertex_ids is not None:
+    if landmarks.vertex_ids is not None:                       # raw vertices: the nearest surviving one
         nn = nearest_neighbors(pts, mesh.vertices)
         disp = nn.distances
         new = Landmarks(mesh.vertices[nn.indices], landmarks.names, nn.indices)
+        removed = disp
     else:
+        raw_d = _distance_to_raw(pts, raw_v, raw_f)
+        off = torch.nonzero(raw_d > max_offset).reshape(-1)
+        if off.numel():
+            i = int(off[0])
+            raise LandmarkError(f"{_landmark_label(landmarks, i)} lies {float(raw_d[i]):.4g} units off the scan's "
+                                f"surface (at most {max_offset:.4g}: wrong file, units or frame?)")
         sp = closest_point_on_mesh(pts, mesh.vertices, mesh.faces)
-        disp = sp.distances
-        new = Landmarks(sp.points, landmarks.names)
-    far = torch.nonzero(disp > tol).reshape(-1)
+        removed = sp.distances.double() - raw_d                # how much farther cleaning put the surface
+        # on the raw surface (within the picking tolerance): onto the cleaned surface; off it (in
+        # a hole of the scan, e.g. an eye or the nose tip): kept where it was picked
+        near = (raw_d <= tol)[:, None]
+        new_pts = torch.where(near, sp.points.double(), pts.double())
+        new = Landmarks(new_pts.to(pts.dtype), landmarks.names)
+        disp = (new_pts - pts.double()).norm(dim=-1)
+    far = torch.nonzero(removed > tol).reshape(-1)
     if far.numel():
         i = int(far[0])
         raise LandmarkError(f"{_landmark_label(landmarks, i)} lies in a removed part of the mesh "
-                            f"({float(disp[i]):.4g} units from the cleaned surface, tolerance {tol:.4g})")
+                            f"(cleaning put the surface {float(removed[i]):.4g} units farther from it, tolerance {tol:.4g})")
     return new, [float(d) for d in disp]

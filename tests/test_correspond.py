@@ -109,6 +109,23 @@ def test_closest_point_boundary_flag(backend):
     assert torch.allclose(sp.points[2], torch.tensor([1.0, 0.5, 0.0], dtype=torch.float64))
 
 
+def test_boundary_flags_of_some_vertices_equal_the_whole_boundary(gen):
+    from torchmorph.ops import boundary_edges, boundary_vertex_flags
+
+    tet = torch.tensor([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])          # closed: no boundary
+    assert not boundary_edges(tet, 4)[1].any()
+    square = torch.tensor([[0, 1, 2], [0, 2, 3]])                          # open: the diagonal is inner
+    eb, vb = boundary_edges(square, 4)
+    assert eb.tolist() == [[True, True, False], [False, True, True]] and vb.all()
+    face = procedural_faces(1, seed=2, resolution=40).mesh(0)
+    keep = torch.rand(face.num_faces, generator=gen) > 0.05                # holes: 5% of the faces gone
+    f = face.faces[keep]
+    whole = boundary_edges(f, face.num_vertices)[1]
+    ids = torch.randint(0, face.num_vertices, (700,), generator=gen)        # repeats included
+    assert torch.equal(boundary_vertex_flags(f, face.num_vertices, ids), whole[ids])
+    assert 0.05 < float(whole[ids].float().mean()) < 0.95
+
+
 @pytest.mark.parametrize("backend", ["aabb", "sites"])
 def test_closest_point_handles_slivers(gen, backend):
     # a long sliver among small triangles must not break exactness

@@ -29,7 +29,7 @@ from torch import Tensor
 from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
 from ..errors import LandmarkError, MeshError, ShapeError
-from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, nearest_neighbors
+from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, boundary_vertex_flags, nearest_neighbors
 from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
 
@@ -175,8 +175,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         valid = (dist <= thr) & (face >= 0)                          # isolated vertices never match
         face = face.clamp_min(0)
         if reject_boundary:
-            _, vb = boundary_edges(scan.faces.to(dev), scan.num_vertices)
-            on_b = vb[vidx]
+            on_b = boundary_vertex_flags(scan.faces.to(dev), scan.num_vertices, vidx)
         hit_normal = compute_vertex_normals(W, scan.faces)[vidx] if max_normal_angle is not None else None
     else:
         sp = SurfaceIndex(W, scan.faces).query(R, max_distance=thr)

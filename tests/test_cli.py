@@ -155,3 +155,29 @@ def test_fit_cli_landmark_errors_name_the_file(tmp_path, capsys):
     rc = main(["fit", str(tmp_path / "s" / "f.ply"), "--model", str(tmp_path / "bare.pt"), "--out",
                str(tmp_path / "o2"), "--landmarks", str(tmp_path / "s"), "--no-progress"])
     assert rc == 2 and "bare.pt" in capsys.readouterr().err and not (tmp_path / "o2").exists()
+
+
+def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
+    from torchmorph.io import load_model
+
+    pop = procedural_faces(4, seed=5, resolution=40)
+    scans = tmp_path / "scans"
+    for i in range(4):
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
+        save_mesh(scans / f"f{i}.ply", s.mesh)
+        save_landmarks(scans / f"f{i}.json", s.landmarks)
+    (scans / "broken.ply").write_bytes(b"")
+    save_mesh(scans / "nolm.ply", pop.mesh(0))
+    out = tmp_path / "model"
+    assert main(["build", "--scans", str(scans), "--out", str(out), "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "skipped broken" in err and "skipped nolm" in err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm"}
+    assert "empty" in m["skipped"]["broken"] and "landmark file" in m["skipped"]["nolm"]
+    model = load_model(out / "model.pt")
+    assert model.landmark_names == pop.topology.landmark_names and model.metadata["scans"] == [f"f{i}" for i in range(4)]
+    for p in scans.glob("f[0-2].*"):
+        p.unlink()
+    assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "m2"), "--no-progress"]) == 2
+    assert "at least 3 readable scans (found 1 of 3)" in capsys.readouterr().err

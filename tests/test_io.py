@@ -157,8 +157,15 @@ def test_bad_landmark_files(tmp_path):
     with pytest.raises(FileFormatError, match=r"cols.txt: line 2: .*2 column"):
         load_landmarks(tmp_path / "cols.txt")
     (tmp_path / "nan.csv").write_text("1,2,3\nnan,1,1\n")
-    with pytest.raises(FileFormatError, match="nan.csv.*NaN"):
+    with pytest.raises(FileFormatError, match="nan.csv.*NaN.*row 1"):
         load_landmarks(tmp_path / "nan.csv")
+    (tmp_path / "nan.json").write_text('{"chin": [0, 0, 0], "nose_tip": [NaN, 0, 1], "nasion": [1, 2, Infinity]}')
+    with pytest.raises(FileFormatError, match=r"nan.json: 2 landmark\(s\) with NaN/inf.*'nose_tip' \(row 1\)"):
+        load_landmarks(tmp_path / "nan.json")
+    (tmp_path / "long.json").write_text(json.dumps({"a": [{"name": f"p{i}", "point": [0, 0, 0]} for i in range(50)]}))
+    with pytest.raises(FileFormatError, match=r"landmark 'a': expected \[x, y, z\]") as e:
+        load_landmarks(tmp_path / "long.json")
+    assert len(str(e.value)) < 200                      # the offending value is quoted, shortened
     (tmp_path / "bad.json").write_text("{ not json")
     with pytest.raises(FileFormatError, match="bad.json: cannot parse"):
         load_landmarks(tmp_path / "bad.json")

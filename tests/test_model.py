@@ -192,8 +192,13 @@ def test_tampered_model_file_is_refused(tmp_path, monkeypatch):
         load_model(path)
     assert not (tmp_path / "PWNED_BY_MODEL_FILE").exists()
     path.write_bytes(b"not a zip")
-    with pytest.raises(ModelFileError):
+    with pytest.raises(ModelFileError, match="evil.pt: not a torchmorph model file.*not a PyTorch archive"):
         load_model(path)
+    good = tmp_path / "good.pt"
+    save_model(good, _random_model(torch.Generator().manual_seed(0)))
+    good.write_bytes(good.read_bytes()[: good.stat().st_size // 2])          # truncated: still named
+    with pytest.raises(ModelFileError, match="good.pt"):
+        load_model(good)
 
 
 def test_module_behaviour(gen):

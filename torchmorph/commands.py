@@ -3,9 +3,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from .cli import command
-from .errors import MissingFileError
+from .errors import MissingFileError, TorchmorphError
 
 
 def _info(args) -> int:
@@ -314,18 +315,29 @@ def _build(args) -> int:
     from .io import MESH_EXTENSIONS, load_landmarks, load_mesh
     from .workflow import BuildOptions, build_model
 
-    files = sorted(p for p in Path(args.scans).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
-    if len(files) < 3:
-        raise MissingFileError(args.scans, f"folder with at least 3 scans (found {len(files)})")
+    folder = Path(args.scans)
+    if not folder.is_dir():
+        raise MissingFileError(folder, "folder of scans")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
     lm_dir = Path(args.landmarks) if args.landmarks else None
-    meshes, lms = [], []
-    for p in files:
-        m = load_mesh(p)
-        lf = find_landmark_file(p, lm_dir)
-        if lf is None:
-            raise MissingFileError(p.with_suffix(".*"), "landmark file (same stem as the scan)")
+    meshes, lms, kept, skipped = [], [], [], {}
+    for p in files:                                     # an unreadable scan is reported and left out
+        try:
+            m = load_mesh(p)
+            lf = find_landmark_file(p, lm_dir)
+            if lf is None:
+                raise MissingFileError(p.with_suffix(".*"), "landmark file (same stem as the scan)")
+            lm = load_landmarks(lf, mesh=m)
+        except (TorchmorphError, OSError) as e:
+            skipped[p.stem] = f"{type(e).__name__}: {e}"
+            print(f"skipped {p.stem}: {skipped[p.stem]}", file=sys.stderr)
+            continue
         meshes.append(m)
-        lms.append(load_landmarks(lf, mesh=m))
+        lms.append(lm)
+        kept.append(p)
+    if len(kept) < 3:
+        raise MissingFileError(folder, f"folder with at least 3 readable scans (found {len(kept)} of {len(files)})")
+    files = kept
     ref = args.reference
     if ref not in (None, "fewest_vertices", "medoid"):
         stems = [p.stem for p in files]
@@ -334,7 +346,8 @@ def _build(args) -> int:
         ref = stems.index(ref)
     opts = BuildOptions(clean=not args.no_clean, reference=ref or "fewest_vertices", refine=not args.no_refine,
                         n_components=args.components, overwrite=args.overwrite)
-    build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress)
+    build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
+                skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())
     return 0
 

@@ -53,7 +53,7 @@ def _progress(items, desc, enabled):
 
 def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequence[Landmarks], out: Path,
                 options: Optional[BuildOptions] = None, ground_truth: Optional[Callable] = None,
-                progress: bool = True, log: Callable = print) -> dict:
+                progress: bool = True, log: Callable = print, skipped: Optional[dict] = None) -> dict:
     """Build, evaluate and save a shape model from landmarked scans.
 
     Args:
@@ -64,8 +64,9 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
         ground_truth: optional ``f(reference_name, reference_mesh, scan_name, scan_mesh) ->
             (N_ref, 3)`` true correspondents (NaN where unknown), to score the correspondence.
 
-    A scan that fails cleaning (e.g. a landmark fell in a hole) is reported, left out and
-    listed under ``skipped`` in the metrics; the others go on.
+    A scan that fails cleaning (e.g. a landmark on a piece that cleaning removes) is reported,
+    left out and listed under ``skipped`` in the metrics; the others go on. ``skipped``: scans
+    already left out by the caller (name -> reason, e.g. an unreadable file), listed with them.
 
     Returns:
         The metrics dict (also written to ``metrics.json``).
@@ -79,7 +80,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
 
     # 1. clean (resumable per scan)
     t = time.perf_counter()
-    cleaned, lms, kept, skipped = [], [], [], {}
+    cleaned, lms, kept, skipped = [], [], [], dict(skipped or {})
     for name, mesh, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
         mp, lp = out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"
         if opt.clean and mp.is_file() and lp.is_file() and not opt.overwrite:

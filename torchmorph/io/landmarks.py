@@ -81,7 +81,9 @@ def _read_json(path: Path):
     for i, v in enumerate(vals):
         if not isinstance(v, (list, tuple)) or len(v) != 3:
             label = names[i] if names else i
-            raise FileFormatError(path, f"landmark {label!r}: expected [x, y, z] (3 numbers), got {v!r}")
+            got = repr(v)
+            got = got if len(got) <= 60 else got[:57] + "..."
+            raise FileFormatError(path, f"landmark {label!r}: expected [x, y, z] (3 numbers), got {got}")
     return np.asarray(vals, dtype=np.float64).reshape(-1, 3), None, names
 
 
@@ -165,6 +167,12 @@ def load_landmarks(path, mesh: Optional[Mesh] = None, dtype: torch.dtype = torch
     n = len(ids) if ids is not None else len(pts)
     if n == 0:
         raise FileFormatError(path, "contains no landmarks")
+    if pts is not None and not np.isfinite(pts).all():
+        bad = np.nonzero(~np.isfinite(pts).all(1))[0]
+        i = int(bad[0])
+        label = f"{names[i]!r} (row {i})" if names else f"row {i}"
+        raise FileFormatError(path, f"{len(bad)} landmark(s) with NaN/inf coordinates, the first {label}: "
+                                    f"{pts[i].tolist()}")
     try:
         if ids is not None:
             if mesh is None:

@@ -53,11 +53,17 @@ def load_model(path, map_location=None):
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(path, "model file")
+    import zipfile
+
+    if not zipfile.is_zipfile(path):                # torch.save writes a zip archive
+        raise ModelFileError(path, "not a torchmorph model file (not a PyTorch archive: corrupt, truncated or "
+                                   "another format)")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
-        raise ModelFileError(path, f"refused: not a plain tensor file ({type(e).__name__}: "
-                                   f"{str(e).splitlines()[0] if str(e) else ''})") from e
+        # not echoing PyTorch's advice to load with weights_only=False: that runs the file's code
+        raise ModelFileError(path, f"refused: holds more than tensors and plain data, or is corrupt "
+                                   f"({type(e).__name__})") from e
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ModelFileError(path, "not a torchmorph model file")
     if payload.get("version") != VERSION:

@@ -181,16 +181,17 @@ def test_real_scan_james_loses_fragments_keeps_landmarks(data):
     assert max(res.report.landmark_displacement) < 0.5    # mm
 
 
-def test_landmark_distance_to_the_raw_scan_searches_only_nearby_faces_exactly(dirty_scan, gen):
-    """The landmark check's point-to-triangle distance to the raw scan, searched among the faces
-    that can hold the closest point, equals the search over every face (spikes and floating
-    pieces included; points on, near and far off the surface)."""
-    from torchmorph.clean.pipeline import _distance_to_raw
+def test_landmark_closest_points_search_only_nearby_faces_exactly(dirty_scan, gen):
+    """The landmarks' closest points on a scan, searched among the faces that can hold them,
+    equal the search over every face (spikes and floating pieces included; points on, near and
+    far off the surface)."""
+    from torchmorph.clean.pipeline import _closest_on_surface
     from torchmorph.ops import closest_point_on_mesh
 
     m = dirty_scan.mesh
     base = m.vertices[torch.randint(0, m.num_vertices, (60,), generator=gen)].double()
     q = base + torch.randn(60, 3, generator=gen, dtype=torch.float64) * torch.logspace(-2, 1.5, 60)[:, None]
-    got = _distance_to_raw(q, m.vertices.double().numpy(), m.faces.numpy())
-    full = closest_point_on_mesh(q, m.vertices.double(), m.faces).distances
-    assert torch.allclose(got, full, atol=1e-9)
+    got = _closest_on_surface(q, m.vertices, m.faces)
+    full = closest_point_on_mesh(q, m.vertices.double(), m.faces)
+    assert torch.allclose(got.distances, full.distances, atol=1e-9)
+    assert torch.allclose(got.points, full.points, atol=1e-6)          # ties (an edge, a vertex) agree in place

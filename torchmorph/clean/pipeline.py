@@ -315,13 +315,13 @@ def _crop_mask_fn(center, radius, planes, landmarks, v):
     return keep
 
 
-def _distance_to_raw(pts: Tensor, v: np.ndarray, f: np.ndarray) -> Tensor:
-    """Distances ``(L,)`` of ``pts`` to the raw mesh ``(v, f)`` (point to triangle),
-    searched among the faces that can hold them (a full triangle tree of a 600k-vertex scan
-    costs seconds): the closest point lies in a face with a vertex within ``d_nn + e`` of the
-    landmark, ``d_nn`` its nearest-vertex distance and ``e`` that face's longest edge."""
-    V = torch.from_numpy(v)
-    F = torch.from_numpy(f)
+def _closest_on_surface(pts: Tensor, v: Tensor, f: Tensor):
+    """Closest points of ``pts`` ``(L, 3)`` on the mesh ``(v, f)`` (``points``, ``distances``,
+    point to triangle), searched among the faces that can hold them (a triangle tree of a
+    600k-vertex scan costs 1.5 s to build): the closest point lies in a face with a vertex
+    within ``d_nn + e`` of the landmark, ``d_nn`` its nearest-vertex distance and ``e`` that
+    face's longest edge."""
+    V = v.double()
     q = pts.double()
     d_lm = torch.full((V.shape[0],), float("inf"), dtype=torch.float64)   # (N,): each vertex to its nearest landmark
     d_nn = []                                                             # (L,): each landmark to its nearest vertex
@@ -329,12 +329,16 @@ def _distance_to_raw(pts: Tensor, v: np.ndarray, f: np.ndarray) -> Tensor:
         D = torch.cdist(chunk, V, compute_mode="donot_use_mm_for_euclid_dist")
         d_nn.append(D.min(1).values)
         d_lm = torch.minimum(d_lm, D.min(0).values)
-    d_nn = torch.cat(d_nn)
-    t = V[F]
-    longest = (t - t.roll(1, 1)).norm(dim=-1).max(1).values
-    cand = F[d_lm[F].min(1).values <= float(d_nn.max()) + longest]
+    bound = float(torch.cat(d_nn).max())
+    keep = torch.empty(f.shape[0], dtype=torch.bool)
+    for s in range(0, f.shape[0], 1 << 18):                              # in chunks: bounded memory
+        fc = f[s:s + (1 << 18)]
+        a, b, c = V[fc[:, 0]], V[fc[:, 1]], V[fc[:, 2]]
+        longest = torch.maximum(torch.maximum((a - b).norm(dim=-1), (b - c).norm(dim=-1)), (c - a).norm(dim=-1))
+        keep[s:s + fc.shape[0]] = d_lm[fc].min(1).values <= bound + longest
+    cand = f[keep]
     used, local = torch.unique(cand, return_inverse=True)
-    return closest_point_on_mesh(q, V[used], local.reshape(-1, 3)).distances
+    return closest_point_on_mesh(q, V[used], local.reshape(-1, 3))
 
 
 def _carry_landmarks(landmarks: Landmarks, raw_v: np.ndarray, raw_f: np.ndarray, mesh: Mesh, tol: float,
@@ -347,13 +351,13 @@ def _carry_landmarks(landmarks: Landmarks, raw_v: np.ndarray, raw_f: np.ndarray,
         new = Landmarks(mesh.vertices[nn.indices], landmarks.names, nn.indices)
         removed = disp
     else:
-        raw_d = _distance_to_raw(pts, raw_v, raw_f)
+        raw_d = _closest_on_surface(pts, torch.from_numpy(raw_v), torch.from_numpy(raw_f)).distances
         off = torch.nonzero(raw_d > max_offset).reshape(-1)
         if off.numel():
             i = int(off[0])
             raise LandmarkError(f"{_landmark_label(landmarks, i)} lies {float(raw_d[i]):.4g} units off the scan's "
                                 f"surface (at most {max_offset:.4g}: wrong file, units or frame?)")
-        sp = closest_point_on_mesh(pts, mesh.vertices, mesh.faces)
+        sp = _closest_on_surface(pts, mesh.vertices, mesh.faces)
         removed = sp.distances.double() - raw_d                # how much farther cleaning put the surface
         # on the raw surface (within the picking tolerance): onto the cleaned surface; off it (in
         # a hole of the scan, e.g. an eye or the nose tip): kept where it was picked

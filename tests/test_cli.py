@@ -116,6 +116,7 @@ def test_fit_cli_reconstructs_scans_reports_failures_and_resumes(tmp_path, capsy
     assert rc == 1 and "broken.ply" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scans"]["f12"]["pose"] == "landmarks" and summary["scans"]["f13"]["pose"] == "coarse_align"
+    assert summary["model_landmarks"] == len(t.landmark_ids)
     assert [f["file"].endswith("broken.ply") for f in summary["failed"]] == [True]
     for i in (12, 13):
         d = np.load(out / f"f{i}.npz")
@@ -176,7 +177,8 @@ def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
     assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm"}
     assert "empty" in m["skipped"]["broken"] and "landmark file" in m["skipped"]["nolm"]
     model = load_model(out / "model.pt")
-    assert model.landmark_names == pop.topology.landmark_names and model.metadata["scans"] == [f"f{i}" for i in range(4)]
+    assert model.landmark_names == pop.topology.landmark_names
+    assert model.metadata["scans"] == [f"f{i}" for i in range(4)]
     for p in scans.glob("f[0-2].*"):
         p.unlink()
     assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "m2"), "--no-progress"]) == 2

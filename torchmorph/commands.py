@@ -210,7 +210,7 @@ def _fit(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     summary_path = out / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
-    summary.update(model=str(args.model), components=model.num_components)
+    summary.update(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel())
 
     def landmarks_of(p: Path, scan):
         """The scan's landmarks in the model's order, or None (pose by coarse alignment)."""

@@ -195,8 +195,9 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
     point); one farther off (in a hole of the scan, e.g. an eye or the nose tip) keeps its place.
     Vertex-id landmarks are remapped to the nearest surviving vertex. The displacements are
     reported. A landmark outside the crop region, or that cleaning left farther from the surface
-    by more than the tolerance, lies in a removed part; one farther than ``landmark_max_offset`` times the diagonal (default 0.1) from the raw
-    surface is not on this scan. Either raises an error naming it.
+    by more than the tolerance, lies in a removed part; one farther than ``landmark_max_offset``
+    times the diagonal (default 0.1) from the raw surface is not on this scan. Either raises an
+    error naming it.
 
     Args:
         mesh: the raw scan.
@@ -369,5 +370,6 @@ def _carry_landmarks(landmarks: Landmarks, raw_v: np.ndarray, raw_f: np.ndarray,
     if far.numel():
         i = int(far[0])
         raise LandmarkError(f"{_landmark_label(landmarks, i)} lies in a removed part of the mesh "
-                            f"(cleaning put the surface {float(removed[i]):.4g} units farther from it, tolerance {tol:.4g})")
+                            f"(cleaning put the surface {float(removed[i]):.4g} units farther from it, "
+                            f"tolerance {tol:.4g})")
     return new, [float(d) for d in disp]

@@ -345,7 +345,7 @@ def _closest_on_surface(pts: Tensor, v: Tensor, f: Tensor):
 def _carry_landmarks(landmarks: Landmarks, raw_v: np.ndarray, raw_f: np.ndarray, mesh: Mesh, tol: float,
                      max_offset: float):
     """The landmarks on the cleaned ``mesh``, and how far each moved (see :func:`clean_mesh`)."""
-    pts = landmarks.points.detach().to(mesh.vertices.dtype)
+    pts = landmarks.points.detach().cpu().to(mesh.vertices.dtype)          # cleaning runs on the CPU
     if landmarks.vertex_ids is not None:                       # raw vertices: the nearest surviving one
         nn = nearest_neighbors(pts, mesh.vertices)
         disp = nn.distances

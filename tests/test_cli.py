@@ -183,3 +183,78 @@ def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
         p.unlink()
     assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "m2"), "--no-progress"]) == 2
     assert "at least 3 readable scans (found 1 of 3)" in capsys.readouterr().err
+
+
+def test_build_matches_landmarks_by_name_whatever_their_order_in_the_files(tmp_path, capsys):
+    """The same scans with their landmark files in another order each (and one with an extra
+    landmark) build the same model: rows are matched by name, not by position in the file."""
+    import torch
+
+    from torchmorph import Landmarks
+    from torchmorph.io import load_model
+
+    pop = procedural_faces(3, seed=6, resolution=40)
+    sims = [simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i) for i in range(3)]
+    g = torch.Generator().manual_seed(0)
+    for tag, shuffle in (("ordered", False), ("shuffled", True)):
+        d = tmp_path / tag
+        for i, s in enumerate(sims):
+            lm = s.landmarks
+            if shuffle:
+                lm = lm.select(list(torch.randperm(len(lm), generator=g).tolist()))
+                if i == 1:
+                    lm = Landmarks(torch.cat([lm.points, lm.points[:1] + 1.0]), lm.names + ("extra",))
+            save_mesh(d / f"f{i}.ply", s.mesh)
+            save_landmarks(d / f"f{i}.json", lm)
+        assert main(["build", "--scans", str(d), "--out", str(tmp_path / f"m_{tag}"), "--no-progress"]) == 0
+    assert "f1: landmarks not on every scan, left out: ['extra']" in capsys.readouterr().out
+    a, b = load_model(tmp_path / "m_ordered" / "model.pt"), load_model(tmp_path / "m_shuffled" / "model.pt")
+    assert a.num_components == b.num_components and torch.allclose(a.mean, b.mean, atol=1e-4)
+    assert set(a.landmark_names) == set(b.landmark_names)
+    assert all(int(a.landmark_ids[a.landmark_names.index(n)]) == int(b.landmark_ids[i])
+               for i, n in enumerate(b.landmark_names))
+
+
+def test_match_landmarks_rules():
+    import torch
+
+    from torchmorph import Landmarks
+    from torchmorph.errors import LandmarkError
+    from torchmorph.workflow import match_landmarks
+
+    p = torch.arange(18.0).reshape(6, 3)
+    a = Landmarks(p, ("a", "b", "c", "d", "e", "f"))
+    b = Landmarks(p.flip(0), ("f", "e", "d", "c", "b", "a"))
+    got = match_landmarks(["x", "y"], [a, b], log=lambda *_: None)
+    assert torch.equal(got[1].points, p) and got[1].names == a.names
+    with pytest.raises(LandmarkError, match="only 4 landmark names are on every scan"):
+        match_landmarks(["x", "y"], [a, b.select(["a", "b", "c", "d"])], log=lambda *_: None)
+    with pytest.raises(LandmarkError, match="y has 5 landmarks, x has 6"):
+        match_landmarks(["x", "y"], [Landmarks(p), Landmarks(p[:5])])
+
+
+def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
+    import torch
+
+    from torchmorph import Landmarks
+
+    pop = procedural_faces(2, seed=1, resolution=40)
+    save_mesh(tmp_path / "ref" / "ref.ply", pop.mesh(0))
+    save_landmarks(tmp_path / "ref" / "ref.json", pop.landmarks(0))
+    lm = pop.landmarks(1)
+    scans = tmp_path / "scans"
+    for stem in ("shuffled", "ordered", "short"):
+        save_mesh(scans / f"{stem}.ply", pop.mesh(1))
+    shuffled = lm.select(list(reversed(lm.names)))
+    save_landmarks(scans / "shuffled.json", Landmarks(torch.cat([shuffled.points, shuffled.points[:1]]),
+                                                      shuffled.names + ("extra",)))
+    save_landmarks(scans / "ordered.json", lm)
+    save_landmarks(scans / "short.json", lm.select(list(lm.names[1:])))
+    out = tmp_path / "out"
+    rc = main(["correspond", "--reference", str(tmp_path / "ref" / "ref.ply"), "--scans", str(scans), "--out",
+               str(out), "--no-refine", "--no-progress"])
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "short.json: lacks the reference's landmarks" in err and repr(lm.names[0]) in err
+    a, b = np.load(out / "ordered.npz"), np.load(out / "shuffled.npz")
+    assert np.array_equal(a["valid"], b["valid"]) and np.allclose(a["points"][a["valid"]], b["points"][b["valid"]])

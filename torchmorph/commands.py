@@ -6,7 +6,7 @@ import json
 import sys
 
 from .cli import command
-from .errors import MissingFileError, TorchmorphError
+from .errors import LandmarkError, MissingFileError, TorchmorphError
 
 
 def _info(args) -> int:
@@ -133,8 +133,12 @@ def _correspond(args) -> int:
         if lm_file is None:
             raise MissingFileError(p.with_suffix(".*"), "landmark file (same stem as the scan)")
         lm = load_landmarks(lm_file, mesh=scan)
-        if ref_lm.names and lm.names and set(ref_lm.names) == set(lm.names):
-            lm = lm.select(ref_lm.names)                           # same order as the reference
+        if ref_lm.names and lm.names:                              # matched by name, in the reference's order
+            missing = [n for n in ref_lm.names if n not in lm.names]
+            if missing:
+                raise LandmarkError(f"{lm_file}: lacks the reference's landmarks {missing} (named landmarks are "
+                                    f"matched by name; unnamed ones by order)")
+            lm = lm.select(ref_lm.names)
         t = time.perf_counter()
         c = correspond(ref, ref_lm, scan, lm, threshold=args.threshold, relative_threshold=args.relative_threshold,
                        kernel=args.kernel, regularization=args.regularization, target=args.target,
@@ -193,7 +197,6 @@ def _fit(args) -> int:
     import numpy as np
 
     from ._batch import find_landmark_file, run_batch
-    from .errors import LandmarkError
     from .fit import fit_scan
     from .io import atomic_write_text, load_landmarks, load_mesh, load_model, save_fit, save_mesh
     from .structures import Mesh

@@ -19,7 +19,7 @@ from .clean import clean_mesh
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
-from .errors import TorchmorphError
+from .errors import LandmarkError, TorchmorphError
 from .io import atomic_write_text, load_mesh, save_correspondence, save_landmarks, save_mesh, save_model
 from .model import align_shapes, fit_pca
 from .ops import nearest_neighbors
@@ -45,6 +45,37 @@ class BuildOptions:
     overwrite: bool = False
 
 
+def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: Callable = print) -> list:
+    """The scans' landmarks in one order, so that row ``i`` is the same point on every scan.
+
+    Named landmarks are matched by name: the names on every scan, in the first scan's order
+    (names missing from some scan are left out, and logged). Unnamed ones are taken in file
+    order, and their counts must agree.
+
+    Raises:
+        LandmarkError: fewer than 5 names common to all scans, or (unnamed) counts that differ,
+        naming the first scan that differs.
+    """
+    if not landmarks:
+        return []
+    if all(lm.names for lm in landmarks):
+        common = [n for n in landmarks[0].names if all(n in lm.names for lm in landmarks[1:])]
+        if len(common) < 5:
+            raise LandmarkError(f"only {len(common)} landmark names are on every scan (at least 5 needed); "
+                                f"{names[0]} has {list(landmarks[0].names)}")
+        for name, lm in zip(names, landmarks):
+            extra = [n for n in lm.names if n not in common]
+            if extra:
+                log(f"{name}: landmarks not on every scan, left out: {extra}")
+        return [lm.select(common) for lm in landmarks]
+    counts = [len(lm) for lm in landmarks]
+    for name, n in zip(names, counts):
+        if n != counts[0]:
+            raise LandmarkError(f"{name} has {n} landmarks, {names[0]} has {counts[0]} (unnamed landmarks are "
+                                f"matched by order, so their counts must agree; name them to match by name)")
+    return list(landmarks)
+
+
 def _progress(items, desc, enabled):
     from tqdm import tqdm
 
@@ -64,6 +95,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
         ground_truth: optional ``f(reference_name, reference_mesh, scan_name, scan_mesh) ->
             (N_ref, 3)`` true correspondents (NaN where unknown), to score the correspondence.
 
+    Landmarks are matched across scans by name where they are named (:func:`match_landmarks`).
     A scan that fails cleaning (e.g. a landmark on a piece that cleaning removes) is reported,
     left out and listed under ``skipped`` in the metrics; the others go on. ``skipped``: scans
     already left out by the caller (name -> reason, e.g. an unreadable file), listed with them.
@@ -73,6 +105,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     """
     opt = options or BuildOptions()
     out = Path(out)
+    landmarks = match_landmarks(names, landmarks, log)
     (out / "cleaned").mkdir(parents=True, exist_ok=True)
     (out / "correspondence").mkdir(exist_ok=True)
     t0 = time.perf_counter()

@@ -165,17 +165,20 @@ def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
     scans = tmp_path / "scans"
     for i in range(4):
         s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
-        save_mesh(scans / f"f{i}.ply", s.mesh)
-        save_landmarks(scans / f"f{i}.json", s.landmarks)
+        k = 0.001 if i == 3 else 1.0                                    # f3 in metres, the others in mm
+        save_mesh(scans / f"f{i}.ply", s.mesh.with_vertices(s.mesh.vertices * k))
+        save_landmarks(scans / f"f{i}.json", s.landmarks.with_points(s.landmarks.points * k))
     (scans / "broken.ply").write_bytes(b"")
     save_mesh(scans / "nolm.ply", pop.mesh(0))
     out = tmp_path / "model"
     assert main(["build", "--scans", str(scans), "--out", str(out), "--no-progress"]) == 0
-    err = capsys.readouterr().err
-    assert "skipped broken" in err and "skipped nolm" in err
+    cap = capsys.readouterr()
+    assert "skipped broken" in cap.err and "skipped nolm" in cap.err
+    assert "warning: f3 is 0.00" in cap.out and "other units?" in cap.out
     m = json.loads((out / "metrics.json").read_text())
     assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm"}
     assert "empty" in m["skipped"]["broken"] and "landmark file" in m["skipped"]["nolm"]
+    assert set(m["size_outliers"]) == {"f3"} and 0.0008 < m["size_outliers"]["f3"] < 0.0012   # warned: units
     model = load_model(out / "model.pt")
     assert model.landmark_names == pop.topology.landmark_names
     assert model.metadata["scans"] == [f"f{i}" for i in range(4)]
@@ -258,3 +261,13 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     assert "short.json: lacks the reference's landmarks" in err and repr(lm.names[0]) in err
     a, b = np.load(out / "ordered.npz"), np.load(out / "shuffled.npz")
     assert np.array_equal(a["valid"], b["valid"]) and np.allclose(a["points"][a["valid"]], b["points"][b["valid"]])
+
+
+def test_size_outliers_flag_scans_in_other_units():
+    from torchmorph.workflow import size_outliers
+
+    # scan -> reference scales: a scan in metres among millimetres has a scale near 1000
+    got = size_outliers(["a", "b", "c", "metres", "half"], [1.0, 1.1, 0.93, 1000.0, 2.0])
+    assert set(got) == {"metres", "half"}
+    assert abs(got["metres"] - 1.1 / 1000) < 1e-9 and abs(got["half"] - 1.1 / 2) < 1e-9     # median 1.1
+    assert size_outliers(["a", "b"], [1.0, 1.2]) == {}

@@ -76,6 +76,17 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: C
     return list(landmarks)
 
 
+def size_outliers(names: Sequence[str], scales: Sequence[float], factor: float = 1.5) -> dict:
+    """Scans whose size differs from the median scan's by more than ``factor`` (either way):
+    ``{name: size / median size}``. ``scales`` are the scan -> reference Procrustes scales (a
+    scan twice the size has half the scale). Faces differ in size by about 10%; a factor of
+    1000 is other units."""
+    if not scales:
+        return {}
+    med = float(np.median(scales))
+    return {n: med / s for n, s in zip(names, scales) if s > 0 and not 1 / factor <= med / s <= factor}
+
+
 def _progress(items, desc, enabled):
     from tqdm import tqdm
 
@@ -148,21 +159,27 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     t = time.perf_counter()
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
-    pts, masks, corr_diag = [], [], {}
+    pts, masks, scales, corr_diag = [], [], [], {}
     for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
         path = out / "correspondence" / f"{name}.npz"
         if path.is_file() and not opt.overwrite:
             d = np.load(path)
             pts.append(torch.from_numpy(d["points"]))
             masks.append(torch.from_numpy(d["valid"]))
+            scales.append(float(d["scale"].reshape(-1)[0]))
             continue
         c = correspond(ref, ref_lm, scan, lm, relative_threshold=opt.relative_threshold, target=opt.target,
                        refine=cfg, prepared=prepared)
         save_correspondence(path, c)
         pts.append(c.points)
         masks.append(c.valid)
+        scales.append(float(c.transform.scale[0]))
         corr_diag[name] = {"coverage": c.coverage, "seconds": c.diagnostics["timings"]["total"]}
     timings["correspond"] = time.perf_counter() - t
+    # the model keeps each scan's size: a scan in other units (m among mm) would pass for a giant
+    odd = size_outliers(names, scales)
+    for name, ratio in odd.items():
+        log(f"warning: {name} is {ratio:.3g}x the median scan size (other units?); the model keeps sizes as given")
     shapes = torch.stack(pts).to(ref.vertices.dtype)
     mask = torch.stack(masks)
 
@@ -181,7 +198,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     comp = compactness(model)
     gen = generalization(filled, ks)
     spec = specificity(model, filled, ks, n_samples=opt.specificity_samples, seed=opt.seed)
-    metrics = {"scans": S, "skipped": skipped, "reference": names[ref_i], "reference_vertices": ref.num_vertices,
+    metrics = {"scans": S, "skipped": skipped, "size_outliers": odd, "reference": names[ref_i],
+               "reference_vertices": ref.num_vertices,
                "model_vertices": model.num_vertices, "components": model.num_components,
                "missing_fraction": model.fit_report["missing_fraction"], "coverage_per_scan": mask.float().mean(1).tolist(),
                "ks": ks, "compactness": comp.tolist(), "generalization_mm": gen.tolist(),

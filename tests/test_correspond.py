@@ -167,6 +167,27 @@ def test_similarity_copy_has_zero_error(face, kw):
     assert float(c.transform.scale[0]) == pytest.approx(1000.0, rel=1e-9)
 
 
+@pytest.mark.parametrize("kw", [dict(refine="tps"), dict(target="vertex", max_normal_angle=45.0),
+                                dict(target="surface", max_normal_angle=45.0)])
+def test_scan_wound_the_other_way_is_corresponded_the_same(face, kw):
+    """Reversed winding (normals inward, as some scanners export) changes nothing: the normal
+    tests compare the scan's normals with the reference's after matching their orientation."""
+    from torchmorph.structures import orientation_sign
+
+    ref, lm, scan, slm = face.mesh(0), face.landmarks(0), face.mesh(1), face.landmarks(1)
+    flipped = Mesh(scan.vertices, scan.faces[:, [0, 2, 1]])
+    assert orientation_sign(scan.vertices, scan.faces) == 1.0 == -orientation_sign(flipped.vertices, flipped.faces)
+    a = correspond(ref, lm, scan, slm, **kw)
+    b = correspond(ref, lm, flipped, slm, **kw)
+    assert b.diagnostics["scan_orientation"] == "reversed" and a.diagnostics["scan_orientation"] == "same"
+    # (a hit on an edge may name either triangle: a borderline normal test can go either way)
+    assert int((a.valid != b.valid).sum()) <= 2 and a.coverage > 0.9
+    both = a.valid & b.valid
+    assert float((a.points - b.points)[both].norm(dim=-1).max()) < 1e-6
+    if "refine" in kw:
+        assert b.diagnostics["refine_history"][-1]["pairs"] == a.diagnostics["refine_history"][-1]["pairs"] > 1000
+
+
 def test_tps_warped_copy_has_zero_error(face):
     ref, lm = face.mesh(0), face.landmarks(0)
     g = torch.Generator().manual_seed(3)
@@ -208,11 +229,21 @@ def test_threshold_boundary_and_normal_rejections(face):
     bump[idx, 2] += 4.0
     c_thr = correspond(ref, lm, Mesh(bump, ref.faces), lm.points, threshold=2.0, target="vertex")
     assert not bool(c_thr.valid[idx].any()) and float(c_thr.valid.float().mean()) > 0.9
-    # normals: a flipped copy of the scan has opposite normals everywhere
+    # normals: a patch of the scan wound the other way (its normals opposite the rest's) is
+    # rejected; the whole scan wound the other way is only another orientation: all accepted
+    patch = v[ref.faces].mean(1)[:, 0] > 25
+    mixed = Mesh(v, torch.where(patch[:, None], ref.faces.flip(1), ref.faces))
+    c_n = correspond(ref, lm, mixed, lm.points, target="surface", max_normal_angle=60.0)
+    in_patch = torch.zeros(len(v), dtype=torch.bool)
+    in_patch[torch.unique(ref.faces[patch])] = True
+    inner = torch.zeros(len(v), dtype=torch.bool)                      # not on the patch's rim either
+    inner[torch.unique(ref.faces[~patch])] = True
+    assert c_n.diagnostics["scan_orientation"] == "same" and 0.05 < float(in_patch.float().mean()) < 0.3
+    assert not bool(c_n.valid[in_patch & ~inner].any()) and bool(c_n.valid[inner & ~in_patch].all())
+    assert correspond(ref, lm, mixed, lm.points, target="surface").coverage == 1.0
     flipped = Mesh(v, ref.faces.flip(1))
-    c_n = correspond(ref, lm, flipped, lm.points, target="surface", max_normal_angle=60.0)
-    assert not bool(c_n.valid.any())
-    assert correspond(ref, lm, flipped, lm.points, target="surface").coverage == 1.0
+    c_f = correspond(ref, lm, flipped, lm.points, target="surface", max_normal_angle=60.0)
+    assert c_f.diagnostics["scan_orientation"] == "reversed" and c_f.coverage == 1.0
 
 
 @pytest.mark.parametrize("normal_weight, density", [(RefineConfig().normal_weight, None),   # (x, w n) pairs

@@ -183,6 +183,22 @@ def test_fit_scan_without_landmarks_in_any_pose(data):
     assert e["observed_mean"] < 0.1 and e["missing_mean"] < 0.2
 
 
+def test_fit_scan_of_a_scan_wound_the_other_way_equals_the_original(data):
+    """Scanners and exporters differ in winding: the same scan with every face reversed (normals
+    inward) gives the same fit, with landmarks and without (coarse alignment uses normals too)."""
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    m = sfm.model().truncate(20)
+    x = sfm.sample(1, seed=4, n_components=20)[0]
+    s = simulate_scan(Mesh(x, sfm.faces), sfm.control_landmarks(x), n_angles=200, n_heights=200, seed=1,
+                      rotation_deg=20)
+    flipped = Mesh(s.mesh.vertices, s.mesh.faces[:, [0, 2, 1]])
+    for lm, ids in ((s.landmarks.points, sfm.control_vertex_ids()), (None, None)):
+        a = fit_scan(m, s.mesh, lm, ids, noise_std=0.1)
+        b = fit_scan(m, flipped, lm, ids, noise_std=0.1)
+        assert [h["matches"] for h in a.history] == [h["matches"] for h in b.history]
+        assert torch.allclose(a.reconstruction, b.reconstruction, atol=1e-4)
+
+
 def test_fit_scans_batch_equals_each_scan_alone(data):
     """Lockstep batch: scans that stop at different iterations, with different landmark sets
     (one without any), give what each gives alone; errors name the scan."""

@@ -153,6 +153,19 @@ def compute_vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
     return torch.nn.functional.normalize(vn, dim=-1)
 
 
+def orientation_sign(vertices: Tensor, faces: Tensor) -> float:
+    """``+1.0`` when the faces' normals point away from the mesh's centroid on the whole (the
+    outward orientation of a face or a head scan), ``-1.0`` when they point inward: the sign of
+    ``sum_f area_f n_f . (centroid_f - centroid)``. Scanners and exporters differ in winding; two
+    meshes whose signs differ have opposite normals, and a normal test between them must flip one.
+    On a large mesh every ``F // 100,000``-th face is enough."""
+    faces = faces[:: max(1, faces.shape[0] // 100_000)]
+    fn = compute_face_normals(vertices, faces, normalize=False)              # 2 * area * n
+    fc = vertices[faces].mean(1)
+    c = (fc * fn.norm(dim=-1, keepdim=True)).sum(0) / fn.norm(dim=-1).sum().clamp_min(1e-30)
+    return 1.0 if float((fn * (fc - c)).sum()) >= 0 else -1.0
+
+
 @dataclass
 class Landmarks:
     """A set of named 3-D landmarks.

@@ -30,7 +30,7 @@ from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
 from ..errors import LandmarkError, MeshError, ShapeError
 from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, boundary_vertex_flags, nearest_neighbors
-from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
+from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals, orientation_sign
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
 
 #: Default acceptance threshold, as a fraction of the reference's bounding-box diagonal.
@@ -121,6 +121,10 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         reject_boundary: reject matches on the scan's boundary (holes, borders), except for
             reference vertices on the reference's own boundary.
         max_normal_angle: reject matches whose normals differ by more (degrees); None: off.
+            Normals (here and in the refinement's pairing) are compared once the two meshes'
+            orientations agree: a scan wound the other way round than the reference (normals
+            inward, as some scanners export) is read with its normals reversed
+            (``diagnostics["scan_orientation"]``).
         refine: None (the paper), ``"tps"`` (dense refinement with defaults) or a
             :class:`RefineConfig`; refinement implies ``target="surface"``.
         prepared: reference precomputation from :func:`prepare_reference` (reused across scans).
@@ -188,6 +192,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         valid = reject_boundary_hits(valid, on_b, boundary_edges(reference.faces, reference.num_vertices)[1], diag)
     if max_normal_angle is not None:
         rn = compute_vertex_normals(R, reference.faces)
+        hit_normal = hit_normal * _relative_orientation(reference, scan.vertices, scan.faces, diag)
         bad = (rn * hit_normal).sum(-1) < math.cos(math.radians(max_normal_angle))
         diag["rejected_normal"] = int((valid & bad).sum())
         valid = valid & ~bad
@@ -204,6 +209,15 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
             if bool(valid.any()) else 0.0
     diag["timings"]["localize"] = time.perf_counter() - t2
     return _finish(pts, valid, dist, face, bary, T, tps, None, diag, t0)
+
+
+def _relative_orientation(reference: Mesh, scan_vertices: Tensor, scan_faces: Tensor, diag: dict) -> float:
+    """``-1.0`` when the scan's faces wind the other way round than the reference's (their
+    normals point inward where the reference's point outward, or the reverse), else ``1.0``
+    (:func:`~torchmorph.structures.orientation_sign` of each); recorded in ``diag``."""
+    sign = orientation_sign(scan_vertices, scan_faces) * orientation_sign(reference.vertices, reference.faces)
+    diag["scan_orientation"] = "reversed" if sign < 0 else "same"
+    return sign
 
 
 def reject_boundary_hits(valid: Tensor, hit_on_boundary: Tensor, reference_boundary: Tensor,
@@ -232,10 +246,15 @@ def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_bo
     ref = prepared if prepared is not None else prepare_reference(reference.vertices, reference.faces, ref_lm, cfg)
     index = SurfaceIndex(S, scan.faces)
     fnorm = compute_face_normals(S, scan.faces)
+    # the pairing compares normals: a scan wound the other way round than the reference has them
+    # all reversed, and would pair nothing (its faces are read with their corners swapped)
+    normal_faces = scan.faces
+    if _relative_orientation(reference, S, scan.faces, diag) < 0:
+        fnorm, normal_faces = -fnorm, scan.faces[:, [0, 2, 1]]
     initial = fit_tps(ref_lm[None], lm_g[None], kernel=cfg.kernel)      # reference -> aligned scan
     diag["timings"]["prepare"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    res: RefineResult = refine_deformation(ref, S, scan.faces, index, fnorm, lm_g, initial, cfg)
+    res: RefineResult = refine_deformation(ref, S, normal_faces, index, fnorm, lm_g, initial, cfg)
     diag["timings"]["refine"] = time.perf_counter() - t2
     diag["refine_history"] = res.history
     diag["refine_converged"] = res.converged

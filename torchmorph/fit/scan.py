@@ -22,7 +22,7 @@ from ..align import SimilarityTransform, coarse_align, procrustes
 from ..errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
 from ..model import PCAModel
 from ..ops import SurfaceIndex, boundary_edges
-from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals
+from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals, orientation_sign
 
 
 @dataclass
@@ -331,7 +331,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             4 for those SFM-trained models fitted to the real scan james.
         outlier_threshold: reject matches farther than this (model units).
         regularization: prior precision multiplier (1: the Bayesian posterior).
-        max_normal_angle: reject matches whose normals differ by more (degrees).
+        max_normal_angle: reject matches whose normals differ by more (degrees), once the scan's
+            orientation agrees with the model's (a scan wound the other way is read reversed).
         num_samples: scan points used per iteration.
         landmark_weight: weight of each landmark observation relative to a surface point.
         point_weight: weight of the point-to-point term (0: point-to-plane only).
@@ -412,6 +413,7 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
     # the model mean's normals, for the scans without landmarks (their landmark-free start)
     mean_normals = compute_vertex_normals(model.mean.to(f64), model.faces) \
         if landmarks is None or any(lm is None for lm in landmarks) else None
+    model_sign = orientation_sign(model.mean.to(f64), model.faces)    # a scan wound the other way: normals flipped
     probs = []
     for i, scan in enumerate(scans):
         lm_i = None if landmarks is None else landmarks[i]
@@ -419,7 +421,10 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         # the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
         used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else \
             torch.arange(scan.num_vertices, device=scan.vertices.device)
-        normals = compute_vertex_normals(scan.vertices.to(f64), scan.faces) if scan.num_faces else None
+        normals = None
+        if scan.num_faces:
+            normals = compute_vertex_normals(scan.vertices.to(f64), scan.faces)
+            normals = normals * (model_sign * orientation_sign(scan.vertices.to(f64), scan.faces))
         try:                                           # (a Mesh always has vertices: it checks)
             T = _initial_pose(model, scan, lm_i, ids_i, used, normals, mean_normals).to(f64)
         except (MeshError, LandmarkError, NonFiniteError, DegenerateError) as e:

@@ -35,3 +35,27 @@ def test_procrustes_onto_sfm_matches_published_fit(data, name, scale, angle, rms
     assert T.scale.item() == pytest.approx(scale, rel=5e-4)
     assert T.rotation_angle_degrees().item() == pytest.approx(angle, abs=0.05)
     assert procrustes_rms(source, target, T).item() == pytest.approx(rms, abs=0.005)
+
+
+def test_fit_sfm_to_the_laser_scan_fran_wound_inward(data):
+    """fran_cut, a real laser scan in metres in an arbitrary pose and without landmarks, has its
+    faces wound inward (normals pointing into the head). fit_scan reads its normals reversed:
+    the fit lies on the scan, at a plausible size (the README: a 0.106 x 0.154 x 0.123 m crop), and
+    the same as for the scan rewound outward. (Before, every normal test failed and the fit
+    collapsed onto a patch at ten times the scale.)"""
+    from torchmorph import Mesh
+    from torchmorph.fit import fit_scan
+    from torchmorph.io import load_sfm_model
+    from torchmorph.ops import SurfaceIndex
+    from torchmorph.structures import orientation_sign
+
+    fran = load_mesh(data / "fran" / "fran_cut.ply")
+    model = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz")
+    assert orientation_sign(fran.vertices, fran.faces) == -1.0 == -orientation_sign(model.mean, model.faces)
+    fits = [fit_scan(model, m, noise_std=4.0) for m in (fran, Mesh(fran.vertices, fran.faces[:, [0, 2, 1]]))]
+    for r in fits:
+        s = float(r.transform.scale[0])                                  # model mm -> scan metres
+        assert 0.0008 < s < 0.0015
+        d = SurfaceIndex(r.reconstruction.double(), model.faces).query(fran.vertices.double()).distances / s
+        assert float(d.median()) < 1.5                                   # mm
+    assert torch.allclose(fits[0].reconstruction, fits[1].reconstruction, atol=1e-6)

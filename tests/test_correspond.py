@@ -15,12 +15,12 @@ from torchmorph.ops import PointIndex, SurfaceIndex
 from conftest import random_rotation
 
 
-@pytest.mark.parametrize("backend", ["kdtree", "torch"])
-def test_nearest_neighbors_match_brute_force_and_ckdtree(gen, backend):
-    B, M, N = 3, 200, 500
+@pytest.mark.parametrize("backend, M", [("kdtree", 200), ("torch", 200), ("auto", 40)])   # auto, 40: few queries
+def test_nearest_neighbors_match_brute_force_and_ckdtree(gen, backend, M):
+    B, N = 3, 500
     q = torch.randn(B, M, 3, generator=gen, dtype=torch.float64) * 100 + 1e5   # far from the origin
     p = torch.randn(B, N, 3, generator=gen, dtype=torch.float64) * 100 + 1e5
-    ql = torch.tensor([200, 50, 0])
+    ql = torch.tensor([M, M // 4, 0])
     pl = torch.tensor([500, 10, 300])
     nn = nearest_neighbors(q, p, query_lengths=ql, point_lengths=pl, backend=backend)
     for b in range(B):
@@ -286,6 +286,12 @@ def test_bad_input_raises(face):
     line = lm.points[:1] + torch.arange(lm.points.shape[0], dtype=lm.points.dtype)[:, None] * torch.tensor([1.0, 2.0, 0.5])
     with pytest.raises(DegenerateError, match="reference landmarks: .* lie on a line"):
         correspond(ref, line, ref, lm.points)
+    metres = Mesh(ref.vertices / 1000, ref.faces)                 # the scan in metres, its landmarks in mm
+    with pytest.raises(LandmarkError, match="scan landmarks: landmark .* units from the mesh.*other units"):
+        correspond(ref, lm, metres, lm.points)
+    correspond(ref, lm, metres, lm.points / 1000)                   # both in metres: fine
+    with pytest.raises(LandmarkError, match="reference landmarks: landmark"):
+        correspond(ref, lm.points + 500.0, ref, lm.points)          # another frame
     flat = ref.faces.clone()
     flat[:, 2] = flat[:, 1]                                       # every triangle has zero area
     with pytest.raises(MeshError, match="no triangle of non-zero area"):

@@ -89,6 +89,24 @@ def _check_inputs(reference: Mesh, ref_lm: Tensor, scan: Mesh, scan_lm: Tensor) 
         raise MeshError("the scan has no faces")
     if reference.num_faces == 0:
         raise MeshError("the reference has no faces")
+    _check_on_mesh(reference, ref_lm, "reference landmarks")
+    _check_on_mesh(scan, scan_lm, "scan landmarks")
+
+
+#: Landmarks farther than this fraction of their mesh's bounding-box diagonal from its nearest
+#: vertex are not on it (other units, another frame, another file); one in a hole is far nearer.
+LANDMARK_MAX_OFFSET = 0.25
+
+
+def _check_on_mesh(mesh: Mesh, pts: Tensor, name: str) -> None:
+    v = mesh.vertices
+    diag = float((v.max(0).values - v.min(0).values).norm())
+    # every k-th vertex is enough at this tolerance (a 580k-vertex scan: 20k of them, a few ms)
+    d = nearest_neighbors(pts.to(v.dtype), v[:: max(1, v.shape[0] // 20_000)]).distances
+    i = int(d.argmax())
+    if float(d[i]) > LANDMARK_MAX_OFFSET * diag:
+        raise LandmarkError(f"{name}: landmark {i} lies {float(d[i]):.4g} units from the mesh, whose size is "
+                            f"{diag:.4g} (other units, another frame or another file?)")
 
 
 def _vertex_incident_face(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:

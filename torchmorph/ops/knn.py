@@ -8,8 +8,9 @@ blocked exact distance computation + argmin that never leaves the GPU. On the 2-
 brute force over 40,000 x 600,000 points costs about 100 s while the KD-tree (built with
 ``balanced_tree=False``, which builds far faster on scan grids) answers 54,000 x 580,000 in
 0.2 s, so the KD-tree is the CPU backend. ``backend="torch"`` forces the blocked search on any
-device (it is what tests compare against the KD-tree). :class:`PointIndex` keeps the KD-tree of
-one point set for many queries.
+device (it is what tests compare against the KD-tree); a few queries (``FEW_QUERIES``) against
+a set with no tree yet take it too. :class:`PointIndex` keeps the KD-tree of one point set for
+many queries.
 """
 from __future__ import annotations
 
@@ -25,6 +26,9 @@ from ..errors import ShapeError
 
 #: Memory budget of one (queries x points) distance block of the torch backend.
 BLOCK_BYTES = 256 * 2**20
+#: At most this many queries against a point set without a KD-tree yet: the blocked search
+#: (23 landmarks against a 580k-vertex scan: 0.02 s, where building the tree costs 0.4 s).
+FEW_QUERIES = 64
 
 
 @dataclass
@@ -125,7 +129,10 @@ class PointIndex:
             return NearestNeighbors(idx, torch.full((M,), float("inf"), dtype=queries.dtype, device=queries.device),
                                     idx >= 0)
         check_finite(queries, "queries")
-        if self.backend == "torch" or (self.backend == "auto" and queries.is_cuda):
+        few = self._tree is None and M <= FEW_QUERIES and not queries.is_cuda
+        if few and self.backend == "auto":                                   # float64, as the KD-tree
+            i, d = _blocked(queries.double(), p.double())
+        elif self.backend == "torch" or (self.backend == "auto" and queries.is_cuda):
             i, d = _blocked(queries, p)
         else:
             if self._tree is None:

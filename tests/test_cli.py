@@ -271,3 +271,41 @@ def test_size_outliers_flag_scans_in_other_units():
     assert set(got) == {"metres", "half"}
     assert abs(got["metres"] - 1.1 / 1000) < 1e-9 and abs(got["half"] - 1.1 / 2) < 1e-9     # median 1.1
     assert size_outliers(["a", "b"], [1.0, 1.2]) == {}
+
+
+def test_build_reuses_a_stage_only_for_the_same_inputs_and_options(tmp_path):
+    """A rerun reuses cleaned scans and correspondences; other options redo the correspondence
+    (not the cleaning); a changed scan is cleaned and corresponded again, the others are not."""
+    pop = procedural_faces(3, seed=7, resolution=40)
+    scans = tmp_path / "scans"
+    for i in range(3):
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
+        save_mesh(scans / f"f{i}.ply", s.mesh)
+        save_landmarks(scans / f"f{i}.json", s.landmarks)
+    out = tmp_path / "model"
+    args = ["build", "--scans", str(scans), "--out", str(out), "--no-progress"]
+
+    def stamps():
+        return {p.relative_to(out).as_posix(): p.stat().st_mtime_ns
+                for d in ("cleaned", "correspondence") for p in (out / d).iterdir()}
+
+    assert main(args) == 0
+    first = stamps()
+    assert main(args) == 0
+    assert stamps() == first                                          # same inputs and options: all reused
+    assert main(args + ["--no-refine"]) == 0
+    second = stamps()
+    assert all(second[k] == first[k] for k in first if k.startswith("cleaned/"))
+    assert all(second[k] != first[k] for k in first if k.startswith("correspondence/"))
+    s = simulate_scan(pop.mesh(2), pop.landmarks(2), n_angles=120, n_heights=120, seed=2)   # f2 rescanned
+    save_mesh(scans / "f2.ply", s.mesh)
+    save_landmarks(scans / "f2.json", s.landmarks)
+    assert main(args + ["--no-refine"]) == 0
+    third = stamps()
+    assert third["cleaned/f2.ply"] != second["cleaned/f2.ply"]
+    assert third["cleaned/f0.ply"] == second["cleaned/f0.ply"]
+    ref = json.loads((out / "metrics.json").read_text())["reference"]
+    redone = {k for k in second if k.startswith("correspondence/") and third[k] != second[k]}
+    # f2's correspondence is redone; if f2 is the reference, every scan's is
+    assert redone == ({k for k in second if k.startswith("correspondence/")} if ref == "f2"
+                      else {"correspondence/f2.npz"})

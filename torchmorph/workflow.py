@@ -6,9 +6,10 @@ output file exists is not redone (delete the file, or pass ``overwrite=True``, t
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
 
@@ -87,6 +88,35 @@ def size_outliers(names: Sequence[str], scales: Sequence[float], factor: float =
     return {n: med / s for n, s in zip(names, scales) if s > 0 and not 1 / factor <= med / s <= factor}
 
 
+def _digest(*parts) -> str:
+    """A short fingerprint of tensors and JSON-like values (what a cached stage was made from)."""
+    h = hashlib.sha1()
+    for p in parts:
+        if isinstance(p, torch.Tensor):
+            h.update(str((p.dtype, tuple(p.shape))).encode())
+            h.update(p.detach().cpu().contiguous().numpy().tobytes())
+        else:
+            h.update(json.dumps(p, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:20]
+
+
+class _Stamps:
+    """``stamps.json`` in a build folder: per stage and scan, the fingerprint of what its cached
+    file was made from. A cached file is reused only under the same fingerprint (same input scan,
+    landmarks and options); a stamp is written after its file, so an interrupted stage is redone."""
+
+    def __init__(self, out: Path):
+        self.path = out / "stamps.json"
+        self.data = json.loads(self.path.read_text()) if self.path.is_file() else {}
+
+    def matches(self, stage: str, name: str, stamp: str) -> bool:
+        return self.data.get(stage, {}).get(name) == stamp
+
+    def record(self, stage: str, name: str, stamp: str) -> None:
+        self.data.setdefault(stage, {})[name] = stamp
+        atomic_write_text(self.path, json.dumps(self.data, indent=1, sort_keys=True))
+
+
 def _progress(items, desc, enabled):
     from tqdm import tqdm
 
@@ -124,10 +154,14 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
 
     # 1. clean (resumable per scan)
     t = time.perf_counter()
-    cleaned, lms, kept, skipped = [], [], [], dict(skipped or {})
+    stamps = _Stamps(out)
+    cleaned, lms, kept, clean_stamp, skipped = [], [], [], {}, dict(skipped or {})
     for name, mesh, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
         mp, lp = out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"
-        if opt.clean and mp.is_file() and lp.is_file() and not opt.overwrite:
+        clean_stamp[name] = _digest(mesh.vertices, mesh.faces, lm.points, list(lm.names or ()), opt.clean,
+                                    opt.clean_steps)
+        if opt.clean and mp.is_file() and lp.is_file() and not opt.overwrite \
+                and stamps.matches("clean", name, clean_stamp[name]):
             cleaned.append(load_mesh(mp, dtype=mesh.vertices.dtype))
             lms.append(Landmarks(torch.from_numpy(np.load(lp)).to(mesh.vertices.dtype), lm.names))
             kept.append(name)
@@ -142,6 +176,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
             mesh, lm = r.mesh, r.landmarks
             save_mesh(mp, mesh)
             save_landmarks(lp, lm)
+            stamps.record("clean", name, clean_stamp[name])
         cleaned.append(mesh)
         lms.append(lm)
         kept.append(name)
@@ -160,9 +195,12 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
     pts, masks, scales, corr_diag = [], [], [], {}
+    corr_options = dict(reference=names[ref_i], rule=opt.reference, relative_threshold=opt.relative_threshold,
+                        target=opt.target, refine=asdict(cfg) if cfg else None)
     for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
         path = out / "correspondence" / f"{name}.npz"
-        if path.is_file() and not opt.overwrite:
+        stamp = _digest(clean_stamp[name], clean_stamp[names[ref_i]], corr_options)
+        if path.is_file() and not opt.overwrite and stamps.matches("correspond", name, stamp):
             d = np.load(path)
             pts.append(torch.from_numpy(d["points"]))
             masks.append(torch.from_numpy(d["valid"]))
@@ -171,6 +209,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
         c = correspond(ref, ref_lm, scan, lm, relative_threshold=opt.relative_threshold, target=opt.target,
                        refine=cfg, prepared=prepared)
         save_correspondence(path, c)
+        stamps.record("correspond", name, stamp)
         pts.append(c.points)
         masks.append(c.valid)
         scales.append(float(c.transform.scale[0]))

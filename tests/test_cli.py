@@ -46,6 +46,13 @@ def test_clean_batch_resumable_and_reports_failures(scan_dir, tmp_path, capsys):
     rc = main(["clean", *good, "--out", str(out), "--no-progress"])
     assert rc == 0 and "2 already done" in capsys.readouterr().err
     assert (out / "face0.ply").stat().st_mtime_ns == before
+    # other steps, or a changed input: done again (the report's stamp names what it was made from)
+    rc = main(["clean", *good, "--out", str(out), "--spike-threshold", "8", "--no-progress"])
+    assert rc == 0 and "2 done, 0 already done" in capsys.readouterr().err
+    import os
+    os.utime(good[0], ns=(os.stat(good[0]).st_atime_ns, os.stat(good[0]).st_mtime_ns + 10**9))
+    rc = main(["clean", *good, "--out", str(out), "--spike-threshold", "8", "--no-progress"])
+    assert rc == 0 and "1 done, 1 already done" in capsys.readouterr().err
 
 
 def test_info_errors_name_the_file(tmp_path, capsys):
@@ -76,6 +83,12 @@ def test_correspond_cli(tmp_path, capsys):
     m = load_mesh(out / "s1_corresponded.ply")
     assert m.num_vertices == pop.topology.num_vertices
     assert np.isfinite(m.vertices.numpy()).all()
+    base = ["correspond", "--reference", str(ref_dir / "ref.ply"), "--scans", str(scans), "--out", str(out),
+            "--no-progress"]
+    main(base)
+    assert "2 already done" in capsys.readouterr().err                  # same options: resumed
+    main(base + ["--no-refine"])
+    assert "2 done, 0 already done" in capsys.readouterr().err          # other options: redone
 
 
 def test_correspond_cli_refines_by_default():
@@ -132,6 +145,9 @@ def test_fit_cli_reconstructs_scans_reports_failures_and_resumes(tmp_path, capsy
     rc = main(["fit", *files[1:], "--model", str(tmp_path / "model.pt"), "--out", str(out), "--no-progress"])
     assert rc == 0 and "2 already done" in capsys.readouterr().err
     assert (out / "f12.npz").stat().st_mtime_ns == before
+    rc = main(["fit", *files[1:], "--model", str(tmp_path / "model.pt"), "--out", str(out), "--noise-std", "2",
+               "--no-progress"])                                       # other options: fitted again
+    assert rc == 0 and "2 done, 0 already done" in capsys.readouterr().err
 
 
 def test_fit_cli_landmark_errors_name_the_file(tmp_path, capsys):

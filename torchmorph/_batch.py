@@ -70,3 +70,22 @@ def find_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Option
                 if p.is_file() and p != mesh_path:
                     return p
     return None
+
+
+def input_stamp(files, options: dict) -> str:
+    """Fingerprint of what a batch item's output is made from: its input files (path, size,
+    modification time; None for an absent one) and the options. An item is done only under the
+    same stamp, so a rerun with other options or a changed file redoes it."""
+    import hashlib
+    import json
+
+    rec = []
+    for f in files:
+        if f is None:
+            rec.append(None)
+            continue
+        p = Path(f)
+        st = p.stat() if p.is_file() else None
+        rec.append([str(p.resolve()), st.st_size if st else None, st.st_mtime_ns if st else None])
+    blob = json.dumps([rec, options], sort_keys=True, default=str).encode()
+    return hashlib.sha1(blob).hexdigest()[:20]

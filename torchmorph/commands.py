@@ -44,7 +44,7 @@ def _parse_center(text):
 def _clean(args) -> int:
     from pathlib import Path
 
-    from ._batch import find_landmark_file, run_batch
+    from ._batch import find_landmark_file, input_stamp, run_batch
     from .clean import clean_mesh
     from .io import atomic_write_text, load_landmarks, load_mesh, save_landmarks, save_mesh
 
@@ -60,6 +60,9 @@ def _clean(args) -> int:
     def report_path(p: Path) -> Path:
         return out / f"{p.stem}.report.json"
 
+    def stamp(p: Path) -> str:
+        return input_stamp([p, find_landmark_file(p, lm_dir)], steps)
+
     def work(p: Path):
         mesh = load_mesh(p)
         lm_file = find_landmark_file(p, lm_dir)
@@ -70,11 +73,17 @@ def _clean(args) -> int:
             save_landmarks(out / f"{p.stem}_landmarks.json" if res.landmarks.names else out / f"{p.stem}_landmarks.txt",
                            res.landmarks)
         rep = res.report.to_dict()
-        rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None)
+        rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None, stamp=stamp(p))
         atomic_write_text(report_path(p), json.dumps(rep, indent=1))   # written last: marks the file done
 
+    def done(p: Path) -> bool:          # the same input and steps as the report says it was made from
+        try:
+            return json.loads(report_path(p).read_text()).get("stamp") == stamp(p)
+        except (OSError, ValueError):
+            return False
+
     inputs = [Path(p) for p in args.inputs]
-    summary = run_batch(inputs, work, lambda p: not args.overwrite and report_path(p).is_file(), desc="clean",
+    summary = run_batch(inputs, work, lambda p: not args.overwrite and done(p), desc="clean",
                         progress=not args.no_progress)
     return summary.exit_code
 
@@ -109,7 +118,7 @@ def _correspond(args) -> int:
     import numpy as np
     import torch
 
-    from ._batch import find_landmark_file, run_batch
+    from ._batch import find_landmark_file, input_stamp, run_batch
     from .correspond import RefineConfig, correspond, prepare_reference
     from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh, save_correspondence, save_mesh
 
@@ -126,6 +135,14 @@ def _correspond(args) -> int:
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
     summary_path = out / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
+    options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
+                   regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
+
+    def stamp(p: Path) -> str:
+        return input_stamp([p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file], options)
+
+    def done(p: Path) -> bool:
+        return (out / f"{p.stem}.npz").is_file() and summary["scans"].get(p.stem, {}).get("stamp") == stamp(p)
 
     def work(p: Path):
         scan = load_mesh(p)
@@ -154,11 +171,12 @@ def _correspond(args) -> int:
         summary["scans"][p.stem] = {"file": str(p), "coverage": c.coverage, "seconds": dt,
                                     "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
                                     "landmark_rms_tps": c.diagnostics["landmark_rms_tps"],
-                                    "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
+                                    "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None,
+                                    "stamp": stamp(p)}
         atomic_write_text(summary_path, json.dumps(summary, indent=1))
 
-    res = run_batch(scans, work, lambda p: not args.overwrite and (out / f"{p.stem}.npz").is_file(),
-                    desc="correspond", progress=not args.no_progress)
+    res = run_batch(scans, work, lambda p: not args.overwrite and done(p), desc="correspond",
+                    progress=not args.no_progress)
     summary["failed"] = res.failure_records()
     cov = [s["coverage"] for s in summary["scans"].values()]
     summary["mean_coverage"] = float(np.mean(cov)) if cov else None
@@ -196,7 +214,7 @@ def _fit(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, run_batch
+    from ._batch import find_landmark_file, input_stamp, run_batch
     from .fit import fit_scan
     from .io import atomic_write_text, load_landmarks, load_mesh, load_model, save_fit, save_mesh
     from .structures import Mesh
@@ -214,6 +232,15 @@ def _fit(args) -> int:
     summary_path = out / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
     summary.update(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel())
+
+    options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
+                   outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks)
+
+    def stamp(p: Path) -> str:
+        return input_stamp([p, find_landmark_file(p, lm_dir), args.model], options)
+
+    def done(p: Path) -> bool:
+        return (out / f"{p.stem}.npz").is_file() and summary["scans"].get(p.stem, {}).get("stamp") == stamp(p)
 
     def landmarks_of(p: Path, scan):
         """The scan's landmarks in the model's order, or None (pose by coarse alignment)."""
@@ -251,12 +278,12 @@ def _fit(args) -> int:
                                     "converged": r.converged, "iterations": len(r.history),
                                     "rms_residual": last.get("rms"), "matches": last.get("matches"),
                                     "scale": float(r.transform.scale[0]), "seconds": dt,
-                                    "mean_stddev": float(sd.mean())}
+                                    "mean_stddev": float(sd.mean()), "stamp": stamp(p)}
         atomic_write_text(summary_path, json.dumps(summary, indent=1))
 
     inputs = [Path(p) for p in args.inputs]
-    res = run_batch(inputs, work, lambda p: not args.overwrite and (out / f"{p.stem}.npz").is_file(),
-                    desc="fit", progress=not args.no_progress)
+    res = run_batch(inputs, work, lambda p: not args.overwrite and done(p), desc="fit",
+                    progress=not args.no_progress)
     summary["failed"] = res.failure_records()
     atomic_write_text(summary_path, json.dumps(summary, indent=1))
     return res.exit_code

@@ -59,6 +59,11 @@ def test_interrupted_run_resumes(tmp_path, data, capsys):
     out = capsys.readouterr().out
     assert "stage complete: reused" in out and "stage missing: reused" not in out
     assert len(list((tmp_path / "model_quality").iterdir())) == 1
+    # resuming under another config would mix stages made under two: refused, naming the key
+    (run_dir / "DONE").unlink()
+    assert main(args[:-1] + ["seed=7", "--no-progress", "--resume"]) == 2
+    assert "cannot resume" in capsys.readouterr().err
+    assert main(args + ["--resume"]) == 0                            # the same config still resumes
 
 
 def test_bad_configs_fail_before_work(tmp_path):

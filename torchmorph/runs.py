@@ -18,21 +18,40 @@ import torch
 
 from .align import procrustes
 from .config import RunConfig, to_dict
-from .errors import MissingFileError, TorchmorphError
+from .errors import ConfigError, MissingFileError, TorchmorphError
 from .io import atomic_write_text
 from .structures import Mesh
+
+
+def _differences(a, b, prefix: str = "") -> list:
+    """Dotted keys whose values differ between two config dicts, as ``'key' (was A, now B)``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b), key=str):
+            out += _differences(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    if a == b or (isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) and list(a) == list(b)):
+        return []
+    return [f"'{prefix[:-1]}' (was {a!r}, now {b!r})"]
 
 
 class Run:
     """The folder of one run, its log and its stage cache."""
 
     def __init__(self, cfg: RunConfig, resume: bool = False):
+        import yaml
+
         root = Path(cfg.out_root) / cfg.name
         prev = sorted(p for p in root.glob("*") if p.is_dir() and not (p / "DONE").exists()) if resume else []
         self.dir = prev[-1] if prev else root / datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+        if prev and (self.dir / "config.yaml").is_file():
+            # its finished stages were made under its own config: resuming under another would mix them
+            was = yaml.safe_load((self.dir / "config.yaml").read_text())
+            diff = _differences(was, to_dict(cfg))
+            if diff:
+                raise ConfigError(f"cannot resume {self.dir}: its config differs in {', '.join(diff)}; "
+                                  f"run without --resume for a new run")
         (self.dir / "stages").mkdir(parents=True, exist_ok=True)
-        import yaml
-
         atomic_write_text(self.dir / "config.yaml", yaml.safe_dump(to_dict(cfg), sort_keys=False))
         self.cfg = cfg
 

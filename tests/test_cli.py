@@ -289,6 +289,7 @@ def test_size_outliers_flag_scans_in_other_units():
     assert size_outliers(["a", "b"], [1.0, 1.2]) == {}
 
 
+@pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 3 scans: imputation may not settle
 def test_build_reuses_a_stage_only_for_the_same_inputs_and_options(tmp_path):
     """A rerun reuses cleaned scans and correspondences; other options redo the correspondence
     (not the cleaning); a changed scan is cleaned and corresponded again, the others are not."""

@@ -352,3 +352,18 @@ def test_region_means_split_the_scored_errors_by_reference_vertex():
     assert r["upper"]["mean"] == pytest.approx((1 + 2 + 6) / 3) and r["upper"]["share"] == pytest.approx(3 / 5)
     assert r["lower"]["mean"] == pytest.approx((4 + 8) / 2) and r["lower"]["share"] == pytest.approx(2 / 5)
     assert np.isnan(region_means(rows, {"none": np.zeros(5, dtype=bool)})["none"]["mean"])
+
+
+def test_named_landmarks_are_matched_by_name(face):
+    """Named landmarks in another order (and with one more) give what the same order gives;
+    a scan lacking one of the reference's names is an error naming it."""
+    from torchmorph import Landmarks
+
+    ref, lm, scan, slm = face.mesh(0), face.landmarks(0), face.mesh(1), face.landmarks(1)
+    shuffled = slm.select(list(reversed(slm.names)))
+    extra = Landmarks(torch.cat([shuffled.points, shuffled.points[:1] + 1.0]), shuffled.names + ("extra",))
+    a = correspond(ref, lm, scan, slm)
+    b = correspond(ref, lm, scan, extra)
+    assert torch.equal(a.valid, b.valid) and torch.allclose(a.points[a.valid], b.points[b.valid], atol=1e-9)
+    with pytest.raises(LandmarkError, match=repr(slm.names[0])):
+        correspond(ref, lm, scan, slm.select(list(slm.names[1:])))

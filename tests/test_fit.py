@@ -252,3 +252,17 @@ def test_split_errors_surface_distance_ignores_sliding():
     e = split_errors(lifted, truth, inner, T, surface)
     assert abs(e["observed_surface_mean"] - 0.3) < 1e-9 and abs(e["missing_surface_mean"] - 0.3) < 1e-9
     assert "observed_surface_mean" not in split_errors(lifted, truth, inner, T)
+
+
+def test_fit_scan_matches_named_landmarks_to_the_models_names(data):
+    from torchmorph import Landmarks
+
+    m, x, T, _ = _scan_of_model_face(data, seed=3)
+    scan = Mesh(T.apply(x[None])[0], m.faces)
+    lm = Landmarks(T.apply(x[m.landmark_ids][None])[0], m.landmark_names)
+    shuffled = lm.select(list(reversed(lm.names)))
+    a = fit_scan(m, scan, lm, noise_std=0.2, max_iter=5)
+    b = fit_scan(m, scan, shuffled, noise_std=0.2, max_iter=5)
+    assert torch.allclose(a.reconstruction, b.reconstruction, atol=1e-6)
+    with pytest.raises(LandmarkError, match="do not name the model's"):
+        fit_scan(m, scan, lm.select(list(lm.names[1:])), max_iter=2)

@@ -130,7 +130,8 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         reference: ``(N_ref, 3)`` vertices and faces of the reference.
         reference_landmarks: ``(L, 3)`` control points on the reference.
         scan: the scan, in its own coordinates and units.
-        scan_landmarks: ``(L, 3)`` the same control points on the scan.
+        scan_landmarks: ``(L, 3)`` the same control points on the scan (row for row; where
+            both are named :class:`Landmarks`, matched by name: the scan's may hold more).
         threshold: acceptance distance in reference units; default
             ``relative_threshold`` times the reference's bounding-box diagonal.
         kernel, regularization: the landmark TPS (``"cubic"`` is the paper's ``U(r) = r^3``).
@@ -159,6 +160,13 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         raise ValueError(f"target must be 'vertex' or 'surface', got {target!r}")
     if localize not in ("barycentric", "inverse_tps"):
         raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
+    if isinstance(reference_landmarks, Landmarks) and isinstance(scan_landmarks, Landmarks) \
+            and reference_landmarks.names and scan_landmarks.names \
+            and scan_landmarks.names != reference_landmarks.names:          # named on both: by name
+        missing = [n for n in reference_landmarks.names if n not in scan_landmarks.names]
+        if missing:
+            raise LandmarkError(f"the scan's landmarks lack the reference's {missing}")
+        scan_landmarks = scan_landmarks.select(reference_landmarks.names)
     ref_lm = _landmark_points(reference_landmarks, "reference landmarks")
     scan_lm = _landmark_points(scan_landmarks, "scan landmarks")
     _check_inputs(reference, ref_lm, scan, scan_lm)

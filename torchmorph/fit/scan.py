@@ -318,8 +318,9 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         model: the shape model (model units, e.g. mm).
         scan: the scan (its own coordinates).
         landmarks: optional ``(L, 3)`` scan landmarks for the pose initialisation (and as extra
-            observations), matching ``model_landmark_ids`` (default: the model's landmarks).
-            Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
+            observations), matching ``model_landmark_ids`` (default: the model's landmarks;
+            named :class:`~torchmorph.structures.Landmarks` are then matched to the model's
+            names, and may hold more). Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
             (trimmed ICP from 24 starts) finds it: reliable for complete and single-view scans,
             not for half faces (measured; pass landmarks for those).
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
@@ -418,6 +419,12 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
     for i, scan in enumerate(scans):
         lm_i = None if landmarks is None else landmarks[i]
         ids_i = model_landmark_ids[i] if per_scan_ids else model_landmark_ids
+        if isinstance(lm_i, Landmarks) and lm_i.names and ids_i is None and model.landmark_names \
+                and lm_i.names != model.landmark_names:                  # named on both: by name
+            try:
+                lm_i = lm_i.select(model.landmark_names)
+            except LandmarkError as e:
+                raise LandmarkError(f"{name(i)}the scan's landmarks do not name the model's: {e}") from e
         # the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
         used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else \
             torch.arange(scan.num_vertices, device=scan.vertices.device)

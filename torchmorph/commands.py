@@ -162,8 +162,9 @@ def _correspond(args) -> int:
                        localize=args.localize, refine=cfg, prepared=prepared)
         dt = time.perf_counter() - t
         # the corresponded shape in the reference's topology; missing vertices are placed by the
-        # landmark warp and coloured red
-        guess = c.transform.inverse().apply(c.tps.inverse()(ref.vertices[None].to(c.points.dtype)))[0]
+        # deformation (the refined one, else the landmark warp's inverse) and coloured red
+        warp = c.deformation if c.deformation is not None else c.tps.inverse()
+        guess = c.transform.inverse().apply(warp(ref.vertices[None].to(c.points.dtype)))[0]
         pts = torch.where(c.valid[:, None], c.points, guess)
         colors = np.where(c.valid.numpy()[:, None], [[200, 200, 200, 255]], [[255, 0, 0, 255]]).astype(np.uint8)
         save_mesh(out / f"{p.stem}_corresponded.ply", ref.with_vertices(pts), vertex_colors=colors)

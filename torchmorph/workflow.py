@@ -182,7 +182,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
         kept.append(name)
     names = kept
     if len(names) < 3:
-        raise TorchmorphError(f"only {len(names)} scans survived cleaning; a model needs at least 3")
+        raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {len(landmarks)} given are left "
+                              f"after cleaning")
     timings["clean"] = time.perf_counter() - t
 
     # 2. reference

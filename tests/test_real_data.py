@@ -59,3 +59,27 @@ def test_fit_sfm_to_the_laser_scan_fran_wound_inward(data):
         d = SurfaceIndex(r.reconstruction.double(), model.faces).query(fran.vertices.double()).distances / s
         assert float(d.median()) < 1.5                                   # mm
     assert torch.allclose(fits[0].reconstruction, fits[1].reconstruction, atol=1e-6)
+
+
+def test_fit_cli_takes_the_surrey_model_and_an_unnamed_ibug68_file(data, tmp_path):
+    """``torchmorph fit --model sfm_shape_3448.npz``: the SFM's landmarks are iBUG-68 rows, so a
+    scan's unnamed 68-row landmark file (james's) is read as rows 0-67 and poses the fit."""
+    import json
+    import shutil
+
+    from torchmorph.cli import main
+    from torchmorph.ops import SurfaceIndex
+
+    shutil.copy(data / "menpo3d" / "james.obj", tmp_path / "james.obj")
+    shutil.copy(data / "menpo3d" / "james_landmarks_ibug68.npy", tmp_path / "james.npy")
+    out = tmp_path / "fit"
+    assert main(["fit", str(tmp_path / "james.obj"), "--model", str(data / "sfm" / "sfm_shape_3448.npz"),
+                 "--out", str(out), "--noise-std", "4", "--no-progress"]) == 0
+    rec = json.loads((out / "summary.json").read_text())["scans"]["james"]
+    assert rec["pose"] == "landmarks" and rec["rms_residual"] < 2.0
+    fit = np.load(out / "james.npz")
+    from torchmorph.io import load_sfm_model
+    faces = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz").faces
+    james = load_mesh(data / "menpo3d" / "james.obj")
+    d = SurfaceIndex(torch.from_numpy(fit["reconstruction"]).double(), faces).query(james.vertices.double()).distances
+    assert float(d[d < 10].median()) < 1.5                  # mm: james's face lies on the fit

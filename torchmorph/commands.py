@@ -217,10 +217,12 @@ def _fit(args) -> int:
 
     from ._batch import find_landmark_file, input_stamp, run_batch
     from .fit import fit_scan
-    from .io import atomic_write_text, load_landmarks, load_mesh, load_model, save_fit, save_mesh
-    from .structures import Mesh
+    from .io import atomic_write_text, load_landmarks, load_mesh, load_model, load_sfm_model, save_fit, save_mesh
+    from .structures import Landmarks, Mesh
 
-    model = load_model(args.model)
+    # a torchmorph model, or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
+    model = load_sfm_model(args.model) if str(args.model).lower().endswith(".npz") else load_model(args.model)
+    ibug = bool(model.landmark_names) and all(n.startswith("ibug_") for n in model.landmark_names)
     if args.components:
         model = model.truncate(min(args.components, model.num_components))
     has_lm = model.landmark_ids.numel() > 0
@@ -251,6 +253,8 @@ def _fit(args) -> int:
                 raise MissingFileError(lm_dir / f"{p.stem}.*", "landmark file of the scan")
             return None, None
         lm = load_landmarks(lm_file, mesh=scan)
+        if ibug and not lm.names and len(lm) == 68:                  # an unnamed iBUG-68 file: rows 0-67
+            lm = Landmarks(lm.points, tuple(f"ibug_{r}" for r in range(68)))
         try:
             if model.landmark_names and lm.names:
                 lm = lm.select(model.landmark_names)                 # the model's order
@@ -292,7 +296,8 @@ def _fit(args) -> int:
 
 def _fit_configure(p):
     p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial)")
-    p.add_argument("--model", required=True, help="model file (.pt, e.g. runs/demo/model.pt)")
+    p.add_argument("--model", required=True, help="model file (.pt, e.g. runs/demo/model.pt; or the Surrey Face "
+                                                  "Model's .npz, whose landmarks are iBUG-68 rows)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan; a scan "
                                        "without one is posed by coarse alignment)")

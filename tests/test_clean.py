@@ -182,16 +182,26 @@ def test_real_scan_james_loses_fragments_keeps_landmarks(data):
 
 
 def test_landmark_closest_points_search_only_nearby_faces_exactly(dirty_scan, gen):
-    """The landmarks' closest points on a scan, searched among the faces that can hold them,
-    equal the search over every face (spikes and floating pieces included; points on, near and
-    far off the surface)."""
-    from torchmorph.clean.pipeline import _closest_on_surface
-    from torchmorph.ops import closest_point_on_mesh
+    """A few points' closest points on a big scan (the landmarks' in cleaning), searched among
+    the faces that can hold them, equal the search over every face (spikes and floating pieces
+    included; points on, near and far off the surface), boundary flags included."""
+    from torchmorph.ops import SurfaceIndex, closest_point_on_mesh
+    from torchmorph.ops.closest_point import FEW_QUERY_FACES
 
     m = dirty_scan.mesh
+    assert m.num_faces > FEW_QUERY_FACES
     base = m.vertices[torch.randint(0, m.num_vertices, (60,), generator=gen)].double()
     q = base + torch.randn(60, 3, generator=gen, dtype=torch.float64) * torch.logspace(-2, 1.5, 60)[:, None]
-    got = _closest_on_surface(q, m.vertices, m.faces)
-    full = closest_point_on_mesh(q, m.vertices.double(), m.faces)
+    got = closest_point_on_mesh(q, m.vertices.double(), m.faces)
+    full = SurfaceIndex(m.vertices.double(), m.faces).query(q)
     assert torch.allclose(got.distances, full.distances, atol=1e-9)
     assert torch.allclose(got.points, full.points, atol=1e-6)          # ties (an edge, a vertex) agree in place
+    assert torch.equal(got.on_boundary, full.on_boundary)
+    assert torch.allclose(got.points, got.barycentric[:, :, None].mul(m.vertices.double()[m.faces[got.face_index]])
+                          .sum(1), atol=1e-9)                          # face ids index the whole mesh
+    # a vertex in no face, right at a query, is no surface: it must not shrink the search
+    far = int(full.distances.argmax())                                 # ~ 10 mm off the surface
+    stray = Mesh(torch.cat([m.vertices, q[far:far + 1].float()]), m.faces)
+    got = closest_point_on_mesh(q[far:far + 1], stray.vertices.double(), stray.faces)
+    assert float(full.distances[far]) > 5.0
+    assert torch.allclose(got.distances, full.distances[far:far + 1], atol=1e-5)

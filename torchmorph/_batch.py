@@ -72,20 +72,35 @@ def find_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Option
     return None
 
 
+def fingerprint(*parts) -> str:
+    """A short sha1 of tensors and JSON-like values: what a cached result was made from."""
+    import hashlib
+    import json
+
+    import torch
+
+    h = hashlib.sha1()
+    for p in parts:
+        if isinstance(p, torch.Tensor):
+            h.update(str((p.dtype, tuple(p.shape))).encode())
+            h.update(p.detach().cpu().contiguous().numpy().tobytes())
+        else:
+            h.update(json.dumps(p, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:20]
+
+
 def input_stamp(files, options: dict) -> str:
     """Fingerprint of what a batch item's output is made from: its input files (path, size,
     modification time; None for an absent one) and the options. An item is done only under the
     same stamp, so a rerun with other options or a changed file redoes it."""
-    import hashlib
-    import json
-
     rec = []
     for f in files:
-        if f is None:
-            rec.append(None)
-            continue
-        p = Path(f)
-        st = p.stat() if p.is_file() else None
-        rec.append([str(p.resolve()), st.st_size if st else None, st.st_mtime_ns if st else None])
-    blob = json.dumps([rec, options], sort_keys=True, default=str).encode()
-    return hashlib.sha1(blob).hexdigest()[:20]
+        st = Path(f).stat() if f is not None and Path(f).is_file() else None
+        rec.append(None if f is None else [str(Path(f).resolve()), st.st_size if st else None,
+                                           st.st_mtime_ns if st else None])
+    return fingerprint(rec, options)
+
+
+def recorded_done(records: dict, stem: str, output: Path, stamp: str) -> bool:
+    """``output`` exists and ``records[stem]`` (a summary's per-scan entry) holds ``stamp``."""
+    return output.is_file() and records.get(stem, {}).get("stamp") == stamp

@@ -118,7 +118,7 @@ def _correspond(args) -> int:
     import numpy as np
     import torch
 
-    from ._batch import find_landmark_file, input_stamp, run_batch
+    from ._batch import find_landmark_file, input_stamp, recorded_done, run_batch
     from .correspond import RefineConfig, correspond, prepare_reference
     from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh, save_correspondence, save_mesh
 
@@ -142,7 +142,7 @@ def _correspond(args) -> int:
         return input_stamp([p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file], options)
 
     def done(p: Path) -> bool:
-        return (out / f"{p.stem}.npz").is_file() and summary["scans"].get(p.stem, {}).get("stamp") == stamp(p)
+        return recorded_done(summary["scans"], p.stem, out / f"{p.stem}.npz", stamp(p))
 
     def work(p: Path):
         scan = load_mesh(p)
@@ -151,11 +151,11 @@ def _correspond(args) -> int:
             raise MissingFileError(p.with_suffix(".*"), "landmark file (same stem as the scan)")
         lm = load_landmarks(lm_file, mesh=scan)
         if ref_lm.names and lm.names:                              # matched by name, in the reference's order
-            missing = [n for n in ref_lm.names if n not in lm.names]
-            if missing:
-                raise LandmarkError(f"{lm_file}: lacks the reference's landmarks {missing} (named landmarks are "
-                                    f"matched by name; unnamed ones by order)")
-            lm = lm.select(ref_lm.names)
+            try:
+                lm = lm.select(ref_lm.names)
+            except LandmarkError as e:
+                raise LandmarkError(f"{lm_file}: lacks the reference's landmarks: {e} (named landmarks are "
+                                    f"matched by name; unnamed ones by order)") from e
         t = time.perf_counter()
         c = correspond(ref, ref_lm, scan, lm, threshold=args.threshold, relative_threshold=args.relative_threshold,
                        kernel=args.kernel, regularization=args.regularization, target=args.target,
@@ -215,7 +215,7 @@ def _fit(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, input_stamp, run_batch
+    from ._batch import find_landmark_file, input_stamp, recorded_done, run_batch
     from .fit import fit_scan
     from .io import atomic_write_text, load_landmarks, load_mesh, load_model, load_sfm_model, save_fit, save_mesh
     from .structures import Landmarks, Mesh
@@ -243,7 +243,7 @@ def _fit(args) -> int:
         return input_stamp([p, find_landmark_file(p, lm_dir), args.model], options)
 
     def done(p: Path) -> bool:
-        return (out / f"{p.stem}.npz").is_file() and summary["scans"].get(p.stem, {}).get("stamp") == stamp(p)
+        return recorded_done(summary["scans"], p.stem, out / f"{p.stem}.npz", stamp(p))
 
     def landmarks_of(p: Path, scan):
         """The scan's landmarks in the model's order, or None (pose by coarse alignment)."""

@@ -6,7 +6,6 @@ output file exists is not redone (delete the file, or pass ``overwrite=True``, t
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -16,6 +15,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 import torch
 
+from ._batch import fingerprint
 from .clean import clean_mesh
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
@@ -88,18 +88,6 @@ def size_outliers(names: Sequence[str], scales: Sequence[float], factor: float =
     return {n: med / s for n, s in zip(names, scales) if s > 0 and not 1 / factor <= med / s <= factor}
 
 
-def _digest(*parts) -> str:
-    """A short fingerprint of tensors and JSON-like values (what a cached stage was made from)."""
-    h = hashlib.sha1()
-    for p in parts:
-        if isinstance(p, torch.Tensor):
-            h.update(str((p.dtype, tuple(p.shape))).encode())
-            h.update(p.detach().cpu().contiguous().numpy().tobytes())
-        else:
-            h.update(json.dumps(p, sort_keys=True, default=str).encode())
-    return h.hexdigest()[:20]
-
-
 class _Stamps:
     """``stamps.json`` in a build folder: per stage and scan, the fingerprint of what its cached
     file was made from. A cached file is reused only under the same fingerprint (same input scan,
@@ -158,7 +146,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     cleaned, lms, kept, clean_stamp, skipped = [], [], [], {}, dict(skipped or {})
     for name, mesh, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
         mp, lp = out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"
-        clean_stamp[name] = _digest(mesh.vertices, mesh.faces, lm.points, list(lm.names or ()), opt.clean,
+        clean_stamp[name] = fingerprint(mesh.vertices, mesh.faces, lm.points, list(lm.names or ()), opt.clean,
                                     opt.clean_steps)
         if opt.clean and mp.is_file() and lp.is_file() and not opt.overwrite \
                 and stamps.matches("clean", name, clean_stamp[name]):
@@ -200,7 +188,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
                         target=opt.target, refine=asdict(cfg) if cfg else None)
     for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
         path = out / "correspondence" / f"{name}.npz"
-        stamp = _digest(clean_stamp[name], clean_stamp[names[ref_i]], corr_options)
+        stamp = fingerprint(clean_stamp[name], clean_stamp[names[ref_i]], corr_options)
         if path.is_file() and not opt.overwrite and stamps.matches("correspond", name, stamp):
             d = np.load(path)
             pts.append(torch.from_numpy(d["points"]))

@@ -316,32 +316,6 @@ def _crop_mask_fn(center, radius, planes, landmarks, v):
     return keep
 
 
-def _closest_on_surface(pts: Tensor, v: Tensor, f: Tensor):
-    """Closest points of ``pts`` ``(L, 3)`` on the mesh ``(v, f)`` (``points``, ``distances``,
-    point to triangle), searched among the faces that can hold them (a triangle tree of a
-    600k-vertex scan costs 1.5 s to build): the closest point lies in a face with a vertex
-    within ``d_nn + e`` of the landmark, ``d_nn`` its nearest-vertex distance and ``e`` that
-    face's longest edge."""
-    V = v.double()
-    q = pts.double()
-    d_lm = torch.full((V.shape[0],), float("inf"), dtype=torch.float64)   # (N,): each vertex to its nearest landmark
-    d_nn = []                                                             # (L,): each landmark to its nearest vertex
-    for chunk in q.split(8):                                              # brute force: 8 x N distances at a time
-        D = torch.cdist(chunk, V, compute_mode="donot_use_mm_for_euclid_dist")
-        d_nn.append(D.min(1).values)
-        d_lm = torch.minimum(d_lm, D.min(0).values)
-    bound = float(torch.cat(d_nn).max())
-    keep = torch.empty(f.shape[0], dtype=torch.bool)
-    for s in range(0, f.shape[0], 1 << 18):                              # in chunks: bounded memory
-        fc = f[s:s + (1 << 18)]
-        a, b, c = V[fc[:, 0]], V[fc[:, 1]], V[fc[:, 2]]
-        longest = torch.maximum(torch.maximum((a - b).norm(dim=-1), (b - c).norm(dim=-1)), (c - a).norm(dim=-1))
-        keep[s:s + fc.shape[0]] = d_lm[fc].min(1).values <= bound + longest
-    cand = f[keep]
-    used, local = torch.unique(cand, return_inverse=True)
-    return closest_point_on_mesh(q, V[used], local.reshape(-1, 3))
-
-
 def _carry_landmarks(landmarks: Landmarks, raw_v: np.ndarray, raw_f: np.ndarray, mesh: Mesh, tol: float,
                      max_offset: float):
     """The landmarks on the cleaned ``mesh``, and how far each moved (see :func:`clean_mesh`)."""
@@ -352,13 +326,13 @@ def _carry_landmarks(landmarks: Landmarks, raw_v: np.ndarray, raw_f: np.ndarray,
         new = Landmarks(mesh.vertices[nn.indices], landmarks.names, nn.indices)
         removed = disp
     else:
-        raw_d = _closest_on_surface(pts, torch.from_numpy(raw_v), torch.from_numpy(raw_f)).distances
+        raw_d = closest_point_on_mesh(pts.double(), torch.from_numpy(raw_v), torch.from_numpy(raw_f)).distances
         off = torch.nonzero(raw_d > max_offset).reshape(-1)
         if off.numel():
             i = int(off[0])
             raise LandmarkError(f"{_landmark_label(landmarks, i)} lies {float(raw_d[i]):.4g} units off the scan's "
                                 f"surface (at most {max_offset:.4g}: wrong file, units or frame?)")
-        sp = _closest_on_surface(pts, mesh.vertices, mesh.faces)
+        sp = closest_point_on_mesh(pts.double(), mesh.vertices.double(), mesh.faces)
         removed = sp.distances.double() - raw_d                # how much farther cleaning put the surface
         # on the raw surface (within the picking tolerance): onto the cleaned surface; off it (in
         # a hole of the scan, e.g. an eye or the nose tip): kept where it was picked

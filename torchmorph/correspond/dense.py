@@ -163,10 +163,10 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     if isinstance(reference_landmarks, Landmarks) and isinstance(scan_landmarks, Landmarks) \
             and reference_landmarks.names and scan_landmarks.names \
             and scan_landmarks.names != reference_landmarks.names:          # named on both: by name
-        missing = [n for n in reference_landmarks.names if n not in scan_landmarks.names]
-        if missing:
-            raise LandmarkError(f"the scan's landmarks lack the reference's {missing}")
-        scan_landmarks = scan_landmarks.select(reference_landmarks.names)
+        try:
+            scan_landmarks = scan_landmarks.select(reference_landmarks.names)
+        except LandmarkError as e:
+            raise LandmarkError(f"the scan's landmarks lack the reference's: {e}") from e
     ref_lm = _landmark_points(reference_landmarks, "reference landmarks")
     scan_lm = _landmark_points(scan_landmarks, "scan landmarks")
     _check_inputs(reference, ref_lm, scan, scan_lm)

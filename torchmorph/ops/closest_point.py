@@ -19,6 +19,7 @@ from torch import Tensor
 
 from .._checks import as_batch, check_finite, check_points
 from ..errors import MeshError
+from .knn import FEW_QUERIES, nearest_neighbors
 
 #: Number of nearest-site candidate triangles tried first.
 DEFAULT_CANDIDATES = 16
@@ -355,12 +356,50 @@ def closest_point_on_mesh(queries: Tensor, vertices: Tensor, faces: Tensor, *,
     faces = faces.to(device=q.device, dtype=torch.int64)
     outs = []
     for b in range(q.shape[0]):
-        r = SurfaceIndex(V[b], faces, candidates, backend).query(q[b])
+        if q.shape[1] <= FEW_QUERIES and faces.shape[0] > FEW_QUERY_FACES:     # a few points on a big mesh
+            r = _query_nearby_faces(q[b], V[b], faces, candidates, backend)
+        else:
+            r = SurfaceIndex(V[b], faces, candidates, backend).query(q[b])
         outs.append((r.points, r.distances, r.face_index, r.barycentric, r.on_boundary))
     res = [torch.stack(x) for x in zip(*outs)]
     if single:
         res = [r[0] for r in res]
     return SurfacePoints(*res)
+
+
+#: Above this many faces, :func:`closest_point_on_mesh` answers at most ``FEW_QUERIES`` queries
+#: from the faces that can hold their closest points (building a triangle tree of a 600k-vertex
+#: scan costs 1.5 s; 23 landmarks' nearby faces, a few thousand, milliseconds).
+FEW_QUERY_FACES = 20_000
+
+
+def _query_nearby_faces(q: Tensor, V: Tensor, faces: Tensor, candidates: int, backend: str) -> SurfacePoints:
+    """:class:`SurfaceIndex` query of ``q`` on only the faces that can hold a closest point,
+    with the whole mesh's boundary flags, face ids into ``faces``. The closest point lies in a
+    face with a vertex within ``d + e`` of the query, ``d`` the distance to its nearest
+    surface vertex (a vertex in a face) and ``e`` that face's longest edge."""
+    used = torch.zeros(V.shape[0], dtype=torch.bool, device=V.device)
+    used[faces.reshape(-1)] = True
+    surf = V[used]
+    d = nearest_neighbors(q.detach(), surf.detach()).distances                  # (M,) few queries
+    to_q = torch.full((V.shape[0],), float("inf"), dtype=d.dtype, device=V.device)
+    to_q[used] = nearest_neighbors(surf.detach(), q.detach()).distances.to(d.dtype)   # each vertex to its nearest query
+    keep = torch.empty(faces.shape[0], dtype=torch.bool, device=V.device)
+    for s in range(0, faces.shape[0], 1 << 18):                                  # chunked: bounded memory
+        fc = faces[s:s + (1 << 18)]
+        a, b, c = V[fc[:, 0]].detach(), V[fc[:, 1]].detach(), V[fc[:, 2]].detach()
+        longest = torch.maximum(torch.maximum((a - b).norm(dim=-1), (b - c).norm(dim=-1)), (c - a).norm(dim=-1))
+        keep[s:s + fc.shape[0]] = to_q[fc].min(1).values <= float(d.max()) + longest.to(d.dtype)
+    near = torch.nonzero(keep).reshape(-1)
+    # the whole mesh's boundary at those faces: from every face around their vertices (a face
+    # holding an edge of a near face holds that edge's vertices)
+    mark = torch.zeros(V.shape[0], dtype=torch.bool, device=V.device)
+    mark[faces[near].reshape(-1)] = True
+    around = mark[faces].any(1)
+    edge_b, vert_b = boundary_edges(faces[around], V.shape[0])
+    pos = torch.cumsum(around.to(torch.int64), 0) - 1
+    r = SurfaceIndex(V, faces[near], candidates, backend, boundary=(edge_b[pos[near]], vert_b)).query(q)
+    return SurfacePoints(r.points, r.distances, near[r.face_index], r.barycentric, r.on_boundary)
 
 
 def _on_boundary(bary: Tensor, fv: Tensor, edge_b: Tensor, vert_b: Tensor, tol: float = 1e-9) -> Tensor:

@@ -27,7 +27,7 @@ from ..errors import ShapeError
 #: Memory budget of one (queries x points) distance block of the torch backend.
 BLOCK_BYTES = 256 * 2**20
 #: At most this many queries against a point set without a KD-tree yet: the blocked search
-#: (23 landmarks against a 580k-vertex scan: 0.02 s, where building the tree costs 0.4 s).
+#: (23 landmarks against a 580k-vertex scan: 0.09 s, where building the tree alone costs 0.4 s).
 FEW_QUERIES = 64
 
 

@@ -77,7 +77,7 @@ def _random_mesh(gen, n=12):
     return Mesh(v, f[keep])
 
 
-@pytest.mark.parametrize("backend", ["aabb", "sites"])
+@pytest.mark.parametrize("backend", ["rings", "aabb", "sites"])
 def test_closest_point_matches_trimesh_brute_force(gen, backend):
     import trimesh
 
@@ -95,7 +95,7 @@ def test_closest_point_matches_trimesh_brute_force(gen, backend):
     assert bool((sp.barycentric >= 0).all())
 
 
-@pytest.mark.parametrize("backend", ["aabb", "sites"])
+@pytest.mark.parametrize("backend", ["rings", "aabb", "sites"])
 def test_closest_point_boundary_flag(backend):
     # unit square in z = 0, two triangles
     v = torch.tensor([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], dtype=torch.float64)
@@ -126,7 +126,7 @@ def test_boundary_flags_of_some_vertices_equal_the_whole_boundary(gen):
     assert 0.05 < float(whole[ids].float().mean()) < 0.95
 
 
-@pytest.mark.parametrize("backend", ["aabb", "sites"])
+@pytest.mark.parametrize("backend", ["rings", "aabb", "sites"])
 def test_closest_point_handles_slivers(gen, backend):
     # a long sliver among small triangles must not break exactness
     m = _random_mesh(gen)
@@ -139,6 +139,90 @@ def test_closest_point_handles_slivers(gen, backend):
     for i in range(2):
         cp = trimesh.triangles.closest_point(tri, np.repeat(q[i:i + 1].numpy(), len(tri), 0))
         assert abs(float(sp.distances[i]) - np.linalg.norm(cp - q[i].numpy(), axis=1).min()) < 1e-12
+
+
+def _wavy_sheet(gen, n=48, holes=0.03):
+    """A wavy height field on a jittered grid, with holes, a few spikes (long triangles) and
+    an isolated vertex: what a range scan looks like."""
+    u = torch.linspace(0, 1, n, dtype=torch.float64)
+    x, y = torch.meshgrid(u, u, indexing="ij")
+    v = torch.stack([x, y, 0.1 * torch.sin(6 * x) * torch.cos(4 * y)], -1).reshape(-1, 3)
+    v = v + 0.003 * torch.randn(v.shape, generator=gen, dtype=torch.float64)
+    i = torch.arange(n * n).reshape(n, n)
+    a, b, c, d = i[:-1, :-1].reshape(-1), i[1:, :-1].reshape(-1), i[1:, 1:].reshape(-1), i[:-1, 1:].reshape(-1)
+    f = torch.cat([torch.stack([a, b, c], 1), torch.stack([a, c, d], 1)])
+    f = f[torch.rand(len(f), generator=gen, dtype=torch.float64) > holes]
+    spikes = torch.randint(0, n * n, (6,), generator=gen)
+    v[spikes, 2] += 0.5                                       # their triangles become long
+    v = torch.cat([v, torch.tensor([[0.5, 0.5, 2.0]], dtype=torch.float64)])   # in no face
+    return v, f
+
+
+@pytest.mark.parametrize("stages", [None, (4,)])             # (4,): most queries take the ball fallback
+def test_rings_search_equals_aabb_tree_and_brute_force(gen, monkeypatch, stages):
+    """The default CPU search (triangles around the nearby vertices, long ones in their own
+    tree) against libigl's AABB tree over every triangle and trimesh's brute force: the same
+    distances near the surface, above holes, far away and under ``max_distance``."""
+    import trimesh
+
+    import torchmorph.ops.closest_point as cp
+
+    if stages is not None:
+        monkeypatch.setattr(cp, "RING_STAGES", stages)
+    v, f = _wavy_sheet(gen)
+    q = torch.cat([torch.rand(600, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.2]) - 0.1,
+                   torch.randn(100, 3, generator=gen, dtype=torch.float64)])      # near, and far
+    idx = SurfaceIndex(v, f)
+    assert idx.backend == "rings"
+    rings, aabb = idx.query(q), SurfaceIndex(v, f, backend="aabb").query(q)
+    assert idx._rings.long_ids.numel() > 0                   # the spikes' triangles
+    assert torch.allclose(rings.distances, aabb.distances, atol=1e-12, rtol=0)
+    assert torch.allclose(rings.points, barycentric_point(v, f, rings), atol=1e-12)
+    tri = v[f].numpy()
+    for i in range(0, len(q), 35):
+        cp_ = trimesh.triangles.closest_point(tri, np.repeat(q[i:i + 1].numpy(), len(tri), 0))
+        assert abs(float(rings.distances[i]) - np.linalg.norm(cp_ - q[i].numpy(), axis=1).min()) < 1e-12
+    # max_distance: exact within it; beyond it, a surface point that is beyond it too
+    far = SurfaceIndex(v, f).query(q, max_distance=0.05)
+    near = aabb.distances <= 0.05
+    assert near.sum() > 100 and (~near).sum() > 100
+    assert torch.allclose(far.distances[near], aabb.distances[near], atol=1e-12, rtol=0)
+    assert bool((far.distances[~near] > 0.05).all())
+    assert torch.allclose(far.points, barycentric_point(v, f, far), atol=1e-12)
+    # float32 meshes: the same triangles' distances to float32 precision
+    r32 = SurfaceIndex(v.float(), f).query(q.float())
+    assert torch.allclose(r32.distances.double(), aabb.distances, atol=1e-5, rtol=0)
+
+
+def test_rings_search_finds_a_triangle_whose_corners_are_farther_than_other_vertices(monkeypatch):
+    """The certificate at work: a query 0.01 above a grid triangle whose corners are farther
+    from it than the 9 vertices of a small fan of triangles 0.2 above it. Searching only the
+    nearest vertices' triangles (no certificate) would report the fan."""
+    import torchmorph.ops.closest_point as cp
+
+    monkeypatch.setattr(cp, "RING_STAGES", (4,))
+    g = torch.arange(5, dtype=torch.float64)
+    x, y = torch.meshgrid(g, g, indexing="ij")
+    grid = torch.stack([x, y, torch.zeros_like(x)], -1).reshape(-1, 3)              # spacing 1, z = 0
+    i = torch.arange(25).reshape(5, 5)
+    a_, b_, c_, d_ = i[:-1, :-1].reshape(-1), i[1:, :-1].reshape(-1), i[1:, 1:].reshape(-1), i[:-1, 1:].reshape(-1)
+    base = torch.cat([torch.stack([a_, b_, c_], 1), torch.stack([a_, c_, d_], 1)])
+    target = int(((base == 6) .any(1) & (base == 11).any(1) & (base == 12).any(1)).nonzero())   # (1,1) (2,1) (2,2)
+    q = grid[[6, 11, 12]].mean(0, keepdim=True) + torch.tensor([[0, 0, 0.01]], dtype=torch.float64)
+    ang = torch.linspace(0, 2 * torch.pi, 9, dtype=torch.float64)[:-1]
+    hub = q + torch.tensor([[0, 0, 0.2]], dtype=torch.float64)
+    rim = hub + 0.25 * torch.stack([ang.cos(), ang.sin(), torch.full_like(ang, 0.1)], -1)
+    v = torch.cat([grid, hub, rim])
+    fan = torch.stack([torch.full((8,), 25), 26 + torch.arange(8), 26 + (torch.arange(8) + 1) % 8], 1)
+    f = torch.cat([base, fan])
+    nearest_corner = float(torch.cdist(q, grid[[6, 11, 12]]).min())
+    assert int((torch.cdist(q, v[25:]) < nearest_corner).sum()) == 9                  # the whole fan is nearer
+    r = SurfaceIndex(v, f).query(q)
+    assert r.face_index.tolist() == [target] and float(r.distances[0]) == pytest.approx(0.01, abs=1e-12)
+
+
+def barycentric_point(v, f, sp):
+    return (sp.barycentric[:, :, None].to(v.dtype) * v[f[sp.face_index]]).sum(1)
 
 
 @pytest.fixture(scope="module")

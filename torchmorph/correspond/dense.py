@@ -140,7 +140,8 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         reject_boundary: reject matches on the scan's boundary (holes, borders), except for
             reference vertices on the reference's own boundary.
         max_normal_angle: reject matches whose normals differ by more (degrees); None: off.
-            Normals (here and in the refinement's pairing) are compared once the two meshes'
+            The reference's vertex normal against the scan's normal at the hit (its vertex
+            normals, interpolated at a surface hit; see :func:`hit_normals`). Normals (here and in the refinement's pairing) are compared once the two meshes'
             orientations agree: a scan wound the other way round than the reference (normals
             inward, as some scanners export) is read with its normals reversed
             (``diagnostics["scan_orientation"]``).
@@ -211,7 +212,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         sp = SurfaceIndex(W, scan.faces).query(R, max_distance=thr)
         face, bary, dist, hit, on_b = sp.face_index, sp.barycentric, sp.distances, sp.points, sp.on_boundary
         valid = dist <= thr
-        hit_normal = compute_face_normals(W, scan.faces)[face] if max_normal_angle is not None else None
+        hit_normal = hit_normals(W, scan.faces, face, bary) if max_normal_angle is not None else None
     diag["timings"]["match"] = time.perf_counter() - t1
     diag["accepted_by_threshold"] = int(valid.sum())
     if reject_boundary:
@@ -235,6 +236,14 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
             if bool(valid.any()) else 0.0
     diag["timings"]["localize"] = time.perf_counter() - t2
     return _finish(pts, valid, dist, face, bary, T, tps, None, diag, t0)
+
+
+def hit_normals(vertices: Tensor, faces: Tensor, face_index: Tensor, barycentric: Tensor) -> Tensor:
+    """Unit surface normals ``(M, 3)`` at points given by ``face_index`` and ``barycentric``: the
+    vertex normals interpolated there. Continuous across edges, so a hit on an edge gets the
+    same normal whichever of its two triangles the search names (a face normal would not)."""
+    n = barycentric_interpolate(compute_vertex_normals(vertices, faces), faces, face_index, barycentric)
+    return torch.nn.functional.normalize(n, dim=-1)
 
 
 def _relative_orientation(reference: Mesh, scan_vertices: Tensor, scan_faces: Tensor, diag: dict) -> float:
@@ -293,7 +302,8 @@ def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_bo
         valid = reject_boundary_hits(valid, sp.on_boundary, ref.vertex_boundary, diag)
     if max_normal_angle is not None:
         dn = compute_vertex_normals(D, reference.faces)
-        bad = (dn * fnorm[sp.face_index]).sum(-1) < math.cos(math.radians(max_normal_angle))
+        bad = (dn * hit_normals(S, normal_faces, sp.face_index, sp.barycentric)).sum(-1) \
+            < math.cos(math.radians(max_normal_angle))
         diag["rejected_normal"] = int((valid & bad).sum())
         valid = valid & ~bad
     pts = barycentric_interpolate(scan.vertices.to(S.dtype), scan.faces, sp.face_index, sp.barycentric)

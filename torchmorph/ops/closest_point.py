@@ -1,6 +1,18 @@
 """Exact closest point on a triangle mesh (point-to-triangle, not point-to-vertex).
 
-Every triangle is represented by search sites (its centroid; triangles much larger than the
+Three exact searches (:class:`SurfaceIndex`'s ``backend``):
+
+* ``"rings"`` (the CPU default): the triangles around the scan vertices near each query. Any
+  point of a triangle lies within ``e / sqrt(3)`` of one of its corners (``e``: its longest
+  edge; the bound is the equilateral triangle's centre), so a triangle whose closest point is at
+  ``d`` has a corner within ``d + e / sqrt(3)`` of the query. Triangles with edges up to
+  ``LONG_EDGE_FACTOR`` times the median are found through their corners (a k-d tree over the
+  vertices; a query is certified when its ``k``-th nearest vertex lies beyond that radius,
+  else ``k`` grows); the few longer ones (spikes, hole bridges) get their own libigl AABB tree.
+* ``"aabb"``: libigl's AABB tree over all triangles.
+* ``"sites"`` (the CUDA default; any device), below.
+
+In the sites search, every triangle is represented by search sites (its centroid; triangles much larger than the
 median also by the centroids of an ``n x n`` split) such that each of its points lies within
 ``R`` of one of its sites. Candidates are the triangles owning the ``k`` nearest sites; a query
 is certified exact when its best distance ``d`` satisfies ``d <= d_k - R`` (``d_k``: distance
@@ -25,6 +37,16 @@ from .knn import FEW_QUERIES, nearest_neighbors
 DEFAULT_CANDIDATES = 16
 #: Candidate counts tried in turn before the exact ball-query fallback.
 CANDIDATE_STAGES = (16, 64, 256)
+#: ``"rings"`` search: triangles whose longest edge exceeds this multiple of the median go to a
+#: separate (small) AABB tree; the others are found through their corners.
+LONG_EDGE_FACTOR = 1.5
+#: Any point of a triangle lies within this multiple of its longest edge of one of its corners
+#: (1 / sqrt(3) = 0.57735, reached at an equilateral triangle's centre; rounded up).
+COVER_RATIO = 0.5774
+#: Nearest-vertex counts tried in turn by the ``"rings"`` search before its ball-query fallback.
+RING_STAGES = (32, 128)
+#: Query-vertex-face triples tested at once by the ``"rings"`` search (bounds its memory).
+RING_CHUNK = 1 << 20
 #: Triangles with a centroid-to-corner radius above this multiple of the median are split into
 #: extra search sites; the certified bound then uses this multiple of the median radius.
 SITE_RADIUS_FACTOR = 1.2
@@ -156,12 +178,14 @@ class SurfaceIndex:
 
     Args:
         vertices: ``(V, 3)``. faces: ``(F, 3)`` int64 (at least one).
-        candidates: nearest-centroid triangles tried before the exact fallback.
-        backend: ``"aabb"`` (libigl's AABB tree: exact, CPU only; ``exact`` and
-            ``max_distance`` of :meth:`query` then change nothing), ``"sites"`` (the torch
-            search below, on any device) or ``"auto"`` (AABB on CPU, sites on CUDA). Measured
-            on 40,000 queries against a 1.5M-triangle scan: AABB build 2.4 s + query 0.5 s,
-            sites build 1.6 s + exact query 14.8 s (both while another job ran).
+        candidates: nearest-centroid triangles tried before the exact fallback (``"sites"``).
+        backend: ``"rings"`` (nearby vertices' triangles, plus an AABB tree of the few long
+            ones: exact, CPU), ``"aabb"`` (libigl's AABB tree over all triangles: exact, CPU),
+            ``"sites"`` (the torch search below, on any device) or ``"auto"`` (rings on CPU,
+            sites on CUDA). On the CPU backends ``exact`` and ``max_distance`` of :meth:`query`
+            change nothing but the work done. Measured on 39,665 queries near a 1.15M-triangle
+            scan (a refined correspondence's final match): rings build 0.27 s + query 0.9 s,
+            AABB build 1.5 s + query 0.15 s.
         boundary: optional precomputed ``boundary_edges(faces, V)`` of this topology.
     """
 
@@ -177,14 +201,15 @@ class SurfaceIndex:
         self.scale = (V - self.center).norm(dim=-1).max().clamp_min(1e-30)
         self.tri = ((V - self.center) / self.scale)[faces]         # (F, 3, 3) unit-size coordinates
         self.k = min(candidates, faces.shape[0])
-        self._tree = self._aabb = None
-        self.sites = None                       # search sites, built on first use (not on the AABB path)
-        # on CPU, libigl's AABB tree answers exact queries several times faster than the sites
-        if backend not in ("auto", "aabb", "sites"):
-            raise ValueError(f"unknown backend {backend!r}; expected 'auto', 'aabb' or 'sites'")
-        if backend == "aabb" and (vertices.is_cuda or _igl() is None):
-            raise ValueError("backend 'aabb' needs CPU tensors and libigl")
-        self.use_aabb = backend == "aabb" or (backend == "auto" and _igl() is not None and not vertices.is_cuda)
+        self._tree = self._aabb = self._rings = None
+        self.sites = None                       # search sites, built on first use (sites backend only)
+        if backend not in ("auto", "rings", "aabb", "sites"):
+            raise ValueError(f"unknown backend {backend!r}; expected 'auto', 'rings', 'aabb' or 'sites'")
+        if backend in ("aabb", "rings") and vertices.is_cuda:
+            raise ValueError(f"backend {backend!r} needs CPU tensors")
+        if backend == "aabb" and _igl() is None:
+            raise ValueError("backend 'aabb' needs libigl")
+        self.backend = ("sites" if vertices.is_cuda else "rings") if backend == "auto" else backend
         # the topology's boundary: pass ``boundary_edges(faces, V)`` when one topology is indexed
         # with many vertex positions (a model being fitted), so it is not recomputed each time
         self.edge_boundary, self.vertex_boundary = boundary if boundary is not None else \
@@ -257,8 +282,11 @@ class SurfaceIndex:
             e = q.new_zeros(0)
             return SurfacePoints(q, e, e.long(), q, e.bool())
         qn = (q.detach() - self.center) / self.scale
-        if self.use_aabb:
+        if self.backend == "aabb":
             face, bary = self._query_aabb(qn)
+            return self._result(q, face, bary)
+        if self.backend == "rings":
+            face, bary = self._query_rings(qn, None if max_distance is None else max_distance / float(self.scale))
             return self._result(q, face, bary)
         if self.sites is None:
             self._build_sites()
@@ -289,14 +317,16 @@ class SurfaceIndex:
     def build(self) -> "SurfaceIndex":
         """Build the search structure now (otherwise it is built on the first query). libigl
         holds the GIL while it builds, so a background thread gains nothing (measured)."""
-        if self.use_aabb and self._aabb is None:
+        if self.backend == "rings" and self._rings is None:
+            self._rings = _RingSearch(self)
+        elif self.backend == "aabb" and self._aabb is None:
             igl = _igl()
             V = np.ascontiguousarray(((self.vertices.detach() - self.center) / self.scale).cpu().double().numpy())
             F = np.ascontiguousarray(self.faces.cpu().numpy().astype(np.int64))
             tree = igl.AABB()
             tree.init(V, F)
             self._V64, self._F64, self._aabb = V, F, tree
-        elif not self.use_aabb and self.sites is None:
+        elif self.backend == "sites" and self.sites is None:
             self._build_sites()
         return self
 
@@ -309,6 +339,10 @@ class SurfaceIndex:
         t = self.tri[face]
         _, bary = closest_point_on_triangles(qn.to(t.dtype), t[:, 0], t[:, 1], t[:, 2])
         return face, bary
+
+    def _query_rings(self, qn: Tensor, far: Optional[float]):
+        self.build()
+        return self._rings.query(qn.to(self.tri.dtype), far)
 
     def _resolve_exact(self, qn: Tensor, radius: Tensor):
         """Exact search over all triangles whose centroid is within ``radius`` of each query."""
@@ -327,6 +361,153 @@ class SurfaceIndex:
         sel = torch.zeros(len(lists), dtype=torch.int64, device=d.device)
         sel[owner[hit]] = torch.nonzero(hit).reshape(-1)
         return cand[sel], bary[sel]
+
+
+class _RingSearch:
+    """The ``"rings"`` search of one :class:`SurfaceIndex`, in its unit-size coordinates (see the
+    module's docstring): triangles with edges up to ``LONG_EDGE_FACTOR`` times the median, found
+    through their corners near the query; the longer ones in a small AABB tree of their own.
+
+    A query's search: the triangles around its nearest vertex give a distance ``d1``; a closer
+    short triangle has a corner within ``d1 + COVER_RATIO * e`` (``e`` its longest edge), so the
+    vertices within ``d1 + COVER_RATIO * limit`` are gathered (certified when the ``k``-th nearest
+    lies beyond) and each of their triangles is tested once, from its corner nearest the query,
+    and only where that bound does not rule it out."""
+
+    def __init__(self, index: SurfaceIndex):
+        from scipy.spatial import cKDTree
+
+        tri, faces = index.tri, index.faces
+        self.tri = tri
+        edge = torch.stack([(tri[:, 0] - tri[:, 1]).norm(dim=-1), (tri[:, 1] - tri[:, 2]).norm(dim=-1),
+                            (tri[:, 2] - tri[:, 0]).norm(dim=-1)], -1).amax(-1)
+        limit = LONG_EDGE_FACTOR * float(edge.median())
+        short = edge <= limit
+        self.radius = COVER_RATIO * limit      # a short triangle's points are this close to a corner
+        self.cover = COVER_RATIO * edge        # (F,): the same for each triangle
+        n = index.vertices.shape[0]
+        unit = (index.vertices.detach() - index.center) / index.scale
+        self.long_ids = torch.nonzero(~short).reshape(-1)
+        self.long = None
+        if self.long_ids.numel():               # their own small tree, on their own vertices
+            lf = faces[self.long_ids]
+            used, lf = torch.unique(lf, return_inverse=True)
+            nl = lf.shape[0]
+            self.long = SurfaceIndex(unit[used], lf, backend="aabb" if _igl() is not None else "sites",
+                                     boundary=(torch.zeros(nl, 3, dtype=torch.bool, device=faces.device),
+                                               torch.zeros(used.shape[0], dtype=torch.bool, device=faces.device)))
+        self.tree = None
+        sid = torch.nonzero(short).reshape(-1)
+        if sid.numel():                         # vertex -> its short triangles (CSR) and its corner there
+            vid = faces[sid].reshape(-1)
+            order = torch.from_numpy(np.argsort(vid.cpu().numpy(), kind="stable")).to(faces.device)
+            self.ring_faces = sid.repeat_interleave(3)[order]
+            self.ring_corner = torch.arange(3, device=faces.device).repeat(sid.shape[0])[order]
+            count = torch.bincount(vid, minlength=n)
+            start = torch.cumsum(count, 0) - count
+            corners = torch.nonzero(count > 0).reshape(-1)
+            self.count, self.start = count[corners], start[corners]           # by tree point
+            # the largest cover among each vertex's short triangles: a vertex farther than
+            # d1 + that from the query has no triangle that could come closer than d1
+            cover = torch.zeros(n, dtype=edge.dtype, device=faces.device)
+            cover = cover.scatter_reduce(0, vid, self.cover[sid].repeat_interleave(3), reduce="amax")
+            self.vertex_cover = cover[corners].double()
+            self.tree = cKDTree(unit[corners].cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
+
+    def query(self, qn: Tensor, far: Optional[float]):
+        """Closest triangles of ``qn`` ``(M, 3)`` (unit coordinates): ``(face (M,), bary (M, 3))``.
+        ``far``: optional; a query all of whose short triangles lie beyond it is given one of
+        its nearest vertex's triangles (the long ones are always searched exactly)."""
+        M, dt = qn.shape[0], self.tri.dtype
+        face = torch.zeros(M, dtype=torch.int64, device=qn.device)
+        bary = torch.zeros(M, 3, dtype=dt, device=qn.device)
+        best = torch.full((M,), float("inf"), dtype=dt, device=qn.device)
+        if self.tree is not None:
+            self._query_short(qn, far, face, bary, best)
+        if self.long is not None:
+            r = self.long.query(qn)
+            better = r.distances.to(dt) < best
+            face[better], bary[better] = self.long_ids[r.face_index[better]], r.barycentric[better].to(dt)
+        return face, bary
+
+    def _query_short(self, qn, far, face, bary, best) -> None:
+        n = self.count.shape[0]
+        todo = torch.arange(qn.shape[0], device=qn.device)
+        q64 = qn.cpu().double().numpy()
+        for k in sorted({min(k, n) for k in RING_STAGES}):
+            qt = qn[todo]
+            m = qt.shape[0]
+            dv, vi = self.tree.query(q64[todo.cpu().numpy()], k=k, workers=-1)
+            dv = torch.from_numpy(np.asarray(dv).reshape(m, k)).to(qn.device)
+            vi = torch.from_numpy(np.asarray(vi).reshape(m, k).astype(np.int64)).to(qn.device)
+            f, b, d = self._best(qt, vi[:, 0], torch.arange(m, device=qn.device), None)     # nearest vertex's
+            r = (d.double() + self.radius) * (1 + 1e-6) + 1e-9
+            done = (dv[:, -1] > r) if k < n else torch.ones(m, dtype=torch.bool, device=qn.device)
+            reach = (d.double()[:, None] + self.vertex_cover[vi[:, 1:]]) * (1 + 1e-6) + 1e-9
+            inside = (dv[:, 1:] <= reach) & done[:, None]
+            if far is not None:                 # every short triangle beyond ``far``: no search
+                beyond = dv[:, 0] - self.radius > far
+                done |= beyond
+                inside &= ~beyond[:, None]
+            i, j = torch.nonzero(inside, as_tuple=True)
+            self._take(self._best(qt, vi[:, 1:][i, j], i, d), (f, b, d))
+            sel = todo[done]
+            face[sel], bary[sel], best[sel] = f[done], b[done], d[done]
+            todo, left = todo[~done], ~done
+            if todo.numel() == 0:
+                return
+        # still uncertified (a dense cluster of vertices): every vertex within the radius
+        f, b, d, r = f[left], b[left], d[left], r[left]
+        lists = self.tree.query_ball_point(q64[todo.cpu().numpy()], r=r.cpu().numpy(), workers=-1)
+        counts = torch.tensor([len(x) for x in lists], dtype=torch.int64, device=qn.device)
+        verts = torch.from_numpy(np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])).to(qn.device)
+        owner = torch.repeat_interleave(torch.arange(len(lists), device=qn.device), counts)
+        self._take(self._best(qn[todo], verts, owner, d), (f, b, d))
+        face[todo], bary[todo], best[todo] = f, b, d
+
+    @staticmethod
+    def _take(new, cur) -> None:
+        """``cur`` (face, bary, d) updated in place where ``new`` is closer."""
+        upd = new[2] < cur[2]
+        for c, x in zip(cur, new):
+            c[upd] = x[upd]
+
+    def _best(self, qt: Tensor, verts: Tensor, owner: Tensor, bound: Optional[Tensor]):
+        """Closest of the short triangles around ``verts`` ``(P,)`` to query ``owner`` ``(P,)``:
+        ``(face, bary, d)`` per query of ``qt`` (``d = inf`` where none). With ``bound`` (per
+        query), a triangle is tested only from its corner nearest the query, and only when that
+        corner is within ``bound + cover`` (else it cannot come closer than ``bound``)."""
+        dt, m, dev = self.tri.dtype, qt.shape[0], qt.device
+        best_d = torch.full((m,), float("inf"), dtype=dt, device=dev)
+        best_f = torch.zeros(m, dtype=torch.int64, device=dev)
+        best_b = torch.zeros(m, 3, dtype=dt, device=dev)
+        cnt = self.count[verts]
+        csum = torch.cumsum(cnt, 0)
+        s, P = 0, verts.shape[0]
+        while s < P:                            # chunks of at most RING_CHUNK triangles
+            base = int(csum[s - 1]) if s else 0
+            e = max(int(torch.searchsorted(csum, base + RING_CHUNK, right=True)), s + 1)
+            v, c = verts[s:e], cnt[s:e]
+            own = owner[s:e].repeat_interleave(c)
+            tot = int(c.sum())
+            slot = self.start[v].repeat_interleave(c) + torch.arange(tot, device=dev) \
+                - (torch.cumsum(c, 0) - c).repeat_interleave(c)
+            fid = self.ring_faces[slot]
+            t, q = self.tri[fid], qt[own]
+            if bound is not None:
+                dc = (t - q[:, None]).norm(dim=-1)                      # (T, 3) corner distances
+                near, pos = dc.min(-1)
+                keep = (pos == self.ring_corner[slot]) & (near - self.cover[fid] <= bound[own] * (1 + 1e-6) + 1e-9)
+                own, fid, t, q = own[keep], fid[keep], t[keep], q[keep]
+            pt, b = closest_point_on_triangles(q, t[:, 0], t[:, 1], t[:, 2])
+            d = (pt - q).norm(dim=-1)
+            low = torch.full((m,), float("inf"), dtype=dt, device=dev).scatter_reduce(0, own, d, reduce="amin")
+            hit = torch.nonzero(d == low[own]).reshape(-1)          # ties: the first, deterministically
+            pick = torch.full((m,), tot, dtype=torch.int64, device=dev).scatter_reduce(0, own[hit], hit, reduce="amin")
+            upd = low < best_d
+            best_d[upd], best_f[upd], best_b[upd] = low[upd], fid[pick[upd]], b[pick[upd]]
+            s = e
+        return best_f, best_b, best_d
 
 
 def closest_point_on_mesh(queries: Tensor, vertices: Tensor, faces: Tensor, *,

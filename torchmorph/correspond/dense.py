@@ -30,7 +30,7 @@ from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
 from ..errors import LandmarkError, MeshError, ShapeError
 from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, boundary_vertex_flags, nearest_neighbors
-from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals, orientation_sign
+from ..structures import Landmarks, Mesh, compute_vertex_normals, orientation_sign
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
 
 #: Default acceptance threshold, as a fraction of the reference's bounding-box diagonal.
@@ -280,16 +280,15 @@ def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_bo
     t1 = time.perf_counter()
     ref = prepared if prepared is not None else prepare_reference(reference.vertices, reference.faces, ref_lm, cfg)
     index = SurfaceIndex(S, scan.faces)
-    fnorm = compute_face_normals(S, scan.faces)
     # the pairing compares normals: a scan wound the other way round than the reference has them
     # all reversed, and would pair nothing (its faces are read with their corners swapped)
     normal_faces = scan.faces
     if _relative_orientation(reference, S, scan.faces, diag) < 0:
-        fnorm, normal_faces = -fnorm, scan.faces[:, [0, 2, 1]]
+        normal_faces = scan.faces[:, [0, 2, 1]]
     initial = fit_tps(ref_lm[None], lm_g[None], kernel=cfg.kernel)      # reference -> aligned scan
     diag["timings"]["prepare"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    res: RefineResult = refine_deformation(ref, S, normal_faces, index, fnorm, lm_g, initial, cfg)
+    res: RefineResult = refine_deformation(ref, S, normal_faces, index, None, lm_g, initial, cfg)
     diag["timings"]["refine"] = time.perf_counter() - t2
     diag["refine_history"] = res.history
     diag["refine_converged"] = res.converged

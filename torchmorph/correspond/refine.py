@@ -28,7 +28,7 @@ from torch import Tensor
 from ..align import ThinPlateSpline, fit_tps_smoothing, smoothing_objective
 from ..errors import MeshError
 from ..ops import PointIndex, SurfaceIndex, boundary_edges, nearest_neighbors
-from ..structures import compute_vertex_normals
+from ..structures import compute_face_normals, compute_vertex_normals
 
 
 #: The forward pairing indexes at most this many scan vertices per reference vertex.
@@ -156,7 +156,7 @@ def _angle_ok(n1: Tensor, n2: Tensor, max_deg: float) -> Tensor:
 
 
 def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces: Tensor, scan_index: SurfaceIndex,
-                       scan_face_normals: Tensor, scan_landmarks: Tensor, initial: ThinPlateSpline,
+                       scan_face_normals: Optional[Tensor], scan_landmarks: Tensor, initial: ThinPlateSpline,
                        config: Optional[RefineConfig] = None) -> RefineResult:
     """Refine ``initial`` (reference -> scan frame) against the whole scan surface.
 
@@ -164,7 +164,8 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         ref: the prepared reference.
         scan_vertices: ``(N, 3)`` scan in the reference-aligned (global) frame.
         scan_faces: ``(F, 3)``. scan_index: :class:`SurfaceIndex` over them.
-        scan_face_normals: ``(F, 3)`` unit face normals of the scan.
+        scan_face_normals: ``(F, 3)`` unit face normals of the scan, or None (computed from
+            ``scan_faces`` where the pairing needs them: only with ``normal_weight = 0``).
         scan_landmarks: ``(L, 3)`` scan landmarks in the same frame.
         initial: starting deformation (batch 1).
 
@@ -211,6 +212,8 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
             f_pts, f_nrm, f_bnd = scan_vertices[j], s_vn[j], scan_index.vertex_boundary[j]
         else:                                                          # forward: closest surface point
             fwd = scan_index.query(Ds, max_distance=max_d, exact=False)    # pairing: approximate is enough
+            if scan_face_normals is None:
+                scan_face_normals = compute_face_normals(scan_vertices, scan_faces)
             f_pts, f_nrm, f_bnd = fwd.points, scan_face_normals[fwd.face_index], fwd.on_boundary
         f_d = (f_pts - Ds).norm(dim=-1)
         ok = (f_d < max_d) & ~f_bnd & _angle_ok(Dsn, f_nrm, cfg.max_normal_angle)

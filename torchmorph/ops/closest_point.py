@@ -140,8 +140,19 @@ def boundary_edges(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
     F = faces.shape[0]
     e = torch.stack([faces, faces.roll(-1, dims=1)], -1).reshape(-1, 2)   # (3F, 2)
     key = e.min(1).values * num_vertices + e.max(1).values
-    _, inv, counts = torch.unique(key, return_inverse=True, return_counts=True)
-    edge_b = (counts[inv] == 1).reshape(F, 3)
+    if key.is_cuda:
+        _, inv, counts = torch.unique(key, return_inverse=True, return_counts=True)
+        edge_b = (counts[inv] == 1).reshape(F, 3)
+    else:       # numpy's radix sort: 0.12 s on a 1.15M-face scan, against torch.unique's 0.2 s
+        k = key.numpy()
+        order = np.argsort(k, kind="stable")
+        same = k[order[1:]] == k[order[:-1]]
+        shared = np.zeros(k.shape[0], dtype=bool)
+        shared[1:] |= same
+        shared[:-1] |= same
+        lone = np.empty(k.shape[0], dtype=bool)
+        lone[order] = ~shared
+        edge_b = torch.from_numpy(lone).reshape(F, 3)
     vb = torch.zeros(num_vertices, dtype=torch.bool, device=faces.device)
     be = e[edge_b.reshape(-1)]
     vb[be.reshape(-1)] = True

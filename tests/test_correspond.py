@@ -172,8 +172,7 @@ def test_rings_search_equals_aabb_tree_and_brute_force(gen, monkeypatch, stages)
     v, f = _wavy_sheet(gen)
     q = torch.cat([torch.rand(600, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.2]) - 0.1,
                    torch.randn(100, 3, generator=gen, dtype=torch.float64)])      # near, and far
-    idx = SurfaceIndex(v, f)
-    assert idx.backend == "rings"
+    idx = SurfaceIndex(v, f, backend="rings")
     rings, aabb = idx.query(q), SurfaceIndex(v, f, backend="aabb").query(q)
     assert idx._rings.long_ids.numel() > 0                   # the spikes' triangles
     assert torch.allclose(rings.distances, aabb.distances, atol=1e-12, rtol=0)
@@ -183,15 +182,20 @@ def test_rings_search_equals_aabb_tree_and_brute_force(gen, monkeypatch, stages)
         cp_ = trimesh.triangles.closest_point(tri, np.repeat(q[i:i + 1].numpy(), len(tri), 0))
         assert abs(float(rings.distances[i]) - np.linalg.norm(cp_ - q[i].numpy(), axis=1).min()) < 1e-12
     # max_distance: exact within it; beyond it, a surface point that is beyond it too
-    far = SurfaceIndex(v, f).query(q, max_distance=0.05)
+    far = SurfaceIndex(v, f, backend="rings").query(q, max_distance=0.05)
     near = aabb.distances <= 0.05
     assert near.sum() > 100 and (~near).sum() > 100
     assert torch.allclose(far.distances[near], aabb.distances[near], atol=1e-12, rtol=0)
     assert bool((far.distances[~near] > 0.05).all())
     assert torch.allclose(far.points, barycentric_point(v, f, far), atol=1e-12)
     # float32 meshes: the same triangles' distances to float32 precision
-    r32 = SurfaceIndex(v.float(), f).query(q.float())
+    r32 = SurfaceIndex(v.float(), f, backend="rings").query(q.float())
     assert torch.allclose(r32.distances.double(), aabb.distances, atol=1e-5, rtol=0)
+    # "auto" on CPU: rings for a few queries on a big mesh, the AABB tree for many
+    few, many = SurfaceIndex(v, f), SurfaceIndex(v, f)
+    few.query(q[: len(f) // cp.RINGS_FACES_PER_QUERY])
+    many.query(q)
+    assert (few.backend, many.backend) == ("rings", "aabb")
 
 
 def test_rings_search_finds_a_triangle_whose_corners_are_farther_than_other_vertices(monkeypatch):
@@ -217,7 +221,7 @@ def test_rings_search_finds_a_triangle_whose_corners_are_farther_than_other_vert
     f = torch.cat([base, fan])
     nearest_corner = float(torch.cdist(q, grid[[6, 11, 12]]).min())
     assert int((torch.cdist(q, v[25:]) < nearest_corner).sum()) == 9                  # the whole fan is nearer
-    r = SurfaceIndex(v, f).query(q)
+    r = SurfaceIndex(v, f, backend="rings").query(q)
     assert r.face_index.tolist() == [target] and float(r.distances[0]) == pytest.approx(0.01, abs=1e-12)
 
 

@@ -2,7 +2,7 @@
 
 Three exact searches (:class:`SurfaceIndex`'s ``backend``):
 
-* ``"rings"`` (the CPU default): the triangles around the scan vertices near each query. Any
+* ``"rings"`` (the CPU default for few queries on a big mesh): the triangles around the scan vertices near each query. Any
   point of a triangle lies within ``e / sqrt(3)`` of one of its corners (``e``: its longest
   edge; the bound is the equilateral triangle's centre), so a triangle whose closest point is at
   ``d`` has a corner within ``d + e / sqrt(3)`` of the query. Triangles with edges up to
@@ -45,6 +45,12 @@ LONG_EDGE_FACTOR = 1.5
 COVER_RATIO = 0.5774
 #: Nearest-vertex counts tried in turn by the ``"rings"`` search before its ball-query fallback.
 RING_STAGES = (32, 128)
+#: ``"auto"`` on CPU takes the rings search for a first query of at most ``F /`` this many
+#: points, else the AABB tree: rings builds 5x faster, AABB answers each query about 5x faster.
+#: Measured on a 1.15M-face scan: 40k queries near it (29 faces per query) rings 1.8 s
+#: against AABB 2.2 s, 80k (14) 2.9 against 2.5; a 200k-face scan with 54k queries (the SFM
+#: benchmark), AABB 2.7x faster.
+RINGS_FACES_PER_QUERY = 20
 #: Query-vertex-face triples tested at once by the ``"rings"`` search (bounds its memory).
 RING_CHUNK = 1 << 20
 #: Triangles with a centroid-to-corner radius above this multiple of the median are split into
@@ -192,8 +198,9 @@ class SurfaceIndex:
         candidates: nearest-centroid triangles tried before the exact fallback (``"sites"``).
         backend: ``"rings"`` (nearby vertices' triangles, plus an AABB tree of the few long
             ones: exact, CPU), ``"aabb"`` (libigl's AABB tree over all triangles: exact, CPU),
-            ``"sites"`` (the torch search below, on any device) or ``"auto"`` (rings on CPU,
-            sites on CUDA). On the CPU backends ``exact`` and ``max_distance`` of :meth:`query`
+            ``"sites"`` (the torch search below, on any device) or ``"auto"`` (sites on CUDA; on
+            CPU rings for a first query of at most ``F / RINGS_FACES_PER_QUERY`` points, else
+            AABB). On the CPU backends ``exact`` and ``max_distance`` of :meth:`query`
             change nothing but the work done. Measured on 39,665 queries near a 1.15M-triangle
             scan (a refined correspondence's final match): rings build 0.27 s + query 0.9 s,
             AABB build 1.5 s + query 0.15 s.
@@ -220,7 +227,8 @@ class SurfaceIndex:
             raise ValueError(f"backend {backend!r} needs CPU tensors")
         if backend == "aabb" and _igl() is None:
             raise ValueError("backend 'aabb' needs libigl")
-        self.backend = ("sites" if vertices.is_cuda else "rings") if backend == "auto" else backend
+        # "auto" on CPU: decided by the first query's size (see RINGS_FACES_PER_QUERY)
+        self.backend = "sites" if backend == "auto" and vertices.is_cuda else backend
         # the topology's boundary: pass ``boundary_edges(faces, V)`` when one topology is indexed
         # with many vertex positions (a model being fitted), so it is not recomputed each time
         self.edge_boundary, self.vertex_boundary = boundary if boundary is not None else \
@@ -293,6 +301,9 @@ class SurfaceIndex:
             e = q.new_zeros(0)
             return SurfacePoints(q, e, e.long(), q, e.bool())
         qn = (q.detach() - self.center) / self.scale
+        if self.backend == "auto":
+            self.backend = "rings" if self.faces.shape[0] >= RINGS_FACES_PER_QUERY * q.shape[0] \
+                or _igl() is None else "aabb"
         if self.backend == "aabb":
             face, bary = self._query_aabb(qn)
             return self._result(q, face, bary)
@@ -326,8 +337,11 @@ class SurfaceIndex:
         return SurfacePoints(point, (point - q).norm(dim=-1), face, bary.to(q.dtype), on_b)
 
     def build(self) -> "SurfaceIndex":
-        """Build the search structure now (otherwise it is built on the first query). libigl
-        holds the GIL while it builds, so a background thread gains nothing (measured)."""
+        """Build the search structure now (otherwise it is built on the first query; ``"auto"``
+        on CPU then takes the rings search). libigl holds the GIL while it builds, so a
+        background thread gains nothing (measured)."""
+        if self.backend == "auto":
+            self.backend = "rings"
         if self.backend == "rings" and self._rings is None:
             self._rings = _RingSearch(self)
         elif self.backend == "aabb" and self._aabb is None:

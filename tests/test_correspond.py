@@ -191,11 +191,15 @@ def test_rings_search_equals_aabb_tree_and_brute_force(gen, monkeypatch, stages)
     # float32 meshes: the same triangles' distances to float32 precision
     r32 = SurfaceIndex(v.float(), f, backend="rings").query(q.float())
     assert torch.allclose(r32.distances.double(), aabb.distances, atol=1e-5, rtol=0)
-    # "auto" on CPU: rings for a few queries on a big mesh, the AABB tree for many
-    few, many = SurfaceIndex(v, f), SurfaceIndex(v, f)
-    few.query(q[: len(f) // cp.RINGS_FACES_PER_QUERY])
-    many.query(q)
-    assert (few.backend, many.backend) == ("rings", "aabb")
+    # "auto" on CPU: rings for a few queries near a big mesh; the AABB tree for many, or far
+    n = len(f) // cp.RINGS_FACES_PER_QUERY
+    near_q = v[:n] + 0.002 * torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    choice = []
+    for queries in (near_q, q, near_q + torch.tensor([0, 0, 0.3], dtype=torch.float64)):
+        index = SurfaceIndex(v, f)
+        index.query(queries)
+        choice.append(index.backend)
+    assert choice == ["rings", "aabb", "aabb"]
 
 
 def test_rings_search_finds_a_triangle_whose_corners_are_farther_than_other_vertices(monkeypatch):

@@ -51,6 +51,12 @@ RING_STAGES = (32, 128)
 #: against AABB 2.2 s, 80k (14) 2.9 against 2.5; a 200k-face scan with 54k queries (the SFM
 #: benchmark), AABB 2.7x faster.
 RINGS_FACES_PER_QUERY = 20
+#: ... and only for queries whose median distance to the nearest vertex is at most this many
+#: long-edge limits (``LONG_EDGE_FACTOR`` median edges): its work per query grows with the
+#: distance. On that scan: a refined correspondence's final match (0.36) rings 1.2 s against
+#: AABB 1.65 s; the paper's surface target, the reference against the warped scan (2.6), rings
+#: 2.25 s against AABB 1.8 s. The estimate (:meth:`SurfaceIndex._choose`) costs 0.08 s there.
+RINGS_MAX_DISTANCE = 1.0
 #: Query-vertex-face triples tested at once by the ``"rings"`` search (bounds its memory).
 RING_CHUNK = 1 << 20
 #: Triangles with a centroid-to-corner radius above this multiple of the median are split into
@@ -199,8 +205,8 @@ class SurfaceIndex:
         backend: ``"rings"`` (nearby vertices' triangles, plus an AABB tree of the few long
             ones: exact, CPU), ``"aabb"`` (libigl's AABB tree over all triangles: exact, CPU),
             ``"sites"`` (the torch search below, on any device) or ``"auto"`` (sites on CUDA; on
-            CPU rings for a first query of at most ``F / RINGS_FACES_PER_QUERY`` points, else
-            AABB). On the CPU backends ``exact`` and ``max_distance`` of :meth:`query`
+            CPU, rings for a first query of few points near a big mesh, else AABB: see
+            :data:`RINGS_FACES_PER_QUERY`, :data:`RINGS_MAX_DISTANCE`). On the CPU backends ``exact`` and ``max_distance`` of :meth:`query`
             change nothing but the work done. Measured on 39,665 queries near a 1.15M-triangle
             scan (a refined correspondence's final match): rings build 0.27 s + query 0.9 s,
             AABB build 1.5 s + query 0.15 s.
@@ -302,8 +308,7 @@ class SurfaceIndex:
             return SurfacePoints(q, e, e.long(), q, e.bool())
         qn = (q.detach() - self.center) / self.scale
         if self.backend == "auto":
-            self.backend = "rings" if self.faces.shape[0] >= RINGS_FACES_PER_QUERY * q.shape[0] \
-                or _igl() is None else "aabb"
+            self.backend = self._choose(qn)
         if self.backend == "aabb":
             face, bary = self._query_aabb(qn)
             return self._result(q, face, bary)
@@ -365,6 +370,29 @@ class SurfaceIndex:
         _, bary = closest_point_on_triangles(qn.to(t.dtype), t[:, 0], t[:, 1], t[:, 2])
         return face, bary
 
+    def _choose(self, qn: Tensor) -> str:
+        """``"auto"``'s CPU search for a first query ``qn``: rings for at most ``F /
+        RINGS_FACES_PER_QUERY`` points whose median distance to the mesh's vertices is at most
+        ``RINGS_MAX_DISTANCE`` long-edge limits, else the AABB tree. The distance is estimated
+        from 1,000 of the queries and every 4th vertex in a face (its k-d tree: 0.03 s on a
+        580k-vertex scan), the limit from 100,000 of the faces."""
+        from scipy.spatial import cKDTree
+
+        if _igl() is None:
+            return "rings"
+        F = self.faces.shape[0]
+        if F < RINGS_FACES_PER_QUERY * qn.shape[0]:
+            return "aabb"
+        t = self.tri[:: max(1, F // 100_000)]
+        limit = LONG_EDGE_FACTOR * float(torch.stack([(t[:, 0] - t[:, 1]).norm(dim=-1), (t[:, 1] - t[:, 2]).norm(dim=-1),
+                                                      (t[:, 2] - t[:, 0]).norm(dim=-1)], -1).amax(-1).median())
+        used = torch.zeros(self.vertices.shape[0], dtype=torch.bool, device=self.faces.device)
+        used[self.faces.reshape(-1)] = True
+        probe = ((self.vertices.detach()[used][::4] - self.center) / self.scale).cpu().double().numpy()
+        pick = torch.linspace(0, qn.shape[0] - 1, min(qn.shape[0], 1000)).long()
+        d = cKDTree(probe).query(qn[pick].cpu().double().numpy(), k=1)[0]
+        return "rings" if float(np.median(d)) <= RINGS_MAX_DISTANCE * limit else "aabb"
+
     def _query_rings(self, qn: Tensor, far: Optional[float]):
         self.build()
         return self._rings.query(qn.to(self.tri.dtype), far)
@@ -403,46 +431,53 @@ class _RingSearch:
         from scipy.spatial import cKDTree
 
         tri, faces = index.tri, index.faces
-        self.tri = tri
+        self.tri, self.faces = tri, faces
         edge = torch.stack([(tri[:, 0] - tri[:, 1]).norm(dim=-1), (tri[:, 1] - tri[:, 2]).norm(dim=-1),
                             (tri[:, 2] - tri[:, 0]).norm(dim=-1)], -1).amax(-1)
-        limit = LONG_EDGE_FACTOR * float(edge.median())
-        short = edge <= limit
-        self.radius = COVER_RATIO * limit      # a short triangle's points are this close to a corner
-        self.cover = COVER_RATIO * edge        # (F,): the same for each triangle
-        n = index.vertices.shape[0]
-        unit = (index.vertices.detach() - index.center) / index.scale
-        self.long_ids = torch.nonzero(~short).reshape(-1)
-        self.long = None
-        if self.long_ids.numel():               # their own small tree, on their own vertices
-            lf = faces[self.long_ids]
-            used, lf = torch.unique(lf, return_inverse=True)
-            nl = lf.shape[0]
-            self.long = SurfaceIndex(unit[used], lf, backend="aabb" if _igl() is not None else "sites",
-                                     boundary=(torch.zeros(nl, 3, dtype=torch.bool, device=faces.device),
+        self.limit = LONG_EDGE_FACTOR * float(edge.median())
+        self.short = edge <= self.limit
+        self.radius = COVER_RATIO * self.limit  # a short triangle's points are this close to a corner
+        self.cover = COVER_RATIO * edge         # (F,): the same for each triangle
+        self.unit = (index.vertices.detach() - index.center) / index.scale
+        self.sid = torch.nonzero(self.short).reshape(-1)
+        self.vid = faces[self.sid].reshape(-1)
+        self.count = torch.bincount(self.vid, minlength=self.unit.shape[0])
+        self.corners = torch.nonzero(self.count > 0).reshape(-1)
+        self.tree = cKDTree(self.unit[self.corners].cpu().double().numpy(), balanced_tree=False,
+                            compact_nodes=False) if self.sid.numel() else None
+        self.long, self.completed = None, False
+
+    def _complete(self) -> None:
+        """The rest of the search structure: vertex -> short triangles, and the long ones' tree."""
+        faces, n = self.faces, self.unit.shape[0]
+        self.completed = True
+        long_ids = torch.nonzero(~self.short).reshape(-1)
+        self.long_ids = long_ids
+        if long_ids.numel():                    # their own small tree, on their own vertices
+            used, lf = torch.unique(faces[long_ids], return_inverse=True)
+            self.long = SurfaceIndex(self.unit[used], lf, backend="aabb" if _igl() is not None else "sites",
+                                     boundary=(torch.zeros(lf.shape[0], 3, dtype=torch.bool, device=faces.device),
                                                torch.zeros(used.shape[0], dtype=torch.bool, device=faces.device)))
-        self.tree = None
-        sid = torch.nonzero(short).reshape(-1)
-        if sid.numel():                         # vertex -> its short triangles (CSR) and its corner there
-            vid = faces[sid].reshape(-1)
-            order = torch.from_numpy(np.argsort(vid.cpu().numpy(), kind="stable")).to(faces.device)
-            self.ring_faces = sid.repeat_interleave(3)[order]
-            self.ring_corner = torch.arange(3, device=faces.device).repeat(sid.shape[0])[order]
-            count = torch.bincount(vid, minlength=n)
-            start = torch.cumsum(count, 0) - count
-            corners = torch.nonzero(count > 0).reshape(-1)
-            self.count, self.start = count[corners], start[corners]           # by tree point
-            # the largest cover among each vertex's short triangles: a vertex farther than
-            # d1 + that from the query has no triangle that could come closer than d1
-            cover = torch.zeros(n, dtype=edge.dtype, device=faces.device)
-            cover = cover.scatter_reduce(0, vid, self.cover[sid].repeat_interleave(3), reduce="amax")
-            self.vertex_cover = cover[corners].double()
-            self.tree = cKDTree(unit[corners].cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
+        if self.tree is None:
+            return
+        sid, vid = self.sid, self.vid           # vertex -> its short triangles (CSR) and its corner there
+        order = torch.from_numpy(np.argsort(vid.cpu().numpy(), kind="stable")).to(faces.device)
+        self.ring_faces = sid.repeat_interleave(3)[order]
+        self.ring_corner = torch.arange(3, device=faces.device).repeat(sid.shape[0])[order]
+        start = torch.cumsum(self.count, 0) - self.count
+        self.start, self.count = start[self.corners], self.count[self.corners]     # by tree point
+        # the largest cover among each vertex's short triangles: a vertex farther than d1 + that
+        # from the query has no triangle that could come closer than d1
+        cover = torch.zeros(n, dtype=self.cover.dtype, device=faces.device)
+        cover = cover.scatter_reduce(0, vid, self.cover[sid].repeat_interleave(3), reduce="amax")
+        self.vertex_cover = cover[self.corners].double()
 
     def query(self, qn: Tensor, far: Optional[float]):
         """Closest triangles of ``qn`` ``(M, 3)`` (unit coordinates): ``(face (M,), bary (M, 3))``.
         ``far``: optional; a query all of whose short triangles lie beyond it is given one of
         its nearest vertex's triangles (the long ones are always searched exactly)."""
+        if not self.completed:
+            self._complete()
         M, dt = qn.shape[0], self.tri.dtype
         face = torch.zeros(M, dtype=torch.int64, device=qn.device)
         bary = torch.zeros(M, 3, dtype=dt, device=qn.device)

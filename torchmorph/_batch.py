@@ -72,6 +72,19 @@ def find_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Option
     return None
 
 
+def require_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Path:
+    """:func:`find_landmark_file`, or a :class:`~torchmorph.errors.MissingFileError` naming
+    where it was looked for."""
+    found = find_landmark_file(mesh_path, folder)
+    if found is None:
+        from .errors import MissingFileError
+
+        d = folder if folder is not None else mesh_path.parent
+        raise MissingFileError(d / f"{mesh_path.stem}.* (or {mesh_path.stem}_landmarks.*)",
+                               f"landmark file of {mesh_path}")
+    return found
+
+
 def fingerprint(*parts) -> str:
     """A short sha1 of tensors and JSON-like values: what a cached result was made from."""
     import hashlib

@@ -118,7 +118,7 @@ def _correspond(args) -> int:
     import numpy as np
     import torch
 
-    from ._batch import find_landmark_file, input_stamp, recorded_done, run_batch
+    from ._batch import find_landmark_file, input_stamp, recorded_done, require_landmark_file, run_batch
     from .correspond import RefineConfig, correspond, prepare_reference
     from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh, save_correspondence, save_mesh
 
@@ -135,6 +135,10 @@ def _correspond(args) -> int:
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
     summary_path = out / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
+    # residuals and match distances are in the reference's units (scans come in mm, m or um)
+    summary["reference"] = {"file": str(args.reference), "landmarks": str(ref_lm_file), "vertices": ref.num_vertices,
+                            "bbox_diagonal": float((ref.vertices.max(0).values - ref.vertices.min(0).values).norm()),
+                            "units": "landmark residuals and match distances are in the reference's units"}
     options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
                    regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
 
@@ -146,9 +150,7 @@ def _correspond(args) -> int:
 
     def work(p: Path):
         scan = load_mesh(p)
-        lm_file = find_landmark_file(p, lm_dir)
-        if lm_file is None:
-            raise MissingFileError(p.with_suffix(".*"), "landmark file (same stem as the scan)")
+        lm_file = require_landmark_file(p, lm_dir)
         lm = load_landmarks(lm_file, mesh=scan)
         if ref_lm.names and lm.names:                              # matched by name, in the reference's order
             try:
@@ -347,7 +349,7 @@ command("demo", "the main job on embedded data: simulate, clean, correspond, bui
 def _build(args) -> int:
     from pathlib import Path
 
-    from ._batch import find_landmark_file
+    from ._batch import require_landmark_file
     from .io import MESH_EXTENSIONS, load_landmarks, load_mesh
     from .workflow import BuildOptions, build_model
 
@@ -360,9 +362,7 @@ def _build(args) -> int:
     for p in files:                                     # an unreadable scan is reported and left out
         try:
             m = load_mesh(p)
-            lf = find_landmark_file(p, lm_dir)
-            if lf is None:
-                raise MissingFileError(p.with_suffix(".*"), "landmark file (same stem as the scan)")
+            lf = require_landmark_file(p, lm_dir)
             lm = load_landmarks(lf, mesh=m)
         except (TorchmorphError, OSError) as e:
             skipped[p.stem] = f"{type(e).__name__}: {e}"

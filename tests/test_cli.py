@@ -78,6 +78,10 @@ def test_correspond_cli(tmp_path, capsys):
     assert set(summary["scans"]) == {"s1", "s2"} and len(summary["failed"]) == 1
     fail = summary["failed"][0]
     assert fail["file"].endswith("nolm.ply") and fail["error"] == "MissingFileError" and "landmark" in fail["message"]
+    assert str(scans / "nolm.*") in fail["message"]                       # where it looked
+    ref_size = float((pop.mesh(0).vertices.max(0).values - pop.mesh(0).vertices.min(0).values).norm())
+    assert summary["reference"]["bbox_diagonal"] == pytest.approx(ref_size, rel=1e-6)
+    assert summary["reference"]["vertices"] == pop.topology.num_vertices
     d = np.load(out / "s1.npz")
     assert d["points"].shape == (pop.topology.num_vertices, 3) and d["valid"].mean() > 0.5
     m = load_mesh(out / "s1_corresponded.ply")

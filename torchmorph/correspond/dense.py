@@ -246,11 +246,15 @@ def hit_normals(vertices: Tensor, faces: Tensor, face_index: Tensor, barycentric
     return torch.nn.functional.normalize(n, dim=-1)
 
 
-def _relative_orientation(reference: Mesh, scan_vertices: Tensor, scan_faces: Tensor, diag: dict) -> float:
+def _relative_orientation(reference: Mesh, scan_vertices: Tensor, scan_faces: Tensor, diag: dict,
+                          reference_sign: Optional[float] = None) -> float:
     """``-1.0`` when the scan's faces wind the other way round than the reference's (their
     normals point inward where the reference's point outward, or the reverse), else ``1.0``
-    (:func:`~torchmorph.structures.orientation_sign` of each); recorded in ``diag``."""
-    sign = orientation_sign(scan_vertices, scan_faces) * orientation_sign(reference.vertices, reference.faces)
+    (:func:`~torchmorph.structures.orientation_sign` of each; the reference's may be given);
+    recorded in ``diag``."""
+    if reference_sign is None:
+        reference_sign = orientation_sign(reference.vertices, reference.faces)
+    sign = orientation_sign(scan_vertices, scan_faces) * reference_sign
     diag["scan_orientation"] = "reversed" if sign < 0 else "same"
     return sign
 
@@ -283,7 +287,7 @@ def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_bo
     # the pairing compares normals: a scan wound the other way round than the reference has them
     # all reversed, and would pair nothing (its faces are read with their corners swapped)
     normal_faces = scan.faces
-    if _relative_orientation(reference, S, scan.faces, diag) < 0:
+    if _relative_orientation(reference, S, scan.faces, diag, ref.orientation) < 0:
         normal_faces = scan.faces[:, [0, 2, 1]]
     initial = fit_tps(ref_lm[None], lm_g[None], kernel=cfg.kernel)      # reference -> aligned scan
     diag["timings"]["prepare"] = time.perf_counter() - t1

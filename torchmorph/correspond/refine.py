@@ -28,7 +28,7 @@ from torch import Tensor
 from ..align import ThinPlateSpline, fit_tps_smoothing, smoothing_objective
 from ..errors import MeshError
 from ..ops import PointIndex, SurfaceIndex, boundary_edges, nearest_neighbors
-from ..structures import compute_face_normals, compute_vertex_normals
+from ..structures import compute_face_normals, compute_vertex_normals, orientation_sign
 
 
 #: The forward pairing indexes at most this many scan vertices per reference vertex.
@@ -139,6 +139,7 @@ class PreparedReference:
     nodes: Tensor
     samples: Tensor
     vertex_boundary: Tensor
+    orientation: Optional[float] = None     # orientation_sign of the reference (its normals out: +1)
 
 
 def prepare_reference(vertices: Tensor, faces: Tensor, landmarks: Tensor, config: RefineConfig) -> PreparedReference:
@@ -148,7 +149,8 @@ def prepare_reference(vertices: Tensor, faces: Tensor, landmarks: Tensor, config
     nodes = farthest_point_sampling(vertices.detach(), config.num_nodes)
     samples = torch.randperm(vertices.shape[0], generator=g)[: config.num_samples].to(vertices.device)
     return PreparedReference(vertices, faces, landmarks, compute_vertex_normals(vertices, faces), size,
-                             vertices[nodes], samples, boundary_edges(faces, vertices.shape[0])[1])
+                             vertices[nodes], samples, boundary_edges(faces, vertices.shape[0])[1],
+                             orientation_sign(vertices, faces))
 
 
 def _angle_ok(n1: Tensor, n2: Tensor, max_deg: float) -> Tensor:

@@ -1,8 +1,10 @@
-"""Benchmark: TPS fit + evaluation vs scipy's RBFInterpolator, batched Procrustes.
+"""Benchmark: TPS fit + evaluation vs scipy's RBFInterpolator, batched Procrustes, exact
+closest points on a 1.15M-face scan (the rings search against libigl's AABB tree).
 
     python experiments/bench_geometry.py
 
-Prints times, the speed-up over scipy, and the peak extra memory of the TPS evaluation.
+Prints times, the speed-up over scipy, the peak extra memory of the TPS evaluation, and the
+closest-point searches' times and their largest difference in distance.
 """
 from __future__ import annotations
 
@@ -14,6 +16,9 @@ from scipy.interpolate import RBFInterpolator
 
 from _common import PeakMemory, best_time, mb
 from torchmorph.align import fit_tps, procrustes
+from torchmorph.data import procedural_faces, simulate_scan
+from torchmorph.ops import SurfaceIndex
+from torchmorph.structures import compute_vertex_normals
 
 
 def main():
@@ -53,6 +58,31 @@ def main():
     t_pro = best_time(lambda: procrustes(src, tgt), repeat=5)
     print(f"Procrustes, B = {B:,} landmark sets of {L} points: {t_pro * 1e3:.1f} ms "
           f"({t_pro / B * 1e6:.2f} us per set)")
+
+    closest_points()
+
+
+def closest_points():
+    """Index + query time of the exact closest-point searches on a 1260 x 1260 scan of a
+    procedural face, for queries near its surface (0.2 mm off, as a refined correspondence's
+    final match) and far from it (3 mm off, as the paper's surface target before refinement)."""
+    pop = procedural_faces(1, seed=0, resolution=200)
+    ref = pop.mesh(0)                                  # the scanned face: queries off its surface
+    scan = simulate_scan(ref, n_angles=1260, n_heights=1260, range_noise=0.1, seed=0).mesh
+    g = torch.Generator().manual_seed(0)
+    n = compute_vertex_normals(ref.vertices, ref.faces)
+    print(f"closest point on a scan of {scan.num_vertices:,} vertices / {scan.num_faces:,} faces "
+          f"(index + query; {ref.num_vertices:,} queries)")
+    for name, off in (("near (0.2 mm)", 0.2), ("far (3 mm)", 3.0)):
+        q = ref.vertices + off * n * torch.randn(ref.num_vertices, 1, generator=g).sign()
+        res = {}
+        for be in ("rings", "aabb", "auto"):
+            t = best_time(lambda: SurfaceIndex(scan.vertices, scan.faces, backend=be).query(q), repeat=3)
+            idx = SurfaceIndex(scan.vertices, scan.faces, backend=be)
+            res[be] = (t, idx.query(q).distances, idx.backend)
+        diff = float((res["rings"][1] - res["aabb"][1]).abs().max())
+        print(f"  {name:<14} rings {res['rings'][0]:.2f} s, AABB {res['aabb'][0]:.2f} s, auto -> "
+              f"{res['auto'][2]} {res['auto'][0]:.2f} s; max |distance difference| {diff:.1e} mm")
 
 
 if __name__ == "__main__":

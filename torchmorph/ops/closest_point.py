@@ -203,7 +203,8 @@ class SurfaceIndex:
         vertices: ``(V, 3)``. faces: ``(F, 3)`` int64 (at least one).
         candidates: nearest-centroid triangles tried before the exact fallback (``"sites"``).
         backend: ``"rings"`` (nearby vertices' triangles, plus an AABB tree of the few long
-            ones: exact, CPU), ``"aabb"`` (libigl's AABB tree over all triangles: exact, CPU),
+            ones: exact, CPU; its work per query grows with the query's distance from the
+            mesh, measured in edge lengths: for queries near the surface), ``"aabb"`` (libigl's AABB tree over all triangles: exact, CPU),
             ``"sites"`` (the torch search below, on any device) or ``"auto"`` (sites on CUDA; on
             CPU, rings for a first query of few points near a big mesh, else AABB: see
             :data:`RINGS_FACES_PER_QUERY`, :data:`RINGS_MAX_DISTANCE`). On the CPU backends ``exact`` and ``max_distance`` of :meth:`query`

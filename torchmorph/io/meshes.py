@@ -24,9 +24,10 @@ def _extension(path: Path, allowed) -> str:
 
 
 #: Peak bytes of loading, per vertex + face of a header's counts (PLY, OFF) or per byte of the
-#: file (OBJ, STL): the peaks traced while loading a 580k-vertex, 1.15M-face mesh (PLY 134,
-#: OFF 423 per element; OBJ 6.3, STL 9.4 per byte), with a third more as margin.
-LOAD_BYTES_PER_ELEMENT = {".ply": 180, ".off": 560}
+#: file (OBJ, STL): the peak resident memory above the level before loading a 580k-vertex,
+#: 1.15M-face mesh (re-measured: PLY 138, OFF 510 per element; OBJ 6.8, STL 10.0 per byte),
+#: with about a quarter more as margin.
+LOAD_BYTES_PER_ELEMENT = {".ply": 180, ".off": 640}
 LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 12.5}
 
 

@@ -52,6 +52,13 @@ def test_clean_batch_resumable_and_reports_failures(scan_dir, tmp_path, capsys):
     import os
     os.utime(good[0], ns=(os.stat(good[0]).st_atime_ns, os.stat(good[0]).st_mtime_ns + 10**9))
     rc = main(["clean", *good, "--out", str(out), "--spike-threshold", "8", "--no-progress"])
+    assert rc == 0 and "2 already done" in capsys.readouterr().err        # touched, unchanged: kept
+    stat = os.stat(good[0])
+    m = load_mesh(good[0])
+    save_mesh(good[0], m.with_vertices(m.vertices + 1e-3))               # changed: same size
+    os.utime(good[0], ns=(stat.st_atime_ns, stat.st_mtime_ns))           # and the same time
+    assert os.stat(good[0]).st_size == stat.st_size
+    rc = main(["clean", *good, "--out", str(out), "--spike-threshold", "8", "--no-progress"])
     assert rc == 0 and "1 done, 1 already done" in capsys.readouterr().err
 
 

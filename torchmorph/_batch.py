@@ -103,14 +103,26 @@ def fingerprint(*parts) -> str:
 
 
 def input_stamp(files, options: dict) -> str:
-    """Fingerprint of what a batch item's output is made from: its input files (path, size,
-    modification time; None for an absent one) and the options. An item is done only under the
-    same stamp, so a rerun with other options or a changed file redoes it."""
+    """Fingerprint of what a batch item's output is made from: its input files (path and a
+    sha1 of the content; None for an absent one) and the options. An item is done only under
+    the same stamp, so a rerun with other options or a changed file redoes it (a file touched
+    or copied but unchanged does not; hashing a 600k-vertex PLY takes about 0.03 s)."""
+    import hashlib
+
     rec = []
     for f in files:
-        st = Path(f).stat() if f is not None and Path(f).is_file() else None
-        rec.append(None if f is None else [str(Path(f).resolve()), st.st_size if st else None,
-                                           st.st_mtime_ns if st else None])
+        if f is None:
+            rec.append(None)
+            continue
+        path = Path(f)
+        digest = None
+        if path.is_file():
+            h = hashlib.sha1()
+            with open(path, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            digest = h.hexdigest()
+        rec.append([str(path.resolve()), digest])
     return fingerprint(rec, options)
 
 

@@ -439,6 +439,8 @@ class _RingSearch:
         self.short = edge <= self.limit
         self.radius = COVER_RATIO * self.limit  # a short triangle's points are this close to a corner
         self.cover = COVER_RATIO * edge         # (F,): the same for each triangle
+        # bounds are compared with this much slack: distances in the mesh's dtype are that exact
+        self.slack = 16 * float(torch.finfo(tri.dtype).eps)
         self.unit = (index.vertices.detach() - index.center) / index.scale
         self.sid = torch.nonzero(self.short).reshape(-1)
         self.vid = faces[self.sid].reshape(-1)
@@ -502,12 +504,12 @@ class _RingSearch:
             dv = torch.from_numpy(np.asarray(dv).reshape(m, k)).to(qn.device)
             vi = torch.from_numpy(np.asarray(vi).reshape(m, k).astype(np.int64)).to(qn.device)
             f, b, d = self._best(qt, vi[:, 0], torch.arange(m, device=qn.device), None)     # nearest vertex's
-            r = (d.double() + self.radius) * (1 + 1e-6) + 1e-9
+            r = d.double() + self.radius + self.slack
             done = (dv[:, -1] > r) if k < n else torch.ones(m, dtype=torch.bool, device=qn.device)
-            reach = (d.double()[:, None] + self.vertex_cover[vi[:, 1:]]) * (1 + 1e-6) + 1e-9
+            reach = d.double()[:, None] + self.vertex_cover[vi[:, 1:]] + self.slack
             inside = (dv[:, 1:] <= reach) & done[:, None]
             if far is not None:                 # every short triangle beyond ``far``: no search
-                beyond = dv[:, 0] - self.radius > far
+                beyond = dv[:, 0] - self.radius > far + self.slack
                 done |= beyond
                 inside &= ~beyond[:, None]
             i, j = torch.nonzero(inside, as_tuple=True)
@@ -558,7 +560,7 @@ class _RingSearch:
             if bound is not None:
                 dc = (t - q[:, None]).norm(dim=-1)                      # (T, 3) corner distances
                 near, pos = dc.min(-1)
-                keep = (pos == self.ring_corner[slot]) & (near - self.cover[fid] <= bound[own] * (1 + 1e-6) + 1e-9)
+                keep = (pos == self.ring_corner[slot]) & (near - self.cover[fid] <= bound[own] + self.slack)
                 own, fid, t, q = own[keep], fid[keep], t[keep], q[keep]
             pt, b = closest_point_on_triangles(q, t[:, 0], t[:, 1], t[:, 2])
             d = (pt - q).norm(dim=-1)

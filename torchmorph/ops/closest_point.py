@@ -47,10 +47,11 @@ COVER_RATIO = 0.5774
 RING_STAGES = (32, 128)
 #: ``"auto"`` on CPU takes the rings search for a first query of at most ``F /`` this many
 #: points, else the AABB tree: rings builds 5x faster, AABB answers each query about 5x faster.
-#: Measured on a 1.15M-face scan, index and query together: 39,665 queries near it (29 faces
-#: per query) rings 1.5 s against AABB 1.8 s; 54,208 (21) both 1.9-2.1 s; 80k (14) 2.9 against
-#: 2.5. A 200k-face scan with 54k queries (the SFM benchmark): AABB 2.7x faster.
-RINGS_FACES_PER_QUERY = 25
+#: Measured on a 1.15M-face scan, index, query and freeing it together (freeing libigl's tree
+#: takes 0.25 s): 39,665 queries near it (29 faces per query) rings 1.5 s against AABB 2.1 s;
+#: 54,208 (21) 1.95 against 2.2; 80k (14) 3.0 against 2.75. A 200k-face scan with 54k queries
+#: (the SFM benchmark): AABB 2.7x faster.
+RINGS_FACES_PER_QUERY = 16
 #: ... and only for queries whose median distance to the nearest vertex is at most this many
 #: long-edge limits (``LONG_EDGE_FACTOR`` median edges): its work per query grows with the
 #: distance. On that scan: a refined correspondence's final match (0.36) rings 1.2 s against

@@ -229,6 +229,28 @@ def test_rings_search_finds_a_triangle_whose_corners_are_farther_than_other_vert
     assert r.face_index.tolist() == [target] and float(r.distances[0]) == pytest.approx(0.01, abs=1e-12)
 
 
+def test_hit_normals_agree_on_a_shared_edge():
+    """A hit on the edge two triangles share gets the same normal from either triangle, between
+    their face normals (a folded square); an interior hit of a lone triangle its face normal."""
+    from torchmorph.correspond.dense import hit_normals
+
+    v = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 1]], dtype=torch.float64)
+    f = torch.tensor([[0, 1, 2], [1, 3, 2]])                                 # shared edge 1-2
+    mid_a = torch.tensor([[0.0, 0.5, 0.5]], dtype=torch.float64)            # on edge 1-2 in face 0
+    mid_b = torch.tensor([[0.5, 0.0, 0.5]], dtype=torch.float64)            # the same point in face 1
+    na = hit_normals(v, f, torch.tensor([0]), mid_a)
+    nb = hit_normals(v, f, torch.tensor([1]), mid_b)
+    assert torch.allclose(na, nb, atol=1e-12)
+    from torchmorph.structures import compute_face_normals
+    fn = compute_face_normals(v, f)
+    # in the plane of the two face normals, on the arc between them
+    assert abs(float(torch.linalg.det(torch.stack([na[0], fn[0], fn[1]])))) < 1e-12
+    cos = fn @ na[0]
+    assert bool((cos > 0).all()) and float(cos.min()) > float(fn[0] @ fn[1])
+    flat = hit_normals(v[:3], f[:1], torch.tensor([0]), torch.full((1, 3), 1 / 3, dtype=torch.float64))
+    assert torch.allclose(flat[0], fn[0], atol=1e-12)
+
+
 def barycentric_point(v, f, sp):
     return (sp.barycentric[:, :, None].to(v.dtype) * v[f[sp.face_index]]).sum(1)
 

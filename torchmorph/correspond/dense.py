@@ -141,10 +141,10 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
             reference vertices on the reference's own boundary.
         max_normal_angle: reject matches whose normals differ by more (degrees); None: off.
             The reference's vertex normal against the scan's normal at the hit (its vertex
-            normals, interpolated at a surface hit; see :func:`hit_normals`). Normals (here and in the refinement's pairing) are compared once the two meshes'
-            orientations agree: a scan wound the other way round than the reference (normals
-            inward, as some scanners export) is read with its normals reversed
-            (``diagnostics["scan_orientation"]``).
+            normals, interpolated at a surface hit; see :func:`hit_normals`). Normals (here and
+            in the refinement's pairing) are compared once the two meshes' orientations agree:
+            a scan wound the other way round than the reference (normals inward, as some
+            scanners export) is read with its normals reversed (``diagnostics["scan_orientation"]``).
         refine: None (the paper), ``"tps"`` (dense refinement with defaults) or a
             :class:`RefineConfig`; refinement implies ``target="surface"``.
         prepared: reference precomputation from :func:`prepare_reference` (reused across scans).

@@ -156,10 +156,12 @@ def boundary_edges(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
     if key.is_cuda:
         _, inv, counts = torch.unique(key, return_inverse=True, return_counts=True)
         edge_b = (counts[inv] == 1).reshape(F, 3)
-    else:       # numpy's radix sort: 0.12 s on a 1.15M-face scan, against torch.unique's 0.2 s
+    else:       # numpy's radix sort: 0.15 s and 140 MB on a 1.15M-face scan (torch.unique: 0.23 s, 230 MB)
         k = key.numpy()
         order = np.argsort(k, kind="stable")
-        same = k[order[1:]] == k[order[:-1]]
+        sk = k[order]
+        same = sk[1:] == sk[:-1]
+        del sk
         shared = np.zeros(k.shape[0], dtype=bool)
         shared[1:] |= same
         shared[:-1] |= same

@@ -143,32 +143,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     # 1. clean (resumable per scan)
     t = time.perf_counter()
     stamps = _Stamps(out)
-    cleaned, lms, kept, clean_stamp, skipped = [], [], [], {}, dict(skipped or {})
-    for name, mesh, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
-        mp, lp = out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"
-        clean_stamp[name] = fingerprint(mesh.vertices, mesh.faces, lm.points, list(lm.names or ()), opt.clean,
-                                    opt.clean_steps)
-        if opt.clean and mp.is_file() and lp.is_file() and not opt.overwrite \
-                and stamps.matches("clean", name, clean_stamp[name]):
-            cleaned.append(load_mesh(mp, dtype=mesh.vertices.dtype))
-            lms.append(Landmarks(torch.from_numpy(np.load(lp)).to(mesh.vertices.dtype), lm.names))
-            kept.append(name)
-            continue
-        if opt.clean:
-            try:
-                r = clean_mesh(mesh, lm, **opt.clean_steps)
-            except TorchmorphError as e:
-                log(f"skipped {name}: {e}")
-                skipped[name] = str(e)
-                continue
-            mesh, lm = r.mesh, r.landmarks
-            save_mesh(mp, mesh)
-            save_landmarks(lp, lm)
-            stamps.record("clean", name, clean_stamp[name])
-        cleaned.append(mesh)
-        lms.append(lm)
-        kept.append(name)
-    names = kept
+    names, cleaned, lms, clean_stamp, skipped = _clean_stage(names, meshes, landmarks, out, opt, stamps, progress,
+                                                             log, dict(skipped or {}))
     if len(names) < 3:
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {len(landmarks)} given are left "
                               f"after cleaning")
@@ -181,28 +157,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
 
     # 3. correspond every scan (resumable)
     t = time.perf_counter()
-    cfg = RefineConfig(seed=opt.seed) if opt.refine else None
-    prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
-    pts, masks, scales, corr_diag = [], [], [], {}
-    corr_options = dict(reference=names[ref_i], rule=opt.reference, relative_threshold=opt.relative_threshold,
-                        target=opt.target, refine=asdict(cfg) if cfg else None)
-    for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
-        path = out / "correspondence" / f"{name}.npz"
-        stamp = fingerprint(clean_stamp[name], clean_stamp[names[ref_i]], corr_options)
-        if path.is_file() and not opt.overwrite and stamps.matches("correspond", name, stamp):
-            d = np.load(path)
-            pts.append(torch.from_numpy(d["points"]))
-            masks.append(torch.from_numpy(d["valid"]))
-            scales.append(float(d["scale"].reshape(-1)[0]))
-            continue
-        c = correspond(ref, ref_lm, scan, lm, relative_threshold=opt.relative_threshold, target=opt.target,
-                       refine=cfg, prepared=prepared)
-        save_correspondence(path, c)
-        stamps.record("correspond", name, stamp)
-        pts.append(c.points)
-        masks.append(c.valid)
-        scales.append(float(c.transform.scale[0]))
-        corr_diag[name] = {"coverage": c.coverage, "seconds": c.diagnostics["timings"]["total"]}
+    pts, masks, scales = _correspond_stage(names, cleaned, lms, ref_i, out, opt, stamps, clean_stamp, progress)
     timings["correspond"] = time.perf_counter() - t
     # the model keeps each scan's size: a scan in other units (m among mm) would pass for a giant
     odd = size_outliers(names, scales)
@@ -238,21 +193,90 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
 
     # 6. figures
     t = time.perf_counter()
-    fig = out / "figures"
-    plot_modes(fig / "modes.png", model, opt.modes_in_figure)
-    plot_curves(fig / "metrics.png", {
-        "compactness": (np.arange(1, len(comp) + 1), comp.numpy(), "cumulative variance ratio"),
-        "generalization": (ks, gen.numpy(), "mm (leave-one-out)"),
-        "specificity": (ks, spec.numpy(), "mm")})
-    if ground_truth is not None:
-        plot_error_map(fig / "correspondence_error.png", model.mean, model.faces, err_map[keep],
-                       title="mean correspondence error per vertex (mm), on the model mean")
+    _write_figures(out / "figures", model, opt.modes_in_figure, metrics,
+                   err_map[keep] if ground_truth is not None else None)
     timings["figures"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     metrics["timings_s"] = timings
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
     atomic_write_text(out / "summary.txt", _summary(metrics))
     return metrics
+
+
+def _write_figures(fig: Path, model, modes: int, metrics: dict, error_map: Optional[torch.Tensor] = None) -> None:
+    """The model's figures: its modes, its compactness / generalization / specificity curves
+    (from ``metrics``) and, given the per-vertex correspondence error, its heat map."""
+    comp, ks = np.asarray(metrics["compactness"]), metrics["ks"]
+    plot_modes(fig / "modes.png", model, modes)
+    plot_curves(fig / "metrics.png", {
+        "compactness": (np.arange(1, len(comp) + 1), comp, "cumulative variance ratio"),
+        "generalization": (ks, np.asarray(metrics["generalization_mm"]), "mm (leave-one-out)"),
+        "specificity": (ks, np.asarray(metrics["specificity_mm"]), "mm")})
+    if error_map is not None:
+        plot_error_map(fig / "correspondence_error.png", model.mean, model.faces, error_map,
+                       title="mean correspondence error per vertex (mm), on the model mean")
+
+
+def _clean_stage(names, meshes, landmarks, out: Path, opt: BuildOptions, stamps: "_Stamps", progress: bool,
+                 log: Callable, skipped: dict):
+    """Clean every scan into ``out/cleaned`` (reused where its stamp matches); a scan that fails
+    is logged and added to ``skipped``. Returns ``(kept names, meshes, landmarks, stamps by name,
+    skipped)``."""
+    cleaned, lms, kept, clean_stamp = [], [], [], {}
+    for name, mesh, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
+        mp, lp = out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"
+        clean_stamp[name] = fingerprint(mesh.vertices, mesh.faces, lm.points, list(lm.names or ()), opt.clean,
+                                        opt.clean_steps)
+        if opt.clean and mp.is_file() and lp.is_file() and not opt.overwrite \
+                and stamps.matches("clean", name, clean_stamp[name]):
+            cleaned.append(load_mesh(mp, dtype=mesh.vertices.dtype))
+            lms.append(Landmarks(torch.from_numpy(np.load(lp)).to(mesh.vertices.dtype), lm.names))
+            kept.append(name)
+            continue
+        if opt.clean:
+            try:
+                r = clean_mesh(mesh, lm, **opt.clean_steps)
+            except TorchmorphError as e:
+                log(f"skipped {name}: {e}")
+                skipped[name] = str(e)
+                continue
+            mesh, lm = r.mesh, r.landmarks
+            save_mesh(mp, mesh)
+            save_landmarks(lp, lm)
+            stamps.record("clean", name, clean_stamp[name])
+        cleaned.append(mesh)
+        lms.append(lm)
+        kept.append(name)
+    return kept, cleaned, lms, clean_stamp, skipped
+
+
+def _correspond_stage(names, cleaned, lms, ref_i: int, out: Path, opt: BuildOptions, stamps: "_Stamps",
+                      clean_stamp: dict, progress: bool):
+    """Correspond reference ``ref_i`` onto every cleaned scan into ``out/correspondence``
+    (reused where its stamp matches). Returns ``(points, valid masks, similarity scales)``."""
+    ref, ref_lm = cleaned[ref_i], lms[ref_i]
+    cfg = RefineConfig(seed=opt.seed) if opt.refine else None
+    prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
+    pts, masks, scales = [], [], []
+    corr_options = dict(reference=names[ref_i], rule=opt.reference, relative_threshold=opt.relative_threshold,
+                        target=opt.target, refine=asdict(cfg) if cfg else None)
+    for name, scan, lm in _progress(list(zip(names, cleaned, lms)), "correspond", progress):
+        path = out / "correspondence" / f"{name}.npz"
+        stamp = fingerprint(clean_stamp[name], clean_stamp[names[ref_i]], corr_options)
+        if path.is_file() and not opt.overwrite and stamps.matches("correspond", name, stamp):
+            d = np.load(path)
+            pts.append(torch.from_numpy(d["points"]))
+            masks.append(torch.from_numpy(d["valid"]))
+            scales.append(float(d["scale"].reshape(-1)[0]))
+            continue
+        c = correspond(ref, ref_lm, scan, lm, relative_threshold=opt.relative_threshold, target=opt.target,
+                       refine=cfg, prepared=prepared)
+        save_correspondence(path, c)
+        stamps.record("correspond", name, stamp)
+        pts.append(c.points)
+        masks.append(c.valid)
+        scales.append(float(c.transform.scale[0]))
+    return pts, masks, scales
 
 
 def model_from_correspondences(reference: Mesh, shapes: torch.Tensor, mask: torch.Tensor, n_components=0.98,

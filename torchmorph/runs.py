@@ -189,56 +189,14 @@ def _model_quality(run: Run, progress: bool) -> dict:
 def _partial(run: Run, progress: bool) -> dict:
     """Partial-scan reconstruction: models from simulated training scans (the full pipeline, and
     ground-truth correspondences), fitted to cut scans of held-out faces; then the real scan."""
-    from .correspond import RefineConfig, correspond, prepare_reference
-    from .evaluate.correspondence import make_case, sfm_reference
-    from .evaluate.reconstruction import (cut_scan, observed_vertices, oracle_posterior, posed_mean, split_errors,
-                                         surface_oracle_posterior)
-    from .fit import fit_scan
-    from .io import load_model, save_model
-    from .model import fit_pca
-    from .ops import SurfaceIndex
-    from .workflow import model_from_correspondences
+    from .evaluate.correspondence import sfm_reference
+    from .io import load_model
 
     c, seed = run.cfg.partial, run.cfg.seed
     sfm = _sfm(run)
     sub, reference, ref_lm = sfm_reference(sfm, c.subdivision_levels, seed)
-    lm_ref_ids = sfm.control_vertex_ids()               # subdivision keeps the original vertices first
     mdir = run.dir / "models"
-
-    def build():
-        refine = RefineConfig(seed=seed)
-        prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, refine)
-        pts, masks, truths, errs, secs, skipped = [], [], [], [], [], {}
-        for j in range(c.train_scans):
-            face = sub(sfm.sample(1, seed=seed + 1000 + j)[0])
-            # one scanner, one unit: training scans differ by a rigid motion only
-            try:
-                case = make_case(face, sub.faces, sfm.control_landmarks(face), c.train_resolution,
-                                 seed=20_000 + seed + j, scale=(1.0, 1.0))
-            except TorchmorphError as e:                                # as build_model: report, skip
-                run.log(f"training scan {j} skipped: {e}")
-                skipped[j] = str(e)
-                continue
-            t = time.perf_counter()
-            corr = correspond(reference, ref_lm, case.scan, case.landmarks, refine=refine, prepared=prepared)
-            secs.append(time.perf_counter() - t)
-            truth = case.transform.to(torch.float64).apply(face.double()[None])[0]
-            errs.append(float((corr.points.double() - truth).norm(dim=-1)[corr.valid].mean()))
-            pts.append(corr.points)
-            masks.append(corr.valid)
-            truths.append(face)
-        pipeline, keep, _ = model_from_correspondences(reference, torch.stack(pts).float(), torch.stack(masks),
-                                                       c.components)
-        truth_model = fit_pca(torch.stack(truths)[:, keep], pipeline.faces, n_components=c.components, align="gpa")
-        mdir.mkdir(exist_ok=True)
-        save_model(mdir / "pipeline.pt", pipeline)
-        save_model(mdir / "ground_truth.pt", truth_model)
-        return {"keep": torch.nonzero(keep).reshape(-1).tolist(), "scans": len(pts),
-                "coverage": float(torch.stack(masks).float().mean()),
-                "correspondence_error_mm": float(np.mean(errs)), "correspond_seconds": float(np.mean(secs)),
-                "model_vertices": pipeline.num_vertices, "components": pipeline.num_components, "skipped": skipped}
-
-    built = run.stage("models", build)
+    built = run.stage("models", lambda: _partial_models(run, sfm, sub, reference, ref_lm, mdir))
     run.log(f"models: {built['scans']} training scans corresponded (coverage {built['coverage']:.1%}, error "
             f"{built['correspondence_error_mm']:.2f} mm, {built['correspond_seconds']:.1f} s/scan); "
             f"{built['model_vertices']} vertices, {built['components']} components")
@@ -246,52 +204,10 @@ def _partial(run: Run, progress: bool) -> dict:
     keep = torch.tensor(built["keep"])
     remap = torch.full((reference.num_vertices,), -1, dtype=torch.int64)
     remap[keep] = torch.arange(keep.numel())
-    lm_ids = remap[lm_ref_ids]
+    lm_ids = remap[sfm.control_vertex_ids()]            # subdivision keeps the original vertices first
 
     def one(cut: str) -> dict:
-        rows = []
-        for i in range(c.faces):
-            face = sub(sfm.sample(1, seed=seed + 5000 + i)[0])
-            frontal = cut == "frontal"
-            for attempt in range(10):                   # a landmark in a scanner hole: scan again
-                try:
-                    case = make_case(face, sub.faces, sfm.control_landmarks(face),
-                                     c.frontal_resolution if frontal else c.test_resolution,
-                                     seed=30_000 + seed + i + 1000 * attempt,
-                                     view="frontal" if frontal else "cylindrical")
-                    break
-                except TorchmorphError as e:
-                    run.log(f"held-out face {i} ({cut}): scan rejected ({e}); scanning again")
-            else:
-                raise TorchmorphError(f"held-out face {i}: no usable scan in 10 attempts")
-            T = case.transform.to(torch.float64)
-            part, ids, info = cut_scan(case.scan, T.inverse().apply(case.true_points), "complete" if frontal else cut,
-                                       seed=seed + i)
-            truth = T.apply(face.double()[keep][None])[0]
-            observed = observed_vertices(truth, Mesh(torch.nan_to_num(case.true_points[ids]), part.faces), case.spacing)
-            obs_ids = torch.nonzero(observed).reshape(-1)
-            # landmarks picked where the scan still is (those of a cut-away part are unknown)
-            lm = case.landmarks.points
-            lm_ok = (lm_ids >= 0) & observed_vertices(lm.double(), part, 2 * case.spacing)
-            row = {"scan_vertices": part.num_vertices, "missing_fraction": info["missing_fraction"],
-                   "observed_model_vertices": float(observed.float().mean())}
-            truth_surface = SurfaceIndex(truth, models["pipeline"].faces)   # both models share the topology
-            for name, model in models.items():
-                t = time.perf_counter()
-                noise = c.pipeline_noise_std if name == "pipeline" else c.noise_std
-                r = fit_scan(model, part, lm[lm_ok], lm_ids[lm_ok], noise_std=noise, max_iter=c.max_iter,
-                             seed=seed + i)
-                row[f"{name}_seconds"] = time.perf_counter() - t
-                row[f"{name}_iterations"] = len(r.history)
-                for k, v in split_errors(r.reconstruction, truth, observed, T, truth_surface).items():
-                    row[f"{name}_fit_{k}"] = v
-                for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], noise)),
-                                ("surface_oracle", surface_oracle_posterior(model, obs_ids, truth, noise)),
-                                ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
-                    for k, v in split_errors(x, truth, observed, T, truth_surface).items():
-                        row[f"{name}_{base}_{k}"] = v
-            rows.append(row)
-        return {"rows": rows}
+        return {"rows": [_partial_face(run, sfm, sub, cut, i, models, keep, lm_ids) for i in range(c.faces)]}
 
     results = {}
     for cut in c.cuts:
@@ -311,6 +227,99 @@ def _partial(run: Run, progress: bool) -> dict:
                 f"{j['complete_fit_landmark_mean']:.2f} | {j['mean_shape_landmark_mean']:.2f} mm; "
                 f"{j['seconds']:.1f} s/fit")
     return {"cuts": results, "models": built}
+
+
+def _partial_models(run: Run, sfm, sub, reference: Mesh, ref_lm, mdir: Path) -> dict:
+    """The partial experiment's two models, saved in ``mdir``: from the training scans' refined
+    correspondences (the pipeline) and from their true correspondences."""
+    from .correspond import RefineConfig, correspond, prepare_reference
+    from .evaluate.correspondence import make_case
+    from .io import save_model
+    from .model import fit_pca
+    from .workflow import model_from_correspondences
+
+    c, seed = run.cfg.partial, run.cfg.seed
+    refine = RefineConfig(seed=seed)
+    prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, refine)
+    pts, masks, truths, errs, secs, skipped = [], [], [], [], [], {}
+    for j in range(c.train_scans):
+        face = sub(sfm.sample(1, seed=seed + 1000 + j)[0])
+        # one scanner, one unit: training scans differ by a rigid motion only
+        try:
+            case = make_case(face, sub.faces, sfm.control_landmarks(face), c.train_resolution,
+                             seed=20_000 + seed + j, scale=(1.0, 1.0))
+        except TorchmorphError as e:                                # as build_model: report, skip
+            run.log(f"training scan {j} skipped: {e}")
+            skipped[j] = str(e)
+            continue
+        t = time.perf_counter()
+        corr = correspond(reference, ref_lm, case.scan, case.landmarks, refine=refine, prepared=prepared)
+        secs.append(time.perf_counter() - t)
+        truth = case.transform.to(torch.float64).apply(face.double()[None])[0]
+        errs.append(float((corr.points.double() - truth).norm(dim=-1)[corr.valid].mean()))
+        pts.append(corr.points)
+        masks.append(corr.valid)
+        truths.append(face)
+    pipeline, keep, _ = model_from_correspondences(reference, torch.stack(pts).float(), torch.stack(masks),
+                                                   c.components)
+    truth_model = fit_pca(torch.stack(truths)[:, keep], pipeline.faces, n_components=c.components, align="gpa")
+    mdir.mkdir(exist_ok=True)
+    save_model(mdir / "pipeline.pt", pipeline)
+    save_model(mdir / "ground_truth.pt", truth_model)
+    return {"keep": torch.nonzero(keep).reshape(-1).tolist(), "scans": len(pts),
+            "coverage": float(torch.stack(masks).float().mean()),
+            "correspondence_error_mm": float(np.mean(errs)), "correspond_seconds": float(np.mean(secs)),
+            "model_vertices": pipeline.num_vertices, "components": pipeline.num_components, "skipped": skipped}
+
+
+def _partial_face(run: Run, sfm, sub, cut: str, i: int, models: dict, keep, lm_ids) -> dict:
+    """Held-out face ``i`` scanned, cut (``cut``) and reconstructed by each model; its errors next
+    to the oracle, surface-oracle and mean-shape baselines (one row of the experiment's table)."""
+    from .evaluate.correspondence import make_case
+    from .evaluate.reconstruction import (cut_scan, observed_vertices, oracle_posterior, posed_mean, split_errors,
+                                         surface_oracle_posterior)
+    from .fit import fit_scan
+    from .ops import SurfaceIndex
+
+    c, seed = run.cfg.partial, run.cfg.seed
+    face = sub(sfm.sample(1, seed=seed + 5000 + i)[0])
+    frontal = cut == "frontal"
+    for attempt in range(10):                   # a landmark in a scanner hole: scan again
+        try:
+            case = make_case(face, sub.faces, sfm.control_landmarks(face),
+                             c.frontal_resolution if frontal else c.test_resolution,
+                             seed=30_000 + seed + i + 1000 * attempt, view="frontal" if frontal else "cylindrical")
+            break
+        except TorchmorphError as e:
+            run.log(f"held-out face {i} ({cut}): scan rejected ({e}); scanning again")
+    else:
+        raise TorchmorphError(f"held-out face {i}: no usable scan in 10 attempts")
+    T = case.transform.to(torch.float64)
+    part, ids, info = cut_scan(case.scan, T.inverse().apply(case.true_points), "complete" if frontal else cut,
+                               seed=seed + i)
+    truth = T.apply(face.double()[keep][None])[0]
+    observed = observed_vertices(truth, Mesh(torch.nan_to_num(case.true_points[ids]), part.faces), case.spacing)
+    obs_ids = torch.nonzero(observed).reshape(-1)
+    # landmarks picked where the scan still is (those of a cut-away part are unknown)
+    lm = case.landmarks.points
+    lm_ok = (lm_ids >= 0) & observed_vertices(lm.double(), part, 2 * case.spacing)
+    row = {"scan_vertices": part.num_vertices, "missing_fraction": info["missing_fraction"],
+           "observed_model_vertices": float(observed.float().mean())}
+    truth_surface = SurfaceIndex(truth, models["pipeline"].faces)   # both models share the topology
+    for name, model in models.items():
+        t = time.perf_counter()
+        noise = c.pipeline_noise_std if name == "pipeline" else c.noise_std
+        r = fit_scan(model, part, lm[lm_ok], lm_ids[lm_ok], noise_std=noise, max_iter=c.max_iter, seed=seed + i)
+        row[f"{name}_seconds"] = time.perf_counter() - t
+        row[f"{name}_iterations"] = len(r.history)
+        for k, v in split_errors(r.reconstruction, truth, observed, T, truth_surface).items():
+            row[f"{name}_fit_{k}"] = v
+        for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], noise)),
+                        ("surface_oracle", surface_oracle_posterior(model, obs_ids, truth, noise)),
+                        ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
+            for k, v in split_errors(x, truth, observed, T, truth_surface).items():
+                row[f"{name}_{base}_{k}"] = v
+    return row
 
 
 def _partial_table(results: dict) -> str:

@@ -2,18 +2,19 @@
 
 Three exact searches (:class:`SurfaceIndex`'s ``backend``):
 
-* ``"rings"`` (the CPU default for few queries on a big mesh): the triangles around the scan vertices near each query. Any
-  point of a triangle lies within ``e / sqrt(3)`` of one of its corners (``e``: its longest
-  edge; the bound is the equilateral triangle's centre), so a triangle whose closest point is at
-  ``d`` has a corner within ``d + e / sqrt(3)`` of the query. Triangles with edges up to
-  ``LONG_EDGE_FACTOR`` times the median are found through their corners (a k-d tree over the
-  vertices; a query is certified when its ``k``-th nearest vertex lies beyond that radius,
-  else ``k`` grows); the few longer ones (spikes, hole bridges) get their own libigl AABB tree.
+* ``"rings"`` (the CPU default for few queries near a big mesh): the triangles around the
+  mesh vertices near each query. Any point of a triangle lies within ``e / sqrt(3)`` of one of
+  its corners (``e``: its longest edge; the bound is the equilateral triangle's centre), so a
+  triangle whose closest point is at ``d`` has a corner within ``d + e / sqrt(3)`` of the
+  query. Triangles with edges up to ``LONG_EDGE_FACTOR`` times the median are found through
+  their corners (a k-d tree over the vertices; a query is certified when its ``k``-th nearest
+  vertex lies beyond that radius, else ``k`` grows); the few longer ones (spikes, hole
+  bridges) get their own libigl AABB tree.
 * ``"aabb"``: libigl's AABB tree over all triangles.
 * ``"sites"`` (the CUDA default; any device), below.
 
-In the sites search, every triangle is represented by search sites (its centroid; triangles much larger than the
-median also by the centroids of an ``n x n`` split) such that each of its points lies within
+In the sites search, every triangle is represented by search sites (its centroid; triangles
+much larger than the median also by the centroids of an ``n x n`` split) such that each of its points lies within
 ``R`` of one of its sites. Candidates are the triangles owning the ``k`` nearest sites; a query
 is certified exact when its best distance ``d`` satisfies ``d <= d_k - R`` (``d_k``: distance
 to the ``k``-th nearest site), since no other triangle can then come closer. Uncertified
@@ -207,11 +208,12 @@ class SurfaceIndex:
         candidates: nearest-centroid triangles tried before the exact fallback (``"sites"``).
         backend: ``"rings"`` (nearby vertices' triangles, plus an AABB tree of the few long
             ones: exact, CPU; its work per query grows with the query's distance from the
-            mesh, measured in edge lengths: for queries near the surface), ``"aabb"`` (libigl's AABB tree over all triangles: exact, CPU),
-            ``"sites"`` (the torch search below, on any device) or ``"auto"`` (sites on CUDA; on
-            CPU, rings for a first query of few points near a big mesh, else AABB: see
-            :data:`RINGS_FACES_PER_QUERY`, :data:`RINGS_MAX_DISTANCE`). On the CPU backends ``exact`` and ``max_distance`` of :meth:`query`
-            change nothing but the work done. Measured on 39,665 queries near a 1.15M-triangle
+            mesh, measured in edge lengths: for queries near the surface), ``"aabb"``
+            (libigl's AABB tree over all triangles: exact, CPU), ``"sites"`` (the torch search
+            below, on any device) or ``"auto"`` (sites on CUDA; on CPU, rings for a first query
+            of few points near a big mesh, else AABB: see :data:`RINGS_FACES_PER_QUERY`,
+            :data:`RINGS_MAX_DISTANCE`). On the CPU backends ``exact`` and ``max_distance`` of
+            :meth:`query` change nothing but the work done. Measured on 39,665 queries near a 1.15M-triangle
             scan (a refined correspondence's final match): rings build 0.27 s + query 0.9 s,
             AABB build 1.5 s + query 0.15 s.
         boundary: optional precomputed ``boundary_edges(faces, V)`` of this topology.
@@ -387,9 +389,7 @@ class SurfaceIndex:
         F = self.faces.shape[0]
         if F < RINGS_FACES_PER_QUERY * qn.shape[0]:
             return "aabb"
-        t = self.tri[:: max(1, F // 100_000)]
-        limit = LONG_EDGE_FACTOR * float(torch.stack([(t[:, 0] - t[:, 1]).norm(dim=-1), (t[:, 1] - t[:, 2]).norm(dim=-1),
-                                                      (t[:, 2] - t[:, 0]).norm(dim=-1)], -1).amax(-1).median())
+        limit = LONG_EDGE_FACTOR * float(_longest_edges(self.tri[:: max(1, F // 100_000)]).median())
         used = torch.zeros(self.vertices.shape[0], dtype=torch.bool, device=self.faces.device)
         used[self.faces.reshape(-1)] = True
         probe = ((self.vertices.detach()[used][::4] - self.center) / self.scale).cpu().double().numpy()
@@ -420,6 +420,12 @@ class SurfaceIndex:
         return cand[sel], bary[sel]
 
 
+def _longest_edges(tri: Tensor) -> Tensor:
+    """Longest edge ``(F,)`` of each triangle ``(F, 3, 3)``."""
+    return torch.stack([(tri[:, 0] - tri[:, 1]).norm(dim=-1), (tri[:, 1] - tri[:, 2]).norm(dim=-1),
+                        (tri[:, 2] - tri[:, 0]).norm(dim=-1)], -1).amax(-1)
+
+
 class _RingSearch:
     """The ``"rings"`` search of one :class:`SurfaceIndex`, in its unit-size coordinates (see the
     module's docstring): triangles with edges up to ``LONG_EDGE_FACTOR`` times the median, found
@@ -436,8 +442,7 @@ class _RingSearch:
 
         tri, faces = index.tri, index.faces
         self.tri, self.faces = tri, faces
-        edge = torch.stack([(tri[:, 0] - tri[:, 1]).norm(dim=-1), (tri[:, 1] - tri[:, 2]).norm(dim=-1),
-                            (tri[:, 2] - tri[:, 0]).norm(dim=-1)], -1).amax(-1)
+        edge = _longest_edges(tri)
         self.limit = LONG_EDGE_FACTOR * float(edge.median())
         self.short = edge <= self.limit
         self.radius = COVER_RATIO * self.limit  # a short triangle's points are this close to a corner

@@ -29,12 +29,26 @@ def test_mesh_round_trip_keeps_order(tmp_path, gen, ext, binary):
     assert torch.equal(back.faces, m.faces)
 
 
-def test_stl_round_trip_keeps_triangles(tmp_path, gen):
+@pytest.mark.parametrize("collide", [False, True])
+def test_stl_is_read_as_a_connected_mesh(tmp_path, gen, monkeypatch, collide):
+    """STL stores every triangle's corners apart; they are merged back, in order of first
+    appearance, so the sphere is closed again (no boundary edge, each corner shared by its
+    faces). ``collide``: every coordinate hashed alike, so the exact fallback does the grouping."""
+    import torchmorph.io.meshes as meshes
+    from torchmorph.ops import boundary_edges
+
+    if collide:
+        monkeypatch.setattr(meshes, "_mix64", lambda x: np.zeros_like(x))
     m = _mesh(gen)
     save_mesh(tmp_path / "m.stl", m)
     back = load_mesh(tmp_path / "m.stl", dtype=torch.float64)
-    # STL stores each triangle's corners; the triangles themselves survive
-    assert torch.allclose(back.vertices[back.faces], m.vertices[m.faces], atol=1e-6)
+    assert back.num_vertices == m.num_vertices and back.num_faces == m.num_faces
+    assert torch.allclose(back.vertices[back.faces], m.vertices[m.faces], atol=1e-6)   # the same triangles
+    assert not bool(boundary_edges(back.faces, back.num_vertices)[0].any())
+    seen = {}
+    for i in back.faces.reshape(-1).tolist():                                           # order of first appearance
+        seen.setdefault(i, len(seen))
+    assert list(seen) == list(range(back.num_vertices))
 
 
 def test_trimesh_conversion(gen):

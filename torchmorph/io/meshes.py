@@ -93,7 +93,8 @@ def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
 
 
 def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
-    """Read a triangle mesh, keeping the file's vertex order.
+    """Read a triangle mesh, keeping the file's vertex order (an STL, which stores every
+    triangle's corners apart, has its coincident corners merged: :func:`merge_coincident_vertices`).
 
     Args:
         path: ``.obj``, ``.ply``, ``.stl`` or ``.off`` file.
@@ -128,10 +129,52 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
     if vertices.size == 0:
         raise FileFormatError(path, "mesh has no vertices")
+    if ext == ".stl":           # a triangle soup: each face's corners stored apart
+        vertices, faces = merge_coincident_vertices(vertices, faces.reshape(-1, 3))
     try:
         return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
     except TorchmorphError as e:
         raise FileFormatError(path, str(e)) from e
+
+
+def _mix64(x: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser (a bijection of uint64 that spreads every input bit)."""
+    with np.errstate(over="ignore"):
+        z = x + np.uint64(0x9E3779B97F4A7C15)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+def merge_coincident_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple:
+    """Vertices with bit-identical coordinates merged into one, in order of first appearance,
+    and ``faces`` renumbered: a triangle soup (STL) becomes a connected mesh, whose shared
+    edges and vertex normals correspondence and cleaning rely on.
+
+    Rows are grouped by a 64-bit hash of their coordinates' bits, sorted; the grouping is then
+    verified exactly (a hash collision falls back to grouping the raw bytes). 3.45M corners of
+    a 1.15M-face scan: about 0.6 s.
+    """
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    if v.shape[0] == 0:
+        return v, faces
+    bits = v.view(np.uint64)
+    key = _mix64(_mix64(_mix64(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+    sk, order = torch.sort(torch.from_numpy(key.view(np.int64)), stable=True)
+    start = torch.ones(sk.shape[0], dtype=torch.bool)
+    start[1:] = sk[1:] != sk[:-1]
+    inv = torch.empty_like(order)
+    inv[order] = torch.cumsum(start.to(torch.int64), 0) - 1           # group of each row
+    first = order[start]                                               # its first row (stable sort)
+    tv = torch.from_numpy(v)
+    if not bool((tv[first[inv]] == tv).all()):                         # a hash collision (or NaN)
+        _, first_np, inv_np = np.unique(v.view(np.dtype((np.void, 24))).reshape(-1), return_index=True,
+                                        return_inverse=True)
+        first, inv = torch.from_numpy(first_np), torch.from_numpy(inv_np.reshape(-1))
+    by_appearance = torch.argsort(first)
+    rank = torch.empty_like(by_appearance)
+    rank[by_appearance] = torch.arange(by_appearance.shape[0])
+    return v[first[by_appearance].numpy()], rank[inv].numpy()[faces]
 
 
 def save_mesh(path, mesh: Mesh, *, binary: bool = True, vertex_colors=None) -> None:

@@ -205,3 +205,31 @@ def test_landmark_closest_points_search_only_nearby_faces_exactly(dirty_scan, ge
     got = closest_point_on_mesh(q[far:far + 1], stray.vertices.double(), stray.faces)
     assert float(full.distances[far]) > 5.0
     assert torch.allclose(got.distances, full.distances[far:far + 1], atol=1e-5)
+
+
+def test_a_patch_wound_the_other_way_is_rewound():
+    """A band of faces wound the other way round (normals inward there, as merged views can
+    leave) comes back coherently wound: no edge is run the same way by both its faces, and the
+    vertex normals agree with the intact scan's again. A coherent scan's faces are left alone."""
+    from torchmorph.clean._meshlab import winding_conflicts
+    from torchmorph.structures import compute_vertex_normals
+
+    pop = procedural_faces(1, seed=3)
+    scan = simulate_scan(pop.mesh(0), n_angles=160, n_heights=160, seed=2).mesh
+    steps = dict(spike_threshold=None, min_component_faces=None, min_component_diameter=None)
+    intact = clean_mesh(scan, **steps).mesh
+    assert winding_conflicts(intact.faces.numpy()) == 0
+    f = intact.faces.clone()
+    x = intact.vertices[f].mean(1)[:, 0]
+    band = x < float(x.min() + 0.3 * (x.max() - x.min()))
+    f[band] = f[band][:, [0, 2, 1]]
+    assert winding_conflicts(f.numpy()) > 50
+    rewound = clean_mesh(Mesh(intact.vertices, f), **steps).mesh
+    assert winding_conflicts(rewound.faces.numpy()) == 0 and rewound.num_faces == intact.num_faces
+    n0 = compute_vertex_normals(intact.vertices, intact.faces)
+    n1 = compute_vertex_normals(rewound.vertices, rewound.faces)
+    agree = (n0 * n1).sum(-1)
+    agree = agree * agree.median().sign()              # the whole piece may have come back reversed
+    assert float((agree > 0.99).float().mean()) > 0.99
+    again = clean_mesh(intact, **steps).mesh
+    assert torch.equal(again.faces, intact.faces)

@@ -155,6 +155,7 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
                remove_duplicate_faces: bool = True,
                remove_zero_area_faces: bool = True,
                repair_non_manifold: bool = True,
+               reorient: bool = True,
                crop_center: Union[None, str, int, Sequence[float], Tensor] = None,
                crop_radius: Optional[float] = None,
                crop_planes: Sequence[Plane] = (),
@@ -175,7 +176,9 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
     1. ``merge_tolerance``: merge vertices closer than this fraction of the bounding-box
        diagonal (default 1e-6: exact duplicates).
     2. ``remove_duplicate_faces``, ``remove_zero_area_faces``, ``repair_non_manifold`` (faces on
-       non-manifold edges removed, non-manifold vertices split), then unreferenced vertices.
+       non-manifold edges removed, non-manifold vertices split), ``reorient`` (every face of a
+       connected piece wound the same way round: a patch wound the other way, as merged views
+       can leave, would turn its normals inward), then unreferenced vertices.
     3. Cropping (ears, hair, neck): keep vertices within ``crop_radius`` (mesh units) of
        ``crop_center`` (a point, or a landmark name/index, e.g. the nose tip), and on the kept
        side of every plane ``(point, normal)`` in ``crop_planes`` (``(x - point) . normal >= 0``).
@@ -227,6 +230,8 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
         ops.append(ml.remove_zero_area_faces)
     if repair_non_manifold:
         ops.append(ml.repair_non_manifold)
+    if reorient:
+        ops.append(ml.reorient_coherently)
     ops.append(ml.remove_unreferenced_vertices)
     st.run("merge_and_repair", lambda: st.meshlab(*ops))
 

@@ -211,8 +211,7 @@ def test_a_patch_wound_the_other_way_is_rewound():
     """A band of faces wound the other way round (normals inward there, as merged views can
     leave) comes back coherently wound: no edge is run the same way by both its faces, and the
     vertex normals agree with the intact scan's again. A coherent scan's faces are left alone."""
-    from torchmorph.clean._meshlab import winding_conflicts
-    from torchmorph.structures import compute_vertex_normals
+    from torchmorph.structures import compute_vertex_normals, winding_conflicts
 
     pop = procedural_faces(1, seed=3)
     scan = simulate_scan(pop.mesh(0), n_angles=160, n_heights=160, seed=2).mesh

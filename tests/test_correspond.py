@@ -481,3 +481,19 @@ def test_named_landmarks_are_matched_by_name(face):
     assert torch.equal(a.valid, b.valid) and torch.allclose(a.points[a.valid], b.points[b.valid], atol=1e-9)
     with pytest.raises(LandmarkError, match=repr(slm.names[0])):
         correspond(ref, lm, scan, slm.select(list(slm.names[1:])))
+
+
+def test_a_reference_wound_incoherently_is_warned_about(face):
+    import warnings
+
+    from torchmorph.correspond import prepare_reference
+    from torchmorph.errors import DegenerateWarning
+
+    ref, lm = face.mesh(0), face.landmarks(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                        # a coherent reference: no warning
+        prepare_reference(ref.vertices, ref.faces, lm.points, RefineConfig())
+    f = ref.faces.clone()
+    f[: len(f) // 3] = f[: len(f) // 3][:, [0, 2, 1]]
+    with pytest.warns(DegenerateWarning, match="not wound coherently"):
+        prepare_reference(ref.vertices, f, lm.points, RefineConfig())

@@ -77,21 +77,12 @@ def reorient_coherently(ms) -> bool:
     """Wind every face of each connected piece the same way round (needs a manifold mesh),
     where some edge is traversed the same way by both its faces; returns whether it did. (The
     filter costs 1.5 s on a 1.2M-face scan; the check, 0.3 s.)"""
+    from ..structures import winding_conflicts
+
     if not winding_conflicts(np.asarray(ms.current_mesh().face_matrix(), dtype=np.int64)):
         return False
     _filter(ms, "meshing_re_orient_faces_coherently", "re_orient_all_faces_coherentely")()
     return True
-
-
-def winding_conflicts(faces: np.ndarray) -> int:
-    """Directed edges ``(a, b)`` that two faces of ``faces (F, 3)`` share: their faces are wound
-    the opposite way round to each other (on a coherently wound mesh a shared edge runs
-    ``a -> b`` in one face and ``b -> a`` in the other)."""
-    if faces.size == 0:
-        return 0
-    key = faces.reshape(-1) * (int(faces.max()) + 1) + np.roll(faces, -1, axis=1).reshape(-1)
-    key.sort()
-    return int((key[1:] == key[:-1]).sum())
 
 
 def close_holes(ms, max_hole_edges: int) -> None:

@@ -19,6 +19,7 @@ Symmetric pairs keep the deformation from collapsing onto part of the scan.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -26,9 +27,9 @@ import torch
 from torch import Tensor
 
 from ..align import ThinPlateSpline, fit_tps_smoothing, smoothing_objective
-from ..errors import MeshError
+from ..errors import DegenerateWarning, MeshError
 from ..ops import PointIndex, SurfaceIndex, boundary_edges, nearest_neighbors
-from ..structures import compute_face_normals, compute_vertex_normals, orientation_sign
+from ..structures import compute_face_normals, compute_vertex_normals, orientation_sign, winding_conflicts
 
 
 #: The forward pairing indexes at most this many scan vertices per reference vertex.
@@ -143,7 +144,17 @@ class PreparedReference:
 
 
 def prepare_reference(vertices: Tensor, faces: Tensor, landmarks: Tensor, config: RefineConfig) -> PreparedReference:
-    """Normals, size, TPS nodes, forward samples and boundary vertices of the reference, computed once."""
+    """Normals, size, TPS nodes, forward samples and boundary vertices of the reference, computed once.
+
+    Warns (:class:`~torchmorph.errors.DegenerateWarning`) when the reference's faces are not
+    coherently wound: its normals flip across those edges, and the refinement pairs by normals
+    (:func:`~torchmorph.clean.clean_mesh` rewinds them).
+    """
+    conflicts = winding_conflicts(faces)
+    if conflicts:
+        warnings.warn(f"the reference's faces are not wound coherently ({conflicts} edges run the same way by both "
+                      f"their faces): its normals flip there, and the refinement pairs by normals; clean it first "
+                      f"(clean_mesh rewinds them)", DegenerateWarning, stacklevel=2)
     size = float((vertices.max(0).values - vertices.min(0).values).norm())
     g = torch.Generator().manual_seed(config.seed)
     nodes = farthest_point_sampling(vertices.detach(), config.num_nodes)

@@ -25,10 +25,10 @@ def _extension(path: Path, allowed) -> str:
 
 #: Peak bytes of loading, per vertex + face of a header's counts (PLY, OFF) or per byte of the
 #: file (OBJ, STL): the peak resident memory above the level before loading a 580k-vertex,
-#: 1.15M-face mesh (re-measured: PLY 138, OFF 510 per element; OBJ 6.8, STL 10.0 per byte),
-#: with about a quarter more as margin.
+#: 1.15M-face mesh (re-measured, maximum resident set: PLY 138, OFF 510 per element; OBJ 6.9,
+#: STL 13.0 per byte, its corners merged), with about a quarter more as margin.
 LOAD_BYTES_PER_ELEMENT = {".ply": 180, ".off": 640}
-LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 12.5}
+LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 16.5}
 
 
 def available_memory() -> int:
@@ -130,6 +130,7 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     if vertices.size == 0:
         raise FileFormatError(path, "mesh has no vertices")
     if ext == ".stl":           # a triangle soup: each face's corners stored apart
+        del loaded
         vertices, faces = merge_coincident_vertices(vertices, faces.reshape(-1, 3))
     try:
         return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
@@ -166,8 +167,8 @@ def merge_coincident_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple:
     inv = torch.empty_like(order)
     inv[order] = torch.cumsum(start.to(torch.int64), 0) - 1           # group of each row
     first = order[start]                                               # its first row (stable sort)
-    tv = torch.from_numpy(v)
-    if not bool((tv[first[inv]] == tv).all()):                         # a hash collision (or NaN)
+    tv, rep = torch.from_numpy(v), first[inv]
+    if not all(bool((tv[:, c][rep] == tv[:, c]).all()) for c in range(3)):   # a hash collision (or NaN)
         _, first_np, inv_np = np.unique(v.view(np.dtype((np.void, 24))).reshape(-1), return_index=True,
                                         return_inverse=True)
         first, inv = torch.from_numpy(first_np), torch.from_numpy(inv_np.reshape(-1))

@@ -102,11 +102,13 @@ def fingerprint(*parts) -> str:
     return h.hexdigest()[:20]
 
 
-def input_stamp(files, options: dict) -> str:
+def input_stamp(files, options: dict, digests: Optional[dict] = None) -> str:
     """Fingerprint of what a batch item's output is made from: its input files (path and a
     sha1 of the content; None for an absent one) and the options. An item is done only under
     the same stamp, so a rerun with other options or a changed file redoes it (a file touched
-    or copied but unchanged does not; hashing a 600k-vertex PLY takes about 0.03 s)."""
+    or copied but unchanged does not; hashing a 600k-vertex PLY takes about 0.03 s).
+    ``digests``: optional dict (path -> sha1) that one command run shares, so that it hashes
+    each file once (the reference is in every scan's stamp)."""
     import hashlib
 
     rec = []
@@ -114,15 +116,17 @@ def input_stamp(files, options: dict) -> str:
         if f is None:
             rec.append(None)
             continue
-        path = Path(f)
-        digest = None
-        if path.is_file():
+        path = Path(f).resolve()
+        digest = None if digests is None else digests.get(str(path))
+        if digest is None and path.is_file():
             h = hashlib.sha1()
             with open(path, "rb") as fh:
                 for block in iter(lambda: fh.read(1 << 20), b""):
                     h.update(block)
             digest = h.hexdigest()
-        rec.append([str(path.resolve()), digest])
+            if digests is not None:
+                digests[str(path)] = digest
+        rec.append([str(path), digest])
     return fingerprint(rec, options)
 
 

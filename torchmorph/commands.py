@@ -60,8 +60,10 @@ def _clean(args) -> int:
     def report_path(p: Path) -> Path:
         return out / f"{p.stem}.report.json"
 
+    digests: dict = {}                      # file -> sha1, hashed once in this run
+
     def stamp(p: Path) -> str:
-        return input_stamp([p, find_landmark_file(p, lm_dir)], steps)
+        return input_stamp([p, find_landmark_file(p, lm_dir)], steps, digests)
 
     def work(p: Path):
         mesh = load_mesh(p)
@@ -142,8 +144,10 @@ def _correspond(args) -> int:
     options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
                    regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
 
+    digests: dict = {}                      # file -> sha1, hashed once in this run
+
     def stamp(p: Path) -> str:
-        return input_stamp([p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file], options)
+        return input_stamp([p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file], options, digests)
 
     def done(p: Path) -> bool:
         return recorded_done(summary["scans"], p.stem, out / f"{p.stem}.npz", stamp(p))
@@ -241,8 +245,10 @@ def _fit(args) -> int:
     options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
                    outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks)
 
+    digests: dict = {}                      # file -> sha1, hashed once in this run
+
     def stamp(p: Path) -> str:
-        return input_stamp([p, find_landmark_file(p, lm_dir), args.model], options)
+        return input_stamp([p, find_landmark_file(p, lm_dir), args.model], options, digests)
 
     def done(p: Path) -> bool:
         return recorded_done(summary["scans"], p.stem, out / f"{p.stem}.npz", stamp(p))

@@ -497,3 +497,19 @@ def test_a_reference_wound_incoherently_is_warned_about(face):
     f[: len(f) // 3] = f[: len(f) // 3][:, [0, 2, 1]]
     with pytest.warns(DegenerateWarning, match="not wound coherently"):
         prepare_reference(ref.vertices, f, lm.points, RefineConfig())
+
+
+def test_a_triangle_soup_is_warned_about(face):
+    """A scan whose triangles share no vertex (as an STL written per face and read without
+    merging) has every edge on its border: correspond says so instead of silently losing matches."""
+    import warnings
+
+    from torchmorph.errors import DegenerateWarning
+
+    ref, lm, scan, slm = face.mesh(0), face.landmarks(0), face.mesh(1), face.landmarks(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                        # connected meshes: no warning
+        correspond(ref, lm, scan, slm)
+    soup = Mesh(scan.vertices[scan.faces].reshape(-1, 3), torch.arange(3 * scan.num_faces).reshape(-1, 3))
+    with pytest.warns(DegenerateWarning, match="triangle soup"):
+        correspond(ref, lm, soup, slm)

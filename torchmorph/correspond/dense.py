@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from typing import Optional, Sequence, Union
 
@@ -28,7 +29,7 @@ from torch import Tensor
 
 from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
-from ..errors import LandmarkError, MeshError, ShapeError
+from ..errors import DegenerateWarning, LandmarkError, MeshError, ShapeError
 from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, boundary_vertex_flags, nearest_neighbors
 from ..structures import Landmarks, Mesh, compute_vertex_normals, orientation_sign
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
@@ -91,6 +92,18 @@ def _check_inputs(reference: Mesh, ref_lm: Tensor, scan: Mesh, scan_lm: Tensor) 
         raise MeshError("the reference has no faces")
     _check_on_mesh(reference, ref_lm, "reference landmarks")
     _check_on_mesh(scan, scan_lm, "scan landmarks")
+    for mesh, name in ((reference, "reference"), (scan, "scan")):
+        if mesh.num_vertices > SOUP_VERTICES_PER_FACE * mesh.num_faces:
+            warnings.warn(f"the {name} has {mesh.num_vertices / mesh.num_faces:.2g} vertices per face (a connected "
+                          f"surface has about 0.5): its triangles barely share vertices (a triangle soup, or "
+                          f"duplicated or unreferenced vertices), so every edge looks like a border and the "
+                          f"normals are the faces'; clean it first (clean_mesh merges duplicates)",
+                          DegenerateWarning, stacklevel=3)
+
+
+#: More vertices per face than this marks a mesh whose triangles share (almost) no vertices:
+#: a connected surface has about 0.5, a triangle soup 3.
+SOUP_VERTICES_PER_FACE = 1.5
 
 
 #: Landmarks farther than this fraction of their mesh's bounding-box diagonal from its nearest

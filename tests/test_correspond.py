@@ -202,6 +202,23 @@ def test_rings_search_equals_aabb_tree_and_brute_force(gen, monkeypatch, stages)
     assert choice == ["rings", "aabb", "aabb"]
 
 
+def test_closest_point_without_libigl(gen, monkeypatch):
+    """Without libigl, "auto" on CPU takes the rings search, its long triangles the sites search:
+    the same distances as libigl's tree."""
+    import torchmorph.ops.closest_point as cp
+
+    v, f = _wavy_sheet(gen)
+    q = torch.rand(400, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.2]) - 0.1
+    aabb = SurfaceIndex(v, f, backend="aabb").query(q)
+    monkeypatch.setattr(cp, "_IGL", None)
+    idx = SurfaceIndex(v, f)
+    r = idx.query(q)
+    assert idx.backend == "rings" and idx._rings.long.backend == "sites"
+    assert torch.allclose(r.distances, aabb.distances, atol=1e-12, rtol=0)
+    with pytest.raises(ValueError, match="libigl"):
+        SurfaceIndex(v, f, backend="aabb")
+
+
 def test_rings_search_finds_a_triangle_whose_corners_are_farther_than_other_vertices(monkeypatch):
     """The certificate at work: a query 0.01 above a grid triangle whose corners are farther
     from it than the 9 vertices of a small fan of triangles 0.2 above it. Searching only the

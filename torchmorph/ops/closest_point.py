@@ -14,8 +14,8 @@ Three exact searches (:class:`SurfaceIndex`'s ``backend``):
 * ``"sites"`` (the CUDA default; any device), below.
 
 In the sites search, every triangle is represented by search sites (its centroid; triangles
-much larger than the median also by the centroids of an ``n x n`` split) such that each of its points lies within
-``R`` of one of its sites. Candidates are the triangles owning the ``k`` nearest sites; a query
+much larger than the median also by the centroids of an ``n x n`` split) such that each of its
+points lies within ``R`` of one of its sites. Candidates are the triangles owning the ``k`` nearest sites; a query
 is certified exact when its best distance ``d`` satisfies ``d <= d_k - R`` (``d_k``: distance
 to the ``k``-th nearest site), since no other triangle can then come closer. Uncertified
 queries try larger ``k`` (:data:`CANDIDATE_STAGES`), then are resolved exactly against every
@@ -157,7 +157,7 @@ def boundary_edges(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
     if key.is_cuda:
         _, inv, counts = torch.unique(key, return_inverse=True, return_counts=True)
         edge_b = (counts[inv] == 1).reshape(F, 3)
-    else:       # numpy's radix sort: 0.15 s and 140 MB on a 1.15M-face scan (torch.unique: 0.23 s, 230 MB)
+    else:       # numpy's stable sort: 0.15 s and 140 MB on a 1.15M-face scan (torch.unique: 0.23 s, 230 MB)
         k = key.numpy()
         order = np.argsort(k, kind="stable")
         sk = k[order]
@@ -213,9 +213,9 @@ class SurfaceIndex:
             below, on any device) or ``"auto"`` (sites on CUDA; on CPU, rings for a first query
             of few points near a big mesh, else AABB: see :data:`RINGS_FACES_PER_QUERY`,
             :data:`RINGS_MAX_DISTANCE`). On the CPU backends ``exact`` and ``max_distance`` of
-            :meth:`query` change nothing but the work done. Measured on 39,665 queries near a 1.15M-triangle
-            scan (a refined correspondence's final match): rings build 0.27 s + query 0.9 s,
-            AABB build 1.5 s + query 0.15 s.
+            :meth:`query` change nothing but the work done. Measured on 39,665 queries near a
+            1.15M-triangle scan (a refined correspondence's final match): rings build 0.27 s +
+            query 0.9 s, AABB build 1.5 s + query 0.15 s (+ 0.25 s to free its tree).
         boundary: optional precomputed ``boundary_edges(faces, V)`` of this topology.
     """
 

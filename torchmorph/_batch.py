@@ -105,8 +105,9 @@ def fingerprint(*parts) -> str:
 def input_stamp(files, options: dict, digests: Optional[dict] = None) -> str:
     """Fingerprint of what a batch item's output is made from: its input files (path and a
     sha1 of the content; None for an absent one) and the options. An item is done only under
-    the same stamp, so a rerun with other options or a changed file redoes it (a file touched
-    or copied but unchanged does not; hashing a 600k-vertex PLY takes about 0.03 s).
+    the same stamp, so a rerun with other options or a changed file redoes it (a file rewritten
+    with the same content, touched or copied over itself, does not; a file moved elsewhere does,
+    its path being part of the stamp; hashing a 600k-vertex PLY takes about 0.03 s).
     ``digests``: optional dict (path -> sha1) that one command run shares, so that it hashes
     each file once (the reference is in every scan's stamp)."""
     import hashlib

@@ -221,7 +221,7 @@ def _fit(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, input_stamp, recorded_done, run_batch
+    from ._batch import find_landmark_file, input_stamp, recorded_done, require_landmark_file, run_batch
     from .fit import fit_scan
     from .io import atomic_write_text, load_landmarks, load_mesh, load_model, load_sfm_model, save_fit, save_mesh
     from .structures import Landmarks, Mesh
@@ -255,10 +255,11 @@ def _fit(args) -> int:
 
     def landmarks_of(p: Path, scan):
         """The scan's landmarks in the model's order, or None (pose by coarse alignment)."""
-        lm_file = find_landmark_file(p, lm_dir) if has_lm and not args.no_landmarks else None
+        if not has_lm or args.no_landmarks:
+            return None, None
+        # a folder given: the file must be there; else an absent file next to the scan means coarse alignment
+        lm_file = require_landmark_file(p, lm_dir) if lm_dir is not None else find_landmark_file(p)
         if lm_file is None:
-            if lm_dir is not None:
-                raise MissingFileError(lm_dir / f"{p.stem}.*", "landmark file of the scan")
             return None, None
         lm = load_landmarks(lm_file, mesh=scan)
         if ibug and not lm.names and len(lm) == 68:                  # an unnamed iBUG-68 file: rows 0-67

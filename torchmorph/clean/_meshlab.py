@@ -73,16 +73,14 @@ def repair_non_manifold(ms) -> None:
         vertdispratio=0)
 
 
-def reorient_coherently(ms) -> bool:
+def reorient_coherently(ms) -> None:
     """Wind every face of each connected piece the same way round (needs a manifold mesh),
-    where some edge is traversed the same way by both its faces; returns whether it did. (The
-    filter costs 1.5 s on a 1.2M-face scan; the check, 0.3 s.)"""
+    where some edge is traversed the same way by both its faces (the filter costs 1.5 s on a
+    1.2M-face scan; the check, 0.3 s)."""
     from ..structures import winding_conflicts
 
-    if not winding_conflicts(np.asarray(ms.current_mesh().face_matrix(), dtype=np.int64)):
-        return False
-    _filter(ms, "meshing_re_orient_faces_coherently", "re_orient_all_faces_coherentely")()
-    return True
+    if winding_conflicts(np.asarray(ms.current_mesh().face_matrix(), dtype=np.int64)):
+        _filter(ms, "meshing_re_orient_faces_coherently", "re_orient_all_faces_coherentely")()
 
 
 def close_holes(ms, max_hole_edges: int) -> None:

@@ -154,7 +154,7 @@ def merge_coincident_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple:
 
     Rows are grouped by a 64-bit hash of their coordinates' bits, sorted; the grouping is then
     verified exactly (a hash collision falls back to grouping the raw bytes). 3.45M corners of
-    a 1.15M-face scan: about 0.6 s.
+    a 1.15M-face scan: 0.7-0.9 s (trimesh's reading: 0.8-1.05 s).
     """
     v = np.ascontiguousarray(vertices, dtype=np.float64)
     if v.shape[0] == 0:

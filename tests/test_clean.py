@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -232,3 +233,15 @@ def test_a_patch_wound_the_other_way_is_rewound():
     assert float((agree > 0.99).float().mean()) > 0.99
     again = clean_mesh(intact, **steps).mesh
     assert torch.equal(again.faces, intact.faces)
+
+
+def test_winding_conflicts_counts_flipped_faces_not_repeated_ones():
+    """Two faces sharing an edge, wound alike: no conflict; the same face again (also rotated)
+    is a repeat, not a conflict; one of the two flipped: their shared edge conflicts."""
+    from torchmorph.structures import winding_conflicts
+
+    quad = np.array([[0, 1, 2], [0, 2, 3]])
+    assert winding_conflicts(quad) == 0
+    assert winding_conflicts(np.concatenate([quad, [[1, 2, 0]], [[0, 2, 3]]])) == 0
+    assert winding_conflicts(np.array([[0, 1, 2], [0, 3, 2]])) == 1
+    assert winding_conflicts(torch.tensor([[0, 1, 2], [0, 3, 2], [2, 0, 1]])) == 1

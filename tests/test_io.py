@@ -166,6 +166,19 @@ def test_landmark_selection(gen):
         Landmarks(torch.zeros(2, 3), ("a", "a"))
 
 
+def test_landmarks_matched_to_another_sets_names(gen):
+    """Named on both sides: reordered to the other set's names, extras dropped; a missing name
+    is an error starting with the context. Unnamed on either side: unchanged (by order)."""
+    lm = _landmarks(gen)
+    got = lm.matched_to(["eye_2", "eye_0"])
+    assert got.names == ("eye_2", "eye_0") and torch.equal(got.points, lm.points[[2, 0]])
+    assert lm.matched_to(lm.names) is lm and lm.matched_to(None) is lm
+    unnamed = Landmarks(lm.points)
+    assert unnamed.matched_to(["eye_2"]) is unnamed
+    with pytest.raises(LandmarkError, match=r"^scan\.json: no landmark named 'nose'"):
+        lm.matched_to(["eye_0", "nose"], "scan.json: ")
+
+
 def test_bad_landmark_files(tmp_path):
     (tmp_path / "cols.txt").write_text("1 2 3\n4 5\n")
     with pytest.raises(FileFormatError, match=r"cols.txt: line 2: .*2 column"):

@@ -156,12 +156,8 @@ def _correspond(args) -> int:
         scan = load_mesh(p)
         lm_file = require_landmark_file(p, lm_dir)
         lm = load_landmarks(lm_file, mesh=scan)
-        if ref_lm.names and lm.names:                              # matched by name, in the reference's order
-            try:
-                lm = lm.select(ref_lm.names)
-            except LandmarkError as e:
-                raise LandmarkError(f"{lm_file}: lacks the reference's landmarks: {e} (named landmarks are "
-                                    f"matched by name; unnamed ones by order)") from e
+        lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
+                                         f"matched by name; unnamed ones by order): ")
         t = time.perf_counter()
         c = correspond(ref, ref_lm, scan, lm, threshold=args.threshold, relative_threshold=args.relative_threshold,
                        kernel=args.kernel, regularization=args.regularization, target=args.target,
@@ -264,13 +260,9 @@ def _fit(args) -> int:
         lm = load_landmarks(lm_file, mesh=scan)
         if ibug and not lm.names and len(lm) == 68:                  # an unnamed iBUG-68 file: rows 0-67
             lm = Landmarks(lm.points, tuple(f"ibug_{r}" for r in range(68)))
-        try:
-            if model.landmark_names and lm.names:
-                lm = lm.select(model.landmark_names)                 # the model's order
-            elif len(lm) != model.landmark_ids.numel():
-                raise LandmarkError(f"{len(lm)} landmarks for the model's {model.landmark_ids.numel()}")
-        except LandmarkError as e:
-            raise LandmarkError(f"{lm_file}: {e}") from e
+        lm = lm.matched_to(model.landmark_names, f"{lm_file}: ")      # the model's order
+        if len(lm) != model.landmark_ids.numel():
+            raise LandmarkError(f"{lm_file}: {len(lm)} landmarks for the model's {model.landmark_ids.numel()}")
         return lm, lm_file
 
     def work(p: Path):

@@ -169,15 +169,29 @@ def orientation_sign(vertices: Tensor, faces: Tensor) -> float:
 def winding_conflicts(faces) -> int:
     """Directed edges ``(a, b)`` that two faces of ``faces (F, 3)`` (array or tensor) share:
     there the two faces wind opposite ways round (on a coherently wound mesh a shared edge runs
-    ``a -> b`` in one face and ``b -> a`` in the other), so their normals disagree. 0.3 s on
-    1.2M faces."""
+    ``a -> b`` in one face and ``b -> a`` in the other), so their normals disagree. A face that
+    appears twice (in the same cyclic order) is counted once. 0.3 s on 1.2M faces."""
     f = faces.detach().cpu().numpy() if isinstance(faces, Tensor) else np.asarray(faces)
     if f.size == 0:
         return 0
     f = f.astype(np.int64)
+    n = _directed_edge_repeats(f)
+    if n:                                   # only then pay for dropping repeated faces
+        n = _directed_edge_repeats(_unique_faces(f))
+    return n
+
+
+def _directed_edge_repeats(f: np.ndarray) -> int:
     key = f.reshape(-1) * (int(f.max()) + 1) + np.roll(f, -1, axis=1).reshape(-1)
     key.sort()
     return int((key[1:] == key[:-1]).sum())
+
+
+def _unique_faces(f: np.ndarray) -> np.ndarray:
+    """``f`` without repeats of a face in the same cyclic order (``(a, b, c)``, ``(b, c, a)``)."""
+    shift = f.argmin(axis=1)
+    rot = np.take_along_axis(f, (shift[:, None] + np.arange(3)) % 3, axis=1)
+    return np.unique(np.ascontiguousarray(rot), axis=0)
 
 
 @dataclass
@@ -250,6 +264,20 @@ class Landmarks:
         return Landmarks(self.points[it.to(self.points.device)],
                          None if self.names is None else tuple(self.names[i] for i in idx),
                          None if self.vertex_ids is None else self.vertex_ids[it])
+
+    def matched_to(self, names: Optional[Sequence[str]], context: str = "") -> "Landmarks":
+        """These landmarks in the order of ``names`` (another set's) when both sets are named:
+        matched by name, extra ones dropped. Unnamed on either side: unchanged (matched by order).
+
+        Raises:
+            LandmarkError: a name of ``names`` missing here; its message starts with ``context``.
+        """
+        if not names or not self.names or tuple(self.names) == tuple(names):
+            return self
+        try:
+            return self.select(names)
+        except LandmarkError as e:
+            raise LandmarkError(f"{context}{e}") from e
 
     def with_points(self, points: Tensor) -> "Landmarks":
         """Same names, new positions ``(L, 3)`` (vertex ids dropped)."""

@@ -174,13 +174,8 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         raise ValueError(f"target must be 'vertex' or 'surface', got {target!r}")
     if localize not in ("barycentric", "inverse_tps"):
         raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
-    if isinstance(reference_landmarks, Landmarks) and isinstance(scan_landmarks, Landmarks) \
-            and reference_landmarks.names and scan_landmarks.names \
-            and scan_landmarks.names != reference_landmarks.names:          # named on both: by name
-        try:
-            scan_landmarks = scan_landmarks.select(reference_landmarks.names)
-        except LandmarkError as e:
-            raise LandmarkError(f"the scan's landmarks lack the reference's: {e}") from e
+    if isinstance(reference_landmarks, Landmarks) and isinstance(scan_landmarks, Landmarks):
+        scan_landmarks = scan_landmarks.matched_to(reference_landmarks.names, "the scan's landmarks lack the reference's: ")
     ref_lm = _landmark_points(reference_landmarks, "reference landmarks")
     scan_lm = _landmark_points(scan_landmarks, "scan landmarks")
     _check_inputs(reference, ref_lm, scan, scan_lm)

@@ -419,12 +419,8 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
     for i, scan in enumerate(scans):
         lm_i = None if landmarks is None else landmarks[i]
         ids_i = model_landmark_ids[i] if per_scan_ids else model_landmark_ids
-        if isinstance(lm_i, Landmarks) and lm_i.names and ids_i is None and model.landmark_names \
-                and lm_i.names != model.landmark_names:                  # named on both: by name
-            try:
-                lm_i = lm_i.select(model.landmark_names)
-            except LandmarkError as e:
-                raise LandmarkError(f"{name(i)}the scan's landmarks do not name the model's: {e}") from e
+        if isinstance(lm_i, Landmarks) and ids_i is None:
+            lm_i = lm_i.matched_to(model.landmark_names, f"{name(i)}the scan's landmarks do not name the model's: ")
         # the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
         used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else \
             torch.arange(scan.num_vertices, device=scan.vertices.device)

@@ -158,23 +158,28 @@ def _wavy_sheet(gen, n=48, holes=0.03):
     return v, f
 
 
+@pytest.mark.parametrize("whole", [True, False])              # False: far queries searched by rings too
 @pytest.mark.parametrize("stages", [None, (4,)])             # (4,): most queries take the ball fallback
-def test_rings_search_equals_aabb_tree_and_brute_force(gen, monkeypatch, stages):
+def test_rings_search_equals_aabb_tree_and_brute_force(gen, monkeypatch, stages, whole):
     """The default CPU search (triangles around the nearby vertices, long ones in their own
-    tree) against libigl's AABB tree over every triangle and trimesh's brute force: the same
-    distances near the surface, above holes, far away and under ``max_distance``."""
+    tree; the queries far from the mesh in a tree of the whole mesh when they are many) against
+    libigl's AABB tree over every triangle and trimesh's brute force: the same distances near the
+    surface, above holes, far away and under ``max_distance``."""
     import trimesh
 
     import torchmorph.ops.closest_point as cp
 
     if stages is not None:
         monkeypatch.setattr(cp, "RING_STAGES", stages)
+    if not whole:
+        monkeypatch.setattr(cp, "RINGS_FAR_FACES_PER_QUERY", 1e-9)   # never enough of them
     v, f = _wavy_sheet(gen)
     q = torch.cat([torch.rand(600, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.2]) - 0.1,
                    torch.randn(100, 3, generator=gen, dtype=torch.float64)])      # near, and far
     idx = SurfaceIndex(v, f, backend="rings")
     rings, aabb = idx.query(q), SurfaceIndex(v, f, backend="aabb").query(q)
     assert idx._rings.long_ids.numel() > 0                   # the spikes' triangles
+    assert (idx._rings.whole is not None) == whole
     assert torch.allclose(rings.distances, aabb.distances, atol=1e-12, rtol=0)
     assert torch.allclose(rings.points, barycentric_point(v, f, rings), atol=1e-12)
     tri = v[f].numpy()

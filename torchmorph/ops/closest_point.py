@@ -9,7 +9,8 @@ Three exact searches (:class:`SurfaceIndex`'s ``backend``):
   query. Triangles with edges up to ``LONG_EDGE_FACTOR`` times the median are found through
   their corners (a k-d tree over the vertices; a query is certified when its ``k``-th nearest
   vertex lies beyond that radius, else ``k`` grows); the few longer ones (spikes, hole
-  bridges) get their own libigl AABB tree.
+  bridges) get their own libigl AABB tree; queries far from the mesh, when they are many, one
+  over the whole mesh (:data:`RINGS_FAR_LIMITS`).
 * ``"aabb"``: libigl's AABB tree over all triangles.
 * ``"sites"`` (the CUDA default; any device), below.
 
@@ -59,6 +60,15 @@ RINGS_FACES_PER_QUERY = 16
 #: AABB 1.65 s; the paper's surface target, the reference against the warped scan (2.6), rings
 #: 2.25 s against AABB 1.8 s. The estimate (:meth:`SurfaceIndex._choose`) costs 0.08 s there.
 RINGS_MAX_DISTANCE = 1.0
+#: ``"rings"`` search: a query whose nearest vertex lies beyond this many long-edge limits is far
+#: from the mesh, where the search's work per query grows with the distance ...
+RINGS_FAR_LIMITS = 1.0
+#: ... and such queries go to an AABB tree over the whole mesh (built once, then kept) when there
+#: are at least ``F /`` this many of them: the tree's build then pays for itself. Measured with
+#: 40k queries off a 1.15M-face scan (limit 0.75 mm) along its normals, index and query: by 0.5 /
+#: 0.75 mm (not routed) 1.6 / 2.1 s, AABB 2.1 / 2.1 s; by 1 / 5 / 20 mm, routed, 3.3 / 3.5 / 4.0 s,
+#: searched by rings 3.6 / 9.2 / 24 s, AABB 1.9 / 2.3 / 2.1 s.
+RINGS_FAR_FACES_PER_QUERY = 64
 #: Query-vertex-face triples tested at once by the ``"rings"`` search (bounds its memory).
 RING_CHUNK = 1 << 20
 #: Triangles with a centroid-to-corner radius above this multiple of the median are split into
@@ -207,8 +217,9 @@ class SurfaceIndex:
         vertices: ``(V, 3)``. faces: ``(F, 3)`` int64 (at least one).
         candidates: nearest-centroid triangles tried before the exact fallback (``"sites"``).
         backend: ``"rings"`` (nearby vertices' triangles, plus an AABB tree of the few long
-            ones: exact, CPU; its work per query grows with the query's distance from the
-            mesh, measured in edge lengths: for queries near the surface), ``"aabb"``
+            ones: exact, CPU; for queries near the surface: its work per query grows with the
+            query's distance from the mesh, in edge lengths, so many far queries are handed to
+            an AABB tree of the whole mesh, see :data:`RINGS_FAR_LIMITS`), ``"aabb"``
             (libigl's AABB tree over all triangles: exact, CPU), ``"sites"`` (the torch search
             below, on any device) or ``"auto"`` (sites on CUDA; on CPU, rings for a first query
             of few points near a big mesh, else AABB: see :data:`RINGS_FACES_PER_QUERY`,
@@ -429,7 +440,8 @@ def _longest_edges(tri: Tensor) -> Tensor:
 class _RingSearch:
     """The ``"rings"`` search of one :class:`SurfaceIndex`, in its unit-size coordinates (see the
     module's docstring): triangles with edges up to ``LONG_EDGE_FACTOR`` times the median, found
-    through their corners near the query; the longer ones in a small AABB tree of their own.
+    through their corners near the query; the longer ones in a small AABB tree of their own, and
+    many queries far from the mesh in a tree of the whole mesh (:data:`RINGS_FAR_LIMITS`).
 
     A query's search: the triangles around its nearest vertex give a distance ``d1``; a closer
     short triangle has a corner within ``d1 + COVER_RATIO * e`` (``e`` its longest edge), so the
@@ -456,7 +468,7 @@ class _RingSearch:
         self.corners = torch.nonzero(self.count > 0).reshape(-1)
         self.tree = cKDTree(self.unit[self.corners].cpu().double().numpy(), balanced_tree=False,
                             compact_nodes=False) if self.sid.numel() else None
-        self.long, self.completed = None, False
+        self.long, self.whole, self.completed = None, None, False
 
     def _complete(self) -> None:
         """The rest of the search structure: vertex -> short triangles, and the long ones' tree."""
@@ -505,7 +517,7 @@ class _RingSearch:
         n = self.count.shape[0]
         todo = torch.arange(qn.shape[0], device=qn.device)
         q64 = qn.cpu().double().numpy()
-        for k in sorted({min(k, n) for k in RING_STAGES}):
+        for stage, k in enumerate(sorted({min(k, n) for k in RING_STAGES})):
             qt = qn[todo]
             m = qt.shape[0]
             dv, vi = self.tree.query(q64[todo.cpu().numpy()], k=k, workers=-1)
@@ -520,6 +532,12 @@ class _RingSearch:
                 beyond = dv[:, 0] - self.radius > far + self.slack
                 done |= beyond
                 inside &= ~beyond[:, None]
+            if stage == 0:                      # uncertified far from the mesh: the whole mesh's AABB tree
+                away = self._far_from_mesh(dv[:, 0], done)
+                if away is not None:
+                    f[away], b[away], d[away] = self._query_whole(qt[away])
+                    done |= away
+                    inside &= ~away[:, None]
             i, j = torch.nonzero(inside, as_tuple=True)
             self._take(self._best(qt, vi[:, 1:][i, j], i, d), (f, b, d))
             sel = todo[done]
@@ -535,6 +553,27 @@ class _RingSearch:
         owner = torch.repeat_interleave(torch.arange(len(lists), device=qn.device), counts)
         self._take(self._best(qn[todo], verts, owner, d), (f, b, d))
         face[todo], bary[todo], best[todo] = f, b, d
+
+    def _far_from_mesh(self, nearest: Tensor, settled: Tensor) -> Optional[Tensor]:
+        """The queries to answer from the whole mesh's AABB tree (see :data:`RINGS_FAR_LIMITS`),
+        or None: those whose nearest vertex is at ``nearest`` beyond the far limit and that are
+        not ``settled`` already (certified or beyond ``far``), when they are many enough or the
+        tree exists."""
+        away = (nearest > RINGS_FAR_LIMITS * self.limit) & ~settled
+        if _igl() is None or not bool(away.any()):
+            return None
+        if self.whole is None and int(away.sum()) * RINGS_FAR_FACES_PER_QUERY < self.faces.shape[0]:
+            return None
+        return away
+
+    def _query_whole(self, qt: Tensor):
+        if self.whole is None:
+            n = self.unit.shape[0]
+            self.whole = SurfaceIndex(self.unit, self.faces, backend="aabb",
+                                      boundary=(torch.zeros(self.faces.shape[0], 3, dtype=torch.bool, device=qt.device),
+                                                torch.zeros(n, dtype=torch.bool, device=qt.device)))
+        r = self.whole.query(qt)
+        return r.face_index, r.barycentric.to(self.tri.dtype), r.distances.to(self.tri.dtype)
 
     @staticmethod
     def _take(new, cur) -> None:

@@ -535,3 +535,23 @@ def test_a_triangle_soup_is_warned_about(face):
     soup = Mesh(scan.vertices[scan.faces].reshape(-1, 3), torch.arange(3 * scan.num_faces).reshape(-1, 3))
     with pytest.warns(DegenerateWarning, match="triangle soup"):
         correspond(ref, lm, soup, slm)
+
+
+def test_a_vertex_match_names_the_first_face_of_its_vertex(gen):
+    """The paper's vertex target names one face per matched vertex: its first (deterministic;
+    an indexed write of repeated indices keeps any of them), with that vertex's corner, and -1
+    for a vertex in no face."""
+    from torchmorph.correspond.dense import _vertex_incident_face
+
+    faces = torch.randint(0, 3000, (200_000, 3), generator=gen)
+    faces[:, 1] = (faces[:, 0] + 1 + faces[:, 1] % 2000) % 3000           # three distinct corners
+    faces[:, 2] = (faces[:, 1] + 1 + faces[:, 2] % 500) % 3000
+    faces = faces[(faces[:, 2] != faces[:, 0])]
+    faces[faces == 7] = 8                                                   # vertex 7: in no face
+    face, corner = _vertex_incident_face(faces, 3000)
+    first = {}
+    for i, row in enumerate(faces.tolist()):
+        for c, v in enumerate(row):
+            first.setdefault(v, (i, c))
+    assert face[7] == -1
+    assert all((int(face[v]), int(corner[v])) == fc for v, fc in first.items())

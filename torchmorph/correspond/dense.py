@@ -123,11 +123,13 @@ def _check_on_mesh(mesh: Mesh, pts: Tensor, name: str) -> None:
 
 
 def _vertex_incident_face(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
-    """One incident face per vertex and the vertex's corner in it (face -1 for isolated vertices)."""
-    slot = torch.full((num_vertices,), -1, dtype=torch.int64, device=faces.device)
-    slot[faces.reshape(-1)] = torch.arange(faces.numel(), device=faces.device)   # one occurrence each
-    face = torch.where(slot >= 0, slot // 3, slot)
-    return face, slot.clamp_min(0) % 3
+    """One incident face per vertex, its first, and the vertex's corner in it (face -1 for
+    isolated vertices). Deterministic: an indexed write of repeated indices keeps any of them."""
+    n = faces.numel()
+    slot = torch.full((num_vertices,), n, dtype=torch.int64, device=faces.device)
+    slot = slot.scatter_reduce(0, faces.reshape(-1), torch.arange(n, device=faces.device), reduce="amin")
+    face = torch.where(slot < n, slot // 3, -1)
+    return face, slot % n % 3
 
 
 def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], scan: Mesh,
@@ -179,7 +181,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     ref_lm = _landmark_points(reference_landmarks, "reference landmarks")
     scan_lm = _landmark_points(scan_landmarks, "scan landmarks")
     _check_inputs(reference, ref_lm, scan, scan_lm)
-    dt, dev = reference.vertices.dtype, reference.vertices.device
+    dt = reference.vertices.dtype
     R = reference.vertices
     size = float((R.max(0).values - R.min(0).values).norm())
     thr = threshold if threshold is not None else relative_threshold * size
@@ -204,23 +206,8 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
 
     t1 = time.perf_counter()
     W = tps(S[None])[0]                                              # warped scan (N_scan, 3)
-    if target == "vertex":
-        nn = nearest_neighbors(R, W)
-        vidx, dist = nn.indices, nn.distances
-        face_of, corner_of = _vertex_incident_face(scan.faces.to(dev), scan.num_vertices)
-        face = face_of[vidx]
-        bary = torch.nn.functional.one_hot(corner_of[vidx], 3).to(dt)
-        hit = W[vidx]
-        valid = (dist <= thr) & (face >= 0)                          # isolated vertices never match
-        face = face.clamp_min(0)
-        if reject_boundary:
-            on_b = boundary_vertex_flags(scan.faces.to(dev), scan.num_vertices, vidx)
-        hit_normal = compute_vertex_normals(W, scan.faces)[vidx] if max_normal_angle is not None else None
-    else:
-        sp = SurfaceIndex(W, scan.faces).query(R, max_distance=thr)
-        face, bary, dist, hit, on_b = sp.face_index, sp.barycentric, sp.distances, sp.points, sp.on_boundary
-        valid = dist <= thr
-        hit_normal = hit_normals(W, scan.faces, face, bary) if max_normal_angle is not None else None
+    face, bary, dist, hit, on_b, hit_normal, valid = _match_warped(R, W, scan, target, thr, reject_boundary,
+                                                                   max_normal_angle is not None)
     diag["timings"]["match"] = time.perf_counter() - t1
     diag["accepted_by_threshold"] = int(valid.sum())
     if reject_boundary:
@@ -232,18 +219,45 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         diag["rejected_normal"] = int((valid & bad).sum())
         valid = valid & ~bad
 
-    # (5) localisation in the scan's own coordinates
     t2 = time.perf_counter()
-    exact = barycentric_interpolate(scan.vertices.to(dt), scan.faces, face, bary)
-    if localize == "barycentric":
-        pts = exact
-    else:
-        back = tps.inverse()(hit[None])[0]
-        pts = T.inverse().apply(back[None])[0]
-        diag["inverse_tps_localization_error_mean"] = float((pts - exact)[valid].norm(dim=-1).mean()) \
-            if bool(valid.any()) else 0.0
+    pts = _localize(scan, face, bary, hit, valid, T, tps, localize, diag)
     diag["timings"]["localize"] = time.perf_counter() - t2
     return _finish(pts, valid, dist, face, bary, T, tps, None, diag, t0)
+
+
+def _localize(scan: Mesh, face: Tensor, bary: Tensor, hit: Tensor, valid: Tensor, T, tps, localize: str,
+              diag: dict) -> Tensor:
+    """Step (5): the matches in the scan's own coordinates, through the hits' barycentric
+    coordinates (exact) or the paper's inverse TPS of the warped hit points ``hit``."""
+    exact = barycentric_interpolate(scan.vertices.to(hit.dtype), scan.faces, face, bary)
+    if localize == "barycentric":
+        return exact
+    pts = T.inverse().apply(tps.inverse()(hit[None]))[0]
+    diag["inverse_tps_localization_error_mean"] = float((pts - exact)[valid].norm(dim=-1).mean()) \
+        if bool(valid.any()) else 0.0
+    return pts
+
+
+def _match_warped(R: Tensor, W: Tensor, scan: Mesh, target: str, thr: float, with_boundary: bool,
+                  with_normals: bool):
+    """The paper's step (4): each reference vertex ``R`` against the warped scan ``W``, its nearest
+    vertex (``target="vertex"``) or closest surface point. Returns ``(face, bary, distance,
+    hit, hit_on_boundary, hit_normal, within_threshold)`` (the flags and normals None where not
+    asked for, in the vertex target)."""
+    dev = R.device
+    if target == "vertex":
+        nn = nearest_neighbors(R, W)
+        vidx, dist = nn.indices, nn.distances
+        face_of, corner_of = _vertex_incident_face(scan.faces.to(dev), scan.num_vertices)
+        face = face_of[vidx]
+        bary = torch.nn.functional.one_hot(corner_of[vidx], 3).to(R.dtype)
+        valid = (dist <= thr) & (face >= 0)                          # isolated vertices never match
+        on_b = boundary_vertex_flags(scan.faces.to(dev), scan.num_vertices, vidx) if with_boundary else None
+        hit_normal = compute_vertex_normals(W, scan.faces)[vidx] if with_normals else None
+        return face.clamp_min(0), bary, dist, W[vidx], on_b, hit_normal, valid
+    sp = SurfaceIndex(W, scan.faces).query(R, max_distance=thr)
+    hit_normal = hit_normals(W, scan.faces, sp.face_index, sp.barycentric) if with_normals else None
+    return sp.face_index, sp.barycentric, sp.distances, sp.points, sp.on_boundary, hit_normal, sp.distances <= thr
 
 
 def hit_normals(vertices: Tensor, faces: Tensor, face_index: Tensor, barycentric: Tensor) -> Tensor:

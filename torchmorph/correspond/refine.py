@@ -168,6 +168,65 @@ def _angle_ok(n1: Tensor, n2: Tensor, max_deg: float) -> Tensor:
     return (n1 * n2).sum(-1) >= math.cos(math.radians(max_deg))
 
 
+class _ScanPairing:
+    """The scan's side of :func:`refine_deformation`'s pairing, in the pairing space ``(x, w n)``
+    (``w = normal_weight * ref.size``; positions alone where it is 0): the scan's samples for
+    backward pairs, and for forward pairs the index of its surface vertices (or its surface)."""
+
+    def __init__(self, ref: PreparedReference, scan_vertices: Tensor, scan_faces: Tensor,
+                 scan_index: SurfaceIndex, scan_face_normals: Optional[Tensor], cfg: RefineConfig):
+        g = torch.Generator().manual_seed(cfg.seed + 1)
+        samples = torch.randperm(scan_vertices.shape[0], generator=g)[: cfg.num_samples].to(scan_vertices.device)
+        self.ref, self.cfg, self.index = ref, cfg, scan_index
+        self.vertices, self.faces, self.face_normals = scan_vertices, scan_faces, scan_face_normals
+        self.vn = compute_vertex_normals(scan_vertices, scan_faces)
+        self.s_pts, self.s_nrm = scan_vertices[samples], self.vn[samples]
+        self.max_d = cfg.max_distance * ref.size
+        self.wn = cfg.normal_weight * ref.size
+        self.feat_index = self.pool = None
+        if self.wn > 0:                                            # the scan does not move: index it once
+            # the vertices on the surface (a unit normal; a vertex in no face has none), and of those
+            # at most PAIRING_DENSITY per reference vertex: forward pairs need the scan at about the
+            # reference's density (a 580k-vertex scan's 6-D tree builds in 0.16 s, 160k vertices' in 0.04 s)
+            pool = torch.nonzero(self.vn.square().sum(-1) > 0.5).reshape(-1)
+            if pool.numel() == 0:
+                raise MeshError("refine: the scan has no triangle of non-zero area")
+            cap = max(1, int(PAIRING_DENSITY * ref.vertices.shape[0]))
+            if pool.numel() > cap:
+                pool = pool[torch.randperm(pool.numel(), generator=g)[:cap].to(pool.device)]
+            self.pool = pool
+            self.feat_index = PointIndex(self.feat(scan_vertices[pool], self.vn[pool]))
+
+    def feat(self, x: Tensor, n: Tensor) -> Tensor:
+        return torch.cat([x, self.wn * n], -1) if self.wn > 0 else x
+
+    def forward(self, Ds: Tensor, Dsn: Tensor):
+        """Each deformed reference sample ``Ds`` (normals ``Dsn``) paired with the nearest scan
+        vertex (or surface point): ``(points, distances, accepted)``."""
+        if self.feat_index is not None:
+            j = self.pool[self.feat_index.query(self.feat(Ds, Dsn)).indices]
+            pts, nrm, bnd = self.vertices[j], self.vn[j], self.index.vertex_boundary[j]
+        else:
+            fwd = self.index.query(Ds, max_distance=self.max_d, exact=False)    # pairing: approximate is enough
+            if self.face_normals is None:
+                self.face_normals = compute_face_normals(self.vertices, self.faces)
+            pts, nrm, bnd = fwd.points, self.face_normals[fwd.face_index], fwd.on_boundary
+        d = (pts - Ds).norm(dim=-1)
+        return pts, d, (d < self.max_d) & ~bnd & _angle_ok(Dsn, nrm, self.cfg.max_normal_angle)
+
+    def backward(self, D: Tensor, Dn: Tensor):
+        """Each scan sample paired with the nearest deformed reference vertex of ``D`` (normals
+        ``Dn``), the accepted ones: ``(reference vertices, scan samples, distances)``. A new mesh
+        every iteration and few queries: a k-d tree over the vertices builds in milliseconds (a
+        triangle index cost 0.08 s per iteration, with the same accuracy, measured on the
+        40-scan benchmark: 1.883 against 1.881 mm mean)."""
+        ref = self.ref
+        v = nearest_neighbors(self.feat(self.s_pts, self.s_nrm), self.feat(D, Dn)).indices
+        d = (D[v] - self.s_pts).norm(dim=-1)
+        ok = (d < self.max_d) & ~ref.vertex_boundary[v] & _angle_ok(Dn[v], self.s_nrm, self.cfg.max_normal_angle)
+        return ref.vertices[v[ok]], self.s_pts[ok], d[ok]
+
+
 def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces: Tensor, scan_index: SurfaceIndex,
                        scan_face_normals: Optional[Tensor], scan_landmarks: Tensor, initial: ThinPlateSpline,
                        config: Optional[RefineConfig] = None) -> RefineResult:
@@ -187,30 +246,8 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
     """
     cfg = config or RefineConfig()
     dt = ref.vertices.dtype
-    g = torch.Generator().manual_seed(cfg.seed + 1)
-    scan_samples = torch.randperm(scan_vertices.shape[0], generator=g)[: cfg.num_samples].to(scan_vertices.device)
-    s_pts = scan_vertices[scan_samples]
-    s_vn = compute_vertex_normals(scan_vertices, scan_faces)
-    s_nrm = s_vn[scan_samples]
+    pairing = _ScanPairing(ref, scan_vertices, scan_faces, scan_index, scan_face_normals, cfg)
     u = ref.vertices[ref.samples]
-    max_d = cfg.max_distance * ref.size
-    wn = cfg.normal_weight * ref.size
-
-    def feat(x: Tensor, n: Tensor) -> Tensor:                      # the pairing space (x, w n)
-        return torch.cat([x, wn * n], -1) if wn > 0 else x
-
-    scan_feat = pool = None
-    if wn > 0:                                                     # the scan does not move: index it once
-        # the vertices on the surface (a unit normal; a vertex in no face has none), and of those
-        # at most PAIRING_DENSITY per reference vertex: forward pairs need the scan at about the
-        # reference's density (a 580k-vertex scan's 6-D tree builds in 0.16 s, 160k vertices' in 0.04 s)
-        pool = torch.nonzero(s_vn.square().sum(-1) > 0.5).reshape(-1)
-        if pool.numel() == 0:
-            raise MeshError("refine: the scan has no triangle of non-zero area")
-        cap = max(1, int(PAIRING_DENSITY * ref.vertices.shape[0]))
-        if pool.numel() > cap:
-            pool = pool[torch.randperm(pool.numel(), generator=g)[:cap].to(pool.device)]
-        scan_feat = PointIndex(feat(scan_vertices[pool], s_vn[pool]))
     lo, hi = cfg.stiffness
     n_it = max(cfg.iterations, 1)
     lam_w = cfg.landmark_weight
@@ -219,31 +256,11 @@ def refine_deformation(ref: PreparedReference, scan_vertices: Tensor, scan_faces
         lam = lo * (hi / lo) ** (it / max(n_it - 1, 1))
         D = deform(ref.vertices[None])[0]                              # deformed reference (N_ref, 3)
         Dn = compute_vertex_normals(D, ref.faces)
-        Ds, Dsn = D[ref.samples], Dn[ref.samples]
-        if scan_feat is not None:                                      # forward: nearest scan vertex
-            j = pool[scan_feat.query(feat(Ds, Dsn)).indices]
-            f_pts, f_nrm, f_bnd = scan_vertices[j], s_vn[j], scan_index.vertex_boundary[j]
-        else:                                                          # forward: closest surface point
-            fwd = scan_index.query(Ds, max_distance=max_d, exact=False)    # pairing: approximate is enough
-            if scan_face_normals is None:
-                scan_face_normals = compute_face_normals(scan_vertices, scan_faces)
-            f_pts, f_nrm, f_bnd = fwd.points, scan_face_normals[fwd.face_index], fwd.on_boundary
-        f_d = (f_pts - Ds).norm(dim=-1)
-        ok = (f_d < max_d) & ~f_bnd & _angle_ok(Dsn, f_nrm, cfg.max_normal_angle)
-        src, dst = [u[ok]], [f_pts[ok]]
-        dists = [f_d[ok]]
+        f_pts, f_d, ok = pairing.forward(D[ref.samples], Dn[ref.samples])
+        src, dst, dists = [u[ok]], [f_pts[ok]], [f_d[ok]]
         if cfg.symmetric:
-            # a new mesh every iteration and few queries: pair each scan sample with the nearest
-            # deformed reference vertex (a k-d tree over the vertices builds in milliseconds; a
-            # triangle index cost 0.08 s per iteration, with the same accuracy, measured on the
-            # 40-scan benchmark: 1.883 against 1.881 mm mean)
-            v = nearest_neighbors(feat(s_pts, s_nrm), feat(D, Dn)).indices
-            d_b = (D[v] - s_pts).norm(dim=-1)
-            okb = (d_b < max_d) & ~ref.vertex_boundary[v] & _angle_ok(Dn[v], s_nrm, cfg.max_normal_angle)
-            ub, d_ok = ref.vertices[v[okb]], d_b[okb]
-            src.append(ub)
-            dst.append(s_pts[okb])
-            dists.append(d_ok)
+            for x, lst in zip(pairing.backward(D, Dn), (src, dst, dists)):
+                lst.append(x)
         n_pairs = sum(x.shape[0] for x in src)
         L = ref.landmarks.shape[0]
         w = torch.cat([torch.ones(n_pairs, dtype=dt, device=u.device),

@@ -425,9 +425,9 @@ class SurfaceIndex:
         d = (pt - qn[owner]).norm(dim=-1)
         best = torch.full((len(lists),), float("inf"), dtype=d.dtype, device=d.device)
         best = best.scatter_reduce(0, owner, d, reduce="amin")
-        hit = d == best[owner]
-        sel = torch.zeros(len(lists), dtype=torch.int64, device=d.device)
-        sel[owner[hit]] = torch.nonzero(hit).reshape(-1)
+        hit = torch.nonzero(d == best[owner]).reshape(-1)          # ties: the first, deterministically
+        sel = torch.full((len(lists),), d.shape[0], dtype=torch.int64, device=d.device)
+        sel = sel.scatter_reduce(0, owner[hit], hit, reduce="amin")
         return cand[sel], bary[sel]
 
 

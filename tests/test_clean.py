@@ -171,6 +171,17 @@ def test_optional_steps_run(dirty_scan):
     assert 4000 < res.mesh.num_vertices < 16000
 
 
+def test_an_unknown_remesh_fails_before_any_work(monkeypatch, dirty_scan):
+    import torchmorph.clean.pipeline as pl
+
+    def no_work(*a, **k):
+        raise AssertionError("a step ran")
+
+    monkeypatch.setattr(pl._State, "run", no_work)
+    with pytest.raises(ValueError, match="remesh must be 'decimate' or 'isotropic', got 'quads'"):
+        clean_mesh(dirty_scan.mesh, target_vertices=8000, remesh="quads")
+
+
 def test_real_scan_james_loses_fragments_keeps_landmarks(data):
     mesh = load_mesh(data / "menpo3d" / "james.obj")
     lm = load_landmarks(data / "menpo3d" / "james_landmarks_ibug68.npy")

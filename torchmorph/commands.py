@@ -118,11 +118,10 @@ def _correspond(args) -> int:
     from pathlib import Path
 
     import numpy as np
-    import torch
 
     from ._batch import find_landmark_file, input_stamp, recorded_done, require_landmark_file, run_batch
     from .correspond import RefineConfig, correspond, prepare_reference
-    from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh, save_correspondence, save_mesh
+    from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh
 
     ref = load_mesh(args.reference)
     ref_lm_file = Path(args.reference_landmarks) if args.reference_landmarks else find_landmark_file(Path(args.reference))
@@ -163,14 +162,7 @@ def _correspond(args) -> int:
                        kernel=args.kernel, regularization=args.regularization, target=args.target,
                        localize=args.localize, refine=cfg, prepared=prepared)
         dt = time.perf_counter() - t
-        # the corresponded shape in the reference's topology; missing vertices are placed by the
-        # deformation (the refined one, else the landmark warp's inverse) and coloured red
-        warp = c.deformation if c.deformation is not None else c.tps.inverse()
-        guess = c.transform.inverse().apply(warp(ref.vertices[None].to(c.points.dtype)))[0]
-        pts = torch.where(c.valid[:, None], c.points, guess)
-        colors = np.where(c.valid.numpy()[:, None], [[200, 200, 200, 255]], [[255, 0, 0, 255]]).astype(np.uint8)
-        save_mesh(out / f"{p.stem}_corresponded.ply", ref.with_vertices(pts), vertex_colors=colors)
-        save_correspondence(out / f"{p.stem}.npz", c)
+        _save_correspondence_outputs(out, p.stem, c, ref)
         summary["scans"][p.stem] = {"file": str(p), "coverage": c.coverage, "seconds": dt,
                                     "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
                                     "landmark_rms_tps": c.diagnostics["landmark_rms_tps"],
@@ -185,6 +177,23 @@ def _correspond(args) -> int:
     summary["mean_coverage"] = float(np.mean(cov)) if cov else None
     atomic_write_text(summary_path, json.dumps(summary, indent=1))
     return res.exit_code
+
+
+def _save_correspondence_outputs(out, stem: str, c, ref) -> None:
+    """The corresponded shape in the reference's topology as a PLY (missing vertices placed by
+    the deformation, the refined one, else the landmark warp's inverse, and coloured red), then
+    the correspondence's npz."""
+    import numpy as np
+    import torch
+
+    from .io import save_correspondence, save_mesh
+
+    warp = c.deformation if c.deformation is not None else c.tps.inverse()
+    guess = c.transform.inverse().apply(warp(ref.vertices[None].to(c.points.dtype)))[0]
+    pts = torch.where(c.valid[:, None], c.points, guess)
+    colors = np.where(c.valid.numpy()[:, None], [[200, 200, 200, 255]], [[255, 0, 0, 255]]).astype(np.uint8)
+    save_mesh(out / f"{stem}_corresponded.ply", ref.with_vertices(pts), vertex_colors=colors)
+    save_correspondence(out / f"{stem}.npz", c)
 
 
 def _correspond_configure(p):
@@ -215,16 +224,12 @@ def _fit(args) -> int:
     import time
     from pathlib import Path
 
-    import numpy as np
-
-    from ._batch import find_landmark_file, input_stamp, recorded_done, require_landmark_file, run_batch
+    from ._batch import find_landmark_file, input_stamp, recorded_done, run_batch
     from .fit import fit_scan
-    from .io import atomic_write_text, load_landmarks, load_mesh, load_model, load_sfm_model, save_fit, save_mesh
-    from .structures import Landmarks, Mesh
+    from .io import atomic_write_text, load_mesh, load_model, load_sfm_model
 
     # a torchmorph model, or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
     model = load_sfm_model(args.model) if str(args.model).lower().endswith(".npz") else load_model(args.model)
-    ibug = bool(model.landmark_names) and all(n.startswith("ibug_") for n in model.landmark_names)
     if args.components:
         model = model.truncate(min(args.components, model.num_components))
     has_lm = model.landmark_ids.numel() > 0
@@ -249,35 +254,15 @@ def _fit(args) -> int:
     def done(p: Path) -> bool:
         return recorded_done(summary["scans"], p.stem, out / f"{p.stem}.npz", stamp(p))
 
-    def landmarks_of(p: Path, scan):
-        """The scan's landmarks in the model's order, or None (pose by coarse alignment)."""
-        if not has_lm or args.no_landmarks:
-            return None, None
-        # a folder given: the file must be there; else an absent file next to the scan means coarse alignment
-        lm_file = require_landmark_file(p, lm_dir) if lm_dir is not None else find_landmark_file(p)
-        if lm_file is None:
-            return None, None
-        lm = load_landmarks(lm_file, mesh=scan)
-        if ibug and not lm.names and len(lm) == 68:                  # an unnamed iBUG-68 file: rows 0-67
-            lm = Landmarks(lm.points, tuple(f"ibug_{r}" for r in range(68)))
-        lm = lm.matched_to(model.landmark_names, f"{lm_file}: ")      # the model's order
-        if len(lm) != model.landmark_ids.numel():
-            raise LandmarkError(f"{lm_file}: {len(lm)} landmarks for the model's {model.landmark_ids.numel()}")
-        return lm, lm_file
-
     def work(p: Path):
         scan = load_mesh(p)
-        lm, lm_file = landmarks_of(p, scan)
+        lm, lm_file = (None, None) if not has_lm or args.no_landmarks else _fit_landmarks(p, scan, model, lm_dir)
         t = time.perf_counter()
         r = fit_scan(model, scan, None if lm is None else lm.points, noise_std=args.noise_std, max_iter=args.max_iter,
                      outlier_threshold=args.outlier_threshold)
         dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
-        heat = sd / max(float(sd.max()), 1e-12)                       # posterior spread: blue (sure) -> red
-        colors = np.stack([255 * heat, np.full_like(heat, 64), 255 * (1 - heat), np.full_like(heat, 255)], 1)
-        save_mesh(out / f"{p.stem}_fit.ply", Mesh(r.reconstruction.detach().cpu(), model.faces.cpu()),
-                  vertex_colors=colors.astype(np.uint8))
-        save_fit(out / f"{p.stem}.npz", r)                            # written last: marks the scan done
+        _save_fit_outputs(out, p.stem, r, model, sd)
         last = r.history[-1] if r.history else {}
         summary["scans"][p.stem] = {"file": str(p), "landmarks": str(lm_file) if lm_file else None,
                                     "pose": "landmarks" if lm is not None else "coarse_align",
@@ -293,6 +278,42 @@ def _fit(args) -> int:
     summary["failed"] = res.failure_records()
     atomic_write_text(summary_path, json.dumps(summary, indent=1))
     return res.exit_code
+
+
+def _fit_landmarks(p, scan, model, lm_dir):
+    """``(landmarks in the model's order, their file)`` of scan file ``p``, or ``(None, None)``
+    where no file lies next to the scan (it is then posed by coarse alignment). With a folder
+    ``lm_dir`` given, the file must be there. An unnamed 68-row file is iBUG-68 for an iBUG model."""
+    from ._batch import find_landmark_file, require_landmark_file
+    from .io import load_landmarks
+    from .structures import Landmarks
+
+    lm_file = require_landmark_file(p, lm_dir) if lm_dir is not None else find_landmark_file(p)
+    if lm_file is None:
+        return None, None
+    lm = load_landmarks(lm_file, mesh=scan)
+    ibug = bool(model.landmark_names) and all(n.startswith("ibug_") for n in model.landmark_names)
+    if ibug and not lm.names and len(lm) == 68:                      # an unnamed iBUG-68 file: rows 0-67
+        lm = Landmarks(lm.points, tuple(f"ibug_{r}" for r in range(68)))
+    lm = lm.matched_to(model.landmark_names, f"{lm_file}: ")          # the model's order
+    if len(lm) != model.landmark_ids.numel():
+        raise LandmarkError(f"{lm_file}: {len(lm)} landmarks for the model's {model.landmark_ids.numel()}")
+    return lm, lm_file
+
+
+def _save_fit_outputs(out, stem: str, r, model, sd) -> None:
+    """The fit's PLY (coloured by the posterior spread ``sd``: blue sure, red unsure), then its
+    npz, written last: it marks the scan done."""
+    import numpy as np
+
+    from .io import save_fit, save_mesh
+    from .structures import Mesh
+
+    heat = sd / max(float(sd.max()), 1e-12)
+    colors = np.stack([255 * heat, np.full_like(heat, 64), 255 * (1 - heat), np.full_like(heat, 255)], 1)
+    save_mesh(out / f"{stem}_fit.ply", Mesh(r.reconstruction.detach().cpu(), model.faces.cpu()),
+              vertex_colors=colors.astype(np.uint8))
+    save_fit(out / f"{stem}.npz", r)
 
 
 def _fit_configure(p):

@@ -150,6 +150,37 @@ def _landmark_label(landmarks: Landmarks, i: int) -> str:
     return f"landmark {landmarks.names[i]!r} (index {i})" if landmarks.names else f"landmark {i}"
 
 
+def _remove_spikes(st: "_State", threshold: float, iterations: int) -> None:
+    """Step 4: up to ``iterations`` rounds removing the vertices whose spike score exceeds
+    ``threshold`` median edges."""
+    for _ in range(iterations):
+        h = _median_edge(st.v, st.f)
+        bad = spike_scores(torch.from_numpy(st.v), torch.from_numpy(st.f)).numpy() > threshold * h
+        if not bad.any():
+            break
+        st.keep_vertices(~bad)
+
+
+def _remove_small_components(st: "_State", min_faces: Optional[int], min_diameter: Optional[float]) -> None:
+    """Step 5: the connected pieces with fewer than ``min_faces`` faces, or a bounding-box
+    diagonal below ``min_diameter`` times the largest piece's, removed."""
+    lab = _components(st.f, len(st.v))
+    flab = lab[st.f[:, 0]]
+    nfaces = np.bincount(flab, minlength=lab.max() + 1)
+    keep = np.ones(lab.max() + 1, dtype=bool)
+    if min_faces:
+        keep &= nfaces >= min_faces
+    if min_diameter:
+        lo = np.full((lab.max() + 1, 3), np.inf)
+        hi = np.full((lab.max() + 1, 3), -np.inf)
+        np.minimum.at(lo, lab, st.v)
+        np.maximum.at(hi, lab, st.v)
+        dia = np.linalg.norm(hi - lo, axis=1)
+        dia[nfaces == 0] = 0
+        keep &= dia >= min_diameter * dia.max()
+    st.keep_faces(keep[flab])
+
+
 def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
                merge_tolerance: Optional[float] = 1e-6,
                remove_duplicate_faces: bool = True,
@@ -213,6 +244,8 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
         MeshError: a step removed the whole mesh. LandmarkError: a landmark was removed.
     """
     t0 = time.perf_counter()
+    if target_vertices and remesh not in ("decimate", "isotropic"):     # before any work
+        raise ValueError(f"remesh must be 'decimate' or 'isotropic', got {remesh!r}")
     v = mesh.vertices.detach().cpu().double().numpy()
     f = mesh.faces.detach().cpu().numpy().astype(np.int64)
     if len(f) == 0:
@@ -246,46 +279,19 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
         st.run("crop", lambda: st.keep_vertices(keep_pt(st.v)))
 
     if spike_threshold:
-        def spikes():
-            for _ in range(spike_iterations):
-                h = _median_edge(st.v, st.f)
-                s = spike_scores(torch.from_numpy(st.v), torch.from_numpy(st.f)).numpy()
-                bad = s > spike_threshold * h
-                if not bad.any():
-                    break
-                st.keep_vertices(~bad)
-        st.run("remove_spikes", spikes)
-
+        st.run("remove_spikes", lambda: _remove_spikes(st, spike_threshold, spike_iterations))
     if min_component_faces or min_component_diameter:
-        def components():
-            lab = _components(st.f, len(st.v))
-            flab = lab[st.f[:, 0]]
-            nfaces = np.bincount(flab, minlength=lab.max() + 1)
-            keep = np.ones(lab.max() + 1, dtype=bool)
-            if min_component_faces:
-                keep &= nfaces >= min_component_faces
-            if min_component_diameter:
-                lo = np.full((lab.max() + 1, 3), np.inf)
-                hi = np.full((lab.max() + 1, 3), -np.inf)
-                np.minimum.at(lo, lab, st.v)
-                np.maximum.at(hi, lab, st.v)
-                dia = np.linalg.norm(hi - lo, axis=1)
-                dia[nfaces == 0] = 0
-                keep &= dia >= min_component_diameter * dia.max()
-            st.keep_faces(keep[flab])
-        st.run("remove_small_components", components)
-
+        st.run("remove_small_components",
+               lambda: _remove_small_components(st, min_component_faces, min_component_diameter))
     if fill_holes:
         st.run("fill_holes", lambda: st.meshlab(lambda ms: ml.close_holes(ms, fill_holes)))
     if target_vertices:
         if remesh == "decimate":
             st.run("decimate", lambda: st.meshlab(lambda ms: ml.decimate(ms, 2 * target_vertices)))
-        elif remesh == "isotropic":
+        else:
             area = _area(st.v, st.f)
             edge = float(np.sqrt(4 * area / (np.sqrt(3) * 2 * target_vertices)))
             st.run("isotropic_remesh", lambda: st.meshlab(lambda ms: ml.isotropic_remesh(ms, edge)))
-        else:
-            raise ValueError(f"remesh must be 'decimate' or 'isotropic', got {remesh!r}")
     if smooth_steps:
         st.run("taubin_smooth", lambda: st.meshlab(lambda ms: ml.taubin_smooth(ms, smooth_steps)))
 

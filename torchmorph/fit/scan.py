@@ -405,7 +405,7 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         i is None or (isinstance(i, Tensor) and i.ndim == 1) or isinstance(i, (list, tuple)) for i in model_landmark_ids)
     if per_scan_ids and len(model_landmark_ids) != len(scans):
         raise LandmarkError(f"{len(scans)} scans but {len(model_landmark_ids)} model landmark id sets")
-    dt, dev, f64 = model.mean.dtype, model.mean.device, torch.float64
+    dt, f64 = model.mean.dtype, torch.float64
     proto = _GaussNewton(model, noise_std ** 2, regularization, update_pose)
     boundary = boundary_edges(model.faces, model.num_vertices)          # one topology, many shapes
     run = dict(outlier_threshold=outlier_threshold, cos_max=math.cos(math.radians(max_normal_angle)),
@@ -421,55 +421,70 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         ids_i = model_landmark_ids[i] if per_scan_ids else model_landmark_ids
         if isinstance(lm_i, Landmarks) and ids_i is None:
             lm_i = lm_i.matched_to(model.landmark_names, f"{name(i)}the scan's landmarks do not name the model's: ")
-        # the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
-        used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else \
-            torch.arange(scan.num_vertices, device=scan.vertices.device)
-        normals = None
-        if scan.num_faces:
-            normals = compute_vertex_normals(scan.vertices.to(f64), scan.faces)
-            normals = normals * (model_sign * orientation_sign(scan.vertices.to(f64), scan.faces))
-        try:                                           # (a Mesh always has vertices: it checks)
-            T = _initial_pose(model, scan, lm_i, ids_i, used, normals, mean_normals).to(f64)
+        try:
+            probs.append(_problem(model, proto, scan, lm_i, ids_i, mean_normals, model_sign, num_samples, seed + i))
         except (MeshError, LandmarkError, NonFiniteError, DegenerateError) as e:
             raise type(e)(f"{name(i)}{e}") from e
-        g = torch.Generator().manual_seed(seed + i)
-        sel = used.cpu()[torch.randperm(used.numel(), generator=g)[:num_samples]].to(scan.vertices.device)
-        S = scan.vertices.to(f64)[sel].to(dev)
-        Sn = normals[sel].to(dev) if normals is not None else None
-        lm = None
-        if lm_i is not None:
-            lm = (_landmark_ids(model, ids_i), (lm_i.points if isinstance(lm_i, Landmarks) else lm_i).to(f64).to(dev))
-        probs.append(_Problem(proto.for_another_problem(), S, Sn, lm, T, torch.zeros(proto.K, dtype=f64, device=dev),
-                              float(T.scale[0])))
     for it in range(max_iter):
         active = [(i, p) for i, p in enumerate(probs) if not p.done]
         if not active:
             break
-        stats = []
-        for i, p in active:
-            try:
-                stats.append(_add_rows(p, model, boundary, **run))
-            except MeshError as e:
-                raise MeshError(f"{name(i)}{e}") from e
-        systems = [p.gn.normal_equations(p.c) for _, p in active]
-        H = torch.stack([h for h, _ in systems])
-        delta = -torch.linalg.solve(H, torch.stack([gr for _, gr in systems])[..., None])[..., 0]
-        for (_, p), H_b, d_b, (rms, matches, mean_d) in zip(active, H, delta, stats):
-            p.T, p.c, move = p.gn.apply(p.T, p.c, d_b)
-            p.H = H_b
-            p.history.append({"iteration": it, "matches": matches, "rms": rms, "mean_distance": mean_d,
-                              "max_step": move})
-            # converged once an iteration no longer lowers the residual: near the optimum a few
-            # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
-            if p.prev is not None and rms >= (1 - tol) * p.prev - 1e-9 * p.gn.radius:
-                p.done = p.converged = True
-            p.prev = rms
+        _lockstep_iteration(active, it, model, boundary, run, tol, name)
     out = []
     for p in probs:
         x = p.gn.shape(p.c)
         out.append(FitResult(p.c.to(dt), p.T.to(dt), p.T.apply(x[None])[0].to(dt), p.gn.stddev(p.H, p.T).to(dt),
                              p.converged, p.history))
     return out
+
+
+def _problem(model: PCAModel, proto: "_GaussNewton", scan: Mesh, lm_i, ids_i, mean_normals: Optional[Tensor],
+             model_sign: float, num_samples: int, seed: int) -> "_Problem":
+    """One scan's fitting problem: its initial pose, its surface samples (seeded by ``seed``)
+    with normals in the model's orientation, its landmarks."""
+    dev, f64 = model.mean.device, torch.float64
+    # the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
+    used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else \
+        torch.arange(scan.num_vertices, device=scan.vertices.device)
+    normals = None
+    if scan.num_faces:
+        normals = compute_vertex_normals(scan.vertices.to(f64), scan.faces)
+        normals = normals * (model_sign * orientation_sign(scan.vertices.to(f64), scan.faces))
+    T = _initial_pose(model, scan, lm_i, ids_i, used, normals, mean_normals).to(f64)   # (a Mesh has vertices)
+    g = torch.Generator().manual_seed(seed)
+    sel = used.cpu()[torch.randperm(used.numel(), generator=g)[:num_samples]].to(scan.vertices.device)
+    S = scan.vertices.to(f64)[sel].to(dev)
+    Sn = normals[sel].to(dev) if normals is not None else None
+    lm = None
+    if lm_i is not None:
+        lm = (_landmark_ids(model, ids_i), (lm_i.points if isinstance(lm_i, Landmarks) else lm_i).to(f64).to(dev))
+    return _Problem(proto.for_another_problem(), S, Sn, lm, T, torch.zeros(proto.K, dtype=f64, device=dev),
+                    float(T.scale[0]))
+
+
+def _lockstep_iteration(active: list, it: int, model: PCAModel, boundary, run: dict, tol: float, name) -> None:
+    """One iteration of the unfinished problems ``active`` (``(scan index, problem)`` pairs):
+    each pairs its samples with its model surface, then all Gauss-Newton systems are solved as
+    one batch and each problem updates its pose, coefficients, history and convergence."""
+    stats = []
+    for i, p in active:
+        try:
+            stats.append(_add_rows(p, model, boundary, **run))
+        except MeshError as e:
+            raise MeshError(f"{name(i)}{e}") from e
+    systems = [p.gn.normal_equations(p.c) for _, p in active]
+    H = torch.stack([h for h, _ in systems])
+    delta = -torch.linalg.solve(H, torch.stack([gr for _, gr in systems])[..., None])[..., 0]
+    for (_, p), H_b, d_b, (rms, matches, mean_d) in zip(active, H, delta, stats):
+        p.T, p.c, move = p.gn.apply(p.T, p.c, d_b)
+        p.H = H_b
+        p.history.append({"iteration": it, "matches": matches, "rms": rms, "mean_distance": mean_d,
+                          "max_step": move})
+        # converged once an iteration no longer lowers the residual: near the optimum a few
+        # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
+        if p.prev is not None and rms >= (1 - tol) * p.prev - 1e-9 * p.gn.radius:
+            p.done = p.converged = True
+        p.prev = rms
 
 
 def _add_rows(p: _Problem, model: PCAModel, boundary, *, outlier_threshold: float, cos_max: float,

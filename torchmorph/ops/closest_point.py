@@ -66,8 +66,9 @@ RINGS_FAR_LIMITS = 1.0
 #: ... and such queries go to an AABB tree over the whole mesh (built once, then kept) when there
 #: are at least ``F /`` this many of them: the tree's build then pays for itself. Measured with
 #: 40k queries off a 1.15M-face scan (limit 0.75 mm) along its normals, index and query: by 0.5 /
-#: 0.75 mm (not routed) 1.6 / 2.1 s, AABB 2.1 / 2.1 s; by 1 / 5 / 20 mm, routed, 3.3 / 3.5 / 4.0 s,
-#: searched by rings 3.6 / 9.2 / 24 s, AABB 1.9 / 2.3 / 2.1 s.
+#: 0.75 mm (not routed) 1.6 / 1.9 s, AABB 2.1 / 2.1 s; by 1 / 5 / 20 mm, routed, 2.9 / 3.4 / 4.1 s,
+#: searched by rings 3.6 / 9.2 / 24 s, AABB 2.2 / 2.5 / 2.3 s. The routed queries skip the rest
+#: of the rings search's structure.
 RINGS_FAR_FACES_PER_QUERY = 64
 #: Query-vertex-face triples tested at once by the ``"rings"`` search (bounds its memory).
 RING_CHUNK = 1 << 20
@@ -468,22 +469,27 @@ class _RingSearch:
         self.corners = torch.nonzero(self.count > 0).reshape(-1)
         self.tree = cKDTree(self.unit[self.corners].cpu().double().numpy(), balanced_tree=False,
                             compact_nodes=False) if self.sid.numel() else None
-        self.long, self.whole, self.completed = None, None, False
+        self.long = self.whole = None
+        self.long_done = self.short_done = False
 
-    def _complete(self) -> None:
-        """The rest of the search structure: vertex -> short triangles, and the long ones' tree."""
-        faces, n = self.faces, self.unit.shape[0]
-        self.completed = True
-        long_ids = torch.nonzero(~self.short).reshape(-1)
-        self.long_ids = long_ids
-        if long_ids.numel():                    # their own small tree, on their own vertices
-            used, lf = torch.unique(faces[long_ids], return_inverse=True)
+    def _complete_long(self) -> None:
+        """The long triangles' own small tree, on their own vertices (built at the first query
+        that needs it)."""
+        faces = self.faces
+        self.long_done = True
+        self.long_ids = torch.nonzero(~self.short).reshape(-1)
+        if self.long_ids.numel():
+            used, lf = torch.unique(faces[self.long_ids], return_inverse=True)
             self.long = SurfaceIndex(self.unit[used], lf, backend="aabb" if _igl() is not None else "sites",
                                      boundary=(torch.zeros(lf.shape[0], 3, dtype=torch.bool, device=faces.device),
                                                torch.zeros(used.shape[0], dtype=torch.bool, device=faces.device)))
-        if self.tree is None:
-            return
-        sid, vid = self.sid, self.vid           # vertex -> its short triangles (CSR) and its corner there
+
+    def _complete_short(self) -> None:
+        """Vertex -> its short triangles (CSR) and its corner there, and each vertex's cover
+        (built at the first query that needs them)."""
+        faces, n = self.faces, self.unit.shape[0]
+        self.short_done = True
+        sid, vid = self.sid, self.vid
         order = torch.from_numpy(np.argsort(vid.cpu().numpy(), kind="stable")).to(faces.device)
         self.ring_faces = sid.repeat_interleave(3)[order]
         self.ring_corner = torch.arange(3, device=faces.device).repeat(sid.shape[0])[order]
@@ -499,23 +505,27 @@ class _RingSearch:
         """Closest triangles of ``qn`` ``(M, 3)`` (unit coordinates): ``(face (M,), bary (M, 3))``.
         ``far``: optional; a query all of whose short triangles lie beyond it is given one of
         its nearest vertex's triangles (the long ones are always searched exactly)."""
-        if not self.completed:
-            self._complete()
         M, dt = qn.shape[0], self.tri.dtype
         face = torch.zeros(M, dtype=torch.int64, device=qn.device)
         bary = torch.zeros(M, 3, dtype=dt, device=qn.device)
         best = torch.full((M,), float("inf"), dtype=dt, device=qn.device)
-        if self.tree is not None:
-            self._query_short(qn, far, face, bary, best)
-        if self.long is not None:
-            r = self.long.query(qn)
-            better = r.distances.to(dt) < best
-            face[better], bary[better] = self.long_ids[r.face_index[better]], r.barycentric[better].to(dt)
+        rest = self._query_short(qn, far, face, bary, best) if self.tree is not None \
+            else torch.arange(M, device=qn.device)
+        if not self.long_done and rest.numel():
+            self._complete_long()
+        if self.long is not None and rest.numel():                 # the whole-mesh tree had the others
+            r = self.long.query(qn[rest])
+            better = r.distances.to(dt) < best[rest]
+            sel = rest[better]
+            face[sel], bary[sel] = self.long_ids[r.face_index[better]], r.barycentric[better].to(dt)
         return face, bary
 
-    def _query_short(self, qn, far, face, bary, best) -> None:
-        n = self.count.shape[0]
+    def _query_short(self, qn, far, face, bary, best) -> Tensor:
+        """The short triangles' search; queries far from the mesh may go to the whole mesh's
+        tree instead (:meth:`_far_from_mesh`). Returns the indices of the others."""
+        n = self.corners.shape[0]
         todo = torch.arange(qn.shape[0], device=qn.device)
+        rest = todo
         q64 = qn.cpu().double().numpy()
         for stage, k in enumerate(sorted({min(k, n) for k in RING_STAGES})):
             qt = qn[todo]
@@ -523,28 +533,35 @@ class _RingSearch:
             dv, vi = self.tree.query(q64[todo.cpu().numpy()], k=k, workers=-1)
             dv = torch.from_numpy(np.asarray(dv).reshape(m, k)).to(qn.device)
             vi = torch.from_numpy(np.asarray(vi).reshape(m, k).astype(np.int64)).to(qn.device)
+            beyond = dv[:, 0] - self.radius > far + self.slack if far is not None else None
+            if stage == 0:                      # far from the mesh: the whole mesh's AABB tree
+                away = self._far_from_mesh(dv[:, 0], beyond)
+                if away is not None:
+                    sel = todo[away]
+                    face[sel], bary[sel], best[sel] = self._query_whole(qt[away])
+                    keep = ~away
+                    todo, qt, dv, vi = todo[keep], qt[keep], dv[keep], vi[keep]
+                    beyond = beyond[keep] if beyond is not None else None
+                    m, rest = qt.shape[0], todo
+                    if m == 0:
+                        return rest
+                if not self.short_done:
+                    self._complete_short()
             f, b, d = self._best(qt, vi[:, 0], torch.arange(m, device=qn.device), None)     # nearest vertex's
             r = d.double() + self.radius + self.slack
             done = (dv[:, -1] > r) if k < n else torch.ones(m, dtype=torch.bool, device=qn.device)
             reach = d.double()[:, None] + self.vertex_cover[vi[:, 1:]] + self.slack
             inside = (dv[:, 1:] <= reach) & done[:, None]
-            if far is not None:                 # every short triangle beyond ``far``: no search
-                beyond = dv[:, 0] - self.radius > far + self.slack
+            if beyond is not None:              # every short triangle beyond ``far``: no search
                 done |= beyond
                 inside &= ~beyond[:, None]
-            if stage == 0:                      # uncertified far from the mesh: the whole mesh's AABB tree
-                away = self._far_from_mesh(dv[:, 0], done)
-                if away is not None:
-                    f[away], b[away], d[away] = self._query_whole(qt[away])
-                    done |= away
-                    inside &= ~away[:, None]
             i, j = torch.nonzero(inside, as_tuple=True)
             self._take(self._best(qt, vi[:, 1:][i, j], i, d), (f, b, d))
             sel = todo[done]
             face[sel], bary[sel], best[sel] = f[done], b[done], d[done]
             todo, left = todo[~done], ~done
             if todo.numel() == 0:
-                return
+                return rest
         # still uncertified (a dense cluster of vertices): every vertex within the radius
         f, b, d, r = f[left], b[left], d[left], r[left]
         lists = self.tree.query_ball_point(q64[todo.cpu().numpy()], r=r.cpu().numpy(), workers=-1)
@@ -553,13 +570,15 @@ class _RingSearch:
         owner = torch.repeat_interleave(torch.arange(len(lists), device=qn.device), counts)
         self._take(self._best(qn[todo], verts, owner, d), (f, b, d))
         face[todo], bary[todo], best[todo] = f, b, d
+        return rest
 
-    def _far_from_mesh(self, nearest: Tensor, settled: Tensor) -> Optional[Tensor]:
+    def _far_from_mesh(self, nearest: Tensor, beyond: Optional[Tensor]) -> Optional[Tensor]:
         """The queries to answer from the whole mesh's AABB tree (see :data:`RINGS_FAR_LIMITS`),
-        or None: those whose nearest vertex is at ``nearest`` beyond the far limit and that are
-        not ``settled`` already (certified or beyond ``far``), when they are many enough or the
-        tree exists."""
-        away = (nearest > RINGS_FAR_LIMITS * self.limit) & ~settled
+        or None: those whose nearest vertex is at ``nearest`` beyond the far limit and not
+        ``beyond`` ``far`` (those need no search), when they are many enough or the tree exists."""
+        away = nearest > RINGS_FAR_LIMITS * self.limit
+        if beyond is not None:
+            away &= ~beyond
         if _igl() is None or not bool(away.any()):
             return None
         if self.whole is None and int(away.sum()) * RINGS_FAR_FACES_PER_QUERY < self.faces.shape[0]:

@@ -180,6 +180,13 @@ def test_rings_search_equals_aabb_tree_and_brute_force(gen, monkeypatch, stages,
     rings, aabb = idx.query(q), SurfaceIndex(v, f, backend="aabb").query(q)
     assert idx._rings.long_ids.numel() > 0                   # the spikes' triangles
     assert (idx._rings.whole is not None) == whole
+    if whole:                                                # only far queries: the rest is never built
+        far_only = 0.3 * torch.randn(200, 3, generator=gen, dtype=torch.float64) + torch.tensor([0.5, 0.5, 3.0])
+        fresh = SurfaceIndex(v, f, backend="rings")
+        got = fresh.query(far_only)
+        assert fresh._rings.whole is not None and not fresh._rings.short_done and not fresh._rings.long_done
+        want = SurfaceIndex(v, f, backend="aabb").query(far_only)
+        assert torch.allclose(got.distances, want.distances, atol=1e-12, rtol=0)
     assert torch.allclose(rings.distances, aabb.distances, atol=1e-12, rtol=0)
     assert torch.allclose(rings.points, barycentric_point(v, f, rings), atol=1e-12)
     tri = v[f].numpy()

@@ -67,6 +67,32 @@ def test_info_errors_name_the_file(tmp_path, capsys):
     assert "missing.obj" in capsys.readouterr().err
 
 
+def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, capsys):
+    """correspond and build: a missing scans folder, or one without mesh files, is a one-line
+    error naming it, and nothing is written; an output path that is a file is one too."""
+    ref = tmp_path / "ref.ply"
+    save_mesh(ref, procedural_faces(1, seed=1, resolution=24).mesh(0))
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "a.txt").write_text("not a scan")
+    out = tmp_path / "out"
+    for scans, says in (("gone", "gone: folder of scans does not exist"),
+                        ("empty", "empty: no mesh file (.obj .ply .stl .off) in this folder (it is empty)"),
+                        ("notes", "notes: no mesh file (.obj .ply .stl .off) in this folder (it holds only .txt)")):
+        for cmd in (["correspond", "--reference", str(ref)], ["build"]):
+            assert main([*cmd, "--scans", str(tmp_path / scans), "--out", str(out), "--no-progress"]) == 2
+            err = capsys.readouterr().err
+            assert says in err and "Traceback" not in err
+            assert not out.exists()
+    (tmp_path / "scans").mkdir()
+    save_mesh(tmp_path / "scans" / "s.ply", procedural_faces(1, seed=1, resolution=24).mesh(0))
+    save_landmarks(tmp_path / "ref.json", procedural_faces(1, seed=1, resolution=24).landmarks(0))
+    out.write_text("a file")
+    assert main(["correspond", "--reference", str(ref), "--scans", str(tmp_path / "scans"), "--out", str(out),
+                 "--no-progress"]) == 2
+    assert f"{out}: File exists" in capsys.readouterr().err
+
+
 def test_correspond_cli(tmp_path, capsys):
     pop = procedural_faces(3, seed=1, resolution=48)
     ref_dir, scans = tmp_path / "ref", tmp_path / "scans"

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Optional
 
 from .errors import TorchmorphError
-from .io import LANDMARK_EXTENSIONS
+from .io import LANDMARK_EXTENSIONS, MESH_EXTENSIONS
 
 
 @dataclass
@@ -57,6 +57,25 @@ def run_batch(items: Iterable, work: Callable, is_done: Callable, *, desc: str, 
     for line in summary.failure_lines():
         print(f"  failed: {line}", file=sys.stderr)
     return summary
+
+
+def mesh_files(folder: Path) -> list:
+    """The mesh files (:data:`~torchmorph.io.MESH_EXTENSIONS`) in ``folder``, sorted by name.
+
+    Raises:
+        MissingFileError: no such folder, or none of its files is a mesh (naming what it holds).
+    """
+    from .errors import MissingFileError
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MissingFileError(folder, "folder of scans" if not folder.exists() else "folder of scans (it is a file)")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    if not files:
+        held = sorted({p.suffix.lower() or p.name for p in folder.iterdir()})
+        raise MissingFileError(folder, message=f"no mesh file ({' '.join(MESH_EXTENSIONS)}) in this folder "
+                                               f"({'it holds only ' + ', '.join(held[:8]) if held else 'it is empty'})")
+    return files
 
 
 def find_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Optional[Path]:

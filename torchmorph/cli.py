@@ -47,6 +47,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except TorchmorphError as e:
         print(f"torchmorph {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:                    # e.g. an output folder that is a file, no permission, a full disk
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"torchmorph {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"torchmorph {args.command}: interrupted", file=sys.stderr)
         return 130

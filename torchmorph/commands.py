@@ -119,10 +119,11 @@ def _correspond(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, input_stamp, recorded_done, require_landmark_file, run_batch
+    from ._batch import find_landmark_file, input_stamp, mesh_files, recorded_done, require_landmark_file, run_batch
     from .correspond import RefineConfig, correspond, prepare_reference
-    from .io import MESH_EXTENSIONS, atomic_write_text, load_landmarks, load_mesh
+    from .io import atomic_write_text, load_landmarks, load_mesh
 
+    scans = mesh_files(Path(args.scans))                    # before any work
     ref = load_mesh(args.reference)
     ref_lm_file = Path(args.reference_landmarks) if args.reference_landmarks else find_landmark_file(Path(args.reference))
     if ref_lm_file is None:
@@ -130,7 +131,6 @@ def _correspond(args) -> int:
     ref_lm = load_landmarks(ref_lm_file, mesh=ref)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scans = sorted(p for p in Path(args.scans).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
     lm_dir = Path(args.landmarks) if args.landmarks else None
     cfg = RefineConfig() if args.refine else None
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
@@ -369,14 +369,12 @@ command("demo", "the main job on embedded data: simulate, clean, correspond, bui
 def _build(args) -> int:
     from pathlib import Path
 
-    from ._batch import require_landmark_file
-    from .io import MESH_EXTENSIONS, load_landmarks, load_mesh
+    from ._batch import mesh_files, require_landmark_file
+    from .io import load_landmarks, load_mesh
     from .workflow import BuildOptions, build_model
 
     folder = Path(args.scans)
-    if not folder.is_dir():
-        raise MissingFileError(folder, "folder of scans")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
+    files = mesh_files(folder)
     lm_dir = Path(args.landmarks) if args.landmarks else None
     meshes, lms, kept, skipped = [], [], [], {}
     for p in files:                                     # an unreadable scan is reported and left out

@@ -7,7 +7,7 @@ each also derives from the built-in exception a caller would naturally catch
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Optional
 
 
 class TorchmorphError(Exception):
@@ -63,9 +63,9 @@ class FileFormatError(TorchmorphError, ValueError):
 class MissingFileError(TorchmorphError, FileNotFoundError):
     """A file that was asked for does not exist."""
 
-    def __init__(self, path: Any, what: str = "file"):
+    def __init__(self, path: Any, what: str = "file", message: Optional[str] = None):
         self.path = str(path)
-        super().__init__(f"{self.path}: {what} does not exist")
+        super().__init__(f"{self.path}: {message if message is not None else what + ' does not exist'}")
 
 
 class MeshTooLargeError(FileFormatError, MemoryError):

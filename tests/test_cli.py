@@ -65,6 +65,9 @@ def test_clean_batch_resumable_and_reports_failures(scan_dir, tmp_path, capsys):
 def test_info_errors_name_the_file(tmp_path, capsys):
     assert main(["info", str(tmp_path / "missing.obj")]) == 2
     assert "missing.obj" in capsys.readouterr().err
+    (tmp_path / "scans.ply").mkdir()
+    assert main(["info", str(tmp_path / "scans.ply")]) == 2
+    assert "scans.ply: is a folder, not a mesh file" in capsys.readouterr().err
 
 
 def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, capsys):

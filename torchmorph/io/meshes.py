@@ -113,6 +113,8 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     import trimesh
 
     path = Path(path)
+    if path.is_dir():
+        raise FileFormatError(path, "is a folder, not a mesh file")
     ext = _extension(path, MESH_EXTENSIONS)
     if not path.is_file():
         raise MissingFileError(path, "mesh file")

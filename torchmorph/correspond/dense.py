@@ -204,6 +204,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         return _correspond_refined(reference, ref_lm.to(dt), scan, S, lm_g, T, tps, thr, reject_boundary,
                                    max_normal_angle, cfg, prepared, diag, t0)
 
+    # (4) matching: each reference vertex against the warped scan, within the threshold
     t1 = time.perf_counter()
     W = tps(S[None])[0]                                              # warped scan (N_scan, 3)
     face, bary, dist, hit, on_b, hit_normal, valid = _match_warped(R, W, scan, target, thr, reject_boundary,
@@ -219,6 +220,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         diag["rejected_normal"] = int((valid & bad).sum())
         valid = valid & ~bad
 
+    # (5) localisation in the scan's own coordinates
     t2 = time.perf_counter()
     pts = _localize(scan, face, bary, hit, valid, T, tps, localize, diag)
     diag["timings"]["localize"] = time.perf_counter() - t2

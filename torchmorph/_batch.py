@@ -68,8 +68,10 @@ def mesh_files(folder: Path) -> list:
     from .errors import MissingFileError
 
     folder = Path(folder)
+    if not folder.exists():
+        raise MissingFileError(folder, "folder of scans")
     if not folder.is_dir():
-        raise MissingFileError(folder, "folder of scans" if not folder.exists() else "folder of scans (it is a file)")
+        raise MissingFileError(folder, message="is a file, not a folder of scans")
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
     if not files:
         held = sorted({p.suffix.lower() or p.name for p in folder.iterdir()})

@@ -72,9 +72,10 @@ def mesh_files(folder: Path) -> list:
         raise MissingFileError(folder, "folder of scans")
     if not folder.is_dir():
         raise MissingFileError(folder, message="is a file, not a folder of scans")
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    entries = list(folder.iterdir())
+    files = sorted(p for p in entries if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
     if not files:
-        held = sorted({p.suffix.lower() or p.name for p in folder.iterdir()})
+        held = sorted({p.suffix.lower() or p.name for p in entries})
         raise MissingFileError(folder, message=f"no mesh file ({' '.join(MESH_EXTENSIONS)}) in this folder "
                                                f"({'it holds only ' + ', '.join(held[:8]) if held else 'it is empty'})")
     return files

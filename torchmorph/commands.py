@@ -292,8 +292,8 @@ def _fit_landmarks(p, scan, model, lm_dir):
     if lm_file is None:
         return None, None
     lm = load_landmarks(lm_file, mesh=scan)
-    ibug = bool(model.landmark_names) and all(n.startswith("ibug_") for n in model.landmark_names)
-    if ibug and not lm.names and len(lm) == 68:                      # an unnamed iBUG-68 file: rows 0-67
+    if not lm.names and len(lm) == 68 and model.landmark_names \
+            and all(n.startswith("ibug_") for n in model.landmark_names):   # an unnamed iBUG-68 file: rows 0-67
         lm = Landmarks(lm.points, tuple(f"ibug_{r}" for r in range(68)))
     lm = lm.matched_to(model.landmark_names, f"{lm_file}: ")          # the model's order
     if len(lm) != model.landmark_ids.numel():

@@ -246,15 +246,15 @@ def _match_warped(R: Tensor, W: Tensor, scan: Mesh, target: str, thr: float, wit
     vertex (``target="vertex"``) or closest surface point. Returns ``(face, bary, distance,
     hit, hit_on_boundary, hit_normal, within_threshold)`` (the flags and normals None where not
     asked for, in the vertex target)."""
-    dev = R.device
     if target == "vertex":
         nn = nearest_neighbors(R, W)
         vidx, dist = nn.indices, nn.distances
-        face_of, corner_of = _vertex_incident_face(scan.faces.to(dev), scan.num_vertices)
+        faces = scan.faces.to(R.device)
+        face_of, corner_of = _vertex_incident_face(faces, scan.num_vertices)
         face = face_of[vidx]
         bary = torch.nn.functional.one_hot(corner_of[vidx], 3).to(R.dtype)
         valid = (dist <= thr) & (face >= 0)                          # isolated vertices never match
-        on_b = boundary_vertex_flags(scan.faces.to(dev), scan.num_vertices, vidx) if with_boundary else None
+        on_b = boundary_vertex_flags(faces, scan.num_vertices, vidx) if with_boundary else None
         hit_normal = compute_vertex_normals(W, scan.faces)[vidx] if with_normals else None
         return face.clamp_min(0), bary, dist, W[vidx], on_b, hit_normal, valid
     sp = SurfaceIndex(W, scan.faces).query(R, max_distance=thr)

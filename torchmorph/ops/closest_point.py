@@ -10,7 +10,7 @@ Three exact searches (:class:`SurfaceIndex`'s ``backend``):
   their corners (a k-d tree over the vertices; a query is certified when its ``k``-th nearest
   vertex lies beyond that radius, else ``k`` grows); the few longer ones (spikes, hole
   bridges) get their own libigl AABB tree; queries far from the mesh, when they are many, one
-  over the whole mesh (:data:`RINGS_FAR_LIMITS`).
+  over the whole mesh (:data:`RINGS_FAR_LIMITS`; with libigl).
 * ``"aabb"``: libigl's AABB tree over all triangles.
 * ``"sites"`` (the CUDA default; any device), below.
 
@@ -64,7 +64,8 @@ RINGS_MAX_DISTANCE = 1.0
 #: from the mesh, where the search's work per query grows with the distance ...
 RINGS_FAR_LIMITS = 1.0
 #: ... and such queries go to an AABB tree over the whole mesh (built once, then kept) when there
-#: are at least ``F /`` this many of them: the tree's build then pays for itself. Measured with
+#: are at least ``F /`` this many of them (and libigl is installed; without it the rings search
+#: answers them itself): the tree's build then pays for itself. Measured with
 #: 40k queries off a 1.15M-face scan (limit 0.75 mm) along its normals, index and query: by 0.5 /
 #: 0.75 mm (not routed) 1.6 / 1.9 s, AABB 2.1 / 2.1 s; by 1 / 5 / 20 mm, routed, 2.9 / 3.4 / 4.1 s,
 #: searched by rings 3.6 / 9.2 / 24 s, AABB 2.2 / 2.5 / 2.3 s. The routed queries skip the rest
@@ -432,6 +433,13 @@ class SurfaceIndex:
         return cand[sel], bary[sel]
 
 
+def _no_boundary(num_faces: int, num_vertices: int, device) -> tuple:
+    """All-False ``boundary_edges``-shaped flags: for the rings search's inner indices, whose
+    boundary flags are never read (their owner's flags are)."""
+    return (torch.zeros(num_faces, 3, dtype=torch.bool, device=device),
+            torch.zeros(num_vertices, dtype=torch.bool, device=device))
+
+
 def _longest_edges(tri: Tensor) -> Tensor:
     """Longest edge ``(F,)`` of each triangle ``(F, 3, 3)``."""
     return torch.stack([(tri[:, 0] - tri[:, 1]).norm(dim=-1), (tri[:, 1] - tri[:, 2]).norm(dim=-1),
@@ -481,8 +489,7 @@ class _RingSearch:
         if self.long_ids.numel():
             used, lf = torch.unique(faces[self.long_ids], return_inverse=True)
             self.long = SurfaceIndex(self.unit[used], lf, backend="aabb" if _igl() is not None else "sites",
-                                     boundary=(torch.zeros(lf.shape[0], 3, dtype=torch.bool, device=faces.device),
-                                               torch.zeros(used.shape[0], dtype=torch.bool, device=faces.device)))
+                                     boundary=_no_boundary(lf.shape[0], used.shape[0], faces.device))
 
     def _complete_short(self) -> None:
         """Vertex -> its short triangles (CSR) and its corner there, and each vertex's cover
@@ -587,10 +594,8 @@ class _RingSearch:
 
     def _query_whole(self, qt: Tensor):
         if self.whole is None:
-            n = self.unit.shape[0]
             self.whole = SurfaceIndex(self.unit, self.faces, backend="aabb",
-                                      boundary=(torch.zeros(self.faces.shape[0], 3, dtype=torch.bool, device=qt.device),
-                                                torch.zeros(n, dtype=torch.bool, device=qt.device)))
+                                      boundary=_no_boundary(self.faces.shape[0], self.unit.shape[0], qt.device))
         r = self.whole.query(qt)
         return r.face_index, r.barycentric.to(self.tri.dtype), r.distances.to(self.tri.dtype)
 

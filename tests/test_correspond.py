@@ -15,7 +15,7 @@ from torchmorph.ops import PointIndex, SurfaceIndex
 from conftest import random_rotation
 
 
-@pytest.mark.parametrize("backend, M", [("kdtree", 200), ("torch", 200), ("auto", 40)])   # auto, 40: few queries
+@pytest.mark.parametrize("backend, M", [("kdtree", 200), ("torch", 200), ("grid", 200), ("auto", 40)])   # auto, 40: few
 def test_nearest_neighbors_match_brute_force_and_ckdtree(gen, backend, M):
     B, N = 3, 500
     q = torch.randn(B, M, 3, generator=gen, dtype=torch.float64) * 100 + 1e5   # far from the origin
@@ -53,7 +53,8 @@ def test_nearest_neighbors_in_other_dimensions_and_point_index(gen, dim):
     brute = torch.cdist(q, p, compute_mode="donot_use_mm_for_euclid_dist")
     d_ref, i_ref = cKDTree(p.numpy()).query(q.numpy())
     index = PointIndex(p)
-    for nn in (nearest_neighbors(q, p), nearest_neighbors(q, p, backend="torch"), index.query(q), index.query(q)):
+    grid = [nearest_neighbors(q, p, backend="grid"), PointIndex(p, backend="grid").query(q)] if dim >= 3 else []
+    for nn in (nearest_neighbors(q, p), nearest_neighbors(q, p, backend="torch"), index.query(q), index.query(q), *grid):
         assert torch.equal(nn.indices, brute.argmin(-1)) and np.array_equal(nn.indices.numpy(), i_ref)
         assert np.allclose(nn.distances.numpy(), d_ref, rtol=1e-12)
     near = index.query(q, max_distance=0.5)
@@ -67,6 +68,79 @@ def test_nearest_neighbors_in_other_dimensions_and_point_index(gen, dim):
         index.query(torch.randn(10, dim + 1, dtype=torch.float64))
 
 
+def _sheet(gen, n, sets=1):
+    """A wavy sheet of ``n`` points per set (a scan-like surface), far from the origin."""
+    uv = torch.rand(sets, n, 2, generator=gen, dtype=torch.float64) * 50
+    return torch.stack([uv[..., 0], uv[..., 1], 4 * torch.sin(uv[..., 0] / 6)], -1) + 1e4
+
+
+@pytest.mark.parametrize("k", [1, 5, 40])
+def test_point_grid_knn_matches_ckdtree(gen, k):
+    from torchmorph.ops.grid import PointGrid
+
+    p = _sheet(gen, 4000, sets=3)                                        # 3 sets, sizes 4000 / 3 / 0
+    sizes = [4000, 3, 0]
+    pts = torch.cat([p[b, :n] for b, n in enumerate(sizes)])
+    sets = torch.cat([torch.full((n,), b) for b, n in enumerate(sizes)])
+    # queries on, near and far off each sheet (up to 30 cell widths, and one 1e6 away)
+    q = p[:, torch.randperm(4000, generator=gen)[:600]] + \
+        torch.randn(3, 600, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.0, 0.3, 3.0, 30.0]).repeat(150)[:, None]
+    q[:, 0] = 1e6
+    grid = PointGrid(pts, sets, 3)
+    for max_distance in (None, 2.0):
+        idx, dist = grid.knn(q.reshape(-1, 3), k, torch.arange(3).repeat_interleave(600), max_distance)
+        idx, dist = idx.reshape(3, 600, k), dist.reshape(3, 600, k)
+        for b, n in enumerate(sizes):
+            if n == 0:
+                assert bool((idx[b] == -1).all()) and bool(torch.isinf(dist[b]).all())
+                continue
+            ub = np.inf if max_distance is None else max_distance
+            d, i = cKDTree(p[b, :n].numpy()).query(q[b].numpy(), k=k, distance_upper_bound=ub)
+            d, i = d.reshape(600, k), i.reshape(600, k)
+            found = np.isfinite(d)
+            assert np.array_equal(idx[b].numpy() >= 0, found)
+            assert np.allclose(dist[b].numpy()[found], d[found], rtol=1e-12, atol=1e-9)
+            start = sum(sizes[:b])
+            assert np.array_equal(idx[b].numpy()[found] - start, i[found])   # random data: no ties
+    same = PointGrid(torch.zeros(50, 3, dtype=torch.float64) + 7.0)         # every point in one place
+    i, d = same.knn(torch.tensor([[7.0, 7.0, 8.0]], dtype=torch.float64), 3)
+    assert torch.equal(i, torch.tensor([[0, 1, 2]])) and torch.allclose(d, torch.ones(1, 3, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("r", [1, 2])
+def test_point_grid_blocks_hold_every_point_within_their_margin(gen, r):
+    from torchmorph.ops.grid import PointGrid
+
+    p = _sheet(gen, 4000)[0]
+    grid = PointGrid(p)
+    lo, hi = p.min(0).values, p.max(0).values
+    q = lo - 5 + (hi - lo + 10) * torch.rand(800, 3, generator=gen, dtype=torch.float64)   # around and beyond
+    start, count, margin = grid._ranges(q, torch.zeros(800, dtype=torch.int64), r)
+    qc, pc = grid._cells(q, torch.zeros(800, dtype=torch.int64)), grid._cells(p, torch.zeros(4000, dtype=torch.int64))
+    inside = ((pc[None] - qc[:, None]).abs() <= r).all(-1)                  # (800, 4000) in the query's block
+    assert torch.equal(count.sum(1), inside.sum(1))
+    d = torch.cdist(q, p).masked_fill(inside, float("inf")).min(1).values   # nearest point outside the block
+    assert bool((d >= margin).all())
+
+
+def test_nearest_neighbors_grid_ragged_and_differentiable(gen):
+    p = _sheet(gen, 3000, sets=2).float()
+    q = (p[:, :500] + torch.randn(2, 500, 3, generator=gen)).requires_grad_(True)
+    ql, pl = torch.tensor([500, 120]), torch.tensor([3000, 40])
+    grid = nearest_neighbors(q, p, query_lengths=ql, point_lengths=pl, backend="grid")
+    tree = nearest_neighbors(q.detach(), p, query_lengths=ql, point_lengths=pl, backend="kdtree")
+    assert torch.equal(grid.indices, tree.indices)
+    assert torch.allclose(grid.distances.detach(), tree.distances, rtol=1e-6)
+    grid.distances[grid.found].sum().backward()
+    assert q.grad is not None and bool(torch.isfinite(q.grad).all()) and float(q.grad[1, 120:].abs().sum()) == 0.0
+    index = PointIndex(p[0].double(), backend="grid")
+    i5, d5 = index.knn(q[0].detach().double(), 5)
+    d_ref, i_ref = cKDTree(p[0].double().numpy()).query(q[0].detach().double().numpy(), k=5)
+    assert np.array_equal(i5.numpy(), i_ref) and np.allclose(d5.numpy(), d_ref, rtol=1e-12)
+    with pytest.raises(ValueError, match="at least 3"):
+        PointIndex(torch.randn(10, 2), backend="grid")
+
+
 def _random_mesh(gen, n=12):
     import trimesh
 
@@ -77,13 +151,16 @@ def _random_mesh(gen, n=12):
     return Mesh(v, f[keep])
 
 
-@pytest.mark.parametrize("backend", ["rings", "aabb", "sites"])
+@pytest.mark.parametrize("backend", ["rings", "aabb", "sites", "sites-grid"])
 def test_closest_point_matches_trimesh_brute_force(gen, backend):
     import trimesh
 
     m = _random_mesh(gen)
     q = torch.randn(300, 3, generator=gen, dtype=torch.float64) * 0.8
-    sp = closest_point_on_mesh(q, m.vertices, m.faces, backend=backend)
+    if backend == "sites-grid":                   # the CUDA site search (a grid, not a k-d tree), here on the CPU
+        sp = SurfaceIndex(m.vertices, m.faces, backend="sites", site_search="grid").query(q)
+    else:
+        sp = closest_point_on_mesh(q, m.vertices, m.faces, backend=backend)
     tri = m.vertices[m.faces].numpy()
     best = np.full(len(q), np.inf)
     for i in range(len(q)):
@@ -562,3 +639,27 @@ def test_a_vertex_match_names_the_first_face_of_its_vertex(gen):
             first.setdefault(v, (i, c))
     assert face[7] == -1
     assert all((int(face[v]), int(corner[v])) == fc for v, fc in first.items())
+
+
+def test_correspond_through_the_cuda_searches_equals_the_cpu_searches(monkeypatch):
+    """The searches that CUDA takes (the grid for nearest points, the site search over a grid
+    for closest surface points), forced here on the CPU, give the k-d tree / libigl results."""
+    import torchmorph.ops.knn as knn
+    from torchmorph.data import simulate_scan
+
+    pop = procedural_faces(2, seed=5, resolution=40)
+    ref, rlm = pop.mesh(0), pop.landmarks(0)
+    scan, lm = simulate_scan(pop.mesh(1), n_angles=120, n_heights=120, seed=3).mesh, pop.landmarks(1)
+    variants = {"paper": {}, "surface": dict(target="surface", max_normal_angle=60), "refined": dict(refine="tps")}
+    want = {name: correspond(ref, rlm, scan, lm, **kw) for name, kw in variants.items()}
+    point_index, surface_index = PointIndex.__init__, SurfaceIndex.__init__
+    monkeypatch.setattr(knn, "_use_grid", lambda backend, q, dim, n: dim >= 3)
+    monkeypatch.setattr(PointIndex, "__init__", lambda self, points, backend="auto": point_index(
+        self, points, "grid" if points.shape[-1] >= 3 else backend))
+    monkeypatch.setattr(SurfaceIndex, "__init__", lambda self, v, f, candidates=16, backend="auto", boundary=None,
+                        site_search="auto": surface_index(self, v, f, candidates, "sites", boundary, "grid"))
+    for name, kw in variants.items():
+        got = correspond(ref, rlm, scan, lm, **kw)
+        assert torch.equal(got.valid, want[name].valid), name
+        v = got.valid
+        assert torch.allclose(got.points[v], want[name].points[v], atol=1e-4), name

@@ -33,6 +33,7 @@ from torch import Tensor
 
 from .._checks import as_batch, check_finite, check_points
 from ..errors import MeshError
+from .grid import PointGrid
 from .knn import FEW_QUERIES, nearest_neighbors
 
 #: Number of nearest-site candidate triangles tried first.
@@ -230,10 +231,13 @@ class SurfaceIndex:
             1.15M-triangle scan (a refined correspondence's final match): rings build 0.27 s +
             query 0.9 s, AABB build 1.5 s + query 0.15 s (+ 0.25 s to free its tree).
         boundary: optional precomputed ``boundary_edges(faces, V)`` of this topology.
+        site_search: how the sites search finds each query's nearest sites: ``"kdtree"``
+            (scipy, CPU), ``"grid"`` (:class:`~torchmorph.ops.grid.PointGrid`, any device, never
+            an ``M x F`` distance matrix) or ``"auto"`` (the grid on CUDA, else the k-d tree).
     """
 
     def __init__(self, vertices: Tensor, faces: Tensor, candidates: int = DEFAULT_CANDIDATES, backend: str = "auto",
-                 boundary: Optional[tuple[Tensor, Tensor]] = None):
+                 boundary: Optional[tuple[Tensor, Tensor]] = None, site_search: str = "auto"):
         check_points(vertices, "vertices", batched=False)
         faces = faces.to(device=vertices.device, dtype=torch.int64)
         if faces.ndim != 2 or faces.shape[0] == 0:
@@ -244,7 +248,10 @@ class SurfaceIndex:
         self.scale = (V - self.center).norm(dim=-1).max().clamp_min(1e-30)
         self.tri = ((V - self.center) / self.scale)[faces]         # (F, 3, 3) unit-size coordinates
         self.k = min(candidates, faces.shape[0])
-        self._tree = self._aabb = self._rings = None
+        if site_search not in ("auto", "kdtree", "grid"):
+            raise ValueError(f"unknown site_search {site_search!r}; expected 'auto', 'kdtree' or 'grid'")
+        self.site_search = site_search
+        self._tree = self._aabb = self._rings = self._site_grid = None
         self.sites = None                       # search sites, built on first use (sites backend only)
         if backend not in ("auto", "rings", "aabb", "sites"):
             raise ValueError(f"unknown backend {backend!r}; expected 'auto', 'rings', 'aabb' or 'sites'")
@@ -281,9 +288,11 @@ class SurfaceIndex:
 
     def _knn(self, qn: Tensor, k: int):
         """The ``k`` nearest sites: (owning triangle ids (m, k), site distances (m, k))."""
-        if qn.is_cuda:
-            dist, idx = torch.cdist(qn, self.sites).topk(k, dim=-1, largest=False)
-            return self.site_owner[idx], dist
+        if self.site_search == "grid" or (self.site_search == "auto" and qn.is_cuda):
+            if self._site_grid is None:
+                self._site_grid = PointGrid(self.sites)
+            idx, dist = self._site_grid.knn(qn, k)
+            return self.site_owner[idx], dist.to(qn.dtype)
         dist, idx = self._cpu_tree().query(qn.cpu().double().numpy(), k=k, workers=-1)
         idx = torch.from_numpy(np.asarray(idx).reshape(len(qn), k).astype(np.int64)).to(qn.device)
         return (self.site_owner[idx],

@@ -4,12 +4,15 @@ Points are usually 3-D; any dimension ``D`` works the same (e.g. 6-D: a position
 scaled normal, so that the nearest neighbour is close in place and in orientation).
 
 Backends: on CPU a KD-tree (scipy's ``cKDTree``, float64, exact, multi-threaded); on CUDA a
-blocked exact distance computation + argmin that never leaves the GPU. On the 2-core CPU,
+uniform grid over the first 3 coordinates (:class:`~torchmorph.ops.grid.PointGrid`: sorting,
+``searchsorted`` and gathering, exact, one grid for a whole ragged batch; points of 1 or 2
+dimensions take a blocked exact distance computation + argmin); neither leaves the GPU. On the 2-core CPU,
 brute force over 40,000 x 600,000 points costs about 100 s while the KD-tree (built with
 ``balanced_tree=False``, which builds far faster on scan grids) answers 54,000 x 580,000 in
-0.2 s, so the KD-tree is the CPU backend. ``backend="torch"`` forces the blocked search on any
-device (it is what tests compare against the KD-tree); a few queries (``FEW_QUERIES``) against
-a set with no tree yet take it too. :class:`PointIndex` keeps the KD-tree of one point set for
+0.2 s, so the KD-tree is the CPU backend (the grid takes 0.5 s there). ``backend="torch"``
+forces the blocked search and ``backend="grid"`` the grid on any device (the tests compare
+both with the KD-tree); a few queries (``FEW_QUERIES``) against a set with no tree yet take
+the blocked search. :class:`PointIndex` keeps the KD-tree of one point set for
 many queries.
 """
 from __future__ import annotations
@@ -23,9 +26,8 @@ from torch import Tensor
 
 from .._checks import as_batch, check_finite, check_points
 from ..errors import ShapeError
+from .grid import PointGrid, blocked_knn
 
-#: Memory budget of one (queries x points) distance block of the torch backend.
-BLOCK_BYTES = 256 * 2**20
 #: At most this many queries against a point set without a KD-tree yet: the blocked search
 #: (23 landmarks against a 580k-vertex scan: 0.09 s, where building the tree alone costs 0.4 s).
 FEW_QUERIES = 64
@@ -67,7 +69,9 @@ def nearest_neighbors(queries: Tensor, points: Tensor, *, query_lengths: Optiona
         query_lengths: optional ``(B,)`` valid queries per item (ragged batches; padding ignored).
         point_lengths: optional ``(B,)`` valid points per item.
         max_distance: optional; matches farther than this are reported as not found.
-        backend: ``"auto"`` (KD-tree on CPU, blocked search on CUDA), ``"kdtree"`` or ``"torch"``.
+        backend: ``"auto"`` (KD-tree on CPU; on CUDA the grid, or the blocked search for points
+            of 1 or 2 dimensions), ``"kdtree"``, ``"grid"`` (3 dimensions or more) or ``"torch"``
+            (blocked).
 
     Returns:
         :class:`NearestNeighbors` (unbatched input gives ``(M,)`` tensors).
@@ -82,16 +86,54 @@ def nearest_neighbors(queries: Tensor, points: Tensor, *, query_lengths: Optiona
     B, M, N = q.shape[0], q.shape[1], p.shape[1]
     ql = _lengths(query_lengths, B, M, q.device)
     pl = _lengths(point_lengths, B, N, q.device)
+    if _use_grid(backend, q, dim, int(ql.sum())):
+        idx, dist = _grid_batch(q, p, ql, pl, max_distance)
+    else:
+        idx, dist = _each_item(q, p, ql, pl, max_distance, backend)
+    found = idx >= 0
+    if single:
+        return NearestNeighbors(idx[0], dist[0], found[0])
+    return NearestNeighbors(idx, dist, found)
+
+
+def _use_grid(backend: str, q: Tensor, dim: int, num_queries: int) -> bool:
+    if backend == "grid":
+        if dim < 3:
+            raise ValueError(f"backend 'grid' needs points of at least 3 dimensions, got {dim}")
+        return True
+    return backend == "auto" and q.is_cuda and dim >= 3 and num_queries > FEW_QUERIES
+
+
+def _grid_batch(q: Tensor, p: Tensor, ql: Tensor, pl: Tensor, max_distance: Optional[float]):
+    """All items at once through one :class:`PointGrid` (each item one of its sets)."""
+    B, M, N = q.shape[0], q.shape[1], p.shape[1]
+    dev = q.device
+    item = torch.arange(B, device=dev)[:, None]
+    qmask = torch.arange(M, device=dev)[None] < ql[:, None]
+    pmask = torch.arange(N, device=dev)[None] < pl[:, None]
+    qs, pts, q_item = q[qmask], p[pmask], item.expand(B, M)[qmask]
+    check_finite(pts, "points")
+    check_finite(qs, "queries")
+    i = PointGrid(pts, item.expand(B, N)[pmask], B).knn(qs, 1, q_item, max_distance)[0][:, 0]
+    hit = i >= 0
+    d = torch.full(i.shape, float("inf"), dtype=q.dtype, device=dev)
+    d[hit] = (qs[hit] - pts[i[hit]]).norm(dim=-1)                  # the caller's dtype, differentiable
+    idx = torch.full((B, M), -1, dtype=torch.int64, device=dev)
+    idx[qmask] = torch.where(hit, i - (torch.cumsum(pl, 0) - pl)[q_item], i)   # flat -> index in its item
+    dist = torch.full((B, M), float("inf"), dtype=q.dtype, device=dev)
+    dist[qmask] = d
+    return idx, dist
+
+
+def _each_item(q: Tensor, p: Tensor, ql: Tensor, pl: Tensor, max_distance: Optional[float], backend: str):
+    B, M = q.shape[0], q.shape[1]
     idx = torch.full((B, M), -1, dtype=torch.int64, device=q.device)
     dist = torch.full((B, M), float("inf"), dtype=q.dtype, device=q.device)
     for b in range(B):
         m, n = int(ql[b]), int(pl[b])
         nn = PointIndex(p[b, :n], backend=backend).query(q[b, :m], max_distance=max_distance)
         idx[b, :m], dist[b, :m] = nn.indices, nn.distances
-    found = idx >= 0
-    if single:
-        return NearestNeighbors(idx[0], dist[0], found[0])
-    return NearestNeighbors(idx, dist, found)
+    return idx, dist
 
 
 def _dimension(points) -> int:
@@ -102,8 +144,9 @@ def _dimension(points) -> int:
 
 class PointIndex:
     """Nearest-neighbour index of one fixed point set ``(N, D)``, queried many times: the search
-    of :func:`nearest_neighbors` (on CPU the KD-tree, built once on the first query; on CUDA, or
-    with ``backend="torch"``, the blocked search).
+    of :func:`nearest_neighbors` (on CPU the KD-tree, on CUDA the grid, each built once on the
+    first query; the blocked search for points of 1 or 2 dimensions on CUDA, or with
+    ``backend="torch"``).
 
     Example::
 
@@ -112,37 +155,57 @@ class PointIndex:
     """
 
     def __init__(self, points: Tensor, backend: str = "auto"):
-        if backend not in ("auto", "kdtree", "torch"):
+        if backend not in ("auto", "kdtree", "grid", "torch"):
             raise ValueError(f"unknown backend {backend!r}")
         check_points(points, "points", batched=False, dim=_dimension(points))
+        if backend == "grid" and points.shape[-1] < 3:
+            raise ValueError(f"backend 'grid' needs points of at least 3 dimensions, got {points.shape[-1]}")
         check_finite(points, "points")
         self.points, self.backend = points, backend
-        self._tree = None
+        self._tree = self._grid = None
 
     def query(self, queries: Tensor, max_distance: Optional[float] = None) -> NearestNeighbors:
         """Nearest indexed point of each of ``queries`` ``(M, D)``: :class:`NearestNeighbors`
         of ``(M,)`` tensors, as :func:`nearest_neighbors` gives."""
+        i, d = self.knn(queries, 1, max_distance)
+        return NearestNeighbors(i[:, 0], d[:, 0], i[:, 0] >= 0)
+
+    def knn(self, queries: Tensor, k: int, max_distance: Optional[float] = None):
+        """The ``k`` nearest indexed points of each query ``(M, D)``, nearest first:
+        ``(indices (M, k), distances (M, k))`` (-1 and ``inf`` where there is none: fewer than
+        ``k`` points, or beyond ``max_distance``)."""
         check_points(queries, "queries", batched=False, dim=self.points.shape[-1])
         M, p = queries.shape[0], self.points
         if M == 0 or p.shape[0] == 0:
-            idx = torch.full((M,), -1, dtype=torch.int64, device=queries.device)
-            return NearestNeighbors(idx, torch.full((M,), float("inf"), dtype=queries.dtype, device=queries.device),
-                                    idx >= 0)
-        check_finite(queries, "queries")
-        few = self._tree is None and M <= FEW_QUERIES and not queries.is_cuda
-        if few and self.backend == "auto":                                   # float64, as the KD-tree
-            i, d = _blocked(queries.double(), p.double())
-        elif self.backend == "torch" or (self.backend == "auto" and queries.is_cuda):
-            i, d = _blocked(queries, p)
+            i, d = torch.empty(M, 0, dtype=torch.int64, device=queries.device), queries.new_empty(M, 0)
         else:
-            if self._tree is None:
-                self._tree = _build_tree(p)
-            i, d = _tree_query(self._tree, queries, p)
-        d = d.to(queries.dtype)
+            check_finite(queries, "queries")
+            i, d = self._search(queries, min(k, p.shape[0]), max_distance)
+        if i.shape[1] < k:                                       # fewer points than k: pad
+            i = torch.cat([i, i.new_full((M, k - i.shape[1]), -1)], 1)
+            d = torch.cat([d, d.new_full((M, k - d.shape[1]), float("inf"))], 1)
         if max_distance is not None:
             far = d > max_distance
             i, d = i.masked_fill(far, -1), d.masked_fill(far, float("inf"))
-        return NearestNeighbors(i, d, i >= 0)
+        return i, d
+
+    def _search(self, queries: Tensor, k: int, max_distance: Optional[float]):
+        M, p = queries.shape[0], self.points
+        gridded = queries.is_cuda and p.shape[-1] >= 3
+        few = self._tree is None and self._grid is None and M <= FEW_QUERIES
+        if self.backend == "grid" or (self.backend == "auto" and gridded and not few):
+            if self._grid is None:
+                self._grid = PointGrid(p)
+            i, _ = self._grid.knn(queries, k, max_distance=max_distance)
+        elif self.backend == "torch" or (self.backend == "auto" and (queries.is_cuda or few)):
+            work = torch.float64 if few and not queries.is_cuda else queries.dtype   # a few CPU queries: as the KD-tree
+            i, _ = blocked_knn(queries.detach().to(work), p.detach().to(work), k)
+        else:
+            if self._tree is None:
+                self._tree = _build_tree(p)
+            return _tree_query(self._tree, queries, p, k)
+        # distances recomputed in the caller's dtype (differentiable w.r.t. the inputs)
+        return i, (queries[:, None] - p[i.clamp_min(0)]).norm(dim=-1).masked_fill(i < 0, float("inf"))
 
 
 def _build_tree(p: Tensor):
@@ -151,21 +214,10 @@ def _build_tree(p: Tensor):
     return cKDTree(p.detach().cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
 
 
-def _tree_query(tree, q: Tensor, p: Tensor):
-    d, i = tree.query(q.detach().cpu().double().numpy(), k=1, workers=-1)
-    i = torch.from_numpy(i.astype(np.int64)).to(q.device)
+def _tree_query(tree, q: Tensor, p: Tensor, k: int = 1):
+    d, i = tree.query(q.detach().cpu().double().numpy(), k=k, workers=-1)
+    i = torch.from_numpy(np.asarray(i).reshape(len(q), k).astype(np.int64)).to(q.device)
     # distances recomputed in torch so that they are differentiable w.r.t. the inputs
-    d = (q - p[i]).norm(dim=-1) if (q.requires_grad or p.requires_grad) else torch.from_numpy(d).to(q.device)
-    return i, d
-
-
-def _blocked(q: Tensor, p: Tensor):
-    """Exact blocked search: centred coordinates, direct differences (no |a|^2-2ab+|b|^2)."""
-    c = p.detach().mean(0)
-    qc, pc = (q.detach() - c), (p.detach() - c)
-    rows = max(1, BLOCK_BYTES // (4 * max(1, pc.shape[0])))
-    best_i = torch.empty(qc.shape[0], dtype=torch.int64, device=q.device)
-    for s in range(0, qc.shape[0], rows):
-        d = torch.cdist(qc[s:s + rows], pc, compute_mode="donot_use_mm_for_euclid_dist")
-        best_i[s:s + rows] = d.argmin(-1)
-    return best_i, (q - p[best_i]).norm(dim=-1)
+    if q.requires_grad or p.requires_grad:
+        return i, (q[:, None] - p[i]).norm(dim=-1)
+    return i, torch.from_numpy(np.asarray(d).reshape(len(q), k)).to(device=q.device, dtype=q.dtype)

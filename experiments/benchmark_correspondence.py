@@ -24,7 +24,7 @@ from _common import require_data
 from torchmorph import Mesh
 from torchmorph.align import procrustes
 from torchmorph.clean import clean_mesh
-from torchmorph.correspond import RefineConfig, correspond, nearest_neighbors, prepare_reference
+from torchmorph.correspond import RefineConfig, correspond, correspond_batch, nearest_neighbors, prepare_reference
 from torchmorph.correspond.dense import DEFAULT_RELATIVE_THRESHOLD, reject_boundary_hits
 from torchmorph.data import IBUG_CONTROL_23, load_sfm, simulate_scan
 from torchmorph.evaluate.correspondence import (BENCHMARK_SCAN, HEADER, format_row, held_out_landmark_error,
@@ -159,7 +159,36 @@ def sumner_on_first_scan(reference, ref_lm, case, prepared):
                                                                 reference.num_vertices)], [dt])))
 
 
-def speed(d, device="cpu"):
+def batch_speed(sfm, sub, reference, scan_mesh, scan_lm, device, sync, n_batch, distinct=4):
+    """The paper's method for ``n_batch`` ~600k-vertex scans against the ~40k-vertex reference:
+    ``correspond_batch`` batched (one Procrustes, TPS and nearest-neighbour search for all)
+    against one scan after another; ``distinct`` different faces, repeated."""
+    if n_batch < 2:
+        return
+    scans, lms = [scan_mesh], [scan_lm]
+    for j in range(1, distinct):
+        f = sub(sfm.sample(1, seed=20 + j)[0])
+        sj = simulate_scan(Mesh(f, sub.faces), sfm.control_landmarks(f), n_angles=1260, n_heights=1260,
+                           seed=20 + j, **BENCHMARK_SCAN)
+        scans.append(sj.mesh.to(device))
+        lms.append(sj.landmarks.points.to(device))
+    scans, lms = (scans * n_batch)[:n_batch], (lms * n_batch)[:n_batch]
+    ref, lm = reference.mesh.to(device), reference.landmarks.points.to(device)
+    times = {}
+    for batched in (True, False):
+        correspond_batch(ref, lm, scans[:2], lms[:2], batched=batched)           # warm-up
+        sync()
+        t = time.perf_counter()
+        out = correspond_batch(ref, lm, scans, lms, batched=batched)
+        sync()
+        times[batched] = time.perf_counter() - t
+    cov = sum(c.coverage for c in out) / len(out)
+    print(f"  paper, {n_batch} scans ({distinct} faces, {sum(s.num_vertices for s in scans[:distinct]) // distinct:,} "
+          f"vertices each on average) against {ref.num_vertices:,}: correspond_batch batched {times[True]:.2f} s, "
+          f"one after another {times[False]:.2f} s (coverage {cov:.1%})")
+
+
+def speed(d, device="cpu", n_batch=40):
     """The paper's method and the refined one on a ~600,000-vertex scan (files not counted),
     against the 54k-vertex subdivided SFM reference and a ~40k-vertex cleaned scan as reference
     (the size the issue states); on ``device`` (e.g. ``cuda``)."""
@@ -187,6 +216,7 @@ def speed(d, device="cpu"):
             dt = time.perf_counter() - t
             tim = ", ".join(f"{k} {v:.2f}" for k, v in c.diagnostics["timings"].items())
             print(f"  {name:<32} {dt:.2f} s  ({tim})")
+    batch_speed(sfm, sub, rc, scan_mesh, scan_lm, device, sync, n_batch)
     from scipy.spatial import cKDTree
     q, p = reference.vertices.double().numpy(), s.mesh.vertices.double().numpy()
     t = time.perf_counter()
@@ -209,6 +239,7 @@ def main():
     ap.add_argument("--landmark-noise", type=float, default=BENCHMARK_SCAN["landmark_noise"],
                     help="landmark picking noise of the SFM scans, mm (0: exact landmarks)")
     ap.add_argument("--device", default="cpu", help="device of the speed part (e.g. cuda)")
+    ap.add_argument("--batch", type=int, default=40, help="scans in the speed part's batch (0: skip it)")
     ap.add_argument("--trimesh", action="store_true",
                     help="also run trimesh's nricp_sumner on the first SFM scan and on the real pair "
                          "(about 6 + 7 minutes; needs rtree)")
@@ -220,7 +251,7 @@ def main():
     if not a.skip_real:
         real_pair(d, a.trimesh)
     if not a.skip_speed:
-        speed(d, a.device)
+        speed(d, a.device, a.batch)
 
 
 if __name__ == "__main__":

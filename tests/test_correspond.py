@@ -537,6 +537,30 @@ def test_correspond_batch_equals_single(face):
     assert torch.allclose(batch[0].points[batch[0].valid], single.points[single.valid])
 
 
+@pytest.mark.parametrize("options", [{}, dict(localize="inverse_tps", threshold=3.0),
+                                     dict(max_normal_angle=45, reject_boundary=False)])
+def test_correspond_batch_batched_equals_one_by_one(options):
+    from torchmorph.data import simulate_scan
+
+    pop = procedural_faces(4, seed=11, resolution=40)
+    ref, rlm = pop.mesh(0), pop.landmarks(0)
+    scans = [simulate_scan(pop.mesh(i), n_angles=60 + 30 * i, n_heights=80, seed=i).mesh for i in (1, 2, 3)]  # ragged
+    lms = [pop.landmarks(i) for i in (1, 2, 3)]
+    batch = correspond_batch(ref, rlm, scans, lms, batched=True, **options)
+    for b, (scan, lm) in enumerate(zip(scans, lms)):
+        one = correspond(ref, rlm, scan, lm, **options)
+        got = batch[b]
+        assert torch.equal(got.valid, one.valid) and torch.equal(got.face_index, one.face_index)
+        assert torch.allclose(got.points[got.valid], one.points[one.valid], atol=1e-3)
+        assert torch.allclose(got.distances, one.distances, atol=1e-3)          # float32 warps, batched or not
+        assert torch.allclose(got.tps(lm.points[None]), one.tps(lm.points[None]), atol=1e-4)
+        assert got.diagnostics["batch_size"] == 3 and got.diagnostics.keys() >= one.diagnostics.keys() - {"timings"}
+    with pytest.raises(LandmarkError, match="scan 1: "):
+        correspond_batch(ref, rlm, scans, [lms[0], lms[1].points[:4], lms[2]], batched=True)
+    with pytest.raises(ValueError, match="paper's method only"):
+        correspond_batch(ref, rlm, scans, lms, batched=True, refine="tps")
+
+
 def test_held_out_landmark_scoring(face):
     ref, lm = face.mesh(0), face.landmarks(0)
     scan, scan_lm = _similar(ref, lm, seed=2)

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from torchmorph.align import coarse_align, fit_tps, procrustes
-from torchmorph.correspond import correspond, nearest_neighbors
+from torchmorph.correspond import correspond, correspond_batch, nearest_neighbors
 from torchmorph.data import procedural_faces
 from torchmorph.fit import fit_scans
 from torchmorph.model import fit_pca
@@ -85,6 +85,18 @@ def test_correspond_on_device_agrees_with_cpu(faces, kw):
     # the refinement pairs approximately (another backend may pick another near-equal point)
     tol = 1e-3 * size if "refine" in kw else 1e-9
     assert float((dev.points.cpu() - cpu.points)[both].norm(dim=-1).mean()) < tol
+
+
+def test_correspond_batch_on_device_is_batched_and_equals_cpu(faces):
+    ref, lm = faces.mesh(0), faces.landmarks(0)
+    scans, lms = [faces.mesh(i) for i in (1, 2, 3)], [faces.landmarks(i).points for i in (1, 2, 3)]
+    cpu = correspond_batch(ref, lm, scans, lms)
+    dev = correspond_batch(ref.to(DEVICE), lm.points.to(DEVICE), [s.to(DEVICE) for s in scans],
+                           [p.to(DEVICE) for p in lms], batched=None if DEVICE != "cpu" else True)
+    for c, d in zip(cpu, dev):
+        assert d.diagnostics["batch_size"] == 3 and d.points.device.type == torch.device(DEVICE).type
+        assert torch.equal(d.valid.cpu(), c.valid)
+        assert torch.allclose(d.points.cpu()[c.valid], c.points[c.valid], atol=1e-9)
 
 
 def test_fit_scans_and_coarse_align_on_device_agree_with_cpu(faces):

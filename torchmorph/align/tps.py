@@ -116,6 +116,13 @@ class ThinPlateSpline:
         """Exact inverse images of ``points`` by Newton's method; see :func:`tps_invert`."""
         return tps_invert(self, points, **kwargs)
 
+    def __getitem__(self, idx) -> "ThinPlateSpline":
+        """Select splines from the batch (keeps the batch axis for int indices)."""
+        if isinstance(idx, int):
+            idx = slice(idx, idx + 1 if idx != -1 else None)
+        return ThinPlateSpline(self.control_points[idx], self.target_points[idx], self.weights[idx], self.affine[idx],
+                               self.center[idx], self.scale[idx], self.kernel, self.regularization, self.chunk_bytes)
+
     def bending_energy(self) -> Tensor:
         """``sigma * trace(W^T K W)`` per spline, ``(B,)``: >= 0, and zero exactly for affine maps.
 

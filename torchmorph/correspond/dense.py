@@ -29,7 +29,7 @@ from torch import Tensor
 
 from .._checks import check_finite, check_spread
 from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
-from ..errors import DegenerateWarning, LandmarkError, MeshError, ShapeError
+from ..errors import DegenerateError, DegenerateWarning, LandmarkError, MeshError, NonFiniteError, ShapeError
 from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, boundary_vertex_flags, nearest_neighbors
 from ..structures import Landmarks, Mesh, compute_vertex_normals, orientation_sign
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
@@ -176,15 +176,10 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         raise ValueError(f"target must be 'vertex' or 'surface', got {target!r}")
     if localize not in ("barycentric", "inverse_tps"):
         raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
-    if isinstance(reference_landmarks, Landmarks) and isinstance(scan_landmarks, Landmarks):
-        scan_landmarks = scan_landmarks.matched_to(reference_landmarks.names, "the scan's landmarks lack the reference's: ")
-    ref_lm = _landmark_points(reference_landmarks, "reference landmarks")
-    scan_lm = _landmark_points(scan_landmarks, "scan landmarks")
-    _check_inputs(reference, ref_lm, scan, scan_lm)
+    ref_lm, scan_lm = _checked_landmarks(reference, reference_landmarks, scan, scan_landmarks)
     dt = reference.vertices.dtype
     R = reference.vertices
-    size = float((R.max(0).values - R.min(0).values).norm())
-    thr = threshold if threshold is not None else relative_threshold * size
+    thr = _threshold(reference, threshold, relative_threshold)
     diag: dict = {"threshold": thr, "timings": {}}
 
     # (2) global alignment: similarity Procrustes of the landmarks (scan -> reference)
@@ -207,14 +202,41 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     # (4) matching: each reference vertex against the warped scan, within the threshold
     t1 = time.perf_counter()
     W = tps(S[None])[0]                                              # warped scan (N_scan, 3)
-    face, bary, dist, hit, on_b, hit_normal, valid = _match_warped(R, W, scan, target, thr, reject_boundary,
-                                                                   max_normal_angle is not None)
+    match = _match_warped(R, W, scan, target, thr, reject_boundary, max_normal_angle is not None)
     diag["timings"]["match"] = time.perf_counter() - t1
+    return _accept_and_localize(reference, scan, match, T, tps, reject_boundary, max_normal_angle, localize, diag, t0)
+
+
+def _checked_landmarks(reference: Mesh, reference_landmarks, scan: Mesh, scan_landmarks) -> tuple[Tensor, Tensor]:
+    """The two landmark sets as ``(L, 3)`` tensors, row for row (named ones matched by name),
+    checked with the meshes (:func:`_check_inputs`)."""
+    if isinstance(reference_landmarks, Landmarks) and isinstance(scan_landmarks, Landmarks):
+        scan_landmarks = scan_landmarks.matched_to(reference_landmarks.names, "the scan's landmarks lack the reference's: ")
+    ref_lm = _landmark_points(reference_landmarks, "reference landmarks")
+    scan_lm = _landmark_points(scan_landmarks, "scan landmarks")
+    _check_inputs(reference, ref_lm, scan, scan_lm)
+    return ref_lm, scan_lm
+
+
+def _threshold(reference: Mesh, threshold: Optional[float], relative_threshold: float) -> float:
+    """The acceptance distance: ``threshold``, else ``relative_threshold`` times the reference's
+    bounding-box diagonal."""
+    if threshold is not None:
+        return threshold
+    R = reference.vertices
+    return relative_threshold * float((R.max(0).values - R.min(0).values).norm())
+
+
+def _accept_and_localize(reference: Mesh, scan: Mesh, match: tuple, T, tps, reject_boundary: bool,
+                         max_normal_angle: Optional[float], localize: str, diag: dict, t0: float) -> Correspondence:
+    """The paper's path after the matching (``match`` from :func:`_match_warped`): the
+    boundary and normal rejections of step (4), then step (5), the localisation."""
+    face, bary, dist, hit, on_b, hit_normal, valid = match
     diag["accepted_by_threshold"] = int(valid.sum())
     if reject_boundary:
         valid = reject_boundary_hits(valid, on_b, boundary_edges(reference.faces, reference.num_vertices)[1], diag)
     if max_normal_angle is not None:
-        rn = compute_vertex_normals(R, reference.faces)
+        rn = compute_vertex_normals(reference.vertices, reference.faces)
         hit_normal = hit_normal * _relative_orientation(reference, scan.vertices, scan.faces, diag)
         bad = (rn * hit_normal).sum(-1) < math.cos(math.radians(max_normal_angle))
         diag["rejected_normal"] = int((valid & bad).sum())
@@ -241,14 +263,16 @@ def _localize(scan: Mesh, face: Tensor, bary: Tensor, hit: Tensor, valid: Tensor
 
 
 def _match_warped(R: Tensor, W: Tensor, scan: Mesh, target: str, thr: float, with_boundary: bool,
-                  with_normals: bool):
+                  with_normals: bool, nearest=None):
     """The paper's step (4): each reference vertex ``R`` against the warped scan ``W``, its nearest
-    vertex (``target="vertex"``) or closest surface point. Returns ``(face, bary, distance,
-    hit, hit_on_boundary, hit_normal, within_threshold)`` (the flags and normals None where not
-    asked for, in the vertex target)."""
+    vertex (``target="vertex"``; ``nearest``: those already found, as ``(indices, distances)``)
+    or closest surface point. Returns ``(face, bary, distance, hit, hit_on_boundary, hit_normal,
+    within_threshold)`` (the flags and normals None where not asked for, in the vertex target)."""
     if target == "vertex":
-        nn = nearest_neighbors(R, W)
-        vidx, dist = nn.indices, nn.distances
+        if nearest is None:
+            nn = nearest_neighbors(R, W)
+            nearest = nn.indices, nn.distances
+        vidx, dist = nearest
         faces = scan.faces.to(R.device)
         face_of, corner_of = _vertex_incident_face(faces, scan.num_vertices)
         face = face_of[vidx]
@@ -376,12 +400,37 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
 
 
 def correspond_batch(reference: Mesh, reference_landmarks, scans: Sequence[Mesh], scan_landmarks: Sequence,
-                     progress: bool = False, **kwargs) -> list:
+                     progress: bool = False, batched: Optional[bool] = None, **kwargs) -> list:
     """:func:`correspond` for many scans against one reference, sharing the reference-side
-    precomputation (normals, TPS nodes, samples). Returns a list of :class:`Correspondence`."""
+    precomputation (normals, TPS nodes, samples). Returns a list of :class:`Correspondence`,
+    each equal to what :func:`correspond` gives for that scan alone.
+
+    Args:
+        batched: run the paper's method (no ``refine``, ``target="vertex"``) for all scans at
+            once: one batched Procrustes and TPS fit, one padded warp, and one nearest-neighbour
+            search over a single grid of all the warped scans (on CUDA; see
+            :func:`~torchmorph.ops.nearest_neighbors`); then each scan's rejections and
+            localisation. None: batched where the reference is on CUDA and the options allow it.
+            In a batch, each scan's ``diagnostics["timings"]`` are the batch's (``"batch_size"``
+            says how many shared them).
+        kwargs: the options of :func:`correspond`.
+
+    Raises:
+        as :func:`correspond`, the message naming the failing scan's index in a batch;
+        ValueError: ``batched=True`` with ``refine`` or ``target="surface"``.
+    """
     if len(scans) != len(scan_landmarks):
         raise LandmarkError(f"{len(scans)} scans but {len(scan_landmarks)} landmark sets")
+    if not scans:
+        return []
     refine = kwargs.get("refine")
+    can_batch = refine is None and kwargs.get("target", "vertex") == "vertex"
+    if batched and not can_batch:
+        raise ValueError("batched=True runs the paper's method only: no refine, target='vertex'")
+    if batched is None:
+        batched = can_batch and reference.vertices.is_cuda and len(scans) > 1
+    if batched:
+        return _correspond_batched(reference, reference_landmarks, scans, scan_landmarks, **kwargs)
     if refine is not None and kwargs.get("prepared") is None:
         cfg = RefineConfig() if refine == "tps" else refine
         ref_lm = _landmark_points(reference_landmarks, "reference landmarks").to(reference.vertices.dtype)
@@ -390,3 +439,50 @@ def correspond_batch(reference: Mesh, reference_landmarks, scans: Sequence[Mesh]
 
     return [correspond(reference, reference_landmarks, s, l, **kwargs)
             for s, l in tqdm(list(zip(scans, scan_landmarks)), desc="correspond", disable=not progress)]
+
+
+def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Mesh], scan_landmarks: Sequence, *,
+                        threshold: Optional[float] = None, relative_threshold: float = DEFAULT_RELATIVE_THRESHOLD,
+                        kernel: str = "cubic", regularization: float = 0.0, target: str = "vertex",
+                        localize: str = "barycentric", reject_boundary: bool = True,
+                        max_normal_angle: Optional[float] = None, refine=None, prepared=None) -> list:
+    """:func:`correspond_batch`'s batched paper method (steps 2-4 for all scans at once)."""
+    t0 = time.perf_counter()
+    if localize not in ("barycentric", "inverse_tps"):
+        raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
+    pairs = []
+    for i, (scan, lm) in enumerate(zip(scans, scan_landmarks)):
+        try:
+            pairs.append(_checked_landmarks(reference, reference_landmarks, scan, lm))
+        except (LandmarkError, MeshError, ShapeError, NonFiniteError, DegenerateError) as e:
+            raise type(e)(f"scan {i}: {e}") from e
+    R, dt, B = reference.vertices, reference.vertices.dtype, len(scans)
+    thr = _threshold(reference, threshold, relative_threshold)
+    ref_lm = pairs[0][0].to(dt)[None].expand(B, -1, -1)
+    scan_lm = torch.stack([lm.to(dt) for _, lm in pairs])
+    # (2), (3): every scan's Procrustes and landmark TPS in one batched solve each
+    T = procrustes(scan_lm, ref_lm)
+    lm_g = T.apply(scan_lm)
+    tps = fit_tps(lm_g, ref_lm, kernel=kernel, regularization=regularization)
+    lm_rms = [(lm_g - ref_lm).norm(dim=-1).square().mean(1).sqrt(),
+              (tps(lm_g) - ref_lm).norm(dim=-1).square().mean(1).sqrt()]
+    t_align = time.perf_counter() - t0
+    # (4) all scans warped at once (padded), one nearest-neighbour search over all of them
+    t1 = time.perf_counter()
+    n = torch.tensor([s.num_vertices for s in scans], device=R.device)
+    padded = torch.zeros(B, int(n.max()), 3, dtype=dt, device=R.device)
+    for b, s in enumerate(scans):
+        padded[b, :s.num_vertices] = s.vertices.to(dt)
+    W = tps(T.apply(padded))
+    nn = nearest_neighbors(R[None].expand(B, -1, -1), W, point_lengths=n)
+    t_match = time.perf_counter() - t1
+    out = []
+    for b, scan in enumerate(scans):
+        Wb = W[b, :scan.num_vertices]
+        match = _match_warped(R, Wb, scan, "vertex", thr, reject_boundary, max_normal_angle is not None,
+                              nearest=(nn.indices[b], nn.distances[b]))
+        diag = {"threshold": thr, "batch_size": B, "landmark_rms_procrustes": float(lm_rms[0][b]),
+                "landmark_rms_tps": float(lm_rms[1][b]), "timings": {"align": t_align, "match": t_match}}
+        out.append(_accept_and_localize(reference, scan, match, T[b], tps[b], reject_boundary, max_normal_angle,
+                                        localize, diag, t0))
+    return out

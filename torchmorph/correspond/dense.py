@@ -47,6 +47,8 @@ class Correspondence:
             where not valid).
         valid: ``(N_ref,)`` bool, a correspondent was found.
         distances: ``(N_ref,)`` match distance in the reference frame (reference units).
+            Beyond the threshold it is not searched for exactly: ``inf`` in the vertex target
+            (no scan vertex within it), a distance known only to exceed it otherwise.
         face_index: ``(N_ref,)`` scan triangle of each point (-1 where not valid).
         barycentric: ``(N_ref, 3)`` its barycentric coordinates in that triangle (for vertex
             matches, one-hot on the matched vertex).
@@ -269,15 +271,16 @@ def _match_warped(R: Tensor, W: Tensor, scan: Mesh, target: str, thr: float, wit
     or closest surface point. Returns ``(face, bary, distance, hit, hit_on_boundary, hit_normal,
     within_threshold)`` (the flags and normals None where not asked for, in the vertex target)."""
     if target == "vertex":
-        if nearest is None:
-            nn = nearest_neighbors(R, W)
+        if nearest is None:                                   # none within the threshold: -1 (and inf)
+            nn = nearest_neighbors(R, W, max_distance=thr)
             nearest = nn.indices, nn.distances
         vidx, dist = nearest
+        found, vidx = vidx >= 0, vidx.clamp_min(0)
         faces = scan.faces.to(R.device)
         face_of, corner_of = _vertex_incident_face(faces, scan.num_vertices)
         face = face_of[vidx]
         bary = torch.nn.functional.one_hot(corner_of[vidx], 3).to(R.dtype)
-        valid = (dist <= thr) & (face >= 0)                          # isolated vertices never match
+        valid = found & (face >= 0)                                  # isolated vertices never match
         on_b = boundary_vertex_flags(faces, scan.num_vertices, vidx) if with_boundary else None
         hit_normal = compute_vertex_normals(W, scan.faces)[vidx] if with_normals else None
         return face.clamp_min(0), bary, dist, W[vidx], on_b, hit_normal, valid
@@ -474,7 +477,7 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
     for b, s in enumerate(scans):
         padded[b, :s.num_vertices] = s.vertices.to(dt)
     W = tps(T.apply(padded))
-    nn = nearest_neighbors(R[None].expand(B, -1, -1), W, point_lengths=n)
+    nn = nearest_neighbors(R[None].expand(B, -1, -1), W, point_lengths=n, max_distance=thr)
     t_match = time.perf_counter() - t1
     out = []
     for b, scan in enumerate(scans):

@@ -203,7 +203,7 @@ class PointIndex:
         else:
             if self._tree is None:
                 self._tree = _build_tree(p)
-            return _tree_query(self._tree, queries, p, k)
+            return _tree_query(self._tree, queries, p, k, max_distance)
         # distances recomputed in the caller's dtype (differentiable w.r.t. the inputs)
         return i, (queries[:, None] - p[i.clamp_min(0)]).norm(dim=-1).masked_fill(i < 0, float("inf"))
 
@@ -214,10 +214,13 @@ def _build_tree(p: Tensor):
     return cKDTree(p.detach().cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
 
 
-def _tree_query(tree, q: Tensor, p: Tensor, k: int = 1):
-    d, i = tree.query(q.detach().cpu().double().numpy(), k=k, workers=-1)
-    i = torch.from_numpy(np.asarray(i).reshape(len(q), k).astype(np.int64)).to(q.device)
+def _tree_query(tree, q: Tensor, p: Tensor, k: int = 1, max_distance: Optional[float] = None):
+    """The k-d tree's ``k`` nearest (-1 and inf beyond ``max_distance``: its search stops there)."""
+    ub = np.inf if max_distance is None else float(max_distance) * (1 + 1e-12)    # masked exactly by the caller
+    d, i = tree.query(q.detach().cpu().double().numpy(), k=k, workers=-1, distance_upper_bound=ub)
+    d, i = np.asarray(d).reshape(len(q), k), np.asarray(i).reshape(len(q), k)
+    i = torch.from_numpy(np.where(np.isfinite(d), i, -1).astype(np.int64)).to(q.device)
     # distances recomputed in torch so that they are differentiable w.r.t. the inputs
     if q.requires_grad or p.requires_grad:
-        return i, (q[:, None] - p[i]).norm(dim=-1)
-    return i, torch.from_numpy(np.asarray(d).reshape(len(q), k)).to(device=q.device, dtype=q.dtype)
+        return i, (q[:, None] - p[i.clamp_min(0)]).norm(dim=-1).masked_fill(i < 0, float("inf"))
+    return i, torch.from_numpy(d).to(device=q.device, dtype=q.dtype)

@@ -665,6 +665,23 @@ def test_a_vertex_match_names_the_first_face_of_its_vertex(gen):
     assert all((int(face[v]), int(corner[v])) == fc for v, fc in first.items())
 
 
+@pytest.mark.parametrize("site_search", ["kdtree", "grid"])
+def test_site_search_under_max_distance(gen, site_search):
+    """The site search looks only for sites within max_distance (+ their radius): exact within
+    it, beyond it a surface point that lies beyond it too, also where no site is near at all."""
+    v, f = _wavy_sheet(gen)
+    q = torch.cat([torch.rand(600, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.2]) - 0.1,
+                   torch.randn(200, 3, generator=gen, dtype=torch.float64) * 2])      # near, and far
+    aabb = SurfaceIndex(v, f, backend="aabb").query(q)
+    for md in (0.01, 0.05, 0.5):
+        got = SurfaceIndex(v, f, backend="sites", site_search=site_search).query(q, max_distance=md)
+        near = aabb.distances <= md
+        assert near.sum() > 50 and (~near).sum() > 50
+        assert torch.allclose(got.distances[near], aabb.distances[near], atol=1e-12, rtol=0)
+        assert bool((got.distances[~near] > md).all())
+        assert torch.allclose(got.points, barycentric_point(v, f, got), atol=1e-12)
+
+
 def test_correspond_through_the_cuda_searches_equals_the_cpu_searches(monkeypatch):
     """The searches that CUDA takes (the grid for nearest points, the site search over a grid
     for closest surface points), forced here on the CPU, give the k-d tree / libigl results."""

@@ -286,17 +286,21 @@ class SurfaceIndex:
             self.R = float(rad.max()) if rad.numel() else 0.0
         self.sites, self.site_owner = torch.cat(sites), torch.cat(owner)
 
-    def _knn(self, qn: Tensor, k: int):
-        """The ``k`` nearest sites: (owning triangle ids (m, k), site distances (m, k))."""
+    def _knn(self, qn: Tensor, k: int, within: Optional[float] = None):
+        """The ``k`` nearest sites (those within ``within``: fewer may be found): (owning
+        triangle ids (m, k), -1 where none; site distances (m, k), inf where none)."""
         if self.site_search == "grid" or (self.site_search == "auto" and qn.is_cuda):
             if self._site_grid is None:
                 self._site_grid = PointGrid(self.sites)
-            idx, dist = self._site_grid.knn(qn, k)
-            return self.site_owner[idx], dist.to(qn.dtype)
-        dist, idx = self._cpu_tree().query(qn.cpu().double().numpy(), k=k, workers=-1)
-        idx = torch.from_numpy(np.asarray(idx).reshape(len(qn), k).astype(np.int64)).to(qn.device)
-        return (self.site_owner[idx],
-                torch.from_numpy(np.asarray(dist).reshape(len(qn), k)).to(device=qn.device, dtype=qn.dtype))
+            idx, dist = self._site_grid.knn(qn, k, max_distance=within)
+            dist = dist.to(qn.dtype)
+        else:
+            ub = np.inf if within is None else within
+            dist, idx = self._cpu_tree().query(qn.cpu().double().numpy(), k=k, workers=-1, distance_upper_bound=ub)
+            dist, idx = np.asarray(dist).reshape(len(qn), k), np.asarray(idx).reshape(len(qn), k)
+            idx = torch.from_numpy(np.where(np.isfinite(dist), idx, -1).astype(np.int64)).to(qn.device)
+            dist = torch.from_numpy(dist).to(device=qn.device, dtype=qn.dtype)
+        return torch.where(idx >= 0, self.site_owner[idx.clamp_min(0)], -1), dist
 
     def _cpu_tree(self):
         if self._tree is None:
@@ -305,17 +309,24 @@ class SurfaceIndex:
             self._tree = cKDTree(self.sites.cpu().double().numpy(), balanced_tree=False, compact_nodes=False)
         return self._tree
 
-    def _best_of_nearest(self, qn: Tensor, k: int):
-        """Best of the ``k`` nearest-centroid triangles: (face, bary, d, certified lower bound)."""
-        idx, dcent = self._knn(qn, k)
-        t = self.tri[idx]                                            # (m, k, 3, 3)
+    def _best_of_nearest(self, qn: Tensor, k: int, far: Optional[float] = None):
+        """Best of the ``k`` nearest-centroid triangles: (face, bary, d, certified lower bound).
+        With ``far``, only sites within ``far + R`` are looked for: where fewer than ``k`` are
+        found, every triangle within ``far`` is among them (the bound is then just past ``far``;
+        with none at all, face 0 stands in, also beyond ``far``)."""
+        # a relative slack well above float32 rounding, so that the bound ends up past ``far``
+        within = None if far is None else (far + self.R) * (1 + 1e-5) + 1e-12
+        idx, dcent = self._knn(qn, k, within)
+        t = self.tri[idx.clamp_min(0)]                               # (m, k, 3, 3)
         pt, bary = closest_point_on_triangles(qn[:, None], t[..., 0, :], t[..., 1, :], t[..., 2, :])
-        d = (pt - qn[:, None]).norm(dim=-1)                          # (m, k)
+        d = (pt - qn[:, None]).norm(dim=-1).masked_fill(idx < 0, float("inf"))   # (m, k)
         best = d.argmin(-1)
         ar = torch.arange(qn.shape[0], device=qn.device)
         # no triangle without a site among the k nearest can be closer than (k-th site distance - R)
         bound = dcent[:, -1] - self.R if k < self.sites.shape[0] else torch.full_like(d[:, 0], float("inf"))
-        return idx[ar, best], bary[ar, best], d[ar, best], bound
+        if within is not None:
+            bound = torch.where(torch.isinf(dcent[:, -1]), torch.full_like(bound, within - self.R), bound)
+        return idx[ar, best].clamp_min(0), bary[ar, best], d[ar, best], bound
 
     def query(self, queries: Tensor, max_distance: Optional[float] = None, exact: bool = True) -> SurfacePoints:
         """Closest surface points of ``queries`` ``(M, 3)`` (see :class:`SurfacePoints`).
@@ -350,7 +361,7 @@ class SurfaceIndex:
         bary = torch.empty(q.shape[0], 3, dtype=qn.dtype, device=q.device)
         todo = torch.arange(q.shape[0], device=q.device)
         for k in sorted({min(k, self.sites.shape[0]) for k in (self.k, *CANDIDATE_STAGES[1:])}):
-            f, b, d, bound = self._best_of_nearest(qn[todo], k)
+            f, b, d, bound = self._best_of_nearest(qn[todo], k, far)
             face[todo], bary[todo] = f, b
             done = d <= bound
             if far is not None:
@@ -359,7 +370,9 @@ class SurfaceIndex:
             if todo.numel() == 0 or not exact:
                 break
         if todo.numel() and exact:
-            f, b = self._resolve_exact(qn[todo], d[~done] + self.R)
+            # beyond ``far`` any surface point will do: no ball wider than far + R is needed
+            radius = d[~done] if far is None else d[~done].clamp_max(far)
+            f, b = self._resolve_exact(qn[todo], radius + self.R)
             face[todo], bary[todo] = f, b.to(bary.dtype)
         return self._result(q, face, bary)
 

@@ -28,11 +28,17 @@ from torch import Tensor
 #: Target mean number of points per occupied cell (surfaces: a block of 3 x 3 x 3 cells then
 #: holds about 9 x this many candidates, enough for the k = 16 of the site search).
 GRID_OCCUPANCY = 8.0
-#: Candidate slots (queries x candidates, float64 + int64 each) per gathered block.
+#: Candidate slots (queries x candidates, float64 + int64 each) per gathered block, and cell
+#: rows (queries x rows, about 15 numbers each) per chunk of queries.
 GRID_BLOCK_ENTRIES = 2 ** 22
 #: Block radii (cells) a query may take in turn; the widest tried before the blocked search.
 GRID_RADII = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
 GRID_MAX_RADIUS = GRID_RADII[-1]
+#: A query with no point in its first block gets an upper bound on its distances from a grid
+#: of every this-many-th point (itself searched the same way), for grids of at least this
+#: many times ``COARSE_MIN_POINTS`` points.
+COARSE_STEP = 16
+COARSE_MIN_POINTS = 256
 #: Memory budget (bytes) of one distance block of the blocked fallback.
 FALLBACK_BLOCK_BYTES = 256 * 2 ** 20
 
@@ -81,6 +87,7 @@ class PointGrid:
                 break
             self.h = torch.maximum(self.h * ratio, floor_h).where(extent > 0, self.h)
         self._build()
+        self._coarse_grid = None
 
     def _cells(self, x: Tensor, s: Tensor) -> Tensor:
         return torch.floor((x[:, :3] - self.lo[s]) / self.h[s, None])
@@ -131,10 +138,13 @@ class PointGrid:
             return idx, dist
         far = math.inf if max_distance is None else float(max_distance)
         # first the smallest block radius r (cells) whose (2r+1)^2 surface cells hold about 2k
-        # points; a query not certified there tries the radius that its k-th candidate needs
-        # (twice the last where it has none), never wider than certifies ``far`` by itself;
-        # past ``max_radius`` (blocks of a quarter of the points) the blocked search is cheaper
+        # points. A query not certified there has k candidates within some distance d (so
+        # its k nearest lie within d): it searches again only the cells that meet the ball of
+        # radius d (or ``far``), in a block wide enough to hold it; one with no candidate yet
+        # tries twice the radius. Past ``max_radius`` (blocks of a quarter of the points) the
+        # blocked search is cheaper
         radius = torch.full((M,), max(1, math.ceil((math.sqrt(2 * k / GRID_OCCUPANCY) - 1) / 2)), device=dev)
+        ball = torch.full((M,), far, dtype=torch.float64, device=dev)
         max_radius = max(1, min(GRID_MAX_RADIUS, int((math.sqrt(self.points.shape[0] / (4 * GRID_OCCUPANCY)) - 1) // 2)))
         ladder = torch.tensor([x for x in GRID_RADII if x <= max_radius] + [max_radius + 1], device=dev)
         todo = torch.arange(M, device=dev)
@@ -144,10 +154,15 @@ class PointGrid:
                 break
             at_r = radius[todo] == r
             now, rest = todo[at_r], todo[~at_r]
-            done, dk = self._search(q[now], s[now], k, r, far, idx, dist, now)
+            done, dk = self._search(q[now], s[now], k, r, far, ball[now], idx, dist, now)
             h = self.h[s[now]]
-            need = torch.where(torch.isinf(dk), torch.full_like(dk, 2 * r), torch.ceil(dk / h).clamp_min(r + 1))
-            need = torch.minimum(need, torch.ceil(far / h).clamp_min(r + 1)).clamp_max(max_radius + 1)
+            ball[now] = torch.minimum(ball[now], dk * (1 + 1e-9))
+            lost = now[torch.isinf(ball[now])]               # no candidate yet: ask a sparser grid
+            if lost.numel() and self.points.shape[0] >= COARSE_STEP * COARSE_MIN_POINTS:
+                d_rep = self._coarse().knn(q[lost], k, s[lost])[1][:, k - 1]   # a subset's k-th: an upper bound
+                ball[lost] = torch.minimum(ball[lost], d_rep * (1 + 1e-9))
+            need = torch.where(torch.isinf(ball[now]), torch.full_like(dk, 2 * r), torch.ceil(ball[now] / h) + 1)
+            need = need.clamp(r + 1, max_radius + 1)
             radius[now] = ladder[torch.searchsorted(ladder, need.long())]     # few distinct radii: few passes
             todo = torch.cat([rest, now[~done]])
         for b in torch.unique(s[todo]).tolist():                  # still uncertified: the blocked search
@@ -160,61 +175,85 @@ class PointGrid:
         beyond = dist > far
         return idx.masked_fill(beyond, -1), dist.masked_fill(beyond, math.inf)
 
-    def _search(self, q: Tensor, s: Tensor, k: int, r: int, far: float, idx: Tensor, dist: Tensor,
+    def _coarse(self) -> "PointGrid":
+        """A grid of every ``COARSE_STEP``-th point in key order (a spatially even subset), whose
+        k nearest bound a query's k nearest distance from above; built once."""
+        if self._coarse_grid is None:
+            pick = self.order[::COARSE_STEP]
+            self._coarse_grid = PointGrid(self.points[pick], self.sets[pick], self.num_sets)
+        return self._coarse_grid
+
+    def _search(self, q: Tensor, s: Tensor, k: int, r: int, far: float, ball: Tensor, idx: Tensor, dist: Tensor,
                 rows_out: Tensor):
-        """Candidates of the ``(2r+1)^3`` blocks of queries ``q`` (sets ``s``); writes the
-        certified ones' results to rows ``rows_out`` of ``idx``, ``dist``. A query is certified
-        when its ``k``-th candidate lies within the block's border, or the border lies beyond
-        ``far`` (every point within ``far`` is then a candidate). Returns ``(certified, the
-        k-th candidate's distance)``."""
+        """Candidates of queries ``q`` (sets ``s``) in the cells of their ``(2r+1)^3`` blocks that
+        meet their balls (radii ``ball``, inf: the whole block); writes the certified ones'
+        results to rows ``rows_out`` of ``idx``, ``dist``. A query is certified when its ``k``-th
+        candidate lies no farther than every point not searched, or those all lie beyond
+        ``far``. Returns ``(certified, the k-th candidate's distance)``. Memory: queries are
+        taken a chunk at a time (at most GRID_BLOCK_ENTRIES cell rows, then slots)."""
         dev = q.device
-        start, count, margin = self._ranges(q, s, r)
-        total = count.sum(1)
         done = torch.zeros(q.shape[0], dtype=torch.bool, device=dev)
         dk = torch.full((q.shape[0],), math.inf, dtype=torch.float64, device=dev)
-        # queries in order of candidate count, gathered in blocks of at most GRID_BLOCK_ENTRIES slots
-        order = torch.argsort(total, stable=True)
-        tot_sorted = total[order]
-        a, m_ok = 0, int(torch.searchsorted(tot_sorted, GRID_BLOCK_ENTRIES, right=True))
-        while a < m_ok:
-            widest = tot_sorted[a:m_ok].clamp_min(k)
-            fits = torch.arange(1, m_ok - a + 1, device=dev) * widest <= GRID_BLOCK_ENTRIES
-            b = a + max(1, int(fits.sum()))
-            rows = order[a:b]
-            i, d = self._gather(q[rows], start[rows], count[rows], int(widest[b - a - 1]), k)
-            ok = (d[:, k - 1] <= margin[rows]) | (margin[rows] >= far)
-            idx[rows_out[rows[ok]]], dist[rows_out[rows[ok]]] = i[ok], d[ok]
-            done[rows[ok]] = True
-            dk[rows] = d[:, k - 1]
-            a = b
+        step = max(1, GRID_BLOCK_ENTRIES // (2 * r + 1) ** 2)
+        for c0 in range(0, q.shape[0], step):
+            part = torch.arange(c0, min(c0 + step, q.shape[0]), device=dev)
+            start, count, margin = self._ranges(q[part], s[part], r, ball[part])
+            total = count.sum(1)
+            # queries in order of candidate count, gathered in blocks of at most GRID_BLOCK_ENTRIES slots
+            order = torch.argsort(total, stable=True)
+            tot_sorted = total[order]
+            a, m_ok = 0, int(torch.searchsorted(tot_sorted, GRID_BLOCK_ENTRIES, right=True))
+            while a < m_ok:
+                widest = tot_sorted[a:m_ok].clamp_min(k)
+                fits = torch.arange(1, m_ok - a + 1, device=dev) * widest <= GRID_BLOCK_ENTRIES
+                b = a + max(1, int(fits.sum()))
+                rows = order[a:b]
+                i, d = self._gather(q[part[rows]], start[rows], count[rows], int(widest[b - a - 1]), k)
+                ok = (d[:, k - 1] <= margin[rows]) | (margin[rows] >= far)
+                idx[rows_out[part[rows[ok]]]], dist[rows_out[part[rows[ok]]]] = i[ok], d[ok]
+                done[part[rows[ok]]] = True
+                dk[part[rows]] = d[:, k - 1]
+                a = b
         return done, dk
 
-    def _ranges(self, q: Tensor, s: Tensor, r: int):
+    def _ranges(self, q: Tensor, s: Tensor, r: int, ball: Optional[Tensor] = None):
         """Per query and block row ``(dy, dz)``: the first sorted position and the count of the
-        points in cells ``x - r .. x + r``; and the distance from the query to the block's
-        border (``inf`` on a side where the block reaches past the grid)."""
-        D = self.dims
+        points in the row's cells ``x - r .. x + r`` that meet the query's ball (radius
+        ``ball``, default inf); and the distance beyond which every point not counted lies:
+        the block's border (``inf`` on a side where the block reaches past the grid), or the
+        ball's radius if smaller."""
+        D, m = self.dims, q.shape[0]
+        ball = torch.full((m,), math.inf, dtype=torch.float64, device=q.device) if ball is None else ball
         c = self._cells(q, s).clamp(-r - 1, None)
         c = torch.minimum(c, (D + r).double()).long()                  # far queries: a block outside the grid
         off = torch.arange(-r, r + 1, device=q.device)
-        cy = (c[:, 1, None, None] + off[:, None]).expand(-1, -1, 2 * r + 1).reshape(q.shape[0], -1)
-        cz = (c[:, 2, None, None] + off[None, :]).expand(-1, 2 * r + 1, -1).reshape(q.shape[0], -1)
-        x0 = (c[:, 0] - r).clamp(0, int(D[0]) - 1)[:, None]
-        x1 = (c[:, 0] + r).clamp(0, int(D[0]) - 1)[:, None]
-        inside = (cy >= 0) & (cy < D[1]) & (cz >= 0) & (cz < D[2]) & \
-            ((c[:, 0] + r >= 0) & (c[:, 0] - r < D[0]))[:, None]
+        cy = (c[:, 1, None, None] + off[:, None]).expand(-1, -1, 2 * r + 1).reshape(m, -1)
+        cz = (c[:, 2, None, None] + off[None, :]).expand(-1, 2 * r + 1, -1).reshape(m, -1)
+        # the ball's chord along each row: the x cells within sqrt(ball^2 - gap^2) of the query,
+        # where gap is the distance in (y, z) from the query to the row
+        lo, h, qx = self.lo[s], self.h[s][:, None], q[:, :3]
+        gap_y = torch.clamp(torch.maximum(lo[:, 1:2] + cy * h - qx[:, 1:2], qx[:, 1:2] - (lo[:, 1:2] + (cy + 1) * h)), min=0)
+        gap_z = torch.clamp(torch.maximum(lo[:, 2:3] + cz * h - qx[:, 2:3], qx[:, 2:3] - (lo[:, 2:3] + (cz + 1) * h)), min=0)
+        rho2 = (ball * (1 + 1e-9))[:, None].square()
+        half = torch.sqrt(torch.clamp(rho2 - gap_y.square() - gap_z.square(), min=0))
+        x0 = torch.maximum(torch.floor((qx[:, :1] - half - lo[:, :1]) / h), (c[:, :1] - r).double())
+        x1 = torch.minimum(torch.floor((qx[:, :1] + half - lo[:, :1]) / h), (c[:, :1] + r).double())
+        inside = (cy >= 0) & (cy < D[1]) & (cz >= 0) & (cz < D[2]) & (x0 <= x1) & (x1 >= 0) & (x0 < int(D[0])) & \
+            (gap_y.square() + gap_z.square() <= rho2)
+        x0 = x0.clamp(0, int(D[0]) - 1).long()
+        x1 = x1.clamp(0, int(D[0]) - 1).long()
         base_s = s[:, None].expand_as(cy)
-        first = torch.searchsorted(self.keys, self._keys(base_s, x0.expand_as(cy), cy, cz))
-        last = torch.searchsorted(self.keys, self._keys(base_s, x1.expand_as(cy), cy, cz), right=True)
+        first = torch.searchsorted(self.keys, self._keys(base_s, x0, cy, cz))
+        last = torch.searchsorted(self.keys, self._keys(base_s, x1, cy, cz), right=True)
         count = torch.where(inside, last - first, torch.zeros_like(first))
         # distance to the block's border; a side at or past the grid's edge has no points beyond
         lo_side = q[:, :3] - (self.lo[s] + (c - r).double() * self.h[s, None])
         hi_side = (self.lo[s] + (c + r + 1).double() * self.h[s, None]) - q[:, :3]
         lo_side = lo_side.masked_fill(c - r <= 0, math.inf)
         hi_side = hi_side.masked_fill(c + r >= D - 1, math.inf)
-        margin = torch.minimum(lo_side, hi_side).min(1).values
-        # points binned by rounding right at a cell border: keep a hair of slack
-        margin = margin - 1e-9 * self.h[s]
+        # points binned by rounding right at a cell border: keep a hair of slack (the chords
+        # were widened by as much already)
+        margin = torch.minimum(torch.minimum(lo_side, hi_side).min(1).values - 1e-9 * self.h[s], ball)
         return first, count, margin
 
     def _gather(self, q: Tensor, start: Tensor, count: Tensor, width: int, k: int):

@@ -4,7 +4,8 @@ closest points on a 1.15M-face scan (the rings search against libigl's AABB tree
     python experiments/bench_geometry.py
 
 Prints times, the speed-up over scipy, the peak extra memory of the TPS evaluation, and the
-closest-point searches' times and their largest difference in distance.
+closest-point searches' times and their largest difference in distance (also for the searches
+that CUDA takes, run on the CPU).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from scipy.interpolate import RBFInterpolator
 from _common import PeakMemory, best_time, mb
 from torchmorph.align import fit_tps, procrustes
 from torchmorph.data import procedural_faces, simulate_scan
-from torchmorph.ops import SurfaceIndex
+from torchmorph.ops import SurfaceIndex, nearest_neighbors
 from torchmorph.structures import compute_vertex_normals
 
 
@@ -83,6 +84,22 @@ def closest_points():
         diff = float((res["rings"][1] - res["aabb"][1]).abs().max())
         print(f"  {name:<14} rings {res['rings'][0]:.2f} s, AABB {res['aabb'][0]:.2f} s, auto -> "
               f"{res['auto'][2]} {res['auto'][0]:.2f} s; max |distance difference| {diff:.1e} mm")
+        cuda_searches_on_cpu(scan, q, res["aabb"][1])
+
+
+def cuda_searches_on_cpu(scan, q, exact):
+    """The searches CUDA takes (the grid), here on the CPU against the CPU's: exactness, and
+    their work as CPU time (not a GPU figure)."""
+    t_tree = best_time(lambda: nearest_neighbors(q, scan.vertices, backend="kdtree"), repeat=3)
+    t_grid = best_time(lambda: nearest_neighbors(q, scan.vertices, backend="grid"), repeat=1)
+    same = torch.equal(nearest_neighbors(q, scan.vertices, backend="grid").indices,
+                       nearest_neighbors(q, scan.vertices, backend="kdtree").indices)
+    t_sites = best_time(lambda: SurfaceIndex(scan.vertices, scan.faces, backend="sites", site_search="grid").query(q),
+                        repeat=1)
+    d = SurfaceIndex(scan.vertices, scan.faces, backend="sites", site_search="grid").query(q).distances
+    print(f"    CUDA's searches run on this CPU: nearest vertex, grid {t_grid:.2f} s against the k-d tree's "
+          f"{t_tree:.2f} s (same indices: {same}); closest point, sites over the grid {t_sites:.2f} s "
+          f"(max |distance difference| to AABB {float((d - exact).abs().max()):.1e} mm)")
 
 
 if __name__ == "__main__":

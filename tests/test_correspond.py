@@ -74,9 +74,15 @@ def _sheet(gen, n, sets=1):
     return torch.stack([uv[..., 0], uv[..., 1], 4 * torch.sin(uv[..., 0] / 6)], -1) + 1e4
 
 
-@pytest.mark.parametrize("k", [1, 5, 40])
-def test_point_grid_knn_matches_ckdtree(gen, k):
+@pytest.mark.parametrize("k, coarse", [(1, False), (5, False), (40, False), (1, True), (5, True)])
+def test_point_grid_knn_matches_ckdtree(gen, k, coarse, monkeypatch):
+    import torchmorph.ops.grid as grid_module
     from torchmorph.ops.grid import PointGrid
+
+    if coarse:                          # queries without a candidate ask the grid of every 16th point
+        monkeypatch.setattr(grid_module, "COARSE_MIN_POINTS", 8)
+        calls = []
+        monkeypatch.setattr(PointGrid, "_coarse", lambda self, f=PointGrid._coarse: calls.append(1) or f(self))
 
     p = _sheet(gen, 4000, sets=3)                                        # 3 sets, sizes 4000 / 3 / 0
     sizes = [4000, 3, 0]
@@ -102,25 +108,40 @@ def test_point_grid_knn_matches_ckdtree(gen, k):
             assert np.allclose(dist[b].numpy()[found], d[found], rtol=1e-12, atol=1e-9)
             start = sum(sizes[:b])
             assert np.array_equal(idx[b].numpy()[found] - start, i[found])   # random data: no ties
+    if coarse:
+        assert calls
     same = PointGrid(torch.zeros(50, 3, dtype=torch.float64) + 7.0)         # every point in one place
     i, d = same.knn(torch.tensor([[7.0, 7.0, 8.0]], dtype=torch.float64), 3)
     assert torch.equal(i, torch.tensor([[0, 1, 2]])) and torch.allclose(d, torch.ones(1, 3, dtype=torch.float64))
 
 
-@pytest.mark.parametrize("r", [1, 2])
-def test_point_grid_blocks_hold_every_point_within_their_margin(gen, r):
+@pytest.mark.parametrize("r, balls", [(1, False), (2, False), (3, True), (6, True)])
+def test_point_grid_blocks_hold_every_point_within_their_margin(gen, r, balls):
+    """What a pass searches (a block, or the block's cells that meet a ball) holds every point
+    nearer than the margin it reports, so a k-th candidate within the margin is exact."""
     from torchmorph.ops.grid import PointGrid
 
     p = _sheet(gen, 4000)[0]
     grid = PointGrid(p)
     lo, hi = p.min(0).values, p.max(0).values
     q = lo - 5 + (hi - lo + 10) * torch.rand(800, 3, generator=gen, dtype=torch.float64)   # around and beyond
-    start, count, margin = grid._ranges(q, torch.zeros(800, dtype=torch.int64), r)
+    ball = 3 * torch.rand(800, generator=gen, dtype=torch.float64) * grid.h[0] if balls else None
+    start, count, margin = grid._ranges(q, torch.zeros(800, dtype=torch.int64), r, ball)
     qc, pc = grid._cells(q, torch.zeros(800, dtype=torch.int64)), grid._cells(p, torch.zeros(4000, dtype=torch.int64))
     inside = ((pc[None] - qc[:, None]).abs() <= r).all(-1)                  # (800, 4000) in the query's block
-    assert torch.equal(count.sum(1), inside.sum(1))
-    d = torch.cdist(q, p).masked_fill(inside, float("inf")).min(1).values   # nearest point outside the block
-    assert bool((d >= margin).all())
+    if not balls:
+        assert torch.equal(count.sum(1), inside.sum(1))
+    else:                                                                     # fewer: only cells that meet the ball
+        assert bool((count.sum(1) <= inside.sum(1)).all()) and int(count.sum()) < int(inside.sum())
+    counted = torch.zeros(800, 4000, dtype=torch.bool)                      # the points in the counted ranges
+    cnt, st = count.reshape(-1), start.reshape(-1)
+    run = torch.repeat_interleave(torch.arange(cnt.numel()), cnt)
+    pos = st[run] + torch.arange(int(cnt.sum())) - (torch.cumsum(cnt, 0) - cnt)[run]
+    counted[run // count.shape[1], grid.order[pos]] = True
+    d = torch.cdist(q, p)
+    assert not bool(((d <= margin[:, None]) & ~counted).any())               # every point within the margin counted
+    outside = d.masked_fill(inside, float("inf")).min(1).values              # nearest point outside the block
+    assert bool((outside >= margin).all())
 
 
 def test_nearest_neighbors_grid_ragged_and_differentiable(gen):

@@ -9,12 +9,16 @@ matrix at once. The grid needs only sorting and gathering:
   occupied cell) and sorted by cell key; a cell row along ``x`` is one contiguous key range, so
   a query's ``(2r + 1)^3`` block of cells is ``(2r + 1)^2`` ranges found by ``searchsorted``;
 * each query's ``k`` nearest candidates in its block are exact when the ``k``-th lies no farther
-  than the block's border (no point outside the block can be nearer); the few others (far
-  from every point, or in sparse places) are answered by the blocked search.
+  than the block's border (no point outside the block can be nearer);
+* a query not certified so has ``k`` points within its ``k``-th candidate's distance ``d``: one
+  more pass over just the cells that meet the ball of radius ``d`` (a chord of cells per row)
+  settles it. A query with no candidate takes ``d`` from a grid of every 16th point (an upper
+  bound: those are points too); ``max_distance`` caps ``d``. Queries whose balls would hold a
+  large share of the points are answered by the blocked search.
 
 Several point sets (a ragged batch) share one grid: the set's index is the key's most
 significant part, and each set has its own origin and cell size. Ranking is in float64 whatever
-the input dtype; ties go to the candidate first in key order. Works on any device; on CPU it
+the input dtype; ties are broken deterministically. Works on any device; on CPU it
 is what the tests compare with the k-d tree.
 """
 from __future__ import annotations

@@ -703,6 +703,35 @@ def test_site_search_under_max_distance(gen, site_search):
         assert torch.allclose(got.points, barycentric_point(v, f, got), atol=1e-12)
 
 
+def test_point_grid_ball_query_equals_brute_force(gen):
+    from torchmorph.ops.grid import PointGrid
+
+    p = _sheet(gen, 3000)[0]
+    q = p[:400] + torch.randn(400, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.2, 2.0, 8.0]).repeat(134)[:400, None]
+    radius = torch.rand(400, generator=gen, dtype=torch.float64) * torch.tensor([0.5, 3.0, 40.0, 0.0, 500.0]).repeat(80)
+    qid, pid = PointGrid(p).within(q, radius)
+    want = torch.nonzero(torch.cdist(q, p) <= radius[:, None])               # (query, point), row-major
+    assert torch.equal(torch.stack([qid, pid], 1)[torch.argsort(qid * 3000 + pid)], want)
+    assert bool((qid[1:] >= qid[:-1]).all())                                  # grouped by query
+
+
+@pytest.mark.parametrize("site_search", ["kdtree", "grid"])
+def test_site_search_exact_fallback(gen, site_search, monkeypatch):
+    """Queries the nearest sites cannot certify go to the ball search (the grid's on CUDA)."""
+    import torchmorph.ops.closest_point as cp
+
+    monkeypatch.setattr(cp, "CANDIDATE_STAGES", (2,))
+    v, f = _wavy_sheet(gen)
+    q = torch.cat([torch.rand(400, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.3]) - 0.1,
+                   torch.randn(50, 3, generator=gen, dtype=torch.float64)])
+    index = SurfaceIndex(v, f, candidates=2, backend="sites", site_search=site_search)
+    calls = []
+    monkeypatch.setattr(index, "_resolve_exact", lambda qn, r, f=index._resolve_exact: calls.append(len(qn)) or f(qn, r))
+    got, want = index.query(q), SurfaceIndex(v, f, backend="aabb").query(q)
+    assert calls and calls[0] > 100
+    assert torch.allclose(got.distances, want.distances, atol=1e-12, rtol=0)
+
+
 def test_correspond_through_the_cuda_searches_equals_the_cpu_searches(monkeypatch):
     """The searches that CUDA takes (the grid for nearest points, the site search over a grid
     for closest surface points), forced here on the CPU, give the k-d tree / libigl results."""

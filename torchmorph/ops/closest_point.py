@@ -436,21 +436,30 @@ class SurfaceIndex:
         self.build()
         return self._rings.query(qn.to(self.tri.dtype), far)
 
-    def _resolve_exact(self, qn: Tensor, radius: Tensor):
-        """Exact search over all triangles whose centroid is within ``radius`` of each query."""
+    def _sites_within(self, qn: Tensor, radius: Tensor):
+        """``(query ids, site ids)`` of every site within ``radius`` of each query (the grid's
+        ball query where the site search takes the grid, else the k-d tree's)."""
+        if self.site_search == "grid" or (self.site_search == "auto" and qn.is_cuda):
+            if self._site_grid is None:
+                self._site_grid = PointGrid(self.sites)
+            return self._site_grid.within(qn, radius * (1 + 1e-9))
         lists = self._cpu_tree().query_ball_point(qn.cpu().double().numpy(),
                                                   r=radius.cpu().double().numpy() * (1 + 1e-9), workers=-1)
         counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         sites = torch.from_numpy(np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])).to(qn.device)
-        cand = self.site_owner[sites]
-        owner = torch.repeat_interleave(torch.arange(len(lists)), torch.from_numpy(counts)).to(qn.device)
+        return torch.repeat_interleave(torch.arange(len(lists)), torch.from_numpy(counts)).to(qn.device), sites
+
+    def _resolve_exact(self, qn: Tensor, radius: Tensor):
+        """Exact search over all triangles whose centroid is within ``radius`` of each query."""
+        owner, sites = self._sites_within(qn, radius)
+        cand, m = self.site_owner[sites], qn.shape[0]
         t = self.tri[cand]
         pt, bary = closest_point_on_triangles(qn[owner], t[:, 0], t[:, 1], t[:, 2])
         d = (pt - qn[owner]).norm(dim=-1)
-        best = torch.full((len(lists),), float("inf"), dtype=d.dtype, device=d.device)
+        best = torch.full((m,), float("inf"), dtype=d.dtype, device=d.device)
         best = best.scatter_reduce(0, owner, d, reduce="amin")
         hit = torch.nonzero(d == best[owner]).reshape(-1)          # ties: the first, deterministically
-        sel = torch.full((len(lists),), d.shape[0], dtype=torch.int64, device=d.device)
+        sel = torch.full((m,), d.shape[0], dtype=torch.int64, device=d.device)
         sel = sel.scatter_reduce(0, owner[hit], hit, reduce="amin")
         return cand[sel], bary[sel]
 

@@ -179,6 +179,46 @@ class PointGrid:
         beyond = dist > far
         return idx.masked_fill(beyond, -1), dist.masked_fill(beyond, math.inf)
 
+    def within(self, queries: Tensor, radius: Tensor, sets: Optional[Tensor] = None):
+        """Every point of a query's set within ``radius`` ``(M,)`` of it: ``(query ids (P,),
+        point ids (P,))``, grouped by query in increasing order (a ball query, exact)."""
+        q = queries.detach().double()
+        M, dev = q.shape[0], q.device
+        s = torch.zeros(M, dtype=torch.int64, device=dev) if sets is None else sets.to(dev, torch.int64)
+        rad = radius.to(dev, torch.float64).reshape(-1) * (1 + 1e-9)
+        # the block must hold the ball: r cells beyond the query's own (ladder radii: few passes)
+        need = (torch.ceil(rad / self.h[s]) + 1).clamp(1, 2 ** 40).long()
+        ladder = torch.tensor(GRID_RADII, device=dev)
+        r_of = torch.where(need <= GRID_MAX_RADIUS, ladder[torch.searchsorted(ladder, need.clamp_max(GRID_MAX_RADIUS))],
+                           need)
+        out_q, out_p = [], []
+        for r in torch.unique(r_of).tolist():
+            group = torch.nonzero(r_of == r).reshape(-1)
+            step = max(1, GRID_BLOCK_ENTRIES // (2 * r + 1) ** 2) if r <= GRID_MAX_RADIUS else 1
+            for c0 in range(0, group.numel(), step):
+                part = group[c0:c0 + step]
+                if r > GRID_MAX_RADIUS:                                    # a ball over much of the set
+                    members = torch.nonzero(self.sets == s[part[0]]).reshape(-1)
+                    d = (self.points[members] - q[part[0]]).norm(dim=-1)
+                    pid = members[d <= rad[part[0]]]
+                    out_q.append(part[0].repeat(pid.numel()))
+                    out_p.append(pid)
+                    continue
+                start, count, _ = self._ranges(q[part], s[part], r, rad[part])
+                cnt, st = count.reshape(-1), start.reshape(-1)
+                run = torch.repeat_interleave(torch.arange(cnt.numel(), device=dev), cnt)
+                pos = st[run] + torch.arange(int(cnt.sum()), device=dev) - (torch.cumsum(cnt, 0) - cnt)[run]
+                pid, qid = self.order[pos], part[run // count.shape[1]]
+                keep = (q[qid] - self.points[pid]).norm(dim=-1) <= rad[qid]
+                out_q.append(qid[keep])
+                out_p.append(pid[keep])
+        if not out_q:
+            e = torch.empty(0, dtype=torch.int64, device=dev)
+            return e, e.clone()
+        qid, pid = torch.cat(out_q), torch.cat(out_p)
+        order = torch.argsort(qid, stable=True)
+        return qid[order], pid[order]
+
     def _coarse(self) -> "PointGrid":
         """A grid of every ``COARSE_STEP``-th point in key order (a spatially even subset), whose
         k nearest bound a query's k nearest distance from above; built once."""

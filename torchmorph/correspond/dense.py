@@ -230,16 +230,24 @@ def _threshold(reference: Mesh, threshold: Optional[float], relative_threshold: 
 
 
 def _accept_and_localize(reference: Mesh, scan: Mesh, match: tuple, T, tps, reject_boundary: bool,
-                         max_normal_angle: Optional[float], localize: str, diag: dict, t0: float) -> Correspondence:
+                         max_normal_angle: Optional[float], localize: str, diag: dict, t0: float,
+                         shared: Optional[dict] = None) -> Correspondence:
     """The paper's path after the matching (``match`` from :func:`_match_warped`): the
-    boundary and normal rejections of step (4), then step (5), the localisation."""
+    boundary and normal rejections of step (4), then step (5), the localisation. ``shared``
+    keeps the reference's boundary, normals and orientation for the next scan."""
     face, bary, dist, hit, on_b, hit_normal, valid = match
+    shared = {} if shared is None else shared
     diag["accepted_by_threshold"] = int(valid.sum())
     if reject_boundary:
-        valid = reject_boundary_hits(valid, on_b, boundary_edges(reference.faces, reference.num_vertices)[1], diag)
+        if "boundary" not in shared:
+            shared["boundary"] = boundary_edges(reference.faces, reference.num_vertices)[1]
+        valid = reject_boundary_hits(valid, on_b, shared["boundary"], diag)
     if max_normal_angle is not None:
-        rn = compute_vertex_normals(reference.vertices, reference.faces)
-        hit_normal = hit_normal * _relative_orientation(reference, scan.vertices, scan.faces, diag)
+        if "normals" not in shared:
+            shared["normals"] = compute_vertex_normals(reference.vertices, reference.faces)
+            shared["sign"] = orientation_sign(reference.vertices, reference.faces)
+        rn = shared["normals"]
+        hit_normal = hit_normal * _relative_orientation(reference, scan.vertices, scan.faces, diag, shared["sign"])
         bad = (rn * hit_normal).sum(-1) < math.cos(math.radians(max_normal_angle))
         diag["rejected_normal"] = int((valid & bad).sum())
         valid = valid & ~bad
@@ -479,7 +487,7 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
     W = tps(T.apply(padded))
     nn = nearest_neighbors(R[None].expand(B, -1, -1), W, point_lengths=n, max_distance=thr)
     t_match = time.perf_counter() - t1
-    out = []
+    out, shared = [], {}
     for b, scan in enumerate(scans):
         Wb = W[b, :scan.num_vertices]
         match = _match_warped(R, Wb, scan, "vertex", thr, reject_boundary, max_normal_angle is not None,
@@ -487,5 +495,5 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
         diag = {"threshold": thr, "batch_size": B, "landmark_rms_procrustes": float(lm_rms[0][b]),
                 "landmark_rms_tps": float(lm_rms[1][b]), "timings": {"align": t_align, "match": t_match}}
         out.append(_accept_and_localize(reference, scan, match, T[b], tps[b], reject_boundary, max_normal_angle,
-                                        localize, diag, t0))
+                                        localize, diag, t0, shared))
     return out

@@ -160,13 +160,16 @@ class PointGrid:
             now, rest = todo[at_r], todo[~at_r]
             done, dk = self._search(q[now], s[now], k, r, far, ball[now], idx, dist, now)
             h = self.h[s[now]]
+            jump = torch.isfinite(dk)                        # k candidates: their ball settles it
             ball[now] = torch.minimum(ball[now], dk * (1 + 1e-9))
-            lost = now[torch.isinf(ball[now])]               # no candidate yet: ask a sparser grid
-            if lost.numel() and self.points.shape[0] >= COARSE_STEP * COARSE_MIN_POINTS:
-                d_rep = self._coarse().knn(q[lost], k, s[lost])[1][:, k - 1]   # a subset's k-th: an upper bound
-                ball[lost] = torch.minimum(ball[lost], d_rep * (1 + 1e-9))
-            need = torch.where(torch.isinf(ball[now]), torch.full_like(dk, 2 * r), torch.ceil(ball[now] / h) + 1)
-            need = need.clamp(r + 1, max_radius + 1)
+            lost = torch.isinf(ball[now])                     # none, and no max_distance: ask a sparser grid
+            if bool(lost.any()) and self.points.shape[0] >= COARSE_STEP * COARSE_MIN_POINTS:
+                d_rep = self._coarse().knn(q[now[lost]], k, s[now[lost]])[1][:, k - 1]   # a subset's k-th: an upper bound
+                ball[now[lost]] = d_rep * (1 + 1e-9)
+                jump[lost] = torch.isfinite(d_rep)
+            # the others (within max_distance of nothing found yet) double the block
+            need = torch.where(jump, torch.ceil(ball[now] / h) + 1, torch.full_like(dk, 2 * r))
+            need = torch.minimum(need, torch.ceil(ball[now] / h) + 1).clamp(r + 1, max_radius + 1)
             radius[now] = ladder[torch.searchsorted(ladder, need.long())]     # few distinct radii: few passes
             todo = torch.cat([rest, now[~done]])
         for b in torch.unique(s[todo]).tolist():                  # still uncertified: the blocked search

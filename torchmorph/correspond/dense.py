@@ -414,7 +414,8 @@ def correspond_batch(reference: Mesh, reference_landmarks, scans: Sequence[Mesh]
                      progress: bool = False, batched: Optional[bool] = None, **kwargs) -> list:
     """:func:`correspond` for many scans against one reference, sharing the reference-side
     precomputation (normals, TPS nodes, samples). Returns a list of :class:`Correspondence`,
-    each equal to what :func:`correspond` gives for that scan alone.
+    each what :func:`correspond` gives for that scan alone (batched: up to float rounding; the
+    tests find the same matches, and points within 1e-3 mm in float32).
 
     Args:
         batched: run the paper's method (no ``refine``, ``target="vertex"``) for all scans at

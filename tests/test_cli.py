@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from torchmorph.cli import main
 from torchmorph.data import procedural_faces, simulate_scan
@@ -131,6 +132,13 @@ def test_correspond_cli(tmp_path, capsys):
     assert "2 already done" in capsys.readouterr().err                  # same options: resumed
     main(base + ["--no-refine"])
     assert "2 done, 0 already done" in capsys.readouterr().err          # other options: redone
+    # a device the machine lacks, or no device at all: one line, before any work
+    fresh = tmp_path / "fresh"
+    missing = ["nonsense"] if torch.cuda.is_available() else ["cuda", "nonsense"]
+    for device in missing:
+        assert main(["correspond", "--reference", str(ref_dir / "ref.ply"), "--scans", str(scans), "--out", str(fresh),
+                     "--device", device, "--no-progress"]) == 2
+        assert f"--device {device}: " in capsys.readouterr().err and not fresh.exists()
 
 
 def test_correspond_cli_refines_by_default():

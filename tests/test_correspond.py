@@ -549,6 +549,16 @@ def test_select_reference(face):
         select_reference(meshes, "medoid")
 
 
+def test_correspondence_to_another_device_and_back(face):
+    c = correspond(face.mesh(0), face.landmarks(0), face.mesh(1), face.landmarks(1), refine="tps")
+    moved = c.to("cpu").to(torch.device("cpu"))
+    for name in ("points", "valid", "distances", "face_index", "barycentric"):
+        assert torch.equal(getattr(moved, name).nan_to_num(), getattr(c, name).nan_to_num()), name
+    x = face.mesh(1).vertices[None]
+    assert torch.equal(moved.tps(x), c.tps(x)) and torch.equal(moved.deformation(x), c.deformation(x))
+    assert torch.equal(moved.transform.apply(x), c.transform.apply(x))
+
+
 def test_correspond_batch_equals_single(face):
     ref, lm = face.mesh(0), face.landmarks(0)
     scans = [face.mesh(1), face.mesh(0)]

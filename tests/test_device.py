@@ -99,6 +99,28 @@ def test_correspond_batch_on_device_is_batched_and_equals_cpu(faces):
         assert torch.allclose(d.points.cpu()[c.valid], c.points[c.valid], atol=1e-9)
 
 
+def test_correspond_cli_on_device_agrees_with_cpu(tmp_path, faces):
+    import numpy as np
+
+    from torchmorph.cli import main
+    from torchmorph.io import save_landmarks, save_mesh
+
+    save_mesh(tmp_path / "ref.ply", faces.mesh(0))
+    save_landmarks(tmp_path / "ref.json", faces.landmarks(0))
+    for i in (1, 2):
+        save_mesh(tmp_path / "scans" / f"s{i}.ply", faces.mesh(i))
+        save_landmarks(tmp_path / "scans" / f"s{i}.json", faces.landmarks(i))
+    runs = {}
+    for device in ("cpu", DEVICE):
+        out = tmp_path / f"out_{device}"
+        assert main(["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(tmp_path / "scans"),
+                     "--out", str(out), "--device", device, "--no-refine", "--no-progress"]) == 0
+        runs[device] = np.load(out / "s1.npz")
+    cpu, dev = runs["cpu"], runs[DEVICE]
+    assert np.array_equal(cpu["valid"], dev["valid"])
+    assert np.allclose(cpu["points"][cpu["valid"]], dev["points"][dev["valid"]], atol=1e-4)
+
+
 def test_fit_scans_and_coarse_align_on_device_agree_with_cpu(faces):
     shapes = torch.stack([faces.mesh(i).vertices for i in range(1, 6)])
     model = fit_pca(shapes, faces.mesh(0).faces, n_components=3, align="gpa")

@@ -113,6 +113,19 @@ _clean.configure = _clean_configure
 command("clean", "clean raw scans (duplicates, non-manifold parts, spikes, small pieces, cropping)")(_clean)
 
 
+def _device(name: str):
+    """The torch device named on the command line, checked before any work."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise TorchmorphError(f"--device {name}: {e}") from e
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TorchmorphError(f"--device {name}: CUDA is not available here (torch {torch.__version__})")
+    return device
+
+
 def _correspond(args) -> int:
     import time
     from pathlib import Path
@@ -124,6 +137,7 @@ def _correspond(args) -> int:
     from .io import atomic_write_text, load_landmarks, load_mesh
 
     scans = mesh_files(Path(args.scans))                    # before any work
+    device = _device(args.device)
     ref = load_mesh(args.reference)
     ref_lm_file = Path(args.reference_landmarks) if args.reference_landmarks else find_landmark_file(Path(args.reference))
     if ref_lm_file is None:
@@ -133,7 +147,8 @@ def _correspond(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     lm_dir = Path(args.landmarks) if args.landmarks else None
     cfg = RefineConfig() if args.refine else None
-    prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
+    ref_dev, ref_lm_dev = ref.to(device), ref_lm.to(device)             # the reference moved once
+    prepared = prepare_reference(ref_dev.vertices, ref_dev.faces, ref_lm_dev.points, cfg) if cfg else None
     summary_path = out / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
     # residuals and match distances are in the reference's units (scans come in mm, m or um)
@@ -158,9 +173,10 @@ def _correspond(args) -> int:
         lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
                                          f"matched by name; unnamed ones by order): ")
         t = time.perf_counter()
-        c = correspond(ref, ref_lm, scan, lm, threshold=args.threshold, relative_threshold=args.relative_threshold,
-                       kernel=args.kernel, regularization=args.regularization, target=args.target,
-                       localize=args.localize, refine=cfg, prepared=prepared)
+        c = correspond(ref_dev, ref_lm_dev, scan.to(device), lm.to(device), threshold=args.threshold,
+                       relative_threshold=args.relative_threshold, kernel=args.kernel,
+                       regularization=args.regularization, target=args.target, localize=args.localize, refine=cfg,
+                       prepared=prepared).to("cpu")
         dt = time.perf_counter() - t
         _save_correspondence_outputs(out, p.stem, c, ref)
         summary["scans"][p.stem] = {"file": str(p), "coverage": c.coverage, "seconds": dt,
@@ -212,6 +228,7 @@ def _correspond_configure(p):
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="dense non-rigid refinement (default; --no-refine: the paper's landmark TPS only, "
                         "then --target and --localize apply)")
+    p.add_argument("--device", default="cpu", help="torch device of the geometry, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
 

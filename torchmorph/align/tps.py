@@ -123,6 +123,12 @@ class ThinPlateSpline:
         return ThinPlateSpline(self.control_points[idx], self.target_points[idx], self.weights[idx], self.affine[idx],
                                self.center[idx], self.scale[idx], self.kernel, self.regularization, self.chunk_bytes)
 
+    def to(self, *args, **kwargs) -> "ThinPlateSpline":
+        """The same splines with their tensors moved (``Tensor.to`` arguments)."""
+        return ThinPlateSpline(*(t.to(*args, **kwargs) for t in (self.control_points, self.target_points, self.weights,
+                                                                  self.affine, self.center, self.scale)),
+                               self.kernel, self.regularization, self.chunk_bytes)
+
     def bending_energy(self) -> Tensor:
         """``sigma * trace(W^T K W)`` per spline, ``(B,)``: >= 0, and zero exactly for affine maps.
 

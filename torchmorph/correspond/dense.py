@@ -72,6 +72,13 @@ class Correspondence:
     def coverage(self) -> float:
         return float(self.valid.float().mean())
 
+    def to(self, device) -> "Correspondence":
+        """The same correspondence on ``device`` (e.g. ``"cpu"`` to save one found on a GPU)."""
+        return Correspondence(self.points.to(device), self.valid.to(device), self.distances.to(device),
+                              self.face_index.to(device), self.barycentric.to(device), self.transform.to(device),
+                              self.tps.to(device), None if self.deformation is None else self.deformation.to(device),
+                              self.diagnostics)
+
 
 def _landmark_points(lm: Union[Landmarks, Tensor], name: str) -> Tensor:
     pts = lm.points if isinstance(lm, Landmarks) else lm

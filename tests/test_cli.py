@@ -198,6 +198,14 @@ def test_fit_cli_reconstructs_scans_reports_failures_and_resumes(tmp_path, capsy
     rc = main(["fit", *files[1:], "--model", str(tmp_path / "model.pt"), "--out", str(out), "--noise-std", "2",
                "--no-progress"])                                       # other options: fitted again
     assert rc == 0 and "2 done, 0 already done" in capsys.readouterr().err
+    # --device cpu gives the same fit; a device that is not there is an error before any work
+    rc = main(["fit", files[1], "--model", str(tmp_path / "model.pt"), "--out", str(tmp_path / "fit_cpu"),
+               "--device", "cpu", "--noise-std", "2", "--no-progress"])
+    assert rc == 0 and np.array_equal(np.load(tmp_path / "fit_cpu" / "f12.npz")["reconstruction"],
+                                      np.load(out / "f12.npz")["reconstruction"])
+    rc = main(["fit", files[1], "--model", str(tmp_path / "model.pt"), "--out", str(tmp_path / "nowhere"),
+               "--device", "nonsense", "--no-progress"])
+    assert rc == 2 and "--device nonsense: " in capsys.readouterr().err and not (tmp_path / "nowhere").exists()
 
 
 def test_fit_cli_landmark_errors_name_the_file(tmp_path, capsys):

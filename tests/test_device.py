@@ -121,6 +121,27 @@ def test_correspond_cli_on_device_agrees_with_cpu(tmp_path, faces):
     assert np.allclose(cpu["points"][cpu["valid"]], dev["points"][dev["valid"]], atol=1e-4)
 
 
+def test_fit_cli_on_device_agrees_with_cpu(tmp_path, faces):
+    import numpy as np
+
+    from torchmorph.cli import main
+    from torchmorph.io import save_landmarks, save_mesh, save_model
+
+    t = faces.topology
+    model = fit_pca(faces.vertices[:5], t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                    landmark_names=t.landmark_names)
+    save_model(tmp_path / "model.pt", model)
+    save_mesh(tmp_path / "s.ply", faces.mesh(5))
+    save_landmarks(tmp_path / "s.json", faces.landmarks(5))
+    got = {}
+    for device in ("cpu", DEVICE):
+        assert main(["fit", str(tmp_path / "s.ply"), "--model", str(tmp_path / "model.pt"), "--out",
+                     str(tmp_path / device), "--device", device, "--no-progress"]) == 0
+        got[device] = np.load(tmp_path / device / "s.npz")["reconstruction"]
+    size = float((faces.vertices[5].max(0).values - faces.vertices[5].min(0).values).norm())
+    assert np.abs(got[DEVICE] - got["cpu"]).max() < 1e-3 * size
+
+
 def test_fit_scans_and_coarse_align_on_device_agree_with_cpu(faces):
     shapes = torch.stack([faces.mesh(i).vertices for i in range(1, 6)])
     model = fit_pca(shapes, faces.mesh(0).faces, n_components=3, align="gpa")

@@ -245,10 +245,12 @@ def _fit(args) -> int:
     from .fit import fit_scan
     from .io import atomic_write_text, load_mesh, load_model, load_sfm_model
 
+    device = _device(args.device)
     # a torchmorph model, or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
     model = load_sfm_model(args.model) if str(args.model).lower().endswith(".npz") else load_model(args.model)
     if args.components:
         model = model.truncate(min(args.components, model.num_components))
+    model = model.to(device)
     has_lm = model.landmark_ids.numel() > 0
     lm_dir = Path(args.landmarks) if args.landmarks else None
     if lm_dir is not None and (args.no_landmarks or not has_lm):
@@ -275,8 +277,8 @@ def _fit(args) -> int:
         scan = load_mesh(p)
         lm, lm_file = (None, None) if not has_lm or args.no_landmarks else _fit_landmarks(p, scan, model, lm_dir)
         t = time.perf_counter()
-        r = fit_scan(model, scan, None if lm is None else lm.points, noise_std=args.noise_std, max_iter=args.max_iter,
-                     outlier_threshold=args.outlier_threshold)
+        r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device), noise_std=args.noise_std,
+                     max_iter=args.max_iter, outlier_threshold=args.outlier_threshold).to("cpu")
         dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
         _save_fit_outputs(out, p.stem, r, model, sd)
@@ -347,6 +349,7 @@ def _fit_configure(p):
                         "about 3 for a model from ~1.7 mm correspondences, see fit_scan)")
     p.add_argument("--max-iter", type=int, default=30)
     p.add_argument("--outlier-threshold", type=float, default=10.0, help="reject matches farther (model units)")
+    p.add_argument("--device", default="cpu", help="torch device of the fit, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="redo scans already done")
     p.add_argument("--no-progress", action="store_true")
 

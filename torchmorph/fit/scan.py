@@ -46,6 +46,11 @@ class FitResult:
     converged: bool
     history: list = field(default_factory=list)
 
+    def to(self, device) -> "FitResult":
+        """The same result on ``device`` (e.g. ``"cpu"`` to save a fit made on a GPU)."""
+        return FitResult(self.coefficients.to(device), self.transform.to(device), self.reconstruction.to(device),
+                         self.reconstruction_stddev.to(device), self.converged, self.history)
+
 
 def coefficient_posterior(model: PCAModel, vertex_weights: Tensor, vertex_ids: Tensor, points: Tensor,
                           noise_variance: float, weights: Optional[Tensor] = None, prior: float = 1.0):

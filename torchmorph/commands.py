@@ -123,6 +123,8 @@ def _device(name: str):
         raise TorchmorphError(f"--device {name}: {e}") from e
     if device.type == "cuda" and not torch.cuda.is_available():
         raise TorchmorphError(f"--device {name}: CUDA is not available here (torch {torch.__version__})")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise TorchmorphError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return device
 
 

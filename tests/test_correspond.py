@@ -44,6 +44,9 @@ def test_nearest_neighbors_max_distance_and_empty(gen):
     assert bool((nn.indices[~nn.found] == -1).all())
     empty = nearest_neighbors(q[None], p[None], point_lengths=torch.tensor([0]))
     assert not bool(empty.found.any())
+    for backend in ("kdtree", "grid", "torch"):          # max_distance 0: coincident points still match
+        same = nearest_neighbors(p[:10], p, max_distance=0.0, backend=backend)
+        assert torch.equal(same.indices, torch.arange(10)) and bool((same.distances == 0).all()), backend
 
 
 @pytest.mark.parametrize("dim", [1, 6])

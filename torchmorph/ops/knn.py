@@ -216,7 +216,9 @@ def _build_tree(p: Tensor):
 
 def _tree_query(tree, q: Tensor, p: Tensor, k: int = 1, max_distance: Optional[float] = None):
     """The k-d tree's ``k`` nearest (-1 and inf beyond ``max_distance``: its search stops there)."""
-    ub = np.inf if max_distance is None else float(max_distance) * (1 + 1e-12)    # masked exactly by the caller
+    # scipy keeps only d^2 < bound^2: a bound just past max_distance keeps d == max_distance (even 0;
+    # the square of the absolute slack must not underflow); the caller masks d > max_distance exactly
+    ub = np.inf if max_distance is None else float(max_distance) * (1 + 1e-12) + 1e-150
     d, i = tree.query(q.detach().cpu().double().numpy(), k=k, workers=-1, distance_upper_bound=ub)
     d, i = np.asarray(d).reshape(len(q), k), np.asarray(i).reshape(len(q), k)
     i = torch.from_numpy(np.where(np.isfinite(d), i, -1).astype(np.int64)).to(q.device)

@@ -10,6 +10,7 @@ that CUDA takes, run on the CPU).
 from __future__ import annotations
 
 import gc
+import time
 
 import numpy as np
 import torch
@@ -91,12 +92,13 @@ def cuda_searches_on_cpu(scan, q, exact):
     """The searches CUDA takes (the grid), here on the CPU against the CPU's: exactness, and
     their work as CPU time (not a GPU figure)."""
     t_tree = best_time(lambda: nearest_neighbors(q, scan.vertices, backend="kdtree"), repeat=3)
-    t_grid = best_time(lambda: nearest_neighbors(q, scan.vertices, backend="grid"), repeat=1)
-    same = torch.equal(nearest_neighbors(q, scan.vertices, backend="grid").indices,
-                       nearest_neighbors(q, scan.vertices, backend="kdtree").indices)
-    t_sites = best_time(lambda: SurfaceIndex(scan.vertices, scan.faces, backend="sites", site_search="grid").query(q),
-                        repeat=1)
+    t = time.perf_counter()
+    grid = nearest_neighbors(q, scan.vertices, backend="grid")
+    t_grid = time.perf_counter() - t
+    same = torch.equal(grid.indices, nearest_neighbors(q, scan.vertices, backend="kdtree").indices)
+    t = time.perf_counter()
     d = SurfaceIndex(scan.vertices, scan.faces, backend="sites", site_search="grid").query(q).distances
+    t_sites = time.perf_counter() - t
     print(f"    CUDA's searches run on this CPU: nearest vertex, grid {t_grid:.2f} s against the k-d tree's "
           f"{t_tree:.2f} s (same indices: {same}); closest point, sites over the grid {t_sites:.2f} s "
           f"(max |distance difference| to AABB {float((d - exact).abs().max()):.1e} mm)")

@@ -181,24 +181,18 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         landmarks. MeshError: empty scan or reference. ValueError: unknown option.
     """
     t0 = time.perf_counter()
-    if target not in ("vertex", "surface"):
-        raise ValueError(f"target must be 'vertex' or 'surface', got {target!r}")
-    if localize not in ("barycentric", "inverse_tps"):
-        raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
+    _check_options(target, localize)
     ref_lm, scan_lm = _checked_landmarks(reference, reference_landmarks, scan, scan_landmarks)
     dt = reference.vertices.dtype
     R = reference.vertices
     thr = _threshold(reference, threshold, relative_threshold)
     diag: dict = {"threshold": thr, "timings": {}}
 
-    # (2) global alignment: similarity Procrustes of the landmarks (scan -> reference)
-    T = procrustes(scan_lm.to(dt)[None], ref_lm.to(dt)[None])
+    # (2) global and (3) local alignment of the landmarks
+    T, lm_g, tps, rms = _align_landmarks(scan_lm.to(dt)[None], ref_lm.to(dt)[None], kernel, regularization)
+    lm_g = lm_g[0]
     S = T.apply(scan.vertices.to(dt)[None])[0]
-    lm_g = T.apply(scan_lm.to(dt)[None])[0]
-    diag["landmark_rms_procrustes"] = float((lm_g - ref_lm).norm(dim=-1).square().mean().sqrt())
-    # (3) local alignment: landmark TPS, aligned scan -> reference
-    tps = fit_tps(lm_g[None], ref_lm.to(dt)[None], kernel=kernel, regularization=regularization)
-    diag["landmark_rms_tps"] = float((tps(lm_g[None])[0] - ref_lm).norm(dim=-1).square().mean().sqrt())
+    diag["landmark_rms_procrustes"], diag["landmark_rms_tps"] = float(rms[0][0]), float(rms[1][0])
     diag["timings"]["align"] = time.perf_counter() - t0
 
     if refine is not None:
@@ -214,6 +208,24 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     match = _match_warped(R, W, scan, target, thr, reject_boundary, max_normal_angle is not None)
     diag["timings"]["match"] = time.perf_counter() - t1
     return _accept_and_localize(reference, scan, match, T, tps, reject_boundary, max_normal_angle, localize, diag, t0)
+
+
+def _check_options(target: str, localize: str) -> None:
+    if target not in ("vertex", "surface"):
+        raise ValueError(f"target must be 'vertex' or 'surface', got {target!r}")
+    if localize not in ("barycentric", "inverse_tps"):
+        raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
+
+
+def _align_landmarks(scan_lm: Tensor, ref_lm: Tensor, kernel: str, regularization: float):
+    """Steps (2) and (3) for ``(B, L, 3)`` landmark sets: the similarity Procrustes (scan ->
+    reference), the aligned landmarks, the landmark TPS (aligned scan -> reference), and the
+    RMS landmark residuals ``(B,)`` after each."""
+    T = procrustes(scan_lm, ref_lm)
+    lm_g = T.apply(scan_lm)
+    tps = fit_tps(lm_g, ref_lm, kernel=kernel, regularization=regularization)
+    rms = [(x - ref_lm).norm(dim=-1).square().mean(1).sqrt() for x in (lm_g, tps(lm_g))]
+    return T, lm_g, tps, rms
 
 
 def _checked_landmarks(reference: Mesh, reference_landmarks, scan: Mesh, scan_landmarks) -> tuple[Tensor, Tensor]:
@@ -448,7 +460,8 @@ def correspond_batch(reference: Mesh, reference_landmarks, scans: Sequence[Mesh]
         raise ValueError("batched=True runs the paper's method only: no refine, target='vertex'")
     if batched is None:
         batched = can_batch and reference.vertices.is_cuda and len(scans) > 1
-    if batched:
+    if batched:                                  # (no refine: nothing for ``prepared`` to do)
+        kwargs.pop("refine", None), kwargs.pop("prepared", None)
         return _correspond_batched(reference, reference_landmarks, scans, scan_landmarks, **kwargs)
     if refine is not None and kwargs.get("prepared") is None:
         cfg = RefineConfig() if refine == "tps" else refine
@@ -464,11 +477,10 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
                         threshold: Optional[float] = None, relative_threshold: float = DEFAULT_RELATIVE_THRESHOLD,
                         kernel: str = "cubic", regularization: float = 0.0, target: str = "vertex",
                         localize: str = "barycentric", reject_boundary: bool = True,
-                        max_normal_angle: Optional[float] = None, refine=None, prepared=None) -> list:
+                        max_normal_angle: Optional[float] = None) -> list:
     """:func:`correspond_batch`'s batched paper method (steps 2-4 for all scans at once)."""
     t0 = time.perf_counter()
-    if localize not in ("barycentric", "inverse_tps"):
-        raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
+    _check_options(target, localize)
     pairs = []
     for i, (scan, lm) in enumerate(zip(scans, scan_landmarks)):
         try:
@@ -480,11 +492,7 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
     ref_lm = pairs[0][0].to(dt)[None].expand(B, -1, -1)
     scan_lm = torch.stack([lm.to(dt) for _, lm in pairs])
     # (2), (3): every scan's Procrustes and landmark TPS in one batched solve each
-    T = procrustes(scan_lm, ref_lm)
-    lm_g = T.apply(scan_lm)
-    tps = fit_tps(lm_g, ref_lm, kernel=kernel, regularization=regularization)
-    lm_rms = [(lm_g - ref_lm).norm(dim=-1).square().mean(1).sqrt(),
-              (tps(lm_g) - ref_lm).norm(dim=-1).square().mean(1).sqrt()]
+    T, _, tps, lm_rms = _align_landmarks(scan_lm, ref_lm, kernel, regularization)
     t_align = time.perf_counter() - t0
     # (4) all scans warped at once (padded), one nearest-neighbour search over all of them
     t1 = time.perf_counter()

@@ -289,10 +289,9 @@ class SurfaceIndex:
     def _knn(self, qn: Tensor, k: int, within: Optional[float] = None):
         """The ``k`` nearest sites (those within ``within``: fewer may be found): (owning
         triangle ids (m, k), -1 where none; site distances (m, k), inf where none)."""
-        if self.site_search == "grid" or (self.site_search == "auto" and qn.is_cuda):
-            if self._site_grid is None:
-                self._site_grid = PointGrid(self.sites)
-            idx, dist = self._site_grid.knn(qn, k, max_distance=within)
+        grid = self._grid_of_sites(qn)
+        if grid is not None:
+            idx, dist = grid.knn(qn, k, max_distance=within)
             dist = dist.to(qn.dtype)
         else:
             ub = np.inf if within is None else within
@@ -301,6 +300,15 @@ class SurfaceIndex:
             idx = torch.from_numpy(np.where(np.isfinite(dist), idx, -1).astype(np.int64)).to(qn.device)
             dist = torch.from_numpy(dist).to(device=qn.device, dtype=qn.dtype)
         return torch.where(idx >= 0, self.site_owner[idx.clamp_min(0)], -1), dist
+
+    def _grid_of_sites(self, qn: Tensor) -> Optional[PointGrid]:
+        """The sites' grid (built once) where the site search takes it (see ``site_search``),
+        else None (the k-d tree)."""
+        if not (self.site_search == "grid" or (self.site_search == "auto" and qn.is_cuda)):
+            return None
+        if self._site_grid is None:
+            self._site_grid = PointGrid(self.sites)
+        return self._site_grid
 
     def _cpu_tree(self):
         if self._tree is None:
@@ -439,10 +447,9 @@ class SurfaceIndex:
     def _sites_within(self, qn: Tensor, radius: Tensor):
         """``(query ids, site ids)`` of every site within ``radius`` of each query (the grid's
         ball query where the site search takes the grid, else the k-d tree's)."""
-        if self.site_search == "grid" or (self.site_search == "auto" and qn.is_cuda):
-            if self._site_grid is None:
-                self._site_grid = PointGrid(self.sites)
-            return self._site_grid.within(qn, radius * (1 + 1e-9))
+        grid = self._grid_of_sites(qn)
+        if grid is not None:
+            return grid.within(qn, radius * (1 + 1e-9))
         lists = self._cpu_tree().query_ball_point(qn.cpu().double().numpy(),
                                                   r=radius.cpu().double().numpy() * (1 + 1e-9), workers=-1)
         counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))

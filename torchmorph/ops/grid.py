@@ -183,12 +183,13 @@ class PointGrid:
         return idx.masked_fill(beyond, -1), dist.masked_fill(beyond, math.inf)
 
     def within(self, queries: Tensor, radius: Tensor, sets: Optional[Tensor] = None):
-        """Every point of a query's set within ``radius`` ``(M,)`` of it: ``(query ids (P,),
-        point ids (P,))``, grouped by query in increasing order (a ball query, exact)."""
+        """Every point of a query's set within ``radius`` ``(M,)`` of it (distance <= radius):
+        ``(query ids (P,), point ids (P,))``, grouped by query in increasing order (a ball
+        query, exact)."""
         q = queries.detach().double()
         M, dev = q.shape[0], q.device
         s = torch.zeros(M, dtype=torch.int64, device=dev) if sets is None else sets.to(dev, torch.int64)
-        rad = radius.to(dev, torch.float64).reshape(-1) * (1 + 1e-9)
+        rad = radius.to(dev, torch.float64).reshape(-1)            # the cells searched are widened by a hair
         # the block must hold the ball: r cells beyond the query's own (ladder radii: few passes)
         need = (torch.ceil(rad / self.h[s]) + 1).clamp(1, 2 ** 40).long()
         ladder = torch.tensor(GRID_RADII, device=dev)

@@ -132,6 +132,13 @@ def test_correspond_cli(tmp_path, capsys):
     assert "2 already done" in capsys.readouterr().err                  # same options: resumed
     main(base + ["--no-refine"])
     assert "2 done, 0 already done" in capsys.readouterr().err          # other options: redone
+    # a summary that is not one (edited, or another tool's file): one line naming it, the file kept
+    for text in ("{not json", "[1, 2]"):
+        (out / "summary.json").write_text(text)
+        assert main(base) == 2
+        err = capsys.readouterr().err
+        assert str(out / "summary.json") in err and "delete it to start over" in err
+        assert (out / "summary.json").read_text() == text
     # a device the machine lacks, or no device at all: one line, before any work
     fresh = tmp_path / "fresh"
     missing = ["nonsense"] if torch.cuda.is_available() else ["cuda", "nonsense"]

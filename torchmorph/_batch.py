@@ -1,13 +1,14 @@
 """Resumable batch jobs for the CLI: progress bar, skip what is done, report failures, go on."""
 from __future__ import annotations
 
+import json
 import sys
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Optional
 
-from .errors import TorchmorphError
+from .errors import FileFormatError, TorchmorphError
 from .io import LANDMARK_EXTENSIONS, MESH_EXTENSIONS
 
 
@@ -156,3 +157,51 @@ def input_stamp(files, options: dict, digests: Optional[dict] = None) -> str:
 def recorded_done(records: dict, stem: str, output: Path, stamp: str) -> bool:
     """``output`` exists and ``records[stem]`` (a summary's per-scan entry) holds ``stamp``."""
     return output.is_file() and records.get(stem, {}).get("stamp") == stamp
+
+
+def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Callable, options: dict, header: dict,
+                 overwrite: bool, progress: bool, desc: str, finish: Optional[Callable] = None) -> int:
+    """:func:`run_batch` over scan files, resumable through ``out/summary.json``.
+
+    ``work(path)`` writes ``out/<stem>.npz`` (and whatever else) and returns the scan's record;
+    the record, stamped with :func:`input_stamp` of ``inputs_of(path)`` and ``options``, goes
+    into the summary, which is rewritten (atomically) after every scan. A scan whose npz exists
+    and whose recorded stamp matches is skipped unless ``overwrite``. ``header`` updates the
+    summary's top level; ``finish(summary)`` adds totals before the last write.
+
+    Returns:
+        The exit code: 1 if any scan failed, else 0.
+
+    Raises:
+        FileFormatError: an existing ``summary.json`` is not a JSON object with ``"scans"``.
+    """
+    from .io import atomic_write_text
+
+    path = out / "summary.json"
+    summary = {"scans": {}}
+    if path.is_file():
+        try:
+            summary = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise FileFormatError(path, f"is not a summary this command wrote ({e}); delete it to start over") from e
+        if not isinstance(summary, dict) or not isinstance(summary.get("scans"), dict):
+            raise FileFormatError(path, 'is not a summary this command wrote (no "scans" object); '
+                                        'delete it to start over')
+    summary.update(header)
+    digests: dict = {}                      # file -> sha1, hashed once in this run
+
+    def stamp(p: Path) -> str:
+        return input_stamp(inputs_of(p), options, digests)
+
+    def record(p: Path) -> None:
+        summary["scans"][p.stem] = dict(work(p), stamp=stamp(p))
+        atomic_write_text(path, json.dumps(summary, indent=1))
+
+    res = run_batch(items, record, lambda p: not overwrite and recorded_done(summary["scans"], p.stem,
+                                                                             out / f"{p.stem}.npz", stamp(p)),
+                    desc=desc, progress=progress)
+    summary["failed"] = res.failure_records()
+    if finish is not None:
+        finish(summary)
+    atomic_write_text(path, json.dumps(summary, indent=1))
+    return res.exit_code

@@ -134,41 +134,27 @@ def _correspond(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, input_stamp, mesh_files, recorded_done, require_landmark_file, run_batch
+    from ._batch import find_landmark_file, mesh_files, require_landmark_file, run_recorded
     from .correspond import RefineConfig, correspond, prepare_reference
-    from .io import atomic_write_text, load_landmarks, load_mesh
+    from .io import load_landmarks, load_mesh
 
     scans = mesh_files(Path(args.scans))                    # before any work
     device = _device(args.device)
-    ref = load_mesh(args.reference)
-    ref_lm_file = Path(args.reference_landmarks) if args.reference_landmarks else find_landmark_file(Path(args.reference))
-    if ref_lm_file is None:
-        raise MissingFileError(args.reference, "landmark file for the reference (pass --reference-landmarks)")
-    ref_lm = load_landmarks(ref_lm_file, mesh=ref)
+    ref, ref_lm, ref_lm_file = _load_reference(args.reference, args.reference_landmarks)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     lm_dir = Path(args.landmarks) if args.landmarks else None
     cfg = RefineConfig() if args.refine else None
     ref_dev, ref_lm_dev = ref.to(device), ref_lm.to(device)             # the reference moved once
     prepared = prepare_reference(ref_dev.vertices, ref_dev.faces, ref_lm_dev.points, cfg) if cfg else None
-    summary_path = out / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
     # residuals and match distances are in the reference's units (scans come in mm, m or um)
-    summary["reference"] = {"file": str(args.reference), "landmarks": str(ref_lm_file), "vertices": ref.num_vertices,
+    header = {"reference": {"file": str(args.reference), "landmarks": str(ref_lm_file), "vertices": ref.num_vertices,
                             "bbox_diagonal": float((ref.vertices.max(0).values - ref.vertices.min(0).values).norm()),
-                            "units": "landmark residuals and match distances are in the reference's units"}
+                            "units": "landmark residuals and match distances are in the reference's units"}}
     options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
                    regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
 
-    digests: dict = {}                      # file -> sha1, hashed once in this run
-
-    def stamp(p: Path) -> str:
-        return input_stamp([p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file], options, digests)
-
-    def done(p: Path) -> bool:
-        return recorded_done(summary["scans"], p.stem, out / f"{p.stem}.npz", stamp(p))
-
-    def work(p: Path):
+    def work(p: Path) -> dict:
         scan = load_mesh(p)
         lm_file = require_landmark_file(p, lm_dir)
         lm = load_landmarks(lm_file, mesh=scan)
@@ -181,20 +167,33 @@ def _correspond(args) -> int:
                        prepared=prepared).to("cpu")
         dt = time.perf_counter() - t
         _save_correspondence_outputs(out, p.stem, c, ref)
-        summary["scans"][p.stem] = {"file": str(p), "coverage": c.coverage, "seconds": dt,
-                                    "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
-                                    "landmark_rms_tps": c.diagnostics["landmark_rms_tps"],
-                                    "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None,
-                                    "stamp": stamp(p)}
-        atomic_write_text(summary_path, json.dumps(summary, indent=1))
+        return {"file": str(p), "coverage": c.coverage, "seconds": dt,
+                "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
+                "landmark_rms_tps": c.diagnostics["landmark_rms_tps"],
+                "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
 
-    res = run_batch(scans, work, lambda p: not args.overwrite and done(p), desc="correspond",
-                    progress=not args.no_progress)
-    summary["failed"] = res.failure_records()
-    cov = [s["coverage"] for s in summary["scans"].values()]
-    summary["mean_coverage"] = float(np.mean(cov)) if cov else None
-    atomic_write_text(summary_path, json.dumps(summary, indent=1))
-    return res.exit_code
+    def finish(summary: dict) -> None:
+        cov = [s["coverage"] for s in summary["scans"].values()]
+        summary["mean_coverage"] = float(np.mean(cov)) if cov else None
+
+    return run_recorded(scans, work, out=out, options=options, header=header, overwrite=args.overwrite,
+                        inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file],
+                        progress=not args.no_progress, desc="correspond", finish=finish)
+
+
+def _load_reference(path, landmarks_path=None) -> tuple:
+    """``(mesh, landmarks, landmark file)`` of the reference; its landmark file is
+    ``landmarks_path`` or, by default, the file of the same stem next to it."""
+    from pathlib import Path
+
+    from ._batch import find_landmark_file
+    from .io import load_landmarks, load_mesh
+
+    ref = load_mesh(path)
+    lm_file = Path(landmarks_path) if landmarks_path else find_landmark_file(Path(path))
+    if lm_file is None:
+        raise MissingFileError(path, "landmark file for the reference (pass --reference-landmarks)")
+    return ref, load_landmarks(lm_file, mesh=ref), lm_file
 
 
 def _save_correspondence_outputs(out, stem: str, c, ref) -> None:
@@ -243,9 +242,9 @@ def _fit(args) -> int:
     import time
     from pathlib import Path
 
-    from ._batch import find_landmark_file, input_stamp, recorded_done, run_batch
+    from ._batch import find_landmark_file, run_recorded
     from .fit import fit_scan
-    from .io import atomic_write_text, load_mesh, load_model, load_sfm_model
+    from .io import load_mesh, load_model, load_sfm_model
 
     device = _device(args.device)
     # a torchmorph model, or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
@@ -260,22 +259,11 @@ def _fit(args) -> int:
                             if not has_lm else "--landmarks and --no-landmarks exclude each other")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    summary_path = out / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {"scans": {}}
-    summary.update(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel())
-
+    header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel())
     options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
                    outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks)
 
-    digests: dict = {}                      # file -> sha1, hashed once in this run
-
-    def stamp(p: Path) -> str:
-        return input_stamp([p, find_landmark_file(p, lm_dir), args.model], options, digests)
-
-    def done(p: Path) -> bool:
-        return recorded_done(summary["scans"], p.stem, out / f"{p.stem}.npz", stamp(p))
-
-    def work(p: Path):
+    def work(p: Path) -> dict:
         scan = load_mesh(p)
         lm, lm_file = (None, None) if not has_lm or args.no_landmarks else _fit_landmarks(p, scan, model, lm_dir)
         t = time.perf_counter()
@@ -285,20 +273,15 @@ def _fit(args) -> int:
         sd = r.reconstruction_stddev.detach().cpu().numpy()
         _save_fit_outputs(out, p.stem, r, model, sd)
         last = r.history[-1] if r.history else {}
-        summary["scans"][p.stem] = {"file": str(p), "landmarks": str(lm_file) if lm_file else None,
-                                    "pose": "landmarks" if lm is not None else "coarse_align",
-                                    "converged": r.converged, "iterations": len(r.history),
-                                    "rms_residual": last.get("rms"), "matches": last.get("matches"),
-                                    "scale": float(r.transform.scale[0]), "seconds": dt,
-                                    "mean_stddev": float(sd.mean()), "stamp": stamp(p)}
-        atomic_write_text(summary_path, json.dumps(summary, indent=1))
+        return {"file": str(p), "landmarks": str(lm_file) if lm_file else None,
+                "pose": "landmarks" if lm is not None else "coarse_align",
+                "converged": r.converged, "iterations": len(r.history),
+                "rms_residual": last.get("rms"), "matches": last.get("matches"),
+                "scale": float(r.transform.scale[0]), "seconds": dt, "mean_stddev": float(sd.mean())}
 
-    inputs = [Path(p) for p in args.inputs]
-    res = run_batch(inputs, work, lambda p: not args.overwrite and done(p), desc="fit",
-                    progress=not args.no_progress)
-    summary["failed"] = res.failure_records()
-    atomic_write_text(summary_path, json.dumps(summary, indent=1))
-    return res.exit_code
+    return run_recorded([Path(p) for p in args.inputs], work, out=out, options=options, header=header,
+                        inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.model],
+                        overwrite=args.overwrite, progress=not args.no_progress, desc="fit")
 
 
 def _fit_landmarks(p, scan, model, lm_dir):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Optional, Sequence
@@ -139,68 +140,63 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
     (out / "correspondence").mkdir(exist_ok=True)
     t0 = time.perf_counter()
     timings = {}
-
-    # 1. clean (resumable per scan)
-    t = time.perf_counter()
     stamps = _Stamps(out)
-    names, cleaned, lms, clean_stamp, skipped = _clean_stage(names, meshes, landmarks, out, opt, stamps, progress,
-                                                             log, dict(skipped or {}))
+    with _timed(timings, "clean"):                              # 1. clean (resumable per scan)
+        names, cleaned, lms, clean_stamp, skipped = _clean_stage(names, meshes, landmarks, out, opt, stamps,
+                                                                 progress, log, dict(skipped or {}))
     if len(names) < 3:
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {len(landmarks)} given are left "
                               f"after cleaning")
-    timings["clean"] = time.perf_counter() - t
-
-    # 2. reference
-    ref_i = select_reference(cleaned, opt.reference, landmarks=[l.points for l in lms])
+    ref_i = select_reference(cleaned, opt.reference, landmarks=[l.points for l in lms])    # 2. reference
     ref, ref_lm = cleaned[ref_i], lms[ref_i]
     log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, rule {opt.reference!r})")
-
-    # 3. correspond every scan (resumable)
-    t = time.perf_counter()
-    pts, masks, scales = _correspond_stage(names, cleaned, lms, ref_i, out, opt, stamps, clean_stamp, progress)
-    timings["correspond"] = time.perf_counter() - t
+    with _timed(timings, "correspond"):                         # 3. correspond every scan (resumable)
+        pts, masks, scales = _correspond_stage(names, cleaned, lms, ref_i, out, opt, stamps, clean_stamp, progress)
     # the model keeps each scan's size: a scan in other units (m among mm) would pass for a giant
     odd = size_outliers(names, scales)
     for name, ratio in odd.items():
         log(f"warning: {name} is {ratio:.3g}x the median scan size (other units?); the model keeps sizes as given")
     shapes = torch.stack(pts).to(ref.vertices.dtype)
     mask = torch.stack(masks)
-
-    # 4. model
-    t = time.perf_counter()
-    model, keep, aligned = model_from_correspondences(ref, shapes, mask, opt.n_components, opt.align, landmarks=ref_lm)
-    timings["fit"] = time.perf_counter() - t
+    with _timed(timings, "fit"):                                # 4. model
+        model, keep, aligned = model_from_correspondences(ref, shapes, mask, opt.n_components, opt.align,
+                                                          landmarks=ref_lm)
     save_model(out / "model.pt", model, {"reference": names[ref_i], "scans": list(names),
                                         "reference_vertex_ids": torch.nonzero(keep).reshape(-1).tolist()})
-
-    # 5. evaluation on the aligned shapes, missing vertices filled by the model's reconstruction
-    t = time.perf_counter()
-    filled = torch.where(mask[:, keep, None], aligned, model.project(aligned, mask=mask[:, keep]))
-    S = shapes.shape[0]
-    ks = [k for k in opt.metric_ks if k <= min(model.num_components, S - 2)] or [1]
-    comp = compactness(model)
-    gen = generalization(filled, ks)
-    spec = specificity(model, filled, ks, n_samples=opt.specificity_samples, seed=opt.seed)
-    metrics = {"scans": S, "skipped": skipped, "size_outliers": odd, "reference": names[ref_i],
-               "reference_vertices": ref.num_vertices,
-               "model_vertices": model.num_vertices, "components": model.num_components,
-               "missing_fraction": model.fit_report["missing_fraction"], "coverage_per_scan": mask.float().mean(1).tolist(),
-               "ks": ks, "compactness": comp.tolist(), "generalization_mm": gen.tolist(),
-               "specificity_mm": spec.tolist(), "fit_report": {k: v for k, v in model.fit_report.items() if k != "history"}}
-    if ground_truth is not None:
-        metrics["correspondence_error"], err_map = _score(ground_truth, names, ref_i, ref, cleaned, shapes, mask)
-    timings["evaluate"] = time.perf_counter() - t
-
-    # 6. figures
-    t = time.perf_counter()
-    _write_figures(out / "figures", model, opt.modes_in_figure, metrics,
-                   err_map[keep] if ground_truth is not None else None)
-    timings["figures"] = time.perf_counter() - t
+    with _timed(timings, "evaluate"):     # 5. on the aligned shapes, missing vertices filled by the model
+        metrics = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "reference": names[ref_i],
+                   "reference_vertices": ref.num_vertices, **_model_metrics(model, aligned, mask, keep, opt)}
+        err_map = None
+        if ground_truth is not None:
+            metrics["correspondence_error"], err_map = _score(ground_truth, names, ref_i, ref, cleaned, shapes, mask)
+    with _timed(timings, "figures"):                            # 6. figures
+        _write_figures(out / "figures", model, opt.modes_in_figure, metrics,
+                       err_map[keep] if err_map is not None else None)
     timings["total"] = time.perf_counter() - t0
     metrics["timings_s"] = timings
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
     atomic_write_text(out / "summary.txt", _summary(metrics))
     return metrics
+
+
+@contextmanager
+def _timed(timings: dict, key: str):
+    """Record the seconds the block takes as ``timings[key]``."""
+    t = time.perf_counter()
+    yield
+    timings[key] = time.perf_counter() - t
+
+
+def _model_metrics(model, aligned: torch.Tensor, mask: torch.Tensor, keep: torch.Tensor, opt: BuildOptions) -> dict:
+    """Size, coverage, compactness, generalization and specificity of ``model`` on the aligned
+    shapes ``(S, V, 3)``, their missing vertices (``~mask[:, keep]``) filled by its reconstruction."""
+    filled = torch.where(mask[:, keep, None], aligned, model.project(aligned, mask=mask[:, keep]))
+    ks = [k for k in opt.metric_ks if k <= min(model.num_components, aligned.shape[0] - 2)] or [1]
+    return {"model_vertices": model.num_vertices, "components": model.num_components,
+            "missing_fraction": model.fit_report["missing_fraction"], "coverage_per_scan": mask.float().mean(1).tolist(),
+            "ks": ks, "compactness": compactness(model).tolist(), "generalization_mm": generalization(filled, ks).tolist(),
+            "specificity_mm": specificity(model, filled, ks, n_samples=opt.specificity_samples, seed=opt.seed).tolist(),
+            "fit_report": {k: v for k, v in model.fit_report.items() if k != "history"}}
 
 
 def _write_figures(fig: Path, model, modes: int, metrics: dict, error_map: Optional[torch.Tensor] = None) -> None:

@@ -239,35 +239,12 @@ def simulate_scan(source: Mesh, landmarks: Optional[Landmarks] = None, *, n_angl
     lo, hi = V.min(0), V.max(0)
     ax, az = (0.5 * (lo[0] + hi[0]), lo[2]) if axis is None else axis
     y0, y1 = (lo[1], hi[1]) if height_range is None else height_range
-    cand_t, cand_i, cand_j = _candidates(V, F, (ax, az), n_angles, n_heights, y0, y1, max_incidence_deg)
-    theta_c = -np.pi + (cand_j + 0.5) * 2 * np.pi / n_angles
-    big = 10 * np.abs(V - [ax, 0, az]).max()
-    d_c = np.stack([-np.sin(theta_c), np.zeros_like(theta_c), -np.cos(theta_c)], 1)
-    o_c = np.stack([ax + big * np.sin(theta_c), y0 + cand_i * (y1 - y0) / (n_heights - 1),
-                    az + big * np.cos(theta_c)], 1)
-    t_hit, b_hit = _intersect(V, F, cand_t, o_c, d_c)
-    hit = (b_hit >= -1e-12).all(1) & (t_hit > 0)
-    # z-buffer: the first hit (smallest t) of each ray wins
-    key = (cand_i * n_angles + cand_j)[hit]
-    order = np.lexsort((t_hit[hit], key))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = key[order][1:] != key[order][:-1]
-    win = np.nonzero(hit)[0][order[first]]
-    if len(win) == 0:
-        raise MeshError("no scanner ray hits the source mesh")
-    valid = np.zeros((n_heights, n_angles), dtype=bool)
-    ii, jj = cand_i[win], cand_j[win]
-    valid[ii, jj] = True
-    order = np.lexsort((jj, ii))                                     # row-major vertex order
-    win, ii, jj = win[order], ii[order], jj[order]
-    tri, dirs = cand_t[win], d_c[win]
-    bary = b_hit[win].clip(0, None)
-    bary /= bary.sum(1, keepdims=True)
+    ii, jj, tri, bary, dirs = _first_hits(V, F, (ax, az), n_angles, n_heights, y0, y1, max_incidence_deg)
     pts = (bary[:, :, None] * V[F[tri]]).sum(1)
-    rho_v = np.hypot(pts[:, 0] - ax, pts[:, 2] - az)
-
+    valid = np.zeros((n_heights, n_angles), dtype=bool)
+    valid[ii, jj] = True
     rho = np.full(valid.shape, np.nan)
-    rho[ii, jj] = rho_v
+    rho[ii, jj] = np.hypot(pts[:, 0] - ax, pts[:, 2] - az)
     spacing = np.maximum(rho * 2 * np.pi / n_angles, (y1 - y0) / (n_heights - 1))
     if holes:
         drop = _blob_mask(valid, holes, hole_radius, rng)
@@ -277,21 +254,10 @@ def simulate_scan(source: Mesh, landmarks: Optional[Landmarks] = None, *, n_angl
     rho[~valid] = np.nan
     faces = _grid_faces(valid, np.nan_to_num(rho, nan=0.0), depth_jump * spacing, wrap=True)
     h = float(np.nanmedian(spacing[valid]))
-    if range_noise:
-        pts = pts + dirs * rng.normal(0, range_noise, size=(len(pts), 1))
-    outlier = np.zeros(len(pts), dtype=bool)
-    if spikes:
-        k = rng.random(len(pts)) < spikes
-        length = rng.uniform(*spike_length, size=k.sum()) * h * rng.choice([-1, 1], size=k.sum())
-        pts[k] += dirs[k] * length[:, None]
-        outlier |= k
+    pts, outlier = _range_errors(pts, dirs, range_noise, spikes, spike_length, h, rng)
     pts, faces, tri, bary, outlier, grid = _add_floating(pts, faces, tri, bary, outlier,
                                                          np.stack([ii, jj], 1), dirs, floating_pieces, h, rng)
-    # similarity into the scan's frame
-    R = _random_rotation(rotation_deg, rng) if rotation_deg else np.eye(3)
-    s = rng.uniform(*scale)
-    t = rng.uniform(-1, 1, size=3) * translation * s
-    T = SimilarityTransform(torch.tensor([s], dtype=torch.float64), torch.from_numpy(R)[None], torch.from_numpy(t)[None])
+    T = _random_similarity(rotation_deg, scale, translation, rng)     # into the scan's frame
     dtype = source.vertices.dtype
     mesh = Mesh(T.apply(torch.from_numpy(pts)).to(dtype), torch.from_numpy(faces))
     lm = true_lm = None
@@ -302,6 +268,64 @@ def simulate_scan(source: Mesh, landmarks: Optional[Landmarks] = None, *, n_angl
         true_lm = Landmarks(T.apply(P).to(dtype), landmarks.names)
     return SimulatedScan(mesh, torch.from_numpy(tri), torch.from_numpy(bary).to(dtype), T.to(dtype), lm, true_lm,
                          torch.from_numpy(outlier), torch.from_numpy(grid))
+
+
+def _first_hits(V: np.ndarray, F: np.ndarray, axis, n_angles: int, n_heights: int, y0: float, y1: float,
+                max_incidence_deg: float) -> tuple:
+    """Every ray's first hit (z-buffer: the smallest ``t`` wins), in row-major grid order:
+    ``(row, column, triangle, barycentric (K, 3), ray direction (K, 3))``.
+
+    Raises:
+        MeshError: no ray hits the mesh.
+    """
+    ax, az = axis
+    cand_t, cand_i, cand_j = _candidates(V, F, (ax, az), n_angles, n_heights, y0, y1, max_incidence_deg)
+    theta_c = -np.pi + (cand_j + 0.5) * 2 * np.pi / n_angles
+    big = 10 * np.abs(V - [ax, 0, az]).max()
+    d_c = np.stack([-np.sin(theta_c), np.zeros_like(theta_c), -np.cos(theta_c)], 1)
+    o_c = np.stack([ax + big * np.sin(theta_c), y0 + cand_i * (y1 - y0) / (n_heights - 1),
+                    az + big * np.cos(theta_c)], 1)
+    t_hit, b_hit = _intersect(V, F, cand_t, o_c, d_c)
+    hit = (b_hit >= -1e-12).all(1) & (t_hit > 0)
+    key = (cand_i * n_angles + cand_j)[hit]
+    order = np.lexsort((t_hit[hit], key))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    win = np.nonzero(hit)[0][order[first]]
+    if len(win) == 0:
+        raise MeshError("no scanner ray hits the source mesh")
+    ii, jj = cand_i[win], cand_j[win]
+    order = np.lexsort((jj, ii))                                     # row-major vertex order
+    win, ii, jj = win[order], ii[order], jj[order]
+    bary = b_hit[win].clip(0, None)
+    bary /= bary.sum(1, keepdims=True)
+    return ii, jj, cand_t[win], bary, d_c[win]
+
+
+def _range_errors(pts: np.ndarray, dirs: np.ndarray, range_noise: float, spikes: float, spike_length, h: float,
+                  rng) -> tuple:
+    """Gaussian range noise along each ray, then spikes (a ``spikes`` fraction of the points
+    shot along their ray by ``spike_length`` times the spacing ``h``, either way):
+    ``(points, spike mask)``."""
+    if range_noise:
+        pts = pts + dirs * rng.normal(0, range_noise, size=(len(pts), 1))
+    outlier = np.zeros(len(pts), dtype=bool)
+    if spikes:
+        k = rng.random(len(pts)) < spikes
+        length = rng.uniform(*spike_length, size=k.sum()) * h * rng.choice([-1, 1], size=k.sum())
+        pts[k] += dirs[k] * length[:, None]
+        outlier |= k
+    return pts, outlier
+
+
+def _random_similarity(rotation_deg: float, scale, translation: float, rng) -> SimilarityTransform:
+    """Rotation about a random axis by up to ``rotation_deg``, scale uniform in ``scale``,
+    translation up to ``translation`` per axis (times the scale)."""
+    R = _random_rotation(rotation_deg, rng) if rotation_deg else np.eye(3)
+    s = rng.uniform(*scale)
+    t = rng.uniform(-1, 1, size=3) * translation * s
+    return SimilarityTransform(torch.tensor([s], dtype=torch.float64), torch.from_numpy(R)[None],
+                               torch.from_numpy(t)[None])
 
 
 def _add_floating(pts, faces, tri, bary, outlier, grid, dirs, n, h, rng):

@@ -79,76 +79,84 @@ def _objective(deformation, history) -> tuple:
 
 def correspondence_part(sfm, n_scans: int) -> None:
     sub, reference, ref_lm = sfm_reference(sfm, levels=2)
-    N, F = reference.num_vertices, reference.faces
     R = reference.vertices.double()
     default = RefineConfig()
     prep = prepare_reference(reference.vertices, reference.faces, ref_lm, default)
     node_counts = (default.num_nodes, 300, 1000)
-    smooth = dict(kernel=default.kernel, regularization=default.stiffness[-1])   # the refinement's last fit
     nodes = {k: R[farthest_point_sampling(R, k)] for k in node_counts}
-    err, nerr, terr, floor, a_true, a_est, drift = [], [], [], {k: [] for k in node_counts}, [], [], {}
-    energy = {"refined": [], "started at the truth": []}         # (objective, bending energy, mean pair distance)
+    rows = []
     for i in range(n_scans):
         face = sub(sfm.sample(1, seed=i)[0])
         c = make_case(face, sub.faces, sfm.control_landmarks(face), 512, seed=10_000 + i)
-        corr = correspond(reference, ref_lm, c.scan, c.landmarks, refine="tps", prepared=prep)
-        s = float(c.transform.scale[0])
-        truth, covered = c.truth(N)                                           # scan coordinates
-        m = corr.valid & covered
-        dn, dt = split_normal_tangential(corr.points.double().nan_to_num(), truth, F)
-        err.append(((corr.points.double() - truth).norm(dim=-1)[m] / s).numpy())
-        nerr.append((dn[m] / s).numpy())
-        terr.append((dt[m] / s).numpy())
-        # deformation-class floor: the smoothing TPS fitted to the true pairs (reference -> aligned scan)
-        A = corr.transform.to(torch.float64)
-        truth_aligned = A.apply(truth[None])[0]
-        S = A.apply(c.scan.vertices.double()[None])[0]
-        index = SurfaceIndex(S, c.scan.faces)
-        pairs = torch.nonzero(covered).reshape(-1)
-        pairs = pairs[torch.randperm(pairs.numel(), generator=torch.Generator().manual_seed(i))[:4000]]
-        def localised_error(g):                     # closest scan point of each deformed vertex, as refined
-            sp = index.query(g(R[None].to(g.weights.dtype))[0].double())
-            pts = barycentric_interpolate(c.scan.vertices.double(), c.scan.faces, sp.face_index, sp.barycentric)
-            ok = covered & (sp.distances < default.max_distance * prep.size)
-            return ((pts - truth).norm(dim=-1)[ok] / s).numpy()
-
-        for k in node_counts:                       # fitted in the refinement's dtype (float32)
-            g = fit_tps_smoothing(nodes[k][None].float(), R[pairs][None].float(), truth_aligned[pairs][None].float(),
-                                  **smooth)
-            floor[k].append(localised_error(g))
-            if k == default.num_nodes:              # is the truth a fixed point of the refinement?
-                Sf = S.float()
-                index_f, normals_f = SurfaceIndex(Sf, c.scan.faces), compute_face_normals(Sf, c.scan.faces)
-                lm_g = A.apply(c.landmarks.points.double()[None])[0].float()
-                for name, lw in (("noisy landmarks", default.landmark_weight), ("no landmarks", 0.0)):
-                    r = refine_deformation(prep, Sf, c.scan.faces, index_f, normals_f, lm_g, g,
-                                           replace(default, landmark_weight=lw))
-                    drift.setdefault(name, []).append(localised_error(r.deformation))
-                    if lw > 0:
-                        energy["started at the truth"].append(_objective(r.deformation, r.history))
-        energy["refined"].append(_objective(corr.deformation, corr.diagnostics["refine_history"]))
-        a_true.append(log_area_std(truth_aligned, R, F))
-        D = corr.deformation(R[None].to(corr.deformation.weights.dtype))[0].double()
-        a_est.append(log_area_std(D, R, F))
-    e = np.concatenate(err)
+        rows.append(_scan_limits(c, reference, ref_lm, prep, default, nodes, seed=i))
+    cat = {k: np.concatenate([r[k] for r in rows]) for k in rows[0] if isinstance(rows[0][k], np.ndarray)}
     print(f"correspondence, {n_scans} scans (refined, default settings), errors in mm:")
-    print(f"  error mean {e.mean():.3f}: normal component {np.concatenate(nerr).mean():.3f}, "
-          f"tangential component {np.concatenate(terr).mean():.3f}")
+    print(f"  error mean {cat['error'].mean():.3f}: normal component {cat['normal'].mean():.3f}, "
+          f"tangential component {cat['tangential'].mean():.3f}")
     for k in node_counts:
-        f = np.concatenate(floor[k])
+        f = cat[f"floor {k}"]
         print(f"  the refinement's smoothing TPS on {k:>4} nodes fitted to the TRUE pairs: mean {f.mean():.3f}, "
               f"p90 {np.percentile(f, 90):.3f}")
-    for name, v in drift.items():
-        f = np.concatenate(v)
+    for name in ("noisy landmarks", "no landmarks"):
+        f = cat[f"drift {name}"]
         print(f"  the refinement started at that {default.num_nodes}-node fit, {name}: mean {f.mean():.3f}, "
               f"p90 {np.percentile(f, 90):.3f}")
-    (o_r, be_r, d_r), (o_t, be_t, d_t) = (np.mean(energy[k], 0) for k in ("refined", "started at the truth"))
-    lower = sum(a[0] < b[0] for a, b in zip(energy["refined"], energy["started at the truth"]))
+    (o_r, be_r, d_r), (o_t, be_t, d_t) = (np.mean([r[k] for r in rows], 0) for k in ("refined", "from truth"))
+    lower = sum(r["refined"][0] < r["from truth"][0] for r in rows)
     print(f"  the refinement's objective (last iteration, its own pairs): refined {o_r:.0f} against {o_t:.0f} for "
           f"the map started at the truth (noisy landmarks), lower on {lower} of {n_scans} scans; bending energy "
           f"{be_r:.0f} against {be_t:.0f}, mean pair distance {d_r:.3f} against {d_t:.3f}")
-    print(f"  surface stretch, std of the log area ratio per triangle: true deformation {np.mean(a_true):.3f}, "
-          f"refined deformation {np.mean(a_est):.3f}")
+    print(f"  surface stretch, std of the log area ratio per triangle: true deformation "
+          f"{np.mean([r['stretch true'] for r in rows]):.3f}, refined deformation "
+          f"{np.mean([r['stretch refined'] for r in rows]):.3f}")
+
+
+def _scan_limits(c, reference, ref_lm, prep, default, nodes: dict, seed: int) -> dict:
+    """One scan's part 1 figures: per-vertex errors (arrays, mm) of the refined map, its normal
+    and tangential components, the truth fits (``floor k``) and the drift from the truth; the
+    objectives ``(objective, bending, mean pair distance)`` of the refined map and of the one
+    started at the truth; the surface stretch of the true and refined deformations."""
+    N, F, R = reference.num_vertices, reference.faces, reference.vertices.double()
+    corr = correspond(reference, ref_lm, c.scan, c.landmarks, refine="tps", prepared=prep)
+    s = float(c.transform.scale[0])
+    truth, covered = c.truth(N)                                           # scan coordinates
+    m = corr.valid & covered
+    dn, dt = split_normal_tangential(corr.points.double().nan_to_num(), truth, F)
+    out = {"error": ((corr.points.double() - truth).norm(dim=-1)[m] / s).numpy(),
+           "normal": (dn[m] / s).numpy(), "tangential": (dt[m] / s).numpy()}
+    # deformation-class floor: the smoothing TPS fitted to the true pairs (reference -> aligned scan)
+    A = corr.transform.to(torch.float64)
+    truth_aligned = A.apply(truth[None])[0]
+    S = A.apply(c.scan.vertices.double()[None])[0]
+    index = SurfaceIndex(S, c.scan.faces)
+    pairs = torch.nonzero(covered).reshape(-1)
+    pairs = pairs[torch.randperm(pairs.numel(), generator=torch.Generator().manual_seed(seed))[:4000]]
+
+    def localised_error(g):                     # closest scan point of each deformed vertex, as refined
+        sp = index.query(g(R[None].to(g.weights.dtype))[0].double())
+        pts = barycentric_interpolate(c.scan.vertices.double(), c.scan.faces, sp.face_index, sp.barycentric)
+        ok = covered & (sp.distances < default.max_distance * prep.size)
+        return ((pts - truth).norm(dim=-1)[ok] / s).numpy()
+
+    for k, X in nodes.items():                  # fitted in the refinement's dtype (float32), its last fit
+        g = fit_tps_smoothing(X[None].float(), R[pairs][None].float(), truth_aligned[pairs][None].float(),
+                              kernel=default.kernel, regularization=default.stiffness[-1])
+        out[f"floor {k}"] = localised_error(g)
+        if k == default.num_nodes:              # is the truth a fixed point of the refinement?
+            Sf = S.float()
+            index_f, normals_f = SurfaceIndex(Sf, c.scan.faces), compute_face_normals(Sf, c.scan.faces)
+            lm_g = A.apply(c.landmarks.points.double()[None])[0].float()
+            for name, lw in (("noisy landmarks", default.landmark_weight), ("no landmarks", 0.0)):
+                r = refine_deformation(prep, Sf, c.scan.faces, index_f, normals_f, lm_g, g,
+                                       replace(default, landmark_weight=lw))
+                out[f"drift {name}"] = localised_error(r.deformation)
+                if lw > 0:
+                    out["from truth"] = _objective(r.deformation, r.history)
+    out["refined"] = _objective(corr.deformation, corr.diagnostics["refine_history"])
+    out["stretch true"] = log_area_std(truth_aligned, R, F)
+    D = corr.deformation(R[None].to(corr.deformation.weights.dtype))[0].double()
+    out["stretch refined"] = log_area_std(D, R, F)
+    return out
 
 
 def reference_part(sfm, n_scans: int) -> None:

@@ -89,16 +89,7 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     """
     from ..ops import PointIndex
 
-    check_points(template, "template")
-    check_points(data, "data")
-    if template.ndim != 2 or data.ndim != 2 or template.shape[0] < 3 or data.shape[0] < 3:
-        raise ShapeError("coarse_align needs (N, 3) template and data with at least 3 points each", "(N, 3)",
-                         (tuple(template.shape), tuple(data.shape)))
-    for n, x, name in ((template_normals, template, "template_normals"), (data_normals, data, "data_normals")):
-        if n is not None and n.shape != x.shape:
-            raise ShapeError(f"{name} must match its points", tuple(x.shape), tuple(n.shape))
-    check_finite(template, "template")
-    check_finite(data, "data")
+    _check_inputs(template, data, template_normals, data_normals)
     f64, dev = torch.float64, template.device
     g = torch.Generator().manual_seed(seed)
     tsel = torch.randperm(template.shape[0], generator=g)[:template_samples].to(template.device)
@@ -110,36 +101,73 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     check_spread(X, "coarse_align template")
     check_spread(P, "coarse_align data")
     index = PointIndex(X)                              # the template is fixed: one index for all queries
-    G = cube_rotations(f64, dev)
-    rot = _principal_frame(P) @ G @ _principal_frame(X).T                   # template axes -> data axes
-    mx, mp = X.mean(0), P.mean(0)
-    s0 = (P - mp).norm(dim=-1).mean() / (X - mx).norm(dim=-1).mean()
-    T = SimilarityTransform(s0.expand(G.shape[0]).clone(), rot, mp - s0 * (rot @ mx))
-    miss = float((P - mp).norm(dim=-1).max())                               # cost of a dropped pair
+    T = _axis_starts(X, P)
+    miss = float((P - P.mean(0)).norm(dim=-1).max())                        # cost of a dropped pair
     M = P.shape[0]
     k = max(3, int(round(keep * M)))
     for it in range(iterations + 1):
-        B = T.batch_size
-        data_b = P.expand(B, M, 3)
-        nn = index.query(T.inverse().apply(data_b).reshape(-1, 3))          # data in the template frame
-        idx, d = nn.indices.reshape(B, M), nn.distances.reshape(B, M) * T.scale[:, None]   # data units
-        if Xn is not None and Pn is not None:
-            facing = (torch.einsum("bij,bmj->bmi", T.rotation, Xn[idx]) * Pn).sum(-1) >= 0
-            d = torch.where(facing, d, torch.full_like(d, miss))
-        w = (d <= d.kthvalue(k, dim=1, keepdim=True).values) & (d < miss)
-        score = torch.where(w, d, torch.full_like(d, miss)).sort(dim=1).values[:, :k].mean(1)
+        data_b = P.expand(T.batch_size, M, 3)
+        idx, w, score = _trimmed_pairs(index, Xn, T, data_b, Pn, k, miss)
         if it == iterations:
             break
-        if it == prune_after and B > survivors:                              # go on with the best starts only
+        if it == prune_after and T.batch_size > survivors:                   # go on with the best starts only
             top = score.argsort()[:survivors]
             T, idx, w, data_b = _take(T, top), idx[top], w[top], data_b[top]
-        w = w.to(f64)
-        w[w.sum(1) < 3] = 1.0                                                # a hopeless start: keep it solvable
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DegenerateWarning)               # a collapsed start stays as it was
-            new = procrustes(X[idx], data_b, w)                              # template -> data
-        ok = torch.isfinite(new.scale) & (new.scale > 0) & torch.isfinite(new.rotation).all((1, 2)) \
-            & torch.isfinite(new.translation).all(1)
-        T = SimilarityTransform(torch.where(ok, new.scale, T.scale), torch.where(ok[:, None, None], new.rotation,
-                                T.rotation), torch.where(ok[:, None], new.translation, T.translation))
+        T = _refit(T, X[idx], data_b, w)
     return _take(T, score.argsort()[:candidates])
+
+
+def _check_inputs(template: Tensor, data: Tensor, template_normals: Optional[Tensor],
+                  data_normals: Optional[Tensor]) -> None:
+    """:func:`coarse_align`'s argument checks (see its Raises)."""
+    check_points(template, "template")
+    check_points(data, "data")
+    if template.ndim != 2 or data.ndim != 2 or template.shape[0] < 3 or data.shape[0] < 3:
+        raise ShapeError("coarse_align needs (N, 3) template and data with at least 3 points each", "(N, 3)",
+                         (tuple(template.shape), tuple(data.shape)))
+    for n, x, name in ((template_normals, template, "template_normals"), (data_normals, data, "data_normals")):
+        if n is not None and n.shape != x.shape:
+            raise ShapeError(f"{name} must match its points", tuple(x.shape), tuple(n.shape))
+    check_finite(template, "template")
+    check_finite(data, "data")
+
+
+def _axis_starts(X: Tensor, P: Tensor) -> SimilarityTransform:
+    """The 24 starts ``X -> P``: the template's principal axes onto the data's under every cube
+    rotation, at the ratio of their mean distances from the centroid, centroid onto centroid."""
+    G = cube_rotations(X.dtype, X.device)
+    rot = _principal_frame(P) @ G @ _principal_frame(X).T                   # template axes -> data axes
+    mx, mp = X.mean(0), P.mean(0)
+    s0 = (P - mp).norm(dim=-1).mean() / (X - mx).norm(dim=-1).mean()
+    return SimilarityTransform(s0.expand(G.shape[0]).clone(), rot, mp - s0 * (rot @ mx))
+
+
+def _trimmed_pairs(index, Xn: Optional[Tensor], T: SimilarityTransform, data_b: Tensor, Pn: Optional[Tensor],
+                   k: int, miss: float) -> tuple:
+    """Each data point's nearest template sample under each pose of ``T`` (batch ``B``):
+    ``(indices (B, M), kept (B, M) bool, score (B,))``. Kept: among the ``k`` nearest pairs,
+    facing each other where there are normals; the score is the mean of the ``k`` smallest
+    distances (data units), a dropped pair counting ``miss``."""
+    B, M = data_b.shape[:2]
+    nn = index.query(T.inverse().apply(data_b).reshape(-1, 3))          # data in the template frame
+    idx, d = nn.indices.reshape(B, M), nn.distances.reshape(B, M) * T.scale[:, None]   # data units
+    if Xn is not None and Pn is not None:
+        facing = (torch.einsum("bij,bmj->bmi", T.rotation, Xn[idx]) * Pn).sum(-1) >= 0
+        d = torch.where(facing, d, torch.full_like(d, miss))
+    w = (d <= d.kthvalue(k, dim=1, keepdim=True).values) & (d < miss)
+    score = torch.where(w, d, torch.full_like(d, miss)).sort(dim=1).values[:, :k].mean(1)
+    return idx, w, score
+
+
+def _refit(T: SimilarityTransform, X: Tensor, data_b: Tensor, w: Tensor) -> SimilarityTransform:
+    """Weighted Procrustes ``X (B, M, 3) -> data_b`` on the kept pairs ``w``; a pose whose refit
+    is not finite (a collapsed start) stays as it was."""
+    w = w.to(X.dtype)
+    w[w.sum(1) < 3] = 1.0                                                # a hopeless start: keep it solvable
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DegenerateWarning)
+        new = procrustes(X, data_b, w)                                   # template -> data
+    ok = torch.isfinite(new.scale) & (new.scale > 0) & torch.isfinite(new.rotation).all((1, 2)) \
+        & torch.isfinite(new.translation).all(1)
+    return SimilarityTransform(torch.where(ok, new.scale, T.scale), torch.where(ok[:, None, None], new.rotation,
+                               T.rotation), torch.where(ok[:, None], new.translation, T.translation))

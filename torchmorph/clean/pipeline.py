@@ -254,20 +254,9 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
 
     # pymeshlab repairs, in one MeshSet (building one costs ~1 s at 600,000 vertices)
-    ops = []
-    if merge_tolerance:
-        ops.append(lambda ms: ml.merge_close_vertices(ms, merge_tolerance * diag))
-    if remove_duplicate_faces:
-        ops.append(ml.remove_duplicate_faces)
-    if remove_zero_area_faces:
-        ops.append(ml.remove_zero_area_faces)
-    if repair_non_manifold:
-        ops.append(ml.repair_non_manifold)
-    if reorient:
-        ops.append(ml.reorient_coherently)
-    ops.append(ml.remove_unreferenced_vertices)
+    ops = _repair_ops(merge_tolerance and merge_tolerance * diag, remove_duplicate_faces, remove_zero_area_faces,
+                      repair_non_manifold, reorient)
     st.run("merge_and_repair", lambda: st.meshlab(*ops))
-
     if crop_radius is not None or crop_planes:
         keep_pt = _crop_mask_fn(crop_center, crop_radius, crop_planes, landmarks, v)
         if landmarks is not None:
@@ -277,7 +266,6 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
                 raise LandmarkError(f"{_landmark_label(landmarks, i)} lies outside the crop region "
                                     f"and would be cropped away")
         st.run("crop", lambda: st.keep_vertices(keep_pt(st.v)))
-
     if spike_threshold:
         st.run("remove_spikes", lambda: _remove_spikes(st, spike_threshold, spike_iterations))
     if min_component_faces or min_component_diameter:
@@ -286,12 +274,7 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
     if fill_holes:
         st.run("fill_holes", lambda: st.meshlab(lambda ms: ml.close_holes(ms, fill_holes)))
     if target_vertices:
-        if remesh == "decimate":
-            st.run("decimate", lambda: st.meshlab(lambda ms: ml.decimate(ms, 2 * target_vertices)))
-        else:
-            area = _area(st.v, st.f)
-            edge = float(np.sqrt(4 * area / (np.sqrt(3) * 2 * target_vertices)))
-            st.run("isotropic_remesh", lambda: st.meshlab(lambda ms: ml.isotropic_remesh(ms, edge)))
+        _reduce(st, target_vertices, remesh)
     if smooth_steps:
         st.run("taubin_smooth", lambda: st.meshlab(lambda ms: ml.taubin_smooth(ms, smooth_steps)))
 
@@ -303,6 +286,30 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
         st.report.landmark_displacement = disp
     st.report.seconds = time.perf_counter() - t0
     return CleanResult(out, new_lm, st.report)
+
+
+def _repair_ops(merge_distance: Optional[float], duplicate_faces: bool, zero_area_faces: bool, non_manifold: bool,
+                reorient: bool) -> list:
+    """The pymeshlab repairs that are switched on, in order, ending with removing unreferenced
+    vertices (``merge_distance``: in mesh units; None or 0 off)."""
+    ops = []
+    if merge_distance:
+        ops.append(lambda ms: ml.merge_close_vertices(ms, merge_distance))
+    for on, op in ((duplicate_faces, ml.remove_duplicate_faces), (zero_area_faces, ml.remove_zero_area_faces),
+                   (non_manifold, ml.repair_non_manifold), (reorient, ml.reorient_coherently)):
+        if on:
+            ops.append(op)
+    return ops + [ml.remove_unreferenced_vertices]
+
+
+def _reduce(st: "_State", target_vertices: int, remesh: str) -> None:
+    """Reduce ``st`` to about ``target_vertices``: quadric decimation to twice as many faces, or
+    isotropic remeshing at the edge length of equilateral triangles that many vertices would have."""
+    if remesh == "decimate":
+        st.run("decimate", lambda: st.meshlab(lambda ms: ml.decimate(ms, 2 * target_vertices)))
+    else:
+        edge = float(np.sqrt(4 * _area(st.v, st.f) / (np.sqrt(3) * 2 * target_vertices)))
+        st.run("isotropic_remesh", lambda: st.meshlab(lambda ms: ml.isotropic_remesh(ms, edge)))
 
 
 def _area(v, f) -> float:

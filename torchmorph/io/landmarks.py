@@ -228,18 +228,24 @@ def save_landmarks(path, landmarks: Landmarks, *, as_vertex_ids: bool = False) -
         obj = dict(zip(names, vals)) if names else vals
         atomic_write_text(path, json.dumps(obj, indent=1))
         return
-    if ext == ".pp":
-        root = ET.Element("PickedPoints")
-        doc = ET.SubElement(root, "DocumentData")
-        ET.SubElement(doc, "DataFileName", name="")
-        ET.SubElement(doc, "templateName", name="")
-        for i, p in enumerate(pts):
-            ET.SubElement(root, "point", x=repr(float(p[0])), y=repr(float(p[1])), z=repr(float(p[2])),
-                          active="1", name=names[i] if names else str(i))
-        text = "<!DOCTYPE PickedPoints>\n" + ET.tostring(root, encoding="unicode")
-        atomic_write_text(path, text)
-        return
-    # .ljson: group names "g_k" into labels, else a single "all" label
+    atomic_write_text(path, _pp_text(pts, names) if ext == ".pp" else _ljson_text(pts, names))
+
+
+def _pp_text(pts: np.ndarray, names) -> str:
+    """MeshLab's PickedPoints XML (unnamed points are named by their row)."""
+    root = ET.Element("PickedPoints")
+    doc = ET.SubElement(root, "DocumentData")
+    ET.SubElement(doc, "DataFileName", name="")
+    ET.SubElement(doc, "templateName", name="")
+    for i, p in enumerate(pts):
+        ET.SubElement(root, "point", x=repr(float(p[0])), y=repr(float(p[1])), z=repr(float(p[2])),
+                      active="1", name=names[i] if names else str(i))
+    return "<!DOCTYPE PickedPoints>\n" + ET.tostring(root, encoding="unicode")
+
+
+def _ljson_text(pts: np.ndarray, names) -> str:
+    """menpo's LJSON (version 2): names ``g_0, g_1, ...`` in order become label ``g``'s mask,
+    anything else one label ``"all"``."""
     labels: dict = {}
     if names and all(re.fullmatch(r".+_\d+", n) for n in names):
         for i, n in enumerate(names):
@@ -251,4 +257,4 @@ def save_landmarks(path, landmarks: Landmarks, *, as_vertex_ids: bool = False) -
         labels = {"all": list(range(len(pts)))}
     obj = {"version": 2, "labels": [{"label": g, "mask": m} for g, m in labels.items()],
            "landmarks": {"points": [[float(c) for c in p] for p in pts], "connectivity": []}}
-    atomic_write_text(path, json.dumps(obj, indent=1))
+    return json.dumps(obj, indent=1)

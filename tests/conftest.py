@@ -33,3 +33,24 @@ def random_rotation(B, generator=None, dtype=torch.float64):
     det = torch.linalg.det(Q)
     Q[det < 0, :, 0] *= -1
     return Q
+
+
+def tensors_of(obj, prefix: str = "") -> dict:
+    """Every tensor an object holds, by attribute path (through nested holders such as a
+    Correspondence's transform and splines)."""
+    out = {}
+    for k, v in vars(obj).items():
+        if isinstance(v, torch.Tensor):
+            out[prefix + k] = v
+        elif hasattr(v, "__dict__") and not isinstance(v, (str, type)):
+            out.update(tensors_of(v, f"{prefix}{k}."))
+    return out
+
+
+def assert_moves_every_tensor(obj) -> None:
+    """``obj.to("meta")`` (a device every machine has) holds the same tensors, by path, shape and
+    dtype, all on that device: none dropped, left behind or swapped."""
+    before, after = tensors_of(obj), tensors_of(obj.to("meta"))
+    assert set(after) == set(before)
+    for k, t in after.items():
+        assert t.device.type == "meta" and t.shape == before[k].shape and t.dtype == before[k].dtype, k

@@ -12,7 +12,7 @@ from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFini
 from torchmorph.evaluate.correspondence import held_out_landmark_error, region_means, score_held_out
 from torchmorph.ops import PointIndex, SurfaceIndex
 
-from conftest import random_rotation
+from conftest import assert_moves_every_tensor, random_rotation, tensors_of
 
 
 @pytest.mark.parametrize("backend, M", [("kdtree", 200), ("torch", 200), ("grid", 200), ("auto", 40)])   # auto, 40: few
@@ -554,12 +554,14 @@ def test_select_reference(face):
 
 def test_correspondence_to_another_device_and_back(face):
     c = correspond(face.mesh(0), face.landmarks(0), face.mesh(1), face.landmarks(1), refine="tps")
-    moved = c.to("cpu").to(torch.device("cpu"))
-    for name in ("points", "valid", "distances", "face_index", "barycentric"):
-        assert torch.equal(getattr(moved, name).nan_to_num(), getattr(c, name).nan_to_num()), name
+    before = tensors_of(c)
+    assert {"points", "tps.weights", "deformation.affine", "transform.rotation"} <= set(before)
+    assert_moves_every_tensor(c)
+    moved = c.to("cpu").to(torch.device("cpu"))                        # nothing swapped or changed on the way
+    for k, t in tensors_of(moved).items():
+        assert torch.equal(t.nan_to_num(), before[k].nan_to_num()), k
     x = face.mesh(1).vertices[None]
     assert torch.equal(moved.tps(x), c.tps(x)) and torch.equal(moved.deformation(x), c.deformation(x))
-    assert torch.equal(moved.transform.apply(x), c.transform.apply(x))
 
 
 def test_correspond_batch_equals_single(face):

@@ -10,7 +10,7 @@ from torchmorph.fit import coefficient_posterior, fit_points, fit_scan, fit_scan
 from torchmorph.io import load_sfm_model
 from torchmorph.ops import SurfaceIndex
 
-from conftest import random_rotation
+from conftest import assert_moves_every_tensor, random_rotation
 
 
 def _scan_of_model_face(data, k=20, seed=0):
@@ -104,6 +104,7 @@ def test_fit_complete_and_half_scans(data):
     assert float(err.max()) < 0.1 and r.converged
     assert torch.allclose(r.coefficients, c, atol=1e-2)
     assert r.reconstruction_stddev.shape == (m.num_vertices,)
+    assert_moves_every_tensor(r)
     # half scan (subject's left removed, its vertices too): the missing half is recovered
     half, kept, _ = cut_scan(scan, x, "left_half")
     lm_ok = x[m.landmark_ids][:, 0] < 0

@@ -147,6 +147,16 @@ def test_point_grid_blocks_hold_every_point_within_their_margin(gen, r, balls):
     assert bool((outside >= margin).all())
 
 
+@pytest.mark.parametrize("backend", ["kdtree", "torch", "grid"])
+def test_nearest_neighbor_distance_gradients_match_finite_differences(gen, backend):
+    """Nearest-neighbour distances are differentiable in queries and points (the neighbour held
+    fixed, exact wherever it is unique): autograd equals central differences of the search."""
+    q = torch.randn(1, 25, 3, generator=gen, dtype=torch.float64).requires_grad_(True)
+    p = torch.randn(1, 60, 3, generator=gen, dtype=torch.float64).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a, b: nearest_neighbors(a, b, backend=backend).distances, (q, p), eps=1e-7,
+                                    atol=1e-5)
+
+
 def test_nearest_neighbors_grid_ragged_and_differentiable(gen):
     p = _sheet(gen, 3000, sets=2).float()
     q = (p[:, :500] + torch.randn(2, 500, 3, generator=gen)).requires_grad_(True)
@@ -165,10 +175,10 @@ def test_nearest_neighbors_grid_ragged_and_differentiable(gen):
         PointIndex(torch.randn(10, 2), backend="grid")
 
 
-def _random_mesh(gen, n=12):
+def _random_mesh(gen, subdivisions=2):
     import trimesh
 
-    tm = trimesh.creation.icosphere(subdivisions=2)
+    tm = trimesh.creation.icosphere(subdivisions=subdivisions)
     v = torch.as_tensor(tm.vertices) + 0.05 * torch.randn(len(tm.vertices), 3, generator=gen, dtype=torch.float64)
     f = torch.as_tensor(tm.faces)
     keep = v[f].mean(1)[:, 2] < 0.6                  # an open surface, with a border
@@ -194,6 +204,21 @@ def test_closest_point_matches_trimesh_brute_force(gen, backend):
     rebuilt = (sp.barycentric[:, :, None] * m.vertices[m.faces[sp.face_index]]).sum(1)
     assert torch.allclose(rebuilt, sp.points, atol=1e-12)
     assert bool((sp.barycentric >= 0).all())
+
+
+@pytest.mark.parametrize("backend", ["rings", "aabb", "sites"])
+def test_closest_point_distance_gradients_match_finite_differences(gen, backend):
+    """The distance to the surface is differentiable in the queries and the vertices: its
+    gradient (the face and barycentric choice held fixed, which the envelope theorem makes
+    exact for a unique closest point) equals central differences of the whole search."""
+    m = _random_mesh(gen, subdivisions=1)
+    q = (torch.randn(30, 3, generator=gen, dtype=torch.float64) * 0.8).requires_grad_(True)
+    v = m.vertices.clone().requires_grad_(True)
+
+    def dist(qq, vv):
+        return closest_point_on_mesh(qq, vv, m.faces, backend=backend).distances
+
+    assert torch.autograd.gradcheck(dist, (q, v), eps=1e-7, atol=1e-5)
 
 
 @pytest.mark.parametrize("backend", ["rings", "aabb", "sites"])

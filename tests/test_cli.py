@@ -210,6 +210,12 @@ def test_fit_cli_reconstructs_scans_reports_failures_and_resumes(tmp_path, capsy
                "--device", "cpu", "--noise-std", "2", "--no-progress"])
     assert rc == 0 and np.array_equal(np.load(tmp_path / "fit_cpu" / "f12.npz")["reconstruction"],
                                       np.load(out / "f12.npz")["reconstruction"])
+    # the same model as a plain-NumPy .npz: the same fit
+    save_model(tmp_path / "model.npz", model)
+    rc = main(["fit", files[1], "--model", str(tmp_path / "model.npz"), "--out", str(tmp_path / "fit_npz"),
+               "--noise-std", "2", "--no-progress"])
+    assert rc == 0 and np.array_equal(np.load(tmp_path / "fit_npz" / "f12.npz")["reconstruction"],
+                                      np.load(out / "f12.npz")["reconstruction"])
     rc = main(["fit", files[1], "--model", str(tmp_path / "model.pt"), "--out", str(tmp_path / "nowhere"),
                "--device", "nonsense", "--no-progress"])
     assert rc == 2 and "--device nonsense: " in capsys.readouterr().err and not (tmp_path / "nowhere").exists()

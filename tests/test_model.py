@@ -179,6 +179,48 @@ def test_model_file_round_trip(tmp_path, gen):
     assert back.landmark_names == ("a", "b") and back.metadata == {"note": "x"}
 
 
+def test_model_npz_round_trip_and_plain_numpy_decoding(tmp_path, gen):
+    m = _random_model(gen)
+    m.fit_report = {"missing_fraction": 0.1, "history": [0.5, 0.25]}
+    save_model(tmp_path / "m.npz", m, {"note": "x"})
+    back = load_model(tmp_path / "m.npz")
+    for k, v in m.state_dict().items():
+        assert torch.equal(back.state_dict()[k], v), k
+    assert back.landmark_names == ("a", "b") and back.metadata == {"note": "x"}
+    assert back.fit_report == m.fit_report
+    # readable without torch (no pickle), decoding as documented: mean + sum_k c_k stddev_k components_k
+    z = np.load(tmp_path / "m.npz", allow_pickle=False)
+    c = np.random.default_rng(0).standard_normal(m.num_components)
+    x = z["mean"] + np.einsum("k,knd->nd", c * np.sqrt(z["eigenvalues"]), z["components"])
+    assert np.allclose(x, m(torch.from_numpy(c)[None].to(m.mean.dtype))[0].numpy(), atol=1e-12)
+    assert np.array_equal(z["stddev"] ** 2, z["eigenvalues"]) and list(z["landmark_names"]) == ["a", "b"]
+    unnamed = PCAModel(m.mean, m.components, m.stddev, m.faces)
+    save_model(tmp_path / "u.npz", unnamed)
+    assert load_model(tmp_path / "u.npz").landmark_names is None
+
+
+def test_bad_model_npz_files_name_the_file(tmp_path, gen):
+    np.savez(tmp_path / "other.npz", mean=np.zeros((3, 3)), eigenvalues=np.ones(2))     # e.g. another model's npz
+    with pytest.raises(ModelFileError, match="other.npz: not a torchmorph model file; the Surrey"):
+        load_model(tmp_path / "other.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip at all")
+    with pytest.raises(ModelFileError, match="junk.npz: cannot read as .npz"):
+        load_model(tmp_path / "junk.npz")
+    save_model(tmp_path / "m.npz", _random_model(gen))
+    z = dict(np.load(tmp_path / "m.npz"))
+    np.savez(tmp_path / "cut.npz", **{k: v for k, v in z.items() if k != "components"})
+    with pytest.raises(ModelFileError, match=r"cut.npz: corrupt model \(missing arrays \['components'\]\)"):
+        load_model(tmp_path / "cut.npz")
+    z["mean"] = z["mean"][:-1]                                        # components no longer fit the mean
+    np.savez(tmp_path / "bad.npz", **z)
+    with pytest.raises(ModelFileError, match="bad.npz: corrupt model"):
+        load_model(tmp_path / "bad.npz")
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, **dict(z, info=np.array([{"a": 1}], dtype=object)))     # needs pickle to read
+    with pytest.raises(ModelFileError, match="pickled.npz: cannot read as .npz"):
+        load_model(pickled)
+
+
 class _Evil:
     def __reduce__(self):
         return (os.system, ("touch PWNED_BY_MODEL_FILE",))

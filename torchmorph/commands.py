@@ -244,11 +244,11 @@ def _fit(args) -> int:
 
     from ._batch import find_landmark_file, run_recorded
     from .fit import fit_scan
-    from .io import load_mesh, load_model, load_sfm_model
+    from .io import load_any_model, load_mesh
 
     device = _device(args.device)
-    # a torchmorph model, or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
-    model = load_sfm_model(args.model) if str(args.model).lower().endswith(".npz") else load_model(args.model)
+    # a torchmorph model (.pt, .npz), or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
+    model = load_any_model(args.model)
     if args.components:
         model = model.truncate(min(args.components, model.num_components))
     model = model.to(device)
@@ -322,8 +322,8 @@ def _save_fit_outputs(out, stem: str, r, model, sd) -> None:
 
 def _fit_configure(p):
     p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial)")
-    p.add_argument("--model", required=True, help="model file (.pt, e.g. runs/demo/model.pt; or the Surrey Face "
-                                                  "Model's .npz, whose landmarks are iBUG-68 rows)")
+    p.add_argument("--model", required=True, help="model file (.pt or .npz, e.g. runs/demo/model.pt; or the "
+                                                  "Surrey Face Model's .npz, whose landmarks are iBUG-68 rows)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan; a scan "
                                        "without one is posed by coarse alignment)")

@@ -5,9 +5,9 @@ from .meshes import MESH_EXTENSIONS, load_mesh, save_mesh
 
 __all__ = ["load_mesh", "save_mesh", "load_landmarks", "save_landmarks", "MESH_EXTENSIONS",
            "LANDMARK_EXTENSIONS", "atomic_path", "atomic_write_text", "atomic_write_bytes"]
-from .models import export_meshes, load_model, load_sfm_model, save_model
+from .models import export_meshes, load_any_model, load_model, load_sfm_model, save_model
 
-__all__ += ["save_model", "load_model", "load_sfm_model", "export_meshes"]
+__all__ += ["save_model", "load_model", "load_any_model", "load_sfm_model", "export_meshes"]
 from .correspondences import save_correspondence, save_fit
 
 __all__ += ["save_correspondence", "save_fit"]

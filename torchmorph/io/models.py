@@ -1,28 +1,53 @@
-"""Model files: ``.pt`` holding tensors and a versioned metadata dict, loaded with
-``torch.load(weights_only=True)`` so that a model file can never run code; written atomically."""
+"""Model files, written atomically, never able to run code when read:
+
+* ``.pt``: tensors and a versioned metadata dict, loaded with ``torch.load(weights_only=True)``;
+* ``.npz``: the same as plain NumPy arrays (read with ``allow_pickle=False``), for code that does
+  not use torch: ``mean (N, 3)``, ``components (K, N, 3)`` (orthonormal rows), ``stddev (K,)``,
+  ``eigenvalues (K,)`` (``stddev ** 2``, the Surrey / Basel models' name), ``faces (F, 3)``,
+  ``landmark_ids (L,)``, ``landmark_names (L,)`` (empty where unnamed), ``format``, ``version``
+  and ``info`` (JSON: fit report and metadata). A shape is
+  ``mean + sum_k c_k * stddev_k * components_k`` for standardised coefficients ``c``.
+"""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..errors import MissingFileError, ModelFileError
+from ..errors import MissingFileError, ModelFileError, TorchmorphError
 from ._atomic import atomic_path
 
 FORMAT = "torchmorph.PCAModel"
 VERSION = 1
 
 
+#: The arrays of a model's ``.npz`` (besides ``format``, ``version`` and ``info``).
+NPZ_ARRAYS = ("mean", "components", "stddev", "eigenvalues", "faces", "landmark_ids", "landmark_names")
+
+
 def save_model(path, model, metadata: dict | None = None) -> None:
-    """Write a :class:`~torchmorph.model.PCAModel` to ``path`` (``.pt``) atomically.
+    """Write a :class:`~torchmorph.model.PCAModel` to ``path`` atomically: ``.npz`` as plain
+    NumPy arrays (see the module docstring), any other name (``.pt``) in torch's format.
 
     ``metadata`` (JSON-like: str, numbers, lists, dicts) is stored beside the tensors.
     """
     path = Path(path)
+    names = list(model.landmark_names) if model.landmark_names else None
+    if path.suffix.lower() == ".npz":
+        arrays = {k: getattr(model, k).detach().cpu().numpy() for k in ("mean", "components", "stddev", "faces",
+                                                                        "landmark_ids")}
+        arrays.update(eigenvalues=arrays["stddev"] ** 2, landmark_names=np.array(names or [], dtype=str),
+                      format=np.array(FORMAT), version=np.array(VERSION),
+                      info=np.array(json.dumps({"fit_report": _plain(model.fit_report),
+                                                "metadata": _plain(metadata or {})})))
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, **arrays)
+        return
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
-    payload = {"format": FORMAT, "version": VERSION, "state": state,
-               "landmark_names": list(model.landmark_names) if model.landmark_names else None,
+    payload = {"format": FORMAT, "version": VERSION, "state": state, "landmark_names": names,
                "fit_report": _plain(model.fit_report), "metadata": _plain(metadata or {})}
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
@@ -42,17 +67,18 @@ def _plain(obj):
 
 
 def load_model(path, map_location=None):
-    """Read a model written by :func:`save_model`.
+    """Read a model written by :func:`save_model` (``.pt`` or ``.npz``).
 
     Raises:
         MissingFileError: no such file. ModelFileError: not a torchmorph model, an unknown
         version, corrupt, or holding anything but tensors and plain data (e.g. a pickle payload).
     """
-    from ..model import PCAModel
-
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(path, "model file")
+    if path.suffix.lower() == ".npz":
+        model = _load_npz(path)
+        return model if map_location is None else model.to(map_location)
     import zipfile
 
     if not zipfile.is_zipfile(path):                # torch.save writes a zip archive
@@ -68,15 +94,61 @@ def load_model(path, map_location=None):
         raise ModelFileError(path, "not a torchmorph model file")
     if payload.get("version") != VERSION:
         raise ModelFileError(path, f"unsupported model file version {payload.get('version')!r} (expected {VERSION})")
-    st = payload["state"]
+    return _model(path, payload["state"], payload.get("landmark_names"), payload)
+
+
+def _model(path: Path, st: dict, names, info: dict):
+    """A :class:`~torchmorph.model.PCAModel` from a file's tensors ``st``, names and info."""
+    from ..model import PCAModel
+
     try:
-        model = PCAModel(st["mean"], st["components"], st["stddev"], st["faces"], st["landmark_ids"],
-                         payload.get("landmark_names"))
-    except (KeyError, ValueError) as e:
-        raise ModelFileError(path, f"corrupt model ({e})") from e
-    model.fit_report = payload.get("fit_report") or {}
-    model.metadata = payload.get("metadata") or {}
+        model = PCAModel(st["mean"], st["components"], st["stddev"], st["faces"], st["landmark_ids"], names)
+    except (KeyError, ValueError, TorchmorphError) as e:
+        raise ModelFileError(path, f"corrupt model ({type(e).__name__}: {e})") from e
+    model.fit_report = info.get("fit_report") or {}
+    model.metadata = info.get("metadata") or {}
     return model
+
+
+def _load_npz(path: Path):
+    """A model from the ``.npz`` layout of :func:`save_model`."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ModelFileError(path, f"cannot read as .npz (corrupt, truncated or another format: "
+                                   f"{type(e).__name__})") from e
+    if "format" not in d or str(d["format"]) != FORMAT:
+        hint = "; the Surrey Face Model's .npz is read by load_sfm_model" if "eigenvalues" in d else ""
+        raise ModelFileError(path, f"not a torchmorph model file{hint}")
+    if int(d.get("version", -1)) != VERSION:
+        raise ModelFileError(path, f"unsupported model file version {d.get('version')!r} (expected {VERSION})")
+    missing = [k for k in NPZ_ARRAYS if k not in d]
+    if missing:
+        raise ModelFileError(path, f"corrupt model (missing arrays {missing})")
+    try:
+        info = json.loads(str(d["info"])) if "info" in d else {}
+    except ValueError as e:
+        raise ModelFileError(path, f"corrupt model (info is not JSON: {e})") from e
+    names = [str(n) for n in d["landmark_names"]] or None
+    return _model(path, {k: torch.from_numpy(np.ascontiguousarray(d[k])) for k in NPZ_ARRAYS[:6]}, names, info)
+
+
+def load_any_model(path):
+    """A torchmorph model (``.pt`` or ``.npz``), or the Surrey Face Model's ``.npz`` (an ``.npz``
+    that is not a torchmorph one)."""
+    path = Path(path)
+    if path.suffix.lower() == ".npz" and path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                ours = "format" in z.files and str(z["format"]) == FORMAT
+        except Exception:                       # unreadable: load_model says why, naming the file
+            ours = True
+        if not ours:
+            return load_sfm_model(path)
+    return load_model(path)
 
 
 def load_sfm_model(path):

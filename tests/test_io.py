@@ -77,6 +77,28 @@ def test_save_is_atomic(tmp_path, gen, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["keep.ply"]   # no temp file left behind
 
 
+def test_written_files_get_ordinary_permissions(tmp_path, gen):
+    """An atomically written file has a new file's permissions (0o666 less the umask, as open()
+    gives), not its private temporary file's 0o600; a file written over keeps its own."""
+    import os
+
+    from torchmorph.io import atomic_write_text
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    save_mesh(tmp_path / "new.ply", _mesh(gen))
+    atomic_write_text(tmp_path / "new.json", "{}")
+    with open(tmp_path / "plain.txt", "w"):
+        pass
+    plain = (tmp_path / "plain.txt").stat().st_mode & 0o777
+    assert plain == 0o666 & ~mask
+    for name in ("new.ply", "new.json"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == plain, name
+    os.chmod(tmp_path / "new.json", 0o640)
+    atomic_write_text(tmp_path / "new.json", "[]")
+    assert (tmp_path / "new.json").stat().st_mode & 0o777 == 0o640
+
+
 def test_bad_mesh_files(tmp_path):
     with pytest.raises(MissingFileError, match="nope.obj"):
         load_mesh(tmp_path / "nope.obj")

@@ -397,3 +397,44 @@ def test_build_reuses_a_stage_only_for_the_same_inputs_and_options(tmp_path):
     # f2's correspondence is redone; if f2 is the reference, every scan's is
     assert redone == ({k for k in second if k.startswith("correspondence/")} if ref == "f2"
                       else {"correspondence/f2.npz"})
+
+
+@pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # few scans: imputation may not settle
+def test_build_from_loaders_holds_one_raw_scan_at_a_time_and_equals_in_memory(tmp_path):
+    """Scans given as loaders (what ``torchmorph build`` passes) build the same model as the same
+    scans in memory; each raw scan is released before the next is loaded; a scan that cannot be
+    loaded is left out and listed with its reason, the others go on."""
+    import gc
+    import weakref
+    from functools import partial
+
+    import torch
+
+    from torchmorph.errors import FileFormatError
+    from torchmorph.io import load_model
+    from torchmorph.workflow import BuildOptions, build_model
+
+    pop = procedural_faces(4, seed=8, resolution=40)
+    sims = [simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i) for i in range(4)]
+    names = [f"f{i}" for i in range(4)]
+    opts = BuildOptions(specificity_samples=10, modes_in_figure=1)
+    build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], tmp_path / "mem", opts, progress=False,
+                log=lambda *a: None)
+    alive = []
+
+    def load(i):
+        gc.collect()
+        assert all(r() is None for r in alive), "a raw scan is still held when the next one is loaded"
+        m = sims[i].mesh.with_vertices(sims[i].mesh.vertices.clone())     # a fresh copy, as a file read gives
+        alive.append(weakref.ref(m))
+        return m
+
+    def unreadable():
+        raise FileFormatError("f9.ply", "cannot parse as PLY (truncated)")
+
+    m = build_model(names + ["f9"], [partial(load, i) for i in range(4)] + [unreadable],
+                    [s.landmarks for s in sims] + [sims[0].landmarks], tmp_path / "lazy", opts, progress=False,
+                    log=lambda *a: None)
+    a, b = load_model(tmp_path / "mem" / "model.pt"), load_model(tmp_path / "lazy" / "model.pt")
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    assert m["scans"] == 4 and m["skipped"] == {"f9": "FileFormatError: f9.ply: cannot parse as PLY (truncated)"}

@@ -374,24 +374,27 @@ command("demo", "the main job on embedded data: simulate, clean, correspond, bui
 def _build(args) -> int:
     from pathlib import Path
 
+    from functools import partial
+
     from ._batch import mesh_files, require_landmark_file
     from .io import load_landmarks, load_mesh
+    from .io.meshes import check_mesh_file
     from .workflow import BuildOptions, build_model
 
     folder = Path(args.scans)
     files = mesh_files(folder)
     lm_dir = Path(args.landmarks) if args.landmarks else None
     meshes, lms, kept, skipped = [], [], [], {}
-    for p in files:                                     # an unreadable scan is reported and left out
+    for p in files:            # a scan without landmarks, empty or too big is reported and left out now
         try:
-            m = load_mesh(p)
+            check_mesh_file(p)
             lf = require_landmark_file(p, lm_dir)
-            lm = load_landmarks(lf, mesh=m)
+            lm = load_landmarks(lf, mesh=partial(load_mesh, p))     # the mesh read only for vertex ids
         except (TorchmorphError, OSError) as e:
             skipped[p.stem] = f"{type(e).__name__}: {e}"
             print(f"skipped {p.stem}: {skipped[p.stem]}", file=sys.stderr)
             continue
-        meshes.append(m)
+        meshes.append(partial(load_mesh, p))            # read when it is cleaned, one scan at a time
         lms.append(lm)
         kept.append(p)
     if len(kept) < 3:

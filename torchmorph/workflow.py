@@ -10,8 +10,9 @@ import json
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -23,6 +24,7 @@ from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
 from .errors import LandmarkError, TorchmorphError
 from .io import atomic_write_text, load_mesh, save_correspondence, save_landmarks, save_mesh, save_model
+from .io.meshes import mesh_file_counts
 from .model import align_shapes, fit_pca
 from .ops import nearest_neighbors
 from .structures import Landmarks, Mesh
@@ -112,13 +114,18 @@ def _progress(items, desc, enabled):
     return tqdm(items, desc=desc, disable=not enabled, unit="scan")
 
 
-def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequence[Landmarks], out: Path,
-                options: Optional[BuildOptions] = None, ground_truth: Optional[Callable] = None,
-                progress: bool = True, log: Callable = print, skipped: Optional[dict] = None) -> dict:
+def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], Mesh]]],
+                landmarks: Sequence[Landmarks], out: Path, options: Optional[BuildOptions] = None,
+                ground_truth: Optional[Callable] = None, progress: bool = True, log: Callable = print,
+                skipped: Optional[dict] = None) -> dict:
     """Build, evaluate and save a shape model from landmarked scans.
 
     Args:
-        names: one unique name per scan (file stems). meshes, landmarks: the scans.
+        names: one unique name per scan (file stems). meshes, landmarks: the scans; a mesh may
+            be given as a function of no arguments that loads it (e.g. ``partial(load_mesh,
+            path)``): then no more than one raw scan is in memory at a time (cleaned scans are
+            read back from ``cleaned/`` one at a time too), and one that fails to load is
+            left out like one that fails cleaning.
         out: output folder (``cleaned/``, ``correspondence/``, ``model.pt``, ``metrics.json``,
             ``figures/``, ``summary.txt``).
         options: :class:`BuildOptions`.
@@ -148,10 +155,11 @@ def build_model(names: Sequence[str], meshes: Sequence[Mesh], landmarks: Sequenc
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {len(landmarks)} given are left "
                               f"after cleaning")
     ref_i = select_reference(cleaned, opt.reference, landmarks=[l.points for l in lms])    # 2. reference
-    ref, ref_lm = cleaned[ref_i], lms[ref_i]
+    ref, ref_lm = cleaned[ref_i].mesh(), lms[ref_i]
     log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, rule {opt.reference!r})")
     with _timed(timings, "correspond"):                         # 3. correspond every scan (resumable)
-        pts, masks, scales = _correspond_stage(names, cleaned, lms, ref_i, out, opt, stamps, clean_stamp, progress)
+        pts, masks, scales = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt, stamps, clean_stamp,
+                                               progress)
     # the model keeps each scan's size: a scan in other units (m among mm) would pass for a giant
     odd = size_outliers(names, scales)
     for name, ratio in odd.items():
@@ -213,50 +221,82 @@ def _write_figures(fig: Path, model, modes: int, metrics: dict, error_map: Optio
                        title="mean correspondence error per vertex (mm), on the model mean")
 
 
+class _Scan:
+    """A scan between the stages: its vertex count (what ``select_reference`` reads) and its
+    mesh, held (given in memory and not cleaned) or read when needed (from ``cleaned/``, or
+    through the caller's loader)."""
+
+    def __init__(self, num_vertices: int, held: Optional[Mesh] = None, load: Optional[Callable] = None):
+        self.num_vertices, self._held, self._load = num_vertices, held, load
+
+    def mesh(self) -> Mesh:
+        return self._held if self._held is not None else self._load()
+
+
 def _clean_stage(names, meshes, landmarks, out: Path, opt: BuildOptions, stamps: "_Stamps", progress: bool,
                  log: Callable, skipped: dict):
     """Clean every scan into ``out/cleaned`` (reused where its stamp matches); a scan that fails
-    is logged and added to ``skipped``. Returns ``(kept names, meshes, landmarks, stamps by name,
-    skipped)``."""
+    to load or to clean is logged and added to ``skipped``. Returns ``(kept names, scans (_Scan),
+    landmarks, stamps by name, skipped)``."""
     cleaned, lms, kept, clean_stamp = [], [], [], {}
-    for name, mesh, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
-        mp, lp = out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"
-        clean_stamp[name] = fingerprint(mesh.vertices, mesh.faces, lm.points, list(lm.names or ()), opt.clean,
-                                        opt.clean_steps)
-        if opt.clean and mp.is_file() and lp.is_file() and not opt.overwrite \
-                and stamps.matches("clean", name, clean_stamp[name]):
-            cleaned.append(load_mesh(mp, dtype=mesh.vertices.dtype))
-            lms.append(Landmarks(torch.from_numpy(np.load(lp)).to(mesh.vertices.dtype), lm.names))
-            kept.append(name)
+    for name, item, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
+        try:
+            scan, lm, clean_stamp[name] = _clean_one(name, item, lm, out, opt, stamps)
+        except _Skipped as e:
+            skipped[name] = str(e)
+            log(f"skipped {name}: {e}")
             continue
-        if opt.clean:
-            try:
-                r = clean_mesh(mesh, lm, **opt.clean_steps)
-            except TorchmorphError as e:
-                log(f"skipped {name}: {e}")
-                skipped[name] = str(e)
-                continue
-            mesh, lm = r.mesh, r.landmarks
-            save_mesh(mp, mesh)
-            save_landmarks(lp, lm)
-            stamps.record("clean", name, clean_stamp[name])
-        cleaned.append(mesh)
+        cleaned.append(scan)
         lms.append(lm)
         kept.append(name)
     return kept, cleaned, lms, clean_stamp, skipped
 
 
-def _correspond_stage(names, cleaned, lms, ref_i: int, out: Path, opt: BuildOptions, stamps: "_Stamps",
+class _Skipped(Exception):
+    """A scan left out of the build (the reason is the message)."""
+
+
+def _clean_one(name: str, item, lm: Landmarks, out: Path, opt: BuildOptions, stamps: "_Stamps") -> tuple:
+    """One scan of :func:`_clean_stage`: ``(_Scan, its landmarks, its stamp)``; its raw (and
+    cleaned) mesh are released on return, before the next scan is loaded.
+
+    Raises:
+        _Skipped: it could not be loaded or cleaned.
+    """
+    mp, lp = out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"
+    try:
+        mesh = item() if callable(item) else item
+    except (TorchmorphError, OSError, MemoryError) as e:
+        raise _Skipped(f"{type(e).__name__}: {e}") from e
+    dtype = mesh.vertices.dtype
+    stamp = fingerprint(mesh.vertices, mesh.faces, lm.points, list(lm.names or ()), opt.clean, opt.clean_steps)
+    if not opt.clean:                                  # the scan as given: held, or loaded again when needed
+        return _Scan(mesh.num_vertices, held=None if callable(item) else mesh, load=item), lm, stamp
+    if mp.is_file() and lp.is_file() and not opt.overwrite and stamps.matches("clean", name, stamp):
+        lm = Landmarks(torch.from_numpy(np.load(lp)).to(dtype), lm.names)
+        return _Scan(mesh_file_counts(mp)[0], load=partial(load_mesh, mp, dtype=dtype)), lm, stamp   # our own PLY
+    try:
+        r = clean_mesh(mesh, lm, **opt.clean_steps)
+    except TorchmorphError as e:
+        raise _Skipped(str(e)) from e
+    save_mesh(mp, r.mesh)
+    save_landmarks(lp, r.landmarks)
+    stamps.record("clean", name, stamp)
+    return _Scan(r.mesh.num_vertices, load=partial(load_mesh, mp, dtype=dtype)), r.landmarks, stamp
+
+
+def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt: BuildOptions, stamps: "_Stamps",
                       clean_stamp: dict, progress: bool):
-    """Correspond reference ``ref_i`` onto every cleaned scan into ``out/correspondence``
-    (reused where its stamp matches). Returns ``(points, valid masks, similarity scales)``."""
-    ref, ref_lm = cleaned[ref_i], lms[ref_i]
+    """Correspond reference ``ref_i`` (mesh ``ref``) onto every cleaned scan into
+    ``out/correspondence`` (reused where its stamp matches; a scan is read only when it is
+    corresponded). Returns ``(points, valid masks, similarity scales)``."""
+    ref_lm = lms[ref_i]
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
     pts, masks, scales = [], [], []
     corr_options = dict(reference=names[ref_i], rule=opt.reference, relative_threshold=opt.relative_threshold,
                         target=opt.target, refine=asdict(cfg) if cfg else None)
-    for name, scan, lm in _progress(list(zip(names, cleaned, lms)), "correspond", progress):
+    for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
         path = out / "correspondence" / f"{name}.npz"
         stamp = fingerprint(clean_stamp[name], clean_stamp[names[ref_i]], corr_options)
         if path.is_file() and not opt.overwrite and stamps.matches("correspond", name, stamp):
@@ -265,8 +305,8 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, out: Path, opt: BuildOpti
             masks.append(torch.from_numpy(d["valid"]))
             scales.append(float(d["scale"].reshape(-1)[0]))
             continue
-        c = correspond(ref, ref_lm, scan, lm, relative_threshold=opt.relative_threshold, target=opt.target,
-                       refine=cfg, prepared=prepared)
+        c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh(), lm,
+                       relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg, prepared=prepared)
         save_correspondence(path, c)
         stamps.record("correspond", name, stamp)
         pts.append(c.points)
@@ -309,7 +349,7 @@ def _score(ground_truth, names, ref_i, ref, scans, shapes, mask):
     for i, scan in enumerate(scans):
         if i == ref_i:
             continue
-        truth = ground_truth(names[ref_i], ref, names[i], scan)          # (N_ref, 3) in mm, scan frame
+        truth = ground_truth(names[ref_i], ref, names[i], scan.mesh())   # (N_ref, 3) in mm, scan frame
         e = (shapes[i].double() - truth.double()).norm(dim=-1)
         ok = mask[i] & torch.isfinite(e)
         errs.append(e[ok])

@@ -19,7 +19,7 @@ import math
 import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Union
 
 import numpy as np
 import torch
@@ -124,12 +124,14 @@ _READERS = {".npy": None, ".txt": _read_text, ".csv": _read_text, ".json": _read
             ".pp": _read_pp, ".ljson": _read_ljson}
 
 
-def load_landmarks(path, mesh: Optional[Mesh] = None, dtype: torch.dtype = torch.float32) -> Landmarks:
+def load_landmarks(path, mesh: Union[None, Mesh, Callable[[], Mesh]] = None,
+                   dtype: torch.dtype = torch.float32) -> Landmarks:
     """Read landmarks (positions, or vertex ids into ``mesh``).
 
     Args:
         path: a file with one of :data:`LANDMARK_EXTENSIONS`.
-        mesh: the mesh that vertex-id landmarks index into (required for such files).
+        mesh: the mesh that vertex-id landmarks index into (required for such files), or a
+            function of no arguments returning it, called only for such a file.
         dtype: floating dtype of the returned points.
 
     Returns:
@@ -177,7 +179,7 @@ def load_landmarks(path, mesh: Optional[Mesh] = None, dtype: torch.dtype = torch
         if ids is not None:
             if mesh is None:
                 raise FileFormatError(path, "holds vertex ids; pass the mesh they index into (mesh=...)")
-            lm = Landmarks.from_vertex_ids(mesh, torch.from_numpy(ids), names)
+            lm = Landmarks.from_vertex_ids(mesh() if callable(mesh) else mesh, torch.from_numpy(ids), names)
             return Landmarks(lm.points.to(dtype), lm.names, lm.vertex_ids)
         return Landmarks(torch.from_numpy(pts).to(dtype), names)
     except FileFormatError:

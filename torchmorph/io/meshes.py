@@ -74,6 +74,13 @@ def _header_counts(path: Path, ext: str):
     return None
 
 
+def mesh_file_counts(path):
+    """``(vertices, faces)`` as a PLY or OFF file's header states them (nothing else is read),
+    or None for another format or a header without them."""
+    path = Path(path)
+    return _header_counts(path, path.suffix.lower())
+
+
 def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
     """Raise :class:`MeshTooLargeError` (naming the file) when loading ``path`` would need more
     memory than is available: from the header's counts (PLY, OFF) or the file size (OBJ, STL)."""
@@ -90,6 +97,25 @@ def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
     avail = available_memory() if available is None else available
     if needed > avail:
         raise MeshTooLargeError(path, needed, avail, what)
+
+
+def check_mesh_file(path) -> str:
+    """What :func:`load_mesh` checks before reading: a mesh extension, a file that exists and
+    is not empty, and one that fits in memory. Returns the extension (lower case).
+
+    Raises:
+        MissingFileError, FileFormatError, MeshTooLargeError: as :func:`load_mesh`.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise FileFormatError(path, "is a folder, not a mesh file")
+    ext = _extension(path, MESH_EXTENSIONS)
+    if not path.is_file():
+        raise MissingFileError(path, "mesh file")
+    if path.stat().st_size == 0:
+        raise FileFormatError(path, "file is empty")
+    check_mesh_fits_in_memory(path)
+    return ext
 
 
 def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
@@ -113,14 +139,7 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     import trimesh
 
     path = Path(path)
-    if path.is_dir():
-        raise FileFormatError(path, "is a folder, not a mesh file")
-    ext = _extension(path, MESH_EXTENSIONS)
-    if not path.is_file():
-        raise MissingFileError(path, "mesh file")
-    if path.stat().st_size == 0:
-        raise FileFormatError(path, "file is empty")
-    check_mesh_fits_in_memory(path)
+    ext = check_mesh_file(path)
     try:
         loaded = trimesh.load(str(path), file_type=ext[1:], process=False, maintain_order=True,
                               force="mesh", skip_materials=True)

@@ -381,6 +381,10 @@ def test_build_reuses_a_stage_only_for_the_same_inputs_and_options(tmp_path):
     first = stamps()
     assert main(args) == 0
     assert stamps() == first                                          # same inputs and options: all reused
+    assert main(args + ["--device", "cpu"]) == 0
+    assert stamps() == first                                          # the device is not an input: reused
+    assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "no"), "--device", "nonsense",
+                 "--no-progress"]) == 2 and not (tmp_path / "no").exists()      # refused before any work
     assert main(args + ["--no-refine"]) == 0
     second = stamps()
     assert all(second[k] == first[k] for k in first if k.startswith("cleaned/"))

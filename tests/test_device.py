@@ -167,3 +167,30 @@ def test_fit_pca_with_missing_data_on_device_equals_cpu(faces, gen):
     assert dev.mean.device.type == torch.device(DEVICE).type and cpu.fit_report["missing_fraction"] > 0.05
     assert torch.allclose(dev.mean.cpu(), cpu.mean, atol=1e-8)
     assert torch.allclose(dev.stddev.cpu(), cpu.stddev, rtol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 3 scans: imputation may not settle
+def test_build_cli_on_device_agrees_with_cpu(tmp_path, capsys):
+    """``torchmorph build --device``: the correspondences on the device, the same model."""
+    import numpy as np
+
+    from torchmorph.cli import main
+    from torchmorph.data import simulate_scan
+    from torchmorph.io import load_model, save_landmarks, save_mesh
+
+    pop = procedural_faces(3, seed=9, resolution=40)
+    scans = tmp_path / "scans"
+    for i in range(3):
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
+        save_mesh(scans / f"f{i}.ply", s.mesh)
+        save_landmarks(scans / f"f{i}.json", s.landmarks)
+    models = {}
+    for device in ("cpu", DEVICE):
+        assert main(["build", "--scans", str(scans), "--out", str(tmp_path / device), "--device", device,
+                     "--no-progress"]) == 0
+        models[device] = load_model(tmp_path / device / "model.pt")
+        corr = np.load(tmp_path / device / "correspondence" / "f1.npz")
+        models[device + "_valid"] = corr["valid"]
+    size = float((pop.vertices[0].max(0).values - pop.vertices[0].min(0).values).norm())
+    assert (models[DEVICE + "_valid"] != models["cpu_valid"]).mean() < 0.01
+    assert float((models[DEVICE].mean - models["cpu"].mean).norm(dim=-1).max()) < 1e-3 * size

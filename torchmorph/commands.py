@@ -349,9 +349,10 @@ def _demo(args) -> int:
 
     from .workflow import run_demo
 
+    device = _device(args.device)                      # before any work
     out = Path(args.out)
     run_demo(out, args.scans, args.resolution, args.face_resolution, args.seed, overwrite=args.overwrite,
-             progress=not args.no_progress)
+             progress=not args.no_progress, device=device)
     print((out / "summary.txt").read_text())
     print(f"wrote {out / 'model.pt'}, {out / 'metrics.json'}, {out / 'summary.txt'}, {out / 'figures'}/")
     return 0
@@ -364,6 +365,7 @@ def _demo_configure(p):
     p.add_argument("--face-resolution", type=int, default=96, help="procedural face grid columns")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="redo finished stages")
+    p.add_argument("--device", default="cpu", help="torch device of the correspondence, e.g. cuda (default: cpu)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -383,6 +385,7 @@ def _build(args) -> int:
 
     folder = Path(args.scans)
     files = mesh_files(folder)
+    device = _device(args.device)                      # before any work
     lm_dir = Path(args.landmarks) if args.landmarks else None
     meshes, lms, kept, skipped = [], [], [], {}
     for p in files:            # a scan without landmarks, empty or too big is reported and left out now
@@ -407,7 +410,7 @@ def _build(args) -> int:
             raise MissingFileError(ref, f"reference scan among {len(stems)} scans")
         ref = stems.index(ref)
     opts = BuildOptions(clean=not args.no_clean, reference=ref or "fewest_vertices", refine=not args.no_refine,
-                        n_components=args.components, overwrite=args.overwrite)
+                        n_components=args.components, overwrite=args.overwrite, device=str(device))
     build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())
@@ -428,6 +431,7 @@ def _build_configure(p):
                    help="number of components, or a variance fraction below 1 (default 0.98)")
     p.add_argument("--no-clean", action="store_true")
     p.add_argument("--no-refine", action="store_true", help="the paper's landmark TPS only")
+    p.add_argument("--device", default="cpu", help="torch device of the correspondence, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--no-progress", action="store_true")
 

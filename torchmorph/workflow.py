@@ -47,6 +47,7 @@ class BuildOptions:
     modes_in_figure: int = 3
     seed: int = 0
     overwrite: bool = False
+    device: str = "cpu"                          # of the correspondence stage (cleaning and PCA: the CPU)
 
 
 def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: Callable = print) -> list:
@@ -290,7 +291,8 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
     """Correspond reference ``ref_i`` (mesh ``ref``) onto every cleaned scan into
     ``out/correspondence`` (reused where its stamp matches; a scan is read only when it is
     corresponded). Returns ``(points, valid masks, similarity scales)``."""
-    ref_lm = lms[ref_i]
+    dev = torch.device(opt.device)
+    ref_lm, ref = lms[ref_i].to(dev), ref.to(dev)                      # the reference moved once
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
     pts, masks, scales = [], [], []
@@ -305,8 +307,9 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             masks.append(torch.from_numpy(d["valid"]))
             scales.append(float(d["scale"].reshape(-1)[0]))
             continue
-        c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh(), lm,
-                       relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg, prepared=prepared)
+        c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
+                       relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg,
+                       prepared=prepared).to("cpu")
         save_correspondence(path, c)
         stamps.record("correspond", name, stamp)
         pts.append(c.points)
@@ -376,9 +379,10 @@ def _summary(m: dict) -> str:
 
 
 def run_demo(out: Path, scans: int = 20, resolution: int = 320, face_resolution: int = 96, seed: int = 0,
-             overwrite: bool = False, progress: bool = True, log: Callable = print) -> dict:
+             overwrite: bool = False, progress: bool = True, log: Callable = print, device: str = "cpu") -> dict:
     """The main job on generated data: procedural faces -> simulated raw scans (written to
-    ``out/raw_scans``) -> :func:`build_model`, scored against the simulator's ground truth."""
+    ``out/raw_scans``) -> :func:`build_model` (its correspondence on ``device``), scored against
+    the simulator's ground truth."""
     from .data import procedural_faces, sampled_points, simulate_scan
     from .ops import nearest_neighbors
 
@@ -406,6 +410,6 @@ def run_demo(out: Path, scans: int = 20, resolution: int = 320, face_resolution:
         face, bary = raw_ref.source_face[nn.indices], raw_ref.barycentric[nn.indices]
         return sampled_points(pop.mesh(i), face, bary, sims[i].transform)
 
-    opts = BuildOptions(seed=seed, overwrite=overwrite)
+    opts = BuildOptions(seed=seed, overwrite=overwrite, device=str(device))
     return build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], out, opts,
                        ground_truth=ground_truth, progress=progress, log=log)

@@ -54,3 +54,18 @@ def assert_moves_every_tensor(obj) -> None:
     assert set(after) == set(before)
     for k, t in after.items():
         assert t.device.type == "meta" and t.shape == before[k].shape and t.dtype == before[k].dtype, k
+
+
+def write_scan_folder(folder, pop, indices, stem: str = "f") -> list:
+    """Simulated scans (128 x 128 rays, seed = index) of ``pop``'s faces ``indices`` written to
+    ``folder`` as ``<stem><i>.ply`` + ``<stem><i>.json`` landmarks; returns the SimulatedScans."""
+    from torchmorph.data import simulate_scan
+    from torchmorph.io import save_landmarks, save_mesh
+
+    sims = []
+    for i in indices:
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
+        save_mesh(folder / f"{stem}{i}.ply", s.mesh)
+        save_landmarks(folder / f"{stem}{i}.json", s.landmarks)
+        sims.append(s)
+    return sims

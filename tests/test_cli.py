@@ -8,6 +8,8 @@ from torchmorph.cli import main
 from torchmorph.data import procedural_faces, simulate_scan
 from torchmorph.io import load_landmarks, load_mesh, save_landmarks, save_mesh
 
+from conftest import write_scan_folder
+
 
 def test_help_lists_commands(capsys):
     assert main([]) == 0
@@ -366,10 +368,7 @@ def test_build_reuses_a_stage_only_for_the_same_inputs_and_options(tmp_path):
     (not the cleaning); a changed scan is cleaned and corresponded again, the others are not."""
     pop = procedural_faces(3, seed=7, resolution=40)
     scans = tmp_path / "scans"
-    for i in range(3):
-        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
-        save_mesh(scans / f"f{i}.ply", s.mesh)
-        save_landmarks(scans / f"f{i}.json", s.landmarks)
+    write_scan_folder(scans, pop, range(3))
     out = tmp_path / "model"
     args = ["build", "--scans", str(scans), "--out", str(out), "--no-progress"]
 

@@ -17,7 +17,7 @@ from torchmorph.fit import fit_scans
 from torchmorph.model import fit_pca
 from torchmorph.ops import PointIndex, SurfaceIndex
 
-from conftest import random_rotation
+from conftest import random_rotation, write_scan_folder
 
 DEVICE = os.environ.get("TORCHMORPH_TEST_DEVICE") or ("cuda" if torch.cuda.is_available() else None)
 pytestmark = pytest.mark.skipif(DEVICE is None, reason="no CUDA device (TORCHMORPH_TEST_DEVICE=cpu runs these "
@@ -175,15 +175,11 @@ def test_build_cli_on_device_agrees_with_cpu(tmp_path, capsys):
     import numpy as np
 
     from torchmorph.cli import main
-    from torchmorph.data import simulate_scan
-    from torchmorph.io import load_model, save_landmarks, save_mesh
+    from torchmorph.io import load_model
 
     pop = procedural_faces(3, seed=9, resolution=40)
     scans = tmp_path / "scans"
-    for i in range(3):
-        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
-        save_mesh(scans / f"f{i}.ply", s.mesh)
-        save_landmarks(scans / f"f{i}.json", s.landmarks)
+    write_scan_folder(scans, pop, range(3))
     models = {}
     for device in ("cpu", DEVICE):
         assert main(["build", "--scans", str(scans), "--out", str(tmp_path / device), "--device", device,

@@ -211,6 +211,9 @@ def test_bad_model_npz_files_name_the_file(tmp_path, gen):
     np.savez(tmp_path / "cut.npz", **{k: v for k, v in z.items() if k != "components"})
     with pytest.raises(ModelFileError, match=r"cut.npz: corrupt model \(missing arrays \['components'\]\)"):
         load_model(tmp_path / "cut.npz")
+    np.savez(tmp_path / "v2.npz", **dict(z, version=np.array("two")))
+    with pytest.raises(ModelFileError, match="v2.npz: unsupported model file version"):
+        load_model(tmp_path / "v2.npz")
     z["mean"] = z["mean"][:-1]                                        # components no longer fit the mean
     np.savez(tmp_path / "bad.npz", **z)
     with pytest.raises(ModelFileError, match="bad.npz: corrupt model"):

@@ -123,7 +123,11 @@ def _load_npz(path: Path):
     if "format" not in d or str(d["format"]) != FORMAT:
         hint = "; the Surrey Face Model's .npz is read by load_sfm_model" if "eigenvalues" in d else ""
         raise ModelFileError(path, f"not a torchmorph model file{hint}")
-    if int(d.get("version", -1)) != VERSION:
+    try:
+        version = int(d["version"])
+    except (KeyError, ValueError, TypeError):
+        version = None
+    if version != VERSION:
         raise ModelFileError(path, f"unsupported model file version {d.get('version')!r} (expected {VERSION})")
     missing = [k for k in NPZ_ARRAYS if k not in d]
     if missing:

@@ -374,9 +374,8 @@ command("demo", "the main job on embedded data: simulate, clean, correspond, bui
 
 
 def _build(args) -> int:
-    from pathlib import Path
-
     from functools import partial
+    from pathlib import Path
 
     from ._batch import mesh_files, require_landmark_file
     from .io import load_landmarks, load_mesh

@@ -87,5 +87,13 @@ def test_bad_configs_fail_before_work(tmp_path):
     ok.write_text("name: x\nexperiment: demo\n")
     with pytest.raises(ConfigError, match="'demo.nope'"):
         load_config(ok, ["demo.nope=1"])
+    assert load_config(ok).device == "cpu" and load_config(ok, ["device=cpu"]).device == "cpu"
+    with pytest.raises(ConfigError, match=r"ok.yaml.*key 'device'"):
+        load_config(ok, ["device=nonsense"])
+    import torch
+
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match=r"ok.yaml.*key 'device': 'cuda': CUDA is not available"):
+            load_config(ok, ["device=cuda"])
     assert main(["run", str(bad), f"out_root={tmp_path / 'runs'}"]) == 2
     assert not (tmp_path / "runs").exists()                # nothing was started

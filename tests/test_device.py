@@ -190,3 +190,33 @@ def test_build_cli_on_device_agrees_with_cpu(tmp_path, capsys):
     size = float((pop.vertices[0].max(0).values - pop.vertices[0].min(0).values).norm())
     assert (models[DEVICE + "_valid"] != models["cpu_valid"]).mean() < 0.01
     assert float((models[DEVICE].mean - models["cpu"].mean).norm(dim=-1).max()) < 1e-3 * size
+
+
+@pytest.mark.parametrize("experiment,keys", [
+    ("correspondence_benchmark", [("methods", "refined", "mean"), ("methods", "paper", "mean")]),
+    ("partial_reconstruction", [("cuts", "left_half", "pipeline_fit_missing_mean"),
+                                ("cuts", "james", "cut_fit_mean")]),
+    ("registration", [("mean",)]),
+])
+def test_config_runs_on_device_agree_with_cpu(experiment, keys, tmp_path, data):
+    """A run config's ``device``: its correspondences and fits there, the same figures."""
+    import json
+
+    from torchmorph.cli import main
+    from torchmorph.config import load_config
+
+    from test_config_runs import CONFIGS, SMALL
+
+    path = next(p for p in CONFIGS if p.stem != "base" and load_config(p).experiment == experiment)
+    got = {}
+    for device in ("cpu", DEVICE):
+        out = tmp_path / device
+        assert main(["run", str(path), f"out_root={out}", f"device={device}", *SMALL[experiment],
+                     "--no-progress"]) == 0
+        run_dir = next(next(out.iterdir()).iterdir())
+        got[device] = json.loads((run_dir / "metrics.json").read_text())
+    for key in keys:
+        a, b = got["cpu"], got[DEVICE]
+        for k in key:
+            a, b = a[k], b[k]
+        assert abs(a - b) <= 1e-3 * abs(a) + 1e-6, key

@@ -78,3 +78,21 @@ def check_spread(points: Tensor, name: str, rel_tol: float = 1e-6) -> None:
     if float(sv[1]) <= rel_tol * float(sv[0]):
         raise DegenerateError(f"{name}: the {points.shape[0]} points lie on a line; the rotation about it is "
                               "undetermined")
+
+
+def available_device(name: str) -> torch.device:
+    """The torch device ``name`` names, where this machine has it.
+
+    Raises:
+        ValueError: not a device name, CUDA that is not available, or a CUDA index beyond the
+            machine's devices (the message does not repeat ``name``).
+    """
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise ValueError(str(e)) from e
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"CUDA is not available here (torch {torch.__version__})")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return device

@@ -115,17 +115,12 @@ command("clean", "clean raw scans (duplicates, non-manifold parts, spikes, small
 
 def _device(name: str):
     """The torch device named on the command line, checked before any work."""
-    import torch
+    from ._checks import available_device
 
     try:
-        device = torch.device(name)
-    except RuntimeError as e:
+        return available_device(name)
+    except ValueError as e:
         raise TorchmorphError(f"--device {name}: {e}") from e
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise TorchmorphError(f"--device {name}: CUDA is not available here (torch {torch.__version__})")
-    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
-        raise TorchmorphError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
-    return device
 
 
 def _correspond(args) -> int:

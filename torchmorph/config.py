@@ -86,6 +86,7 @@ class RunConfig:
     seed: int = 0
     out_root: str = "runs"
     data_dir: Optional[str] = None
+    device: str = "cpu"          # torch device of the correspondences and fits (e.g. cuda); scoring on the CPU
     demo: DemoConfig = field(default_factory=DemoConfig)
     correspondence: CorrespondenceConfig = field(default_factory=CorrespondenceConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -169,8 +170,9 @@ def load_config(path, overrides: Sequence[str] = ()) -> RunConfig:
     """Read ``path`` over ``base.yaml`` (same folder), apply ``overrides``; validate everything.
 
     Raises:
-        ConfigError: missing file, bad YAML, unknown key, wrong type, unknown experiment, or a
-            ``data_dir`` that does not exist (naming the key and the file).
+        ConfigError: missing file, bad YAML, unknown key, wrong type, unknown experiment, a
+            ``data_dir`` that does not exist or a ``device`` this machine lacks (naming the key and
+            the file).
     """
     path = Path(path)
     data = _yaml_load(path)
@@ -191,7 +193,18 @@ def load_config(path, overrides: Sequence[str] = ()) -> RunConfig:
         raise ConfigError(f"{source}: key 'experiment' must be one of {EXPERIMENTS}, got {cfg.experiment!r}")
     if cfg.data_dir is not None and not Path(cfg.data_dir).is_dir():
         raise ConfigError(f"{source}: key 'data_dir': folder {cfg.data_dir!r} does not exist")
+    _check_device(cfg.device, source)
     return cfg
+
+
+def _check_device(name: str, source: str) -> None:
+    """A ``device`` this machine has, or a :class:`ConfigError` naming the key and the file."""
+    from ._checks import available_device
+
+    try:
+        available_device(name)
+    except ValueError as e:
+        raise ConfigError(f"{source}: key 'device': {name!r}: {e}") from e
 
 
 def to_dict(cfg: RunConfig) -> dict:

@@ -7,6 +7,7 @@ runs reproducible.
 """
 from __future__ import annotations
 
+import copy
 import json
 import time
 from datetime import datetime
@@ -103,7 +104,7 @@ def _demo(run: Run, progress: bool) -> dict:
 
     c = run.cfg.demo
     return run_demo(run.dir / "demo", c.scans, c.resolution, c.face_resolution, run.cfg.seed, progress=progress,
-                    log=run.log)
+                    log=run.log, device=run.cfg.device)
 
 
 def _sfm(run: Run):
@@ -122,7 +123,9 @@ def _correspondence(run: Run, progress: bool) -> dict:
     refine = RefineConfig(seed=seed)                    # the run's seed for the reference's and the scans' samples
     methods = {"paper": dict(target="vertex", localize="inverse_tps"),
                "surface": dict(target="surface", localize="barycentric"), "refined": dict(refine=refine)}
-    prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, refine)
+    dev = torch.device(run.cfg.device)
+    ref_d, ref_lm_d = reference.to(dev), ref_lm.to(dev)              # the reference moved once
+    prepared = prepare_reference(ref_d.vertices, ref_d.faces, ref_lm_d, refine)
     rows = {m: [] for m in c.methods}
     times = {m: [] for m in c.methods}
     for i in range(c.scans):
@@ -132,8 +135,9 @@ def _correspondence(run: Run, progress: bool) -> dict:
             out = {}
             for m in c.methods:
                 t = time.perf_counter()
-                corr = correspond(reference, ref_lm, case.scan, case.landmarks, relative_threshold=c.relative_threshold,
-                                  prepared=prepared if m == "refined" else None, **methods[m])
+                corr = correspond(ref_d, ref_lm_d, case.scan.to(dev), case.landmarks.to(dev),
+                                  relative_threshold=c.relative_threshold,
+                                  prepared=prepared if m == "refined" else None, **methods[m]).to("cpu")
                 r = score(case, corr, reference.num_vertices)
                 r["err"] = r["err"].tolist()
                 r.pop("ids")                            # not used by the run; keeps the stage file small
@@ -206,8 +210,11 @@ def _partial(run: Run, progress: bool) -> dict:
     remap[keep] = torch.arange(keep.numel())
     lm_ids = remap[sfm.control_vertex_ids()]            # subdivision keeps the original vertices first
 
+    fitted = {k: _on(m, torch.device(run.cfg.device)) for k, m in models.items()}     # what fit_scan gets
+
     def one(cut: str) -> dict:
-        return {"rows": [_partial_face(run, sfm, sub, cut, i, models, keep, lm_ids) for i in range(c.faces)]}
+        return {"rows": [_partial_face(run, sfm, sub, cut, i, models, keep, lm_ids, fitted)
+                         for i in range(c.faces)]}
 
     results = {}
     for cut in c.cuts:
@@ -229,6 +236,12 @@ def _partial(run: Run, progress: bool) -> dict:
     return {"cuts": results, "models": built}
 
 
+def _on(model, device: torch.device):
+    """``model`` itself where it already is on ``device``, else a copy there (``nn.Module.to``
+    would move the caller's model in place, and the baselines beside a fit use it on the CPU)."""
+    return model if model.mean.device == device else copy.deepcopy(model).to(device)
+
+
 def _partial_models(run: Run, sfm, sub, reference: Mesh, ref_lm, mdir: Path) -> dict:
     """The partial experiment's two models, saved in ``mdir``: from the training scans' refined
     correspondences (the pipeline) and from their true correspondences."""
@@ -240,7 +253,9 @@ def _partial_models(run: Run, sfm, sub, reference: Mesh, ref_lm, mdir: Path) -> 
 
     c, seed = run.cfg.partial, run.cfg.seed
     refine = RefineConfig(seed=seed)
-    prepared = prepare_reference(reference.vertices, reference.faces, ref_lm, refine)
+    dev = torch.device(run.cfg.device)
+    ref_d, ref_lm_d = reference.to(dev), ref_lm.to(dev)              # the reference moved once
+    prepared = prepare_reference(ref_d.vertices, ref_d.faces, ref_lm_d, refine)
     pts, masks, truths, errs, secs, skipped = [], [], [], [], [], {}
     for j in range(c.train_scans):
         face = sub(sfm.sample(1, seed=seed + 1000 + j)[0])
@@ -253,7 +268,8 @@ def _partial_models(run: Run, sfm, sub, reference: Mesh, ref_lm, mdir: Path) -> 
             skipped[j] = str(e)
             continue
         t = time.perf_counter()
-        corr = correspond(reference, ref_lm, case.scan, case.landmarks, refine=refine, prepared=prepared)
+        corr = correspond(ref_d, ref_lm_d, case.scan.to(dev), case.landmarks.to(dev), refine=refine,
+                          prepared=prepared).to("cpu")
         secs.append(time.perf_counter() - t)
         truth = case.transform.to(torch.float64).apply(face.double()[None])[0]
         errs.append(float((corr.points.double() - truth).norm(dim=-1)[corr.valid].mean()))
@@ -272,16 +288,17 @@ def _partial_models(run: Run, sfm, sub, reference: Mesh, ref_lm, mdir: Path) -> 
             "model_vertices": pipeline.num_vertices, "components": pipeline.num_components, "skipped": skipped}
 
 
-def _partial_face(run: Run, sfm, sub, cut: str, i: int, models: dict, keep, lm_ids) -> dict:
-    """Held-out face ``i`` scanned, cut (``cut``) and reconstructed by each model; its errors next
-    to the oracle, surface-oracle and mean-shape baselines (one row of the experiment's table)."""
+def _partial_face(run: Run, sfm, sub, cut: str, i: int, models: dict, keep, lm_ids, fitted: dict) -> dict:
+    """Held-out face ``i`` scanned, cut (``cut``) and reconstructed by each model (``fitted``: the
+    same models on the run's device, for ``fit_scan``); its errors next to the oracle,
+    surface-oracle and mean-shape baselines (one row of the experiment's table)."""
     from .evaluate.correspondence import make_case
     from .evaluate.reconstruction import (cut_scan, observed_vertices, oracle_posterior, posed_mean, split_errors,
                                          surface_oracle_posterior)
     from .fit import fit_scan
     from .ops import SurfaceIndex
 
-    c, seed = run.cfg.partial, run.cfg.seed
+    c, seed, dev = run.cfg.partial, run.cfg.seed, torch.device(run.cfg.device)
     face = sub(sfm.sample(1, seed=seed + 5000 + i)[0])
     frontal = cut == "frontal"
     for attempt in range(10):                   # a landmark in a scanner hole: scan again
@@ -309,7 +326,8 @@ def _partial_face(run: Run, sfm, sub, cut: str, i: int, models: dict, keep, lm_i
     for name, model in models.items():
         t = time.perf_counter()
         noise = c.pipeline_noise_std if name == "pipeline" else c.noise_std
-        r = fit_scan(model, part, lm[lm_ok], lm_ids[lm_ok], noise_std=noise, max_iter=c.max_iter, seed=seed + i)
+        r = fit_scan(fitted[name], part.to(dev), lm[lm_ok].to(dev), lm_ids[lm_ok].to(dev), noise_std=noise,
+                     max_iter=c.max_iter, seed=seed + i).to("cpu")
         row[f"{name}_seconds"] = time.perf_counter() - t
         row[f"{name}_iterations"] = len(r.history)
         for k, v in split_errors(r.reconstruction, truth, observed, T, truth_surface).items():
@@ -362,7 +380,7 @@ def _partial_james(run: Run) -> dict:
     from .io import load_landmarks, load_mesh
     from .ops import SurfaceIndex
 
-    c, d = run.cfg.partial, _data(run.cfg)
+    c, d, dev = run.cfg.partial, _data(run.cfg), torch.device(run.cfg.device)
     sfm = _sfm(run)
     model = sfm.model()
     james = clean_mesh(load_mesh(d / "menpo3d" / "james.obj")).mesh
@@ -382,11 +400,12 @@ def _partial_james(run: Run) -> dict:
     surface = SurfaceIndex(james.vertices, james.faces)
     out = {"components": model.num_components, "missing_fraction": info["missing_fraction"],
            "held_out_landmarks": len(held), "fit_landmarks": len(fit_ctrl)}
-    fits = {}
+    fits, model_d = {}, _on(model, dev)
     for name, scan, lm_rows, lm_ids in (("complete", james, ctrl, sfm.control_vertex_ids()),
                                         ("cut", part, fit_ctrl, ids_fit)):
         t = time.perf_counter()
-        fits[name] = fit_scan(model, scan, lj[lm_rows], lm_ids, noise_std=c.james_noise_std, max_iter=c.max_iter)
+        fits[name] = fit_scan(model_d, scan.to(dev), lj[lm_rows].to(dev), lm_ids.to(dev),
+                              noise_std=c.james_noise_std, max_iter=c.max_iter).to("cpu")
         out[f"{name}_seconds"] = time.perf_counter() - t
     out["seconds"] = out["cut_seconds"]
     mean_posed = posed_mean(model, ids_fit, lj[fit_ctrl])
@@ -420,7 +439,7 @@ def _registration(run: Run, progress: bool) -> dict:
 
     def one():
         return held_out_landmark_error(template, lt, james, lj, ctrl.tolist(), target="surface",
-                                       refine="tps" if c.refine else None)
+                                       refine="tps" if c.refine else None, device=run.cfg.device)
 
     res = run.stage("register", one)
     run.log(f"template -> james: held-out landmark error mean {res['mean']:.2f} mm "

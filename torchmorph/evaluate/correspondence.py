@@ -142,16 +142,18 @@ HEADER = (f"{'method':<32} {'mean':>7} {'median':>7} {'p90':>7} {'p99':>7} {'cov
 
 
 def held_out_landmark_error(reference: Mesh, reference_landmarks: Tensor, scan: Mesh, scan_landmarks: Tensor,
-                            control, **correspond_kw) -> dict:
-    """Correspond with the ``control`` rows of the landmarks, score the other rows
-    (:func:`score_held_out`); ``seconds`` is the time :func:`~torchmorph.correspond.correspond` took."""
+                            control, device="cpu", **correspond_kw) -> dict:
+    """Correspond (on ``device``) with the ``control`` rows of the landmarks, score the other rows
+    (:func:`score_held_out`, on the CPU); ``seconds`` is the time
+    :func:`~torchmorph.correspond.correspond` took (with moving the meshes there)."""
     import time
 
     from ..correspond import correspond
 
     ctrl = torch.as_tensor(list(control))
     t = time.perf_counter()
-    corr = correspond(reference, reference_landmarks[ctrl].float(), scan, scan_landmarks[ctrl].float(), **correspond_kw)
+    corr = correspond(reference.to(device), reference_landmarks[ctrl].float().to(device), scan.to(device),
+                      scan_landmarks[ctrl].float().to(device), **correspond_kw).to("cpu")
     dt = time.perf_counter() - t
     out = score_held_out(reference, reference_landmarks, scan_landmarks, control, corr.points, corr.valid)
     out.update(coverage=corr.coverage, seconds=dt)

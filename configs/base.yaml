@@ -2,3 +2,4 @@
 seed: 0
 out_root: runs
 data_dir: null          # null: $TORCHMORPH_DATA, else ../shared/data beside the repository
+device: cpu             # of the correspondences and fits, e.g. cuda (scoring stays on the CPU)

@@ -63,7 +63,12 @@ def test_interrupted_run_resumes(tmp_path, data, capsys):
     (run_dir / "DONE").unlink()
     assert main(args[:-1] + ["seed=7", "--no-progress", "--resume"]) == 2
     assert "cannot resume" in capsys.readouterr().err
-    assert main(args + ["--resume"]) == 0                            # the same config still resumes
+    # a run made on a GPU resumes on the CPU: the device is not what the stages hold
+    saved = run_dir / "config.yaml"
+    saved.write_text(saved.read_text().replace("device: cpu", "device: cuda"))
+    assert "device: cuda" in saved.read_text()
+    assert main(args + ["--resume"]) == 0
+    assert "stage complete: reused" in capsys.readouterr().out
 
 
 def test_bad_configs_fail_before_work(tmp_path):

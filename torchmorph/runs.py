@@ -48,7 +48,10 @@ class Run:
         if prev and (self.dir / "config.yaml").is_file():
             # its finished stages were made under its own config: resuming under another would mix them
             was = yaml.safe_load((self.dir / "config.yaml").read_text())
-            diff = _differences(was, to_dict(cfg))
+            was = was if isinstance(was, dict) else {"config.yaml": was}
+            # the device changes where the stages run, not what they hold: a GPU run resumes on the CPU
+            diff = _differences({k: v for k, v in was.items() if k != "device"},
+                                {k: v for k, v in to_dict(cfg).items() if k != "device"})
             if diff:
                 raise ConfigError(f"cannot resume {self.dir}: its config differs in {', '.join(diff)}; "
                                   f"run without --resume for a new run")

@@ -91,11 +91,12 @@ def closest_points():
 def cuda_searches_on_cpu(scan, q, exact):
     """The searches CUDA takes (the grid), here on the CPU against the CPU's: exactness, and
     their work as CPU time (not a GPU figure)."""
-    t_tree = best_time(lambda: nearest_neighbors(q, scan.vertices, backend="kdtree"), repeat=3)
+    tree = nearest_neighbors(q, scan.vertices, backend="kdtree")                  # also the warm-up
+    t_tree = best_time(lambda: nearest_neighbors(q, scan.vertices, backend="kdtree"), repeat=3, warmup=0)
     t = time.perf_counter()
     grid = nearest_neighbors(q, scan.vertices, backend="grid")
     t_grid = time.perf_counter() - t
-    same = torch.equal(grid.indices, nearest_neighbors(q, scan.vertices, backend="kdtree").indices)
+    same = torch.equal(grid.indices, tree.indices)
     t = time.perf_counter()
     d = SurfaceIndex(scan.vertices, scan.faces, backend="sites", site_search="grid").query(q).distances
     t_sites = time.perf_counter() - t

@@ -421,6 +421,10 @@ def test_build_from_loaders_holds_one_raw_scan_at_a_time_and_equals_in_memory(tm
     sims = [simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i) for i in range(4)]
     names = [f"f{i}" for i in range(4)]
     opts = BuildOptions(specificity_samples=10, modes_in_figure=1)
+    with pytest.raises(ValueError, match="nonsense"):                  # a device it lacks: before any work
+        build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], tmp_path / "no",
+                    BuildOptions(device="nonsense"), progress=False, log=lambda *a: None)
+    assert not (tmp_path / "no").exists()
     build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], tmp_path / "mem", opts, progress=False,
                 log=lambda *a: None)
     alive = []

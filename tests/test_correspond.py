@@ -122,7 +122,9 @@ def test_point_grid_knn_matches_ckdtree(gen, k, coarse, monkeypatch):
 def test_point_grid_blocks_hold_every_point_within_their_margin(gen, r, balls):
     """What a pass searches (a block, or the block's cells that meet a ball) holds every point
     nearer than the margin it reports, so a k-th candidate within the margin is exact."""
-    from torchmorph.ops.grid import PointGrid
+    from torchmorph.ops.grid import PointGrid, expand_ranges
+
+    assert expand_ranges(torch.tensor([5, 0, 9]), torch.tensor([2, 0, 3]))[0].tolist() == [5, 6, 9, 10, 11]
 
     p = _sheet(gen, 4000)[0]
     grid = PointGrid(p)
@@ -137,9 +139,7 @@ def test_point_grid_blocks_hold_every_point_within_their_margin(gen, r, balls):
     else:                                                                     # fewer: only cells that meet the ball
         assert bool((count.sum(1) <= inside.sum(1)).all()) and int(count.sum()) < int(inside.sum())
     counted = torch.zeros(800, 4000, dtype=torch.bool)                      # the points in the counted ranges
-    cnt, st = count.reshape(-1), start.reshape(-1)
-    run = torch.repeat_interleave(torch.arange(cnt.numel()), cnt)
-    pos = st[run] + torch.arange(int(cnt.sum())) - (torch.cumsum(cnt, 0) - cnt)[run]
+    pos, run = expand_ranges(start.reshape(-1), count.reshape(-1))
     counted[run // count.shape[1], grid.order[pos]] = True
     d = torch.cdist(q, p)
     assert not bool(((d <= margin[:, None]) & ~counted).any())               # every point within the margin counted
@@ -787,8 +787,11 @@ def test_correspond_through_the_cuda_searches_equals_the_cpu_searches(monkeypatc
     monkeypatch.setattr(knn, "_use_grid", lambda backend, q, dim, n: dim >= 3)
     monkeypatch.setattr(PointIndex, "__init__", lambda self, points, backend="auto": point_index(
         self, points, "grid" if points.shape[-1] >= 3 else backend))
-    monkeypatch.setattr(SurfaceIndex, "__init__", lambda self, v, f, candidates=16, backend="auto", boundary=None,
-                        site_search="auto": surface_index(self, v, f, candidates, "sites", boundary, "grid"))
+    from torchmorph.ops.closest_point import DEFAULT_CANDIDATES
+
+    monkeypatch.setattr(SurfaceIndex, "__init__", lambda self, v, f, candidates=DEFAULT_CANDIDATES, backend="auto",
+                        boundary=None, site_search="auto": surface_index(self, v, f, candidates, "sites", boundary,
+                                                                         "grid"))
     for name, kw in variants.items():
         got = correspond(ref, rlm, scan, lm, **kw)
         assert torch.equal(got.valid, want[name].valid), name

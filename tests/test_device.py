@@ -24,6 +24,11 @@ pytestmark = pytest.mark.skipif(DEVICE is None, reason="no CUDA device (TORCHMOR
                                                         "checks on the CPU)")
 
 
+#: The two runs a command test compares, each in its own folder (the same folder would resume
+#: the first run instead of redoing it, also where DEVICE is the CPU).
+RUNS = (("cpu", "cpu"), ("device", DEVICE))
+
+
 @pytest.fixture(scope="module")
 def faces():
     return procedural_faces(6, seed=7, resolution=48, dtype=torch.float64)
@@ -111,12 +116,12 @@ def test_correspond_cli_on_device_agrees_with_cpu(tmp_path, faces):
         save_mesh(tmp_path / "scans" / f"s{i}.ply", faces.mesh(i))
         save_landmarks(tmp_path / "scans" / f"s{i}.json", faces.landmarks(i))
     runs = {}
-    for device in ("cpu", DEVICE):
-        out = tmp_path / f"out_{device}"
+    for tag, device in RUNS:
+        out = tmp_path / f"out_{tag}"
         assert main(["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(tmp_path / "scans"),
                      "--out", str(out), "--device", device, "--no-refine", "--no-progress"]) == 0
-        runs[device] = np.load(out / "s1.npz")
-    cpu, dev = runs["cpu"], runs[DEVICE]
+        runs[tag] = np.load(out / "s1.npz")
+    cpu, dev = runs["cpu"], runs["device"]
     assert np.array_equal(cpu["valid"], dev["valid"])
     assert np.allclose(cpu["points"][cpu["valid"]], dev["points"][dev["valid"]], atol=1e-4)
 
@@ -134,12 +139,12 @@ def test_fit_cli_on_device_agrees_with_cpu(tmp_path, faces):
     save_mesh(tmp_path / "s.ply", faces.mesh(5))
     save_landmarks(tmp_path / "s.json", faces.landmarks(5))
     got = {}
-    for device in ("cpu", DEVICE):
+    for tag, device in RUNS:
         assert main(["fit", str(tmp_path / "s.ply"), "--model", str(tmp_path / "model.pt"), "--out",
-                     str(tmp_path / device), "--device", device, "--no-progress"]) == 0
-        got[device] = np.load(tmp_path / device / "s.npz")["reconstruction"]
+                     str(tmp_path / tag), "--device", device, "--no-progress"]) == 0
+        got[tag] = np.load(tmp_path / tag / "s.npz")["reconstruction"]
     size = float((faces.vertices[5].max(0).values - faces.vertices[5].min(0).values).norm())
-    assert np.abs(got[DEVICE] - got["cpu"]).max() < 1e-3 * size
+    assert np.abs(got["device"] - got["cpu"]).max() < 1e-3 * size
 
 
 def test_fit_scans_and_coarse_align_on_device_agree_with_cpu(faces):
@@ -181,15 +186,15 @@ def test_build_cli_on_device_agrees_with_cpu(tmp_path, capsys):
     scans = tmp_path / "scans"
     write_scan_folder(scans, pop, range(3))
     models = {}
-    for device in ("cpu", DEVICE):
-        assert main(["build", "--scans", str(scans), "--out", str(tmp_path / device), "--device", device,
+    for tag, device in RUNS:
+        assert main(["build", "--scans", str(scans), "--out", str(tmp_path / tag), "--device", device,
                      "--no-progress"]) == 0
-        models[device] = load_model(tmp_path / device / "model.pt")
-        corr = np.load(tmp_path / device / "correspondence" / "f1.npz")
-        models[device + "_valid"] = corr["valid"]
+        models[tag] = load_model(tmp_path / tag / "model.pt")
+        corr = np.load(tmp_path / tag / "correspondence" / "f1.npz")
+        models[tag + "_valid"] = corr["valid"]
     size = float((pop.vertices[0].max(0).values - pop.vertices[0].min(0).values).norm())
-    assert (models[DEVICE + "_valid"] != models["cpu_valid"]).mean() < 0.01
-    assert float((models[DEVICE].mean - models["cpu"].mean).norm(dim=-1).max()) < 1e-3 * size
+    assert (models["device_valid"] != models["cpu_valid"]).mean() < 0.01
+    assert float((models["device"].mean - models["cpu"].mean).norm(dim=-1).max()) < 1e-3 * size
 
 
 @pytest.mark.parametrize("experiment,keys", [
@@ -209,14 +214,14 @@ def test_config_runs_on_device_agree_with_cpu(experiment, keys, tmp_path, data):
 
     path = next(p for p in CONFIGS if p.stem != "base" and load_config(p).experiment == experiment)
     got = {}
-    for device in ("cpu", DEVICE):
-        out = tmp_path / device
+    for tag, device in RUNS:
+        out = tmp_path / tag
         assert main(["run", str(path), f"out_root={out}", f"device={device}", *SMALL[experiment],
                      "--no-progress"]) == 0
         run_dir = next(next(out.iterdir()).iterdir())
-        got[device] = json.loads((run_dir / "metrics.json").read_text())
+        got[tag] = json.loads((run_dir / "metrics.json").read_text())
     for key in keys:
-        a, b = got["cpu"], got[DEVICE]
+        a, b = got["cpu"], got["device"]
         for k in key:
             a, b = a[k], b[k]
         assert abs(a - b) <= 1e-3 * abs(a) + 1e-6, key

@@ -77,15 +77,22 @@ def test_save_is_atomic(tmp_path, gen, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["keep.ply"]   # no temp file left behind
 
 
-def test_written_files_get_ordinary_permissions(tmp_path, gen):
+def test_written_files_get_ordinary_permissions(tmp_path, gen, monkeypatch):
     """An atomically written file has a new file's permissions (0o666 less the umask, as open()
     gives), not its private temporary file's 0o600; a file written over keeps its own."""
     import os
 
+    import torchmorph.io._atomic as atomic
     from torchmorph.io import atomic_write_text
 
     mask = os.umask(0o022)
     os.umask(mask)
+    assert atomic.NEW_FILE_MODE == 0o666 & ~mask
+    # whatever this machine's umask, a mode other than the temporary file's 0o600 must arrive
+    monkeypatch.setattr(atomic, "NEW_FILE_MODE", 0o644)
+    atomic_write_text(tmp_path / "shared.json", "{}")
+    assert (tmp_path / "shared.json").stat().st_mode & 0o777 == 0o644
+    monkeypatch.undo()
     save_mesh(tmp_path / "new.ply", _mesh(gen))
     atomic_write_text(tmp_path / "new.json", "{}")
     with open(tmp_path / "plain.txt", "w"):

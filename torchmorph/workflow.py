@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ._batch import fingerprint
+from ._checks import available_device
 from .clean import clean_mesh
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
@@ -140,8 +141,13 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
 
     Returns:
         The metrics dict (also written to ``metrics.json``).
+
+    Raises:
+        ValueError: ``options.device`` is not a device of this machine (before any work).
+        TorchmorphError: fewer than 3 scans are left after cleaning.
     """
     opt = options or BuildOptions()
+    available_device(opt.device)                                # a device this machine lacks: before any work
     out = Path(out)
     landmarks = match_landmarks(names, landmarks, log)
     (out / "cleaned").mkdir(parents=True, exist_ok=True)
@@ -291,7 +297,7 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
     """Correspond reference ``ref_i`` (mesh ``ref``) onto every cleaned scan into
     ``out/correspondence`` (reused where its stamp matches; a scan is read only when it is
     corresponded). Returns ``(points, valid masks, similarity scales)``."""
-    dev = torch.device(opt.device)
+    dev = available_device(opt.device)
     ref_lm, ref = lms[ref_i].to(dev), ref.to(dev)                      # the reference moved once
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None

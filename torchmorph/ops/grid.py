@@ -167,9 +167,9 @@ class PointGrid:
                 d_rep = self._coarse().knn(q[now[lost]], k, s[now[lost]])[1][:, k - 1]   # a subset's k-th: an upper bound
                 ball[now[lost]] = d_rep * (1 + 1e-9)
                 jump[lost] = torch.isfinite(d_rep)
-            # the others (within max_distance of nothing found yet) double the block
-            need = torch.where(jump, torch.ceil(ball[now] / h) + 1, torch.full_like(dk, 2 * r))
-            need = torch.minimum(need, torch.ceil(ball[now] / h) + 1).clamp(r + 1, max_radius + 1)
+            # the others (within max_distance of nothing found yet) double the block, at most to the ball
+            holds_ball = torch.ceil(ball[now] / h) + 1
+            need = torch.where(jump, holds_ball, holds_ball.clamp_max(2 * r)).clamp(r + 1, max_radius + 1)
             radius[now] = ladder[torch.searchsorted(ladder, need.long())]     # few distinct radii: few passes
             todo = torch.cat([rest, now[~done]])
         for b in torch.unique(s[todo]).tolist():                  # still uncertified: the blocked search
@@ -198,20 +198,16 @@ class PointGrid:
         out_q, out_p = [], []
         for r in torch.unique(r_of).tolist():
             group = torch.nonzero(r_of == r).reshape(-1)
-            step = max(1, GRID_BLOCK_ENTRIES // (2 * r + 1) ** 2) if r <= GRID_MAX_RADIUS else 1
+            if r > GRID_MAX_RADIUS:                         # balls over much of their set: direct distances
+                for qid, pid in self._within_directly(q, s, rad, group):
+                    out_q.append(qid)
+                    out_p.append(pid)
+                continue
+            step = max(1, GRID_BLOCK_ENTRIES // (2 * r + 1) ** 2)
             for c0 in range(0, group.numel(), step):
                 part = group[c0:c0 + step]
-                if r > GRID_MAX_RADIUS:                                    # a ball over much of the set
-                    members = torch.nonzero(self.sets == s[part[0]]).reshape(-1)
-                    d = (self.points[members] - q[part[0]]).norm(dim=-1)
-                    pid = members[d <= rad[part[0]]]
-                    out_q.append(part[0].repeat(pid.numel()))
-                    out_p.append(pid)
-                    continue
                 start, count, _ = self._ranges(q[part], s[part], r, rad[part])
-                cnt, st = count.reshape(-1), start.reshape(-1)
-                run = torch.repeat_interleave(torch.arange(cnt.numel(), device=dev), cnt)
-                pos = st[run] + torch.arange(int(cnt.sum()), device=dev) - (torch.cumsum(cnt, 0) - cnt)[run]
+                pos, run = expand_ranges(start.reshape(-1), count.reshape(-1))
                 pid, qid = self.order[pos], part[run // count.shape[1]]
                 keep = (q[qid] - self.points[pid]).norm(dim=-1) <= rad[qid]
                 out_q.append(qid[keep])
@@ -222,6 +218,19 @@ class PointGrid:
         qid, pid = torch.cat(out_q), torch.cat(out_p)
         order = torch.argsort(qid, stable=True)
         return qid[order], pid[order]
+
+    def _within_directly(self, q: Tensor, s: Tensor, rad: Tensor, group: Tensor):
+        """:meth:`within` for the queries ``group`` by blocked direct distances to every point of
+        their set: yields ``(query ids, point ids)`` per block."""
+        for b in torch.unique(s[group]).tolist():
+            rows = group[s[group] == b]
+            members = torch.nonzero(self.sets == b).reshape(-1)
+            step = max(1, FALLBACK_BLOCK_BYTES // (8 * max(1, members.numel())))
+            for c0 in range(0, rows.numel(), step):
+                part = rows[c0:c0 + step]
+                d = torch.cdist(q[part], self.points[members], compute_mode="donot_use_mm_for_euclid_dist")
+                i, j = torch.nonzero(d <= rad[part, None], as_tuple=True)
+                yield part[i], members[j]
 
     def _coarse(self) -> "PointGrid":
         """A grid of every ``COARSE_STEP``-th point in key order (a spatially even subset), whose
@@ -307,15 +316,11 @@ class PointGrid:
     def _gather(self, q: Tensor, start: Tensor, count: Tensor, width: int, k: int):
         """The ``k`` nearest of each query's candidates (padded to ``width`` slots)."""
         m, dev = q.shape[0], q.device
-        cnt, st = count.reshape(-1), start.reshape(-1)
-        n = int(cnt.sum())
-        run = torch.repeat_interleave(torch.arange(cnt.numel(), device=dev), cnt)
-        pos = torch.arange(n, device=dev)
-        pos_in_run = pos - (torch.cumsum(cnt, 0) - cnt)[run]
-        pid = self.order[st[run] + pos_in_run]
+        sorted_pos, run = expand_ranges(start.reshape(-1), count.reshape(-1))
+        pid = self.order[sorted_pos]
         row = run // count.shape[1]
         per_row = count.sum(1)
-        col = pos - (torch.cumsum(per_row, 0) - per_row)[row]
+        col = torch.arange(run.numel(), device=dev) - (torch.cumsum(per_row, 0) - per_row)[row]
         D = torch.full((m, width), math.inf, dtype=torch.float64, device=dev)
         I = torch.full((m, width), -1, dtype=torch.int64, device=dev)
         D[row, col] = (q[row] - self.points[pid]).norm(dim=-1)
@@ -325,6 +330,14 @@ class PointGrid:
         else:
             j = torch.sort(D, dim=1, stable=True).indices[:, :k]
         return I.gather(1, j), D.gather(1, j)
+
+
+def expand_ranges(start: Tensor, count: Tensor) -> tuple[Tensor, Tensor]:
+    """The positions ``start[j], ..., start[j] + count[j] - 1`` of every range ``j``, in order:
+    ``(positions (sum(count),), their range j)``."""
+    run = torch.repeat_interleave(torch.arange(count.numel(), device=count.device), count)
+    offset = torch.arange(run.numel(), device=count.device) - (torch.cumsum(count, 0) - count)[run]
+    return start[run] + offset, run
 
 
 def blocked_knn(q: Tensor, p: Tensor, k: int = 1, block_bytes: int = FALLBACK_BLOCK_BYTES):

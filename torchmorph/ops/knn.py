@@ -114,10 +114,9 @@ def _grid_batch(q: Tensor, p: Tensor, ql: Tensor, pl: Tensor, max_distance: Opti
     qs, pts, q_item = q[qmask], p[pmask], item.expand(B, M)[qmask]
     check_finite(pts, "points")
     check_finite(qs, "queries")
-    i = PointGrid(pts, item.expand(B, N)[pmask], B).knn(qs, 1, q_item, max_distance)[0][:, 0]
+    i = PointGrid(pts, item.expand(B, N)[pmask], B).knn(qs, 1, q_item, max_distance)[0]
+    d, i = _distances_to(qs, pts, i)[:, 0], i[:, 0]
     hit = i >= 0
-    d = torch.full(i.shape, float("inf"), dtype=q.dtype, device=dev)
-    d[hit] = (qs[hit] - pts[i[hit]]).norm(dim=-1)                  # the caller's dtype, differentiable
     idx = torch.full((B, M), -1, dtype=torch.int64, device=dev)
     idx[qmask] = torch.where(hit, i - (torch.cumsum(pl, 0) - pl)[q_item], i)   # flat -> index in its item
     dist = torch.full((B, M), float("inf"), dtype=q.dtype, device=dev)
@@ -204,8 +203,7 @@ class PointIndex:
             if self._tree is None:
                 self._tree = _build_tree(p)
             return _tree_query(self._tree, queries, p, k, max_distance)
-        # distances recomputed in the caller's dtype (differentiable w.r.t. the inputs)
-        return i, (queries[:, None] - p[i.clamp_min(0)]).norm(dim=-1).masked_fill(i < 0, float("inf"))
+        return i, _distances_to(queries, p, i)
 
 
 def _build_tree(p: Tensor):
@@ -222,7 +220,12 @@ def _tree_query(tree, q: Tensor, p: Tensor, k: int = 1, max_distance: Optional[f
     d, i = tree.query(q.detach().cpu().double().numpy(), k=k, workers=-1, distance_upper_bound=ub)
     d, i = np.asarray(d).reshape(len(q), k), np.asarray(i).reshape(len(q), k)
     i = torch.from_numpy(np.where(np.isfinite(d), i, -1).astype(np.int64)).to(q.device)
-    # distances recomputed in torch so that they are differentiable w.r.t. the inputs
     if q.requires_grad or p.requires_grad:
-        return i, (q[:, None] - p[i.clamp_min(0)]).norm(dim=-1).masked_fill(i < 0, float("inf"))
+        return i, _distances_to(q, p, i)
     return i, torch.from_numpy(d).to(device=q.device, dtype=q.dtype)
+
+
+def _distances_to(q: Tensor, p: Tensor, i: Tensor) -> Tensor:
+    """``|q - p[i]|`` ``(M, k)`` for neighbour indices ``i`` ``(M, k)`` (``inf`` where -1),
+    recomputed in the inputs' dtype so that they are differentiable w.r.t. both."""
+    return (q[:, None] - p[i.clamp_min(0)]).norm(dim=-1).masked_fill(i < 0, float("inf"))

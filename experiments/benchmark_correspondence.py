@@ -17,6 +17,7 @@ import importlib.util
 import time
 from types import SimpleNamespace
 
+import numpy as np
 import torch
 import trimesh
 
@@ -217,16 +218,29 @@ def speed(d, device="cpu", n_batch=40):
             tim = ", ".join(f"{k} {v:.2f}" for k, v in c.diagnostics["timings"].items())
             print(f"  {name:<32} {dt:.2f} s  ({tim})")
     batch_speed(sfm, sub, rc, scan_mesh, scan_lm, device, sync, n_batch)
+    nn_speed(reference, ref_lm, s.mesh, s.landmarks.points)
+
+
+def nn_speed(reference, ref_lm, scan, scan_lm):
+    """Nearest neighbours of the reference's vertices among a ~600k-vertex scan's, torchmorph
+    against scipy's cKDTree (tree build + query, all cores), on the CPU: where the pipeline
+    searches (the scan warped onto the reference by the paper's landmark Procrustes + TPS), and
+    in the scan's raw pose (far queries, a k-d tree's worst case). Checks the indices agree."""
     from scipy.spatial import cKDTree
-    q, p = reference.vertices.double().numpy(), s.mesh.vertices.double().numpy()
-    t = time.perf_counter()
-    cKDTree(p).query(q, workers=-1)
-    t_scipy = time.perf_counter() - t
-    t = time.perf_counter()
-    nearest_neighbors(reference.vertices, s.mesh.vertices)
-    t_nn = time.perf_counter() - t
-    print(f"  nearest neighbours {reference.num_vertices:,} x {s.mesh.num_vertices:,}: torchmorph {t_nn:.3f} s, "
-          f"scipy cKDTree (default build) {t_scipy:.3f} s")
+
+    c = correspond(reference, ref_lm, scan, scan_lm)
+    warped = c.tps(c.transform.apply(scan.vertices)[None])[0]
+    for name, pts in (("the warped scan (the pipeline's search)", warped), ("the scan in its raw pose", scan.vertices)):
+        q, p = reference.vertices.double().numpy(), pts.double().numpy()
+        t = time.perf_counter()
+        _, idx = cKDTree(p).query(q, workers=-1)
+        t_scipy = time.perf_counter() - t
+        t = time.perf_counter()
+        nn = nearest_neighbors(reference.vertices, pts)
+        t_nn = time.perf_counter() - t
+        same = bool(np.array_equal(nn.indices.reshape(-1).numpy(), idx))
+        print(f"  nearest neighbours {reference.num_vertices:,} x {scan.num_vertices:,}, {name}: torchmorph "
+              f"{t_nn:.3f} s, scipy cKDTree (default build) {t_scipy:.3f} s, same indices: {same}")
 
 
 def main():

@@ -166,6 +166,7 @@ def batch_speed(sfm, sub, reference, scan_mesh, scan_lm, device, sync, n_batch, 
     against one scan after another; ``distinct`` different faces, repeated."""
     if n_batch < 2:
         return
+    distinct = min(distinct, n_batch)
     scans, lms = [scan_mesh], [scan_lm]
     for j in range(1, distinct):
         f = sub(sfm.sample(1, seed=20 + j)[0])
@@ -189,6 +190,16 @@ def batch_speed(sfm, sub, reference, scan_mesh, scan_lm, device, sync, n_batch, 
           f"one after another {times[False]:.2f} s (coverage {cov:.1%})")
 
 
+def _cleaned(scan):
+    """``clean_mesh`` of a simulated scan, or None where pymeshlab is missing (a GPU machine lent
+    bare: the timings need a ~40k-vertex reference, not a clean one)."""
+    try:
+        return clean_mesh(scan.mesh, scan.landmarks)
+    except ImportError as e:
+        print(f"  ({e}; the reference scan stays uncleaned)")
+        return None
+
+
 def speed(d, device="cpu", n_batch=40):
     """The paper's method and the refined one on a ~600,000-vertex scan (files not counted),
     against the 54k-vertex subdivided SFM reference and a ~40k-vertex cleaned scan as reference
@@ -196,14 +207,16 @@ def speed(d, device="cpu", n_batch=40):
     sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
     sub, reference, ref_lm = sfm_reference(sfm, levels=2)
     r = simulate_scan(reference, sfm.control_landmarks(reference.vertices), n_angles=330, n_heights=330, seed=1)
-    rc = clean_mesh(r.mesh, r.landmarks)
+    rc, rc_name = _cleaned(r), "cleaned 330x330 scan"
+    if rc is None:
+        rc, rc_name = r, "330x330 scan, not cleaned: no pymeshlab here"
     face = sub(sfm.sample(1, seed=5)[0])
     s = simulate_scan(Mesh(face, sub.faces), sfm.control_landmarks(face), n_angles=1260, n_heights=1260,
                       seed=5, **BENCHMARK_SCAN)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     scan_mesh, scan_lm = s.mesh.to(device), s.landmarks.points.to(device)
     for ref_name, ref_mesh, lm in (("subdivided SFM face", reference.to(device), ref_lm.to(device)),
-                                   ("cleaned 330x330 scan", rc.mesh.to(device), rc.landmarks.points.to(device))):
+                                   (rc_name, rc.mesh.to(device), rc.landmarks.points.to(device))):
         print(f"speed ({device}): scan {s.mesh.num_vertices:,} vertices, reference ({ref_name}) "
               f"{ref_mesh.num_vertices:,} vertices ({torch.get_num_threads()} CPU threads)")
         prepared = prepare_reference(ref_mesh.vertices, ref_mesh.faces, lm, RefineConfig())
@@ -239,7 +252,7 @@ def nn_speed(reference, ref_lm, scan, scan_lm):
         nn = nearest_neighbors(reference.vertices, pts)
         t_nn = time.perf_counter() - t
         same = bool(np.array_equal(nn.indices.reshape(-1).numpy(), idx))
-        print(f"  nearest neighbours {reference.num_vertices:,} x {scan.num_vertices:,}, {name}: torchmorph "
+        print(f"  nearest neighbours (CPU) {reference.num_vertices:,} x {scan.num_vertices:,}, {name}: torchmorph "
               f"{t_nn:.3f} s, scipy cKDTree (default build) {t_scipy:.3f} s, same indices: {same}")
 
 

@@ -29,6 +29,20 @@ pytestmark = pytest.mark.skipif(DEVICE is None, reason="no CUDA device (TORCHMOR
 RUNS = (("cpu", "cpu"), ("device", DEVICE))
 
 
+def _has_meshlab() -> bool:
+    try:
+        import pymeshlab  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+#: Tests whose runs clean scans. pymeshlab is a dependency, always there where the project is
+#: installed; a GPU machine that is lent bare may lack it (its wheel is over 100 MB to carry),
+#: and there these are skipped, saying so, while the geometry's device checks still run.
+needs_meshlab = pytest.mark.skipif(not _has_meshlab(), reason="pymeshlab is not installed here (the runs clean scans)")
+
+
 @pytest.fixture(scope="module")
 def faces():
     return procedural_faces(6, seed=7, resolution=48, dtype=torch.float64)
@@ -174,6 +188,7 @@ def test_fit_pca_with_missing_data_on_device_equals_cpu(faces, gen):
     assert torch.allclose(dev.stddev.cpu(), cpu.stddev, rtol=1e-6)
 
 
+@needs_meshlab
 @pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 3 scans: imputation may not settle
 def test_build_cli_on_device_agrees_with_cpu(tmp_path, capsys):
     """``torchmorph build --device``: the correspondences on the device, the same model."""
@@ -197,6 +212,7 @@ def test_build_cli_on_device_agrees_with_cpu(tmp_path, capsys):
     assert float((models["device"].mean - models["cpu"].mean).norm(dim=-1).max()) < 1e-3 * size
 
 
+@needs_meshlab
 @pytest.mark.parametrize("experiment,keys", [
     ("correspondence_benchmark", [("methods", "refined", "mean"), ("methods", "paper", "mean")]),
     ("partial_reconstruction", [("cuts", "left_half", "pipeline_fit_missing_mean"),

@@ -5,6 +5,7 @@ the site search instead of libigl's AABB tree); these tests check that the resul
 the CPU's. Without a GPU they are skipped; ``TORCHMORPH_TEST_DEVICE=cpu`` runs them on the CPU
 (which checks the tests themselves).
 """
+import importlib.util
 import os
 
 import pytest
@@ -29,18 +30,10 @@ pytestmark = pytest.mark.skipif(DEVICE is None, reason="no CUDA device (TORCHMOR
 RUNS = (("cpu", "cpu"), ("device", DEVICE))
 
 
-def _has_meshlab() -> bool:
-    try:
-        import pymeshlab  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 #: Tests whose runs clean scans. pymeshlab is a dependency, always there where the project is
 #: installed; a GPU machine that is lent bare may lack it (its wheel is over 100 MB to carry),
 #: and there these are skipped, saying so, while the geometry's device checks still run.
-needs_meshlab = pytest.mark.skipif(not _has_meshlab(), reason="pymeshlab is not installed here (the runs clean scans)")
+needs_meshlab = pytest.mark.skipif(importlib.util.find_spec("pymeshlab") is None, reason="pymeshlab is not installed here (the runs clean scans)")
 
 
 @pytest.fixture(scope="module")

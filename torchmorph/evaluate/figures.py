@@ -14,6 +14,11 @@ import torch
 from ..io import atomic_path
 
 VIEWS = {"frontal": (0.0, -90.0), "profile": (0.0, 0.0)}   # (elevation, azimuth) in plot axes
+#: Magnification of a 3-D panel: matplotlib fits a cube's whole rotated box in it, and a mesh
+#: seen along an axis fills only the middle of that (1.0: the box's fit).
+ZOOM = 1.6
+#: The light's direction, (azimuth, elevation) degrees from the camera's.
+LIGHT_OFFSET = (35.0, 40.0)
 
 
 def _plt():
@@ -44,8 +49,10 @@ def draw_mesh(ax, vertices, faces, values=None, view="frontal", vmin=None, vmax=
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
     el, az = VIEWS[view] if isinstance(view, str) else view
-    light = np.array([np.cos(np.radians(az)) * 0.8, np.sin(np.radians(az)) * 0.8, 0.6])
-    shade = np.clip(np.abs(n @ light), 0.15, 1.0)[:, None]
+    # a key light above and to the side of the camera, so that relief shows in a frontal view
+    la, le = np.radians(az + LIGHT_OFFSET[0]), np.radians(el + LIGHT_OFFSET[1])
+    light = np.array([np.cos(le) * np.cos(la), np.cos(le) * np.sin(la), np.sin(le)])
+    shade = np.clip(0.2 + 0.8 * np.abs(n @ light), 0.0, 1.0)[:, None]
     if values is None:
         col = np.concatenate([shade * [0.92, 0.78, 0.68], np.ones_like(shade)], 1)
     else:
@@ -64,7 +71,8 @@ def draw_mesh(ax, vertices, faces, values=None, view="frontal", vmin=None, vmax=
     ax.set_ylim(c[1] - r, c[1] + r)
     ax.set_zlim(c[2] - r, c[2] + r)
     ax.view_init(elev=el, azim=az)
-    ax.set_box_aspect((1, 1, 1))
+    ax.set_proj_type("ortho")
+    ax.set_box_aspect((1, 1, 1), zoom=ZOOM)
     ax.set_axis_off()
 
 
@@ -73,7 +81,7 @@ def plot_modes(path, model, n_modes: int = 3, sd: float = 3.0) -> Path:
     plt = _plt()
     n_modes = min(n_modes, model.num_components)
     cols = 1 + 2 * n_modes
-    fig = plt.figure(figsize=(2.4 * cols, 5.0), dpi=80)
+    fig = plt.figure(figsize=(2.4 * cols, 5.0), dpi=100)
     shapes = [("mean", model.mean)]
     for k in range(n_modes):
         for s in (-sd, sd):

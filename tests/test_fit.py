@@ -169,6 +169,38 @@ def test_coarse_align_recovers_a_similarity_in_any_pose(data):
         coarse_align(m.mean, torch.ones(50, 3, dtype=torch.float64))
 
 
+def test_coarse_align_finds_partial_scans_in_any_pose(data):
+    """Half and lower-face scans in random poses: the pose comes within 15 mm (mean, over the
+    template) of the truth, where the fit takes over. With the data's centroid put only on the
+    template's (the 24 axis starts alone) a half face slides: 16-31 mm on these scans."""
+    from scipy.spatial.transform import Rotation
+
+    from torchmorph.align import coarse_align
+    from torchmorph.structures import compute_vertex_normals
+
+    f64 = torch.float64
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    mean = sfm.model().mean.double()
+    mean_n = compute_vertex_normals(mean, sfm.faces)
+    errors = {}
+    for seed in (1, 2):
+        x = sfm.sample(1, seed=seed)[0]
+        s = simulate_scan(Mesh(x, sfm.faces), sfm.control_landmarks(x), n_angles=160, n_heights=160, seed=seed)
+        own = s.transform.inverse().apply(s.mesh.vertices.double()[None])[0]      # the face's own frame
+        R = torch.from_numpy(Rotation.random(random_state=seed).as_matrix())
+        X = SimilarityTransform(torch.tensor([1.3], dtype=f64), R[None], torch.tensor([[100.0, -50.0, 30.0]], dtype=f64))
+        truth = s.transform.to(f64).compose(X)                                  # face -> moved scan
+        for cut in ("left_half", "right_half", "lower_face"):
+            part, _, _ = cut_scan(s.mesh, own, cut, seed=seed)
+            v = X.apply(part.vertices.double()[None])[0]
+            used = torch.unique(part.faces)
+            n = compute_vertex_normals(v, part.faces)[used]
+            est = coarse_align(mean, v[used], template_normals=mean_n, data_normals=n)
+            d = (est.apply(mean[None])[0] - truth.apply(mean[None])[0]).norm(dim=-1).mean() / truth.scale[0]
+            errors[seed, cut] = float(d)
+    assert max(errors.values()) < 15.0, errors
+
+
 def test_fit_scan_without_landmarks_in_any_pose(data):
     """A complete scan in a random pose and scale, no landmarks: coarse alignment, then the fit
     recovers the face as with landmarks."""

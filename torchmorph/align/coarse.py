@@ -4,16 +4,23 @@ With no landmarks, the pose of a scan relative to a template (a model's mean, a 
 unknown up to any rotation. The principal axes of both point sets give a frame each; the 24
 proper rotations of the cube (every signed permutation of the axes with determinant +1) cover
 the ambiguity of axis order and sign (a partial scan can order its axes differently from the
-whole template). From each start, a trimmed ICP pairs every data point with its nearest
+whole template). A partial scan's centroid is not the template's either (a half face's lies
+some 3 cm to the side): each rotation starts with the data's centroid on 9 template points, its
+centroid and 8 around it. From each start, a trimmed ICP pairs every data point with its nearest
 template vertex (data -> template, so a partial scan only constrains what it covers), drops the
 worst pairs and the pairs whose normals face away from each other, and refits the similarity
 by weighted Procrustes, template -> data, so the residuals are in data units and shrinking the
-template cannot lower them. The start with the lowest trimmed residual wins. All 24 run as one
-batch (one nearest-neighbour search against 4,000 template vertices, a k-d tree built once on
-CPU, and one batched Procrustes per iteration); after 30 iterations only the best 6 go on.
+template cannot lower them. The start with the lowest trimmed residual wins. All 216 run as
+one batch (one nearest-neighbour search against 4,000 template vertices, a k-d tree built once
+on CPU, and one batched Procrustes per iteration), on 300 of the data points for 10
+iterations; then only the best 12 go on, on all 1,000.
 
-Measured (``experiments/fit_without_landmarks.py``, scans in random poses): complete, frontal
-and blob-occluded scans 3/3 found, half faces and lower faces 2/3; pass landmarks for those.
+Measured (``experiments/fit_without_landmarks.py``: SFM faces scanned, cut, turned at random;
+found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them). Tuned on faces
+0-2, with the 24 centroid starts before: half and lower faces 6/9, now 9/9. On faces 3-8, not
+used for tuning: complete, blob-occluded and frontal scans 18/18 both ways; left halves 0/6
+before, now 6/6; right halves 2/6, now 5/6; lower faces 5/6 both; in about the same time
+(3-5 s per fit). Pass landmarks where a wrong pose would cost much.
 """
 from __future__ import annotations
 
@@ -61,8 +68,9 @@ def _principal_frame(x: Tensor) -> Tensor:
 def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[Tensor] = None,
                  data_normals: Optional[Tensor] = None, num_samples: int = 1000, template_samples: int = 4000,
                  iterations: int = 60,
-                 keep: float = 0.95, candidates: int = 1, prune_after: int = 30,
-                 survivors: int = 6, seed: int = 0) -> SimilarityTransform:
+                 keep: float = 0.95, candidates: int = 1, prune_after: int = 10,
+                 survivors: int = 12, anchor_offset: float = 0.25, early_samples: Optional[int] = 300,
+                 seed: int = 0) -> SimilarityTransform:
     """Similarity ``template -> data`` without landmarks (see the module docstring).
 
     Args:
@@ -76,6 +84,11 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
         candidates: how many of the best final poses to return, best first.
         prune_after, survivors: after ``prune_after`` iterations only the ``survivors`` best
             starts go on (the others have settled far from any fit by then).
+        anchor_offset: the starts put the data's centroid on the template's centroid and, when
+            this is not 0, on the 8 points around it at this fraction of the template's half
+            extents along its two main axes (a partial scan's centroid is not the template's).
+        early_samples: the first ``prune_after`` iterations use only this many of the data
+            points (None: all ``num_samples``).
         seed: sampling seed.
 
     Returns:
@@ -101,18 +114,29 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     check_spread(X, "coarse_align template")
     check_spread(P, "coarse_align data")
     index = PointIndex(X)                              # the template is fixed: one index for all queries
-    T = _axis_starts(X, P)
+    T = _axis_starts(X, P, anchor_offset)
     miss = float((P - P.mean(0)).norm(dim=-1).max())                        # cost of a dropped pair
-    M = P.shape[0]
-    k = max(3, int(round(keep * M)))
+    Pall, Pnall = P, Pn
+    early = early_samples is not None and early_samples < P.shape[0]
+    if early:
+        P, Pn = Pall[:early_samples], None if Pnall is None else Pnall[:early_samples]
     for it in range(iterations + 1):
+        M = P.shape[0]
+        k = max(3, int(round(keep * M)))
         data_b = P.expand(T.batch_size, M, 3)
         idx, w, score = _trimmed_pairs(index, Xn, T, data_b, Pn, k, miss)
         if it == iterations:
             break
         if it == prune_after and T.batch_size > survivors:                   # go on with the best starts only
             top = score.argsort()[:survivors]
-            T, idx, w, data_b = _take(T, top), idx[top], w[top], data_b[top]
+            T = _take(T, top)
+            if early:
+                P, Pn, early = Pall, Pnall, False
+                M, k = P.shape[0], max(3, int(round(keep * P.shape[0])))
+                data_b = P.expand(T.batch_size, M, 3)
+                idx, w, score = _trimmed_pairs(index, Xn, T, data_b, Pn, k, miss)
+            else:
+                idx, w, data_b = idx[top], w[top], data_b[top]
         T = _refit(T, X[idx], data_b, w)
     return _take(T, score.argsort()[:candidates])
 
@@ -132,14 +156,24 @@ def _check_inputs(template: Tensor, data: Tensor, template_normals: Optional[Ten
     check_finite(data, "data")
 
 
-def _axis_starts(X: Tensor, P: Tensor) -> SimilarityTransform:
-    """The 24 starts ``X -> P``: the template's principal axes onto the data's under every cube
-    rotation, at the ratio of their mean distances from the centroid, centroid onto centroid."""
+def _axis_starts(X: Tensor, P: Tensor, anchor_offset: float = 0.0) -> SimilarityTransform:
+    """The starts ``X -> P``: the template's principal axes onto the data's under every cube
+    rotation, at the ratio of their mean distances from the centroid, the data's centroid onto
+    the template's (24 starts); with ``anchor_offset`` also onto the 8 template points offset
+    from its centroid by that fraction of its half extents along its two main axes (216)."""
     G = cube_rotations(X.dtype, X.device)
-    rot = _principal_frame(P) @ G @ _principal_frame(X).T                   # template axes -> data axes
+    Ex = _principal_frame(X)
+    rot = _principal_frame(P) @ G @ Ex.T                                    # template axes -> data axes
     mx, mp = X.mean(0), P.mean(0)
     s0 = (P - mp).norm(dim=-1).mean() / (X - mx).norm(dim=-1).mean()
-    return SimilarityTransform(s0.expand(G.shape[0]).clone(), rot, mp - s0 * (rot @ mx))
+    anchors = [mx]
+    if anchor_offset:
+        ext = ((X - mx) @ Ex).abs().amax(0)
+        anchors = [mx + anchor_offset * (a * ext[0] * Ex[:, 0] + b * ext[1] * Ex[:, 1])
+                   for a in (0, -1, 1) for b in (0, -1, 1)]
+    n = G.shape[0] * len(anchors)
+    t = torch.cat([mp - s0 * (rot @ a) for a in anchors])
+    return SimilarityTransform(s0.expand(n).clone(), rot.repeat(len(anchors), 1, 1), t)
 
 
 def _trimmed_pairs(index, Xn: Optional[Tensor], T: SimilarityTransform, data_b: Tensor, Pn: Optional[Tensor],

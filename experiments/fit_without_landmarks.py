@@ -1,6 +1,6 @@
 """fit_scan without landmarks: scans in random poses, against the same fit with landmarks.
 
-    python experiments/fit_without_landmarks.py [--faces 3] [--resolution 256]
+    python experiments/fit_without_landmarks.py [--faces 3] [--first 0] [--resolution 256]
 
 Model: 100 SFM faces at their true vertices (subdivided once), 60 components. Each held-out face
 is scanned (the benchmark's corruptions), cut (complete, halves, lower face, blobs; or a frontal
@@ -30,6 +30,7 @@ CUTS = ("complete", "left_half", "right_half", "lower_face", "blobs", "frontal")
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--faces", type=int, default=3)
+    ap.add_argument("--first", type=int, default=0, help="the first face (faces 0-2 tuned coarse_align)")
     ap.add_argument("--resolution", type=int, default=256)
     a = ap.parse_args()
     sfm = load_sfm(require_data() / "sfm" / "sfm_shape_3448.npz")
@@ -41,7 +42,7 @@ def main():
     print(f"{'face':>4} {'cut':<11} | {'no landmarks: observed':>22} {'missing':>8} {'s':>5} | "
           f"{'landmarks: observed':>19} {'missing':>8} {'s':>5}")
     ok = {c: 0 for c in CUTS}
-    for i in range(a.faces):
+    for i in range(a.first, a.first + a.faces):
         face = sub(sfm.sample(1, seed=5000 + i)[0])
         for cut in CUTS:
             frontal = cut == "frontal"

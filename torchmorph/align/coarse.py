@@ -1,4 +1,4 @@
-"""Landmark-free coarse alignment: trimmed similarity ICP from the 24 principal-axis starts.
+"""Landmark-free coarse alignment: trimmed similarity ICP from principal-axis starts.
 
 With no landmarks, the pose of a scan relative to a template (a model's mean, a reference) is
 unknown up to any rotation. The principal axes of both point sets give a frame each; the 24

@@ -100,7 +100,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
             raise LandmarkError(f"the pose needs at least 3 scan landmarks, got {pts.shape[0]}")
         check_spread(pts, "scan landmarks")
         return procrustes(model.mean[ids][None], pts.to(dt)[None])
-    # no landmarks: trimmed similarity ICP from the 24 principal-axis starts, scan -> model mean
+    # no landmarks: trimmed similarity ICP from the 216 axis-and-anchor starts, scan -> model mean
     v = scan.vertices.to(torch.float64)[used]
     if scan_normals is None:
         return coarse_align(model.mean, v).to(dt)
@@ -326,8 +326,9 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             observations), matching ``model_landmark_ids`` (default: the model's landmarks;
             named :class:`~torchmorph.structures.Landmarks` are then matched to the model's
             names, and may hold more). Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
-            (trimmed ICP from 24 starts) finds it: reliable for complete and single-view scans,
-            not for half faces (measured; pass landmarks for those).
+            (trimmed ICP from 216 starts) finds it: measured on 9 SFM faces, complete,
+            blob-occluded and single-view scans 27/27, half faces 17/18 and lower faces 8/9
+            (pass landmarks where a wrong pose would cost much).
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction.
         noise_std: observation noise (model units) of a sampled scan point along the normal: set

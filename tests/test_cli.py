@@ -188,6 +188,7 @@ def test_fit_cli_reconstructs_scans_reports_failures_and_resumes(tmp_path, capsy
     assert rc == 1 and "broken.ply" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scans"]["f12"]["pose"] == "landmarks" and summary["scans"]["f13"]["pose"] == "coarse_align"
+    assert summary["scans"]["f12"]["warnings"] == summary["scans"]["f13"]["warnings"] == []
     assert summary["model_landmarks"] == len(t.landmark_ids)
     assert [f["file"].endswith("broken.ply") for f in summary["failed"]] == [True]
     for i in (12, 13):
@@ -335,8 +336,12 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     save_landmarks(tmp_path / "ref" / "ref.json", pop.landmarks(0))
     lm = pop.landmarks(1)
     scans = tmp_path / "scans"
-    for stem in ("shuffled", "ordered", "short"):
+    for stem in ("shuffled", "ordered", "short", "swapped"):
         save_mesh(scans / f"{stem}.ply", pop.mesh(1))
+    pts = lm.points.clone()
+    i, j = lm.names.index("right_eye_outer"), lm.names.index("left_eye_outer")
+    pts[[i, j]] = pts[[j, i]]
+    save_landmarks(scans / "swapped.json", Landmarks(pts, lm.names))         # an annotation error
     shuffled = lm.select(list(reversed(lm.names)))
     save_landmarks(scans / "shuffled.json", Landmarks(torch.cat([shuffled.points, shuffled.points[:1]]),
                                                       shuffled.names + ("extra",)))
@@ -350,6 +355,12 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     assert "short.json: lacks the reference's landmarks" in err and repr(lm.names[0]) in err
     a, b = np.load(out / "ordered.npz"), np.load(out / "shuffled.npz")
     assert np.array_equal(a["valid"], b["valid"]) and np.allclose(a["points"][a["valid"]], b["points"][b["valid"]])
+    # the swapped pair: named on stderr with its file, and in the summary; the others clean
+    assert f"warning: {scans / 'swapped.ply'}: scan landmarks: 2 lie far" in err and err.count("warning:") == 1
+    summary = json.loads((out / "summary.json").read_text())["scans"]
+    assert summary["swapped"]["suspect_landmarks"] == ["right_eye_outer", "left_eye_outer"]
+    assert summary["ordered"]["suspect_landmarks"] == summary["shuffled"]["suspect_landmarks"] == []
+    assert np.load(out / "swapped.npz")["landmark_residuals"].shape == (len(lm.names),)
 
 
 def test_size_outliers_flag_scans_in_other_units():

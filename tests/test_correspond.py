@@ -797,3 +797,74 @@ def test_correspond_through_the_cuda_searches_equals_the_cpu_searches(monkeypatc
         assert torch.equal(got.valid, want[name].valid), name
         v = got.valid
         assert torch.allclose(got.points[v], want[name].points[v], atol=1e-4), name
+
+
+def test_swapped_or_misplaced_landmarks_are_reported(face):
+    """A swapped left / right pair, or one landmark clicked 80 mm off, is named in a
+    LandmarkWarning and in the diagnostics; correctly placed landmarks are not (nor one 20 mm
+    off: faces differ that much)."""
+    import warnings
+
+    from torchmorph.correspond import suspect_landmarks
+    from torchmorph.errors import LandmarkWarning
+    from torchmorph.structures import Landmarks
+
+    ref, rl = face.mesh(0), face.landmarks(0)
+    scan, sl = face.mesh(1), face.landmarks(1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LandmarkWarning)
+        c = correspond(ref, rl, scan, sl)
+    assert c.diagnostics["suspect_landmarks"] == [] and len(c.diagnostics["landmark_residuals"]) == len(rl.names)
+    i, j = rl.names.index("right_eye_outer"), rl.names.index("left_eye_outer")
+    swapped = sl.points.clone()
+    swapped[[i, j]] = swapped[[j, i]]
+    off = sl.points.clone()
+    k = rl.names.index("nose_tip")
+    off[k] += torch.tensor([80.0, 0.0, 0.0], dtype=off.dtype)
+    for pts, rows in ((swapped, [i, j]), (off, [k])):
+        with pytest.warns(LandmarkWarning, match=f"row {rows[0]} \\({rl.names[rows[0]]}\\) 1"):
+            c = correspond(ref, rl, scan, Landmarks(pts, sl.names))
+        assert c.diagnostics["suspect_landmarks"] == rows
+    near = sl.points.clone()
+    near[k] += torch.tensor([20.0, 0.0, 0.0], dtype=near.dtype)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LandmarkWarning)
+        assert correspond(ref, rl, scan, near).diagnostics["suspect_landmarks"] == []
+    with pytest.warns(LandmarkWarning, match="scan 1: scan landmarks: 2 lie far"):   # the batched path names the scan
+        cs = correspond_batch(ref, rl, [scan, scan], [sl.points, swapped], batched=True)
+    assert [x.diagnostics["suspect_landmarks"] for x in cs] == [[], [i, j]]
+    r = torch.ones(7, dtype=torch.float64)
+    r[0] = 100.0
+    assert suspect_landmarks(r, 50.0).numel() == 0                 # too few landmarks for a median to say much
+    r8 = torch.cat([r, torch.ones(1, dtype=torch.float64)])
+    assert suspect_landmarks(r8, 50.0).tolist() == [0]
+    assert suspect_landmarks(r8, 200.0).numel() == 0               # within what faces of that size do
+    far = torch.full((8,), 60.0, dtype=torch.float64)
+    far[0] = 100.0
+    assert suspect_landmarks(far, 50.0).numel() == 0               # all far: another face, not a wrong row
+
+
+def test_landmarks_of_real_faces_are_not_reported(data):
+    """No false alarms: 40 SFM faces with 1 mm picking noise (the 23 control points) against the
+    SFM mean, and the template against james (all 68 iBUG landmarks)."""
+    from torchmorph.align import procrustes
+    from torchmorph.correspond import suspect_landmarks
+    from torchmorph.data import load_sfm
+
+    def suspects(lm, ref):
+        size = float((ref - ref.mean(0)).norm(dim=-1).square().mean().sqrt())
+        return suspect_landmarks((procrustes(lm, ref).apply(lm) - ref).norm(dim=-1), size)
+
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    ref = sfm.control_landmarks(sfm.model().mean).points.double()
+    g = torch.Generator().manual_seed(5)
+    for s in range(40):
+        lm = sfm.control_landmarks(sfm.sample(1, seed=900 + s)[0]).points.double()
+        assert suspects(lm, ref).numel() == 0
+        assert suspects(lm + torch.randn(lm.shape, generator=g, dtype=torch.float64), ref).numel() == 0
+    a = torch.from_numpy(np.load(data / "menpo3d" / "template_landmarks_ibug68.npy")).double()
+    b = torch.from_numpy(np.load(data / "menpo3d" / "james_landmarks_ibug68.npy")).double()
+    assert suspects(b, a).numel() == 0
+    swapped = b.clone()
+    swapped[[36, 45]] = swapped[[45, 36]]                                # the outer eye corners
+    assert suspects(swapped, a).tolist() == [36, 45]

@@ -149,6 +149,26 @@ def test_fit_scan_bad_input(data):
         fit_scan(m, far, x[m.landmark_ids], outlier_threshold=1.0)
 
 
+def test_fit_scan_reports_swapped_landmarks(data):
+    """Landmarks given to a fit are checked as a correspondence checks them: a swapped pair of
+    rows is named (with the model's landmark names), correct ones pass silently."""
+    import warnings
+
+    from torchmorph.errors import LandmarkWarning
+
+    m, x, T, _ = _scan_of_model_face(data, seed=3)
+    scan = Mesh(T.apply(x[None])[0], m.faces)
+    lm = T.apply(x[m.landmark_ids][None])[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LandmarkWarning)
+        fit_scan(m, scan, lm, max_iter=2)
+    swapped = lm.clone()
+    swapped[[0, 3]] = swapped[[3, 0]]
+    names = m.landmark_names
+    with pytest.warns(LandmarkWarning, match=f"the model's .*row 0 \\({names[0]}\\) .*row 3 \\({names[3]}\\) "):
+        fit_scan(m, scan, swapped, max_iter=2)
+
+
 def test_coarse_align_recovers_a_similarity_in_any_pose(data):
     """No landmarks: a face turned by any rotation, scaled and moved is found again."""
     from torchmorph.align import coarse_align, cube_rotations

@@ -4,6 +4,8 @@ from __future__ import annotations
 import json
 import sys
 import traceback
+import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Optional
@@ -106,6 +108,25 @@ def require_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Pat
         raise MissingFileError(d / f"{mesh_path.stem}.* (or {mesh_path.stem}_landmarks.*)",
                                f"landmark file of {mesh_path}")
     return found
+
+
+@contextmanager
+def reported_warnings(source, category):
+    """Warnings of ``category`` raised inside the block, written as one ``warning: SOURCE:
+    message`` line each to stderr (beside a progress bar); the others pass through. Yields the
+    list that holds the messages once the block ends."""
+    from tqdm import tqdm
+
+    messages: list = []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", category)
+        yield messages
+    for w in caught:
+        if issubclass(w.category, category):
+            messages.append(str(w.message))
+            tqdm.write(f"warning: {source}: {w.message}", file=sys.stderr)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
 
 
 def fingerprint(*parts) -> str:

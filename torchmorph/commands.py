@@ -6,7 +6,7 @@ import json
 import sys
 
 from .cli import command
-from .errors import LandmarkError, MissingFileError, TorchmorphError
+from .errors import LandmarkError, LandmarkWarning, MissingFileError, TorchmorphError
 
 
 def _info(args) -> int:
@@ -129,7 +129,7 @@ def _correspond(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, mesh_files, require_landmark_file, run_recorded
+    from ._batch import find_landmark_file, mesh_files, reported_warnings, require_landmark_file, run_recorded
     from .correspond import RefineConfig, correspond, prepare_reference
     from .io import load_landmarks, load_mesh
 
@@ -156,15 +156,17 @@ def _correspond(args) -> int:
         lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
                                          f"matched by name; unnamed ones by order): ")
         t = time.perf_counter()
-        c = correspond(ref_dev, ref_lm_dev, scan.to(device), lm.to(device), threshold=args.threshold,
-                       relative_threshold=args.relative_threshold, kernel=args.kernel,
-                       regularization=args.regularization, target=args.target, localize=args.localize, refine=cfg,
-                       prepared=prepared).to("cpu")
+        with reported_warnings(p, LandmarkWarning):
+            c = correspond(ref_dev, ref_lm_dev, scan.to(device), lm.to(device), threshold=args.threshold,
+                           relative_threshold=args.relative_threshold, kernel=args.kernel,
+                           regularization=args.regularization, target=args.target, localize=args.localize,
+                           refine=cfg, prepared=prepared).to("cpu")
         dt = time.perf_counter() - t
         _save_correspondence_outputs(out, p.stem, c, ref)
+        suspects = [ref_lm.names[r] if ref_lm.names else r for r in c.diagnostics["suspect_landmarks"]]
         return {"file": str(p), "coverage": c.coverage, "seconds": dt,
                 "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
-                "landmark_rms_tps": c.diagnostics["landmark_rms_tps"],
+                "landmark_rms_tps": c.diagnostics["landmark_rms_tps"], "suspect_landmarks": suspects,
                 "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
 
     def finish(summary: dict) -> None:
@@ -237,7 +239,7 @@ def _fit(args) -> int:
     import time
     from pathlib import Path
 
-    from ._batch import find_landmark_file, run_recorded
+    from ._batch import find_landmark_file, reported_warnings, run_recorded
     from .fit import fit_scan
     from .io import load_any_model, load_mesh
 
@@ -262,8 +264,10 @@ def _fit(args) -> int:
         scan = load_mesh(p)
         lm, lm_file = (None, None) if not has_lm or args.no_landmarks else _fit_landmarks(p, scan, model, lm_dir)
         t = time.perf_counter()
-        r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device), noise_std=args.noise_std,
-                     max_iter=args.max_iter, outlier_threshold=args.outlier_threshold).to("cpu")
+        with reported_warnings(p, LandmarkWarning) as notes:
+            r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device),
+                         noise_std=args.noise_std, max_iter=args.max_iter,
+                         outlier_threshold=args.outlier_threshold).to("cpu")
         dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
         _save_fit_outputs(out, p.stem, r, model, sd)
@@ -272,7 +276,8 @@ def _fit(args) -> int:
                 "pose": "landmarks" if lm is not None else "coarse_align",
                 "converged": r.converged, "iterations": len(r.history),
                 "rms_residual": last.get("rms"), "matches": last.get("matches"),
-                "scale": float(r.transform.scale[0]), "seconds": dt, "mean_stddev": float(sd.mean())}
+                "scale": float(r.transform.scale[0]), "seconds": dt, "mean_stddev": float(sd.mean()),
+                "warnings": notes}
 
     return run_recorded([Path(p) for p in args.inputs], work, out=out, options=options, header=header,
                         inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.model],

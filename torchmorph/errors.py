@@ -95,3 +95,8 @@ class ConvergenceWarning(UserWarning):
 
 class DegenerateWarning(UserWarning):
     """Valid but degenerate input (coincident or collinear points, ...)."""
+
+
+class LandmarkWarning(UserWarning):
+    """Landmarks that look misplaced, swapped or out of order: valid input, but far likelier an
+    annotation error than a face (see :func:`torchmorph.correspond.suspect_landmarks`)."""

@@ -17,13 +17,13 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from ._batch import fingerprint
+from ._batch import fingerprint, reported_warnings
 from ._checks import available_device
 from .clean import clean_mesh
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
-from .errors import LandmarkError, TorchmorphError
+from .errors import LandmarkError, LandmarkWarning, TorchmorphError
 from .io import atomic_write_text, load_mesh, save_correspondence, save_landmarks, save_mesh, save_model
 from .io.meshes import mesh_file_counts
 from .model import align_shapes, fit_pca
@@ -313,9 +313,10 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             masks.append(torch.from_numpy(d["valid"]))
             scales.append(float(d["scale"].reshape(-1)[0]))
             continue
-        c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
-                       relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg,
-                       prepared=prepared).to("cpu")
+        with reported_warnings(name, LandmarkWarning):
+            c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
+                           relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg,
+                           prepared=prepared).to("cpu")
         save_correspondence(path, c)
         stamps.record("correspond", name, stamp)
         pts.append(c.points)

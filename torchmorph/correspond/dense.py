@@ -28,8 +28,9 @@ import torch
 from torch import Tensor
 
 from .._checks import check_finite, check_spread
-from ..align import SimilarityTransform, ThinPlateSpline, fit_tps, procrustes
-from ..errors import DegenerateError, DegenerateWarning, LandmarkError, MeshError, NonFiniteError, ShapeError
+from ..align import SimilarityTransform, ThinPlateSpline, check_landmarks, fit_tps, procrustes
+from ..errors import (DegenerateError, DegenerateWarning, LandmarkError, LandmarkWarning, MeshError, NonFiniteError,
+                      ShapeError)
 from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, boundary_vertex_flags, nearest_neighbors
 from ..structures import Landmarks, Mesh, compute_vertex_normals, orientation_sign
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
@@ -189,10 +190,11 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     diag: dict = {"threshold": thr, "timings": {}}
 
     # (2) global and (3) local alignment of the landmarks
-    T, lm_g, tps, rms = _align_landmarks(scan_lm.to(dt)[None], ref_lm.to(dt)[None], kernel, regularization)
+    T, lm_g, tps, rms, res = _align_landmarks(scan_lm.to(dt)[None], ref_lm.to(dt)[None], kernel, regularization)
     lm_g = lm_g[0]
     S = T.apply(scan.vertices.to(dt)[None])[0]
     diag["landmark_rms_procrustes"], diag["landmark_rms_tps"] = float(rms[0][0]), float(rms[1][0])
+    diag.update(check_landmarks(res[0], ref_lm.to(dt), _names(reference_landmarks)))
     diag["timings"]["align"] = time.perf_counter() - t0
 
     if refine is not None:
@@ -219,13 +221,19 @@ def _check_options(target: str, localize: str) -> None:
 
 def _align_landmarks(scan_lm: Tensor, ref_lm: Tensor, kernel: str, regularization: float):
     """Steps (2) and (3) for ``(B, L, 3)`` landmark sets: the similarity Procrustes (scan ->
-    reference), the aligned landmarks, the landmark TPS (aligned scan -> reference), and the
-    RMS landmark residuals ``(B,)`` after each."""
+    reference), the aligned landmarks, the landmark TPS (aligned scan -> reference), the RMS
+    landmark residuals ``(B,)`` after each, and each landmark's residual ``(B, L)`` after the
+    Procrustes."""
     T = procrustes(scan_lm, ref_lm)
     lm_g = T.apply(scan_lm)
     tps = fit_tps(lm_g, ref_lm, kernel=kernel, regularization=regularization)
-    rms = [(x - ref_lm).norm(dim=-1).square().mean(1).sqrt() for x in (lm_g, tps(lm_g))]
-    return T, lm_g, tps, rms
+    res = (lm_g - ref_lm).norm(dim=-1)
+    rms = [res.square().mean(1).sqrt(), (tps(lm_g) - ref_lm).norm(dim=-1).square().mean(1).sqrt()]
+    return T, lm_g, tps, rms, res
+
+
+def _names(landmarks) -> Optional[tuple]:
+    return landmarks.names if isinstance(landmarks, Landmarks) and landmarks.names else None
 
 
 def _checked_landmarks(reference: Mesh, reference_landmarks, scan: Mesh, scan_landmarks) -> tuple[Tensor, Tensor]:
@@ -492,7 +500,7 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
     ref_lm = pairs[0][0].to(dt)[None].expand(B, -1, -1)
     scan_lm = torch.stack([lm.to(dt) for _, lm in pairs])
     # (2), (3): every scan's Procrustes and landmark TPS in one batched solve each
-    T, _, tps, lm_rms = _align_landmarks(scan_lm, ref_lm, kernel, regularization)
+    T, _, tps, lm_rms, res = _align_landmarks(scan_lm, ref_lm, kernel, regularization)
     t_align = time.perf_counter() - t0
     # (4) all scans warped at once (padded), one nearest-neighbour search over all of them
     t1 = time.perf_counter()
@@ -510,6 +518,11 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
                               nearest=(nn.indices[b], nn.distances[b]))
         diag = {"threshold": thr, "batch_size": B, "landmark_rms_procrustes": float(lm_rms[0][b]),
                 "landmark_rms_tps": float(lm_rms[1][b]), "timings": {"align": t_align, "match": t_match}}
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", LandmarkWarning)
+            diag.update(check_landmarks(res[b], ref_lm[b], _names(reference_landmarks)))
+        for w in caught:                                  # say which scan of the batch
+            warnings.warn(f"scan {b}: {w.message}", LandmarkWarning, stacklevel=3)
         out.append(_accept_and_localize(reference, scan, match, T[b], tps[b], reject_boundary, max_normal_angle,
                                         localize, diag, t0, shared))
     return out

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_finite, check_spread
-from ..align import SimilarityTransform, coarse_align, procrustes
+from ..align import SimilarityTransform, check_landmarks, coarse_align, procrustes
 from ..errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
 from ..model import PCAModel
 from ..ops import SurfaceIndex, boundary_edges
@@ -99,7 +99,13 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
         if pts.shape[0] < 3:
             raise LandmarkError(f"the pose needs at least 3 scan landmarks, got {pts.shape[0]}")
         check_spread(pts, "scan landmarks")
-        return procrustes(model.mean[ids][None], pts.to(dt)[None])
+        T = procrustes(model.mean[ids][None], pts.to(dt)[None])
+        ref = model.mean[ids]
+        names = model.landmark_names if ids.shape[0] == model.landmark_ids.shape[0] and \
+            torch.equal(ids, model.landmark_ids.to(ids.device)) else None
+        check_landmarks((T.inverse().apply(pts.to(dt)[None])[0] - ref).norm(dim=-1), ref, names,
+                        against="the model's")
+        return T
     # no landmarks: trimmed similarity ICP from the 216 axis-and-anchor starts, scan -> model mean
     v = scan.vertices.to(torch.float64)[used]
     if scan_normals is None:

@@ -17,11 +17,14 @@ def _save_npz(path, arrays: dict) -> None:
 
 
 def save_correspondence(path, corr) -> None:
-    """Write ``points, valid, distances, face_index, barycentric`` and the global transform
-    (``scale, rotation, translation``) of ``corr`` to ``path`` (``.npz``)."""
+    """Write ``points, valid, distances, face_index, barycentric``, the global transform
+    (``scale, rotation, translation``) and each landmark's residual after it
+    (``landmark_residuals``, reference units; empty where not recorded) of ``corr`` to ``path``
+    (``.npz``)."""
+    res = np.asarray(corr.diagnostics.get("landmark_residuals", []), dtype=np.float64)
     _save_npz(path, dict(points=corr.points, valid=corr.valid, distances=corr.distances, face_index=corr.face_index,
                          barycentric=corr.barycentric, scale=corr.transform.scale, rotation=corr.transform.rotation,
-                         translation=corr.transform.translation))
+                         translation=corr.transform.translation, landmark_residuals=res))
 
 
 def save_fit(path, result) -> None:

@@ -1,0 +1,56 @@
+"""Landmark sanity check: rows that lie far from the reference's once the shapes are aligned,
+far more than faces differ (a swapped left / right pair, a file in another order, a landmark
+clicked on the wrong feature)."""
+from __future__ import annotations
+
+import warnings
+from typing import Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from ..errors import LandmarkWarning
+
+#: A landmark is reported as suspect where its residual after the similarity alignment exceeds
+#: this fraction of the landmark configuration's size (the reference landmarks' RMS distance
+#: from their centroid, about 55 mm for the 23 control points of a face) ...
+LANDMARK_OUTLIER_FRACTION = 0.75
+#: ... and this many times the median landmark's residual (one of a few wrong rows, not a
+#: different face). Faces alone stay below both: among 200 SFM faces (the 23 control points,
+#: with and without 1 mm picking noise) the largest residual is 0.54 of the size and the largest
+#: ratio 8.5; among 117 procedural faces 0.48 and 10.3; template -> james 0.34 and 4.4. A
+#: swapped left / right pair of eye corners lies at 1.55 and 12x; a landmark clicked 40 mm off
+#: (0.73) is within what faces do and goes unreported.
+LANDMARK_OUTLIER_FACTOR = 4.0
+#: ... checked only with at least this many landmarks (a median of fewer says little).
+LANDMARK_OUTLIER_MIN_COUNT = 8
+
+
+def suspect_landmarks(residuals: Tensor, size: float, fraction: float = LANDMARK_OUTLIER_FRACTION,
+                      factor: float = LANDMARK_OUTLIER_FACTOR) -> Tensor:
+    """Rows ``(k,)`` of the landmarks that look misplaced, swapped or out of order: residual
+    ``(L,)`` (after the similarity alignment, reference units) above ``fraction * size`` and
+    ``factor`` times the median residual, far more than faces differ (see
+    :data:`LANDMARK_OUTLIER_FACTOR`). ``size``: the reference landmarks' RMS distance from their
+    centroid. None are suspect with fewer than :data:`LANDMARK_OUTLIER_MIN_COUNT` landmarks."""
+    if residuals.shape[0] < LANDMARK_OUTLIER_MIN_COUNT:
+        return torch.zeros(0, dtype=torch.int64, device=residuals.device)
+    bad = (residuals > fraction * size) & (residuals > factor * residuals.median())
+    return torch.nonzero(bad).reshape(-1)
+
+
+def check_landmarks(residuals: Tensor, reference: Tensor, names: Optional[Sequence[str]] = None,
+                    what: str = "scan landmarks", against: str = "the reference's") -> dict:
+    """Each landmark's residual ``residuals (L,)`` (after the similarity alignment onto the
+    ``reference (L, 3)`` landmarks, reference units) and the suspect rows
+    (:func:`suspect_landmarks`), as ``{"landmark_residuals": [...], "suspect_landmarks": [rows]}``;
+    warns (:class:`~torchmorph.errors.LandmarkWarning`) naming the rows (and ``names``) when
+    there are any (``what`` and ``against`` name the two sets in its message)."""
+    size = float((reference - reference.mean(0)).norm(dim=-1).square().mean().sqrt())
+    rows = suspect_landmarks(residuals, size).tolist()
+    if rows:
+        which = ", ".join(f"row {r}{f' ({names[r]})' if names else ''} {float(residuals[r]) / size:.2f}" for r in rows)
+        warnings.warn(f"{what}: {len(rows)} lie far from {against} after the similarity alignment "
+                      f"({which} of the landmarks' size, more than faces differ): misplaced, swapped or in "
+                      f"another order?", LandmarkWarning, stacklevel=3)
+    return {"landmark_residuals": residuals.tolist(), "suspect_landmarks": rows}

@@ -308,6 +308,30 @@ def test_build_matches_landmarks_by_name_whatever_their_order_in_the_files(tmp_p
                for i, n in enumerate(b.landmark_names))
 
 
+@pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 4 scans: imputation may not settle
+def test_build_lists_suspect_landmarks_also_when_resumed(tmp_path, capsys):
+    """A scan whose landmark file swaps a left / right pair: ``build`` names it on stderr and in
+    ``metrics.json``, and again when it reuses that correspondence."""
+    from torchmorph import Landmarks
+
+    pop = procedural_faces(4, seed=2, resolution=40)
+    d = tmp_path / "scans"
+    for i, s in enumerate(write_scan_folder(d, pop, range(4))):
+        if i == 2:
+            lm = s.landmarks
+            a, b = lm.names.index("right_eye_outer"), lm.names.index("left_eye_outer")
+            pts = lm.points.clone()
+            pts[[a, b]] = pts[[b, a]]
+            save_landmarks(d / "f2.json", Landmarks(pts, lm.names))
+    for _ in range(2):                                                # the second run reuses every stage
+        assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--reference", "f0",
+                     "--no-progress"]) == 0
+        assert "warning: f2: scan landmarks: 2 lie far" in capsys.readouterr().err
+        metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
+        assert metrics["reference"] == "f0"            # the first scan by name (index 0 was once taken for None)
+        assert metrics["suspect_landmarks"] == {"f2": ["right_eye_outer", "left_eye_outer"]}
+
+
 def test_match_landmarks_rules():
     import torch
 

@@ -408,7 +408,8 @@ def _build(args) -> int:
         if ref not in stems:
             raise MissingFileError(ref, f"reference scan among {len(stems)} scans")
         ref = stems.index(ref)
-    opts = BuildOptions(clean=not args.no_clean, reference=ref or "fewest_vertices", refine=not args.no_refine,
+    opts = BuildOptions(clean=not args.no_clean, reference="fewest_vertices" if ref is None else ref,
+                        refine=not args.no_refine,
                         n_components=args.components, overwrite=args.overwrite, device=str(device))
     build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)

@@ -20,6 +20,7 @@ import torch
 from ._batch import fingerprint, reported_warnings
 from ._checks import available_device
 from .clean import clean_mesh
+from .align import check_landmarks
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
@@ -165,8 +166,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     ref, ref_lm = cleaned[ref_i].mesh(), lms[ref_i]
     log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, rule {opt.reference!r})")
     with _timed(timings, "correspond"):                         # 3. correspond every scan (resumable)
-        pts, masks, scales = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt, stamps, clean_stamp,
-                                               progress)
+        pts, masks, scales, suspects = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt, stamps,
+                                                         clean_stamp, progress)
     # the model keeps each scan's size: a scan in other units (m among mm) would pass for a giant
     odd = size_outliers(names, scales)
     for name, ratio in odd.items():
@@ -179,7 +180,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     save_model(out / "model.pt", model, {"reference": names[ref_i], "scans": list(names),
                                         "reference_vertex_ids": torch.nonzero(keep).reshape(-1).tolist()})
     with _timed(timings, "evaluate"):     # 5. on the aligned shapes, missing vertices filled by the model
-        metrics = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "reference": names[ref_i],
+        metrics = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "suspect_landmarks": suspects,
+                   "reference": names[ref_i],
                    "reference_vertices": ref.num_vertices, **_model_metrics(model, aligned, mask, keep, opt)}
         err_map = None
         if ground_truth is not None:
@@ -296,12 +298,15 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
                       clean_stamp: dict, progress: bool):
     """Correspond reference ``ref_i`` (mesh ``ref``) onto every cleaned scan into
     ``out/correspondence`` (reused where its stamp matches; a scan is read only when it is
-    corresponded). Returns ``(points, valid masks, similarity scales)``."""
+    corresponded). Returns ``(points, valid masks, similarity scales, suspect landmarks)``, the
+    last ``{scan: [landmark names (rows where unnamed)]}`` for scans with any (see
+    :func:`~torchmorph.align.check_landmarks`; a reused correspondence is checked again from the
+    residuals its file holds)."""
     dev = available_device(opt.device)
     ref_lm, ref = lms[ref_i].to(dev), ref.to(dev)                      # the reference moved once
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
-    pts, masks, scales = [], [], []
+    pts, masks, scales, suspects = [], [], [], {}
     corr_options = dict(reference=names[ref_i], rule=opt.reference, relative_threshold=opt.relative_threshold,
                         target=opt.target, refine=asdict(cfg) if cfg else None)
     for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
@@ -312,17 +317,31 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             pts.append(torch.from_numpy(d["points"]))
             masks.append(torch.from_numpy(d["valid"]))
             scales.append(float(d["scale"].reshape(-1)[0]))
-            continue
-        with reported_warnings(name, LandmarkWarning):
-            c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
-                           relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg,
-                           prepared=prepared).to("cpu")
-        save_correspondence(path, c)
-        stamps.record("correspond", name, stamp)
-        pts.append(c.points)
-        masks.append(c.valid)
-        scales.append(float(c.transform.scale[0]))
-    return pts, masks, scales
+            rows = _recheck_landmarks(name, d, lms[ref_i])
+        else:
+            with reported_warnings(name, LandmarkWarning):
+                c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
+                               relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg,
+                               prepared=prepared).to("cpu")
+            save_correspondence(path, c)
+            stamps.record("correspond", name, stamp)
+            pts.append(c.points)
+            masks.append(c.valid)
+            scales.append(float(c.transform.scale[0]))
+            rows = c.diagnostics["suspect_landmarks"]
+        if rows:
+            suspects[name] = [ref_lm.names[r] if ref_lm.names else r for r in rows]
+    return pts, masks, scales, suspects
+
+
+def _recheck_landmarks(name: str, saved, ref_lm: Landmarks) -> list:
+    """:func:`~torchmorph.align.check_landmarks` of a reused correspondence file ``saved`` (its
+    ``landmark_residuals``; none in a file written before they were): the suspect rows."""
+    if "landmark_residuals" not in saved or saved["landmark_residuals"].size != ref_lm.points.shape[0]:
+        return []
+    res = torch.from_numpy(saved["landmark_residuals"])
+    with reported_warnings(name, LandmarkWarning):
+        return check_landmarks(res, ref_lm.points.to(res.dtype).cpu(), ref_lm.names or None)["suspect_landmarks"]
 
 
 def model_from_correspondences(reference: Mesh, shapes: torch.Tensor, mask: torch.Tensor, n_components=0.98,

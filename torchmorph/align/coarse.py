@@ -20,7 +20,9 @@ found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them). Tun
 0-2, with the 24 centroid starts before: half and lower faces 6/9, now 9/9. On faces 3-8, not
 used for tuning: complete, blob-occluded and frontal scans 18/18 both ways; left halves 0/6
 before, now 6/6; right halves 2/6, now 5/6; lower faces 5/6 both; in about the same time
-(3-5 s per fit). Pass landmarks where a wrong pose would cost much.
+(3-5 s per fit). Pass landmarks where a wrong pose would cost much. The data must lie within
+the template's extent (a face scan against a face template): a whole head against a face
+model slides and grows (james.obj: scale 1.90 against 1.16).
 """
 from __future__ import annotations
 

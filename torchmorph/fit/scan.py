@@ -334,7 +334,10 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             names, and may hold more). Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
             (trimmed ICP from 216 starts) finds it: measured on 9 SFM faces, complete,
             blob-occluded and single-view scans 27/27, half faces 17/18 and lower faces 8/9
-            (pass landmarks where a wrong pose would cost much).
+            (pass landmarks where a wrong pose would cost much). It pairs scan points with the
+            model, so the scan must show no more than the model does: crop a whole head first
+            (on james.obj, a head with neck and hair, it finds the SFM face at scale 1.90
+            where the landmarks give 1.16).
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction.
         noise_std: observation noise (model units) of a sampled scan point along the normal: set

@@ -131,14 +131,12 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
             break
         if it == prune_after and T.batch_size > survivors:                   # go on with the best starts only
             top = score.argsort()[:survivors]
-            T = _take(T, top)
-            if early:
-                P, Pn, early = Pall, Pnall, False
-                M, k = P.shape[0], max(3, int(round(keep * P.shape[0])))
-                data_b = P.expand(T.batch_size, M, 3)
-                idx, w, score = _trimmed_pairs(index, Xn, T, data_b, Pn, k, miss)
-            else:
-                idx, w, data_b = idx[top], w[top], data_b[top]
+            T, idx, w, data_b = _take(T, top), idx[top], w[top], data_b[top]
+        if it == prune_after and early:                                      # then on all the data points
+            P, Pn, early = Pall, Pnall, False
+            M, k = P.shape[0], max(3, int(round(keep * P.shape[0])))
+            data_b = P.expand(T.batch_size, M, 3)
+            idx, w, score = _trimmed_pairs(index, Xn, T, data_b, Pn, k, miss)
         T = _refit(T, X[idx], data_b, w)
     return _take(T, score.argsort()[:candidates])
 

@@ -383,6 +383,7 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     assert f"warning: {scans / 'swapped.ply'}: scan landmarks: 2 lie far" in err and err.count("warning:") == 1
     summary = json.loads((out / "summary.json").read_text())["scans"]
     assert summary["swapped"]["suspect_landmarks"] == ["right_eye_outer", "left_eye_outer"]
+    assert summary["swapped"]["swapped_landmarks"] == [["right_eye_outer", "left_eye_outer"]]
     assert summary["ordered"]["suspect_landmarks"] == summary["shuffled"]["suspect_landmarks"] == []
     assert np.load(out / "swapped.npz")["landmark_residuals"].shape == (len(lm.names),)
 

@@ -821,10 +821,12 @@ def test_swapped_or_misplaced_landmarks_are_reported(face):
     off = sl.points.clone()
     k = rl.names.index("nose_tip")
     off[k] += torch.tensor([80.0, 0.0, 0.0], dtype=off.dtype)
-    for pts, rows in ((swapped, [i, j]), (off, [k])):
+    for pts, rows, pairs in ((swapped, [i, j], [[i, j]]), (off, [k], [])):
         with pytest.warns(LandmarkWarning, match=f"row {rows[0]} \\({rl.names[rows[0]]}\\) 1"):
             c = correspond(ref, rl, scan, Landmarks(pts, sl.names))
-        assert c.diagnostics["suspect_landmarks"] == rows
+        assert c.diagnostics["suspect_landmarks"] == rows and c.diagnostics["swapped_landmarks"] == pairs
+    with pytest.warns(LandmarkWarning, match=f"rows {i} \\({rl.names[i]}\\) and {j} \\({rl.names[j]}\\) fit once"):
+        correspond(ref, rl, scan, swapped)
     near = sl.points.clone()
     near[k] += torch.tensor([20.0, 0.0, 0.0], dtype=near.dtype)
     with warnings.catch_warnings():
@@ -847,7 +849,7 @@ def test_swapped_or_misplaced_landmarks_are_reported(face):
 def test_landmarks_of_real_faces_are_not_reported(data):
     """No false alarms: 40 SFM faces with 1 mm picking noise (the 23 control points) against the
     SFM mean, and the template against james (all 68 iBUG landmarks)."""
-    from torchmorph.align import procrustes
+    from torchmorph.align import procrustes, swapped_pairs
     from torchmorph.correspond import suspect_landmarks
     from torchmorph.data import load_sfm
 
@@ -868,3 +870,8 @@ def test_landmarks_of_real_faces_are_not_reported(data):
     swapped = b.clone()
     swapped[[36, 45]] = swapped[[45, 36]]                                # the outer eye corners
     assert suspects(swapped, a).tolist() == [36, 45]
+    assert swapped_pairs(swapped, a, [36, 45]) == [[36, 45]]
+    off = b.clone()
+    r = float((b - b.mean(0)).norm(dim=-1).square().mean().sqrt())
+    off[[36, 45]] += torch.tensor([[0.0, r, 0.0], [0.0, -r, 0.0]], dtype=off.dtype)   # both far off, not swapped
+    assert suspects(off, a).tolist() == [36, 45] and swapped_pairs(off, a, [36, 45]) == []

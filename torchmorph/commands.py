@@ -163,10 +163,13 @@ def _correspond(args) -> int:
                            refine=cfg, prepared=prepared).to("cpu")
         dt = time.perf_counter() - t
         _save_correspondence_outputs(out, p.stem, c, ref)
-        suspects = [ref_lm.names[r] if ref_lm.names else r for r in c.diagnostics["suspect_landmarks"]]
+        name = (lambda r: ref_lm.names[r]) if ref_lm.names else (lambda r: r)
+        suspects = [name(r) for r in c.diagnostics["suspect_landmarks"]]
+        swapped = [[name(i), name(j)] for i, j in c.diagnostics["swapped_landmarks"]]
         return {"file": str(p), "coverage": c.coverage, "seconds": dt,
                 "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
                 "landmark_rms_tps": c.diagnostics["landmark_rms_tps"], "suspect_landmarks": suspects,
+                "swapped_landmarks": swapped,
                 "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
 
     def finish(summary: dict) -> None:

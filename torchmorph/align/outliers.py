@@ -40,17 +40,55 @@ def suspect_landmarks(residuals: Tensor, size: float, fraction: float = LANDMARK
 
 
 def check_landmarks(residuals: Tensor, reference: Tensor, names: Optional[Sequence[str]] = None,
-                    what: str = "scan landmarks", against: str = "the reference's") -> dict:
+                    what: str = "scan landmarks", against: str = "the reference's",
+                    landmarks: Optional[Tensor] = None) -> dict:
     """Each landmark's residual ``residuals (L,)`` (after the similarity alignment onto the
     ``reference (L, 3)`` landmarks, reference units) and the suspect rows
-    (:func:`suspect_landmarks`), as ``{"landmark_residuals": [...], "suspect_landmarks": [rows]}``;
-    warns (:class:`~torchmorph.errors.LandmarkWarning`) naming the rows (and ``names``) when
-    there are any (``what`` and ``against`` name the two sets in its message)."""
+    (:func:`suspect_landmarks`), as ``{"landmark_residuals": [...], "suspect_landmarks": [rows],
+    "swapped_landmarks": [[i, j], ...]}``; warns (:class:`~torchmorph.errors.LandmarkWarning`)
+    naming the rows (and ``names``) when there are any (``what`` and ``against`` name the two
+    sets in its message). Given the ``landmarks (L, 3)`` themselves, pairs of suspect rows that
+    fit once exchanged are named as swapped (:func:`swapped_pairs`)."""
     size = float((reference - reference.mean(0)).norm(dim=-1).square().mean().sqrt())
     rows = suspect_landmarks(residuals, size).tolist()
+    pairs = swapped_pairs(landmarks, reference, rows) if landmarks is not None else []
     if rows:
-        which = ", ".join(f"row {r}{f' ({names[r]})' if names else ''} {float(residuals[r]) / size:.2f}" for r in rows)
+        label = [f"{r}{f' ({names[r]})' if names else ''}" for r in range(residuals.shape[0])]
+        which = ", ".join(f"row {label[r]} {float(residuals[r]) / size:.2f}" for r in rows)
+        swaps = "".join(f"; rows {label[i]} and {label[j]} fit once exchanged" for i, j in pairs)
         warnings.warn(f"{what}: {len(rows)} lie far from {against} after the similarity alignment "
-                      f"({which} of the landmarks' size, more than faces differ): misplaced, swapped or in "
-                      f"another order?", LandmarkWarning, stacklevel=3)
-    return {"landmark_residuals": residuals.tolist(), "suspect_landmarks": rows}
+                      f"({which} of the landmarks' size, more than faces differ{swaps}): misplaced, swapped or "
+                      f"in another order?", LandmarkWarning, stacklevel=3)
+    return {"landmark_residuals": residuals.tolist(), "suspect_landmarks": rows, "swapped_landmarks": pairs}
+
+
+#: At most this many suspect rows are tried pairwise by :func:`swapped_pairs`.
+SWAP_MAX_SUSPECTS = 6
+
+
+def swapped_pairs(landmarks: Tensor, reference: Tensor, rows: Sequence[int]) -> list:
+    """Pairs ``[i, j]`` of the suspect ``rows`` of ``landmarks (L, 3)`` that, exchanged, are
+    suspect no more and leave no new suspect (aligned onto ``reference (L, 3)`` again), each row
+    in at most one pair, the best first."""
+    from .procrustes import procrustes
+
+    if not 2 <= len(rows) <= SWAP_MAX_SUSPECTS:
+        return []
+    x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
+    size = float((ref - ref.mean(0)).norm(dim=-1).square().mean().sqrt())
+    found = []
+    for a in range(len(rows)):
+        for b in range(a + 1, len(rows)):
+            i, j = rows[a], rows[b]
+            y = x.clone()
+            y[[i, j]] = y[[j, i]]
+            res = (procrustes(y, ref).apply(y) - ref).norm(dim=-1)
+            still = set(suspect_landmarks(res, size).tolist())
+            if not still & {i, j} and still <= set(rows):
+                found.append((float(res[i] + res[j]), i, j))
+    pairs, used = [], set()
+    for _, i, j in sorted(found):
+        if i not in used and j not in used:
+            pairs.append([i, j])
+            used |= {i, j}
+    return pairs

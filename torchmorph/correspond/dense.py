@@ -194,7 +194,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     lm_g = lm_g[0]
     S = T.apply(scan.vertices.to(dt)[None])[0]
     diag["landmark_rms_procrustes"], diag["landmark_rms_tps"] = float(rms[0][0]), float(rms[1][0])
-    diag.update(check_landmarks(res[0], ref_lm.to(dt), _names(reference_landmarks)))
+    diag.update(check_landmarks(res[0], ref_lm.to(dt), _names(reference_landmarks), landmarks=scan_lm))
     diag["timings"]["align"] = time.perf_counter() - t0
 
     if refine is not None:
@@ -520,7 +520,7 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
                 "landmark_rms_tps": float(lm_rms[1][b]), "timings": {"align": t_align, "match": t_match}}
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", LandmarkWarning)
-            diag.update(check_landmarks(res[b], ref_lm[b], _names(reference_landmarks)))
+            diag.update(check_landmarks(res[b], ref_lm[b], _names(reference_landmarks), landmarks=scan_lm[b]))
         for w in caught:                                  # say which scan of the batch
             warnings.warn(f"scan {b}: {w.message}", LandmarkWarning, stacklevel=3)
         out.append(_accept_and_localize(reference, scan, match, T[b], tps[b], reject_boundary, max_normal_angle,

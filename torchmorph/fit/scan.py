@@ -104,7 +104,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
         names = model.landmark_names if ids.shape[0] == model.landmark_ids.shape[0] and \
             torch.equal(ids, model.landmark_ids.to(ids.device)) else None
         check_landmarks((T.inverse().apply(pts.to(dt)[None])[0] - ref).norm(dim=-1), ref, names,
-                        against="the model's")
+                        against="the model's", landmarks=pts.to(dt))
         return T
     # no landmarks: trimmed similarity ICP from the 216 axis-and-anchor starts, scan -> model mean
     v = scan.vertices.to(torch.float64)[used]

@@ -167,6 +167,8 @@ def test_fit_scan_reports_swapped_landmarks(data):
     names = m.landmark_names
     with pytest.warns(LandmarkWarning, match=f"the model's .*row 0 \\({names[0]}\\) .*row 3 \\({names[3]}\\) "):
         fit_scan(m, scan, swapped, max_iter=2)
+    with pytest.warns(LandmarkWarning, match="^scan 1: scan landmarks: 2 lie far"):      # a batch names the scan
+        fit_scans(m, [scan, scan], [lm, swapped], max_iter=2)
 
 
 def test_coarse_align_recovers_a_similarity_in_any_pose(data):

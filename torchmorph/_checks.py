@@ -1,6 +1,8 @@
 """Validation helpers used at the public boundary (see kornia's ``core/check.py``)."""
 from __future__ import annotations
 
+import warnings
+from contextlib import contextmanager
 from typing import Optional, Sequence
 
 import torch
@@ -96,3 +98,20 @@ def available_device(name: str) -> torch.device:
     if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
         raise ValueError(f"this machine has {torch.cuda.device_count()} CUDA device(s)")
     return device
+
+
+@contextmanager
+def prefixed_warnings(prefix: str, category, stacklevel: int = 4):
+    """Warnings of ``category`` raised inside the block, raised again with ``prefix`` before
+    their message (e.g. ``"scan 3: "``: which item of a batch); nothing changes for ``""``."""
+    if not prefix:
+        yield
+        return
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", category)
+        yield
+    for w in caught:
+        if issubclass(w.category, category):
+            warnings.warn(f"{prefix}{w.message}", w.category, stacklevel=stacklevel)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)

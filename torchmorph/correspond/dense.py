@@ -27,7 +27,7 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_spread
+from .._checks import check_finite, check_spread, prefixed_warnings
 from ..align import SimilarityTransform, ThinPlateSpline, check_landmarks, fit_tps, procrustes
 from ..errors import (DegenerateError, DegenerateWarning, LandmarkError, LandmarkWarning, MeshError, NonFiniteError,
                       ShapeError)
@@ -518,11 +518,8 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
                               nearest=(nn.indices[b], nn.distances[b]))
         diag = {"threshold": thr, "batch_size": B, "landmark_rms_procrustes": float(lm_rms[0][b]),
                 "landmark_rms_tps": float(lm_rms[1][b]), "timings": {"align": t_align, "match": t_match}}
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always", LandmarkWarning)
+        with prefixed_warnings(f"scan {b}: ", LandmarkWarning):             # say which scan of the batch
             diag.update(check_landmarks(res[b], ref_lm[b], _names(reference_landmarks), landmarks=scan_lm[b]))
-        for w in caught:                                  # say which scan of the batch
-            warnings.warn(f"scan {b}: {w.message}", LandmarkWarning, stacklevel=3)
         out.append(_accept_and_localize(reference, scan, match, T[b], tps[b], reject_boundary, max_normal_angle,
                                         localize, diag, t0, shared))
     return out

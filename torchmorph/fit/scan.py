@@ -17,9 +17,9 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_spread
+from .._checks import check_finite, check_spread, prefixed_warnings
 from ..align import SimilarityTransform, check_landmarks, coarse_align, procrustes
-from ..errors import DegenerateError, LandmarkError, MeshError, NonFiniteError
+from ..errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, NonFiniteError
 from ..model import PCAModel
 from ..ops import SurfaceIndex, boundary_edges
 from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals, orientation_sign
@@ -437,7 +437,9 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         if isinstance(lm_i, Landmarks) and ids_i is None:
             lm_i = lm_i.matched_to(model.landmark_names, f"{name(i)}the scan's landmarks do not name the model's: ")
         try:
-            probs.append(_problem(model, proto, scan, lm_i, ids_i, mean_normals, model_sign, num_samples, seed + i))
+            with prefixed_warnings(name(i), LandmarkWarning):
+                probs.append(_problem(model, proto, scan, lm_i, ids_i, mean_normals, model_sign, num_samples,
+                                      seed + i))
         except (MeshError, LandmarkError, NonFiniteError, DegenerateError) as e:
             raise type(e)(f"{name(i)}{e}") from e
     for it in range(max_iter):

@@ -13,7 +13,8 @@
 #   TORCHMORPH_DATA    the shared face data (the benchmark needs sfm/sfm_shape_3448.npz)
 #   DEVICE             the device to check (default cuda)
 # Each step's output goes to LOG_DIR (default ./device_logs) as well as the terminal; the exit
-# status is non-zero when a step failed.
+# status is non-zero when a step failed. The steps are capped at 200 + 330 s (a lent machine runs
+# one command for at most 10 minutes); here, on 2 CPU cores with DEVICE=cpu, they take 30 + 70 s.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 LOG="${1:-device_logs}"
@@ -35,8 +36,8 @@ if torch.cuda.is_available():
     print(torch.cuda.get_device_name(0), f"{torch.cuda.get_device_properties(0).total_memory / 2**30:.0f} GiB")
 print("CPU threads", torch.get_num_threads(), "| data", os.environ.get("TORCHMORPH_DATA", "(default)"))
 EOF
-TORCHMORPH_TEST_DEVICE="$DEVICE" timeout 300 python3 -m pytest -q -rs -p no:cacheprovider tests/test_device.py \
+TORCHMORPH_TEST_DEVICE="$DEVICE" timeout 200 python3 -m pytest -q -rs -p no:cacheprovider tests/test_device.py \
     2>&1 | tee "$LOG/test_device.log" || status=1
-timeout 400 python3 experiments/benchmark_correspondence.py --skip-sfm --skip-real --device "$DEVICE" \
+timeout 330 python3 experiments/benchmark_correspondence.py --skip-sfm --skip-real --device "$DEVICE" \
     2>&1 | tee "$LOG/benchmark_device.log" || status=1
 exit $status

@@ -849,13 +849,12 @@ def test_swapped_or_misplaced_landmarks_are_reported(face):
 def test_landmarks_of_real_faces_are_not_reported(data):
     """No false alarms: 40 SFM faces with 1 mm picking noise (the 23 control points) against the
     SFM mean, and the template against james (all 68 iBUG landmarks)."""
-    from torchmorph.align import procrustes, swapped_pairs
+    from torchmorph.align import landmark_size, procrustes, swapped_pairs
     from torchmorph.correspond import suspect_landmarks
     from torchmorph.data import load_sfm
 
     def suspects(lm, ref):
-        size = float((ref - ref.mean(0)).norm(dim=-1).square().mean().sqrt())
-        return suspect_landmarks((procrustes(lm, ref).apply(lm) - ref).norm(dim=-1), size)
+        return suspect_landmarks((procrustes(lm, ref).apply(lm) - ref).norm(dim=-1), landmark_size(ref))
 
     sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
     ref = sfm.control_landmarks(sfm.model().mean).points.double()
@@ -872,6 +871,6 @@ def test_landmarks_of_real_faces_are_not_reported(data):
     assert suspects(swapped, a).tolist() == [36, 45]
     assert swapped_pairs(swapped, a, [36, 45]) == [[36, 45]]
     off = b.clone()
-    r = float((b - b.mean(0)).norm(dim=-1).square().mean().sqrt())
+    r = landmark_size(b)
     off[[36, 45]] += torch.tensor([[0.0, r, 0.0], [0.0, -r, 0.0]], dtype=off.dtype)   # both far off, not swapped
     assert suspects(off, a).tolist() == [36, 45] and swapped_pairs(off, a, [36, 45]) == []

@@ -167,6 +167,9 @@ def test_fit_scan_reports_swapped_landmarks(data):
     names = m.landmark_names
     with pytest.warns(LandmarkWarning, match=f"the model's .*row 0 \\({names[0]}\\) .*row 3 \\({names[3]}\\) "):
         fit_scan(m, scan, swapped, max_iter=2)
+    sub = m.landmark_ids[:30]                                                  # a subset keeps its names
+    with pytest.warns(LandmarkWarning, match=f"row 0 \\({names[0]}\\) .*row 3 \\({names[3]}\\) "):
+        fit_scan(m, scan, swapped[:30], sub, max_iter=2)
     with pytest.warns(LandmarkWarning, match="^scan 1: scan landmarks: 2 lie far"):      # a batch names the scan
         fit_scans(m, [scan, scan], [lm, swapped], max_iter=2)
 

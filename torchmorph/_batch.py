@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import sys
 import traceback
-import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,16 +116,14 @@ def reported_warnings(source, category):
     list that holds the messages once the block ends."""
     from tqdm import tqdm
 
+    from ._checks import caught_warnings
+
     messages: list = []
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", category)
+    with caught_warnings(category) as caught:
         yield messages
     for w in caught:
-        if issubclass(w.category, category):
-            messages.append(str(w.message))
-            tqdm.write(f"warning: {source}: {w.message}", file=sys.stderr)
-        else:
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
+        messages.append(str(w.message))
+        tqdm.write(f"warning: {source}: {w.message}", file=sys.stderr)
 
 
 def fingerprint(*parts) -> str:

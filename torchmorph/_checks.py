@@ -101,17 +101,28 @@ def available_device(name: str) -> torch.device:
 
 
 @contextmanager
+def caught_warnings(category):
+    """Collect the warnings of ``category`` raised inside the block into the list it yields
+    (available once the block ends); the others pass through as they were raised."""
+    caught_here: list = []
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", category)
+        yield caught_here
+    for w in caught:
+        if issubclass(w.category, category):
+            caught_here.append(w)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
+
+
+@contextmanager
 def prefixed_warnings(prefix: str, category, stacklevel: int = 4):
     """Warnings of ``category`` raised inside the block, raised again with ``prefix`` before
     their message (e.g. ``"scan 3: "``: which item of a batch); nothing changes for ``""``."""
     if not prefix:
         yield
         return
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", category)
+    with caught_warnings(category) as caught:
         yield
     for w in caught:
-        if issubclass(w.category, category):
-            warnings.warn(f"{prefix}{w.message}", w.category, stacklevel=stacklevel)
-        else:
-            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
+        warnings.warn(f"{prefix}{w.message}", w.category, stacklevel=stacklevel)

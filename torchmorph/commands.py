@@ -130,6 +130,7 @@ def _correspond(args) -> int:
     import numpy as np
 
     from ._batch import find_landmark_file, mesh_files, reported_warnings, require_landmark_file, run_recorded
+    from .align import row_labels
     from .correspond import RefineConfig, correspond, prepare_reference
     from .io import load_landmarks, load_mesh
 
@@ -163,9 +164,8 @@ def _correspond(args) -> int:
                            refine=cfg, prepared=prepared).to("cpu")
         dt = time.perf_counter() - t
         _save_correspondence_outputs(out, p.stem, c, ref)
-        name = (lambda r: ref_lm.names[r]) if ref_lm.names else (lambda r: r)
-        suspects = [name(r) for r in c.diagnostics["suspect_landmarks"]]
-        swapped = [[name(i), name(j)] for i, j in c.diagnostics["swapped_landmarks"]]
+        suspects = row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names)
+        swapped = [row_labels(pair, ref_lm.names) for pair in c.diagnostics["swapped_landmarks"]]
         return {"file": str(p), "coverage": c.coverage, "seconds": dt,
                 "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
                 "landmark_rms_tps": c.diagnostics["landmark_rms_tps"], "suspect_landmarks": suspects,

@@ -20,7 +20,7 @@ import torch
 from ._batch import fingerprint, reported_warnings
 from ._checks import available_device
 from .clean import clean_mesh
-from .align import check_landmarks
+from .align import check_landmarks, row_labels
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
@@ -330,7 +330,7 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             scales.append(float(c.transform.scale[0]))
             rows = c.diagnostics["suspect_landmarks"]
         if rows:
-            suspects[name] = [ref_lm.names[r] if ref_lm.names else r for r in rows]
+            suspects[name] = row_labels(rows, ref_lm.names)
     return pts, masks, scales, suspects
 
 

@@ -119,24 +119,21 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     T = _axis_starts(X, P, anchor_offset)
     miss = float((P - P.mean(0)).norm(dim=-1).max())                        # cost of a dropped pair
     Pall, Pnall = P, Pn
-    early = early_samples is not None and early_samples < P.shape[0]
-    if early:
+    if early_samples is not None:                      # the first prune_after iterations on a subset
         P, Pn = Pall[:early_samples], None if Pnall is None else Pnall[:early_samples]
+
+    def pairs(T):
+        data_b = P.expand(T.batch_size, P.shape[0], 3)
+        return (data_b, *_trimmed_pairs(index, Xn, T, data_b, Pn, max(3, int(round(keep * P.shape[0]))), miss))
+
     for it in range(iterations + 1):
-        M = P.shape[0]
-        k = max(3, int(round(keep * M)))
-        data_b = P.expand(T.batch_size, M, 3)
-        idx, w, score = _trimmed_pairs(index, Xn, T, data_b, Pn, k, miss)
+        data_b, idx, w, score = pairs(T)
         if it == iterations:
             break
-        if it == prune_after and T.batch_size > survivors:                   # go on with the best starts only
-            top = score.argsort()[:survivors]
-            T, idx, w, data_b = _take(T, top), idx[top], w[top], data_b[top]
-        if it == prune_after and early:                                      # then on all the data points
-            P, Pn, early = Pall, Pnall, False
-            M, k = P.shape[0], max(3, int(round(keep * P.shape[0])))
-            data_b = P.expand(T.batch_size, M, 3)
-            idx, w, score = _trimmed_pairs(index, Xn, T, data_b, Pn, k, miss)
+        if it == prune_after:                         # go on with the best starts only, on all the data points
+            T = _take(T, score.argsort()[:survivors])
+            P, Pn = Pall, Pnall
+            data_b, idx, w, score = pairs(T)
         T = _refit(T, X[idx], data_b, w)
     return _take(T, score.argsort()[:candidates])
 

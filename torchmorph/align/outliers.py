@@ -26,13 +26,23 @@ LANDMARK_OUTLIER_FACTOR = 4.0
 LANDMARK_OUTLIER_MIN_COUNT = 8
 
 
+def landmark_size(points: Tensor) -> float:
+    """The size of a landmark configuration ``(L, 3)``: its RMS distance from its centroid."""
+    return float((points - points.mean(0)).norm(dim=-1).square().mean().sqrt())
+
+
+def row_labels(rows: Sequence[int], names: Optional[Sequence[str]]) -> list:
+    """``rows`` by landmark name where there are names, else as they are (for reports)."""
+    return [names[r] for r in rows] if names else list(rows)
+
+
 def suspect_landmarks(residuals: Tensor, size: float, fraction: float = LANDMARK_OUTLIER_FRACTION,
                       factor: float = LANDMARK_OUTLIER_FACTOR) -> Tensor:
     """Rows ``(k,)`` of the landmarks that look misplaced, swapped or out of order: residual
     ``(L,)`` (after the similarity alignment, reference units) above ``fraction * size`` and
     ``factor`` times the median residual, far more than faces differ (see
-    :data:`LANDMARK_OUTLIER_FACTOR`). ``size``: the reference landmarks' RMS distance from their
-    centroid. None are suspect with fewer than :data:`LANDMARK_OUTLIER_MIN_COUNT` landmarks."""
+    :data:`LANDMARK_OUTLIER_FACTOR`). ``size``: the reference landmarks' :func:`landmark_size`.
+    None are suspect with fewer than :data:`LANDMARK_OUTLIER_MIN_COUNT` landmarks."""
     if residuals.shape[0] < LANDMARK_OUTLIER_MIN_COUNT:
         return torch.zeros(0, dtype=torch.int64, device=residuals.device)
     bad = (residuals > fraction * size) & (residuals > factor * residuals.median())
@@ -49,7 +59,7 @@ def check_landmarks(residuals: Tensor, reference: Tensor, names: Optional[Sequen
     naming the rows (and ``names``) when there are any (``what`` and ``against`` name the two
     sets in its message). Given the ``landmarks (L, 3)`` themselves, pairs of suspect rows that
     fit once exchanged are named as swapped (:func:`swapped_pairs`)."""
-    size = float((reference - reference.mean(0)).norm(dim=-1).square().mean().sqrt())
+    size = landmark_size(reference)
     rows = suspect_landmarks(residuals, size).tolist()
     pairs = swapped_pairs(landmarks, reference, rows) if landmarks is not None else []
     if rows:
@@ -75,7 +85,7 @@ def swapped_pairs(landmarks: Tensor, reference: Tensor, rows: Sequence[int]) -> 
     if not 2 <= len(rows) <= SWAP_MAX_SUSPECTS:
         return []
     x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
-    size = float((ref - ref.mean(0)).norm(dim=-1).square().mean().sqrt())
+    size = landmark_size(ref)
     found = []
     for a in range(len(rows)):
         for b in range(a + 1, len(rows)):

@@ -99,10 +99,10 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
         if pts.shape[0] < 3:
             raise LandmarkError(f"the pose needs at least 3 scan landmarks, got {pts.shape[0]}")
         check_spread(pts, "scan landmarks")
-        T = procrustes(model.mean[ids][None], pts.to(dt)[None])
         ref = model.mean[ids]
-        names = model.landmark_names if ids.shape[0] == model.landmark_ids.shape[0] and \
-            torch.equal(ids, model.landmark_ids.to(ids.device)) else None
+        T = procrustes(ref[None], pts.to(dt)[None])
+        by_id = dict(zip(model.landmark_ids.tolist(), model.landmark_names or ()))     # a subset keeps its names
+        names = [by_id.get(i, f"vertex {i}") for i in ids.tolist()] if by_id else None
         check_landmarks((T.inverse().apply(pts.to(dt)[None])[0] - ref).norm(dim=-1), ref, names,
                         against="the model's", landmarks=pts.to(dt))
         return T

@@ -796,7 +796,16 @@ def test_correspond_through_the_cuda_searches_equals_the_cpu_searches(monkeypatc
         got = correspond(ref, rlm, scan, lm, **kw)
         assert torch.equal(got.valid, want[name].valid), name
         v = got.valid
-        assert torch.allclose(got.points[v], want[name].points[v], atol=1e-4), name
+        if got.face_index is None:
+            assert torch.allclose(got.points[v], want[name].points[v], atol=1e-4), name
+            continue
+        # the distance is unique; the point too, but for a query about as close (to float32
+        # rounding) to two triangles across an edge: either is right, a few um apart (1 of 1,075)
+        assert torch.allclose(got.distances[v], want[name].distances[v], atol=1e-5), name
+        off = (got.points[v] - want[name].points[v]).abs().amax(-1) > 1e-4
+        assert int(off.sum()) <= 0.005 * int(v.sum()), name
+        assert bool((got.face_index[v][off] != want[name].face_index[v][off]).all()), name
+        assert float((got.points[v] - want[name].points[v]).abs().max()) < 0.01, name
 
 
 def test_swapped_or_misplaced_landmarks_are_reported(face):

@@ -1,3 +1,4 @@
+import math
 import pytest
 import torch
 
@@ -224,6 +225,38 @@ def test_coarse_align_finds_partial_scans_in_any_pose(data):
             d = (est.apply(mean[None])[0] - truth.apply(mean[None])[0]).norm(dim=-1).mean() / truth.scale[0]
             errors[seed, cut] = float(d)
     assert max(errors.values()) < 15.0, errors
+
+
+def test_coarse_align_finds_a_face_inside_a_head():
+    """Data that show more than the template: a procedural face with the back of a head and a
+    neck around it, turned, scaled and moved. Pairing the data with the template (``"data"``,
+    the only search before) blows the template up over the head; ``"auto"`` also pairs the
+    template with the data and lands where Procrustes on the known correspondences puts it."""
+    from scipy.spatial.transform import Rotation
+
+    from torchmorph.align import coarse_align, procrustes
+    from torchmorph.data import procedural_faces
+
+    f64 = torch.float64
+    pop = procedural_faces(2, seed=0, dtype=f64)
+    template, face = pop.vertices[0], pop.vertices[1]
+    w, h, d = (face[:, 0].max() - face[:, 0].min()), (face[:, 1].max() - face[:, 1].min()), face[:, 2].max()
+    g = torch.Generator().manual_seed(0)
+    u, c = torch.rand(6000, generator=g, dtype=f64) * 2 * math.pi, -torch.rand(6000, generator=g, dtype=f64)
+    back = torch.stack([0.5 * w * (1 - c ** 2).sqrt() * u.cos(), 0.5 * h * (1 - c ** 2).sqrt() * u.sin(), 2 * d * c], 1)
+    a, y = torch.rand(3000, generator=g, dtype=f64) * 2 * math.pi, -0.4 * h - torch.rand(3000, generator=g, dtype=f64) * h / 2
+    neck = torch.stack([0.3 * w * a.cos(), y, 0.3 * w * a.sin() - 0.4 * d], 1)
+    R = torch.from_numpy(Rotation.random(random_state=4).as_matrix())
+    X = SimilarityTransform(torch.tensor([1.3], dtype=f64), R[None], torch.tensor([[100.0, -50.0, 30.0]], dtype=f64))
+    head = X.apply(torch.cat([face, back, neck])[None])[0]
+    best = procrustes(template[None], head[None, :face.shape[0]]).apply(template[None])[0]
+
+    def off(subset):
+        return float((coarse_align(template, head, subset=subset).apply(template[None])[0] - best).norm(dim=-1).mean())
+
+    assert off("auto") < 5.0 < 100.0 < off("data")
+    with pytest.raises(ValueError, match="subset"):
+        coarse_align(template, head, subset="scan")
 
 
 def test_fit_scan_without_landmarks_in_any_pose(data):

@@ -83,3 +83,34 @@ def test_fit_cli_takes_the_surrey_model_and_an_unnamed_ibug68_file(data, tmp_pat
     james = load_mesh(data / "menpo3d" / "james.obj")
     d = SurfaceIndex(torch.from_numpy(fit["reconstruction"]).double(), faces).query(james.vertices.double()).distances
     assert float(d[d < 10].median()) < 1.5                  # mm: james's face lies on the fit
+
+
+def test_fit_sfm_to_the_whole_head_james_without_landmarks(data):
+    """james.obj is a whole head (hair, neck, ears) and the SFM only a face, so pairing the
+    scan's points with the model (coarse_align's ``subset="data"``) blows the model up over the
+    head. ``"auto"`` also pairs the model's points with the scan and keeps the better residual:
+    turned and scaled at random, the landmark-free fit lands where the landmarks put it."""
+    from scipy.spatial.transform import Rotation
+
+    from torchmorph import Landmarks, Mesh
+    from torchmorph.align import coarse_align
+    from torchmorph.fit import fit_scan
+    from torchmorph.io import load_sfm_model
+    from torchmorph.structures import compute_vertex_normals, orientation_sign
+
+    model = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz")
+    james = load_mesh(data / "menpo3d" / "james.obj")
+    lm = torch.from_numpy(np.load(data / "menpo3d" / "james_landmarks_ibug68.npy")).float()
+    R = torch.from_numpy(Rotation.random(random_state=3).as_matrix()).float()
+    head = Mesh(1.7 * james.vertices @ R.T + torch.tensor([40.0, -300.0, 25.0]), james.faces)
+    lm = Landmarks(1.7 * lm @ R.T + torch.tensor([40.0, -300.0, 25.0]), tuple(f"ibug_{r}" for r in range(68)))
+    with_lm = fit_scan(model, head, lm, noise_std=4.0)
+    without = fit_scan(model, head, noise_std=4.0)
+    gap = (without.reconstruction - with_lm.reconstruction).norm(dim=-1) / 1.7      # james's mm
+    assert float(gap.mean()) < 3.0 and abs(float(without.transform.scale[0] / with_lm.transform.scale[0]) - 1) < 0.03
+    # the scan-to-model search alone (the only one before) lands far off
+    X, V = model.mean.double(), head.vertices.double()
+    sign = orientation_sign(X, model.faces) * orientation_sign(V, head.faces)
+    T = coarse_align(X, V, template_normals=compute_vertex_normals(X, model.faces),
+                     data_normals=sign * compute_vertex_normals(V, head.faces), subset="data")
+    assert float((T.apply(X[None])[0] - with_lm.transform.to(torch.float64).apply(X[None])[0]).norm(dim=-1).mean()) > 50

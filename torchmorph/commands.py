@@ -259,9 +259,11 @@ def _fit(args) -> int:
                             if not has_lm else "--landmarks and --no-landmarks exclude each other")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel())
+    header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
+                  units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
     options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
-                   outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks)
+                   outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks,
+                   rms_units="scan", pose_search="two-way")     # records before these are redone
 
     def work(p: Path) -> dict:
         scan = load_mesh(p)
@@ -278,7 +280,8 @@ def _fit(args) -> int:
         return {"file": str(p), "landmarks": str(lm_file) if lm_file else None,
                 "pose": "landmarks" if lm is not None else "coarse_align",
                 "converged": r.converged, "iterations": len(r.history),
-                "rms_residual": last.get("rms"), "matches": last.get("matches"),
+                "rms_residual": None if last.get("rms") is None else last["rms"] * float(r.transform.scale[0]),
+                "matches": last.get("matches"),
                 "scale": float(r.transform.scale[0]), "seconds": dt, "mean_stddev": float(sd.mean()),
                 "warnings": notes}
 

@@ -15,14 +15,22 @@ one batch (one nearest-neighbour search against 4,000 template vertices, a k-d t
 on CPU, and one batched Procrustes per iteration), on 300 of the data points for 10
 iterations; then only the best 12 go on, on all 1,000.
 
+A scan can also show more than the template: a whole head, with hair and neck, against a
+face model. Paired data -> template, the template then grows over the head (james.obj against
+the SFM mean: scale 1.52 where the landmarks give 1.09, 140 mm off). So ``subset="auto"`` (the
+default) also runs the search the other way round, template points paired with the data, from
+312 starts (the template's centroid on the data's and on 12 points along the data's three axes:
+a face lies to the front of a head's centroid), and keeps whichever pose has the lower trimmed
+residual, both in the template's units. (In the data's units a pose that shrinks the template
+gains: the reverse search then won on half faces at a scale of 0.47.)
+
 Measured (``experiments/fit_without_landmarks.py``: SFM faces scanned, cut, turned at random;
-found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them). Tuned on faces
-0-2, with the 24 centroid starts before: half and lower faces 6/9, now 9/9. On faces 3-8, not
-used for tuning: complete, blob-occluded and frontal scans 18/18 both ways; left halves 0/6
-before, now 6/6; right halves 2/6, now 5/6; lower faces 5/6 both; in about the same time
-(3-5 s per fit). Pass landmarks where a wrong pose would cost much. The data must lie within
-the template's extent (a face scan against a face template): a whole head against a face
-model slides and grows (james.obj: scale 1.90 against 1.16).
+found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them), faces 0-8 (0-2
+tuned the forward starts): complete, blob-occluded and frontal scans 27/27, left halves 9/9,
+right halves 8/9, lower faces 8/9, the same with the search both ways as with the forward one
+alone; 6-9 s per fit, against 3-5 s with the forward search alone. On james.obj turned and scaled
+at random, the pose comes within 1.7 mm (mean over the model) of the landmark fit's in 8/8 poses,
+and the fit without landmarks lies 1.5 mm (mean) from the fit with them. Pass landmarks where a wrong pose would cost much.
 """
 from __future__ import annotations
 
@@ -68,8 +76,8 @@ def _principal_frame(x: Tensor) -> Tensor:
 
 
 def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[Tensor] = None,
-                 data_normals: Optional[Tensor] = None, num_samples: int = 1000, template_samples: int = 4000,
-                 iterations: int = 60,
+                 data_normals: Optional[Tensor] = None, subset: str = "auto", num_samples: int = 1000,
+                 template_samples: int = 4000, iterations: int = 60,
                  keep: float = 0.95, candidates: int = 1, prune_after: int = 10,
                  survivors: int = 12, anchor_offset: float = 0.25, early_samples: Optional[int] = 300,
                  seed: int = 0) -> SimilarityTransform:
@@ -80,7 +88,17 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
         data: ``(M, 3)`` data points (possibly a partial scan), any pose and scale.
         template_normals, data_normals: optional unit normals ``(N, 3)`` / ``(M, 3)``; pairs
             facing away from each other (negative dot product) are dropped and count as misses.
-        num_samples: data points used (random subset). template_samples: template vertices used.
+        subset: which side shows less of the surface. ``"data"``: the data lies within the
+            template (a partial or complete face scan against a face template): data points
+            are paired with the template. ``"template"``: the template lies within the data (a
+            whole head with hair and neck against a face template): template points are paired
+            with the data, from 312 starts (the 24 rotations, the template's centroid on the
+            data's and on 12 points at ±0.25 and ±0.5 of its half extents along each of its
+            axes, since a face lies to the front of a head's centroid). ``"auto"``: both searches; the pose
+            with the lower trimmed residual wins (each measured in its own direction, both in
+            the template's units: in the data's, a pose that shrinks the template would gain).
+        num_samples: points paired (random subset; the data's, or with ``subset="template"``
+            the template's). template_samples: points they are paired with (the other side's).
         iterations: ICP iterations per start.
         keep: fraction of the pairs kept (the nearest ones) in each Procrustes refit.
         candidates: how many of the best final poses to return, best first.
@@ -95,16 +113,49 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
 
     Returns:
         :class:`SimilarityTransform` template -> data, float64, batch ``candidates`` (at most
-        the number of survivors), best first.
+        the number of survivors, of both searches with ``"auto"``), best first.
 
     Raises:
+        ValueError: unknown ``subset``.
         ShapeError: fewer than 3 points on either side, or normals of the wrong shape.
         NonFiniteError: NaN/inf coordinates. DegenerateError: either side's points coincide or
         lie on a line.
     """
+    if subset not in ("auto", "data", "template"):
+        raise ValueError(f"subset must be 'auto', 'data' or 'template', got {subset!r}")
+    _check_inputs(template, data, template_normals, data_normals)
+    run = dict(iterations=iterations, keep=keep, prune_after=prune_after, survivors=survivors,
+               early_samples=early_samples, seed=seed)
+    found = []                          # (poses template -> data best first, best residual in template units)
+    if subset != "template":
+        T, score = _search(template, data, template_normals, data_normals, template_samples, num_samples,
+                           anchors="plane", anchor_offset=anchor_offset, **run)
+        found.append((T, float(score[0] / T.scale[0])))         # data units -> template units
+    if subset != "data":                            # the template inside the data: swap the roles
+        T, score = _search(data, template, data_normals, template_normals, template_samples, num_samples,
+                           anchors="axes", anchor_offset=REVERSE_ANCHOR_OFFSETS, **run)
+        found.append((T.inverse(), float(score[0])))            # already in template units
+    found.sort(key=lambda f: f[1])                  # each search keeps its own ranking; the better one first
+    T = SimilarityTransform(*(torch.cat([getattr(t, k) for t, _ in found])
+                              for k in ("scale", "rotation", "translation")))
+    return _take(T, torch.arange(min(candidates, T.batch_size), device=T.scale.device))
+
+
+#: Fractions of the data's half extents at which ``subset="template"`` places the template's
+#: centroid (along each axis, both ways). On james.obj (a head) against the SFM mean, with
+#: normals, in 8 random poses: found (within 5 mm of the landmark pose) 0/8 at 0.4 alone, 8/8 at
+#: 0.5 alone and at these two; 0.25 in the main plane only (the forward starts): 25 mm off.
+REVERSE_ANCHOR_OFFSETS = (0.25, 0.5)
+
+
+def _search(template: Tensor, data: Tensor, template_normals: Optional[Tensor], data_normals: Optional[Tensor],
+            template_samples: int, num_samples: int, *, anchors: str, anchor_offset, iterations: int,
+            keep: float, prune_after: int, survivors: int, early_samples: Optional[int],
+            seed: int) -> tuple:
+    """One trimmed-ICP search pairing ``data`` points with ``template`` vertices: the poses
+    template -> data and their trimmed residuals (data units), best first."""
     from ..ops import PointIndex
 
-    _check_inputs(template, data, template_normals, data_normals)
     f64, dev = torch.float64, template.device
     g = torch.Generator().manual_seed(seed)
     tsel = torch.randperm(template.shape[0], generator=g)[:template_samples].to(template.device)
@@ -116,7 +167,7 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     check_spread(X, "coarse_align template")
     check_spread(P, "coarse_align data")
     index = PointIndex(X)                              # the template is fixed: one index for all queries
-    T = _axis_starts(X, P, anchor_offset)
+    T = _axis_starts(X, P, anchor_offset, anchors)
     miss = float((P - P.mean(0)).norm(dim=-1).max())                        # cost of a dropped pair
     Pall, Pnall = P, Pn
     if early_samples is not None:                      # the first prune_after iterations on a subset
@@ -126,16 +177,38 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
         data_b = P.expand(T.batch_size, P.shape[0], 3)
         return (data_b, *_trimmed_pairs(index, Xn, T, data_b, Pn, max(3, int(round(keep * P.shape[0]))), miss))
 
+    for it in range(min(prune_after, iterations)):   # every start, on the early samples
+        data_b, idx, w, _ = pairs(T)
+        T = _refit(T, X[idx], data_b, w)
+    if prune_after < iterations:                       # go on with the best starts only, on all the data points
+        T = _take(T, pairs(T)[3].argsort()[:survivors])
+        P, Pn = Pall, Pnall
+    T, score = _iterate(T, pairs, X, iterations - min(prune_after, iterations))
+    order = score.argsort()
+    return _take(T, order), score[order]
+
+
+def _iterate(T: SimilarityTransform, pairs, X: Tensor, iterations: int) -> tuple:
+    """``iterations`` more ICP steps of the poses ``T``, then their scores. A pose whose pairs
+    come out as in its last step is final (its refit would repeat it) and leaves the batch."""
+    score = torch.empty(T.batch_size, dtype=X.dtype, device=X.device)
+    active = torch.arange(T.batch_size, device=X.device)
+    last = None
     for it in range(iterations + 1):
-        data_b, idx, w, score = pairs(T)
+        Ta = _take(T, active)
+        data_b, idx, w, score[active] = pairs(Ta)
         if it == iterations:
             break
-        if it == prune_after:                         # go on with the best starts only, on all the data points
-            T = _take(T, score.argsort()[:survivors])
-            P, Pn = Pall, Pnall
-            data_b, idx, w, score = pairs(T)
-        T = _refit(T, X[idx], data_b, w)
-    return _take(T, score.argsort()[:candidates])
+        if last is not None:                                     # the same pairs again: final
+            moving = ~((idx == last[0]).all(1) & (w == last[1]).all(1))
+            active, Ta, data_b, idx, w = active[moving], _take(Ta, moving), data_b[moving], idx[moving], w[moving]
+            if not active.numel():
+                break
+        new = _refit(Ta, X[idx], data_b, w)
+        T = SimilarityTransform(*(getattr(T, k).index_put((active,), getattr(new, k))
+                                  for k in ("scale", "rotation", "translation")))
+        last = (idx, w)
+    return T, score
 
 
 def _check_inputs(template: Tensor, data: Tensor, template_normals: Optional[Tensor],
@@ -153,24 +226,29 @@ def _check_inputs(template: Tensor, data: Tensor, template_normals: Optional[Ten
     check_finite(data, "data")
 
 
-def _axis_starts(X: Tensor, P: Tensor, anchor_offset: float = 0.0) -> SimilarityTransform:
+def _axis_starts(X: Tensor, P: Tensor, anchor_offset=0.0, anchors: str = "plane") -> SimilarityTransform:
     """The starts ``X -> P``: the template's principal axes onto the data's under every cube
     rotation, at the ratio of their mean distances from the centroid, the data's centroid onto
-    the template's (24 starts); with ``anchor_offset`` also onto the 8 template points offset
-    from its centroid by that fraction of its half extents along its two main axes (216)."""
+    the template's (24 starts); with ``anchor_offset`` also onto template points offset from its
+    centroid by that fraction of its half extents: ``"plane"``, the 8 around it along its two
+    main axes (216 starts); ``"axes"``, the 6 along its three axes, both ways, for each of the
+    fractions ``anchor_offset`` (a sequence; two: 312 starts)."""
     G = cube_rotations(X.dtype, X.device)
     Ex = _principal_frame(X)
     rot = _principal_frame(P) @ G @ Ex.T                                    # template axes -> data axes
     mx, mp = X.mean(0), P.mean(0)
     s0 = (P - mp).norm(dim=-1).mean() / (X - mx).norm(dim=-1).mean()
-    anchors = [mx]
+    points = [mx]
     if anchor_offset:
         ext = ((X - mx) @ Ex).abs().amax(0)
-        anchors = [mx + anchor_offset * (a * ext[0] * Ex[:, 0] + b * ext[1] * Ex[:, 1])
-                   for a in (0, -1, 1) for b in (0, -1, 1)]
-    n = G.shape[0] * len(anchors)
-    t = torch.cat([mp - s0 * (rot @ a) for a in anchors])
-    return SimilarityTransform(s0.expand(n).clone(), rot.repeat(len(anchors), 1, 1), t)
+        if anchors == "plane":
+            points = [mx + anchor_offset * (a * ext[0] * Ex[:, 0] + b * ext[1] * Ex[:, 1])
+                      for a in (0, -1, 1) for b in (0, -1, 1)]
+        else:
+            points += [mx + o * sign * ext[k] * Ex[:, k] for o in anchor_offset for k in range(3) for sign in (-1, 1)]
+    n = G.shape[0] * len(points)
+    t = torch.cat([mp - s0 * (rot @ a) for a in points])
+    return SimilarityTransform(s0.expand(n).clone(), rot.repeat(len(points), 1, 1), t)
 
 
 def _trimmed_pairs(index, Xn: Optional[Tensor], T: SimilarityTransform, data_b: Tensor, Pn: Optional[Tensor],

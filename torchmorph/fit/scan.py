@@ -106,7 +106,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
         check_landmarks((T.inverse().apply(pts.to(dt)[None])[0] - ref).norm(dim=-1), ref, names,
                         against="the model's", landmarks=pts.to(dt))
         return T
-    # no landmarks: trimmed similarity ICP from the 216 axis-and-anchor starts, scan -> model mean
+    # no landmarks: trimmed similarity ICP both ways (scan -> model mean, and the mean -> scan for a head)
     v = scan.vertices.to(torch.float64)[used]
     if scan_normals is None:
         return coarse_align(model.mean, v).to(dt)
@@ -332,12 +332,11 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             observations), matching ``model_landmark_ids`` (default: the model's landmarks;
             named :class:`~torchmorph.structures.Landmarks` are then matched to the model's
             names, and may hold more). Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
-            (trimmed ICP from 216 starts) finds it: measured on 9 SFM faces, complete,
-            blob-occluded and single-view scans 27/27, half faces 17/18 and lower faces 8/9
-            (pass landmarks where a wrong pose would cost much). It pairs scan points with the
-            model, so the scan must show no more than the model does: crop a whole head first
-            (on james.obj, a head with neck and hair, it finds the SFM face at scale 1.90
-            where the landmarks give 1.16).
+            (trimmed ICP, scan points paired with the model's and the model's with the scan's)
+            finds it: measured on 9 SFM faces, complete, blob-occluded and single-view scans
+            27/27, half faces 17/18 and lower faces 8/9 (pass landmarks where a wrong pose
+            would cost much). A whole head with hair and neck works too: james.obj against the
+            SFM, turned at random, lands 1.5 mm (mean) from its fit with landmarks.
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction.
         noise_std: observation noise (model units) of a sampled scan point along the normal: set

@@ -28,9 +28,12 @@ Measured (``experiments/fit_without_landmarks.py``: SFM faces scanned, cut, turn
 found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them), faces 0-8 (0-2
 tuned the forward starts): complete, blob-occluded and frontal scans 27/27, left halves 9/9,
 right halves 8/9, lower faces 8/9, the same with the search both ways as with the forward one
-alone; 6-9 s per fit, against 3-5 s with the forward search alone. On james.obj turned and scaled
-at random, the pose comes within 1.7 mm (mean over the model) of the landmark fit's in 8/8 poses,
-and the fit without landmarks lies 1.5 mm (mean) from the fit with them. Pass landmarks where a wrong pose would cost much.
+alone; 6-9 s per fit, against 3-5 s with the forward search alone. On james.obj, turned and
+scaled at random, the pose comes within 1.7 mm (mean over the model) of the landmark fit's, the
+same in 8 poses (the starts turn with the data's axes), and the fit without landmarks lies 1.5 mm
+(mean) from the fit with them; with 6 survivors instead of 12 the reverse search loses it (133
+mm), with 150 early samples instead of 300 it does not. One real head is thin evidence: pass
+landmarks where a wrong pose would cost much.
 """
 from __future__ import annotations
 

@@ -323,13 +323,19 @@ def test_build_lists_suspect_landmarks_also_when_resumed(tmp_path, capsys):
             pts = lm.points.clone()
             pts[[a, b]] = pts[[b, a]]
             save_landmarks(d / "f2.json", Landmarks(pts, lm.names))
-    for _ in range(2):                                                # the second run reuses every stage
+    for run in range(3):                                              # the later runs reuse every stage
         assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--reference", "f0",
                      "--no-progress"]) == 0
-        assert "warning: f2: scan landmarks: 2 lie far" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert "warning: f2: scan landmarks: 2 lie far" in err and "fit once exchanged" in err
         metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
         assert metrics["reference"] == "f0"            # the first scan by name (index 0 was once taken for None)
         assert metrics["suspect_landmarks"] == {"f2": ["right_eye_outer", "left_eye_outer"]}
+        if run == 1:                                   # a file from before residuals were saved: checked all the same
+            f = tmp_path / "m" / "correspondence" / "f2.npz"
+            arrays = dict(np.load(f))
+            del arrays["landmark_residuals"]
+            np.savez(f, **arrays)
 
 
 def test_match_landmarks_rules():

@@ -20,7 +20,7 @@ import torch
 from ._batch import fingerprint, reported_warnings
 from ._checks import available_device
 from .clean import clean_mesh
-from .align import check_landmarks, row_labels
+from .align import SimilarityTransform, check_landmarks, row_labels
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
@@ -300,8 +300,8 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
     ``out/correspondence`` (reused where its stamp matches; a scan is read only when it is
     corresponded). Returns ``(points, valid masks, similarity scales, suspect landmarks)``, the
     last ``{scan: [landmark names (rows where unnamed)]}`` for scans with any (see
-    :func:`~torchmorph.align.check_landmarks`; a reused correspondence is checked again from the
-    residuals its file holds)."""
+    :func:`~torchmorph.align.check_landmarks`; a reused correspondence is checked again under the
+    similarity its file holds)."""
     dev = available_device(opt.device)
     ref_lm, ref = lms[ref_i].to(dev), ref.to(dev)                      # the reference moved once
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
@@ -317,7 +317,7 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             pts.append(torch.from_numpy(d["points"]))
             masks.append(torch.from_numpy(d["valid"]))
             scales.append(float(d["scale"].reshape(-1)[0]))
-            rows = _recheck_landmarks(name, d, lms[ref_i])
+            rows = _recheck_landmarks(name, d, lms[ref_i], lm)
         else:
             with reported_warnings(name, LandmarkWarning):
                 c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
@@ -334,14 +334,20 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
     return pts, masks, scales, suspects
 
 
-def _recheck_landmarks(name: str, saved, ref_lm: Landmarks) -> list:
-    """:func:`~torchmorph.align.check_landmarks` of a reused correspondence file ``saved`` (its
-    ``landmark_residuals``; none in a file written before they were): the suspect rows."""
-    if "landmark_residuals" not in saved or saved["landmark_residuals"].size != ref_lm.points.shape[0]:
+def _recheck_landmarks(name: str, saved, ref_lm: Landmarks, scan_lm: Landmarks) -> list:
+    """:func:`~torchmorph.align.check_landmarks` of a reused correspondence file ``saved``: the
+    residuals of the scan's landmarks ``scan_lm`` under the similarity the file holds (what
+    ``correspond`` found; a file written before residuals were saved has it too), swaps named.
+    Returns the suspect rows."""
+    dt = torch.float64
+    T = SimilarityTransform(*(torch.from_numpy(np.asarray(saved[k])).to(dt) for k in ("scale", "rotation",
+                                                                                      "translation")))
+    pts, ref = scan_lm.points.detach().cpu().to(dt), ref_lm.points.detach().cpu().to(dt)
+    if pts.shape != ref.shape:
         return []
-    res = torch.from_numpy(saved["landmark_residuals"])
+    res = (T.apply(pts[None])[0] - ref).norm(dim=-1)
     with reported_warnings(name, LandmarkWarning):
-        return check_landmarks(res, ref_lm.points.to(res.dtype).cpu(), ref_lm.names or None)["suspect_landmarks"]
+        return check_landmarks(res, ref, ref_lm.names or None, landmarks=pts)["suspect_landmarks"]
 
 
 def model_from_correspondences(reference: Mesh, shapes: torch.Tensor, mask: torch.Tensor, n_components=0.98,

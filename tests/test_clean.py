@@ -89,9 +89,17 @@ def test_crop_plane(dirty_scan):
 
 
 def test_landmark_cropped_away_raises(dirty_scan):
+    """The error names the first landmark cut away, how far it lies, and the radius that keeps
+    them all; that radius does."""
+    import re
+
     s = dirty_scan
-    with pytest.raises(LandmarkError, match="'right_ear'.*crop"):
+    with pytest.raises(LandmarkError, match="'right_ear'.*crop.*beyond crop_radius 60") as e:
         clean_mesh(s.mesh, s.landmarks, crop_center="nose_tip", crop_radius=60.0)
+    radius = float(re.search(r"a radius of ([0-9.]+) keeps every landmark", str(e.value)).group(1))
+    nose = s.landmarks.points[s.landmarks.names.index("nose_tip")]
+    assert radius == pytest.approx(float((s.landmarks.points - nose).norm(dim=-1).max()), rel=1e-3)
+    clean_mesh(s.mesh, s.landmarks, crop_center="nose_tip", crop_radius=radius * 1.001)
 
 
 def test_landmark_off_the_scan_raises(dirty_scan):

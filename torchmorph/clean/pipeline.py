@@ -260,11 +260,20 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
     if crop_radius is not None or crop_planes:
         keep_pt = _crop_mask_fn(crop_center, crop_radius, crop_planes, landmarks, v)
         if landmarks is not None:
-            inside = keep_pt(landmarks.points.detach().cpu().double().numpy())
+            pts = landmarks.points.detach().cpu().double().numpy()
+            inside = keep_pt(pts)
             if not inside.all():
-                i = int(np.nonzero(~inside)[0][0])
-                raise LandmarkError(f"{_landmark_label(landmarks, i)} lies outside the crop region "
-                                    f"and would be cropped away")
+                out = np.nonzero(~inside)[0]
+                i = int(out[0])
+                more = f" (and {len(out) - 1} more)" if len(out) > 1 else ""
+                hint = ""
+                if crop_radius is not None:
+                    r = np.linalg.norm(pts - _resolve_point(crop_center, landmarks), axis=1)
+                    hint = (f"; it lies {r[i]:.4g} from the crop centre, beyond crop_radius {crop_radius:.4g}" if
+                            r[i] > crop_radius else "") + (f"; a radius of {r.max():.4g} keeps every landmark"
+                                                           if not crop_planes else "")
+                raise LandmarkError(f"{_landmark_label(landmarks, i)}{more} lies outside the crop region "
+                                    f"and would be cropped away{hint}")
         st.run("crop", lambda: st.keep_vertices(keep_pt(st.v)))
     if spike_threshold:
         st.run("remove_spikes", lambda: _remove_spikes(st, spike_threshold, spike_iterations))

@@ -340,6 +340,8 @@ def _recheck_landmarks(name: str, saved, ref_lm: Landmarks, scan_lm: Landmarks) 
     ``correspond`` found; a file written before residuals were saved has it too), swaps named.
     Returns the suspect rows."""
     dt = torch.float64
+    if any(k not in saved for k in ("scale", "rotation", "translation")):
+        return []
     T = SimilarityTransform(*(torch.from_numpy(np.asarray(saved[k])).to(dt) for k in ("scale", "rotation",
                                                                                       "translation")))
     pts, ref = scan_lm.points.detach().cpu().to(dt), ref_lm.points.detach().cpu().to(dt)

@@ -97,9 +97,10 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
             whole head with hair and neck against a face template): template points are paired
             with the data, from 312 starts (the 24 rotations, the template's centroid on the
             data's and on 12 points at ±0.25 and ±0.5 of its half extents along each of its
-            axes, since a face lies to the front of a head's centroid). ``"auto"``: both searches; the pose
-            with the lower trimmed residual wins (each measured in its own direction, both in
-            the template's units: in the data's, a pose that shrinks the template would gain).
+            axes, since a face lies to the front of a head's centroid). ``"auto"``: both
+            searches; the pose with the lower trimmed residual wins (each measured in its own
+            direction, both in the template's units: in the data's, a pose that shrinks the
+            template would gain).
         num_samples: points paired (random subset; the data's, or with ``subset="template"``
             the template's). template_samples: points they are paired with (the other side's).
         iterations: ICP iterations per start.
@@ -146,8 +147,8 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
 
 #: Fractions of the data's half extents at which ``subset="template"`` places the template's
 #: centroid (along each axis, both ways). On james.obj (a head) against the SFM mean, with
-#: normals, in 8 random poses: found (within 5 mm of the landmark pose) 0/8 at 0.4 alone, 8/8 at
-#: 0.5 alone and at these two; 0.25 in the main plane only (the forward starts): 25 mm off.
+#: normals: 48 mm from the landmark pose at 0.4 alone, 1.7 mm at 0.5 alone and at these two
+#: (the same in 8 random poses); 0.25 in the main plane only (the forward starts): 25 mm off.
 REVERSE_ANCHOR_OFFSETS = (0.25, 0.5)
 
 

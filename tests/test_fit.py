@@ -259,19 +259,49 @@ def test_coarse_align_finds_a_face_inside_a_head():
         coarse_align(template, head, subset="scan")
 
 
+def _turned_sfm_scan(data, resolution: int):
+    """``(sfm, 20-component model, face, scan)``: an SFM face scanned at ``resolution``² in a
+    random pose (any rotation), scale (0.5-2) and position."""
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    x = sfm.sample(1, seed=6, n_components=20)[0]
+    s = simulate_scan(Mesh(x, sfm.faces), sfm.control_landmarks(x), n_angles=resolution, n_heights=resolution,
+                      seed=2, rotation_deg=180, scale=(0.5, 2.0), translation=300)
+    return sfm, sfm.model().truncate(20), x, s
+
+
 def test_fit_scan_without_landmarks_in_any_pose(data):
     """A complete scan in a random pose and scale, no landmarks: coarse alignment, then the fit
     recovers the face as with landmarks."""
-    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
-    m = sfm.model().truncate(20)
-    x = sfm.sample(1, seed=6, n_components=20)[0]
-    s = simulate_scan(Mesh(x, sfm.faces), sfm.control_landmarks(x), n_angles=256, n_heights=256, seed=2,
-                      rotation_deg=180, scale=(0.5, 2.0), translation=300)
+    sfm, m, x, s = _turned_sfm_scan(data, 256)
     r = fit_scan(m, s.mesh, noise_std=0.1)
     truth = s.transform.apply(x.double()[None])[0]
     seen = observed_vertices(truth, Mesh(s.true_points(Mesh(x, sfm.faces)), s.mesh.faces), 1.0)
     e = split_errors(r.reconstruction, truth, seen, s.transform)
     assert e["observed_mean"] < 0.1 and e["missing_mean"] < 0.2
+
+
+def test_fit_scan_starts_from_a_given_pose(data, monkeypatch):
+    """``initial_pose`` replaces the landmark-free search (never called then): started from a
+    coarse pose found without normals, the fit is the default fit, and from a fit's own
+    transform it converges sooner to the same face. A batch of poses is an error."""
+    import torchmorph.fit.scan as fs
+
+    _, m, _, s = _turned_sfm_scan(data, 128)
+    default = fit_scan(m, s.mesh, noise_std=0.1)
+    v = s.mesh.vertices.double()[torch.unique(s.mesh.faces)]
+    pose = fs.coarse_align(m.mean.double(), v, template_normals=None, data_normals=None)
+    monkeypatch.setattr(fs, "coarse_align", lambda *a, **k: pytest.fail("coarse_align called"))
+    given = fit_scan(m, s.mesh, noise_std=0.1, initial_pose=pose)
+    again = fit_scan(m, s.mesh, noise_std=0.1, initial_pose=default.transform)
+    size = float(s.transform.scale[0])
+    assert float((given.reconstruction - default.reconstruction).norm(dim=-1).max()) < 0.05 * size
+    assert float((again.reconstruction - default.reconstruction).norm(dim=-1).max()) < 0.05 * size
+    assert len(again.history) < len(default.history)
+    two = SimilarityTransform(pose.scale.repeat(2), pose.rotation.repeat(2, 1, 1), pose.translation.repeat(2, 1))
+    with pytest.raises(ValueError, match="batch 1"):
+        fit_scan(m, s.mesh, initial_pose=two)
+    with pytest.raises(ValueError, match="initial poses"):
+        fit_scans(m, [s.mesh, s.mesh], initial_poses=[pose])
 
 
 def test_fit_scan_of_a_scan_wound_the_other_way_equals_the_original(data):

@@ -312,7 +312,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
              model_landmark_ids: Optional[Tensor] = None, *, max_iter: int = 30, noise_std: float = 1.0,
              outlier_threshold: float = 10.0, regularization: float = 1.0, max_normal_angle: float = 60.0,
              num_samples: int = NUM_SAMPLES, tol: float = 1e-3, landmark_weight: float = LANDMARK_WEIGHT,
-             point_weight: float = 0.0, update_pose: bool = True, seed: int = 0) -> FitResult:
+             point_weight: float = 0.0, update_pose: bool = True, initial_pose: Optional[SimilarityTransform] = None,
+             seed: int = 0) -> FitResult:
     """Fit ``model`` to ``scan``: pose and shape, robust to partial scans and outliers.
 
     Each iteration pairs every sampled scan point with its closest point on the current model
@@ -352,6 +353,11 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         landmark_weight: weight of each landmark observation relative to a surface point.
         point_weight: weight of the point-to-point term (0: point-to-plane only).
         update_pose: refine the similarity transform jointly with the coefficients.
+        initial_pose: a model -> scan :class:`~torchmorph.align.SimilarityTransform` (batch 1)
+            to start from instead of the landmarks' or the coarse alignment's, e.g. a previous
+            fit's ``transform``, or ``coarse_align(model.mean, scan.vertices, subset="data")``
+            for scans known to show no more than the model (half the cost of the default
+            search both ways). Landmarks, when given, still count as observations.
 
     Returns:
         :class:`FitResult`; ``reconstruction_stddev`` comes from the coefficients' posterior
@@ -364,7 +370,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
     return fit_scans(model, [scan], None if landmarks is None else [landmarks], [model_landmark_ids],
                      max_iter=max_iter, noise_std=noise_std, outlier_threshold=outlier_threshold,
                      regularization=regularization, max_normal_angle=max_normal_angle, num_samples=num_samples, tol=tol,
-                     landmark_weight=landmark_weight, point_weight=point_weight, update_pose=update_pose, seed=seed)[0]
+                     landmark_weight=landmark_weight, point_weight=point_weight, update_pose=update_pose,
+                     initial_poses=None if initial_pose is None else [initial_pose], seed=seed)[0]
 
 
 @dataclass
@@ -389,7 +396,7 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
               model_landmark_ids=None, *, max_iter: int = 30, noise_std: float = 1.0, outlier_threshold: float = 10.0,
               regularization: float = 1.0, max_normal_angle: float = 60.0, num_samples: int = NUM_SAMPLES,
               tol: float = 1e-3, landmark_weight: float = LANDMARK_WEIGHT, point_weight: float = 0.0,
-              update_pose: bool = True, seed: int = 0) -> list:
+              update_pose: bool = True, initial_poses: Optional[Sequence] = None, seed: int = 0) -> list:
     """:func:`fit_scan` of many scans in lockstep: each iteration queries every unfinished scan
     against its own model shape, then solves all their Gauss-Newton systems as one batch (on the
     model's device). Each scan stops on its own; every result equals fitting that scan alone.
@@ -398,6 +405,7 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         scans: the scans. landmarks: None, or one entry per scan (``(L_i, 3)`` or None).
         model_landmark_ids: one id tensor for all scans, or one per scan (partial scans keep
             different landmarks); default the model's landmarks.
+        initial_poses: None, or one entry per scan (a model -> scan similarity, or None).
         Other arguments as :func:`fit_scan`; ``seed`` seeds scan ``i``'s sampling as ``seed + i``.
 
     Returns:
@@ -414,6 +422,8 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         raise ValueError(f"max_iter must be at least 1, got {max_iter}")
     if landmarks is not None and len(landmarks) != len(scans):
         raise LandmarkError(f"{len(scans)} scans but {len(landmarks)} landmark sets")
+    if initial_poses is not None and len(initial_poses) != len(scans):
+        raise ValueError(f"{len(scans)} scans but {len(initial_poses)} initial poses")
     # one id set per scan: a list/tuple of id tensors (or None); a flat list of ints is one set for all
     per_scan_ids = isinstance(model_landmark_ids, (list, tuple)) and len(model_landmark_ids) > 0 and all(
         i is None or (isinstance(i, Tensor) and i.ndim == 1) or isinstance(i, (list, tuple)) for i in model_landmark_ids)
@@ -438,7 +448,7 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         try:
             with prefixed_warnings(name(i), LandmarkWarning):
                 probs.append(_problem(model, proto, scan, lm_i, ids_i, mean_normals, model_sign, num_samples,
-                                      seed + i))
+                                      seed + i, None if initial_poses is None else initial_poses[i]))
         except (MeshError, LandmarkError, NonFiniteError, DegenerateError) as e:
             raise type(e)(f"{name(i)}{e}") from e
     for it in range(max_iter):
@@ -455,9 +465,10 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
 
 
 def _problem(model: PCAModel, proto: "_GaussNewton", scan: Mesh, lm_i, ids_i, mean_normals: Optional[Tensor],
-             model_sign: float, num_samples: int, seed: int) -> "_Problem":
-    """One scan's fitting problem: its initial pose, its surface samples (seeded by ``seed``)
-    with normals in the model's orientation, its landmarks."""
+             model_sign: float, num_samples: int, seed: int, pose: Optional[SimilarityTransform] = None) -> "_Problem":
+    """One scan's fitting problem: its initial pose (``pose`` where given; landmarks are then
+    still checked), its surface samples (seeded by ``seed``) with normals in the model's
+    orientation, its landmarks."""
     dev, f64 = model.mean.device, torch.float64
     # the scan's surface: vertices in faces only (a cropped scan may keep unreferenced ones)
     used = torch.unique(scan.faces.reshape(-1)) if scan.num_faces else \
@@ -466,7 +477,12 @@ def _problem(model: PCAModel, proto: "_GaussNewton", scan: Mesh, lm_i, ids_i, me
     if scan.num_faces:
         normals = compute_vertex_normals(scan.vertices.to(f64), scan.faces)
         normals = normals * (model_sign * orientation_sign(scan.vertices.to(f64), scan.faces))
-    T = _initial_pose(model, scan, lm_i, ids_i, used, normals, mean_normals).to(f64)   # (a Mesh has vertices)
+    if pose is None or lm_i is not None:               # landmarks: cheap, and their checks still apply
+        T = _initial_pose(model, scan, lm_i, ids_i, used, normals, mean_normals).to(f64)   # (a Mesh has vertices)
+    if pose is not None:
+        if pose.batch_size != 1:
+            raise ValueError(f"initial_pose must be one similarity (batch 1), got batch {pose.batch_size}")
+        T = pose.to(f64).to(dev)
     g = torch.Generator().manual_seed(seed)
     sel = used.cpu()[torch.randperm(used.numel(), generator=g)[:num_samples]].to(scan.vertices.device)
     S = scan.vertices.to(f64)[sel].to(dev)

@@ -28,7 +28,8 @@ Measured (``experiments/fit_without_landmarks.py``: SFM faces scanned, cut, turn
 found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them), faces 0-8 (0-2
 tuned the forward starts): complete, blob-occluded and frontal scans 27/27, left halves 9/9,
 right halves 8/9, lower faces 8/9, the same with the search both ways as with the forward one
-alone; 6-9 s per fit, against 3-5 s with the forward search alone. On james.obj, turned and
+alone; 6-9 s per fit, against 3-5 s with the forward search alone (the two searches now run
+side by side, in two threads: 102k- and 196k-vertex scans 7.9 / 7.9 -> 7.1 / 7.0 s per fit). On james.obj, turned and
 scaled at random, the pose comes within 1.7 mm (mean over the model) of the landmark fit's, the
 same in 8 poses (the starts turn with the data's axes), and the fit without landmarks lies 1.5 mm
 (mean) from the fit with them; with 6 survivors instead of 12 the reverse search loses it (133
@@ -39,6 +40,7 @@ from __future__ import annotations
 
 import itertools
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from typing import Optional
 
 import torch
@@ -130,14 +132,22 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     _check_inputs(template, data, template_normals, data_normals)
     run = dict(iterations=iterations, keep=keep, prune_after=prune_after, survivors=survivors,
                early_samples=early_samples, seed=seed)
+    searches = {}                       # the two directions run side by side (their k-d tree queries and
+    if subset != "template":            # torch ops release the GIL; the poses are the same bit for bit)
+        searches["forward"] = (template, data, template_normals, data_normals, "plane", anchor_offset,
+                               ("template", "data"))
+    if subset != "data":                # the template inside the data: the roles swapped
+        searches["reverse"] = (data, template, data_normals, template_normals, "axes", REVERSE_ANCHOR_OFFSETS,
+                               ("data", "template"))
+    with ThreadPoolExecutor(len(searches)) as pool:
+        jobs = {k: pool.submit(_search, *a[:4], template_samples, num_samples, anchors=a[4], anchor_offset=a[5],
+                               labels=a[6], **run) for k, a in searches.items()}
     found = []                          # (poses template -> data best first, best residual in template units)
-    if subset != "template":
-        T, score = _search(template, data, template_normals, data_normals, template_samples, num_samples,
-                           anchors="plane", anchor_offset=anchor_offset, **run)
+    if "forward" in jobs:
+        T, score = jobs["forward"].result()
         found.append((T, float(score[0] / T.scale[0])))         # data units -> template units
-    if subset != "data":                            # the template inside the data: swap the roles
-        T, score = _search(data, template, data_normals, template_normals, template_samples, num_samples,
-                           anchors="axes", anchor_offset=REVERSE_ANCHOR_OFFSETS, **run)
+    if "reverse" in jobs:
+        T, score = jobs["reverse"].result()
         found.append((T.inverse(), float(score[0])))            # already in template units
     found.sort(key=lambda f: f[1])                  # each search keeps its own ranking; the better one first
     T = SimilarityTransform(*(torch.cat([getattr(t, k) for t, _ in found])
@@ -155,9 +165,10 @@ REVERSE_ANCHOR_OFFSETS = (0.25, 0.5)
 def _search(template: Tensor, data: Tensor, template_normals: Optional[Tensor], data_normals: Optional[Tensor],
             template_samples: int, num_samples: int, *, anchors: str, anchor_offset, iterations: int,
             keep: float, prune_after: int, survivors: int, early_samples: Optional[int],
-            seed: int) -> tuple:
+            seed: int, labels: tuple = ("template", "data")) -> tuple:
     """One trimmed-ICP search pairing ``data`` points with ``template`` vertices: the poses
-    template -> data and their trimmed residuals (data units), best first."""
+    template -> data and their trimmed residuals (data units), best first. ``labels``: what
+    the caller calls the two sides, for errors."""
     from ..ops import PointIndex
 
     f64, dev = torch.float64, template.device
@@ -168,8 +179,8 @@ def _search(template: Tensor, data: Tensor, template_normals: Optional[Tensor], 
     P = data.to(f64)[sel].to(dev)
     Pn = data_normals.to(f64)[sel].to(dev) if data_normals is not None else None
     Xn = template_normals.to(f64).to(dev)[tsel] if template_normals is not None else None
-    check_spread(X, "coarse_align template")
-    check_spread(P, "coarse_align data")
+    check_spread(X, f"coarse_align {labels[0]}")
+    check_spread(P, f"coarse_align {labels[1]}")
     index = PointIndex(X)                              # the template is fixed: one index for all queries
     T = _axis_starts(X, P, anchor_offset, anchors)
     miss = float((P - P.mean(0)).norm(dim=-1).max())                        # cost of a dropped pair

@@ -20,7 +20,7 @@ import torch
 from ._batch import fingerprint, reported_warnings
 from ._checks import available_device
 from .clean import clean_mesh
-from .align import SimilarityTransform, check_landmarks, row_labels
+from .align import check_landmarks, procrustes, row_labels
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
@@ -300,8 +300,8 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
     ``out/correspondence`` (reused where its stamp matches; a scan is read only when it is
     corresponded). Returns ``(points, valid masks, similarity scales, suspect landmarks)``, the
     last ``{scan: [landmark names (rows where unnamed)]}`` for scans with any (see
-    :func:`~torchmorph.align.check_landmarks`; a reused correspondence is checked again under the
-    similarity its file holds)."""
+    :func:`~torchmorph.align.check_landmarks`; a reused correspondence is checked again from
+    the landmarks)."""
     dev = available_device(opt.device)
     ref_lm, ref = lms[ref_i].to(dev), ref.to(dev)                      # the reference moved once
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
@@ -317,7 +317,7 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             pts.append(torch.from_numpy(d["points"]))
             masks.append(torch.from_numpy(d["valid"]))
             scales.append(float(d["scale"].reshape(-1)[0]))
-            rows = _recheck_landmarks(name, d, lms[ref_i], lm)
+            rows = _recheck_landmarks(name, lms[ref_i], lm)
         else:
             with reported_warnings(name, LandmarkWarning):
                 c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
@@ -334,20 +334,14 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
     return pts, masks, scales, suspects
 
 
-def _recheck_landmarks(name: str, saved, ref_lm: Landmarks, scan_lm: Landmarks) -> list:
-    """:func:`~torchmorph.align.check_landmarks` of a reused correspondence file ``saved``: the
-    residuals of the scan's landmarks ``scan_lm`` under the similarity the file holds (what
-    ``correspond`` found; a file written before residuals were saved has it too), swaps named.
-    Returns the suspect rows."""
-    dt = torch.float64
-    if any(k not in saved for k in ("scale", "rotation", "translation")):
-        return []
-    T = SimilarityTransform(*(torch.from_numpy(np.asarray(saved[k])).to(dt) for k in ("scale", "rotation",
-                                                                                      "translation")))
-    pts, ref = scan_lm.points.detach().cpu().to(dt), ref_lm.points.detach().cpu().to(dt)
+def _recheck_landmarks(name: str, ref_lm: Landmarks, scan_lm: Landmarks) -> list:
+    """:func:`~torchmorph.align.check_landmarks` of a reused correspondence: ``correspond``'s
+    own step again (the scan's landmarks aligned onto the reference's by the similarity
+    Procrustes; cheap, and it needs nothing from the file), swaps named. Returns the suspect rows."""
+    pts, ref = scan_lm.points.detach().cpu().double(), ref_lm.points.detach().cpu().double()
     if pts.shape != ref.shape:
         return []
-    res = (T.apply(pts[None])[0] - ref).norm(dim=-1)
+    res = (procrustes(pts, ref).apply(pts) - ref).norm(dim=-1)
     with reported_warnings(name, LandmarkWarning):
         return check_landmarks(res, ref, ref_lm.names or None, landmarks=pts)["suspect_landmarks"]
 

@@ -192,38 +192,16 @@ def _search(template: Tensor, data: Tensor, template_normals: Optional[Tensor], 
         data_b = P.expand(T.batch_size, P.shape[0], 3)
         return (data_b, *_trimmed_pairs(index, Xn, T, data_b, Pn, max(3, int(round(keep * P.shape[0]))), miss))
 
-    for it in range(min(prune_after, iterations)):   # every start, on the early samples
-        data_b, idx, w, _ = pairs(T)
-        T = _refit(T, X[idx], data_b, w)
-    if prune_after < iterations:                       # go on with the best starts only, on all the data points
-        T = _take(T, pairs(T)[3].argsort()[:survivors])
-        P, Pn = Pall, Pnall
-    T, score = _iterate(T, pairs, X, iterations - min(prune_after, iterations))
-    order = score.argsort()
-    return _take(T, order), score[order]
-
-
-def _iterate(T: SimilarityTransform, pairs, X: Tensor, iterations: int) -> tuple:
-    """``iterations`` more ICP steps of the poses ``T``, then their scores. A pose whose pairs
-    come out as in its last step is final (its refit would repeat it) and leaves the batch."""
-    score = torch.empty(T.batch_size, dtype=X.dtype, device=X.device)
-    active = torch.arange(T.batch_size, device=X.device)
-    last = None
     for it in range(iterations + 1):
-        Ta = _take(T, active)
-        data_b, idx, w, score[active] = pairs(Ta)
+        if it == prune_after and it < iterations:     # go on with the best starts only, on all the data points
+            T = _take(T, pairs(T)[3].argsort()[:survivors])
+            P, Pn = Pall, Pnall
+        data_b, idx, w, score = pairs(T)
         if it == iterations:
             break
-        if last is not None:                                     # the same pairs again: final
-            moving = ~((idx == last[0]).all(1) & (w == last[1]).all(1))
-            active, Ta, data_b, idx, w = active[moving], _take(Ta, moving), data_b[moving], idx[moving], w[moving]
-            if not active.numel():
-                break
-        new = _refit(Ta, X[idx], data_b, w)
-        T = SimilarityTransform(*(getattr(T, k).index_put((active,), getattr(new, k))
-                                  for k in ("scale", "rotation", "translation")))
-        last = (idx, w)
-    return T, score
+        T = _refit(T, X[idx], data_b, w)
+    order = score.argsort()
+    return _take(T, order), score[order]
 
 
 def _check_inputs(template: Tensor, data: Tensor, template_normals: Optional[Tensor],

@@ -435,9 +435,10 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
     run = dict(outlier_threshold=outlier_threshold, cos_max=math.cos(math.radians(max_normal_angle)),
                point_weight=point_weight, landmark_weight=landmark_weight)
     name = (lambda i: "") if len(scans) == 1 else (lambda i: f"scan {i}: ")  # noqa: E731
-    # the model mean's normals, for the scans without landmarks (their landmark-free start)
-    mean_normals = compute_vertex_normals(model.mean.to(f64), model.faces) \
-        if landmarks is None or any(lm is None for lm in landmarks) else None
+    # the model mean's normals, for the scans posed by the landmark-free search (no landmarks, no pose)
+    searched = [(landmarks is None or landmarks[i] is None) and (initial_poses is None or initial_poses[i] is None)
+                for i in range(len(scans))]
+    mean_normals = compute_vertex_normals(model.mean.to(f64), model.faces) if any(searched) else None
     model_sign = orientation_sign(model.mean.to(f64), model.faces)    # a scan wound the other way: normals flipped
     probs = []
     for i, scan in enumerate(scans):

@@ -11,9 +11,13 @@ template vertex (data -> template, so a partial scan only constrains what it cov
 worst pairs and the pairs whose normals face away from each other, and refits the similarity
 by weighted Procrustes, template -> data, so the residuals are in data units and shrinking the
 template cannot lower them. The start with the lowest trimmed residual wins. All 216 run as
-one batch (one nearest-neighbour search against 4,000 template vertices, a k-d tree built once
-on CPU, and one batched Procrustes per iteration), on 300 of the data points for 10
-iterations; then only the best 12 go on, on all 1,000.
+one batch (one nearest-neighbour lookup against 4,000 template vertices and one batched
+Procrustes per iteration), on 300 of the data points for 10 iterations; then only the best 12
+go on, on all 1,000. The lookups take, for each data point, the nearest of 8 template samples
+kept per cell of a 32^3 grid (:class:`_CellCandidates`: the true nearest for 89% of the
+points, a few tenths of a millimetre farther on average); the last 10 iterations and the
+residuals that rank the poses pair exactly (a k-d tree), so each pose ends at the exact ICP's
+fixed point.
 
 A scan can also show more than the template: a whole head, with hair and neck, against a
 face model. Paired data -> template, the template then grows over the head (james.obj against
@@ -27,20 +31,21 @@ gains: the reverse search then won on half faces at a scale of 0.47.)
 Measured (``experiments/fit_without_landmarks.py``: SFM faces scanned, cut, turned at random;
 found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them), faces 0-8 (0-2
 tuned the forward starts): complete, blob-occluded and frontal scans 27/27, left halves 9/9,
-right halves 8/9, lower faces 8/9, the same with the search both ways as with the forward one
-alone; 6-9 s per fit, against 3-5 s with the forward search alone (the two searches now run
-side by side, in two threads: 102k- and 196k-vertex scans 7.9 / 7.9 -> 7.1 / 7.0 s per fit). On james.obj, turned and
-scaled at random, the pose comes within 1.7 mm (mean over the model) of the landmark fit's, the
-same in 8 poses (the starts turn with the data's axes), and the fit without landmarks lies 1.5 mm
-(mean) from the fit with them; with 6 survivors instead of 12 the reverse search loses it (133
-mm), with 150 early samples instead of 300 it does not. One real head is thin evidence: pass
-landmarks where a wrong pose would cost much.
+right halves 8/9, lower faces 9/9 (8/9 with exact pairs throughout, and with the forward
+search alone); 2.7-5.8 s per fit (6-9 s with exact pairs throughout, 3-5 s with them and the
+forward search alone). Both searches take 1.5-1.8 s on a 196k-vertex scan (3.7 s with exact
+pairs, run side by side in two threads), and the landmark-free fit of that scan against a 54k-vertex
+model 4.3-5.9 s (7.0 s). On james.obj, turned and scaled at random, the pose comes within
+1.6-1.9 mm (mean over the model) of the landmark fit's in 8 poses (1.7 mm with exact pairs; the
+starts turn with the data's axes), and the fit without landmarks lies 1.3-1.5 mm (mean) from
+the fit with them; with exact pairs and 6 survivors instead of 12 the reverse search loses it
+(133 mm), with 150 early samples instead of 300 it does not. One real head is thin evidence:
+pass landmarks where a wrong pose would cost much.
 """
 from __future__ import annotations
 
 import itertools
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from typing import Optional
 
 import torch
@@ -132,28 +137,32 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     _check_inputs(template, data, template_normals, data_normals)
     run = dict(iterations=iterations, keep=keep, prune_after=prune_after, survivors=survivors,
                early_samples=early_samples, seed=seed)
-    searches = {}                       # the two directions run side by side (their k-d tree queries and
-    if subset != "template":            # torch ops release the GIL; the poses are the same bit for bit)
+    searches = {}
+    if subset != "template":
         searches["forward"] = (template, data, template_normals, data_normals, "plane", anchor_offset,
                                ("template", "data"))
     if subset != "data":                # the template inside the data: the roles swapped
         searches["reverse"] = (data, template, data_normals, template_normals, "axes", REVERSE_ANCHOR_OFFSETS,
                                ("data", "template"))
-    with ThreadPoolExecutor(len(searches)) as pool:
-        jobs = {k: pool.submit(_search, *a[:4], template_samples, num_samples, anchors=a[4], anchor_offset=a[5],
-                               labels=a[6], **run) for k, a in searches.items()}
+    results = {k: _search(*a[:4], template_samples, num_samples, anchors=a[4], anchor_offset=a[5], labels=a[6],
+                          **run) for k, a in searches.items()}
     found = []                          # (poses template -> data best first, best residual in template units)
-    if "forward" in jobs:
-        T, score = jobs["forward"].result()
+    if "forward" in results:
+        T, score = results["forward"]
         found.append((T, float(score[0] / T.scale[0])))         # data units -> template units
-    if "reverse" in jobs:
-        T, score = jobs["reverse"].result()
+    if "reverse" in results:
+        T, score = results["reverse"]
         found.append((T.inverse(), float(score[0])))            # already in template units
     found.sort(key=lambda f: f[1])                  # each search keeps its own ranking; the better one first
     T = SimilarityTransform(*(torch.cat([getattr(t, k) for t, _ in found])
                               for k in ("scale", "rotation", "translation")))
     return _take(T, torch.arange(min(candidates, T.batch_size), device=T.scale.device))
 
+
+#: The last ICP iterations of each search (and the final residuals) pair with the exact nearest
+#: template samples, so that a pose ends at the exact ICP's fixed point (an exact copy of the
+#: template: found to 1e-6 of its size, 0.03 mm off with approximate pairs to the end).
+EXACT_ITERATIONS = 10
 
 #: Fractions of the data's half extents at which ``subset="template"`` places the template's
 #: centroid (along each axis, both ways). On james.obj (a head) against the SFM mean, with
@@ -181,22 +190,23 @@ def _search(template: Tensor, data: Tensor, template_normals: Optional[Tensor], 
     Xn = template_normals.to(f64).to(dev)[tsel] if template_normals is not None else None
     check_spread(X, f"coarse_align {labels[0]}")
     check_spread(P, f"coarse_align {labels[1]}")
-    index = PointIndex(X)                              # the template is fixed: one index for all queries
+    index = PointIndex(X)                              # exact: the final residuals that rank the poses
+    cells = _CellCandidates(X, index)                  # the ICP's pairs: near-exact and far cheaper
     T = _axis_starts(X, P, anchor_offset, anchors)
     miss = float((P - P.mean(0)).norm(dim=-1).max())                        # cost of a dropped pair
     Pall, Pnall = P, Pn
     if early_samples is not None:                      # the first prune_after iterations on a subset
         P, Pn = Pall[:early_samples], None if Pnall is None else Pnall[:early_samples]
 
-    def pairs(T):
+    def pairs(T, nearest=cells):
         data_b = P.expand(T.batch_size, P.shape[0], 3)
-        return (data_b, *_trimmed_pairs(index, Xn, T, data_b, Pn, max(3, int(round(keep * P.shape[0]))), miss))
+        return (data_b, *_trimmed_pairs(nearest, Xn, T, data_b, Pn, max(3, int(round(keep * P.shape[0]))), miss))
 
     for it in range(iterations + 1):
         if it == prune_after and it < iterations:     # go on with the best starts only, on all the data points
             T = _take(T, pairs(T)[3].argsort()[:survivors])
             P, Pn = Pall, Pnall
-        data_b, idx, w, score = pairs(T)
+        data_b, idx, w, score = pairs(T, index if it >= iterations - EXACT_ITERATIONS else cells)
         if it == iterations:
             break
         T = _refit(T, X[idx], data_b, w)
@@ -242,6 +252,37 @@ def _axis_starts(X: Tensor, P: Tensor, anchor_offset=0.0, anchors: str = "plane"
     n = G.shape[0] * len(points)
     t = torch.cat([mp - s0 * (rot @ a) for a in points])
     return SimilarityTransform(s0.expand(n).clone(), rot.repeat(len(points), 1, 1), t)
+
+
+class _CellCandidates:
+    """Nearest template sample, nearly: a grid of ``cells``^3 boxes over the samples' bounding box
+    (widened by ``pad`` of its extent on each side) keeps, for each box, the ``k`` samples
+    nearest its centre (one exact ``k``-nearest query of the box centres, from ``index``); a
+    query takes the nearest of its box's ``k`` (outside the grid, of the nearest box's), at its
+    exact distance. Where the true nearest sample is not among them, the one taken is at most a
+    box diagonal farther (inside the grid). On the coarse search's own queries (a whole head
+    against the SFM mean's 4,000 samples): the true nearest for 89%, 0.1 mm farther on average
+    among pairs within 20 mm. One batch of lookups per ICP iteration: no tree walk per query,
+    on CPU and CUDA alike (a 196k-vertex scan: both searches 1.5-1.8 s instead of 3.7 s, the
+    pose 0.4 mm from the exact search's)."""
+
+    def __init__(self, X: Tensor, index, cells: int = 32, k: int = 8, pad: float = 0.25):
+        lo, hi = X.min(0).values, X.max(0).values
+        ext = (hi - lo).clamp_min(1e-12 * float((hi - lo).max()))     # a flat sample set: one box thick
+        self.X, self.n = X, cells
+        self.lo, self.h = lo - pad * ext, ext * (1 + 2 * pad) / cells
+        g = torch.arange(cells, dtype=X.dtype, device=X.device) + 0.5
+        centres = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) * self.h + self.lo
+        self.candidates = index.knn(centres, min(k, X.shape[0]))[0]               # (cells^3, k)
+
+    def query(self, q: Tensor):
+        from ..ops.knn import NearestNeighbors
+
+        c = ((q - self.lo) / self.h).floor().clamp(0, self.n - 1).long()
+        cand = self.candidates[(c[:, 0] * self.n + c[:, 1]) * self.n + c[:, 2]]   # (M, k)
+        d, j = (q[:, None] - self.X[cand]).norm(dim=-1).min(1)
+        i = cand.gather(1, j[:, None])[:, 0]
+        return NearestNeighbors(i, d, torch.ones_like(i, dtype=torch.bool))
 
 
 def _trimmed_pairs(index, Xn: Optional[Tensor], T: SimilarityTransform, data_b: Tensor, Pn: Optional[Tensor],

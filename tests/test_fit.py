@@ -304,6 +304,32 @@ def test_fit_scan_starts_from_a_given_pose(data, monkeypatch):
         fit_scans(m, [s.mesh, s.mesh], initial_poses=[pose])
 
 
+def test_fit_scan_goes_on_while_its_residual_rises_mid_slide(data):
+    """From a poor start (turned by 27 degrees, 25 mm off) the residual rises once while the
+    fit is still sliding into place (a step of 30+ mm): the fit must not stop there (it did, at
+    15 mm mean error) but only once it has settled, at the face."""
+    from scipy.spatial.transform import Rotation
+
+    import torchmorph.fit.scan as fs
+
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    m = sfm.model().truncate(20)
+    x = sfm.sample(1, seed=4, n_components=20)[0]
+    s = simulate_scan(Mesh(x, sfm.faces), sfm.control_landmarks(x), n_angles=200, n_heights=200, seed=4)
+    f64 = torch.float64
+    T0 = s.transform.to(f64)
+    R = torch.tensor(Rotation.from_rotvec([0.0, 0.08, 0.35]).as_matrix(), dtype=f64)
+    start = SimilarityTransform(T0.scale * 1.02, T0.rotation @ R[None], T0.translation + torch.tensor([[21.0, -14.0, 0.0]], dtype=f64))
+    r = fit_scan(m, s.mesh, initial_pose=start, noise_std=0.5)
+    rms, steps = [h["rms"] for h in r.history], [h["max_step"] for h in r.history]
+    rose = [i for i in range(1, len(rms)) if rms[i] >= rms[i - 1]]
+    radius = float((m.mean - m.mean.mean(0)).norm(dim=-1).max())
+    assert rose and steps[rose[0]] > 2 * fs.SETTLED_STEP * radius         # the case the rule is for
+    assert r.converged and steps[-1] <= fs.SETTLED_STEP * radius
+    truth = s.transform.apply(x[None])[0]
+    assert float((r.reconstruction - truth).norm(dim=-1).mean()) < 0.05 * float(s.transform.scale[0])
+
+
 def test_fit_scan_of_a_scan_wound_the_other_way_equals_the_original(data):
     """Scanners and exporters differ in winding: the same scan with every face reversed (normals
     inward) gives the same fit, with landmarks and without (coarse alignment uses normals too)."""

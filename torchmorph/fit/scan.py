@@ -34,7 +34,8 @@ class FitResult:
         transform: model -> scan similarity.
         reconstruction: ``(N, 3)`` the fitted model shape in scan coordinates.
         reconstruction_stddev: ``(N,)`` posterior standard deviation per vertex (scan units).
-        converged: whether an iteration stopped lowering the residual before ``max_iter``.
+        converged: whether an iteration stopped lowering the residual, with a settled step
+            (:data:`SETTLED_STEP`), before ``max_iter`` (``fit_scan``; ``fit_points``: a small step).
         history: per iteration: matches used, RMS point-to-plane residual (model units), mean
             match distance, and ``max_step`` (how far the step moved any model point).
     """
@@ -121,6 +122,15 @@ NUM_SAMPLES = 20000
 #: Weight of a landmark (3 rows) relative to one sampled surface point (landmarks with 1 mm
 #: picking noise; measured at 8000 samples: 10 -> 0.69 / 2.27 mm, 3 -> 0.57 / 1.72, 1 -> 0.58 / 1.51).
 LANDMARK_WEIGHT = 1.0
+#: An iteration that no longer lowers the residual ends the fit, except where its step moves
+#: some model point by more than this fraction of the model's radius (its largest distance
+#: from its centroid; 12 mm for the SFM): the fit is then still sliding into place, as from a
+#: poor start (a simulated half scan, 102k vertices, from a coarse pose of 40 ICP iterations
+#: stopped after 3 iterations at 3.8 mm mean error, its step 25 mm; it now goes on to 0.055 mm
+#: after 9). Smaller steps are the jitter of pairs flipping in and out of the rejections: on
+#: james (the SFM against a real scan) they stay at 1-7 mm for 30 iterations, and 0.01 sent
+#: such fits to ``max_iter``, no better (the cut-away half 1.05 -> 1.39 mm).
+SETTLED_STEP = 0.1
 
 
 def _axis_angle(w: Tensor) -> Tensor:
@@ -339,7 +349,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             would cost much). A whole head with hair and neck works too: james.obj against the
             SFM, turned at random, lands 1.5 mm (mean) from its fit with landmarks.
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
-            residual by less than this fraction.
+            residual by less than this fraction and its step moves no model point by more than
+            :data:`SETTLED_STEP` of the model's radius.
         noise_std: observation noise (model units) of a sampled scan point along the normal: set
             it to the model's mismatch with such scans, not only the scanner's noise. Measured on
             the partial-scan experiment (mm): 0.3 for a model from true correspondences (it spans
@@ -515,7 +526,9 @@ def _lockstep_iteration(active: list, it: int, model: PCAModel, boundary, run: d
                           "max_step": move})
         # converged once an iteration no longer lowers the residual: near the optimum a few
         # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
-        if p.prev is not None and rms >= (1 - tol) * p.prev - 1e-9 * p.gn.radius:
+        # ... unless the step still moves the model far (SETTLED_STEP): the residual rose mid-slide
+        if p.prev is not None and rms >= (1 - tol) * p.prev - 1e-9 * p.gn.radius \
+                and move <= SETTLED_STEP * p.gn.radius:
             p.done = p.converged = True
         p.prev = rms
 

@@ -345,9 +345,9 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             names, and may hold more). Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
             (trimmed ICP, scan points paired with the model's and the model's with the scan's)
             finds it: measured on 9 SFM faces, complete, blob-occluded and single-view scans
-            27/27, half faces 17/18 and lower faces 8/9 (pass landmarks where a wrong pose
+            27/27, half faces 17/18 and lower faces 9/9 (pass landmarks where a wrong pose
             would cost much). A whole head with hair and neck works too: james.obj against the
-            SFM, turned at random, lands 1.5 mm (mean) from its fit with landmarks.
+            SFM, turned at random, lands 1.3-1.5 mm (mean) from its fit with landmarks.
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction and its step moves no model point by more than
             :data:`SETTLED_STEP` of the model's radius.

@@ -15,7 +15,7 @@ one batch (one nearest-neighbour lookup against 4,000 template vertices and one 
 Procrustes per iteration), on 300 of the data points for 10 iterations; then only the best 12
 go on, on all 1,000. The lookups take, for each data point, the nearest of 8 template samples
 kept per cell of a 32^3 grid (:class:`_CellCandidates`: the true nearest for 89% of the
-points, a few tenths of a millimetre farther on average); the last 10 iterations and the
+points, 0.1 mm farther on average among pairs within 20 mm); the last 10 iterations and the
 residuals that rank the poses pair exactly (a k-d tree), so each pose ends at the exact ICP's
 fixed point.
 
@@ -260,15 +260,15 @@ class _CellCandidates:
     nearest its centre (one exact ``k``-nearest query of the box centres, from ``index``); a
     query takes the nearest of its box's ``k`` (outside the grid, of the nearest box's), at its
     exact distance. Where the true nearest sample is not among them, the one taken is at most a
-    box diagonal farther (inside the grid). On the coarse search's own queries (a whole head
-    against the SFM mean's 4,000 samples): the true nearest for 89%, 0.1 mm farther on average
+    box diagonal farther (inside the grid). On the coarse search's own queries (a 196k-vertex
+    simulated face scan and the SFM mean, 4,000 samples): the true nearest for 89%, 0.1 mm farther on average
     among pairs within 20 mm. One batch of lookups per ICP iteration: no tree walk per query,
     on CPU and CUDA alike (a 196k-vertex scan: both searches 1.5-1.8 s instead of 3.7 s, the
     pose 0.4 mm from the exact search's)."""
 
     def __init__(self, X: Tensor, index, cells: int = 32, k: int = 8, pad: float = 0.25):
         lo, hi = X.min(0).values, X.max(0).values
-        ext = (hi - lo).clamp_min(1e-12 * float((hi - lo).max()))     # a flat sample set: one box thick
+        ext = (hi - lo).clamp_min(1e-12 * float((hi - lo).max()))     # a flat sample set: no zero division
         self.X, self.n = X, cells
         self.lo, self.h = lo - pad * ext, ext * (1 + 2 * pad) / cells
         g = torch.arange(cells, dtype=X.dtype, device=X.device) + 0.5

@@ -47,19 +47,15 @@ def speed(d: Path):
     keep = (s.mesh.vertices[s.mesh.faces][:, :, 0] < 0).all(1)           # subject's left half missing
     half = Mesh(s.mesh.vertices, s.mesh.faces[keep])
     lm_ok = s.landmarks.points[:, 0] < 0
-    t = time.perf_counter()
-    r = fit_scan(model, half, s.landmarks.points[lm_ok], ids[lm_ok])
-    dt = time.perf_counter() - t
-    err = (r.reconstruction - face).norm(dim=-1)
-    print(f"fit_scan speed: model {model.num_vertices:,} vertices / {k} components, half scan "
-          f"{int(torch.unique(half.faces).numel()):,} vertices: {dt:.2f} s ({len(r.history)} iterations); "
-          f"error observed half {err[face[:, 0] < 0].mean():.2f} mm, missing half {err[face[:, 0] > 10].mean():.2f} mm")
-    t = time.perf_counter()
-    r = fit_scan(model, half)
-    dt = time.perf_counter() - t
-    err = (r.reconstruction - face).norm(dim=-1)
-    print(f"the same half scan without landmarks: {dt:.2f} s ({len(r.history)} iterations); error observed half "
-          f"{err[face[:, 0] < 0].mean():.2f} mm, missing half {err[face[:, 0] > 10].mean():.2f} mm")
+    for label, args in ((f"fit_scan speed: model {model.num_vertices:,} vertices / {k} components, half scan "
+                         f"{int(torch.unique(half.faces).numel()):,} vertices", (s.landmarks.points[lm_ok], ids[lm_ok])),
+                        ("the same half scan without landmarks", ())):
+        t = time.perf_counter()
+        r = fit_scan(model, half, *args)
+        dt = time.perf_counter() - t
+        err = (r.reconstruction - face).norm(dim=-1)
+        print(f"{label}: {dt:.2f} s ({len(r.history)} iterations); error observed half "
+              f"{err[face[:, 0] < 0].mean():.2f} mm, missing half {err[face[:, 0] > 10].mean():.2f} mm")
     # no landmarks: the complete scan turned by 152 degrees, scaled and moved
     rot = Rotation.from_rotvec([0.0, 2.6, 0.5])
     R = torch.tensor(rot.as_matrix(), dtype=torch.float32)

@@ -20,7 +20,7 @@ import torch
 from ._batch import fingerprint, reported_warnings
 from ._checks import available_device
 from .clean import clean_mesh
-from .align import check_landmarks, procrustes, row_labels
+from .align import aligned_residuals, check_landmarks, row_labels
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
@@ -341,7 +341,7 @@ def _recheck_landmarks(name: str, ref_lm: Landmarks, scan_lm: Landmarks) -> list
     pts, ref = scan_lm.points.detach().cpu().double(), ref_lm.points.detach().cpu().double()
     if pts.shape != ref.shape:
         return []
-    res = (procrustes(pts, ref).apply(pts) - ref).norm(dim=-1)
+    res = aligned_residuals(pts, ref)
     with reported_warnings(name, LandmarkWarning):
         return check_landmarks(res, ref, ref_lm.names or None, landmarks=pts)["suspect_landmarks"]
 

@@ -53,6 +53,7 @@ from torch import Tensor
 
 from .._checks import check_finite, check_points, check_spread
 from ..errors import DegenerateWarning, ShapeError
+from ..ops.knn import NearestNeighbors
 from .procrustes import procrustes
 from .transforms import SimilarityTransform
 
@@ -275,9 +276,7 @@ class _CellCandidates:
         centres = torch.stack(torch.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) * self.h + self.lo
         self.candidates = index.knn(centres, min(k, X.shape[0]))[0]               # (cells^3, k)
 
-    def query(self, q: Tensor):
-        from ..ops.knn import NearestNeighbors
-
+    def query(self, q: Tensor) -> NearestNeighbors:
         c = ((q - self.lo) / self.h).floor().clamp(0, self.n - 1).long()
         cand = self.candidates[(c[:, 0] * self.n + c[:, 1]) * self.n + c[:, 2]]   # (M, k)
         d, j = (q[:, None] - self.X[cand]).norm(dim=-1).min(1)

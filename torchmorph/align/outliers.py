@@ -76,12 +76,19 @@ def check_landmarks(residuals: Tensor, reference: Tensor, names: Optional[Sequen
 SWAP_MAX_SUSPECTS = 6
 
 
+def aligned_residuals(landmarks: Tensor, reference: Tensor) -> Tensor:
+    """Each landmark's distance ``(L,)`` from the ``reference (L, 3)`` once ``landmarks (L, 3)``
+    are aligned onto it by the similarity Procrustes (float64)."""
+    from .procrustes import procrustes
+
+    x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
+    return (procrustes(x, ref).apply(x) - ref).norm(dim=-1)
+
+
 def swapped_pairs(landmarks: Tensor, reference: Tensor, rows: Sequence[int]) -> list:
     """Pairs ``[i, j]`` of the suspect ``rows`` of ``landmarks (L, 3)`` that, exchanged, are
     suspect no more and leave no new suspect (aligned onto ``reference (L, 3)`` again), each row
     in at most one pair, the best first."""
-    from .procrustes import procrustes
-
     if not 2 <= len(rows) <= SWAP_MAX_SUSPECTS:
         return []
     x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
@@ -92,7 +99,7 @@ def swapped_pairs(landmarks: Tensor, reference: Tensor, rows: Sequence[int]) -> 
             i, j = rows[a], rows[b]
             y = x.clone()
             y[[i, j]] = y[[j, i]]
-            res = (procrustes(y, ref).apply(y) - ref).norm(dim=-1)
+            res = aligned_residuals(y, ref)
             still = set(suspect_landmarks(res, size).tolist())
             if not still & {i, j} and still <= set(rows):
                 found.append((float(res[i] + res[j]), i, j))

@@ -171,6 +171,7 @@ class _GaussNewton:
     def __init__(self, model: PCAModel, noise_variance: float, regularization: float, update_pose: bool):
         f64 = torch.float64
         self.Q = (model.components * model.stddev[:, None, None]).to(f64)     # (K, N, 3)
+        self.Qv = self.Q.permute(1, 2, 0).contiguous()                       # (N, 3, K): rows gathered per vertex
         self.mean = model.mean.to(f64)
         self.c0 = self.mean.mean(0)                                          # pose steps about the centroid
         self.radius = float((self.mean - self.c0).norm(dim=-1).max())
@@ -297,7 +298,7 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
     else:
         T = SimilarityTransform.identity(dtype=f64, device=gn.mean.device)
     c = torch.zeros(gn.K, dtype=f64, device=gn.mean.device)
-    A = gn.Q[:, ids].permute(1, 2, 0)
+    A = gn.Qv[ids]
     history, converged = [], False
     s_init = float(T.scale[0])
     for it in range(max_iter):
@@ -555,11 +556,11 @@ def _add_rows(p: _Problem, model: PCAModel, boundary, *, outlier_threshold: floa
                         f"{outlier_threshold} units; check the pose/landmarks or the threshold")
     vid, bw, y = model.faces[fid[ok]], sp.barycentric[ok].to(f64), Sm[ok]
     pt = (bw[:, :, None] * x[vid]).sum(1)
-    A = torch.einsum("mj,kmjd->mdk", bw, gn.Q[:, vid])                     # (M, 3, K) d p / d c
+    A = torch.einsum("mj,mjdk->mdk", bw, gn.Qv[vid])                       # (M, 3, K) d p / d c
     res = gn.plane_rows(y, pt, compute_face_normals(x, model.faces[fid[ok]]), A)     # the matched triangles' planes
     if point_weight > 0:
         gn.point_rows(y, pt, A, point_weight)
     if p.lm is not None:
         lid, lp = p.lm
-        gn.point_rows(T.inverse().apply(lp[None])[0], x[lid], gn.Q[:, lid].permute(1, 2, 0), landmark_weight)
+        gn.point_rows(T.inverse().apply(lp[None])[0], x[lid], gn.Qv[lid], landmark_weight)
     return float(res.square().mean().sqrt()), int(ok.sum()), float(sp.distances[ok].mean())

@@ -304,10 +304,12 @@ def test_fit_scan_starts_from_a_given_pose(data, monkeypatch):
         fit_scans(m, [s.mesh, s.mesh], initial_poses=[pose])
 
 
-def test_fit_scan_goes_on_while_its_residual_rises_mid_slide(data):
+def test_fit_scan_goes_on_while_its_residual_rises_mid_slide(data, monkeypatch):
     """From a poor start (turned by 27 degrees, 25 mm off) the residual rises once while the
     fit is still sliding into place (a step of 30+ mm): the fit must not stop there (it did, at
-    15 mm mean error) but only once it has settled, at the face."""
+    15 mm mean error) but only once it has settled, at the face. The rise shows with every
+    iteration on all the samples (``EARLY_FRACTION = 1``); with the default subsampling of the
+    sliding iterations the fit must end at the face as well."""
     from scipy.spatial.transform import Rotation
 
     import torchmorph.fit.scan as fs
@@ -320,14 +322,17 @@ def test_fit_scan_goes_on_while_its_residual_rises_mid_slide(data):
     T0 = s.transform.to(f64)
     R = torch.tensor(Rotation.from_rotvec([0.0, 0.08, 0.35]).as_matrix(), dtype=f64)
     start = SimilarityTransform(T0.scale * 1.02, T0.rotation @ R[None], T0.translation + torch.tensor([[21.0, -14.0, 0.0]], dtype=f64))
-    r = fit_scan(m, s.mesh, initial_pose=start, noise_std=0.5)
-    rms, steps = [h["rms"] for h in r.history], [h["max_step"] for h in r.history]
-    rose = [i for i in range(1, len(rms)) if rms[i] >= rms[i - 1]]
     radius = float((m.mean - m.mean.mean(0)).norm(dim=-1).max())
-    assert rose and steps[rose[0]] > 2 * fs.SETTLED_STEP * radius         # the case the rule is for
-    assert r.converged and steps[-1] <= fs.SETTLED_STEP * radius
     truth = s.transform.apply(x[None])[0]
-    assert float((r.reconstruction - truth).norm(dim=-1).mean()) < 0.05 * float(s.transform.scale[0])
+    for fraction in (1.0, fs.EARLY_FRACTION):
+        monkeypatch.setattr(fs, "EARLY_FRACTION", fraction)
+        r = fit_scan(m, s.mesh, initial_pose=start, noise_std=0.5)
+        rms, steps = [h["rms"] for h in r.history], [h["max_step"] for h in r.history]
+        if fraction == 1.0:
+            rose = [i for i in range(1, len(rms)) if rms[i] >= rms[i - 1]]
+            assert rose and steps[rose[0]] > 2 * fs.SETTLED_STEP * radius     # the case the rule is for
+        assert r.converged and steps[-1] <= fs.SETTLED_STEP * radius
+        assert float((r.reconstruction - truth).norm(dim=-1).mean()) < 0.05 * float(s.transform.scale[0])
 
 
 def test_fit_scan_of_a_scan_wound_the_other_way_equals_the_original(data):

@@ -36,8 +36,10 @@ class FitResult:
         reconstruction_stddev: ``(N,)`` posterior standard deviation per vertex (scan units).
         converged: whether an iteration stopped lowering the residual, with a settled step
             (:data:`SETTLED_STEP`), before ``max_iter`` (``fit_scan``; ``fit_points``: a small step).
-        history: per iteration: matches used, RMS point-to-plane residual (model units), mean
-            match distance, and ``max_step`` (how far the step moved any model point).
+            Iterations while the fit slides pair only :data:`EARLY_FRACTION` of the samples.
+        history: per iteration: matches used (of the samples paired: fewer while sliding, see
+            :data:`EARLY_FRACTION`), RMS point-to-plane residual (model units), mean match
+            distance, and ``max_step`` (how far the step moved any model point).
     """
 
     coefficients: Tensor
@@ -131,6 +133,15 @@ LANDMARK_WEIGHT = 1.0
 #: james (the SFM against a real scan) they stay at 1-7 mm for 30 iterations, and 0.01 sent
 #: such fits to ``max_iter``, no better (the cut-away half 1.05 -> 1.39 mm).
 SETTLED_STEP = 0.1
+#: While the fit slides (the first iteration, and each one after a step beyond
+#: :data:`SETTLED_STEP`) it pairs only this fraction of its samples (at least 1,000): such a
+#: step is far from the answer anyway, and the last iterations, on all the samples, decide.
+#: Convergence is judged only between two iterations on all the samples. Against a 54k-vertex
+#: model (3 runs each, in one process, against 1.0): a 102k-vertex half scan 1.48-1.60 s with
+#: landmarks (1.59-2.18), 4.44-4.59 s without (4.55-5.49); a 196k-vertex complete scan turned
+#: by 152 degrees 4.40-4.72 s (4.55-5.10); the same errors (0.03 mm). The partial-scan table
+#: moves by at most 0.04 mm (each iteration still costs one AABB tree of the model, 0.11 s).
+EARLY_FRACTION = 0.25
 
 
 def _axis_angle(w: Tensor) -> Tensor:
@@ -351,7 +362,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             SFM, turned at random, lands 1.3-1.5 mm (mean) from its fit with landmarks.
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction and its step moves no model point by more than
-            :data:`SETTLED_STEP` of the model's radius.
+            :data:`SETTLED_STEP` of the model's radius (both it and the iteration before on all
+            the samples, see :data:`EARLY_FRACTION`).
         noise_std: observation noise (model units) of a sampled scan point along the normal: set
             it to the model's mismatch with such scans, not only the scanner's noise. Measured on
             the partial-scan experiment (mm): 0.3 for a model from true correspondences (it spans
@@ -400,6 +412,7 @@ class _Problem:
     history: list = field(default_factory=list)
     H: Optional[Tensor] = None
     prev: Optional[float] = None
+    sliding: bool = True
     done: bool = False
     converged: bool = False
 
@@ -528,10 +541,11 @@ def _lockstep_iteration(active: list, it: int, model: PCAModel, boundary, run: d
         # converged once an iteration no longer lowers the residual: near the optimum a few
         # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
         # ... unless the step still moves the model far (SETTLED_STEP): the residual rose mid-slide
-        if p.prev is not None and rms >= (1 - tol) * p.prev - 1e-9 * p.gn.radius \
-                and move <= SETTLED_STEP * p.gn.radius:
+        settled = move <= SETTLED_STEP * p.gn.radius
+        if p.prev is not None and not p.sliding and rms >= (1 - tol) * p.prev - 1e-9 * p.gn.radius and settled:
             p.done = p.converged = True
-        p.prev = rms
+        p.prev = None if p.sliding else rms          # residuals compared on all the samples only
+        p.sliding = not settled
 
 
 def _add_rows(p: _Problem, model: PCAModel, boundary, *, outlier_threshold: float, cos_max: float,
@@ -542,7 +556,8 @@ def _add_rows(p: _Problem, model: PCAModel, boundary, *, outlier_threshold: floa
     gn, T = p.gn, p.T
     x = gn.shape(p.c)
     gn.scale_ratio = float(T.scale[0]) / p.s_init
-    Sm = T.inverse().apply(p.S[None])[0]                                 # scan samples in the model frame
+    n = p.S.shape[0] if not p.sliding else max(1000, int(EARLY_FRACTION * p.S.shape[0]))
+    Sm = T.inverse().apply(p.S[:n][None])[0]                             # scan samples in the model frame
     sp = SurfaceIndex(x.to(dt), model.faces, boundary=boundary).query(Sm.to(dt), max_distance=outlier_threshold,
                                                                       exact=False)
     ok = (sp.distances <= outlier_threshold) & ~sp.on_boundary
@@ -550,7 +565,7 @@ def _add_rows(p: _Problem, model: PCAModel, boundary, *, outlier_threshold: floa
     if p.Sn is not None:
         xn = compute_vertex_normals(x, model.faces)
         vn = torch.nn.functional.normalize((sp.barycentric.to(f64)[:, :, None] * xn[model.faces[fid]]).sum(1), dim=-1)
-        ok &= (vn * (p.Sn @ T.rotation[0])).sum(-1) >= cos_max              # scan normals into the model frame
+        ok &= (vn * (p.Sn[:n] @ T.rotation[0])).sum(-1) >= cos_max              # scan normals into the model frame
     if int(ok.sum()) < 10:
         raise MeshError(f"fit_scan: only {int(ok.sum())} scan points match the model within "
                         f"{outlier_threshold} units; check the pose/landmarks or the threshold")

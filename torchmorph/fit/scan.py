@@ -140,7 +140,8 @@ SETTLED_STEP = 0.1
 #: model (3 runs each, in one process, against 1.0): a 102k-vertex half scan 1.48-1.60 s with
 #: landmarks (1.59-2.18), 4.44-4.59 s without (4.55-5.49); a 196k-vertex complete scan turned
 #: by 152 degrees 4.40-4.72 s (4.55-5.10); the same errors (0.03 mm). The partial-scan table
-#: moves by at most 0.04 mm (each iteration still costs one AABB tree of the model, 0.11 s).
+#: moves by at most 0.06 mm in its means, 0.19 in its 95th percentiles (each iteration still
+#: builds one AABB tree of the model, 0.11 s).
 EARLY_FRACTION = 0.25
 
 

@@ -4,7 +4,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from torchmorph import Mesh
-from torchmorph.align import SimilarityTransform, fit_tps
+from torchmorph.align import SimilarityTransform, fit_tps, procrustes
 from torchmorph.correspond import (RefineConfig, closest_point_on_mesh, correspond, correspond_batch,
                                    nearest_neighbors, select_reference)
 from torchmorph.data import procedural_faces
@@ -810,10 +810,12 @@ def test_correspond_through_the_cuda_searches_equals_the_cpu_searches(monkeypatc
 
 def test_swapped_or_misplaced_landmarks_are_reported(face):
     """A swapped left / right pair, or one landmark clicked 80 mm off, is named in a
-    LandmarkWarning and in the diagnostics; correctly placed landmarks are not (nor one 20 mm
-    off: faces differ that much)."""
+    LandmarkWarning and in the diagnostics; so is the nose tip 25 mm beside its place, which the
+    similarity alignment alone leaves within what faces do (0.52 of the landmarks' size) and the
+    other rows' spline puts far off; correctly placed landmarks are not (nor one 10 mm off)."""
     import warnings
 
+    from torchmorph.align import aligned_residuals, landmark_size
     from torchmorph.correspond import suspect_landmarks
     from torchmorph.errors import LandmarkWarning
     from torchmorph.structures import Landmarks
@@ -837,10 +839,16 @@ def test_swapped_or_misplaced_landmarks_are_reported(face):
     with pytest.warns(LandmarkWarning, match=f"rows {i} \\({rl.names[i]}\\) and {j} \\({rl.names[j]}\\) fit once"):
         correspond(ref, rl, scan, swapped)
     near = sl.points.clone()
-    near[k] += torch.tensor([20.0, 0.0, 0.0], dtype=near.dtype)
+    near[k] += torch.tensor([10.0, 0.0, 0.0], dtype=near.dtype)
     with warnings.catch_warnings():
         warnings.simplefilter("error", LandmarkWarning)
         assert correspond(ref, rl, scan, near).diagnostics["suspect_landmarks"] == []
+    beside = sl.points.clone()
+    beside[k] += torch.tensor([25.0, 0.0, 0.0], dtype=beside.dtype)
+    assert suspect_landmarks(aligned_residuals(beside, rl.points), landmark_size(rl.points)).numel() == 0
+    with pytest.warns(LandmarkWarning, match=f"row {k} \\(nose_tip\\) 0.52 \\| 0.56 "):
+        c = correspond(ref, rl, scan, Landmarks(beside, sl.names))
+    assert c.diagnostics["suspect_landmarks"] == [k]
     with pytest.warns(LandmarkWarning, match="scan 1: scan landmarks: 2 lie far"):   # the batched path names the scan
         cs = correspond_batch(ref, rl, [scan, scan], [sl.points, swapped], batched=True)
     assert [x.diagnostics["suspect_landmarks"] for x in cs] == [[], [i, j]]
@@ -856,30 +864,83 @@ def test_swapped_or_misplaced_landmarks_are_reported(face):
 
 
 def test_landmarks_of_real_faces_are_not_reported(data):
-    """No false alarms: 40 SFM faces with 1 mm picking noise (the 23 control points) against the
-    SFM mean, and the template against james (all 68 iBUG landmarks)."""
-    from torchmorph.align import landmark_size, procrustes, swapped_pairs
+    """No false alarms: 40 SFM faces with 1 mm picking noise (the 23 control points, and the 11
+    of a half face) against the SFM mean, and the template against james (all 68 iBUG landmarks,
+    and the 23 control rows), by the similarity residuals alone and by the full check."""
+    from torchmorph.align import landmark_size, landmark_suspects, procrustes, swapped_pairs
     from torchmorph.correspond import suspect_landmarks
     from torchmorph.data import load_sfm
+    from torchmorph.data.sfm import IBUG_CONTROL_23
 
     def suspects(lm, ref):
         return suspect_landmarks((procrustes(lm, ref).apply(lm) - ref).norm(dim=-1), landmark_size(ref))
 
     sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
     ref = sfm.control_landmarks(sfm.model().mean).points.double()
+    half = ref[:, 0] < 0
     g = torch.Generator().manual_seed(5)
     for s in range(40):
         lm = sfm.control_landmarks(sfm.sample(1, seed=900 + s)[0]).points.double()
-        assert suspects(lm, ref).numel() == 0
-        assert suspects(lm + torch.randn(lm.shape, generator=g, dtype=torch.float64), ref).numel() == 0
+        noisy = lm + torch.randn(lm.shape, generator=g, dtype=torch.float64)
+        assert suspects(lm, ref).numel() == 0 and suspects(noisy, ref).numel() == 0
+        assert landmark_suspects(noisy, ref).numel() == 0 and landmark_suspects(noisy[half], ref[half]).numel() == 0
     a = torch.from_numpy(np.load(data / "menpo3d" / "template_landmarks_ibug68.npy")).double()
     b = torch.from_numpy(np.load(data / "menpo3d" / "james_landmarks_ibug68.npy")).double()
-    assert suspects(b, a).numel() == 0
+    assert suspects(b, a).numel() == 0 and landmark_suspects(b, a).numel() == 0
+    rows = list(IBUG_CONTROL_23)
+    assert landmark_suspects(b[rows], a[rows]).numel() == 0
     swapped = b.clone()
     swapped[[36, 45]] = swapped[[45, 36]]                                # the outer eye corners
-    assert suspects(swapped, a).tolist() == [36, 45]
+    assert suspects(swapped, a).tolist() == [36, 45] and landmark_suspects(swapped, a).tolist() == [36, 45]
     assert swapped_pairs(swapped, a, [36, 45]) == [[36, 45]]
     off = b.clone()
     r = landmark_size(b)
     off[[36, 45]] += torch.tensor([[0.0, r, 0.0], [0.0, -r, 0.0]], dtype=off.dtype)   # both far off, not swapped
     assert suspects(off, a).tolist() == [36, 45] and swapped_pairs(off, a, [36, 45]) == []
+
+
+def test_prediction_residuals_equal_leave_one_out_splines():
+    """The closed form (one inverse) equals refitting the linear-kernel TPS without each row and
+    evaluating it there, after the same similarity alignment; invariant to a similarity of the
+    landmarks."""
+    from torchmorph.align import prediction_residuals
+
+    g = torch.Generator().manual_seed(3)
+    ref = torch.randn(15, 3, generator=g, dtype=torch.float64) * 40
+    lm = ref + torch.randn(15, 3, generator=g, dtype=torch.float64) * 3
+    y = procrustes(lm, ref).apply(lm)
+    want = []
+    for i in range(15):
+        m = torch.arange(15) != i
+        s = fit_tps(ref[m], y[m], kernel="linear")
+        want.append(float((s(ref[i][None])[0] - y[i]).norm()))
+    got = prediction_residuals(lm, ref)
+    assert torch.allclose(got, torch.tensor(want, dtype=torch.float64), rtol=1e-6, atol=1e-9)   # two conditionings
+    T = SimilarityTransform(torch.tensor([2.5], dtype=torch.float64), random_rotation(1, g),
+                            torch.tensor([[10.0, -4.0, 7.0]], dtype=torch.float64))
+    assert torch.allclose(prediction_residuals(T.apply(lm[None])[0], ref), got, rtol=1e-6, atol=1e-9)
+
+
+def test_misplaced_landmarks_named_by_the_other_rows(data):
+    """One SFM control point moved 40 mm across the face, which the similarity alignment alone
+    leaves within what faces do, is named, and no other row (the jaw-contour row beside a moved
+    brow end is first set aside, then cleared); two rows moved 40 mm are both named."""
+    from torchmorph.align import aligned_residuals, landmark_size, landmark_suspects, suspect_landmarks
+    from torchmorph.data import load_sfm
+
+    sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
+    ref = sfm.control_landmarks(sfm.model().mean).points.double()
+    g = torch.Generator().manual_seed(8)
+    unseen = 0
+    for s in range(23):
+        lm = sfm.control_landmarks(sfm.sample(1, seed=700 + s)[0]).points.double()
+        lm = lm + torch.randn(lm.shape, generator=g, dtype=torch.float64)
+        u = torch.randn(3, generator=g, dtype=torch.float64)
+        u[2] = 0
+        lm[s] += 40 * u / u.norm()
+        unseen += suspect_landmarks(aligned_residuals(lm, ref), landmark_size(ref)).numel() == 0
+        assert landmark_suspects(lm, ref).tolist() == [s], s
+        j = (s + 9) % 23
+        lm[j] -= 40 * u / u.norm()
+        assert landmark_suspects(lm, ref).tolist() == sorted([s, j]), (s, j)
+    assert unseen >= 15                         # most of them only the other rows' spline finds

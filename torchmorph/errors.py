@@ -99,4 +99,4 @@ class DegenerateWarning(UserWarning):
 
 class LandmarkWarning(UserWarning):
     """Landmarks that look misplaced, swapped or out of order: valid input, but far likelier an
-    annotation error than a face (see :func:`torchmorph.correspond.suspect_landmarks`)."""
+    annotation error than a face (see :func:`torchmorph.align.landmark_suspects`)."""

@@ -20,8 +20,23 @@ LANDMARK_OUTLIER_FRACTION = 0.75
 #: with and without 1 mm picking noise) the largest residual is 0.54 of the size and the largest
 #: ratio 8.5; among 117 procedural faces 0.48 and 10.3; template -> james 0.34 and 4.4. A
 #: swapped left / right pair of eye corners lies at 1.55 and 12x; a landmark clicked 40 mm off
-#: (0.73) is within what faces do and goes unreported.
+#: (0.73) is within what faces do here, and is left to the prediction check below.
 LANDMARK_OUTLIER_FACTOR = 4.0
+#: A landmark is also suspect where the other rows put it farther than this fraction of the
+#: size, and its distance, in units of the spread that the other rows leave it (rows at the
+#: configuration's edge, the jaw contour's ends, are extrapolated and may err more), exceeds
+#: :data:`LANDMARK_OUTLIER_FACTOR` times the median row's: see :func:`prediction_residuals`.
+#: Faces vary smoothly, so neighbours predict a landmark far better than the global similarity.
+#: Measured on the 23 control points and on the 11 and 12 of either half face: no row flagged
+#: among 200 SFM faces with 1 mm picking noise, 119 procedural faces, nor between james, the
+#: template and the SFM mean in either direction (their jaw-contour rows follow different
+#: conventions: without the spread, rows 0 and 16 of half faces were flagged); one row moved
+#: on 100 other SFM faces: found 84 times at 25 mm, 91 at 30 mm, 98 at 40 mm (the similarity's
+#: residual alone: 0, 0 and 8), no other row named.
+LANDMARK_PREDICTION_FRACTION = 0.4
+#: ... checked only with at least this many landmarks: 300 SFM faces (1 mm noise) flag none with
+#: the 11 or 12 control points of either half face, 7 with the 8 of the lower face (unscaled).
+LANDMARK_PREDICTION_MIN_COUNT = 11
 #: ... checked only with at least this many landmarks (a median of fewer says little).
 LANDMARK_OUTLIER_MIN_COUNT = 8
 
@@ -49,27 +64,128 @@ def suspect_landmarks(residuals: Tensor, size: float, fraction: float = LANDMARK
     return torch.nonzero(bad).reshape(-1)
 
 
+def _leave_one_out(landmarks: Tensor, reference: Tensor) -> tuple:
+    """``(distances (L,), standardised (L,))`` of :func:`prediction_residuals`."""
+    from .procrustes import procrustes
+    from .tps import _kernel, _sq_dist
+
+    x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
+    y = procrustes(x, ref).apply(x)
+    L = ref.shape[0]
+    c = ref.mean(0)
+    pn = (ref - c) / (ref - c).square().sum(-1).mean().sqrt().clamp_min(1e-30)       # unit size: conditioning
+    K = _kernel(_sq_dist(pn[None], pn[None]), "linear", inplace=False)[0]
+    P = torch.cat([torch.ones(L, 1, dtype=pn.dtype, device=pn.device), pn], 1)
+    A = torch.cat([torch.cat([K, P], 1), torch.cat([P.T, torch.zeros(4, 4, dtype=pn.dtype, device=pn.device)], 1)])
+    Ai = torch.linalg.inv(A)
+    diag = torch.diagonal(Ai)[:L]
+    e = ((Ai[:L, :L] @ y) / diag[:, None]).norm(dim=-1)         # the spline's weights (rhs [y; 0]) / (A^-1)_ii
+    return e, e * diag.abs().sqrt()
+
+
+def prediction_residuals(landmarks: Tensor, reference: Tensor, standardized: bool = False) -> Tensor:
+    """Each landmark's distance ``(L,)`` from where the other rows put it: ``landmarks (L, 3)``
+    aligned onto ``reference (L, 3)`` by the similarity Procrustes, then the linear-kernel
+    (``U(r) = r``) thin-plate spline of the other ``L - 1`` rows, reference -> aligned landmarks,
+    evaluated at the row's reference point (reference units, float64). All ``L`` leave-one-out
+    fits in closed form from one inverse of the interpolation system ``A`` (Rippa 1999): the
+    residual of row ``i`` is ``c_i / (A^-1)_ii``, ``c`` the spline's weights on all the rows.
+
+    ``standardized``: each distance in units of the spread the other rows leave that row,
+    ``|c_i| / sqrt|(A^-1)_ii|`` (the spline as kriging with the generalised covariance
+    ``-r``: ``1 / (A^-1)_ii`` is the leave-one-out prediction's variance up to one common
+    factor, large where a row is extrapolated); comparable between the rows of one set only."""
+    e, z = _leave_one_out(landmarks, reference)
+    return z if standardized else e
+
+
+def mispredicted_landmarks(landmarks: Tensor, reference: Tensor, fraction: float = LANDMARK_PREDICTION_FRACTION,
+                           factor: float = LANDMARK_OUTLIER_FACTOR) -> Tensor:
+    """Rows ``(k,)`` of ``landmarks (L, 3)`` that the other rows put far from where they are:
+    :func:`prediction_residuals` above ``fraction`` of the reference's :func:`landmark_size`,
+    and standardised above ``factor`` times the median row's. The worst row is set aside and
+    the rest checked again, up to ``L // 4`` rows; then each row set aside is checked once more
+    among the rows kept and stays suspect only if it still fails (a wrong row spoils its
+    neighbours' predictions too: a sparse jaw-contour row next to a misplaced brow end). None
+    with fewer than :data:`LANDMARK_PREDICTION_MIN_COUNT` landmarks, or where the rows kept lie
+    in a plane."""
+    L = landmarks.shape[0]
+    none = torch.zeros(0, dtype=torch.int64, device=landmarks.device)
+    if L < LANDMARK_PREDICTION_MIN_COUNT:
+        return none
+    x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
+    limit = fraction * landmark_size(ref)
+
+    def failing(rows: Tensor) -> tuple:               # ((len(rows),) bool, standardised), within ``rows``
+        e, z = _leave_one_out(x[rows], ref[rows])
+        return (e > limit) & (z > factor * z.median()), z
+
+    keep = torch.ones(L, dtype=torch.bool, device=x.device)
+    out = []
+    try:
+        for _ in range(L // 4):
+            rows = torch.nonzero(keep)[:, 0]
+            bad, z = failing(rows)
+            j = int(z.argmax())
+            if not bad[j]:
+                break
+            out.append(int(rows[j]))
+            keep[rows[j]] = False
+        kept = []
+        for i in out:                                    # each row set aside, among the rows kept
+            rows = torch.sort(torch.cat([torch.nonzero(keep)[:, 0], torch.tensor([i], device=x.device)])).values
+            if bool(failing(rows)[0][rows == i]):
+                kept.append(i)
+    except torch.linalg.LinAlgError:                     # rows in a plane: the spline's own checks say so
+        return none
+    return torch.tensor(sorted(kept), dtype=torch.int64, device=landmarks.device)
+
+
+def landmark_suspects(landmarks: Tensor, reference: Tensor) -> Tensor:
+    """Rows ``(k,)`` of ``landmarks (L, 3)`` that look misplaced, swapped or out of order against
+    ``reference (L, 3)``: far after the similarity alignment (:func:`suspect_landmarks`) or far
+    from where the other rows put them (:func:`mispredicted_landmarks`), sorted."""
+    a = suspect_landmarks(aligned_residuals(landmarks, reference), landmark_size(reference))
+    b = mispredicted_landmarks(landmarks, reference)
+    return torch.unique(torch.cat([a.to(b.device), b]))
+
+
 def check_landmarks(residuals: Tensor, reference: Tensor, names: Optional[Sequence[str]] = None,
                     what: str = "scan landmarks", against: str = "the reference's",
                     landmarks: Optional[Tensor] = None) -> dict:
     """Each landmark's residual ``residuals (L,)`` (after the similarity alignment onto the
-    ``reference (L, 3)`` landmarks, reference units) and the suspect rows
-    (:func:`suspect_landmarks`), as ``{"landmark_residuals": [...], "suspect_landmarks": [rows],
-    "swapped_landmarks": [[i, j], ...]}``; warns (:class:`~torchmorph.errors.LandmarkWarning`)
-    naming the rows (and ``names``) when there are any (``what`` and ``against`` name the two
-    sets in its message). Given the ``landmarks (L, 3)`` themselves, pairs of suspect rows that
-    fit once exchanged are named as swapped (:func:`swapped_pairs`)."""
+    ``reference (L, 3)`` landmarks, reference units) and the suspect rows, as
+    ``{"landmark_residuals": [...], "suspect_landmarks": [rows], "swapped_landmarks": [[i, j],
+    ...]}``; warns (:class:`~torchmorph.errors.LandmarkWarning`) naming the rows (and ``names``)
+    when there are any (``what`` and ``against`` name the two sets in its message). Given the
+    ``landmarks (L, 3)`` themselves, a row is also suspect where the other rows put it far off
+    (:func:`mispredicted_landmarks`; the dict then holds ``"landmark_prediction_residuals"`` too),
+    and pairs of suspect rows that fit once exchanged are named as swapped
+    (:func:`swapped_pairs`); without them only the residuals count (:func:`suspect_landmarks`)."""
     size = landmark_size(reference)
-    rows = suspect_landmarks(residuals, size).tolist()
+    rows, predicted = suspect_landmarks(residuals, size).tolist(), None
+    if landmarks is not None:                                   # the caller's residuals, and the spline's check
+        rows = sorted(set(rows) | set(mispredicted_landmarks(landmarks, reference).tolist()))
+        if landmarks.shape[0] >= 5:
+            try:
+                predicted = prediction_residuals(landmarks, reference)
+            except torch.linalg.LinAlgError:                    # rows in a plane: no spline through them
+                pass
     pairs = swapped_pairs(landmarks, reference, rows) if landmarks is not None else []
     if rows:
         label = [f"{r}{f' ({names[r]})' if names else ''}" for r in range(residuals.shape[0])]
-        which = ", ".join(f"row {label[r]} {float(residuals[r]) / size:.2f}" for r in rows)
+        which = ", ".join(f"row {label[r]} {float(residuals[r]) / size:.2f}"
+                          + ("" if predicted is None else f" | {float(predicted[r]) / size:.2f}") for r in rows)
+        how = "after the similarity alignment" + ("" if predicted is None else
+                                                  " | from where the other rows put them")
         swaps = "".join(f"; rows {label[i]} and {label[j]} fit once exchanged" for i, j in pairs)
-        warnings.warn(f"{what}: {len(rows)} lie far from {against} after the similarity alignment "
-                      f"({which} of the landmarks' size, more than faces differ{swaps}): misplaced, swapped or "
-                      f"in another order?", LandmarkWarning, stacklevel=3)
-    return {"landmark_residuals": residuals.tolist(), "suspect_landmarks": rows, "swapped_landmarks": pairs}
+        warnings.warn(f"{what}: {len(rows)} lie far from {against} ({which} of the landmarks' size {how}, "
+                      f"more than faces differ{swaps}): misplaced, swapped or in another order?",
+                      LandmarkWarning, stacklevel=3)
+    out = {"landmark_residuals": residuals.tolist(), "suspect_landmarks": rows, "swapped_landmarks": pairs}
+    if predicted is not None:
+        out["landmark_prediction_residuals"] = predicted.tolist()
+    return out
 
 
 #: At most this many suspect rows are tried pairwise by :func:`swapped_pairs`.
@@ -87,12 +203,11 @@ def aligned_residuals(landmarks: Tensor, reference: Tensor) -> Tensor:
 
 def swapped_pairs(landmarks: Tensor, reference: Tensor, rows: Sequence[int]) -> list:
     """Pairs ``[i, j]`` of the suspect ``rows`` of ``landmarks (L, 3)`` that, exchanged, are
-    suspect no more and leave no new suspect (aligned onto ``reference (L, 3)`` again), each row
-    in at most one pair, the best first."""
+    suspect no more and leave no new suspect (:func:`landmark_suspects` against ``reference
+    (L, 3)`` again), each row in at most one pair, the best first."""
     if not 2 <= len(rows) <= SWAP_MAX_SUSPECTS:
         return []
     x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
-    size = landmark_size(ref)
     found = []
     for a in range(len(rows)):
         for b in range(a + 1, len(rows)):
@@ -100,7 +215,7 @@ def swapped_pairs(landmarks: Tensor, reference: Tensor, rows: Sequence[int]) -> 
             y = x.clone()
             y[[i, j]] = y[[j, i]]
             res = aligned_residuals(y, ref)
-            still = set(suspect_landmarks(res, size).tolist())
+            still = set(landmark_suspects(y, ref).tolist())
             if not still & {i, j} and still <= set(rows):
                 found.append((float(res[i] + res[j]), i, j))
     pairs, used = [], set()

@@ -31,8 +31,9 @@ LANDMARK_OUTLIER_FACTOR = 4.0
 #: among 200 SFM faces with 1 mm picking noise, 119 procedural faces, nor between james, the
 #: template and the SFM mean in either direction (their jaw-contour rows follow different
 #: conventions: without the spread, rows 0 and 16 of half faces were flagged); one row moved
-#: on 100 other SFM faces: found 84 times at 25 mm, 91 at 30 mm, 98 at 40 mm (the similarity's
-#: residual alone: 0, 0 and 8), no other row named.
+#: across the face on 100 other SFM faces: found 85 times at 25 mm, 93 at 30 mm, 97 at 40 mm
+#: (the similarity's residual alone: 0, 0 and 5), no other row named
+#: (``experiments/landmark_check.py``).
 LANDMARK_PREDICTION_FRACTION = 0.4
 #: ... checked only with at least this many landmarks: 300 SFM faces (1 mm noise) flag none with
 #: the 11 or 12 control points of either half face, 7 with the 8 of the lower face (unscaled).

@@ -1,0 +1,87 @@
+"""The landmark check: false alarms on real and simulated faces, and misplaced landmarks found.
+
+    python experiments/landmark_check.py [--faces 200] [--moved 100]
+
+Two checks (``torchmorph.align``): the similarity residual (``suspect_landmarks``: a row far from
+the reference's once the sets are aligned) and the other rows' prediction
+(``mispredicted_landmarks``: a row far from where a thin-plate spline through the other rows puts
+it). Printed: how many landmark sets each flags among faces whose landmarks are right (SFM faces
+with 1 mm picking noise, procedural faces, and james / the template / the SFM mean against each
+other), on the 23 control points and on the 11 and 12 of either half face; then, on other SFM
+faces with one control point moved by 25, 30 or 40 mm across the face (in the x-y plane), how
+often each names the moved row, and how often the full check names another row too.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+
+import numpy as np
+import torch
+
+from _common import require_data
+from torchmorph.align import aligned_residuals, landmark_size, landmark_suspects, mispredicted_landmarks, \
+    suspect_landmarks
+from torchmorph.data import load_sfm, procedural_faces
+from torchmorph.data.sfm import IBUG_CONTROL_23
+
+
+def similarity_rows(x, ref) -> list:
+    return suspect_landmarks(aligned_residuals(x, ref), landmark_size(ref)).tolist()
+
+
+def spline_rows(x, ref) -> list:
+    return mispredicted_landmarks(x, ref).tolist()
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--faces", type=int, default=200, help="SFM faces with right landmarks")
+    ap.add_argument("--moved", type=int, default=100, help="SFM faces with one landmark moved, per distance")
+    a = ap.parse_args()
+    d = require_data()
+    sfm = load_sfm(d / "sfm" / "sfm_shape_3448.npz")
+    ref = sfm.control_landmarks().points.double()
+    L = ref.shape[0]
+    g = torch.Generator().manual_seed(0)
+    noise = lambda: torch.randn(L, 3, generator=g, dtype=torch.float64)          # noqa: E731  1 mm picking noise
+    faces = sfm.sample(a.faces + a.moved, seed=1)
+    sfm_sets = [sfm.control_landmarks(f).points.double() + noise() for f in faces[:a.faces]]
+    pop = procedural_faces(120, seed=3)
+    pref = pop.landmarks(0).points.double()
+    rows23 = list(IBUG_CONTROL_23)
+    real = {n: torch.from_numpy(np.load(d / "menpo3d" / f"{n}_landmarks_ibug68.npy")).double()[rows23]
+            for n in ("james", "template")}
+    real["SFM mean"] = ref
+    parts = {"all 23": torch.ones(L, dtype=torch.bool), "half x<0": ref[:, 0] < 0, "half x>0": ref[:, 0] > 0}
+    print("sets flagged among faces whose landmarks are right (similarity residual | other rows' spline):")
+    for part, m in parts.items():
+        cells = [f"{sum(bool(c(x[m], ref[m])) for x in sfm_sets)}" for c in (similarity_rows, spline_rows)]
+        line = f"  {part:9s} ({int(m.sum())} rows): {a.faces} SFM faces {cells[0]} | {cells[1]}"
+        if part == "all 23":
+            p = [pop.landmarks(i).points.double() for i in range(1, 120)]
+            line += (f"; 119 procedural faces {sum(bool(similarity_rows(x, pref)) for x in p)} | "
+                     f"{sum(bool(spline_rows(x, pref)) for x in p)}")
+        pairs = [(u, v) for u, v in itertools.permutations(real, 2)]
+        flagged = [f"{u}->{v}" for u, v in pairs if similarity_rows(real[u][m], real[v][m])
+                   or spline_rows(real[u][m], real[v][m])]
+        line += f"; james / template / SFM mean, {len(pairs)} directed pairs: flagged {flagged or 'none'}"
+        print(line)
+    print(f"one control point moved across the face, {a.moved} other SFM faces per distance "
+          f"(moved row named: similarity residual | other rows' spline | both; another row named too):")
+    for dist in (25.0, 30.0, 40.0):
+        sim = spl = both = other = 0
+        for k, f in enumerate(faces[a.faces:]):
+            x = sfm.control_landmarks(f).points.double() + noise()
+            i = k % L
+            u = torch.randn(3, generator=g, dtype=torch.float64)
+            u[2] = 0
+            x[i] += dist * u / u.norm()
+            s, p, full = similarity_rows(x, ref), spline_rows(x, ref), landmark_suspects(x, ref).tolist()
+            sim, spl, both = sim + (i in s), spl + (i in p), both + (i in full)
+            other += any(j != i for j in full)
+        print(f"  {dist:.0f} mm: {sim} | {spl} | {both} of {a.moved}; another row {other}")
+
+
+if __name__ == "__main__":
+    main()

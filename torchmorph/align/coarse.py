@@ -32,10 +32,10 @@ Measured (``experiments/fit_without_landmarks.py``: SFM faces scanned, cut, turn
 found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them), faces 0-8 (0-2
 tuned the forward starts): complete, blob-occluded and frontal scans 27/27, left halves 9/9,
 right halves 8/9, lower faces 9/9 (8/9 with exact pairs throughout, and with the forward
-search alone); 2.7-5.8 s per fit (6-9 s with exact pairs throughout, 3-5 s with them and the
-forward search alone). Both searches take 1.5-1.8 s on a 196k-vertex scan (3.7 s with exact
+search alone); 2.3-5.4 s per fit, median 3.5 (6-9 s with exact pairs throughout, 3-5 s with them
+and the forward search alone, both before the fit's own speed-ups). Both searches take 1.5-1.8 s on a 196k-vertex scan (3.7 s with exact
 pairs, run side by side in two threads), and the landmark-free fit of that scan against a 54k-vertex
-model 4.3-5.9 s (7.0 s). On james.obj, turned and scaled at random, the pose comes within
+model 4.4-4.8 s (7.0 s with exact pairs). On james.obj, turned and scaled at random, the pose comes within
 1.6-1.9 mm (mean over the model) of the landmark fit's in 8 poses (1.7 mm with exact pairs; the
 starts turn with the data's axes), and the fit without landmarks lies 1.3-1.5 mm (mean) from
 the fit with them; with exact pairs and 6 survivors instead of 12 the reverse search loses it

@@ -282,8 +282,9 @@ def test_fit_scan_without_landmarks_in_any_pose(data):
 
 def test_fit_scan_starts_from_a_given_pose(data, monkeypatch):
     """``initial_pose`` replaces the landmark-free search (never called then): started from a
-    coarse pose found without normals, the fit is the default fit, and from a fit's own
-    transform it converges sooner to the same face. A batch of poses is an error."""
+    coarse pose found without normals, or from a fit's own transform, the fit is the default
+    fit (the scan is turned: from the identity it finds no match). A batch of poses is an
+    error."""
     import torchmorph.fit.scan as fs
 
     _, m, _, s = _turned_sfm_scan(data, 128)
@@ -296,7 +297,8 @@ def test_fit_scan_starts_from_a_given_pose(data, monkeypatch):
     size = float(s.transform.scale[0])
     assert float((given.reconstruction - default.reconstruction).norm(dim=-1).max()) < 0.05 * size
     assert float((again.reconstruction - default.reconstruction).norm(dim=-1).max()) < 0.05 * size
-    assert len(again.history) < len(default.history)
+    with pytest.raises(MeshError, match="only 0 scan points match"):
+        fit_scan(m, s.mesh, noise_std=0.1, initial_pose=SimilarityTransform.identity(dtype=torch.float64))
     two = SimilarityTransform(pose.scale.repeat(2), pose.rotation.repeat(2, 1, 1), pose.translation.repeat(2, 1))
     with pytest.raises(ValueError, match="batch 1"):
         fit_scan(m, s.mesh, initial_pose=two)

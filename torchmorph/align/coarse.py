@@ -105,10 +105,12 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
             whole head with hair and neck against a face template): template points are paired
             with the data, from 312 starts (the 24 rotations, the template's centroid on the
             data's and on 12 points at ±0.25 and ±0.5 of its half extents along each of its
-            axes, since a face lies to the front of a head's centroid). ``"auto"``: both
-            searches; the pose with the lower trimmed residual wins (each measured in its own
-            direction, both in the template's units: in the data's, a pose that shrinks the
-            template would gain).
+            axes, since a face lies to the front of a head's centroid). ``"auto"``: the
+            ``"data"`` search, then, unless its trimmed residual is below
+            :data:`FORWARD_FIT_ENOUGH` of the template's size (the data lies within it), the
+            ``"template"`` search too; the pose with the lower trimmed residual wins (each
+            measured in its own direction, both in the template's units: in the data's, a pose
+            that shrinks the template would gain).
         num_samples: points paired (random subset; the data's, or with ``subset="template"``
             the template's). template_samples: points they are paired with (the other side's).
         iterations: ICP iterations per start.
@@ -125,7 +127,7 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
 
     Returns:
         :class:`SimilarityTransform` template -> data, float64, batch ``candidates`` (at most
-        the number of survivors, of both searches with ``"auto"``), best first.
+        the number of survivors, of the searches run with ``"auto"``), best first.
 
     Raises:
         ValueError: unknown ``subset``.
@@ -145,19 +147,35 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     if subset != "data":                # the template inside the data: the roles swapped
         searches["reverse"] = (data, template, data_normals, template_normals, "axes", REVERSE_ANCHOR_OFFSETS,
                                ("data", "template"))
-    results = {k: _search(*a[:4], template_samples, num_samples, anchors=a[4], anchor_offset=a[5], labels=a[6],
-                          **run) for k, a in searches.items()}
     found = []                          # (poses template -> data best first, best residual in template units)
-    if "forward" in results:
-        T, score = results["forward"]
-        found.append((T, float(score[0] / T.scale[0])))         # data units -> template units
-    if "reverse" in results:
-        T, score = results["reverse"]
-        found.append((T.inverse(), float(score[0])))            # already in template units
+    for k, a in searches.items():
+        if k == "reverse" and found and found[0][1] < FORWARD_FIT_ENOUGH * _mean_radius(template):
+            break                       # the data lies within the template: the forward pose stands
+        T, score = _search(*a[:4], template_samples, num_samples, anchors=a[4], anchor_offset=a[5], labels=a[6],
+                           **run)
+        if k == "forward":
+            found.append((T, float(score[0] / T.scale[0])))     # data units -> template units
+        else:
+            found.append((T.inverse(), float(score[0])))        # already in template units
     found.sort(key=lambda f: f[1])                  # each search keeps its own ranking; the better one first
     T = SimilarityTransform(*(torch.cat([getattr(t, k) for t, _ in found])
                               for k in ("scale", "rotation", "translation")))
     return _take(T, torch.arange(min(candidates, T.batch_size), device=T.scale.device))
+
+
+#: ``subset="auto"`` runs the reverse search only where the forward one's trimmed residual
+#: (template units) exceeds this fraction of the template's mean distance from its centroid:
+#: below it, the data lies within the template (a face scan against a face model), and the
+#: reverse search costs 1.1 s on a 102k-vertex half scan for nothing. Measured against the
+#: model of ``experiments/fit_without_landmarks.py``: 9 SFM faces x 6 cuts (complete, halves,
+#: lower face, blobs, frontal; 256^2, random poses) 0.036-0.055; james.obj (a head) 0.165
+#: in 4 random poses.
+FORWARD_FIT_ENOUGH = 0.1
+
+
+def _mean_radius(x: Tensor) -> float:
+    x = x.to(torch.float64)
+    return float((x - x.mean(0)).norm(dim=-1).mean())
 
 
 #: The last ICP iterations of each search (and the final residuals) pair with the exact nearest

@@ -31,14 +31,17 @@ gains: the reverse search then won on half faces at a scale of 0.47.)
 Measured (``experiments/fit_without_landmarks.py``: SFM faces scanned, cut, turned at random;
 found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them), faces 0-8 (0-2
 tuned the forward starts): complete, blob-occluded and frontal scans 27/27, left halves 9/9,
-right halves 8/9, lower faces 9/9 (8/9 with exact pairs throughout, and with the forward
-search alone); 2.3-5.4 s per fit, median 3.5 (6-9 s with exact pairs throughout, 3-5 s with them
-and the forward search alone, both before the fit's own speed-ups). Both searches take 1.5-1.8 s on a 196k-vertex scan (3.7 s with exact
-pairs, run side by side in two threads), and the landmark-free fit of that scan against a 54k-vertex
-model 4.4-4.8 s (7.0 s with exact pairs). On james.obj, turned and scaled at random, the pose comes within
-1.6-1.9 mm (mean over the model) of the landmark fit's in 8 poses (1.7 mm with exact pairs; the
-starts turn with the data's axes), and the fit without landmarks lies 1.3-1.5 mm (mean) from
-the fit with them; with exact pairs and 6 survivors instead of 12 the reverse search loses it
+right halves 8/9, lower faces 9/9 (8/9 in earlier versions, with exact pairs throughout);
+1.6-3.6 s per fit, median 2.3 (6-9 s with exact pairs throughout, 3-5 s with them
+and the forward search alone, both before the fit's own speed-ups). On these face scans the
+forward search alone runs (see :data:`FORWARD_FIT_ENOUGH`): 0.7-0.9 s on a 102k-vertex half scan,
+1.8-2.2 s with the reverse one too (3.7 s with exact pairs, run side by side in two threads), and the
+landmark-free fit of a 196k-vertex scan against a 54k-vertex model takes 3.7-3.9 s (7.0 s with
+exact pairs). On james.obj, turned and scaled at random, the pose comes within
+1.7-1.9 mm (mean over the model) of the landmark fit's in 8 poses (1.7 mm with exact pairs; the
+starts turn with the data's axes), and the fit without landmarks lies 1.6-1.7 mm (mean) from
+the fit with them, as close to james's surface (median 0.58-0.60 mm against 0.55-0.57, 4 poses);
+with exact pairs and 6 survivors instead of 12 the reverse search loses it
 (133 mm), with 150 early samples instead of 300 it does not. One real head is thin evidence:
 pass landmarks where a wrong pose would cost much.
 """

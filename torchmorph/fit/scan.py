@@ -360,7 +360,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             finds it: measured on 9 SFM faces, complete, blob-occluded and single-view scans
             27/27, half faces 17/18 and lower faces 9/9 (pass landmarks where a wrong pose
             would cost much). A whole head with hair and neck works too: james.obj against the
-            SFM, turned at random, lands 1.3-1.5 mm (mean) from its fit with landmarks.
+            SFM, turned at random, lands 1.6-1.7 mm (mean) from its fit with landmarks and as
+            close to the scan's surface (median 0.58-0.60 mm against 0.55-0.57).
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction and its step moves no model point by more than
             :data:`SETTLED_STEP` of the model's radius (both it and the iteration before on all
@@ -381,8 +382,9 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
         initial_pose: a model -> scan :class:`~torchmorph.align.SimilarityTransform` (batch 1)
             to start from instead of the landmarks' or the coarse alignment's, e.g. a previous
             fit's ``transform``, or ``coarse_align(model.mean, scan.vertices, subset="data")``
-            for scans known to show no more than the model (half the cost of the default
-            search both ways). Landmarks, when given, still count as observations.
+            for scans known to show no more than the model (the default search runs the
+            reverse one too where the scan does not fit within the model). Landmarks, when
+            given, still count as observations.
 
     Returns:
         :class:`FitResult`; ``reconstruction_stddev`` comes from the coefficients' posterior

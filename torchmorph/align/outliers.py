@@ -1,6 +1,6 @@
 """Landmark sanity check: rows that lie far from the reference's once the shapes are aligned,
-far more than faces differ (a swapped left / right pair, a file in another order, a landmark
-clicked on the wrong feature)."""
+or far from where the other rows put them, far more than faces differ (a swapped left / right
+pair, a file in another order, a landmark clicked on the wrong feature)."""
 from __future__ import annotations
 
 import warnings
@@ -22,6 +22,8 @@ LANDMARK_OUTLIER_FRACTION = 0.75
 #: swapped left / right pair of eye corners lies at 1.55 and 12x; a landmark clicked 40 mm off
 #: (0.73) is within what faces do here, and is left to the prediction check below.
 LANDMARK_OUTLIER_FACTOR = 4.0
+#: ... checked only with at least this many landmarks (a median of fewer says little).
+LANDMARK_OUTLIER_MIN_COUNT = 8
 #: A landmark is also suspect where the other rows put it farther than this fraction of the
 #: size, and its distance, in units of the spread that the other rows leave it (rows at the
 #: configuration's edge, the jaw contour's ends, are extrapolated and may err more), exceeds
@@ -35,11 +37,10 @@ LANDMARK_OUTLIER_FACTOR = 4.0
 #: (the similarity's residual alone: 0, 0 and 5), no other row named
 #: (``experiments/landmark_check.py``).
 LANDMARK_PREDICTION_FRACTION = 0.4
-#: ... checked only with at least this many landmarks: 300 SFM faces (1 mm noise) flag none with
-#: the 11 or 12 control points of either half face, 7 with the 8 of the lower face (unscaled).
+#: The prediction check needs at least this many landmarks: among 300 SFM faces (1 mm noise)
+#: it flags none with the 11 or 12 control points of either half face or the 15 of the upper
+#: face, one with the 8 of the lower face (7 with unstandardised distances, above 0.45).
 LANDMARK_PREDICTION_MIN_COUNT = 11
-#: ... checked only with at least this many landmarks (a median of fewer says little).
-LANDMARK_OUTLIER_MIN_COUNT = 8
 
 
 def landmark_size(points: Tensor) -> float:

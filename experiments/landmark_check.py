@@ -67,6 +67,17 @@ def main():
                    or spline_rows(real[u][m], real[v][m])]
         line += f"; james / template / SFM mean, {len(pairs)} directed pairs: flagged {flagged or 'none'}"
         print(line)
+    model = sfm.model()                       # the SFM's own iBUG rows (50 of the 68)
+    rows = [int(n.split("_")[1]) for n in model.landmark_names]
+    ref_rows = model.mean[model.landmark_ids].double()
+    flagged = []
+    for n in ("james", "template"):
+        x = torch.from_numpy(np.load(d / "menpo3d" / f"{n}_landmarks_ibug68.npy")).double()[rows]
+        for part, m in (("whole", slice(None)), ("x<0", ref_rows[:, 0] < 0), ("x>0", ref_rows[:, 0] > 0)):
+            if landmark_suspects(x[m], ref_rows[m]).numel():
+                flagged.append(f"{n} {part}")
+    print(f"  the SFM's {len(rows)} iBUG rows (whole face and either half): james, template against the SFM mean: "
+          f"flagged {flagged or 'none'}")
     print(f"one control point moved across the face, {a.moved} other SFM faces per distance "
           f"(moved row named: similarity residual | other rows' spline | both; another row named too):")
     for dist in (25.0, 30.0, 40.0):

@@ -420,3 +420,37 @@ def test_fit_scan_matches_named_landmarks_to_the_models_names(data):
     assert torch.allclose(a.reconstruction, b.reconstruction, atol=1e-6)
     with pytest.raises(LandmarkError, match="do not name the model's"):
         fit_scan(m, scan, lm.select(list(lm.names[1:])), max_iter=2)
+
+
+def test_fit_scan_without_landmarks_tries_the_next_pose_when_it_does_not_converge(data, monkeypatch):
+    """Without landmarks, a fit that has not converged after ``max_iter`` iterations from the
+    coarse search's best pose starts again from the next one and keeps that fit where it
+    converges with a clearly lower residual; a fit that converges from the best pose is not
+    retried (its result equals that pose's own fit)."""
+    from scipy.spatial.transform import Rotation
+
+    import torchmorph.fit.scan as fs
+
+    _, m, x, s = _turned_sfm_scan(data, 128)
+    f64 = torch.float64
+    good = s.transform.to(f64)
+    R = torch.tensor(Rotation.from_rotvec([0.0, 1.2, 0.0]).as_matrix(), dtype=f64)
+    bad = SimilarityTransform(good.scale, good.rotation @ R[None], good.translation)     # turned 69 degrees
+    truth = s.transform.apply(x[None])[0]
+    size = float(s.transform.scale[0])
+
+    def poses(*order):
+        T = SimilarityTransform(*(torch.cat([getattr(t, k) for t in order]) for k in ("scale", "rotation", "translation")))
+        return lambda *a, **k: T[:k.get("candidates", 1)]
+
+    monkeypatch.setattr(fs, "coarse_align", poses(bad, good, bad))
+    r = fit_scan(m, s.mesh, noise_std=0.1, max_iter=8)
+    assert r.converged and {h["start"] for h in r.history} == {1}
+    assert float((r.reconstruction - truth).norm(dim=-1).mean()) < 0.05 * size
+    stuck = fit_scan(m, s.mesh, noise_std=0.1, max_iter=8, initial_pose=bad)       # a given pose: no retry
+    assert not stuck.converged and float((stuck.reconstruction - truth).norm(dim=-1).mean()) > 0.5 * size
+    monkeypatch.setattr(fs, "coarse_align", poses(good, bad, bad))
+    first = fit_scan(m, s.mesh, noise_std=0.1, max_iter=8)
+    assert first.converged and {h["start"] for h in first.history} == {0}
+    alone = fit_scan(m, s.mesh, noise_std=0.1, max_iter=8, initial_pose=good)
+    assert torch.equal(first.reconstruction, alone.reconstruction)

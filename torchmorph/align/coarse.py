@@ -31,8 +31,9 @@ gains: the reverse search then won on half faces at a scale of 0.47.)
 Measured (``experiments/fit_without_landmarks.py``: SFM faces scanned, cut, turned at random;
 found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them), faces 0-8 (0-2
 tuned the forward starts): complete, blob-occluded and frontal scans 27/27, left halves 9/9,
-right halves 8/9, lower faces 9/9 (8/9 in earlier versions, with exact pairs throughout);
-1.6-3.6 s per fit, median 2.3 (6-9 s with exact pairs throughout, 3-5 s with them
+right halves 8/9 (9/9 with the fit's retry from the next pose, see
+:data:`~torchmorph.fit.scan.RETRY_POSES`), lower faces 9/9 (8/9 in earlier versions, with exact
+pairs throughout); 1.2-4.4 s per fit, median 2.3 (6-9 s with exact pairs throughout, 3-5 s with them
 and the forward search alone, both before the fit's own speed-ups). On these face scans the
 forward search alone runs (see :data:`FORWARD_FIT_ENOUGH`): 0.7-0.9 s on a 102k-vertex half scan,
 1.8-2.2 s with the reverse one too (3.7 s with exact pairs, run side by side in two threads), and the

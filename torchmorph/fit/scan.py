@@ -39,7 +39,9 @@ class FitResult:
             Iterations while the fit slides pair only :data:`EARLY_FRACTION` of the samples.
         history: per iteration: matches used (of the samples paired: fewer while sliding, see
             :data:`EARLY_FRACTION`), RMS point-to-plane residual (model units), mean match
-            distance, and ``max_step`` (how far the step moved any model point).
+            distance, ``max_step`` (how far the step moved any model point) and ``start``
+            (which coarse pose the fit started from: 0, or more after a retry, see
+            :data:`RETRY_POSES`).
     """
 
     coefficients: Tensor
@@ -85,9 +87,9 @@ def coefficient_posterior(model: PCAModel, vertex_weights: Tensor, vertex_ids: T
 
 def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, used: Tensor,
                   scan_normals: Optional[Tensor], mean_normals: Optional[Tensor]) -> SimilarityTransform:
-    """Model -> scan pose from the landmarks, else from :func:`coarse_align` of the scan's
-    vertices in faces ``used`` (with ``scan_normals`` of all vertices, and ``mean_normals`` of
-    the model's mean)."""
+    """Model -> scan pose from the landmarks (batch 1), else from :func:`coarse_align` of the
+    scan's vertices in faces ``used`` (with ``scan_normals`` of all vertices, and ``mean_normals``
+    of the model's mean): its best :data:`RETRY_POSES` poses, best first."""
     dt = model.mean.dtype
     if landmarks is not None:
         if model_landmark_ids is None:
@@ -112,8 +114,9 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
     # no landmarks: trimmed similarity ICP both ways (scan -> model mean, and the mean -> scan for a head)
     v = scan.vertices.to(torch.float64)[used]
     if scan_normals is None:
-        return coarse_align(model.mean, v).to(dt)
-    return coarse_align(model.mean, v, template_normals=mean_normals, data_normals=scan_normals[used]).to(dt)
+        return coarse_align(model.mean, v, candidates=RETRY_POSES).to(dt)
+    return coarse_align(model.mean, v, template_normals=mean_normals, data_normals=scan_normals[used],
+                        candidates=RETRY_POSES).to(dt)
 
 
 #: Scan points sampled per iteration. Measured on simulated 100k-vertex SFM scans against a
@@ -143,6 +146,17 @@ SETTLED_STEP = 0.1
 #: moves by at most 0.06 mm in its means, 0.19 in its 95th percentiles (each iteration still
 #: builds one AABB tree of the model, 0.11 s).
 EARLY_FRACTION = 0.25
+#: Without landmarks or a given pose, a fit that has not converged after ``max_iter``
+#: iterations from the coarse search's best pose starts again from its next best, up to this
+#: many poses in all, and the first fit stands unless another converges with an RMS residual
+#: below :data:`RETRY_GAIN` of it. A fit in a wrong basin keeps sliding (face 7's right half in
+#: ``experiments/fit_without_landmarks.py``: 30 iterations, 11.7 mm off, RMS 0.45 mm; from the
+#: second pose it converges after 16, 0.9 mm off, RMS 0.13 mm). On the experiment's 54 scans
+#: that is the only retry: all 54 found (53 before), the others' errors and times unchanged,
+#: that one 3.3 -> 4.4 s. A fit that never settles costs up to ``RETRY_POSES * max_iter``
+#: iterations.
+RETRY_POSES = 3
+RETRY_GAIN = 0.8
 
 
 def _axis_angle(w: Tensor) -> Tensor:
@@ -358,8 +372,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             names, and may hold more). Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
             (trimmed ICP, scan points paired with the model's and the model's with the scan's)
             finds it: measured on 9 SFM faces, complete, blob-occluded and single-view scans
-            27/27, half faces 17/18 and lower faces 9/9 (pass landmarks where a wrong pose
-            would cost much). A whole head with hair and neck works too: james.obj against the
+            27/27, half faces 18/18 (17/18 without the retry of :data:`RETRY_POSES`) and lower
+            faces 9/9 (pass landmarks where a wrong pose would cost much). A whole head with hair and neck works too: james.obj against the
             SFM, turned at random, lands 1.6-1.7 mm (mean) from its fit with landmarks and as
             close to the scan's surface (median 0.58-0.60 mm against 0.55-0.57).
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
@@ -418,6 +432,9 @@ class _Problem:
     sliding: bool = True
     done: bool = False
     converged: bool = False
+    last_rms: Optional[float] = None            # the last iteration's on all the samples
+    retries: list = field(default_factory=list)  # further coarse poses (no landmarks, no given pose)
+    start: int = 0                              # which of the coarse poses this fit started from
 
 
 def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequence] = None,
@@ -480,11 +497,18 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
                                       seed + i, None if initial_poses is None else initial_poses[i]))
         except (MeshError, LandmarkError, NonFiniteError, DegenerateError) as e:
             raise type(e)(f"{name(i)}{e}") from e
-    for it in range(max_iter):
-        active = [(i, p) for i, p in enumerate(probs) if not p.done]
-        if not active:
+    _run_lockstep(probs, max_iter, model, boundary, run, tol, name)
+    while True:                     # unconverged landmark-free fits: again from the next coarse pose
+        again = {i: _restarted(p) for i, p in enumerate(probs) if not p.converged and p.retries}
+        if not again:
             break
-        _lockstep_iteration(active, it, model, boundary, run, tol, name)
+        _run_lockstep(list(again.values()), max_iter, model, boundary, run, tol, name, index=list(again))
+        for i, q in again.items():
+            p = probs[i]
+            if q.converged and q.last_rms is not None and (p.last_rms is None or q.last_rms < RETRY_GAIN * p.last_rms):
+                probs[i] = q
+            else:
+                p.retries = q.retries               # the first fit stands; the next pose, if any
     out = []
     for p in probs:
         x = p.gn.shape(p.c)
@@ -506,8 +530,10 @@ def _problem(model: PCAModel, proto: "_GaussNewton", scan: Mesh, lm_i, ids_i, me
     if scan.num_faces:
         normals = compute_vertex_normals(scan.vertices.to(f64), scan.faces)
         normals = normals * (model_sign * orientation_sign(scan.vertices.to(f64), scan.faces))
+    retries = []
     if pose is None or lm_i is not None:               # landmarks: cheap, and their checks still apply
         T = _initial_pose(model, scan, lm_i, ids_i, used, normals, mean_normals).to(f64)   # (a Mesh has vertices)
+        T, retries = T[0], [T[j] for j in range(1, T.batch_size)]
     if pose is not None:
         if pose.batch_size != 1:
             raise ValueError(f"initial_pose must be one similarity (batch 1), got batch {pose.batch_size}")
@@ -520,7 +546,26 @@ def _problem(model: PCAModel, proto: "_GaussNewton", scan: Mesh, lm_i, ids_i, me
     if lm_i is not None:
         lm = (_landmark_ids(model, ids_i), (lm_i.points if isinstance(lm_i, Landmarks) else lm_i).to(f64).to(dev))
     return _Problem(proto.for_another_problem(), S, Sn, lm, T, torch.zeros(proto.K, dtype=f64, device=dev),
-                    float(T.scale[0]))
+                    float(T.scale[0]), retries=[] if pose is not None else retries)
+
+
+def _restarted(p: _Problem) -> _Problem:
+    """``p``'s scan from its next coarse pose: its samples, a fresh solver, the mean shape."""
+    T = p.retries[0]
+    return _Problem(p.gn.for_another_problem(), p.S, p.Sn, p.lm, T, torch.zeros_like(p.c), float(T.scale[0]),
+                    retries=p.retries[1:], start=p.start + 1)
+
+
+def _run_lockstep(probs: list, max_iter: int, model: PCAModel, boundary, run: dict, tol: float, name,
+                  index: Optional[list] = None) -> None:
+    """Iterate the problems ``probs`` in lockstep until each is done or ``max_iter``; ``index``:
+    their scans' numbers (for errors; default ``0, 1, ...``)."""
+    index = list(range(len(probs))) if index is None else index
+    for it in range(max_iter):
+        active = [(i, p) for i, p in zip(index, probs) if not p.done]
+        if not active:
+            break
+        _lockstep_iteration(active, it, model, boundary, run, tol, name)
 
 
 def _lockstep_iteration(active: list, it: int, model: PCAModel, boundary, run: dict, tol: float, name) -> None:
@@ -540,7 +585,7 @@ def _lockstep_iteration(active: list, it: int, model: PCAModel, boundary, run: d
         p.T, p.c, move = p.gn.apply(p.T, p.c, d_b)
         p.H = H_b
         p.history.append({"iteration": it, "matches": matches, "rms": rms, "mean_distance": mean_d,
-                          "max_step": move})
+                          "max_step": move, "start": p.start})
         # converged once an iteration no longer lowers the residual: near the optimum a few
         # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
         # ... unless the step still moves the model far (SETTLED_STEP): the residual rose mid-slide
@@ -548,6 +593,7 @@ def _lockstep_iteration(active: list, it: int, model: PCAModel, boundary, run: d
         if p.prev is not None and not p.sliding and rms >= (1 - tol) * p.prev - 1e-9 * p.gn.radius and settled:
             p.done = p.converged = True
         p.prev = None if p.sliding else rms          # residuals compared on all the samples only
+        p.last_rms = p.last_rms if p.sliding else rms
         p.sliding = not settled
 
 

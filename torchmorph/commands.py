@@ -263,7 +263,7 @@ def _fit(args) -> int:
                   units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
     options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
                    outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks,
-                   rms_units="scan", pose_search="two-way")     # records before these are redone
+                   rms_units="scan", pose_search="forward-first, retried")   # records before these are redone
 
     def work(p: Path) -> dict:
         scan = load_mesh(p)

@@ -445,6 +445,8 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
     """:func:`fit_scan` of many scans in lockstep: each iteration queries every unfinished scan
     against its own model shape, then solves all their Gauss-Newton systems as one batch (on the
     model's device). Each scan stops on its own; every result equals fitting that scan alone.
+    Scans posed by the landmark-free search whose fit has not converged by ``max_iter`` are
+    fitted again, together, from the search's next pose (see :data:`RETRY_POSES`).
 
     Args:
         scans: the scans. landmarks: None, or one entry per scan (``(L_i, 3)`` or None).

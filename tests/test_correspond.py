@@ -921,6 +921,25 @@ def test_prediction_residuals_equal_leave_one_out_splines():
     assert torch.allclose(prediction_residuals(T.apply(lm[None])[0], ref), got, rtol=1e-6, atol=1e-9)
 
 
+def test_landmark_checks_reject_bad_input():
+    """Counts that differ, NaN rows or a wrong shape raise typed errors naming the set."""
+    from torchmorph.align import aligned_residuals, landmark_suspects, mispredicted_landmarks, prediction_residuals
+
+    g = torch.Generator().manual_seed(0)
+    ref = torch.randn(12, 3, generator=g, dtype=torch.float64)
+    lm = ref + 0.01 * torch.randn(12, 3, generator=g, dtype=torch.float64)
+    for f in (aligned_residuals, prediction_residuals, mispredicted_landmarks, landmark_suspects):
+        with pytest.raises(ShapeError, match="landmarks"):
+            f(lm[:11], ref)
+        with pytest.raises(ShapeError, match="reference landmarks has the wrong shape"):
+            f(lm, ref[:, :2])
+        bad = lm.clone()
+        bad[4, 1] = float("nan")
+        with pytest.raises(NonFiniteError, match="landmarks"):
+            f(bad, ref)
+        assert f(lm, ref).shape[0] in (0, 12)
+
+
 def test_misplaced_landmarks_named_by_the_other_rows(data):
     """One SFM control point moved 40 mm across the face, which the similarity alignment alone
     leaves within what faces do, is named, and no other row (the jaw-contour row beside a moved

@@ -9,6 +9,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
+from .._checks import check_finite, check_points, check_same_shape
 from ..errors import LandmarkWarning
 
 #: A landmark is reported as suspect where its residual after the similarity alignment exceeds
@@ -66,6 +67,16 @@ def suspect_landmarks(residuals: Tensor, size: float, fraction: float = LANDMARK
     return torch.nonzero(bad).reshape(-1)
 
 
+def _check_sets(landmarks: Tensor, reference: Tensor) -> None:
+    """Both ``(L, 3)``, of one shape, finite (:class:`~torchmorph.errors.ShapeError`,
+    :class:`~torchmorph.errors.NonFiniteError` naming which)."""
+    check_points(landmarks, "landmarks", batched=False)
+    check_points(reference, "reference landmarks", batched=False)
+    check_same_shape(landmarks, reference, ("landmarks", "reference landmarks"))
+    check_finite(landmarks, "landmarks")
+    check_finite(reference, "reference landmarks")
+
+
 def _leave_one_out(landmarks: Tensor, reference: Tensor) -> tuple:
     """``(distances (L,), standardised (L,))`` of :func:`prediction_residuals`."""
     from .procrustes import procrustes
@@ -97,6 +108,7 @@ def prediction_residuals(landmarks: Tensor, reference: Tensor, standardized: boo
     ``|c_i| / sqrt|(A^-1)_ii|`` (the spline as kriging with the generalised covariance
     ``-r``: ``1 / (A^-1)_ii`` is the leave-one-out prediction's variance up to one common
     factor, large where a row is extrapolated); comparable between the rows of one set only."""
+    _check_sets(landmarks, reference)
     e, z = _leave_one_out(landmarks, reference)
     return z if standardized else e
 
@@ -111,6 +123,7 @@ def mispredicted_landmarks(landmarks: Tensor, reference: Tensor, fraction: float
     neighbours' predictions too: a sparse jaw-contour row next to a misplaced brow end). None
     with fewer than :data:`LANDMARK_PREDICTION_MIN_COUNT` landmarks, or where the rows kept lie
     in a plane."""
+    _check_sets(landmarks, reference)
     L = landmarks.shape[0]
     none = torch.zeros(0, dtype=torch.int64, device=landmarks.device)
     if L < LANDMARK_PREDICTION_MIN_COUNT:
@@ -147,6 +160,7 @@ def landmark_suspects(landmarks: Tensor, reference: Tensor) -> Tensor:
     """Rows ``(k,)`` of ``landmarks (L, 3)`` that look misplaced, swapped or out of order against
     ``reference (L, 3)``: far after the similarity alignment (:func:`suspect_landmarks`) or far
     from where the other rows put them (:func:`mispredicted_landmarks`), sorted."""
+    _check_sets(landmarks, reference)
     a = suspect_landmarks(aligned_residuals(landmarks, reference), landmark_size(reference))
     b = mispredicted_landmarks(landmarks, reference)
     return torch.unique(torch.cat([a.to(b.device), b]))
@@ -199,6 +213,7 @@ def aligned_residuals(landmarks: Tensor, reference: Tensor) -> Tensor:
     are aligned onto it by the similarity Procrustes (float64)."""
     from .procrustes import procrustes
 
+    _check_sets(landmarks, reference)
     x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
     return (procrustes(x, ref).apply(x) - ref).norm(dim=-1)
 

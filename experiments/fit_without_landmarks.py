@@ -5,7 +5,8 @@
 Model: 100 SFM faces at their true vertices (subdivided once), 60 components. Each held-out face
 is scanned (the benchmark's corruptions), cut (complete, halves, lower face, blobs; or a frontal
 depth view), then turned by a random rotation, scaled by 1.3 and moved. Printed per scan: the mean
-error (mm) on the observed and on the missing part, and seconds, without and with landmarks.
+error (mm) on the observed and on the missing part, and seconds, without and with landmarks; then
+how many poses were found, and which landmark-free fits were retried from a later coarse pose.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ def main():
     print(f"{'face':>4} {'cut':<11} | {'no landmarks: observed':>22} {'missing':>8} {'s':>5} | "
           f"{'landmarks: observed':>19} {'missing':>8} {'s':>5}")
     ok = {c: 0 for c in CUTS}
+    retried = []                                      # landmark-free fits that started from a later coarse pose
     for i in range(a.first, a.first + a.faces):
         face = sub(sfm.sample(1, seed=5000 + i)[0])
         for cut in CUTS:
@@ -71,6 +73,8 @@ def main():
             for kw in ({}, {"landmarks": lm[lm_ok], "model_landmark_ids": ids[lm_ok]}):
                 t = time.perf_counter()
                 r = fit_scan(model, scan, noise_std=1.0, **kw)
+                if not kw and r.history[-1]["start"] > 0:
+                    retried.append(f"{i} {cut} (pose {r.history[-1]['start']})")
                 e = split_errors(r.reconstruction, truth, observed, TX)
                 row.append((e["observed_mean"], e["missing_mean"], time.perf_counter() - t))
             (o0, m0, t0), (o1, m1, t1) = row
@@ -78,6 +82,8 @@ def main():
             print(f"{i:>4} {cut:<11} | {o0:22.2f} {m0:8.2f} {t0:5.1f} | {o1:19.2f} {m1:8.2f} {t1:5.1f}", flush=True)
     print("found the pose without landmarks (observed error within 1.5x of the landmark fit + 0.1 mm): "
           + ", ".join(f"{c} {n}/{a.faces}" for c, n in ok.items()))
+    print(f"retried from the coarse search's next pose (the first fit did not converge): {len(retried)} of "
+          f"{a.faces * len(CUTS)}{': ' + ', '.join(retried) if retried else ''}")
 
 
 if __name__ == "__main__":

@@ -22,8 +22,9 @@ fixed point.
 A scan can also show more than the template: a whole head, with hair and neck, against a
 face model. Paired data -> template, the template then grows over the head (james.obj against
 the SFM mean: scale 1.52 where the landmarks give 1.09, 140 mm off). So ``subset="auto"`` (the
-default) also runs the search the other way round, template points paired with the data, from
-312 starts (the template's centroid on the data's and on 12 points along the data's three axes:
+default), where the first search's trimmed residual shows the data does not lie within the
+template (:data:`FORWARD_FIT_ENOUGH`), also runs the search the other way round, template points
+paired with the data, from 312 starts (the template's centroid on the data's and on 12 points along the data's three axes:
 a face lies to the front of a head's centroid), and keeps whichever pose has the lower trimmed
 residual, both in the template's units. (In the data's units a pose that shrinks the template
 gains: the reverse search then won on half faces at a scale of 0.47.)

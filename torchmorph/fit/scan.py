@@ -111,7 +111,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
         check_landmarks((T.inverse().apply(pts.to(dt)[None])[0] - ref).norm(dim=-1), ref, names,
                         against="the model's", landmarks=pts.to(dt))
         return T
-    # no landmarks: trimmed similarity ICP both ways (scan -> model mean, and the mean -> scan for a head)
+    # no landmarks: trimmed similarity ICP, scan -> model mean (and the mean -> scan where that fits poorly: a head)
     v = scan.vertices.to(torch.float64)[used]
     if scan_normals is None:
         return coarse_align(model.mean, v, candidates=RETRY_POSES).to(dt)
@@ -370,7 +370,8 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             observations), matching ``model_landmark_ids`` (default: the model's landmarks;
             named :class:`~torchmorph.structures.Landmarks` are then matched to the model's
             names, and may hold more). Without them the scan may lie in any pose, and :func:`~torchmorph.align.coarse_align`
-            (trimmed ICP, scan points paired with the model's and the model's with the scan's)
+            (trimmed ICP, scan points paired with the model's, and the model's with the scan's
+            where the scan does not fit within the model)
             finds it: measured on 9 SFM faces, complete, blob-occluded and single-view scans
             27/27, half faces 18/18 (17/18 without the retry of :data:`RETRY_POSES`) and lower
             faces 9/9 (pass landmarks where a wrong pose would cost much). A whole head with hair and neck works too: james.obj against the

@@ -188,6 +188,7 @@ def test_fit_cli_reconstructs_scans_reports_failures_and_resumes(tmp_path, capsy
     assert rc == 1 and "broken.ply" in capsys.readouterr().err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scans"]["f12"]["pose"] == "landmarks" and summary["scans"]["f13"]["pose"] == "coarse_align"
+    assert summary["scans"]["f12"]["coarse_pose"] is None and summary["scans"]["f13"]["coarse_pose"] == 0
     assert summary["scans"]["f12"]["warnings"] == summary["scans"]["f13"]["warnings"] == []
     assert summary["model_landmarks"] == len(t.landmark_ids)
     assert [f["file"].endswith("broken.ply") for f in summary["failed"]] == [True]

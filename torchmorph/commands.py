@@ -279,6 +279,7 @@ def _fit(args) -> int:
         last = r.history[-1] if r.history else {}
         return {"file": str(p), "landmarks": str(lm_file) if lm_file else None,
                 "pose": "landmarks" if lm is not None else "coarse_align",
+                "coarse_pose": None if lm is not None else last.get("start", 0),   # > 0: retried, see RETRY_POSES
                 "converged": r.converged, "iterations": len(r.history),
                 "rms_residual": None if last.get("rms") is None else last["rms"] * float(r.transform.scale[0]),
                 "matches": last.get("matches"),

@@ -113,11 +113,12 @@ def prediction_residuals(landmarks: Tensor, reference: Tensor, standardized: boo
     return z if standardized else e
 
 
-def mispredicted_landmarks(landmarks: Tensor, reference: Tensor, fraction: float = LANDMARK_PREDICTION_FRACTION,
-                           factor: float = LANDMARK_OUTLIER_FACTOR) -> Tensor:
+def mispredicted_landmarks(landmarks: Tensor, reference: Tensor, fraction: Optional[float] = None,
+                           factor: Optional[float] = None) -> Tensor:
     """Rows ``(k,)`` of ``landmarks (L, 3)`` that the other rows put far from where they are:
-    :func:`prediction_residuals` above ``fraction`` of the reference's :func:`landmark_size`,
-    and standardised above ``factor`` times the median row's. The worst row is set aside and
+    :func:`prediction_residuals` above ``fraction`` (default :data:`LANDMARK_PREDICTION_FRACTION`,
+    read at each call) of the reference's :func:`landmark_size`, and standardised above
+    ``factor`` (default :data:`LANDMARK_OUTLIER_FACTOR`) times the median row's. The worst row is set aside and
     the rest checked again, up to ``L // 4`` rows; then each row set aside is checked once more
     among the rows kept and stays suspect only if it still fails (a wrong row spoils its
     neighbours' predictions too: a sparse jaw-contour row next to a misplaced brow end). None
@@ -128,6 +129,8 @@ def mispredicted_landmarks(landmarks: Tensor, reference: Tensor, fraction: float
     none = torch.zeros(0, dtype=torch.int64, device=landmarks.device)
     if L < LANDMARK_PREDICTION_MIN_COUNT:
         return none
+    fraction = LANDMARK_PREDICTION_FRACTION if fraction is None else fraction
+    factor = LANDMARK_OUTLIER_FACTOR if factor is None else factor
     x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
     limit = fraction * landmark_size(ref)
 

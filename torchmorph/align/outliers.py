@@ -54,13 +54,16 @@ def row_labels(rows: Sequence[int], names: Optional[Sequence[str]]) -> list:
     return [names[r] for r in rows] if names else list(rows)
 
 
-def suspect_landmarks(residuals: Tensor, size: float, fraction: float = LANDMARK_OUTLIER_FRACTION,
-                      factor: float = LANDMARK_OUTLIER_FACTOR) -> Tensor:
+def suspect_landmarks(residuals: Tensor, size: float, fraction: Optional[float] = None,
+                      factor: Optional[float] = None) -> Tensor:
     """Rows ``(k,)`` of the landmarks that look misplaced, swapped or out of order: residual
     ``(L,)`` (after the similarity alignment, reference units) above ``fraction * size`` and
-    ``factor`` times the median residual, far more than faces differ (see
-    :data:`LANDMARK_OUTLIER_FACTOR`). ``size``: the reference landmarks' :func:`landmark_size`.
-    None are suspect with fewer than :data:`LANDMARK_OUTLIER_MIN_COUNT` landmarks."""
+    ``factor`` times the median residual, far more than faces differ (defaults, read at each
+    call: :data:`LANDMARK_OUTLIER_FRACTION`, :data:`LANDMARK_OUTLIER_FACTOR`). ``size``: the
+    reference landmarks' :func:`landmark_size`. None are suspect with fewer than
+    :data:`LANDMARK_OUTLIER_MIN_COUNT` landmarks."""
+    fraction = LANDMARK_OUTLIER_FRACTION if fraction is None else fraction
+    factor = LANDMARK_OUTLIER_FACTOR if factor is None else factor
     if residuals.shape[0] < LANDMARK_OUTLIER_MIN_COUNT:
         return torch.zeros(0, dtype=torch.int64, device=residuals.device)
     bad = (residuals > fraction * size) & (residuals > factor * residuals.median())

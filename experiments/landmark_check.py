@@ -54,6 +54,7 @@ def main():
             for n in ("james", "template")}
     real["SFM mean"] = ref
     parts = {"all 23": torch.ones(L, dtype=torch.bool), "half x<0": ref[:, 0] < 0, "half x>0": ref[:, 0] > 0}
+    pairs = list(itertools.permutations(real, 2))
     print("sets flagged among faces whose landmarks are right (similarity residual | other rows' spline):")
     for part, m in parts.items():
         cells = [f"{sum(bool(c(x[m], ref[m])) for x in sfm_sets)}" for c in (similarity_rows, spline_rows)]
@@ -62,7 +63,6 @@ def main():
             p = [pop.landmarks(i).points.double() for i in range(1, 120)]
             line += (f"; 119 procedural faces {sum(bool(similarity_rows(x, pref)) for x in p)} | "
                      f"{sum(bool(spline_rows(x, pref)) for x in p)}")
-        pairs = [(u, v) for u, v in itertools.permutations(real, 2)]
         flagged = [f"{u}->{v}" for u, v in pairs if similarity_rows(real[u][m], real[v][m])
                    or spline_rows(real[u][m], real[v][m])]
         line += f"; james / template / SFM mean, {len(pairs)} directed pairs: flagged {flagged or 'none'}"

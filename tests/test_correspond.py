@@ -928,6 +928,7 @@ def test_landmark_checks_reject_bad_input():
     g = torch.Generator().manual_seed(0)
     ref = torch.randn(12, 3, generator=g, dtype=torch.float64)
     lm = ref + 0.01 * torch.randn(12, 3, generator=g, dtype=torch.float64)
+    rows_out = {aligned_residuals: 12, prediction_residuals: 12, mispredicted_landmarks: 0, landmark_suspects: 0}
     for f in (aligned_residuals, prediction_residuals, mispredicted_landmarks, landmark_suspects):
         with pytest.raises(ShapeError, match="landmarks"):
             f(lm[:11], ref)
@@ -937,7 +938,7 @@ def test_landmark_checks_reject_bad_input():
         bad[4, 1] = float("nan")
         with pytest.raises(NonFiniteError, match="landmarks"):
             f(bad, ref)
-        assert f(lm, ref).shape[0] in (0, 12)
+        assert f(lm, ref).shape[0] in (0, 12) and f(lm, ref).shape[0] == rows_out[f]   # a near copy: none suspect
 
 
 def test_misplaced_landmarks_named_by_the_other_rows(data):

@@ -23,8 +23,9 @@ A scan can also show more than the template: a whole head, with hair and neck, a
 face model. Paired data -> template, the template then grows over the head (james.obj against
 the SFM mean: scale 1.52 where the landmarks give 1.09, 140 mm off). So ``subset="auto"`` (the
 default), where the first search's trimmed residual shows the data does not lie within the
-template (:data:`FORWARD_FIT_ENOUGH`), also runs the search the other way round, template points
-paired with the data, from 312 starts (the template's centroid on the data's and on 12 points along the data's three axes:
+template (:data:`FORWARD_FIT_ENOUGH`), also runs the search the other way round, template
+points paired with the data, from 312 starts (the template's centroid on the data's and on 12
+points along the data's three axes:
 a face lies to the front of a head's centroid), and keeps whichever pose has the lower trimmed
 residual, both in the template's units. (In the data's units a pose that shrinks the template
 gains: the reverse search then won on half faces at a scale of 0.47.)
@@ -34,12 +35,12 @@ found: the fit without landmarks within 1.5x + 0.1 mm of the fit with them), fac
 tuned the forward starts): complete, blob-occluded and frontal scans 27/27, left halves 9/9,
 right halves 8/9 (9/9 with the fit's retry from the next pose, see
 :data:`~torchmorph.fit.scan.RETRY_POSES`), lower faces 9/9 (8/9 in earlier versions, with exact
-pairs throughout); 1.2-4.4 s per fit, median 2.3 (6-9 s with exact pairs throughout, 3-5 s with them
-and the forward search alone, both before the fit's own speed-ups). On these face scans the
-forward search alone runs (see :data:`FORWARD_FIT_ENOUGH`): 0.7-0.9 s on a 102k-vertex half scan,
-1.8-2.2 s with the reverse one too (3.7 s with exact pairs, run side by side in two threads), and the
-landmark-free fit of a 196k-vertex scan against a 54k-vertex model takes 3.7-3.9 s (7.0 s with
-exact pairs). On james.obj, turned and scaled at random, the pose comes within
+pairs throughout); 1.2-4.4 s per fit, median 2.3 (6-9 s with exact pairs throughout, 3-5 s
+with them and the forward search alone, both before the fit's own speed-ups). On these face
+scans the forward search alone runs (see :data:`FORWARD_FIT_ENOUGH`): 0.7-0.9 s on a
+102k-vertex half scan, 1.8-2.2 s with the reverse one too (3.7 s with exact pairs, run side by
+side in two threads), and the landmark-free fit of a 196k-vertex scan against a 54k-vertex
+model takes 3.7-3.9 s (7.0 s with exact pairs). On james.obj, turned and scaled at random, the pose comes within
 1.7-1.9 mm (mean over the model) of the landmark fit's in 8 poses (1.7 mm with exact pairs; the
 starts turn with the data's axes), and the fit without landmarks lies 1.6-1.7 mm (mean) from
 the fit with them, as close to james's surface (median 0.58-0.60 mm against 0.55-0.57, 4 poses);
@@ -145,23 +146,16 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
     _check_inputs(template, data, template_normals, data_normals)
     run = dict(iterations=iterations, keep=keep, prune_after=prune_after, survivors=survivors,
                early_samples=early_samples, seed=seed)
-    searches = {}
-    if subset != "template":
-        searches["forward"] = (template, data, template_normals, data_normals, "plane", anchor_offset,
-                               ("template", "data"))
-    if subset != "data":                # the template inside the data: the roles swapped
-        searches["reverse"] = (data, template, data_normals, template_normals, "axes", REVERSE_ANCHOR_OFFSETS,
-                               ("data", "template"))
     found = []                          # (poses template -> data best first, best residual in template units)
-    for k, a in searches.items():
-        if k == "reverse" and found and found[0][1] < FORWARD_FIT_ENOUGH * _mean_radius(template):
-            break                       # the data lies within the template: the forward pose stands
-        T, score = _search(*a[:4], template_samples, num_samples, anchors=a[4], anchor_offset=a[5], labels=a[6],
-                           **run)
-        if k == "forward":
-            found.append((T, float(score[0] / T.scale[0])))     # data units -> template units
-        else:
-            found.append((T.inverse(), float(score[0])))        # already in template units
+    if subset != "template":
+        T, score = _search(template, data, template_normals, data_normals, template_samples, num_samples,
+                           anchors="plane", anchor_offset=anchor_offset, **run)
+        found.append((T, float(score[0] / T.scale[0])))         # data units -> template units
+    # the template inside the data (roles swapped), unless the data was found to lie within the template
+    if subset == "template" or (subset == "auto" and found[0][1] >= FORWARD_FIT_ENOUGH * _mean_radius(template)):
+        T, score = _search(data, template, data_normals, template_normals, template_samples, num_samples,
+                           anchors="axes", anchor_offset=REVERSE_ANCHOR_OFFSETS, labels=("data", "template"), **run)
+        found.append((T.inverse(), float(score[0])))            # already in template units
     found.sort(key=lambda f: f[1])                  # each search keeps its own ranking; the better one first
     T = SimilarityTransform(*(torch.cat([getattr(t, k) for t, _ in found])
                               for k in ("scale", "rotation", "translation")))
@@ -285,8 +279,8 @@ class _CellCandidates:
     query takes the nearest of its box's ``k`` (outside the grid, of the nearest box's), at its
     exact distance. Where the true nearest sample is not among them, the one taken is at most a
     box diagonal farther (inside the grid). On the coarse search's own queries (a 196k-vertex
-    simulated face scan and the SFM mean, 4,000 samples): the true nearest for 89%, 0.1 mm farther on average
-    among pairs within 20 mm. One batch of lookups per ICP iteration: no tree walk per query,
+    simulated face scan and the SFM mean, 4,000 samples): the true nearest for 89%, 0.1 mm
+    farther on average among pairs within 20 mm. One batch of lookups per ICP iteration: no tree walk per query,
     on CPU and CUDA alike (a 196k-vertex scan: both searches 1.5-1.8 s instead of 3.7 s, the
     pose 0.4 mm from the exact search's)."""
 

@@ -11,6 +11,7 @@ from torch import Tensor
 
 from .._checks import check_finite, check_points, check_same_shape
 from ..errors import LandmarkWarning
+from .tps import MIN_CONTROL_POINTS
 
 #: A landmark is reported as suspect where its residual after the similarity alignment exceeds
 #: this fraction of the landmark configuration's size (the reference landmarks' RMS distance
@@ -81,19 +82,14 @@ def _check_sets(landmarks: Tensor, reference: Tensor) -> None:
 
 
 def _leave_one_out(landmarks: Tensor, reference: Tensor) -> tuple:
-    """``(distances (L,), standardised (L,))`` of :func:`prediction_residuals`."""
-    from .procrustes import procrustes
-    from .tps import _kernel, _sq_dist
+    """``(distances (L,), standardised (L,))`` of :func:`prediction_residuals` (unchecked)."""
+    from .tps import _normalisation, interpolation_system
 
-    x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
-    y = procrustes(x, ref).apply(x)
+    ref = reference.to(torch.float64)
+    y = _aligned(landmarks, ref)
+    center, scale = _normalisation(ref[None])
+    Ai = torch.linalg.inv(interpolation_system(((ref - center) / scale)[None], "linear")[0])
     L = ref.shape[0]
-    c = ref.mean(0)
-    pn = (ref - c) / (ref - c).square().sum(-1).mean().sqrt().clamp_min(1e-30)       # unit size: conditioning
-    K = _kernel(_sq_dist(pn[None], pn[None]), "linear", inplace=False)[0]
-    P = torch.cat([torch.ones(L, 1, dtype=pn.dtype, device=pn.device), pn], 1)
-    A = torch.cat([torch.cat([K, P], 1), torch.cat([P.T, torch.zeros(4, 4, dtype=pn.dtype, device=pn.device)], 1)])
-    Ai = torch.linalg.inv(A)
     diag = torch.diagonal(Ai)[:L]
     e = ((Ai[:L, :L] @ y) / diag[:, None]).norm(dim=-1)         # the spline's weights (rhs [y; 0]) / (A^-1)_ii
     return e, e * diag.abs().sqrt()
@@ -121,13 +117,19 @@ def mispredicted_landmarks(landmarks: Tensor, reference: Tensor, fraction: Optio
     """Rows ``(k,)`` of ``landmarks (L, 3)`` that the other rows put far from where they are:
     :func:`prediction_residuals` above ``fraction`` (default :data:`LANDMARK_PREDICTION_FRACTION`,
     read at each call) of the reference's :func:`landmark_size`, and standardised above
-    ``factor`` (default :data:`LANDMARK_OUTLIER_FACTOR`) times the median row's. The worst row is set aside and
-    the rest checked again, up to ``L // 4`` rows; then each row set aside is checked once more
-    among the rows kept and stays suspect only if it still fails (a wrong row spoils its
-    neighbours' predictions too: a sparse jaw-contour row next to a misplaced brow end). None
-    with fewer than :data:`LANDMARK_PREDICTION_MIN_COUNT` landmarks, or where the rows kept lie
-    in a plane."""
+    ``factor`` (default :data:`LANDMARK_OUTLIER_FACTOR`) times the median row's. The worst row
+    is set aside and the rest checked again, up to ``L // 4`` rows; then each row set aside is
+    checked once more among the rows kept and stays suspect only if it still fails (a wrong row
+    spoils its neighbours' predictions too: a sparse jaw-contour row next to a misplaced brow
+    end). None with fewer than :data:`LANDMARK_PREDICTION_MIN_COUNT` landmarks, or where the
+    rows kept lie in a plane."""
     _check_sets(landmarks, reference)
+    return _mispredicted(landmarks, reference, fraction, factor)
+
+
+def _mispredicted(landmarks: Tensor, reference: Tensor, fraction: Optional[float] = None,
+                  factor: Optional[float] = None) -> Tensor:
+    """:func:`mispredicted_landmarks` without the input checks."""
     L = landmarks.shape[0]
     none = torch.zeros(0, dtype=torch.int64, device=landmarks.device)
     if L < LANDMARK_PREDICTION_MIN_COUNT:
@@ -162,14 +164,20 @@ def mispredicted_landmarks(landmarks: Tensor, reference: Tensor, fraction: Optio
     return torch.tensor(sorted(kept), dtype=torch.int64, device=landmarks.device)
 
 
+def _suspect_rows(residuals: Tensor, landmarks: Tensor, reference: Tensor) -> list:
+    """Sorted rows that either check names: ``residuals`` after the similarity alignment
+    (:func:`suspect_landmarks`), or the other rows' spline (:func:`mispredicted_landmarks`)."""
+    rows = set(suspect_landmarks(residuals, landmark_size(reference)).tolist())
+    return sorted(rows | set(_mispredicted(landmarks, reference).tolist()))
+
+
 def landmark_suspects(landmarks: Tensor, reference: Tensor) -> Tensor:
     """Rows ``(k,)`` of ``landmarks (L, 3)`` that look misplaced, swapped or out of order against
     ``reference (L, 3)``: far after the similarity alignment (:func:`suspect_landmarks`) or far
     from where the other rows put them (:func:`mispredicted_landmarks`), sorted."""
     _check_sets(landmarks, reference)
-    a = suspect_landmarks(aligned_residuals(landmarks, reference), landmark_size(reference))
-    b = mispredicted_landmarks(landmarks, reference)
-    return torch.unique(torch.cat([a.to(b.device), b]))
+    rows = _suspect_rows(_residuals(landmarks, reference), landmarks, reference)
+    return torch.tensor(rows, dtype=torch.int64, device=landmarks.device)
 
 
 def check_landmarks(residuals: Tensor, reference: Tensor, names: Optional[Sequence[str]] = None,
@@ -185,10 +193,12 @@ def check_landmarks(residuals: Tensor, reference: Tensor, names: Optional[Sequen
     and pairs of suspect rows that fit once exchanged are named as swapped
     (:func:`swapped_pairs`); without them only the residuals count (:func:`suspect_landmarks`)."""
     size = landmark_size(reference)
-    rows, predicted = suspect_landmarks(residuals, size).tolist(), None
-    if landmarks is not None:                                   # the caller's residuals, and the spline's check
-        rows = sorted(set(rows) | set(mispredicted_landmarks(landmarks, reference).tolist()))
-        if landmarks.shape[0] >= 5:
+    predicted = None
+    if landmarks is None:
+        rows = suspect_landmarks(residuals, size).tolist()
+    else:                                                       # the caller's residuals, and the spline's check
+        rows = _suspect_rows(residuals, landmarks, reference)
+        if landmarks.shape[0] >= MIN_CONTROL_POINTS:
             try:
                 predicted = prediction_residuals(landmarks, reference)
             except torch.linalg.LinAlgError:                    # rows in a plane: no spline through them
@@ -217,11 +227,21 @@ SWAP_MAX_SUSPECTS = 6
 def aligned_residuals(landmarks: Tensor, reference: Tensor) -> Tensor:
     """Each landmark's distance ``(L,)`` from the ``reference (L, 3)`` once ``landmarks (L, 3)``
     are aligned onto it by the similarity Procrustes (float64)."""
+    _check_sets(landmarks, reference)
+    return _residuals(landmarks, reference)
+
+
+def _aligned(landmarks: Tensor, reference: Tensor) -> Tensor:
+    """``landmarks`` aligned onto ``reference`` by the similarity Procrustes (float64, unchecked)."""
     from .procrustes import procrustes
 
-    _check_sets(landmarks, reference)
     x, ref = landmarks.to(torch.float64), reference.to(torch.float64)
-    return (procrustes(x, ref).apply(x) - ref).norm(dim=-1)
+    return procrustes(x, ref).apply(x)
+
+
+def _residuals(landmarks: Tensor, reference: Tensor) -> Tensor:
+    """:func:`aligned_residuals` without the input checks."""
+    return (_aligned(landmarks, reference) - reference.to(torch.float64)).norm(dim=-1)
 
 
 def swapped_pairs(landmarks: Tensor, reference: Tensor, rows: Sequence[int]) -> list:
@@ -237,8 +257,8 @@ def swapped_pairs(landmarks: Tensor, reference: Tensor, rows: Sequence[int]) -> 
             i, j = rows[a], rows[b]
             y = x.clone()
             y[[i, j]] = y[[j, i]]
-            res = aligned_residuals(y, ref)
-            still = set(landmark_suspects(y, ref).tolist())
+            res = _residuals(y, ref)
+            still = set(_suspect_rows(res, y, ref))
             if not still & {i, j} and still <= set(rows):
                 found.append((float(res[i] + res[j]), i, j))
     pairs, used = [], set()

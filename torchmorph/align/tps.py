@@ -167,6 +167,19 @@ def _check_control_points(pn: Tensor, regularization: float) -> None:
                 f"fit with regularization > 0")
 
 
+def interpolation_system(pn: Tensor, kernel: str, regularization: float = 0.0) -> Tensor:
+    """The TPS system ``A = [[K + sigma lambda I, P], [P^T, 0]]`` ``(B, L+4, L+4)`` of control
+    points ``pn (B, L, 3)`` (normalised units; ``P = [1, pn]``): ``A [w; a] = [q; 0]`` gives the
+    kernel weights ``w`` and the affine part ``a`` of the spline through targets ``q``."""
+    B, L, _ = pn.shape
+    K = _kernel(_sq_dist(pn, pn), kernel, inplace=False)           # (B, L, L)
+    if regularization:
+        K = K + ENERGY_SIGN[kernel] * regularization * torch.eye(L, dtype=K.dtype, device=K.device)
+    P = torch.cat([torch.ones(B, L, 1, dtype=pn.dtype, device=pn.device), pn], -1)  # (B, L, 4)
+    zeros = torch.zeros(B, 4, 4, dtype=pn.dtype, device=pn.device)
+    return torch.cat([torch.cat([K, P], 2), torch.cat([P.transpose(1, 2), zeros], 2)], 1)
+
+
 def fit_tps(source: Tensor, target: Tensor, *, kernel: str = "cubic", regularization: float = 0.0,
             chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> ThinPlateSpline:
     """Fit the 3-D thin-plate spline ``f`` with ``f(source_i) ~= target_i``.
@@ -203,12 +216,7 @@ def fit_tps(source: Tensor, target: Tensor, *, kernel: str = "cubic", regulariza
     center, scale = _normalisation(p64)
     pn = (p64 - center[:, None]) / scale[:, None, None]
     _check_control_points(pn.detach(), regularization)
-    K = _kernel(_sq_dist(pn, pn), kernel, inplace=False)           # (B, L, L)
-    if regularization:
-        K = K + ENERGY_SIGN[kernel] * regularization * torch.eye(L, dtype=K.dtype, device=K.device)
-    P = torch.cat([torch.ones(B, L, 1, dtype=pn.dtype, device=pn.device), pn], -1)  # (B, L, 4)
-    zeros = torch.zeros(B, 4, 4, dtype=pn.dtype, device=pn.device)
-    A = torch.cat([torch.cat([K, P], 2), torch.cat([P.transpose(1, 2), zeros], 2)], 1)  # (B, L+4, L+4)
+    A = interpolation_system(pn, kernel, regularization)           # (B, L+4, L+4)
     rhs = torch.cat([q64, torch.zeros(B, 4, 3, dtype=q64.dtype, device=q64.device)], 1)
     sol = torch.linalg.solve(A, rhs)                                 # (B, L+4, 3)
     dt = source.dtype

@@ -374,9 +374,10 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             where the scan does not fit within the model)
             finds it: measured on 9 SFM faces, complete, blob-occluded and single-view scans
             27/27, half faces 18/18 (17/18 without the retry of :data:`RETRY_POSES`) and lower
-            faces 9/9 (pass landmarks where a wrong pose would cost much). A whole head with hair and neck works too: james.obj against the
-            SFM, turned at random, lands 1.6-1.7 mm (mean) from its fit with landmarks and as
-            close to the scan's surface (median 0.58-0.60 mm against 0.55-0.57).
+            faces 9/9 (pass landmarks where a wrong pose would cost much). A whole head with
+            hair and neck works too: james.obj against the SFM, turned at random, lands 1.6-1.7
+            mm (mean) from its fit with landmarks and as close to the scan's surface (median
+            0.58-0.60 mm against 0.55-0.57).
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction and its step moves no model point by more than
             :data:`SETTLED_STEP` of the model's radius (both it and the iteration before on all
@@ -533,7 +534,7 @@ def _problem(model: PCAModel, proto: "_GaussNewton", scan: Mesh, lm_i, ids_i, me
     if scan.num_faces:
         normals = compute_vertex_normals(scan.vertices.to(f64), scan.faces)
         normals = normals * (model_sign * orientation_sign(scan.vertices.to(f64), scan.faces))
-    retries = []
+    retries = []                                       # further coarse poses: searched, no pose given
     if pose is None or lm_i is not None:               # landmarks: cheap, and their checks still apply
         T = _initial_pose(model, scan, lm_i, ids_i, used, normals, mean_normals).to(f64)   # (a Mesh has vertices)
         T, retries = T[0], [T[j] for j in range(1, T.batch_size)]
@@ -549,7 +550,7 @@ def _problem(model: PCAModel, proto: "_GaussNewton", scan: Mesh, lm_i, ids_i, me
     if lm_i is not None:
         lm = (_landmark_ids(model, ids_i), (lm_i.points if isinstance(lm_i, Landmarks) else lm_i).to(f64).to(dev))
     return _Problem(proto.for_another_problem(), S, Sn, lm, T, torch.zeros(proto.K, dtype=f64, device=dev),
-                    float(T.scale[0]), retries=[] if pose is not None else retries)
+                    float(T.scale[0]), retries=retries)
 
 
 def _restarted(p: _Problem) -> _Problem:

@@ -367,8 +367,10 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     save_landmarks(tmp_path / "ref" / "ref.json", pop.landmarks(0))
     lm = pop.landmarks(1)
     scans = tmp_path / "scans"
-    for stem in ("shuffled", "ordered", "short", "swapped"):
+    for stem in ("shuffled", "ordered", "short", "swapped", "collinear"):
         save_mesh(scans / f"{stem}.ply", pop.mesh(1))
+    line = lm.points[:1] + torch.linspace(0, 1, len(lm), dtype=lm.points.dtype)[:, None] * (lm.points[1] - lm.points[0])
+    save_landmarks(scans / "collinear.json", lm.with_points(line))
     pts = lm.points.clone()
     i, j = lm.names.index("right_eye_outer"), lm.names.index("left_eye_outer")
     pts[[i, j]] = pts[[j, i]]
@@ -384,6 +386,7 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     assert rc == 1
     err = capsys.readouterr().err
     assert "short.json: lacks the reference's landmarks" in err and repr(lm.names[0]) in err
+    assert f"{scans / 'collinear.json'}: the {len(lm)} points lie on a line" in err
     a, b = np.load(out / "ordered.npz"), np.load(out / "shuffled.npz")
     assert np.array_equal(a["valid"], b["valid"]) and np.allclose(a["points"][a["valid"]], b["points"][b["valid"]])
     # the swapped pair: named on stderr with its file, and in the summary; the others clean
@@ -393,6 +396,13 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     assert summary["swapped"]["swapped_landmarks"] == [["right_eye_outer", "left_eye_outer"]]
     assert summary["ordered"]["suspect_landmarks"] == summary["shuffled"]["suspect_landmarks"] == []
     assert np.load(out / "swapped.npz")["landmark_residuals"].shape == (len(lm.names),)
+    # a reference with too few landmarks fails every scan alike: said once, before any work
+    ref_lm = tmp_path / "ref" / "four.json"
+    save_landmarks(ref_lm, pop.landmarks(0).select(list(lm.names[:4])))
+    rc = main(["correspond", "--reference", str(tmp_path / "ref" / "ref.ply"), "--reference-landmarks", str(ref_lm),
+               "--scans", str(scans), "--out", str(tmp_path / "out4"), "--no-progress"])
+    assert rc == 2 and not (tmp_path / "out4").exists()
+    assert f"{ref_lm}: correspondence needs at least 5 reference landmarks" in capsys.readouterr().err
 
 
 def test_size_outliers_flag_scans_in_other_units():

@@ -5,7 +5,7 @@ from scipy.spatial import cKDTree
 
 from torchmorph import Mesh
 from torchmorph.align import SimilarityTransform, fit_tps, procrustes
-from torchmorph.correspond import (RefineConfig, closest_point_on_mesh, correspond, correspond_batch,
+from torchmorph.correspond import (RefineConfig, check_reference, closest_point_on_mesh, correspond, correspond_batch,
                                    nearest_neighbors, select_reference)
 from torchmorph.data import procedural_faces
 from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError, ShapeError
@@ -561,6 +561,14 @@ def test_bad_input_raises(face):
     correspond(ref, lm, metres, lm.points / 1000)                   # both in metres: fine
     with pytest.raises(LandmarkError, match="reference landmarks: landmark"):
         correspond(ref, lm.points + 500.0, ref, lm.points)          # another frame
+    # landmarks in metres on a scan in mm whose origin is on its surface (at a landmark): every
+    # landmark lies on the mesh, yet the alignment would blow the scan up 1000 times
+    tip = lm.points[:1]
+    with pytest.raises(LandmarkError, match="scan's landmarks span .* times as much; landmarks in other units"):
+        correspond(ref, lm, ref, tip + (lm.points - tip) / 1000)
+    with pytest.raises(LandmarkError, match="at least 5 reference landmarks"):
+        check_reference(ref, lm.points[:4])
+    check_reference(ref, lm)                                       # a usable reference passes
     flat = ref.faces.clone()
     flat[:, 2] = flat[:, 1]                                       # every triangle has zero area
     with pytest.raises(MeshError, match="no triangle of non-zero area"):

@@ -145,6 +145,9 @@ def test_fit_scan_bad_input(data):
         fit_scan(m, Mesh(x, m.faces), x[:3])
     with pytest.raises(DegenerateError, match="scan landmarks: all"):
         fit_scan(m, Mesh(x, m.faces), x[m.landmark_ids[:1]].expand(m.landmark_ids.shape[0], 3))
+    tip = x[m.landmark_ids[:1]]                 # landmarks in metres on a scan in mm, shrunk onto a landmark
+    with pytest.raises(LandmarkError, match="span .* times as much; landmarks in other units"):
+        fit_scan(m, Mesh(x, m.faces), tip + (x[m.landmark_ids] - tip) / 1000)
     far = Mesh(x + 1e4, m.faces)
     with pytest.raises(MeshError, match="match the model"):
         fit_scan(m, far, x[m.landmark_ids], outlier_threshold=1.0)

@@ -8,7 +8,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-from .errors import DegenerateError, NonFiniteError, ShapeError
+from .errors import DegenerateError, LandmarkError, NonFiniteError, ShapeError
 
 
 def check_points(x: Tensor, name: str, *, batched: Optional[bool] = None, dim: int = 3) -> Tensor:
@@ -80,6 +80,35 @@ def check_spread(points: Tensor, name: str, rel_tol: float = 1e-6) -> None:
     if float(sv[1]) <= rel_tol * float(sv[0]):
         raise DegenerateError(f"{name}: the {points.shape[0]} points lie on a line; the rotation about it is "
                               "undetermined")
+
+
+#: Two landmarked meshes whose landmarks' extent, relative to their own mesh's, differs by more
+#: than this factor: one set is in other units than its mesh (metres on a scan in millimetres:
+#: 1000; inches: 25.4). Legitimate pairs stay far inside it: a half scan against a whole face
+#: about 1.5, a head against a face about 3, face landmarks on a whole body about 10. Centimetres
+#: against millimetres (10) are not told from those.
+LANDMARK_EXTENT_RATIO = 20.0
+
+
+def _relative_extent(points: Tensor, vertices: Tensor) -> float:
+    """RMS radius of ``points`` over the bounding-box diagonal of ``vertices``."""
+    p, v = points.detach().double(), vertices.detach().double()
+    diag = float((v.max(0).values - v.min(0).values).norm())
+    return float((p - p.mean(0)).pow(2).sum(-1).mean().sqrt()) / max(diag, 1e-300)
+
+
+def check_landmark_extent(points: Tensor, vertices: Tensor, name: str, other_points: Tensor,
+                          other_vertices: Tensor, other_name: str) -> None:
+    """Raise :class:`LandmarkError` when landmarks ``points`` span a share of their mesh
+    (``vertices``) that differs from the share ``other_points`` span of ``other_vertices`` by
+    more than :data:`LANDMARK_EXTENT_RATIO`: landmarks in other units than their mesh, which a
+    similarity alignment would turn into a scan 1000 times the other's size, matching nothing."""
+    r, r0 = _relative_extent(points, vertices), _relative_extent(other_points, other_vertices)
+    q = r / max(r0, 1e-300)
+    if not 1.0 / LANDMARK_EXTENT_RATIO <= q <= LANDMARK_EXTENT_RATIO:
+        raise LandmarkError(f"{name} span {r:.3g} of their mesh's size (RMS radius over bounding-box diagonal), "
+                            f"{other_name} {r0:.3g} of theirs: {q:.3g} times as much; landmarks in other units "
+                            f"than their mesh (metres against millimetres)?")
 
 
 def available_device(name: str) -> torch.device:

@@ -6,7 +6,8 @@ import json
 import sys
 
 from .cli import command
-from .errors import LandmarkError, LandmarkWarning, MissingFileError, TorchmorphError
+from ._checks import check_spread
+from .errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, MissingFileError, TorchmorphError
 
 
 def _info(args) -> int:
@@ -131,12 +132,16 @@ def _correspond(args) -> int:
 
     from ._batch import find_landmark_file, mesh_files, reported_warnings, require_landmark_file, run_recorded
     from .align import row_labels
-    from .correspond import RefineConfig, correspond, prepare_reference
+    from .correspond import RefineConfig, check_reference, correspond, prepare_reference
     from .io import load_landmarks, load_mesh
 
     scans = mesh_files(Path(args.scans))                    # before any work
     device = _device(args.device)
     ref, ref_lm, ref_lm_file = _load_reference(args.reference, args.reference_landmarks)
+    try:                                                    # its landmarks fail every scan alike: say so once
+        check_reference(ref, ref_lm)
+    except (LandmarkError, DegenerateError, MeshError) as e:
+        raise type(e)(f"{args.reference} with {ref_lm_file}: {e}") from e
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     lm_dir = Path(args.landmarks) if args.landmarks else None
@@ -156,6 +161,7 @@ def _correspond(args) -> int:
         lm = load_landmarks(lm_file, mesh=scan)
         lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
                                          f"matched by name; unnamed ones by order): ")
+        check_spread(lm.points, str(lm_file))
         t = time.perf_counter()
         with reported_warnings(p, LandmarkWarning):
             c = correspond(ref_dev, ref_lm_dev, scan.to(device), lm.to(device), threshold=args.threshold,
@@ -309,6 +315,8 @@ def _fit_landmarks(p, scan, model, lm_dir):
     lm = lm.matched_to(model.landmark_names, f"{lm_file}: ")          # the model's order
     if len(lm) != model.landmark_ids.numel():
         raise LandmarkError(f"{lm_file}: {len(lm)} landmarks for the model's {model.landmark_ids.numel()}")
+    if len(lm) >= 3:                                    # fewer: fit_scan says how many the pose needs
+        check_spread(lm.points, str(lm_file))
     return lm, lm_file
 
 
@@ -399,6 +407,7 @@ def _build(args) -> int:
             check_mesh_file(p)
             lf = require_landmark_file(p, lm_dir)
             lm = load_landmarks(lf, mesh=partial(load_mesh, p))     # the mesh read only for vertex ids
+            check_spread(lm.points, str(lf))
         except (TorchmorphError, OSError) as e:
             skipped[p.stem] = f"{type(e).__name__}: {e}"
             print(f"skipped {p.stem}: {skipped[p.stem]}", file=sys.stderr)

@@ -287,7 +287,7 @@ def _clean_one(name: str, item, lm: Landmarks, out: Path, opt: BuildOptions, sta
     try:
         r = clean_mesh(mesh, lm, **opt.clean_steps)
     except TorchmorphError as e:
-        raise _Skipped(str(e)) from e
+        raise _Skipped(f"{type(e).__name__}: {e}") from e
     save_mesh(mp, r.mesh)
     save_landmarks(lp, r.landmarks)
     stamps.record("clean", name, stamp)

@@ -27,8 +27,9 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_spread, prefixed_warnings
+from .._checks import check_finite, check_landmark_extent, check_spread, prefixed_warnings
 from ..align import SimilarityTransform, ThinPlateSpline, check_landmarks, fit_tps, procrustes
+from ..align.tps import MIN_CONTROL_POINTS
 from ..errors import (DegenerateError, DegenerateWarning, LandmarkError, LandmarkWarning, MeshError, NonFiniteError,
                       ShapeError)
 from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, boundary_vertex_flags, nearest_neighbors
@@ -89,19 +90,30 @@ def _landmark_points(lm: Union[Landmarks, Tensor], name: str) -> Tensor:
     return pts
 
 
+def check_reference(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], name: str = "reference") -> None:
+    """Raise where ``reference_landmarks`` cannot be the control points of a correspondence on
+    ``reference``: not ``(L, 3)`` or not finite (:class:`ShapeError`, :class:`NonFiniteError`),
+    fewer than 5 (:class:`LandmarkError`), coincident or on a line (:class:`DegenerateError`),
+    a mesh without faces (:class:`MeshError`) or landmarks off it (:class:`LandmarkError`). Every
+    :func:`correspond` runs these checks on both meshes; a caller with one reference for many
+    scans can run them once, before any scan. ``name`` starts the messages."""
+    pts = _landmark_points(reference_landmarks, f"{name} landmarks")
+    if pts.shape[0] < MIN_CONTROL_POINTS:
+        raise LandmarkError(f"correspondence needs at least {MIN_CONTROL_POINTS} {name} landmarks (the TPS), "
+                            f"got {pts.shape[0]}")
+    check_spread(pts, f"{name} landmarks")
+    if reference.num_faces == 0:
+        raise MeshError(f"the {name} has no faces")
+    _check_on_mesh(reference, pts, f"{name} landmarks")
+
+
 def _check_inputs(reference: Mesh, ref_lm: Tensor, scan: Mesh, scan_lm: Tensor) -> None:
     if ref_lm.shape[0] != scan_lm.shape[0]:
         raise LandmarkError(f"landmark counts differ: reference has {ref_lm.shape[0]}, scan has {scan_lm.shape[0]}")
-    if ref_lm.shape[0] < 5:
-        raise LandmarkError(f"correspondence needs at least 5 landmarks (the TPS), got {ref_lm.shape[0]}")
-    check_spread(ref_lm, "reference landmarks")
-    check_spread(scan_lm, "scan landmarks")
-    if scan.num_faces == 0:
-        raise MeshError("the scan has no faces")
-    if reference.num_faces == 0:
-        raise MeshError("the reference has no faces")
-    _check_on_mesh(reference, ref_lm, "reference landmarks")
-    _check_on_mesh(scan, scan_lm, "scan landmarks")
+    check_reference(reference, ref_lm)
+    check_reference(scan, scan_lm, "scan")
+    check_landmark_extent(scan_lm, scan.vertices, "the scan's landmarks", ref_lm, reference.vertices,
+                          "the reference's")
     for mesh, name in ((reference, "reference"), (scan, "scan")):
         if mesh.num_vertices > SOUP_VERTICES_PER_FACE * mesh.num_faces:
             warnings.warn(f"the {name} has {mesh.num_vertices / mesh.num_faces:.2g} vertices per face (a connected "

@@ -17,7 +17,7 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_spread, prefixed_warnings
+from .._checks import check_finite, check_landmark_extent, check_spread, prefixed_warnings
 from ..align import SimilarityTransform, check_landmarks, coarse_align, procrustes
 from ..errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, NonFiniteError
 from ..model import PCAModel
@@ -105,6 +105,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
             raise LandmarkError(f"the pose needs at least 3 scan landmarks, got {pts.shape[0]}")
         check_spread(pts, "scan landmarks")
         ref = model.mean[ids]
+        check_landmark_extent(pts, scan.vertices, "the scan's landmarks", ref, model.mean, "the model's")
         T = procrustes(ref[None], pts.to(dt)[None])
         by_id = dict(zip(model.landmark_ids.tolist(), model.landmark_names or ()))     # a subset keeps its names
         names = [by_id.get(i, f"vertex {i}") for i in ids.tolist()] if by_id else None

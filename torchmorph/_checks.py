@@ -84,9 +84,10 @@ def check_spread(points: Tensor, name: str, rel_tol: float = 1e-6) -> None:
 
 #: Two landmarked meshes whose landmarks' extent, relative to their own mesh's, differs by more
 #: than this factor: one set is in other units than its mesh (metres on a scan in millimetres:
-#: 1000; inches: 25.4). Legitimate pairs stay far inside it: a half scan against a whole face
-#: about 1.5, a head against a face about 3, face landmarks on a whole body about 10. Centimetres
-#: against millimetres (10) are not told from those.
+#: 1000; inches: 25.4). Legitimate pairs stay inside it: against the SFM mean with its 23 control
+#: points, a half of it 1.15, its lower half 1.36, james's head 0.67 (measured); face landmarks on
+#: a whole body about 8 (estimated: a 0.05 m RMS radius on a 1.9 m diagonal). Centimetres against
+#: millimetres (10) are not told from those.
 LANDMARK_EXTENT_RATIO = 20.0
 
 

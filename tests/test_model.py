@@ -7,7 +7,7 @@ import torch
 
 from torchmorph.errors import ModelFileError
 from torchmorph.evaluate import compactness, generalization, specificity
-from torchmorph.io import load_model, load_sfm_model, save_model
+from torchmorph.io import load_any_model, load_model, load_sfm_model, save_model
 from torchmorph.model import PCAModel, fit_pca
 
 
@@ -203,6 +203,9 @@ def test_bad_model_npz_files_name_the_file(tmp_path, gen):
     np.savez(tmp_path / "other.npz", mean=np.zeros((3, 3)), eigenvalues=np.ones(2))     # e.g. another model's npz
     with pytest.raises(ModelFileError, match="other.npz: not a torchmorph model file; the Surrey"):
         load_model(tmp_path / "other.npz")
+    with pytest.raises(ModelFileError, match=r"other.npz: neither a torchmorph model file .* nor the Surrey Face "
+                                             r"Model's .npz \(missing arrays \['components'"):
+        load_any_model(tmp_path / "other.npz")                    # what `torchmorph fit --model` reads
     (tmp_path / "junk.npz").write_bytes(b"not a zip at all")
     with pytest.raises(ModelFileError, match="junk.npz: cannot read as .npz"):
         load_model(tmp_path / "junk.npz")

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import MissingFileError, ModelFileError, TorchmorphError
+from ..errors import FileFormatError, MissingFileError, ModelFileError, TorchmorphError
 from ._atomic import atomic_path
 
 FORMAT = "torchmorph.PCAModel"
@@ -151,7 +151,11 @@ def load_any_model(path):
         except Exception:                       # unreadable: load_model says why, naming the file
             ours = True
         if not ours:
-            return load_sfm_model(path)
+            try:
+                return load_sfm_model(path)
+            except FileFormatError as e:          # neither layout: say both were tried
+                raise ModelFileError(path, f"neither a torchmorph model file (no format entry) nor the Surrey Face "
+                                           f"Model's .npz ({e.problem})") from e
     return load_model(path)
 
 

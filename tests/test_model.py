@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchmorph.errors import ModelFileError
+from torchmorph.errors import LandmarkError, MeshError, ModelFileError, ShapeError
 from torchmorph.evaluate import compactness, generalization, specificity
 from torchmorph.io import load_any_model, load_model, load_sfm_model, save_model
 from torchmorph.model import PCAModel, fit_pca
@@ -36,6 +36,19 @@ def test_decode_encode_round_trip(gen):
     assert torch.allclose(m.project(x), x, atol=1e-10)
     assert m(c[:, :3]).shape == (5, m.num_vertices, 3)                  # K' < K: the rest are zero
     assert torch.allclose(m(c[:, :3]), m(torch.cat([c[:, :3], torch.zeros(5, 5, dtype=c.dtype)], 1)))
+    assert torch.equal(m(c[0]), x[0]) and torch.equal(m(c.reshape(5, 1, -1))[:, 0], x)   # any leading dims
+    with pytest.raises(ShapeError, match="coefficients"):
+        m(torch.tensor(1.0, dtype=c.dtype))
+
+
+def test_model_parts_are_checked(gen):
+    m = _random_model(gen)
+    with pytest.raises(MeshError, match=r"model face indices must lie in \[0, 39\], found range \[0, 40\]"):
+        PCAModel(m.mean, m.components, m.stddev, torch.tensor([[0, 1, 40]]))
+    with pytest.raises(LandmarkError, match=r"landmark ids must lie in \[0, 39\]"):
+        PCAModel(m.mean, m.components, m.stddev, m.faces, torch.tensor([0, 40]), ["a", "b"])
+    with pytest.raises(LandmarkError, match="3 landmark names for 2 landmark ids"):
+        PCAModel(m.mean, m.components, m.stddev, m.faces, torch.tensor([0, 5]), ["a", "b", "c"])
 
 
 def test_log_prob_and_variance(gen):

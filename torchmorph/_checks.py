@@ -8,7 +8,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-from .errors import DegenerateError, LandmarkError, NonFiniteError, ShapeError
+from .errors import DegenerateError, LandmarkError, MeshError, NonFiniteError, ShapeError
 
 
 def check_points(x: Tensor, name: str, *, batched: Optional[bool] = None, dim: int = 3) -> Tensor:
@@ -45,6 +45,17 @@ def check_finite(x: Tensor, name: str) -> Tensor:
         first = [int(i) for i in torch.nonzero(bad)[0].tolist()]
         raise NonFiniteError(f"{name} contains {n} NaN/inf value(s), first at index {tuple(first)}")
     return x
+
+
+def check_faces(faces: Tensor, num_vertices: int, name: str = "mesh") -> None:
+    """Raise :class:`ShapeError` unless ``faces`` is ``(F, 3)``, and :class:`MeshError` where
+    an index lies outside ``[0, num_vertices)``; ``name`` (whose faces) starts the messages."""
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ShapeError(f"{name} faces must be triangles", "(F, 3)", faces.shape)
+    if faces.numel():
+        lo, hi = int(faces.min()), int(faces.max())
+        if lo < 0 or hi >= num_vertices:
+            raise MeshError(f"{name} face indices must lie in [0, {num_vertices - 1}], found range [{lo}, {hi}]")
 
 
 def check_same_shape(a: Tensor, b: Tensor, names: Sequence[str]) -> None:

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import check_finite, check_points
+from ._checks import check_faces, check_finite, check_points
 from .errors import LandmarkError, MeshError, ShapeError
 
 
@@ -47,16 +47,10 @@ class Mesh:
             faces = faces.reshape(0, 3)
         self.faces = faces.to(torch.int64)
         check_points(self.vertices, "mesh vertices", batched=False)
-        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
-            raise ShapeError("mesh faces must be triangles", "(F, 3)", self.faces.shape)
         if self.vertices.shape[0] == 0:
             raise MeshError("mesh has no vertices")
         check_finite(self.vertices, "mesh vertices")
-        if self.faces.numel():
-            lo, hi = int(self.faces.min()), int(self.faces.max())
-            if lo < 0 or hi >= self.vertices.shape[0]:
-                raise MeshError(f"face indices must lie in [0, {self.vertices.shape[0] - 1}], "
-                                f"found range [{lo}, {hi}]")
+        check_faces(self.faces, self.vertices.shape[0])
         if self.normals is not None:
             self.normals = _as_tensor(self.normals, self.vertices.dtype)
             if self.normals.shape != self.vertices.shape:

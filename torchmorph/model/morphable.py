@@ -14,8 +14,8 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_finite, check_points
-from ..errors import ShapeError
+from .._checks import check_faces, check_finite, check_points
+from ..errors import LandmarkError, ShapeError
 from ..structures import Mesh
 
 
@@ -42,12 +42,19 @@ class PCAModel(nn.Module):
             raise ShapeError("stddev must be (K,)", f"({components.shape[0]},)", stddev.shape)
         check_finite(mean, "mean")
         check_finite(components, "components")
+        faces = (faces if faces is not None else torch.zeros(0, 3)).to(torch.int64)
+        check_faces(faces, N, "model")
+        landmark_ids = (landmark_ids if landmark_ids is not None else torch.zeros(0)).to(torch.int64)
+        if landmark_ids.numel() and not (0 <= int(landmark_ids.min()) and int(landmark_ids.max()) < N):
+            raise LandmarkError(f"model landmark ids must lie in [0, {N - 1}], found range "
+                                f"[{int(landmark_ids.min())}, {int(landmark_ids.max())}]")
+        if landmark_names is not None and len(landmark_names) != landmark_ids.numel():
+            raise LandmarkError(f"{len(landmark_names)} landmark names for {landmark_ids.numel()} landmark ids")
         self.register_buffer("mean", mean)
         self.register_buffer("components", components.to(mean.dtype))
         self.register_buffer("stddev", stddev.to(mean.dtype))
-        self.register_buffer("faces", (faces if faces is not None else torch.zeros(0, 3)).to(torch.int64))
-        self.register_buffer("landmark_ids", (landmark_ids if landmark_ids is not None
-                                              else torch.zeros(0)).to(torch.int64))
+        self.register_buffer("faces", faces)
+        self.register_buffer("landmark_ids", landmark_ids)
         self.landmark_names = tuple(landmark_names) if landmark_names is not None else None
         self.fit_report: dict = {}
 
@@ -71,11 +78,14 @@ class PCAModel(nn.Module):
 
     # -- decoder -------------------------------------------------------------------------------
     def forward(self, coefficients: Tensor) -> Tensor:
-        """Decode standardised coefficients ``(B, K')`` (``K' <= K``; the rest are 0) to ``(B, N, 3)``."""
+        """Decode standardised coefficients ``(B, K')`` (``K' <= K``; the rest are 0) to ``(B, N, 3)``;
+        any leading dimensions: ``(K',)`` gives one shape ``(N, 3)``."""
+        if coefficients.ndim == 0:
+            raise ShapeError("coefficients must be (..., K')", "(B, K')", coefficients.shape)
         k = coefficients.shape[-1]
         if k > self.num_components:
             raise ShapeError("too many coefficients", f"(B, <= {self.num_components})", coefficients.shape)
-        return self.mean + torch.einsum("bk,knd->bnd", coefficients * self.stddev[:k], self.components[:k])
+        return self.mean + torch.einsum("...k,knd->...nd", coefficients * self.stddev[:k], self.components[:k])
 
     decode = forward
 

@@ -101,6 +101,25 @@ def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, 
     assert f"{out}: File exists" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, says", [
+    (["correspond", "--reference", "r.ply", "--scans", "s", "--out", "o", "--threshold", "-1"],
+     "argument --threshold: must be above 0, got -1"),
+    (["correspond", "--reference", "r.ply", "--scans", "s", "--out", "o", "--relative-threshold", "inf"],
+     "argument --relative-threshold: must be above 0, got inf"),
+    (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--noise-std", "0"], "argument --noise-std: must be above 0"),
+    (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--max-iter", "2.5"], "argument --max-iter: not an integer"),
+    (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--components", "0"], "argument --components: must be at least 1"),
+])
+def test_options_no_scan_can_use_fail_before_any_work(tmp_path, capsys, monkeypatch, argv, says):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2 and says in capsys.readouterr().err and not (tmp_path / "o").exists()
+    rest = ["--threshold", "inf"] if argv[0] == "correspond" else ["--outlier-threshold", "inf"]
+    assert main([*argv[:-2], *rest]) == 2            # inf (no threshold) is accepted: the missing input fails
+    assert "does not exist" in capsys.readouterr().err
+
+
 def test_correspond_cli(tmp_path, capsys):
     pop = procedural_faces(3, seed=1, resolution=48)
     ref_dir, scans = tmp_path / "ref", tmp_path / "scans"

@@ -1,4 +1,5 @@
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -102,3 +103,31 @@ def test_bad_configs_fail_before_work(tmp_path):
             load_config(ok, ["device=cuda"])
     assert main(["run", str(bad), f"out_root={tmp_path / 'runs'}"]) == 2
     assert not (tmp_path / "runs").exists()                # nothing was started
+
+
+
+@pytest.mark.parametrize("key, bad, good, says", [
+    ("seed", "-1", "0", "must be at least 0, got -1"),
+    ("demo.scans", "2", "3", "must be at least 3"),
+    ("correspondence.methods", "[paper,tps]", "[surface]", "must be a non-empty list of ['paper'"),
+    ("correspondence.methods", "[]", "[paper,refined]", "must be a non-empty list"),
+    ("correspondence.relative_threshold", "0", "0.001", "must be positive"),
+    ("model.missing_fraction", "1.0", "0.0", "must be in [0, 1)"),
+    ("model.ks", "[1,0]", "[1]", "must be a non-empty list of integers >= 1"),
+    ("partial.cuts", "[left_half,top_half]", "[frontal,blobs]", "must be a non-empty list of ['complete'"),
+    ("partial.noise_std", "0", "0.01", "must be positive, got 0.0"),
+    ("partial.pipeline_noise_std", ".nan", "1", "must be positive, got nan"),
+    ("partial.max_iter", "0", "1", "must be at least 1"),
+    ("registration.control_landmarks", "[0,1,2,3]", "[0,1,2,3,67]", "must be empty"),
+    ("registration.control_landmarks", "[0,1,2,3,68]", "[]", "must be empty"),
+    ("registration.control_landmarks", "[0,1,2,3,3]", "[3,2,1,0,4]", "must be empty"),
+])
+def test_values_no_run_can_use_fail_before_any_work(tmp_path, capsys, key, bad, good, says):
+    """A value of the right type that would fail (or divide by zero) only when its stage comes:
+    an error naming the key and the file, and no run folder; the nearest usable value passes."""
+    cfg = Path(__file__).parent.parent / "configs" / "demo.yaml"
+    with pytest.raises(ConfigError, match=re.escape(f"key {key!r} {says}")):
+        load_config(cfg, [f"{key}={bad}"])
+    assert main(["run", str(cfg), f"{key}={bad}", f"out_root={tmp_path / 'runs'}"]) == 2
+    assert "demo.yaml" in capsys.readouterr().err and not (tmp_path / "runs").exists()
+    load_config(cfg, [f"{key}={good}"])

@@ -148,6 +148,14 @@ def test_fit_scan_bad_input(data):
     tip = x[m.landmark_ids[:1]]                 # landmarks in metres on a scan in mm, shrunk onto a landmark
     with pytest.raises(LandmarkError, match="span .* times as much; landmarks in other units"):
         fit_scan(m, Mesh(x, m.faces), tip + (x[m.landmark_ids] - tip) / 1000)
+    for bad in (dict(noise_std=0.0), dict(noise_std=-1.0), dict(noise_std=float("nan")), dict(regularization=-1.0),
+                dict(outlier_threshold=0.0), dict(max_normal_angle=0.0)):
+        with pytest.raises(ValueError, match=f"{next(iter(bad))} must be"):     # not a NaN deep inside the fit
+            fit_scan(m, Mesh(x, m.faces), x[m.landmark_ids], **bad)
+    with pytest.raises(LandmarkError, match=r"model landmark ids must lie in \[0, "):
+        fit_scan(m, Mesh(x, m.faces), x[m.landmark_ids], m.landmark_ids + m.num_vertices)
+    with pytest.raises(LandmarkError, match=r"vertex ids must lie in \[0, "):
+        fit_points(m, m.landmark_ids - m.num_vertices - 1, x[m.landmark_ids])
     far = Mesh(x + 1e4, m.faces)
     with pytest.raises(MeshError, match="match the model"):
         fit_scan(m, far, x[m.landmark_ids], outlier_threshold=1.0)

@@ -114,6 +114,23 @@ _clean.configure = _clean_configure
 command("clean", "clean raw scans (duplicates, non-manifold parts, spikes, small pieces, cropping)")(_clean)
 
 
+def _number(kind, low, inclusive: bool = False, finite: bool = True):
+    """An argparse type: a ``kind`` above ``low`` (at least ``low`` with ``inclusive``), finite
+    unless ``finite`` is False (a threshold of inf: none), so that a value no scan can use stops
+    the command before any work, naming the option."""
+    import math
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {'an integer' if kind is int else 'a number'}: {text!r}") from None
+        if math.isnan(v) or (finite and math.isinf(v)) or (v < low if inclusive else v <= low):
+            raise argparse.ArgumentTypeError(f"must be {'at least' if inclusive else 'above'} {low}, got {text}")
+        return v
+    return parse
+
+
 def _device(name: str):
     """The torch device named on the command line, checked before any work."""
     from ._checks import available_device
@@ -225,11 +242,13 @@ def _correspond_configure(p):
     p.add_argument("--scans", required=True, help="folder of scans")
     p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--threshold", type=float, default=None, help="acceptance distance, reference units")
-    p.add_argument("--relative-threshold", type=float, default=0.02, help="... or relative to the reference size")
+    p.add_argument("--threshold", type=_number(float, 0, finite=False), default=None,
+                   help="acceptance distance, reference units")
+    p.add_argument("--relative-threshold", type=_number(float, 0), default=0.02,
+                   help="... or relative to the reference size")
     p.add_argument("--kernel", choices=["cubic", "linear"], default="cubic",
                    help="kernel of the landmark TPS (the paper's cubic; the refinement has its own)")
-    p.add_argument("--regularization", type=float, default=0.0, help="landmark TPS regularization")
+    p.add_argument("--regularization", type=_number(float, 0, True), default=0.0, help="landmark TPS regularization")
     p.add_argument("--target", choices=["vertex", "surface"], default="vertex")
     p.add_argument("--localize", choices=["barycentric", "inverse_tps"], default="barycentric")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
@@ -343,12 +362,13 @@ def _fit_configure(p):
     p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan; a scan "
                                        "without one is posed by coarse alignment)")
     p.add_argument("--no-landmarks", action="store_true", help="pose every scan by coarse alignment")
-    p.add_argument("--components", type=int, default=None, help="use the first K components")
-    p.add_argument("--noise-std", type=float, default=1.0,
+    p.add_argument("--components", type=_number(int, 1, True), default=None, help="use the first K components")
+    p.add_argument("--noise-std", type=_number(float, 0), default=1.0,
                    help="the model's mismatch with a scan along the normal, model units (default 1; "
                         "about 3 for a model from ~1.7 mm correspondences, see fit_scan)")
-    p.add_argument("--max-iter", type=int, default=30)
-    p.add_argument("--outlier-threshold", type=float, default=10.0, help="reject matches farther (model units)")
+    p.add_argument("--max-iter", type=_number(int, 1, True), default=30)
+    p.add_argument("--outlier-threshold", type=_number(float, 0, finite=False), default=10.0,
+                   help="reject matches farther (model units)")
     p.add_argument("--device", default="cpu", help="torch device of the fit, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="redo scans already done")
     p.add_argument("--no-progress", action="store_true")

@@ -15,6 +15,9 @@ from typing import Any, Optional, Sequence
 from .errors import ConfigError
 
 EXPERIMENTS = ("demo", "correspondence_benchmark", "model_quality", "partial_reconstruction", "registration")
+#: The correspondence benchmark's methods: the paper's (vertex, inverse TPS), + surface and
+#: barycentric localisation, the refined one.
+CORRESPONDENCE_METHODS = ("paper", "surface", "refined")
 
 
 @dataclass
@@ -170,7 +173,8 @@ def load_config(path, overrides: Sequence[str] = ()) -> RunConfig:
     """Read ``path`` over ``base.yaml`` (same folder), apply ``overrides``; validate everything.
 
     Raises:
-        ConfigError: missing file, bad YAML, unknown key, wrong type, unknown experiment, a
+        ConfigError: missing file, bad YAML, unknown key, wrong type, unknown experiment, a value
+            no run can use (a count below its minimum, a noise of 0, an unknown method or cut), a
             ``data_dir`` that does not exist or a ``device`` this machine lacks (naming the key and
             the file).
     """
@@ -193,8 +197,54 @@ def load_config(path, overrides: Sequence[str] = ()) -> RunConfig:
         raise ConfigError(f"{source}: key 'experiment' must be one of {EXPERIMENTS}, got {cfg.experiment!r}")
     if cfg.data_dir is not None and not Path(cfg.data_dir).is_dir():
         raise ConfigError(f"{source}: key 'data_dir': folder {cfg.data_dir!r} does not exist")
+    _check_values(cfg, source)
     _check_device(cfg.device, source)
     return cfg
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_values(cfg: RunConfig, source: str) -> None:
+    """Values of the right type that no run can use (a fit with no noise divides by zero, an
+    unknown cut fails when its stage comes): a :class:`ConfigError` naming the key and the file,
+    before any work."""
+    from .evaluate.reconstruction import CUTS
+
+    def at_least(n):
+        return lambda v: v >= n, f"at least {n}"
+
+    positive = (lambda v: v > 0, "positive")                    # NaN fails it too
+
+    def names_of(known):
+        return lambda v: bool(v) and set(v) <= set(known), f"a non-empty list of {list(known)}"
+
+    def ibug_rows(v):
+        return not v or (len(v) >= 5 and len(set(v)) == len(v) and all(_is_int(r) and 0 <= r < 68 for r in v))
+
+    rules = {
+        "seed": at_least(0),
+        "demo.scans": at_least(3), "demo.resolution": at_least(1), "demo.face_resolution": at_least(1),
+        "correspondence.scans": at_least(1), "correspondence.resolution": at_least(1),
+        "correspondence.methods": names_of(CORRESPONDENCE_METHODS), "correspondence.relative_threshold": positive,
+        "correspondence.subdivision_levels": at_least(0),
+        "model.shapes": at_least(3), "model.components": at_least(1),
+        "model.ks": (lambda v: bool(v) and all(_is_int(k) and k >= 1 for k in v), "a non-empty list of integers >= 1"),
+        "model.missing_fraction": (lambda v: 0 <= v < 1, "in [0, 1)"), "model.specificity_samples": at_least(1),
+        "partial.faces": at_least(1), "partial.train_scans": at_least(3), "partial.train_resolution": at_least(1),
+        "partial.test_resolution": at_least(1), "partial.frontal_resolution": at_least(1),
+        "partial.subdivision_levels": at_least(0), "partial.components": at_least(1),
+        "partial.cuts": names_of(CUTS + ("frontal",)), "partial.noise_std": positive,
+        "partial.pipeline_noise_std": positive, "partial.max_iter": at_least(1), "partial.james_noise_std": positive,
+        "registration.control_landmarks": (ibug_rows, "empty (the 23-point set) or at least 5 distinct iBUG-68 rows "
+                                                      "(integers in [0, 67])"),
+    }
+    for key, (ok, rule) in rules.items():
+        section, _, name = key.rpartition(".")
+        value = getattr(getattr(cfg, section) if section else cfg, name)
+        if not ok(value):
+            raise ConfigError(f"{source}: key {key!r} must be {rule}, got {value!r}")
 
 
 def _check_device(name: str, source: str) -> None:

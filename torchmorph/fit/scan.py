@@ -98,6 +98,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
             model_landmark_ids = model.landmark_ids
         pts = landmarks.points if isinstance(landmarks, Landmarks) else landmarks
         ids = torch.as_tensor(model_landmark_ids, dtype=torch.int64)
+        _check_vertex_ids(ids, model.num_vertices, "model landmark ids")
         if pts.shape[0] != ids.shape[0]:
             raise LandmarkError(f"{pts.shape[0]} scan landmarks for {ids.shape[0]} model landmarks")
         check_finite(pts, "scan landmarks")
@@ -183,6 +184,24 @@ def _skew(v: Tensor) -> Tensor:
     z = torch.zeros_like(v[:, 0])
     return torch.stack([torch.stack([z, -v[:, 2], v[:, 1]], -1), torch.stack([v[:, 2], z, -v[:, 0]], -1),
                         torch.stack([-v[:, 1], v[:, 0], z], -1)], 1)
+
+
+def _check_options(noise_std: float, regularization: float, outlier_threshold: float = 1.0,
+                   max_normal_angle: float = 90.0) -> None:
+    """Raise ``ValueError`` for an option no fit can use (a zero noise divides by zero)."""
+    bad = [f"{name} must be {rule}, got {value}" for name, value, ok, rule in (
+        ("noise_std", noise_std, math.isfinite(noise_std) and noise_std > 0, "a positive number"),
+        ("regularization", regularization, math.isfinite(regularization) and regularization >= 0, "0 or more"),
+        ("outlier_threshold", outlier_threshold, outlier_threshold > 0, "positive (inf: no threshold)"),
+        ("max_normal_angle", max_normal_angle, 0 < max_normal_angle <= 180, "in (0, 180] degrees")) if not ok]
+    if bad:
+        raise ValueError("; ".join(bad))
+
+
+def _check_vertex_ids(ids: Tensor, num_vertices: int, name: str) -> None:
+    if ids.numel() and not (0 <= int(ids.min()) and int(ids.max()) < num_vertices):
+        raise LandmarkError(f"{name} must lie in [0, {num_vertices - 1}] (the model's vertices), found range "
+                            f"[{int(ids.min())}, {int(ids.max())}]")
 
 
 class _GaussNewton:
@@ -315,6 +334,8 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
         raise LandmarkError(f"{tuple(points.shape)} points for {ids.shape[0]} vertex ids; expected ({ids.shape[0]}, 3)")
     if ids.shape[0] < 3:
         raise LandmarkError(f"fit_points needs at least 3 corresponding points, got {ids.shape[0]}")
+    _check_vertex_ids(ids, model.num_vertices, "vertex ids")
+    _check_options(noise_std, regularization)
     if normals is not None and normals.shape != points.shape:
         raise LandmarkError(f"{tuple(normals.shape)} normals for {tuple(points.shape)} points")
     dt, f64 = model.mean.dtype, torch.float64
@@ -464,12 +485,15 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
     Raises:
         MeshError: a model without faces, or too few matches (naming the scan);
         LandmarkError: landmark count mismatch (naming the scan); DegenerateError: coincident
-        or collinear landmarks (naming the scan); ValueError: ``max_iter < 1``.
+        or collinear landmarks (naming the scan); ValueError: ``max_iter < 1``, ``noise_std`` not
+        positive, a negative ``regularization``, ``outlier_threshold`` not positive or
+        ``max_normal_angle`` outside (0, 180].
     """
     if model.faces.numel() == 0:
         raise MeshError("fit_scan needs a model with faces (closest points on its surface)")
     if max_iter < 1:
         raise ValueError(f"max_iter must be at least 1, got {max_iter}")
+    _check_options(noise_std, regularization, outlier_threshold, max_normal_angle)
     if landmarks is not None and len(landmarks) != len(scans):
         raise LandmarkError(f"{len(scans)} scans but {len(landmarks)} landmark sets")
     if initial_poses is not None and len(initial_poses) != len(scans):

@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -188,6 +190,13 @@ def test_an_unknown_remesh_fails_before_any_work(monkeypatch, dirty_scan):
     monkeypatch.setattr(pl._State, "run", no_work)
     with pytest.raises(ValueError, match="remesh must be 'decimate' or 'isotropic', got 'quads'"):
         clean_mesh(dirty_scan.mesh, target_vertices=8000, remesh="quads")
+    # a negative spike threshold would remove every vertex, a negative crop radius every landmark
+    for kw, says in ((dict(spike_threshold=-3.0), "spike_threshold must be at least 0 (0 or None: off), got -3.0"),
+                     (dict(crop_radius=-3.0, crop_center=(0.0, 0.0, 0.0)), "crop_radius must be positive, got -3.0"),
+                     (dict(smooth_steps=-1, min_component_diameter=float("nan")),
+                      "min_component_diameter must be at least 0 (0 or None: off), got nan; smooth_steps must be")):
+        with pytest.raises(ValueError, match=re.escape(says)):
+            clean_mesh(dirty_scan.mesh, **kw)
 
 
 def test_real_scan_james_loses_fragments_keeps_landmarks(data):

@@ -549,6 +549,13 @@ def test_bad_input_raises(face):
         correspond(ref, lm.points[:4], ref, lm.points[:4])
     with pytest.raises(ValueError, match="target"):
         correspond(ref, lm, ref, lm.points, target="edges")
+    for kw, says in ((dict(threshold=0.0), "threshold must be positive"),      # would accept nothing
+                     (dict(relative_threshold=-0.1), "relative_threshold must be a positive number"),
+                     (dict(max_normal_angle=-5.0), r"max_normal_angle must be in \(0, 180\]")):
+        with pytest.raises(ValueError, match=says):
+            correspond(ref, lm, ref, lm.points, **kw)
+        with pytest.raises(ValueError, match=says):
+            correspond_batch(ref, lm, [ref], [lm.points], **kw)
     same = lm.points[:1].expand_as(lm.points).clone()
     with pytest.raises(DegenerateError, match="scan landmarks: all .* points coincide"):
         correspond(ref, lm, ref, same)

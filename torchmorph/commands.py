@@ -95,16 +95,20 @@ def _clean_configure(p):
     p.add_argument("inputs", nargs="+", help="mesh files to clean")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--landmarks", help="folder of landmark files (default: next to each mesh, same stem)")
-    p.add_argument("--merge-tolerance", type=float, default=1e-6, help="relative to the bbox diagonal (0: off)")
-    p.add_argument("--spike-threshold", type=float, default=6.0, help="in median edge lengths (0: off)")
-    p.add_argument("--min-component-faces", type=int, default=25, help="(0: off)")
-    p.add_argument("--min-component-diameter", type=float, default=0.2,
+    p.add_argument("--merge-tolerance", type=_number(float, 0, True), default=1e-6,
+                   help="relative to the bbox diagonal (0: off)")
+    p.add_argument("--spike-threshold", type=_number(float, 0, True), default=6.0,
+                   help="in median edge lengths (0: off)")
+    p.add_argument("--min-component-faces", type=_number(int, 0, True), default=25, help="(0: off)")
+    p.add_argument("--min-component-diameter", type=_number(float, 0, True), default=0.2,
                    help="relative to the largest component (0: off)")
-    p.add_argument("--fill-holes", type=int, default=None, help="max hole size in edges")
-    p.add_argument("--target-vertices", type=int, default=None, help="decimate/remesh to about this many")
+    p.add_argument("--fill-holes", type=_number(int, 0, True), default=None, help="max hole size in edges")
+    p.add_argument("--target-vertices", type=_number(int, 0, True), default=None,
+                   help="decimate/remesh to about this many")
     p.add_argument("--remesh", choices=["decimate", "isotropic"], default="decimate")
-    p.add_argument("--smooth-steps", type=int, default=0, help="Taubin smoothing steps")
-    p.add_argument("--crop-radius", type=float, default=None, help="keep within this radius of --crop-center")
+    p.add_argument("--smooth-steps", type=_number(int, 0, True), default=0, help="Taubin smoothing steps")
+    p.add_argument("--crop-radius", type=_number(float, 0), default=None,
+                   help="keep within this radius of --crop-center")
     p.add_argument("--crop-center", default=None, help="landmark name or index, or x,y,z")
     p.add_argument("--overwrite", action="store_true", help="redo files already done")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

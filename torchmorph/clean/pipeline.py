@@ -246,6 +246,12 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
     t0 = time.perf_counter()
     if target_vertices and remesh not in ("decimate", "isotropic"):     # before any work
         raise ValueError(f"remesh must be 'decimate' or 'isotropic', got {remesh!r}")
+    _check_options(dict(merge_tolerance=merge_tolerance, spike_threshold=spike_threshold,
+                        spike_iterations=spike_iterations, min_component_faces=min_component_faces,
+                        min_component_diameter=min_component_diameter, fill_holes=fill_holes,
+                        target_vertices=target_vertices, smooth_steps=smooth_steps,
+                        landmark_tolerance=landmark_tolerance),
+                   dict(crop_radius=crop_radius, landmark_max_offset=landmark_max_offset))
     v = mesh.vertices.detach().cpu().double().numpy()
     f = mesh.faces.detach().cpu().numpy().astype(np.int64)
     if len(f) == 0:
@@ -295,6 +301,16 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
         st.report.landmark_displacement = disp
     st.report.seconds = time.perf_counter() - t0
     return CleanResult(out, new_lm, st.report)
+
+
+def _check_options(non_negative: dict, positive: dict) -> None:
+    """``ValueError`` naming each option (None: off) that is NaN, negative, or 0 among ``positive``:
+    a negative spike threshold would remove every vertex, a negative crop radius every landmark."""
+    bad = [f"{k} must be at least 0 (0 or None: off), got {v}" for k, v in non_negative.items()
+           if v is not None and not v >= 0]
+    bad += [f"{k} must be positive, got {v}" for k, v in positive.items() if v is not None and not v > 0]
+    if bad:
+        raise ValueError("; ".join(bad))
 
 
 def _repair_ops(merge_distance: Optional[float], duplicate_faces: bool, zero_area_faces: bool, non_manifold: bool,

@@ -194,7 +194,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         landmarks. MeshError: empty scan or reference. ValueError: unknown option.
     """
     t0 = time.perf_counter()
-    _check_options(target, localize)
+    _check_options(target, localize, threshold, relative_threshold, max_normal_angle)
     ref_lm, scan_lm = _checked_landmarks(reference, reference_landmarks, scan, scan_landmarks)
     dt = reference.vertices.dtype
     R = reference.vertices
@@ -224,11 +224,18 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     return _accept_and_localize(reference, scan, match, T, tps, reject_boundary, max_normal_angle, localize, diag, t0)
 
 
-def _check_options(target: str, localize: str) -> None:
+def _check_options(target: str, localize: str, threshold: Optional[float], relative_threshold: float,
+                   max_normal_angle: Optional[float]) -> None:
     if target not in ("vertex", "surface"):
         raise ValueError(f"target must be 'vertex' or 'surface', got {target!r}")
     if localize not in ("barycentric", "inverse_tps"):
         raise ValueError(f"localize must be 'barycentric' or 'inverse_tps', got {localize!r}")
+    if threshold is not None and not threshold > 0:          # a threshold of 0 or below accepts nothing
+        raise ValueError(f"threshold must be positive (inf: accept every match), got {threshold}")
+    if threshold is None and not 0 < relative_threshold < math.inf:
+        raise ValueError(f"relative_threshold must be a positive number, got {relative_threshold}")
+    if max_normal_angle is not None and not 0 < max_normal_angle <= 180:
+        raise ValueError(f"max_normal_angle must be in (0, 180] degrees (None: off), got {max_normal_angle}")
 
 
 def _align_landmarks(scan_lm: Tensor, ref_lm: Tensor, kernel: str, regularization: float):
@@ -500,7 +507,7 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
                         max_normal_angle: Optional[float] = None) -> list:
     """:func:`correspond_batch`'s batched paper method (steps 2-4 for all scans at once)."""
     t0 = time.perf_counter()
-    _check_options(target, localize)
+    _check_options(target, localize, threshold, relative_threshold, max_normal_angle)
     pairs = []
     for i, (scan, lm) in enumerate(zip(scans, scan_landmarks)):
         try:

@@ -13,11 +13,11 @@ import torch
 
 from ..io import atomic_path
 
-VIEWS = {"frontal": (0.0, -90.0), "profile": (0.0, 0.0)}   # (elevation, azimuth) in plot axes
-#: Magnification of a 3-D panel: matplotlib fits a cube's whole rotated box in it, and a mesh
-#: seen along an axis fills only the middle of that (1.0: the box's fit).
-ZOOM = 1.6
-#: The light's direction, (azimuth, elevation) degrees from the camera's.
+#: Named views, ``(elevation, azimuth)`` degrees of the camera about the face: azimuth about the
+#: +y axis from the front (+z, where the face looks), 90 from the subject's left (+x).
+VIEWS = {"frontal": (0.0, 0.0), "profile": (0.0, 90.0)}
+#: The light's direction, ``(azimuth, elevation)`` degrees from the camera's: above the camera and
+#: to the viewer's left, so that relief shows in a frontal view.
 LIGHT_OFFSET = (35.0, 40.0)
 
 
@@ -38,21 +38,43 @@ def _save(fig, path) -> Path:
     return path
 
 
+def _direction(elevation: float, azimuth: float) -> np.ndarray:
+    el, az = np.radians(elevation), np.radians(azimuth)
+    return np.array([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
+
+
+def _camera(view) -> tuple:
+    """``(toward the camera, screen right, screen up)``, orthonormal, for a view name or
+    ``(elevation, azimuth)``."""
+    el, az = VIEWS[view] if isinstance(view, str) else view
+    back = _direction(el, az)
+    right = np.cross([0.0, 1.0, 0.0], back)
+    right = right / np.linalg.norm(right) if np.linalg.norm(right) > 1e-9 else np.array([1.0, 0.0, 0.0])
+    return back, right, np.cross(back, right)
+
+
 def draw_mesh(ax, vertices, faces, values=None, view="frontal", vmin=None, vmax=None, cmap="jet", radius=None):
-    """Shaded render of a mesh on a 3-D axis; ``values (N,)`` colour it (heat map) instead."""
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+    """Shaded orthographic render of a mesh on a 2-D axis, seen from ``view`` (a name of
+    :data:`VIEWS` or ``(elevation, azimuth)``); ``values (N,)`` colour it (heat map) instead.
+
+    The triangles are projected and drawn far to near (painter's order), as mplot3d does but
+    without its per-triangle Python sort (5.6 of the 8.7 s the demo's mode figure took), and as
+    one Gouraud triangle mesh with each triangle's colour at its three corners (flat shading):
+    one call into Agg instead of a path per triangle, and no background showing through the
+    antialiased seams between triangles (white speckles).
+    """
+    from matplotlib.collections import TriMesh
+    from matplotlib.tri import Triangulation
 
     V = np.asarray(torch.as_tensor(vertices).detach().cpu(), dtype=float)
     F = np.asarray(torch.as_tensor(faces).cpu())
-    P = V[:, [0, 2, 1]]                                  # plot axes: x, depth, up
-    tri = P[F]
+    back, right, up = _camera(view)
+    tri = V[F]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
-    el, az = VIEWS[view] if isinstance(view, str) else view
-    # a key light above and to the side of the camera, so that relief shows in a frontal view
-    la, le = np.radians(az + LIGHT_OFFSET[0]), np.radians(el + LIGHT_OFFSET[1])
-    light = np.array([np.cos(le) * np.cos(la), np.cos(le) * np.sin(la), np.sin(le)])
-    shade = np.clip(0.2 + 0.8 * np.abs(n @ light), 0.0, 1.0)[:, None]
+    la, le = np.radians(LIGHT_OFFSET)
+    light = np.cos(le) * np.cos(la) * back - np.cos(le) * np.sin(la) * right + np.sin(le) * up
+    shade = np.clip(0.2 + 0.8 * np.abs(n @ light), 0.0, 1.0)[:, None]      # two-sided
     if values is None:
         col = np.concatenate([shade * [0.92, 0.78, 0.68], np.ones_like(shade)], 1)
     else:
@@ -64,15 +86,16 @@ def draw_mesh(ax, vertices, faces, values=None, view="frontal", vmin=None, vmax=
         col = matplotlib.colormaps[cmap](np.clip((val - lo) / max(hi - lo, 1e-12), 0, 1))
         col[:, :3] *= 0.55 + 0.45 * shade
         col[np.isnan(val)] = [0.6, 0.6, 0.6, 1]
-    ax.add_collection3d(Poly3DCollection(tri, facecolors=col, edgecolor="none"))
-    c = 0.5 * (P.max(0) + P.min(0))
-    r = radius or 0.5 * (P.max(0) - P.min(0)).max()
-    ax.set_xlim(c[0] - r, c[0] + r)
-    ax.set_ylim(c[1] - r, c[1] + r)
-    ax.set_zlim(c[2] - r, c[2] + r)
-    ax.view_init(elev=el, azim=az)
-    ax.set_proj_type("ortho")
-    ax.set_box_aspect((1, 1, 1), zoom=ZOOM)
+    order = np.argsort((tri @ back).mean(1), kind="stable")           # far first
+    uv = np.stack([tri @ right, tri @ up], -1)[order].reshape(-1, 2)  # every triangle its own 3 corners
+    mesh = TriMesh(Triangulation(uv[:, 0], uv[:, 1], np.arange(uv.shape[0]).reshape(-1, 3)))
+    mesh.set_facecolor(np.repeat(col[order], 3, axis=0))
+    ax.add_collection(mesh, autolim=False)
+    c = 0.5 * (V.max(0) + V.min(0))
+    r = radius or 0.5 * (V.max(0) - V.min(0)).max()
+    ax.set_xlim(c @ right - r, c @ right + r)
+    ax.set_ylim(c @ up - r, c @ up + r)
+    ax.set_aspect("equal")
     ax.set_axis_off()
 
 
@@ -91,7 +114,7 @@ def plot_modes(path, model, n_modes: int = 3, sd: float = 3.0) -> Path:
     r = 0.5 * float((model.mean.max(0).values - model.mean.min(0).values).max()) * 1.1
     for j, (title, x) in enumerate(shapes):
         for i, view in enumerate(("frontal", "profile")):
-            ax = fig.add_subplot(2, cols, 1 + j + i * cols, projection="3d")
+            ax = fig.add_subplot(2, cols, 1 + j + i * cols)
             draw_mesh(ax, x, model.faces, view=view, radius=r)
             if i == 0:
                 ax.set_title(title, fontsize=9)
@@ -125,7 +148,7 @@ def plot_error_map(path, vertices, faces, errors, title: str = "per-vertex error
     hi = vmax if vmax is not None else float(np.nanpercentile(e, 98)) if np.isfinite(e).any() else 1.0
     fig = plt.figure(figsize=(8.5, 4.2), dpi=90)
     for i, view in enumerate(("frontal", "profile")):
-        ax = fig.add_subplot(1, 2, 1 + i, projection="3d")
+        ax = fig.add_subplot(1, 2, 1 + i)
         draw_mesh(ax, vertices, faces, values=e, view=view, vmin=0.0, vmax=hi)
     sm = cm.ScalarMappable(norm=Normalize(0, hi), cmap="jet")
     fig.colorbar(sm, ax=fig.axes, shrink=0.7, label="mm")

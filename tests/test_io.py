@@ -212,6 +212,12 @@ def test_bad_landmark_files(tmp_path):
     (tmp_path / "cols.txt").write_text("1 2 3\n4 5\n")
     with pytest.raises(FileFormatError, match=r"cols.txt: line 2: .*2 column"):
         load_landmarks(tmp_path / "cols.txt")
+    (tmp_path / "word.txt").write_text("1 2 3\nnose 5 6\n")                  # a name, a coordinate missing
+    with pytest.raises(FileFormatError, match=r"word.txt: line 2: .*got 'nose 5 6' \(3 column\(s\), not a number: 'nose'\)"):
+        load_landmarks(tmp_path / "word.txt")
+    (tmp_path / "twice.json").write_text('{"chin": [0, 0, 0], "nose": [0, 0, 1], "chin": [1, 1, 1]}')
+    with pytest.raises(FileFormatError, match=r"twice.json: landmark names must be unique, repeated: \['chin'\]"):
+        load_landmarks(tmp_path / "twice.json")                  # json alone would keep the last 'chin'
     (tmp_path / "nan.csv").write_text("1,2,3\nnan,1,1\n")
     with pytest.raises(FileFormatError, match="nan.csv.*NaN.*row 1"):
         load_landmarks(tmp_path / "nan.csv")

@@ -55,8 +55,10 @@ def _read_text(path: Path):
             names.append(toks[0])
             toks = toks[1:]
         else:
+            words = [t for t in (toks[1:] if len(toks) == 4 else toks) if not _is_number(t)]
+            what = f"{len(toks)} column(s)" + (f", not a number: {words[0]!r}" if words and len(toks) in (3, 4) else "")
             raise FileFormatError(path, f"line {lineno}: expected 'x y z' or 'name x y z' "
-                                        f"(3 or 4 columns), got {len(toks)} column(s): {raw.strip()!r}")
+                                        f"(3 or 4 columns), got {raw.strip()!r} ({what})")
         rows.append([float(t) for t in toks])
     if ids and rows:
         raise FileFormatError(path, "mixes vertex ids (1 column) and coordinates (3-4 columns)")
@@ -67,8 +69,19 @@ def _read_text(path: Path):
     return np.asarray(rows, dtype=np.float64).reshape(-1, 3), None, (None if not names or names[0] is None else names)
 
 
+def _unique_keys(path: Path):
+    """A ``json`` object hook that refuses a name given twice (``json`` keeps the last silently)."""
+    def hook(pairs):
+        keys = [k for k, _ in pairs]
+        repeated = sorted({k for k in keys if keys.count(k) > 1})
+        if repeated:
+            raise FileFormatError(path, f"landmark names must be unique, repeated: {repeated}")
+        return dict(pairs)
+    return hook
+
+
 def _read_json(path: Path):
-    data = json.loads(path.read_text(encoding="utf-8"))
+    data = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_unique_keys(path))
     if isinstance(data, dict):
         names = list(data.keys())
         vals = list(data.values())

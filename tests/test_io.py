@@ -213,7 +213,8 @@ def test_bad_landmark_files(tmp_path):
     with pytest.raises(FileFormatError, match=r"cols.txt: line 2: .*2 column"):
         load_landmarks(tmp_path / "cols.txt")
     (tmp_path / "word.txt").write_text("1 2 3\nnose 5 6\n")                  # a name, a coordinate missing
-    with pytest.raises(FileFormatError, match=r"word.txt: line 2: .*got 'nose 5 6' \(3 column\(s\), not a number: 'nose'\)"):
+    with pytest.raises(FileFormatError,
+                       match=r"word.txt: line 2: .*got 'nose 5 6' \(3 column\(s\), not a number: 'nose'\)"):
         load_landmarks(tmp_path / "word.txt")
     (tmp_path / "twice.json").write_text('{"chin": [0, 0, 0], "nose": [0, 0, 1], "chin": [1, 1, 1]}')
     with pytest.raises(FileFormatError, match=r"twice.json: landmark names must be unique, repeated: \['chin'\]"):

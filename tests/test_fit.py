@@ -106,6 +106,8 @@ def test_fit_complete_and_half_scans(data):
     assert torch.allclose(r.coefficients, c, atol=1e-2)
     assert r.reconstruction_stddev.shape == (m.num_vertices,)
     assert_moves_every_tensor(r)
+    cloud = fit_scan(m, Mesh(scan.vertices, m.faces[:0]), lm, noise_std=0.1, max_iter=20)   # points, no faces
+    assert float(((cloud.reconstruction - scan.vertices).norm(dim=-1) / 0.001).max()) < 0.1
     # half scan (subject's left removed, its vertices too): the missing half is recovered
     half, kept, _ = cut_scan(scan, x, "left_half")
     lm_ok = x[m.landmark_ids][:, 0] < 0

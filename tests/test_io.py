@@ -124,6 +124,12 @@ def test_bad_mesh_files(tmp_path):
     (tmp_path / "nov.obj").write_text("# nothing\n")
     with pytest.raises(FileFormatError, match="nov.obj: mesh has no vertices"):
         load_mesh(tmp_path / "nov.obj")
+    (tmp_path / "cloud.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 2\n")          # a point cloud: no faces
+    (tmp_path / "cloud.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n"
+                                        "property float y\nproperty float z\nend_header\n0 0 0\n1 2 3\n")
+    for name, pts in (("cloud.obj", [[0, 0, 0], [1, 0, 0], [0, 1, 2]]), ("cloud.ply", [[0, 0, 0], [1, 2, 3]])):
+        m = load_mesh(tmp_path / name)
+        assert m.num_faces == 0 and m.vertices.tolist() == pts
     (tmp_path / "nan.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
     with pytest.raises(FileFormatError, match="nan.obj.*NaN"):
         load_mesh(tmp_path / "nan.obj")

@@ -103,7 +103,7 @@ def check_reference(reference: Mesh, reference_landmarks: Union[Landmarks, Tenso
                             f"got {pts.shape[0]}")
     check_spread(pts, f"{name} landmarks")
     if reference.num_faces == 0:
-        raise MeshError(f"the {name} has no faces")
+        raise MeshError(f"the {name} has no faces (a point cloud?): correspondence needs a triangle mesh")
     _check_on_mesh(reference, pts, f"{name} landmarks")
 
 

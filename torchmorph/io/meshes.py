@@ -127,7 +127,9 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
         dtype: floating dtype of the vertices.
 
     Returns:
-        :class:`Mesh` with ``(N, 3)`` vertices and ``(F, 3)`` faces.
+        :class:`Mesh` with ``(N, 3)`` vertices and ``(F, 3)`` faces. A file of vertices alone (a
+        point cloud) gives a mesh without faces: :func:`~torchmorph.fit.fit_scan` fits it;
+        cleaning and correspondence need triangles and say so.
 
     Raises:
         MissingFileError: the file does not exist.
@@ -148,8 +150,8 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
         raise FileFormatError(path, f"cannot parse as {ext[1:].upper()} ({why})") from e
     vertices = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), dtype=np.float64)
     faces = np.asarray(getattr(loaded, "faces", np.zeros((0, 3))), dtype=np.int64)
-    if vertices.size == 0:
-        raise FileFormatError(path, "mesh has no vertices")
+    if vertices.size == 0:                  # no faces: trimesh's mesh drops every vertex; a point cloud?
+        vertices, faces = _point_cloud(path, ext), np.zeros((0, 3), dtype=np.int64)
     if ext == ".stl":           # a triangle soup: each face's corners stored apart
         del loaded
         vertices, faces = merge_coincident_vertices(vertices, faces.reshape(-1, 3))
@@ -157,6 +159,20 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
         return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
     except TorchmorphError as e:
         raise FileFormatError(path, str(e)) from e
+
+
+def _point_cloud(path: Path, ext: str) -> np.ndarray:
+    """The vertices of a file without faces (a point cloud), or an error that it has none."""
+    import trimesh
+
+    try:
+        cloud = trimesh.load(str(path), file_type=ext[1:], process=False, skip_materials=True)
+    except Exception:                       # readable as a mesh but not as anything else: empty
+        cloud = None
+    vertices = np.asarray(getattr(cloud, "vertices", np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
+    if vertices.size == 0:
+        raise FileFormatError(path, "mesh has no vertices")
+    return vertices
 
 
 def _mix64(x: np.ndarray) -> np.ndarray:

@@ -73,6 +73,28 @@ def test_info_errors_name_the_file(tmp_path, capsys):
     assert "scans.ply: is a folder, not a mesh file" in capsys.readouterr().err
 
 
+def test_info_describes_a_model_file(tmp_path, capsys):
+    import torch
+
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(6, seed=2, resolution=24)
+    t = pop.topology
+    model = fit_pca(pop.vertices, t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                    landmark_names=t.landmark_names)
+    for ext in (".pt", ".npz"):
+        save_model(tmp_path / f"m{ext}", model)
+        assert main(["info", str(tmp_path / f"m{ext}")]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["model"] and out["vertices"] == model.num_vertices and out["components"] == model.num_components
+        assert out["faces"] == t.faces.shape[0] and out["landmark_names"] == list(t.landmark_names)
+        share = model.explained_variance_ratio().cumsum(0)
+        assert out["variance_explained_by_first"]["1"] == round(float(share[0]), 4)
+    assert main(["info", str(tmp_path / "m.pt"), "--landmarks", "x.json"]) == 2
+    assert "a model file carries its own landmarks" in capsys.readouterr().err
+
+
 def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, capsys):
     """correspond and build: a missing scans folder, or one without mesh files, is a one-line
     error naming it, and nothing is written; an output path that is a file is one too."""

@@ -47,6 +47,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except TorchmorphError as e:
         print(f"torchmorph {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:                 # the reader (e.g. `| head`) closed the pipe: stop quietly
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())     # no second error at exit
+        return 1
     except OSError as e:                    # e.g. an output folder that is a file, no permission, a full disk
         where = f"{e.filename}: " if e.filename else ""
         print(f"torchmorph {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)

@@ -11,26 +11,54 @@ from .errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, 
 
 
 def _info(args) -> int:
+    from pathlib import Path
+
     import torch
 
     from .io import load_landmarks, load_mesh
 
-    mesh = load_mesh(args.mesh)
-    out = {"file": str(args.mesh), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
-           "bbox_diagonal": mesh.bounding_box_diagonal(),
-           "bbox_min": mesh.vertices.min(0).values.tolist(), "bbox_max": mesh.vertices.max(0).values.tolist()}
-    if args.landmarks:
-        lm = load_landmarks(args.landmarks, mesh=mesh)
-        out["landmarks"] = len(lm)
-        out["landmark_names"] = list(lm.names) if lm.names else None
+    if Path(args.mesh).suffix.lower() in (".pt", ".npz"):
+        out = _model_info(args)
+    else:
+        mesh = load_mesh(args.mesh)
+        out = {"file": str(args.mesh), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
+               "bbox_diagonal": mesh.bounding_box_diagonal(),
+               "bbox_min": mesh.vertices.min(0).values.tolist(), "bbox_max": mesh.vertices.max(0).values.tolist()}
+        if args.landmarks:
+            lm = load_landmarks(args.landmarks, mesh=mesh)
+            out["landmarks"] = len(lm)
+            out["landmark_names"] = list(lm.names) if lm.names else None
     out["torch"] = torch.__version__
     print(json.dumps(out, indent=1))
     return 0
 
 
-_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off)"),
-                             p.add_argument("--landmarks", help="landmark file"))
-command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks)")(_info)
+def _model_info(args) -> dict:
+    """What ``info`` prints of a model file (a torchmorph model, or the Surrey Face Model's .npz)."""
+    from .io import load_any_model
+
+    if args.landmarks:
+        raise TorchmorphError(f"--landmarks {args.landmarks}: a model file carries its own landmarks")
+    model = load_any_model(args.mesh)
+    mean = model.mean
+    share = model.explained_variance_ratio().cumsum(0)
+    meta = getattr(model, "metadata", {}) or {}
+    return {"file": str(args.mesh), "model": True, "vertices": model.num_vertices, "faces": int(model.faces.shape[0]),
+            "components": model.num_components,
+            "stddev_first": [round(float(v), 4) for v in model.stddev[:5]],
+            "variance_explained_by_first": {str(k): round(float(share[k - 1]), 4)
+                                            for k in (1, 2, 5, 10, 20, 50) if k <= model.num_components},
+            "bbox_diagonal": float((mean.max(0).values - mean.min(0).values).norm()),
+            "landmarks": int(model.landmark_ids.numel()),
+            "landmark_names": list(model.landmark_names) if model.landmark_names else None,
+            "scans": len(meta["scans"]) if isinstance(meta.get("scans"), list) else None,
+            "missing_fraction": (model.fit_report or {}).get("missing_fraction")}
+
+
+_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off), or a model (.pt .npz)"),
+                             p.add_argument("--landmarks", help="landmark file (of a mesh)"))
+command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks), or a model's "
+                "sizes, variances and landmarks")(_info)
 
 
 def _parse_center(text):

@@ -47,15 +47,21 @@ def check_finite(x: Tensor, name: str) -> Tensor:
     return x
 
 
+def check_index_range(index: Tensor, size: int, what: str, error=MeshError) -> None:
+    """Raise ``error`` (a :class:`MeshError` by default) where an entry of ``index`` lies
+    outside ``[0, size)``; ``what`` names the indices in the message."""
+    if index.numel():
+        lo, hi = int(index.min()), int(index.max())
+        if lo < 0 or hi >= size:
+            raise error(f"{what} must lie in [0, {size - 1}], found range [{lo}, {hi}]")
+
+
 def check_faces(faces: Tensor, num_vertices: int, name: str = "mesh") -> None:
     """Raise :class:`ShapeError` unless ``faces`` is ``(F, 3)``, and :class:`MeshError` where
     an index lies outside ``[0, num_vertices)``; ``name`` (whose faces) starts the messages."""
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise ShapeError(f"{name} faces must be triangles", "(F, 3)", faces.shape)
-    if faces.numel():
-        lo, hi = int(faces.min()), int(faces.max())
-        if lo < 0 or hi >= num_vertices:
-            raise MeshError(f"{name} face indices must lie in [0, {num_vertices - 1}], found range [{lo}, {hi}]")
+    check_index_range(faces, num_vertices, f"{name} face indices")
 
 
 def check_same_shape(a: Tensor, b: Tensor, names: Sequence[str]) -> None:
@@ -120,7 +126,7 @@ def check_landmark_extent(points: Tensor, vertices: Tensor, name: str, other_poi
     if not 1.0 / LANDMARK_EXTENT_RATIO <= q <= LANDMARK_EXTENT_RATIO:
         raise LandmarkError(f"{name} span {r:.3g} of their mesh's size (RMS radius over bounding-box diagonal), "
                             f"{other_name} {r0:.3g} of theirs: {q:.3g} times as much; landmarks in other units "
-                            f"than their mesh (metres against millimetres)?")
+                            f"than their mesh (metres against millimetres), or of another mesh?")
 
 
 def available_device(name: str) -> torch.device:

@@ -17,7 +17,7 @@ from typing import Optional, Sequence, Union
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_landmark_extent, check_spread, prefixed_warnings
+from .._checks import check_finite, check_index_range, check_landmark_extent, check_spread, prefixed_warnings
 from ..align import SimilarityTransform, check_landmarks, coarse_align, procrustes
 from ..errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, NonFiniteError
 from ..model import PCAModel
@@ -98,7 +98,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
             model_landmark_ids = model.landmark_ids
         pts = landmarks.points if isinstance(landmarks, Landmarks) else landmarks
         ids = torch.as_tensor(model_landmark_ids, dtype=torch.int64)
-        _check_vertex_ids(ids, model.num_vertices, "model landmark ids")
+        check_index_range(ids, model.num_vertices, "model landmark ids", LandmarkError)
         if pts.shape[0] != ids.shape[0]:
             raise LandmarkError(f"{pts.shape[0]} scan landmarks for {ids.shape[0]} model landmarks")
         check_finite(pts, "scan landmarks")
@@ -196,12 +196,6 @@ def _check_options(noise_std: float, regularization: float, outlier_threshold: f
         ("max_normal_angle", max_normal_angle, 0 < max_normal_angle <= 180, "in (0, 180] degrees")) if not ok]
     if bad:
         raise ValueError("; ".join(bad))
-
-
-def _check_vertex_ids(ids: Tensor, num_vertices: int, name: str) -> None:
-    if ids.numel() and not (0 <= int(ids.min()) and int(ids.max()) < num_vertices):
-        raise LandmarkError(f"{name} must lie in [0, {num_vertices - 1}] (the model's vertices), found range "
-                            f"[{int(ids.min())}, {int(ids.max())}]")
 
 
 class _GaussNewton:
@@ -334,7 +328,7 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
         raise LandmarkError(f"{tuple(points.shape)} points for {ids.shape[0]} vertex ids; expected ({ids.shape[0]}, 3)")
     if ids.shape[0] < 3:
         raise LandmarkError(f"fit_points needs at least 3 corresponding points, got {ids.shape[0]}")
-    _check_vertex_ids(ids, model.num_vertices, "vertex ids")
+    check_index_range(ids, model.num_vertices, "vertex ids", LandmarkError)
     _check_options(noise_std, regularization)
     if normals is not None and normals.shape != points.shape:
         raise LandmarkError(f"{tuple(normals.shape)} normals for {tuple(points.shape)} points")

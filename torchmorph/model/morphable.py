@@ -14,7 +14,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor, nn
 
-from .._checks import check_faces, check_finite, check_points
+from .._checks import check_faces, check_finite, check_index_range, check_points
 from ..errors import LandmarkError, ShapeError
 from ..structures import Mesh
 
@@ -45,9 +45,7 @@ class PCAModel(nn.Module):
         faces = (faces if faces is not None else torch.zeros(0, 3)).to(torch.int64)
         check_faces(faces, N, "model")
         landmark_ids = (landmark_ids if landmark_ids is not None else torch.zeros(0)).to(torch.int64)
-        if landmark_ids.numel() and not (0 <= int(landmark_ids.min()) and int(landmark_ids.max()) < N):
-            raise LandmarkError(f"model landmark ids must lie in [0, {N - 1}], found range "
-                                f"[{int(landmark_ids.min())}, {int(landmark_ids.max())}]")
+        check_index_range(landmark_ids, N, "model landmark ids", LandmarkError)
         if landmark_names is not None and len(landmark_names) != landmark_ids.numel():
             raise LandmarkError(f"{len(landmark_names)} landmark names for {landmark_ids.numel()} landmark ids")
         self.register_buffer("mean", mean)

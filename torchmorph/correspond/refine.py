@@ -57,7 +57,8 @@ class RefineConfig:
     * pairs by position and normal, 150 nodes: normal weight 0.0375 / 0.075 / 0.1 / 0.125 /
       0.15 / 0.225 (10 / 20 / 27 / 33 / 40 / 60 mm) 1.674 / 1.657 / 1.651 / 1.669 / 1.691 /
       1.715; then 200 / 250 / 300 nodes 1.637 / 1.628 / 1.631 (200: the default, 96.7% /
-      0.79%); stiffness 0.05 1.678, 0.2 1.698; landmark weight 0.3 1.660; 8 iterations 1.648;
+      0.79%; on 10 further scans, seeds 700+, 250 nodes gave 1.620 against 1.627, better on 5
+      of the 10 scans and worse on 5: within the noise, so the default stays); stiffness 0.05 1.678, 0.2 1.698; landmark weight 0.3 1.660; 8 iterations 1.648;
       normal angle 30 or 60 degrees no change. On 40 other scans (seeds 600+) 1.690 mm against
       1.759 for the position-only default before it. Matching the reference's outer border to
       the scan's (a simulation's scans end where the model does; real crops do not) gained

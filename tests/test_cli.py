@@ -302,13 +302,18 @@ def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
         save_landmarks(scans / f"f{i}.json", s.landmarks.with_points(s.landmarks.points * k))
     (scans / "broken.ply").write_bytes(b"")
     save_mesh(scans / "nolm.ply", pop.mesh(0))
+    s = simulate_scan(pop.mesh(1), pop.landmarks(1), n_angles=128, n_heights=128, seed=9)
+    tip = s.landmarks.points[s.landmarks.names.index("nose_tip")]       # landmarks in metres on a scan in mm,
+    save_mesh(scans / "shrunk.ply", s.mesh)                             # shrunk onto its nose tip: on its surface
+    save_landmarks(scans / "shrunk.json", s.landmarks.with_points(tip + (s.landmarks.points - tip) / 1000))
     out = tmp_path / "model"
     assert main(["build", "--scans", str(scans), "--out", str(out), "--no-progress"]) == 0
     cap = capsys.readouterr()
     assert "skipped broken" in cap.err and "skipped nolm" in cap.err
     assert "warning: f3 is 0.00" in cap.out and "other units?" in cap.out
+    assert "skipped shrunk: LandmarkError: the scan's landmarks span" in cap.out     # its correspondence failed
     m = json.loads((out / "metrics.json").read_text())
-    assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm"}
+    assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm", "shrunk"}
     assert "empty" in m["skipped"]["broken"] and "landmark file" in m["skipped"]["nolm"]
     assert set(m["size_outliers"]) == {"f3"} and 0.0008 < m["size_outliers"]["f3"] < 0.0012   # warned: units
     model = load_model(out / "model.pt")
@@ -317,7 +322,7 @@ def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
     for p in scans.glob("f[0-2].*"):
         p.unlink()
     assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "m2"), "--no-progress"]) == 2
-    assert "at least 3 readable scans (found 1 of 3)" in capsys.readouterr().err
+    assert "scans: a model needs at least 3 readable scans with landmark files, found 2 of 4" in capsys.readouterr().err
 
 
 def test_build_matches_landmarks_by_name_whatever_their_order_in_the_files(tmp_path, capsys):

@@ -468,7 +468,8 @@ def _build(args) -> int:
         lms.append(lm)
         kept.append(p)
     if len(kept) < 3:
-        raise MissingFileError(folder, f"folder with at least 3 readable scans (found {len(kept)} of {len(files)})")
+        raise MissingFileError(folder, message=f"a model needs at least 3 readable scans with landmark files, found "
+                                               f"{len(kept)} of {len(files)}")
     files = kept
     ref = args.reference
     if ref not in (None, "fewest_vertices", "medoid"):

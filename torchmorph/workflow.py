@@ -136,8 +136,9 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
             (N_ref, 3)`` true correspondents (NaN where unknown), to score the correspondence.
 
     Landmarks are matched across scans by name where they are named (:func:`match_landmarks`).
-    A scan that fails cleaning (e.g. a landmark on a piece that cleaning removes) is reported,
-    left out and listed under ``skipped`` in the metrics; the others go on. ``skipped``: scans
+    A scan that fails cleaning (e.g. a landmark on a piece that cleaning removes) or its
+    correspondence (e.g. landmarks in other units than the scan) is reported, left out and
+    listed under ``skipped`` in the metrics; the others go on. ``skipped``: scans
     already left out by the caller (name -> reason, e.g. an unreadable file), listed with them.
 
     Returns:
@@ -145,7 +146,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
 
     Raises:
         ValueError: ``options.device`` is not a device of this machine (before any work).
-        TorchmorphError: fewer than 3 scans are left after cleaning.
+        TorchmorphError: fewer than 3 scans are left after cleaning or correspondence.
     """
     opt = options or BuildOptions()
     available_device(opt.device)                                # a device this machine lacks: before any work
@@ -166,8 +167,13 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     ref, ref_lm = cleaned[ref_i].mesh(), lms[ref_i]
     log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, rule {opt.reference!r})")
     with _timed(timings, "correspond"):                         # 3. correspond every scan (resumable)
-        pts, masks, scales, suspects = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt, stamps,
-                                                         clean_stamp, progress)
+        pts, masks, scales, suspects, kept = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt, stamps,
+                                                               clean_stamp, progress, log, skipped)
+    if len(kept) < 3:
+        raise TorchmorphError(f"a model needs at least 3 scans; {len(kept)} of {len(landmarks)} given are left "
+                              f"after correspondence")
+    ref_i = kept.index(ref_i)                                  # the scans a correspondence failed for: left out
+    names, cleaned, lms = [names[k] for k in kept], [cleaned[k] for k in kept], [lms[k] for k in kept]
     # the model keeps each scan's size: a scan in other units (m among mm) would pass for a giant
     odd = size_outliers(names, scales)
     for name, ratio in odd.items():
@@ -295,18 +301,20 @@ def _clean_one(name: str, item, lm: Landmarks, out: Path, opt: BuildOptions, sta
 
 
 def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt: BuildOptions, stamps: "_Stamps",
-                      clean_stamp: dict, progress: bool):
+                      clean_stamp: dict, progress: bool, log: Callable, skipped: dict):
     """Correspond reference ``ref_i`` (mesh ``ref``) onto every cleaned scan into
     ``out/correspondence`` (reused where its stamp matches; a scan is read only when it is
-    corresponded). Returns ``(points, valid masks, similarity scales, suspect landmarks)``, the
-    last ``{scan: [landmark names (rows where unnamed)]}`` for scans with any (see
+    corresponded). A scan whose correspondence fails (e.g. landmarks in other units than the
+    scan) is logged, added to ``skipped`` and left out. Returns ``(points, valid masks,
+    similarity scales, suspect landmarks, kept)``: ``kept`` the indices of the scans done, the
+    suspects ``{scan: [landmark names (rows where unnamed)]}`` for scans with any (see
     :func:`~torchmorph.align.check_landmarks`; a reused correspondence is checked again from
     the landmarks)."""
     dev = available_device(opt.device)
     ref_lm, ref = lms[ref_i].to(dev), ref.to(dev)                      # the reference moved once
     cfg = RefineConfig(seed=opt.seed) if opt.refine else None
     prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
-    pts, masks, scales, suspects = [], [], [], {}
+    pts, masks, scales, suspects, kept = [], [], [], {}, []
     corr_options = dict(reference=names[ref_i], rule=opt.reference, relative_threshold=opt.relative_threshold,
                         target=opt.target, refine=asdict(cfg) if cfg else None)
     for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
@@ -319,10 +327,17 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             scales.append(float(d["scale"].reshape(-1)[0]))
             rows = _recheck_landmarks(name, lms[ref_i], lm)
         else:
-            with reported_warnings(name, LandmarkWarning):
-                c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
-                               relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg,
-                               prepared=prepared).to("cpu")
+            try:
+                with reported_warnings(name, LandmarkWarning):
+                    c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
+                                   relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg,
+                                   prepared=prepared).to("cpu")
+            except TorchmorphError as e:
+                if i == ref_i:                         # the reference onto itself: nothing can go on
+                    raise
+                skipped[name] = f"{type(e).__name__}: {e}"
+                log(f"skipped {name}: {skipped[name]}")
+                continue
             save_correspondence(path, c)
             stamps.record("correspond", name, stamp)
             pts.append(c.points)
@@ -331,7 +346,8 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             rows = c.diagnostics["suspect_landmarks"]
         if rows:
             suspects[name] = row_labels(rows, ref_lm.names)
-    return pts, masks, scales, suspects
+        kept.append(i)
+    return pts, masks, scales, suspects, kept
 
 
 def _recheck_landmarks(name: str, ref_lm: Landmarks, scan_lm: Landmarks) -> list:

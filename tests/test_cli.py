@@ -73,6 +73,27 @@ def test_info_errors_name_the_file(tmp_path, capsys):
     assert "scans.ply: is a folder, not a mesh file" in capsys.readouterr().err
 
 
+def test_folders_as_inputs_and_two_scans_of_one_stem(tmp_path, capsys):
+    """clean / fit take folders among their inputs (their mesh files); two scans of one stem,
+    whose outputs would overwrite each other, stop every batch command before any work."""
+    pop = procedural_faces(2, seed=3, resolution=24)
+    for i in range(2):
+        save_mesh(tmp_path / "a" / f"f{i}.ply", pop.mesh(i))
+        save_landmarks(tmp_path / "a" / f"f{i}.json", pop.landmarks(i))
+    assert main(["clean", str(tmp_path / "a"), str(tmp_path / "a" / "f0.ply"), "--out", str(tmp_path / "c"),
+                 "--no-progress"]) == 0                                   # f0 given twice: cleaned once
+    assert "2 done" in capsys.readouterr().err and (tmp_path / "c" / "f1.ply").is_file()
+    save_mesh(tmp_path / "b" / "f0.ply", pop.mesh(1))
+    assert main(["clean", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "c2"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'a' / 'f0.ply'} and {tmp_path / 'b' / 'f0.ply'}: two scans named 'f0'" in err
+    assert not (tmp_path / "c2").exists()
+    save_mesh(tmp_path / "a" / "f0.obj", pop.mesh(0))                     # same stem, another format
+    assert main(["correspond", "--reference", str(tmp_path / "a" / "f1.ply"), "--scans", str(tmp_path / "a"),
+                 "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    assert "two scans named 'f0'" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
 def test_info_describes_a_model_file(tmp_path, capsys):
     import torch
 

@@ -7,7 +7,7 @@ import traceback
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Optional
+from typing import Callable, Iterable, Optional, Sequence
 
 from .errors import FileFormatError, TorchmorphError
 from .io import LANDMARK_EXTENSIONS, MESH_EXTENSIONS
@@ -81,6 +81,33 @@ def mesh_files(folder: Path) -> list:
         raise MissingFileError(folder, message=f"no mesh file ({' '.join(MESH_EXTENSIONS)}) in this folder "
                                                f"({'it holds only ' + ', '.join(held[:8]) if held else 'it is empty'})")
     return files
+
+
+def scan_inputs(paths: Iterable) -> list:
+    """The mesh files a batch command works on: a folder among ``paths`` gives its mesh files
+    (:func:`mesh_files`), a file stays as given; a path given twice counts once.
+
+    Raises:
+        MissingFileError: a folder without mesh files. TorchmorphError: two scans of one stem
+            (:func:`unique_stems`).
+    """
+    files: list = []
+    for p in map(Path, paths):
+        files += mesh_files(p) if p.is_dir() else [p]
+    return unique_stems(files)
+
+
+def unique_stems(files: Sequence[Path]) -> list:
+    """``files`` without repeats, or a :class:`~torchmorph.errors.TorchmorphError` naming two
+    files of one stem (``a/face.ply`` and ``b/face.ply``, or ``face.ply`` and ``face.obj``): the
+    outputs are named by stem, so the second would overwrite the first's."""
+    seen: dict = {}
+    for p in files:
+        other = seen.setdefault(p.stem, p)
+        if other != p:
+            raise TorchmorphError(f"{other} and {p}: two scans named {p.stem!r}; their outputs, named by stem, would "
+                                  f"overwrite each other (rename one)")
+    return list(dict.fromkeys(files))
 
 
 def find_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Optional[Path]:

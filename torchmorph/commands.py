@@ -73,10 +73,11 @@ def _parse_center(text):
 def _clean(args) -> int:
     from pathlib import Path
 
-    from ._batch import find_landmark_file, input_stamp, run_batch
+    from ._batch import find_landmark_file, input_stamp, run_batch, scan_inputs
     from .clean import clean_mesh
     from .io import atomic_write_text, load_landmarks, load_mesh, save_landmarks, save_mesh
 
+    inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     lm_dir = Path(args.landmarks) if args.landmarks else None
@@ -113,14 +114,13 @@ def _clean(args) -> int:
         except (OSError, ValueError):
             return False
 
-    inputs = [Path(p) for p in args.inputs]
     summary = run_batch(inputs, work, lambda p: not args.overwrite and done(p), desc="clean",
                         progress=not args.no_progress)
     return summary.exit_code
 
 
 def _clean_configure(p):
-    p.add_argument("inputs", nargs="+", help="mesh files to clean")
+    p.add_argument("inputs", nargs="+", help="mesh files to clean, or folders of them")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--landmarks", help="folder of landmark files (default: next to each mesh, same stem)")
     p.add_argument("--merge-tolerance", type=_number(float, 0, True), default=1e-6,
@@ -179,12 +179,13 @@ def _correspond(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, mesh_files, reported_warnings, require_landmark_file, run_recorded
+    from ._batch import (find_landmark_file, mesh_files, reported_warnings, require_landmark_file, run_recorded,
+                         unique_stems)
     from .align import row_labels
     from .correspond import RefineConfig, check_reference, correspond, prepare_reference
     from .io import load_landmarks, load_mesh
 
-    scans = mesh_files(Path(args.scans))                    # before any work
+    scans = unique_stems(mesh_files(Path(args.scans)))      # before any work
     device = _device(args.device)
     ref, ref_lm, ref_lm_file = _load_reference(args.reference, args.reference_landmarks)
     try:                                                    # its landmarks fail every scan alike: say so once
@@ -299,10 +300,11 @@ def _fit(args) -> int:
     import time
     from pathlib import Path
 
-    from ._batch import find_landmark_file, reported_warnings, run_recorded
+    from ._batch import find_landmark_file, reported_warnings, run_recorded, scan_inputs
     from .fit import fit_scan
     from .io import load_any_model, load_mesh
 
+    inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     device = _device(args.device)
     # a torchmorph model (.pt, .npz), or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
     model = load_any_model(args.model)
@@ -343,7 +345,7 @@ def _fit(args) -> int:
                 "scale": float(r.transform.scale[0]), "seconds": dt, "mean_stddev": float(sd.mean()),
                 "warnings": notes}
 
-    return run_recorded([Path(p) for p in args.inputs], work, out=out, options=options, header=header,
+    return run_recorded(inputs, work, out=out, options=options, header=header,
                         inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.model],
                         overwrite=args.overwrite, progress=not args.no_progress, desc="fit")
 
@@ -387,7 +389,7 @@ def _save_fit_outputs(out, stem: str, r, model, sd) -> None:
 
 
 def _fit_configure(p):
-    p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial)")
+    p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial), or folders of them")
     p.add_argument("--model", required=True, help="model file (.pt or .npz, e.g. runs/demo/model.pt; or the "
                                                   "Surrey Face Model's .npz, whose landmarks are iBUG-68 rows)")
     p.add_argument("--out", required=True, help="output folder")
@@ -444,13 +446,13 @@ def _build(args) -> int:
     from functools import partial
     from pathlib import Path
 
-    from ._batch import mesh_files, require_landmark_file
+    from ._batch import mesh_files, require_landmark_file, unique_stems
     from .io import load_landmarks, load_mesh
     from .io.meshes import check_mesh_file
     from .workflow import BuildOptions, build_model
 
     folder = Path(args.scans)
-    files = mesh_files(folder)
+    files = unique_stems(mesh_files(folder))
     device = _device(args.device)                      # before any work
     lm_dir = Path(args.landmarks) if args.landmarks else None
     meshes, lms, kept, skipped = [], [], [], {}

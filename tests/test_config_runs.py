@@ -131,3 +131,15 @@ def test_values_no_run_can_use_fail_before_any_work(tmp_path, capsys, key, bad, 
     assert main(["run", str(cfg), f"{key}={bad}", f"out_root={tmp_path / 'runs'}"]) == 2
     assert "demo.yaml" in capsys.readouterr().err and not (tmp_path / "runs").exists()
     load_config(cfg, [f"{key}={good}"])
+
+
+@pytest.mark.parametrize("config, first", [("sfm_correspondence", "sfm/sfm_shape_3448.npz"),
+                                           ("template_to_james", "menpo3d/template.ply")])
+def test_missing_data_fails_before_the_run_folder_is_made(tmp_path, capsys, monkeypatch, config, first):
+    (tmp_path / "data").mkdir()                           # a data folder without the files
+    monkeypatch.setenv("TORCHMORPH_DATA", str(tmp_path / "data"))
+    cfg = Path(__file__).parent.parent / "configs" / f"{config}.yaml"
+    assert main(["run", str(cfg), f"out_root={tmp_path / 'runs'}", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'data' / first}: face data file of the" in err and "$TORCHMORPH_DATA" in err
+    assert not (tmp_path / "runs").exists()

@@ -83,18 +83,37 @@ class Run:
         return self.dir
 
 
+#: The shared data files each experiment reads, under the data folder (the demo needs none).
+_SFM = "sfm/sfm_shape_3448.npz"
+_JAMES = ("menpo3d/james.obj", "menpo3d/james_landmarks_ibug68.npy")
+_DATA_FILES = {"correspondence_benchmark": (_SFM,), "model_quality": (_SFM,), "partial_reconstruction": (_SFM,),
+               "registration": ("menpo3d/template.ply", "menpo3d/template_landmarks_ibug68.npy") + _JAMES}
+
+
 def _data(cfg: RunConfig) -> Path:
+    """The data folder of ``cfg`` (its ``data_dir``, else $TORCHMORPH_DATA or ``../shared/data``),
+    holding every file its experiment reads, else a :class:`MissingFileError` naming the first
+    missing one."""
     from .data import data_dir
+    from .data.paths import ENV_VAR
 
     d = Path(cfg.data_dir) if cfg.data_dir else data_dir()
-    if not (d / "sfm" / "sfm_shape_3448.npz").is_file():
-        raise MissingFileError(d, "face data folder (set data_dir or $TORCHMORPH_DATA)")
+    need = _DATA_FILES.get(cfg.experiment, ()) + (_JAMES if cfg.experiment == "partial_reconstruction"
+                                                   and cfg.partial.james else ())
+    missing = [f for f in need if not (d / f).is_file()]
+    if missing:
+        how = "its data_dir" if cfg.data_dir else f"${ENV_VAR} or the config's data_dir"
+        raise MissingFileError(d / missing[0], message=f"face data file of the {cfg.experiment} experiment does not "
+                                                       f"exist ({len(missing)} of its {len(need)} files missing; point "
+                                                       f"{how} to the data folder)")
     return d
 
 
 def run_config(cfg: RunConfig, resume: bool = False, progress: bool = True) -> Path:
     """Execute ``cfg``; returns the run folder."""
     torch.manual_seed(cfg.seed)
+    if cfg.experiment != "demo":
+        _data(cfg)                                   # a missing data file: before the run folder is made
     run = Run(cfg, resume)
     run.log(f"run {cfg.name} ({cfg.experiment}) in {run.dir}")
     metrics = {"demo": _demo, "correspondence_benchmark": _correspondence, "model_quality": _model_quality,
@@ -113,7 +132,7 @@ def _demo(run: Run, progress: bool) -> dict:
 def _sfm(run: Run):
     from .data import load_sfm
 
-    return load_sfm(_data(run.cfg) / "sfm" / "sfm_shape_3448.npz")
+    return load_sfm(_data(run.cfg) / _SFM)
 
 
 def _correspondence(run: Run, progress: bool) -> dict:
@@ -166,7 +185,7 @@ def _model_quality(run: Run, progress: bool) -> dict:
     from .model import fit_pca
 
     c, seed = run.cfg.model, run.cfg.seed
-    sfm = load_sfm_model(_data(run.cfg) / "sfm" / "sfm_shape_3448.npz")
+    sfm = load_sfm_model(_data(run.cfg) / _SFM)
     g = torch.Generator().manual_seed(seed)
     X = sfm.sample(c.shapes, generator=g) + 0.5 * torch.randn(c.shapes, sfm.num_vertices, 3, generator=g)
     ks = [k for k in c.ks if k <= min(c.components, c.shapes - 2)]

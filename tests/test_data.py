@@ -26,6 +26,15 @@ def test_procedural_population_shares_topology():
     assert float(lm.select(["right_eye_outer"]).points[0, 0]) < 0 < float(lm.select(["left_eye_outer"]).points[0, 0])
 
 
+def test_a_face_grid_too_coarse_for_distinct_control_points_is_refused():
+    """On 18 columns the nose tip and an alar point fall on one vertex (a degenerate landmark
+    set the whole pipeline would trip over later); from 19 columns on every point has its own."""
+    with pytest.raises(ValueError, match="18 columns is too coarse: control points 'nose_tip' and 'right_alar'"):
+        procedural_faces(1, resolution=18)
+    ids = procedural_faces(1, resolution=19).topology.landmark_ids
+    assert len(set(ids.tolist())) == len(CONTROL_POINTS)
+
+
 def test_sfm_loader_reproduces_eos_sample(data):
     sfm = load_sfm(data / "sfm" / "sfm_shape_3448.npz")
     c = torch.from_numpy(sfm.raw["eos_sample_coeffs"]).double()[None]

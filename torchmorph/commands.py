@@ -429,9 +429,11 @@ def _demo(args) -> int:
 
 def _demo_configure(p):
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    p.add_argument("--scans", type=int, default=20, help="number of simulated scans")
-    p.add_argument("--resolution", type=int, default=320, help="scanner rays per 360 degrees and rows")
-    p.add_argument("--face-resolution", type=int, default=96, help="procedural face grid columns")
+    p.add_argument("--scans", type=_number(int, 3, True), default=20, help="number of simulated scans (3 or more)")
+    p.add_argument("--resolution", type=_number(int, 1, True), default=320,
+                   help="scanner rays per 360 degrees and rows")
+    p.add_argument("--face-resolution", type=_number(int, 19, True), default=96,
+                   help="procedural face grid columns (19 or more)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--overwrite", action="store_true", help="redo finished stages")
     p.add_argument("--device", default="cpu", help="torch device of the correspondence, e.g. cuda (default: cpu)")

@@ -225,7 +225,7 @@ def _check_values(cfg: RunConfig, source: str) -> None:
 
     rules = {
         "seed": at_least(0),
-        "demo.scans": at_least(3), "demo.resolution": at_least(1), "demo.face_resolution": at_least(1),
+        "demo.scans": at_least(3), "demo.resolution": at_least(1), "demo.face_resolution": at_least(19),
         "correspondence.scans": at_least(1), "correspondence.resolution": at_least(1),
         "correspondence.methods": names_of(CORRESPONDENCE_METHODS), "correspondence.relative_threshold": positive,
         "correspondence.subdivision_levels": at_least(0),

@@ -103,6 +103,10 @@ def face_topology(resolution: int = 96) -> FaceTopology:
     for name, cu, cv in CONTROL_POINTS:
         ids.append(int(np.argmin((uv[:, 0] - cu) ** 2 + (uv[:, 1] - cv) ** 2)))
         names.append(name)
+    shared = [(names[ids.index(i)], n) for i, n in zip(ids, names) if ids.index(i) != names.index(n)]
+    if shared:                          # every grid of 19 columns or more keeps them apart (checked to 400)
+        raise ValueError(f"a face grid of {resolution} columns is too coarse: control points {shared[0][0]!r} and "
+                         f"{shared[0][1]!r} fall on one vertex ({len(shared)} such); use at least 19 columns")
     return FaceTopology(uv, torch.from_numpy(faces), torch.tensor(ids), tuple(names))
 
 

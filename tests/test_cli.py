@@ -152,15 +152,18 @@ def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, 
     (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--noise-std", "0"], "argument --noise-std: must be above 0"),
     (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--max-iter", "2.5"], "argument --max-iter: not an integer"),
     (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--components", "0"], "argument --components: must be at least 1"),
+    (["build", "--scans", "s", "--out", "o", "--components", "0"],
+     "argument --components: must be a number of components (1, 2, ...) or a variance fraction in (0, 1), got 0"),
 ])
 def test_options_no_scan_can_use_fail_before_any_work(tmp_path, capsys, monkeypatch, argv, says):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code == 2 and says in capsys.readouterr().err and not (tmp_path / "o").exists()
-    rest = ["--threshold", "inf"] if argv[0] == "correspond" else ["--outlier-threshold", "inf"]
-    assert main([*argv[:-2], *rest]) == 2            # inf (no threshold) is accepted: the missing input fails
-    assert "does not exist" in capsys.readouterr().err
+    if argv[0] in ("correspond", "fit"):             # inf (no threshold) is accepted: the missing input fails
+        rest = ["--threshold", "inf"] if argv[0] == "correspond" else ["--outlier-threshold", "inf"]
+        assert main([*argv[:-2], *rest]) == 2
+        assert "does not exist" in capsys.readouterr().err
 
 
 def test_correspond_cli(tmp_path, capsys):

@@ -41,6 +41,17 @@ def test_decode_encode_round_trip(gen):
         m(torch.tensor(1.0, dtype=c.dtype))
 
 
+def test_component_counts_and_fractions(gen):
+    X = torch.randn(8, 20, 3, generator=gen, dtype=torch.float64)
+    assert fit_pca(X, n_components=np.int64(3)).num_components == fit_pca(X, n_components=3).num_components == 3
+    share = fit_pca(X).explained_variance_ratio().cumsum(0)
+    k = int((share < 0.9).sum()) + 1                             # the fewest that explain 90%
+    assert fit_pca(X, n_components=np.float32(0.9)).num_components == fit_pca(X, n_components=0.9).num_components == k
+    for bad in (0, -2, 1.5, 1.0, True):                          # 0 components once crashed a build at its summary
+        with pytest.raises(ValueError, match="n_components must be None, an integer of at least 1 or a variance"):
+            fit_pca(X, n_components=bad)
+
+
 def test_model_parts_are_checked(gen):
     m = _random_model(gen)
     with pytest.raises(MeshError, match=r"model face indices must lie in \[0, 39\], found range \[0, 40\]"):

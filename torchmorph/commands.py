@@ -491,8 +491,19 @@ def _build(args) -> int:
 
 
 def _components(text):
-    v = float(text)
-    return int(v) if v >= 1 else v
+    """``--components``: a count (an integer of at least 1) or a variance fraction in (0, 1)."""
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if 0 < v < 1:
+        return v
+    if math.isfinite(v) and v >= 1 and v == int(v):
+        return int(v)
+    raise argparse.ArgumentTypeError(f"must be a number of components (1, 2, ...) or a variance fraction in (0, 1), "
+                                     f"got {text}")
 
 
 def _build_configure(p):

@@ -9,6 +9,7 @@ the mean would bias both the mean and the modes.
 """
 from __future__ import annotations
 
+import numbers
 import time
 import warnings
 from typing import Optional, Sequence, Union
@@ -54,6 +55,19 @@ def _pca(X: Tensor, k: Optional[int], randomized: Optional[bool] = None) -> tupl
         evals, V = torch.linalg.eigh(C)
         comps, sd = V.flip(1)[:, :k].T.to(Xc.dtype), evals.flip(0)[:k].clamp_min(0).sqrt().to(Xc.dtype)
     return mean, comps, sd
+
+
+def _component_spec(spec):
+    """``n_components`` as a Python ``int`` (at least 1), ``float`` (a fraction in (0, 1)) or None:
+    a NumPy integer counts as a count and a NumPy float as a fraction, as they read."""
+    if spec is None:
+        return None
+    if isinstance(spec, numbers.Integral) and not isinstance(spec, bool) and spec >= 1:
+        return int(spec)
+    if isinstance(spec, numbers.Real) and not isinstance(spec, numbers.Integral) and 0 < spec < 1:
+        return float(spec)
+    raise ValueError(f"n_components must be None, an integer of at least 1 or a variance fraction in (0, 1), "
+                     f"got {spec!r}")
 
 
 def _n_components(spec, sd_full: Tensor) -> int:
@@ -114,10 +128,12 @@ def fit_pca(shapes: Tensor, faces: Optional[Tensor] = None, mask: Optional[Tenso
 
     Raises:
         ShapeError: fewer than 2 shapes, or a mask of the wrong shape; ValueError: a vertex
-        observed in fewer than 2 shapes, or an unknown ``align``.
+        observed in fewer than 2 shapes, an unknown ``align``, or ``n_components`` neither an
+        integer of at least 1 nor a fraction in (0, 1).
     """
     t0 = time.perf_counter()
     check_points(shapes, "shapes", batched=True)
+    n_components = _component_spec(n_components)
     S, N, _ = shapes.shape
     if S < 2:
         raise ShapeError("fit_pca needs at least 2 shapes", "(S >= 2, N, 3)", shapes.shape)

@@ -84,7 +84,8 @@ def test_folders_as_inputs_and_two_scans_of_one_stem(tmp_path, capsys):
                  "--no-progress"]) == 0                                   # f0 given twice: cleaned once
     assert "2 done" in capsys.readouterr().err and (tmp_path / "c" / "f1.ply").is_file()
     save_mesh(tmp_path / "b" / "f0.ply", pop.mesh(1))
-    assert main(["clean", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "c2"), "--no-progress"]) == 2
+    assert main(["clean", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "c2"),
+                 "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert f"{tmp_path / 'a' / 'f0.ply'} and {tmp_path / 'b' / 'f0.ply'}: two scans named 'f0'" in err
     assert not (tmp_path / "c2").exists()
@@ -151,7 +152,8 @@ def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, 
      "argument --relative-threshold: must be above 0, got inf"),
     (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--noise-std", "0"], "argument --noise-std: must be above 0"),
     (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--max-iter", "2.5"], "argument --max-iter: not an integer"),
-    (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--components", "0"], "argument --components: must be at least 1"),
+    (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--components", "0"],
+     "argument --components: must be at least 1"),
     (["build", "--scans", "s", "--out", "o", "--components", "0"],
      "argument --components: must be a number of components (1, 2, ...) or a variance fraction in (0, 1), got 0"),
 ])
@@ -307,8 +309,16 @@ def test_fit_cli_landmark_errors_name_the_file(tmp_path, capsys):
     save_landmarks(tmp_path / "s" / "f.json", lm.select(list(lm.names[:-1])))     # one landmark short
     rc = main(["fit", str(tmp_path / "s" / "f.ply"), "--model", str(tmp_path / "named.pt"), "--out",
                str(tmp_path / "o"), "--no-progress"])
+    err = capsys.readouterr().err                      # a partial set: fitted with those it names, and said so
+    assert rc == 0 and "f.json: 1 of the model's 23 landmarks are not in the file" in err and repr(lm.names[-1]) in err
+    rec = json.loads((tmp_path / "o" / "summary.json").read_text())["scans"]["f"]
+    assert rec["landmarks_used"] == 22 and rec["pose"] == "landmarks"
+    assert any("not in the file" in w for w in rec["warnings"])
+    save_landmarks(tmp_path / "s" / "f.json", lm.select(list(lm.names[:2])))       # too few for a pose
+    rc = main(["fit", str(tmp_path / "s" / "f.ply"), "--model", str(tmp_path / "named.pt"), "--out",
+               str(tmp_path / "o3"), "--no-progress"])
     err = capsys.readouterr().err
-    assert rc == 1 and "f.json" in err and repr(lm.names[-1]) in err
+    assert rc == 1 and "f.json: names 2 of the model's landmarks" in err and "the pose needs 3 or more" in err
     rc = main(["fit", str(tmp_path / "s" / "f.ply"), "--model", str(tmp_path / "bare.pt"), "--out",
                str(tmp_path / "o2"), "--landmarks", str(tmp_path / "s"), "--no-progress"])
     assert rc == 2 and "bare.pt" in capsys.readouterr().err and not (tmp_path / "o2").exists()

@@ -326,17 +326,19 @@ def _fit(args) -> int:
 
     def work(p: Path) -> dict:
         scan = load_mesh(p)
-        lm, lm_file = (None, None) if not has_lm or args.no_landmarks else _fit_landmarks(p, scan, model, lm_dir)
-        t = time.perf_counter()
-        with reported_warnings(p, LandmarkWarning) as notes:
+        with reported_warnings(p, LandmarkWarning) as notes:        # a file short of landmarks warns here too
+            lm, ids, lm_file = ((None, None, None) if not has_lm or args.no_landmarks
+                                else _fit_landmarks(p, scan, model, lm_dir))
+            t = time.perf_counter()
             r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device),
-                         noise_std=args.noise_std, max_iter=args.max_iter,
+                         None if ids is None else ids.to(device), noise_std=args.noise_std, max_iter=args.max_iter,
                          outlier_threshold=args.outlier_threshold).to("cpu")
-        dt = time.perf_counter() - t
+            dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
         _save_fit_outputs(out, p.stem, r, model, sd)
         last = r.history[-1] if r.history else {}
         return {"file": str(p), "landmarks": str(lm_file) if lm_file else None,
+                "landmarks_used": None if lm is None else len(lm),
                 "pose": "landmarks" if lm is not None else "coarse_align",
                 "coarse_pose": None if lm is not None else last.get("start", 0),   # > 0: retried, see RETRY_POSES
                 "converged": r.converged, "iterations": len(r.history),
@@ -351,26 +353,41 @@ def _fit(args) -> int:
 
 
 def _fit_landmarks(p, scan, model, lm_dir):
-    """``(landmarks in the model's order, their file)`` of scan file ``p``, or ``(None, None)``
-    where no file lies next to the scan (it is then posed by coarse alignment). With a folder
-    ``lm_dir`` given, the file must be there. An unnamed 68-row file is iBUG-68 for an iBUG model."""
+    """``(landmarks, the model's landmark ids they stand for, their file)`` of scan file ``p``, or
+    ``(None, None, None)`` where no file lies next to the scan (it is then posed by coarse
+    alignment). With a folder ``lm_dir`` given, the file must be there. An unnamed 68-row file is
+    iBUG-68 for an iBUG model. A named file may hold only some of the model's landmarks (a
+    partial scan annotated where it was scanned): at least 3, the others named in a
+    :class:`~torchmorph.errors.LandmarkWarning`; an unnamed one must hold them all, in order."""
+    import warnings
+
     from ._batch import find_landmark_file, require_landmark_file
     from .io import load_landmarks
     from .structures import Landmarks
 
     lm_file = require_landmark_file(p, lm_dir) if lm_dir is not None else find_landmark_file(p)
     if lm_file is None:
-        return None, None
+        return None, None, None
     lm = load_landmarks(lm_file, mesh=scan)
-    if not lm.names and len(lm) == 68 and model.landmark_names \
-            and all(n.startswith("ibug_") for n in model.landmark_names):   # an unnamed iBUG-68 file: rows 0-67
-        lm = Landmarks(lm.points, tuple(f"ibug_{r}" for r in range(68)))
-    lm = lm.matched_to(model.landmark_names, f"{lm_file}: ")          # the model's order
-    if len(lm) != model.landmark_ids.numel():
-        raise LandmarkError(f"{lm_file}: {len(lm)} landmarks for the model's {model.landmark_ids.numel()}")
+    names, ids = model.landmark_names, model.landmark_ids
+    if not lm.names and len(lm) == 68 and names and all(n.startswith("ibug_") for n in names):
+        lm = Landmarks(lm.points, tuple(f"ibug_{r}" for r in range(68)))     # an unnamed iBUG-68 file: rows 0-67
+    if lm.names and names:                                                  # by name, in the model's order
+        have = [n for n in names if n in lm.names]
+        if len(have) < 3:
+            raise LandmarkError(f"{lm_file}: names {len(have)} of the model's landmarks {have}, the pose needs 3 "
+                                f"or more; the model's: {list(names)}")
+        missing = [n for n in names if n not in lm.names]
+        if missing:
+            warnings.warn(f"{lm_file}: {len(missing)} of the model's {len(names)} landmarks are not in the file; "
+                          f"fitted with the other {len(have)}: missing {missing}", LandmarkWarning)
+        ids = ids[[names.index(n) for n in have]]
+        lm = lm.select(have)
+    elif len(lm) != ids.numel():
+        raise LandmarkError(f"{lm_file}: {len(lm)} landmarks for the model's {ids.numel()}")
     if len(lm) >= 3:                                    # fewer: fit_scan says how many the pose needs
         check_spread(lm.points, str(lm_file))
-    return lm, lm_file
+    return lm, ids, lm_file
 
 
 def _save_fit_outputs(out, stem: str, r, model, sd) -> None:

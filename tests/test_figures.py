@@ -59,3 +59,17 @@ def test_frontal_view_puts_the_subjects_left_on_the_viewers_right():
     row = img[img.shape[0] // 2]
     red = np.nonzero((row[:, 0] > 100) & (row[:, 2] < 0.5 * row[:, 0]))[0]
     assert red.size and red.min() > img.shape[1] // 2
+
+
+def test_a_model_without_faces_is_drawn_as_points(tmp_path):
+    """fit_pca without faces makes a model of points; its figures once failed on the empty
+    triangle list (a zero-size maximum)."""
+    from torchmorph.evaluate.figures import plot_error_map, plot_modes
+    from torchmorph.model import fit_pca
+
+    model = fit_pca(torch.randn(6, 300, 3, generator=torch.Generator().manual_seed(0)))
+    assert model.faces.numel() == 0
+    assert plot_modes(tmp_path / "modes.png", model).stat().st_size > 1000
+    assert plot_error_map(tmp_path / "err.png", model.mean, model.faces, torch.rand(300)).stat().st_size > 1000
+    img = _render(model.mean, model.faces, torch.ones(300), "frontal")
+    assert (img.sum(-1) < 3 * 250).any()                     # the points are drawn, not a blank panel

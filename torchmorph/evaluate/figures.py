@@ -67,8 +67,21 @@ def draw_mesh(ax, vertices, faces, values=None, view="frontal", vmin=None, vmax=
     from matplotlib.tri import Triangulation
 
     V = np.asarray(torch.as_tensor(vertices).detach().cpu(), dtype=float)
-    F = np.asarray(torch.as_tensor(faces).cpu())
+    F = np.asarray(torch.as_tensor(faces).cpu()).reshape(-1, 3)
     back, right, up = _camera(view)
+    c = 0.5 * (V.max(0) + V.min(0))
+    r = radius or 0.5 * (V.max(0) - V.min(0)).max()
+    ax.set_xlim(c @ right - r, c @ right + r)
+    ax.set_ylim(c @ up - r, c @ up + r)
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    if not len(F):                                  # no triangles (a model of points): its points, far first
+        order = np.argsort(V @ back, kind="stable")
+        ax.scatter((V @ right)[order], (V @ up)[order], s=2, linewidths=0,
+                   c=None if values is None else np.asarray(values, dtype=float)[order],
+                   color=[0.80, 0.66, 0.56] if values is None else None, cmap=None if values is None else cmap,
+                   vmin=vmin, vmax=vmax)
+        return
     tri = V[F]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
@@ -91,12 +104,6 @@ def draw_mesh(ax, vertices, faces, values=None, view="frontal", vmin=None, vmax=
     mesh = TriMesh(Triangulation(uv[:, 0], uv[:, 1], np.arange(uv.shape[0]).reshape(-1, 3)))
     mesh.set_facecolor(np.repeat(col[order], 3, axis=0))
     ax.add_collection(mesh, autolim=False)
-    c = 0.5 * (V.max(0) + V.min(0))
-    r = radius or 0.5 * (V.max(0) - V.min(0)).max()
-    ax.set_xlim(c @ right - r, c @ right + r)
-    ax.set_ylim(c @ up - r, c @ up + r)
-    ax.set_aspect("equal")
-    ax.set_axis_off()
 
 
 def plot_modes(path, model, n_modes: int = 3, sd: float = 3.0) -> Path:

@@ -62,8 +62,8 @@ def test_frontal_view_puts_the_subjects_left_on_the_viewers_right():
 
 
 def test_a_model_without_faces_is_drawn_as_points(tmp_path):
-    """fit_pca without faces makes a model of points; its figures once failed on the empty
-    triangle list (a zero-size maximum)."""
+    """fit_pca without faces makes a model of points: drawn as points (mplot3d drew empty panels;
+    this renderer's first version failed on the empty triangle list)."""
     from torchmorph.evaluate.figures import plot_error_map, plot_modes
     from torchmorph.model import fit_pca
 

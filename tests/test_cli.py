@@ -113,6 +113,8 @@ def test_info_describes_a_model_file(tmp_path, capsys):
         assert out["faces"] == t.faces.shape[0] and out["landmark_names"] == list(t.landmark_names)
         share = model.explained_variance_ratio().cumsum(0)
         assert out["variance_explained_by_first"]["1"] == round(float(share[0]), 4)
+        one_sd = (model(torch.eye(1, model.num_components)) - model.mean).square().sum(-1).mean().sqrt()
+        assert abs(out["rms_vertex_displacement_first"][0] - float(one_sd)) < 1e-3     # mode 1 at +1 sd
     assert main(["info", str(tmp_path / "m.pt"), "--landmarks", "x.json"]) == 2
     assert "a model file carries its own landmarks" in capsys.readouterr().err
 

@@ -45,7 +45,9 @@ def _model_info(args) -> dict:
     meta = getattr(model, "metadata", {}) or {}
     return {"file": str(args.mesh), "model": True, "vertices": model.num_vertices, "faces": int(model.faces.shape[0]),
             "components": model.num_components,
-            "stddev_first": [round(float(v), 4) for v in model.stddev[:5]],
+            "stddev_first": [round(float(v), 4) for v in model.stddev[:5]],     # of unit-norm components
+            # a 1-sd step of each mode, as the RMS displacement of a vertex (model units)
+            "rms_vertex_displacement_first": [round(float(v) / model.num_vertices ** 0.5, 4) for v in model.stddev[:5]],
             "variance_explained_by_first": {str(k): round(float(share[k - 1]), 4)
                                             for k in (1, 2, 5, 10, 20, 50) if k <= model.num_components},
             "bbox_diagonal": float((mean.max(0).values - mean.min(0).values).norm()),

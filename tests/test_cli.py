@@ -89,6 +89,12 @@ def test_folders_as_inputs_and_two_scans_of_one_stem(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"{tmp_path / 'a' / 'f0.ply'} and {tmp_path / 'b' / 'f0.ply'}: two scans named 'f0'" in err
     assert not (tmp_path / "c2").exists()
+    for cmd in (["clean", str(tmp_path / "a")], ["fit", str(tmp_path / "a"), "--model", "m.pt"],
+                ["correspond", "--reference", str(tmp_path / "a" / "f1.ply"), "--scans", str(tmp_path / "a")],
+                ["build", "--scans", str(tmp_path / "a")]):             # --landmarks that is no folder: once
+        assert main([*cmd, "--landmarks", str(tmp_path / "nope"), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+        assert f"{tmp_path / 'nope'}: --landmarks: no such folder" in capsys.readouterr().err
+        assert not (tmp_path / "o").exists()
     save_mesh(tmp_path / "a" / "f0.obj", pop.mesh(0))                     # same stem, another format
     assert main(["correspond", "--reference", str(tmp_path / "a" / "f1.ply"), "--scans", str(tmp_path / "a"),
                  "--out", str(tmp_path / "o"), "--no-progress"]) == 2

@@ -80,9 +80,9 @@ def _clean(args) -> int:
     from .io import atomic_write_text, load_landmarks, load_mesh, save_landmarks, save_mesh
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
+    lm_dir = _landmark_folder(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    lm_dir = Path(args.landmarks) if args.landmarks else None
     steps = dict(merge_tolerance=args.merge_tolerance or None, spike_threshold=args.spike_threshold or None,
                  min_component_faces=args.min_component_faces or None,
                  min_component_diameter=args.min_component_diameter or None, fill_holes=args.fill_holes,
@@ -175,6 +175,20 @@ def _device(name: str):
         raise TorchmorphError(f"--device {name}: {e}") from e
 
 
+def _landmark_folder(args):
+    """``--landmarks DIR`` as a Path (None when not given), checked before any work: a folder that
+    does not exist would fail every scan alike."""
+    from pathlib import Path
+
+    if not args.landmarks:
+        return None
+    folder = Path(args.landmarks)
+    if not folder.is_dir():
+        raise MissingFileError(folder, message="--landmarks: no such folder of landmark files"
+                                               if not folder.exists() else "--landmarks: is a file, not a folder")
+    return folder
+
+
 def _correspond(args) -> int:
     import time
     from pathlib import Path
@@ -194,9 +208,9 @@ def _correspond(args) -> int:
         check_reference(ref, ref_lm)
     except (LandmarkError, DegenerateError, MeshError) as e:
         raise type(e)(f"{args.reference} with {ref_lm_file}: {e}") from e
+    lm_dir = _landmark_folder(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    lm_dir = Path(args.landmarks) if args.landmarks else None
     cfg = RefineConfig() if args.refine else None
     ref_dev, ref_lm_dev = ref.to(device), ref_lm.to(device)             # the reference moved once
     prepared = prepare_reference(ref_dev.vertices, ref_dev.faces, ref_lm_dev.points, cfg) if cfg else None
@@ -307,6 +321,7 @@ def _fit(args) -> int:
     from .io import load_any_model, load_mesh
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
+    lm_dir = _landmark_folder(args)
     device = _device(args.device)
     # a torchmorph model (.pt, .npz), or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
     model = load_any_model(args.model)
@@ -314,7 +329,6 @@ def _fit(args) -> int:
         model = model.truncate(min(args.components, model.num_components))
     model = model.to(device)
     has_lm = model.landmark_ids.numel() > 0
-    lm_dir = Path(args.landmarks) if args.landmarks else None
     if lm_dir is not None and (args.no_landmarks or not has_lm):
         raise LandmarkError(f"{args.model}: the model has no landmarks, so --landmarks cannot be used"
                             if not has_lm else "--landmarks and --no-landmarks exclude each other")
@@ -475,7 +489,7 @@ def _build(args) -> int:
     folder = Path(args.scans)
     files = unique_stems(mesh_files(folder))
     device = _device(args.device)                      # before any work
-    lm_dir = Path(args.landmarks) if args.landmarks else None
+    lm_dir = _landmark_folder(args)
     meshes, lms, kept, skipped = [], [], [], {}
     for p in files:            # a scan without landmarks, empty or too big is reported and left out now
         try:

@@ -186,14 +186,17 @@ def _skew(v: Tensor) -> Tensor:
                         torch.stack([-v[:, 1], v[:, 0], z], -1)], 1)
 
 
-def _check_options(noise_std: float, regularization: float, outlier_threshold: float = 1.0,
-                   max_normal_angle: float = 90.0) -> None:
-    """Raise ``ValueError`` for an option no fit can use (a zero noise divides by zero)."""
-    bad = [f"{name} must be {rule}, got {value}" for name, value, ok, rule in (
-        ("noise_std", noise_std, math.isfinite(noise_std) and noise_std > 0, "a positive number"),
-        ("regularization", regularization, math.isfinite(regularization) and regularization >= 0, "0 or more"),
-        ("outlier_threshold", outlier_threshold, outlier_threshold > 0, "positive (inf: no threshold)"),
-        ("max_normal_angle", max_normal_angle, 0 < max_normal_angle <= 180, "in (0, 180] degrees")) if not ok]
+def _check_options(noise_std: float, regularization: float, outlier_threshold: Optional[float] = None,
+                   max_normal_angle: Optional[float] = None) -> None:
+    """Raise ``ValueError`` for an option no fit can use (a zero noise divides by zero); the
+    options left None are not the caller's (``fit_points`` has no threshold nor angle)."""
+    rules = [("noise_std", noise_std, math.isfinite(noise_std) and noise_std > 0, "a positive number"),
+             ("regularization", regularization, math.isfinite(regularization) and regularization >= 0, "0 or more")]
+    if outlier_threshold is not None:
+        rules.append(("outlier_threshold", outlier_threshold, outlier_threshold > 0, "positive (inf: no threshold)"))
+    if max_normal_angle is not None:
+        rules.append(("max_normal_angle", max_normal_angle, 0 < max_normal_angle <= 180, "in (0, 180] degrees"))
+    bad = [f"{name} must be {rule}, got {value}" for name, value, ok, rule in rules if not ok]
     if bad:
         raise ValueError("; ".join(bad))
 

@@ -28,7 +28,7 @@ def test_procedural_population_shares_topology():
 
 def test_a_face_grid_too_coarse_for_distinct_control_points_is_refused():
     """On 18 columns the nose tip and an alar point fall on one vertex (a degenerate landmark
-    set the whole pipeline would trip over later); from 19 columns on every point has its own."""
+    set the whole pipeline would trip over later); from 19 columns on (checked to 400) each has its own."""
     with pytest.raises(ValueError, match="18 columns is too coarse: control points 'nose_tip' and 'right_alar'"):
         procedural_faces(1, resolution=18)
     ids = procedural_faces(1, resolution=19).topology.landmark_ids

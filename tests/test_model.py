@@ -36,7 +36,9 @@ def test_decode_encode_round_trip(gen):
     assert torch.allclose(m.project(x), x, atol=1e-10)
     assert m(c[:, :3]).shape == (5, m.num_vertices, 3)                  # K' < K: the rest are zero
     assert torch.allclose(m(c[:, :3]), m(torch.cat([c[:, :3], torch.zeros(5, 5, dtype=c.dtype)], 1)))
-    assert torch.equal(m(c[0]), x[0]) and torch.equal(m(c.reshape(5, 1, -1))[:, 0], x)   # any leading dims
+    # any leading dims; equal up to rounding only (a single row may take BLAS's matrix-vector path)
+    assert torch.allclose(m(c[0]), x[0], rtol=0, atol=1e-12)
+    assert torch.allclose(m(c.reshape(5, 1, -1))[:, 0], x, rtol=0, atol=1e-12)
     with pytest.raises(ShapeError, match="coefficients"):
         m(torch.tensor(1.0, dtype=c.dtype))
 

@@ -11,6 +11,7 @@ from torchmorph.data import procedural_faces
 from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError, ShapeError
 from torchmorph.evaluate.correspondence import held_out_landmark_error, region_means, score_held_out
 from torchmorph.ops import PointIndex, SurfaceIndex
+from torchmorph.structures import compute_vertex_normals
 
 from conftest import assert_moves_every_tensor, random_rotation, tensors_of
 
@@ -573,6 +574,14 @@ def test_bad_input_raises(face):
     tip = lm.points[:1]
     with pytest.raises(LandmarkError, match="scan's landmarks span .* times as much; landmarks in other units"):
         correspond(ref, lm, ref, tip + (lm.points - tip) / 1000)
+    # in cm on a scan in mm: their extent passes (face landmarks on a whole body span as little
+    # of it), but most lie off the surface
+    with pytest.raises(LandmarkError, match="scan landmarks lie off their mesh's surface: the median one .*cm against mm"):
+        correspond(ref, lm, ref, tip + (lm.points - tip) / 10)
+    holes = lm.points.clone()
+    near = torch.cdist(lm.points[:5], ref.vertices).argmin(1)
+    holes[:5] += 8.0 * compute_vertex_normals(ref.vertices, ref.faces)[near]     # a few 8 mm off (in holes): fine
+    correspond(ref, lm, ref, holes)
     with pytest.raises(LandmarkError, match="at least 5 reference landmarks"):
         check_reference(ref, lm.points[:4])
     check_reference(ref, lm)                                       # a usable reference passes

@@ -150,6 +150,10 @@ def test_fit_scan_bad_input(data):
     tip = x[m.landmark_ids[:1]]                 # landmarks in metres on a scan in mm, shrunk onto a landmark
     with pytest.raises(LandmarkError, match="span .* times as much; landmarks in other units"):
         fit_scan(m, Mesh(x, m.faces), tip + (x[m.landmark_ids] - tip) / 1000)
+    # in cm: their extent passes, and a fit's landmarks may lie beyond a partial scan's border
+    # (not checked against its surface), so the fit runs, and says that its pose matched almost nothing
+    with pytest.raises(MeshError, match="scan points match the model.*check the pose/landmarks"):
+        fit_scan(m, Mesh(x, m.faces), tip + (x[m.landmark_ids] - tip) / 10)
     for bad in (dict(noise_std=0.0), dict(noise_std=-1.0), dict(noise_std=float("nan")), dict(regularization=-1.0),
                 dict(outlier_threshold=0.0), dict(max_normal_angle=0.0)):
         with pytest.raises(ValueError, match=f"{next(iter(bad))} must be"):     # not a NaN deep inside the fit

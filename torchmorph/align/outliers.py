@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_finite, check_points, check_same_shape
-from ..errors import LandmarkWarning
+from ..errors import LandmarkError, LandmarkWarning
 from .tps import MIN_CONTROL_POINTS
 
 #: A landmark is reported as suspect where its residual after the similarity alignment exceeds
@@ -48,6 +48,61 @@ LANDMARK_PREDICTION_MIN_COUNT = 11
 def landmark_size(points: Tensor) -> float:
     """The size of a landmark configuration ``(L, 3)``: its RMS distance from its centroid."""
     return float((points - points.mean(0)).norm(dim=-1).square().mean().sqrt())
+
+
+#: Landmarks farther than this fraction of their mesh's bounding-box diagonal from its nearest
+#: vertex are not on it (other units, another frame, another file); one in a hole is far nearer.
+LANDMARK_MAX_OFFSET = 0.25
+#: The median landmark may lie at most this fraction of the landmarks' size
+#: (:func:`landmark_size`) off its mesh's surface. Measured (median distance / size): james
+#: 0.0006 and the template 0.00001 (their 68 landmarks); 20 SFM faces scanned with the
+#: benchmark's corruptions (holes among them) at 256 x 256, their 23 control points with 3-D
+#: picking noise of 1 mm: at most 0.024 (mean 0.015), of 3 mm: at most 0.059. Landmarks in cm on a procedural face scan in mm
+#: centred on its nose tip: 0.16. They shrink by 10 about a point of the surface, so the
+#: check of :data:`LANDMARK_MAX_OFFSET` passes them, and so does the extent check of
+#: :func:`~torchmorph._checks.check_landmark_extent` (face landmarks on a whole body span as
+#: little of their mesh); correspondence ran to 25% coverage, recorded as done.
+LANDMARK_MEDIAN_OFFSET = 0.1
+
+
+def check_near_mesh(vertices: Tensor, points: Tensor, name: str) -> None:
+    """Raise :class:`LandmarkError` where one of the landmarks ``points`` ``(L, 3)`` lies farther
+    than :data:`LANDMARK_MAX_OFFSET` of its mesh's size (bounding-box diagonal) from the mesh's
+    vertices ``(V, 3)``: landmarks of another frame, file or units."""
+    from ..ops import nearest_neighbors
+
+    v = vertices
+    diag = float((v.max(0).values - v.min(0).values).norm())
+    # every k-th vertex is enough at this tolerance (a 580k-vertex scan: 20k of them, a few ms)
+    d = nearest_neighbors(points.to(v.dtype), v[:: max(1, v.shape[0] // 20_000)]).distances
+    i = int(d.argmax())
+    if float(d[i]) > LANDMARK_MAX_OFFSET * diag:
+        raise LandmarkError(f"{name}: landmark {i} lies {float(d[i]):.4g} units from the mesh, whose size is "
+                            f"{diag:.4g} (other units, another frame or another file?)")
+
+
+def check_on_surface(vertices: Tensor, faces: Tensor, points: Tensor, name: str) -> None:
+    """Raise :class:`LandmarkError` where the median of the landmarks ``points`` ``(L, 3)`` lies
+    farther than :data:`LANDMARK_MEDIAN_OFFSET` of the landmarks' size off the mesh's surface (a
+    few in holes of a scan are fine). A point cloud (no ``faces``) is not checked: its points'
+    spacing, not the landmarks, would decide.
+
+    A few milliseconds on a large scan: distances to every k-th vertex bound the surface
+    distance from above; only where they do not settle it is the surface searched."""
+    from ..ops import closest_point_on_mesh, nearest_neighbors
+
+    if faces is None or not faces.numel():
+        return
+    v, limit = vertices, LANDMARK_MEDIAN_OFFSET * landmark_size(points.double())
+    d = nearest_neighbors(points.to(v.dtype), v[:: max(1, v.shape[0] // 20_000)]).distances
+    if float(d.median()) <= limit:
+        return
+    med = float(closest_point_on_mesh(points.double(), v.double(), faces).distances.median())
+    if med > limit:
+        raise LandmarkError(f"{name} lie off their mesh's surface: the median one {med:.4g} units from it, "
+                            f"{med / limit * LANDMARK_MEDIAN_OFFSET:.2g} of the landmarks' size (at most "
+                            f"{LANDMARK_MEDIAN_OFFSET}); landmarks in other units than their mesh (cm against "
+                            f"mm), of another scan, or in another frame?")
 
 
 def row_labels(rows: Sequence[int], names: Optional[Sequence[str]]) -> list:

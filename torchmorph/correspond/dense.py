@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from .._checks import check_finite, check_landmark_extent, check_spread, prefixed_warnings
-from ..align import SimilarityTransform, ThinPlateSpline, check_landmarks, fit_tps, procrustes
+from ..align import SimilarityTransform, ThinPlateSpline, check_landmarks, check_near_mesh, check_on_surface, fit_tps, procrustes
 from ..align.tps import MIN_CONTROL_POINTS
 from ..errors import (DegenerateError, DegenerateWarning, LandmarkError, LandmarkWarning, MeshError, NonFiniteError,
                       ShapeError)
@@ -97,6 +97,12 @@ def check_reference(reference: Mesh, reference_landmarks: Union[Landmarks, Tenso
     a mesh without faces (:class:`MeshError`) or landmarks off it (:class:`LandmarkError`). Every
     :func:`correspond` runs these checks on both meshes; a caller with one reference for many
     scans can run them once, before any scan. ``name`` starts the messages."""
+    pts = _check_landmark_set(reference, reference_landmarks, name)
+    check_on_surface(reference.vertices, reference.faces, pts, f"{name} landmarks")
+
+
+def _check_landmark_set(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], name: str) -> Tensor:
+    """:func:`check_reference` but for the landmarks' distance from the surface; the points."""
     pts = _landmark_points(reference_landmarks, f"{name} landmarks")
     if pts.shape[0] < MIN_CONTROL_POINTS:
         raise LandmarkError(f"correspondence needs at least {MIN_CONTROL_POINTS} {name} landmarks (the TPS), "
@@ -104,16 +110,18 @@ def check_reference(reference: Mesh, reference_landmarks: Union[Landmarks, Tenso
     check_spread(pts, f"{name} landmarks")
     if reference.num_faces == 0:
         raise MeshError(f"the {name} has no faces (a point cloud?): correspondence needs a triangle mesh")
-    _check_on_mesh(reference, pts, f"{name} landmarks")
+    check_near_mesh(reference.vertices, pts, f"{name} landmarks")
+    return pts
 
 
 def _check_inputs(reference: Mesh, ref_lm: Tensor, scan: Mesh, scan_lm: Tensor) -> None:
     if ref_lm.shape[0] != scan_lm.shape[0]:
         raise LandmarkError(f"landmark counts differ: reference has {ref_lm.shape[0]}, scan has {scan_lm.shape[0]}")
     check_reference(reference, ref_lm)
-    check_reference(scan, scan_lm, "scan")
+    _check_landmark_set(scan, scan_lm, "scan")
     check_landmark_extent(scan_lm, scan.vertices, "the scan's landmarks", ref_lm, reference.vertices,
-                          "the reference's")
+                          "the reference's")           # metres against mm say so before the next check
+    check_on_surface(scan.vertices, scan.faces, scan_lm, "scan landmarks")
     for mesh, name in ((reference, "reference"), (scan, "scan")):
         if mesh.num_vertices > SOUP_VERTICES_PER_FACE * mesh.num_faces:
             warnings.warn(f"the {name} has {mesh.num_vertices / mesh.num_faces:.2g} vertices per face (a connected "
@@ -126,22 +134,6 @@ def _check_inputs(reference: Mesh, ref_lm: Tensor, scan: Mesh, scan_lm: Tensor) 
 #: More vertices per face than this marks a mesh whose triangles share (almost) no vertices:
 #: a connected surface has about 0.5, a triangle soup 3.
 SOUP_VERTICES_PER_FACE = 1.5
-
-
-#: Landmarks farther than this fraction of their mesh's bounding-box diagonal from its nearest
-#: vertex are not on it (other units, another frame, another file); one in a hole is far nearer.
-LANDMARK_MAX_OFFSET = 0.25
-
-
-def _check_on_mesh(mesh: Mesh, pts: Tensor, name: str) -> None:
-    v = mesh.vertices
-    diag = float((v.max(0).values - v.min(0).values).norm())
-    # every k-th vertex is enough at this tolerance (a 580k-vertex scan: 20k of them, a few ms)
-    d = nearest_neighbors(pts.to(v.dtype), v[:: max(1, v.shape[0] // 20_000)]).distances
-    i = int(d.argmax())
-    if float(d[i]) > LANDMARK_MAX_OFFSET * diag:
-        raise LandmarkError(f"{name}: landmark {i} lies {float(d[i]):.4g} units from the mesh, whose size is "
-                            f"{diag:.4g} (other units, another frame or another file?)")
 
 
 def _vertex_incident_face(faces: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:

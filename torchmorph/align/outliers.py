@@ -57,9 +57,11 @@ LANDMARK_MAX_OFFSET = 0.25
 #: (:func:`landmark_size`) off its mesh's surface. Measured (median distance / size): james
 #: 0.0006 and the template 0.00001 (their 68 landmarks); 20 SFM faces scanned with the
 #: benchmark's corruptions (holes among them) at 256 x 256, their 23 control points with 3-D
-#: picking noise of 1 mm: at most 0.024 (mean 0.015), of 3 mm: at most 0.059. Landmarks in cm on a procedural face scan in mm
-#: centred on its nose tip: 0.16. They shrink by 10 about a point of the surface, so the
-#: check of :data:`LANDMARK_MAX_OFFSET` passes them, and so does the extent check of
+#: picking noise of 1 mm: at most 0.024 (mean 0.015), of 3 mm: at most 0.059. The same
+#: landmarks in cm on those scans in mm, with the origin at each of the 23 in turn (on the
+#: surface): 451 of 460 caught (the lowest 0.045, the 10th percentile 0.14). Such landmarks
+#: shrink by 10 about a point of the surface, so the check of :data:`LANDMARK_MAX_OFFSET`
+#: passes them, and so does the extent check of
 #: :func:`~torchmorph._checks.check_landmark_extent` (face landmarks on a whole body span as
 #: little of their mesh); correspondence ran to 25% coverage, recorded as done.
 LANDMARK_MEDIAN_OFFSET = 0.1

@@ -264,6 +264,33 @@ def test_menpo_ljson_reader(tmp_path):
     lm = load_landmarks(tmp_path / "a.ljson")
     assert lm.names == ("chin_0", "chin_1", "nose_0")
     assert lm.select(["nose_0"]).points.tolist() == [[0.0, 1.0, 2.0]]
+    obj["landmarks"]["points"][1] = [None, None, None]                 # menpo's missing point (occluded)
+    (tmp_path / "b.ljson").write_text(json.dumps(obj))
+    lm = load_landmarks(tmp_path / "b.ljson")
+    assert lm.names == ("chin_0", "nose_0") and lm.points.tolist() == [[0.0, 0.0, 0.0], [0.0, 1.0, 2.0]]
+    obj["labels"] = [{"label": "all", "mask": [0, 1, 2]}]              # unnamed rows: the others cannot be matched
+    (tmp_path / "c.ljson").write_text(json.dumps(obj))
+    with pytest.raises(FileFormatError, match=r"c.ljson: 1 point\(s\) are null \(missing\), the first row 1"):
+        load_landmarks(tmp_path / "c.ljson")
+    obj["landmarks"]["points"] = [[None] * 3] * 3
+    obj["labels"] = [{"label": "chin", "mask": [0, 1, 2]}]
+    (tmp_path / "d.ljson").write_text(json.dumps(obj))
+    with pytest.raises(FileFormatError, match="d.ljson: all 3 points are null"):
+        load_landmarks(tmp_path / "d.ljson")
+
+
+def test_meshlab_pp_leaves_out_inactive_points(tmp_path):
+    """MeshLab writes every point of a template; an unticked one (active="0") was not placed on
+    this mesh, and its coordinates are stale: it is left out, the others keep their names."""
+    pts = "".join(f'<point x="{i}" y="{2 * i}" z="1" active="{int(i != 1)}" name="p{i}"/>' for i in range(4))
+    (tmp_path / "a.pp").write_text(f"<!DOCTYPE PickedPoints>\n<PickedPoints>{pts}</PickedPoints>")
+    lm = load_landmarks(tmp_path / "a.pp")
+    assert lm.names == ("p0", "p2", "p3") and lm.points[:, 0].tolist() == [0.0, 2.0, 3.0]
+    save_landmarks(tmp_path / "b.pp", lm)                                  # written back: all active
+    assert load_landmarks(tmp_path / "b.pp").names == lm.names
+    (tmp_path / "c.pp").write_text('<PickedPoints><point x="0" y="0" z="0" active="0" name="a"/></PickedPoints>')
+    with pytest.raises(FileFormatError, match=r"c.pp: all 1 points are inactive"):
+        load_landmarks(tmp_path / "c.pp")
 
 
 def test_mesh_too_large_for_memory_is_refused_before_loading(tmp_path, gen, monkeypatch):

@@ -6,9 +6,11 @@ Formats and what each holds:
 * ``.txt`` / ``.csv``: one landmark a line, ``x y z`` or ``name x y z`` (whitespace or comma
   separated; ``#`` comments and blank lines are skipped), or one integer vertex id a line.
 * ``.json``: ``{name: [x, y, z]}``, ``{name: vertex_id}``, ``[[x, y, z], ...]`` or ``[id, ...]``.
-* ``.pp``: MeshLab PickPoints XML (``<point x= y= z= name=/>``).
+* ``.pp``: MeshLab PickPoints XML (``<point x= y= z= name=/>``); points marked
+  ``active="0"`` (unticked: not placed on this mesh) are left out, the others keep their names.
 * ``.ljson``: menpo's landmark JSON (``landmarks.points`` and ``labels`` with masks); a
-  point in group ``g`` at position ``k`` of its mask is named ``g_k``.
+  point in group ``g`` at position ``k`` of its mask is named ``g_k``; points written as
+  null (missing, e.g. occluded) are left out where the labels name the rest.
 
 Vertex-id landmarks need the ``mesh`` they index into.
 """
@@ -102,13 +104,19 @@ def _read_json(path: Path):
 
 def _read_pp(path: Path):
     root = ET.parse(str(path)).getroot()
-    pts, names = [], []
+    pts, names, inactive = [], [], []
     for i, p in enumerate(root.iter("point")):
+        name = p.attrib.get("name", str(i))
+        if p.attrib.get("active", "1").strip() == "0":         # unticked in MeshLab: not placed on this mesh
+            inactive.append(name)
+            continue
         try:
             pts.append([float(p.attrib[k]) for k in ("x", "y", "z")])
         except KeyError as e:
             raise FileFormatError(path, f"<point> number {i} lacks attribute {e}") from None
-        names.append(p.attrib.get("name", str(i)))
+        names.append(name)
+    if inactive and not pts:
+        raise FileFormatError(path, f"all {len(inactive)} points are inactive (active=\"0\"): none was placed")
     return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, names
 
 
@@ -130,6 +138,16 @@ def _read_ljson(path: Path):
                 names[idx] = f"{lab['label']}_{k}"
     if any(n is None for n in names):
         names = None
+    missing = [i for i, p in enumerate(pts) if any(math.isnan(c) for c in p)]
+    if missing and names is not None:                     # named: the others stand alone, matched by name
+        if len(missing) == len(pts):
+            raise FileFormatError(path, f"all {len(pts)} points are null (missing)")
+        keep = [i for i in range(len(pts)) if i not in set(missing)]
+        pts, names = [pts[i] for i in keep], [names[i] for i in keep]
+    elif missing:
+        raise FileFormatError(path, f"{len(missing)} point(s) are null (missing), the first row {missing[0]}, and "
+                                    f"the file's labels do not name the rows (one label 'all'), so the others "
+                                    f"cannot be matched by name; give the points labels, or all the points")
     return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, names
 
 

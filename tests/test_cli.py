@@ -389,7 +389,7 @@ def test_build_matches_landmarks_by_name_whatever_their_order_in_the_files(tmp_p
             save_mesh(d / f"f{i}.ply", s.mesh)
             save_landmarks(d / f"f{i}.json", lm)
         assert main(["build", "--scans", str(d), "--out", str(tmp_path / f"m_{tag}"), "--no-progress"]) == 0
-    assert "f1: landmarks not on every scan, left out: ['extra']" in capsys.readouterr().out
+    assert "landmark left out: 'extra' is not on f0, f2 (on 1 of 3 scans)" in capsys.readouterr().out
     a, b = load_model(tmp_path / "m_ordered" / "model.pt"), load_model(tmp_path / "m_shuffled" / "model.pt")
     assert a.num_components == b.num_components and torch.allclose(a.mean, b.mean, atol=1e-4)
     assert set(a.landmark_names) == set(b.landmark_names)
@@ -439,8 +439,11 @@ def test_match_landmarks_rules():
     b = Landmarks(p.flip(0), ("f", "e", "d", "c", "b", "a"))
     got = match_landmarks(["x", "y"], [a, b], log=lambda *_: None)
     assert torch.equal(got[1].points, p) and got[1].names == a.names
-    with pytest.raises(LandmarkError, match="only 4 landmark names are on every scan"):
+    with pytest.raises(LandmarkError, match="only 4 landmark names are on every scan .*: 'e' is not on y .*; 'f'"):
         match_landmarks(["x", "y"], [a, b.select(["a", "b", "c", "d"])], log=lambda *_: None)
+    lines = []                                      # one line per name left out, naming the scans without it
+    match_landmarks(list("stuvw"), [a.select(["a", "b", "c", "d", "e"])] * 4 + [a], log=lines.append)
+    assert lines == ["landmark left out: 'f' is not on s, t, u and 1 more (on 1 of 5 scans)"]
     with pytest.raises(LandmarkError, match="y has 5 landmarks, x has 6"):
         match_landmarks(["x", "y"], [Landmarks(p), Landmarks(p[:5])])
 

@@ -56,7 +56,7 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: C
     """The scans' landmarks in one order, so that row ``i`` is the same point on every scan.
 
     Named landmarks are matched by name: the names on every scan, in the first scan's order
-    (names missing from some scan are left out, and logged). Unnamed ones are taken in file
+    (a name missing from some scan is left out, logged with the scans that lack it). Unnamed ones are taken in file
     order, and their counts must agree.
 
     Raises:
@@ -67,13 +67,19 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: C
         return []
     if all(lm.names for lm in landmarks):
         common = [n for n in landmarks[0].names if all(n in lm.names for lm in landmarks[1:])]
+        left_out = dict.fromkeys(n for lm in landmarks for n in lm.names if n not in common)
+
+        def lacking(n: str) -> str:                       # the scans without landmark n
+            lack = [name for name, lm in zip(names, landmarks) if n not in lm.names]
+            who = ", ".join(map(str, lack[:3])) + (f" and {len(lack) - 3} more" if len(lack) > 3 else "")
+            return f"{n!r} is not on {who} (on {len(landmarks) - len(lack)} of {len(landmarks)} scans)"
+
         if len(common) < 5:
-            raise LandmarkError(f"only {len(common)} landmark names are on every scan (at least 5 needed); "
-                                f"{names[0]} has {list(landmarks[0].names)}")
-        for name, lm in zip(names, landmarks):
-            extra = [n for n in lm.names if n not in common]
-            if extra:
-                log(f"{name}: landmarks not on every scan, left out: {extra}")
+            raise LandmarkError(f"only {len(common)} landmark names are on every scan (at least 5 needed): "
+                                + "; ".join(lacking(n) for n in list(left_out)[:5])
+                                + (f"; and {len(left_out) - 5} more names" if len(left_out) > 5 else ""))
+        for n in left_out:                              # one line per name, naming the scans that lack it
+            log(f"landmark left out: {lacking(n)}")
         return [lm.select(common) for lm in landmarks]
     counts = [len(lm) for lm in landmarks]
     for name, n in zip(names, counts):

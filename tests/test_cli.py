@@ -446,6 +446,9 @@ def test_match_landmarks_rules():
     assert lines == ["landmark left out: 'f' is not on s, t, u and 1 more (on 1 of 5 scans)"]
     with pytest.raises(LandmarkError, match="y has 5 landmarks, x has 6"):
         match_landmarks(["x", "y"], [Landmarks(p), Landmarks(p[:5])])
+    assert match_landmarks(["x", "y", "z"], [a, Landmarks(p), a])[1].names is None      # mixed: by order
+    with pytest.raises(LandmarkError, match="z names its landmarks otherwise than x .*y's are unnamed"):
+        match_landmarks(["x", "y", "z"], [a, Landmarks(p), b])        # b's order differs: rows would not match
 
 
 def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):

@@ -57,11 +57,12 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: C
 
     Named landmarks are matched by name: the names on every scan, in the first scan's order
     (a name missing from some scan is left out, logged with the scans that lack it). Unnamed ones are taken in file
-    order, and their counts must agree.
+    order, and their counts must agree; where some scans' are named and others' not, all are
+    taken in order, and the named ones must agree on their names and order.
 
     Raises:
-        LandmarkError: fewer than 5 names common to all scans, or (unnamed) counts that differ,
-        naming the first scan that differs.
+        LandmarkError: fewer than 5 names common to all scans, (unnamed) counts that differ, or
+        named ones that disagree among unnamed ones, naming the first scan that differs.
     """
     if not landmarks:
         return []
@@ -81,6 +82,14 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: C
         for n in left_out:                              # one line per name, naming the scans that lack it
             log(f"landmark left out: {lacking(n)}")
         return [lm.select(common) for lm in landmarks]
+    named = [(name, lm.names) for name, lm in zip(names, landmarks) if lm.names]
+    if named:                       # some named, some not: all by order, which the names must then agree on
+        plain = next(name for name, lm in zip(names, landmarks) if not lm.names)
+        for name, n in named[1:]:
+            if n != named[0][1]:
+                raise LandmarkError(f"{name} names its landmarks otherwise than {named[0][0]} (other names or "
+                                    f"another order), and {plain}'s are unnamed, so all are matched by order; "
+                                    f"name the landmarks of every scan, or of none")
     counts = [len(lm) for lm in landmarks]
     for name, n in zip(names, counts):
         if n != counts[0]:

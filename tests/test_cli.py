@@ -123,6 +123,20 @@ def test_info_describes_a_model_file(tmp_path, capsys):
         assert abs(out["rms_vertex_displacement_first"][0] - float(one_sd)) < 1e-3     # mode 1 at +1 sd
     assert main(["info", str(tmp_path / "m.pt"), "--landmarks", "x.json"]) == 2
     assert "a model file carries its own landmarks" in capsys.readouterr().err
+    # export: the mean, the modes at +-sd and samples as meshes of the model's topology
+    assert main(["export", str(tmp_path / "m.npz"), "--out", str(tmp_path / "meshes"), "--modes", "2",
+                 "--samples", "1", "--format", ".obj"]) == 0
+    assert "wrote 6 meshes" in capsys.readouterr().out
+    names = sorted(p.name for p in (tmp_path / "meshes").iterdir())
+    assert names == ["mean.obj", "mode_01_minus3sd.obj", "mode_01_plus3sd.obj", "mode_02_minus3sd.obj",
+                     "mode_02_plus3sd.obj", "sample_000.obj"]
+    plus = load_mesh(tmp_path / "meshes" / "mode_01_plus3sd.obj")
+    assert torch.equal(plus.faces, t.faces) and torch.allclose(plus.vertices, model(3 * torch.eye(1, 1))[0], atol=1e-4)
+    assert main(["export", str(tmp_path / "m.pt"), "--out", str(tmp_path / "m2"), "--modes", "99"]) == 2
+    assert f"--modes 99: {tmp_path / 'm.pt'} has {model.num_components} components" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["export", str(tmp_path / "m.pt"), "--out", str(tmp_path / "m2"), "--sd", "0"])
+    assert "--sd: must be above 0" in capsys.readouterr().err and not (tmp_path / "m2").exists()
 
 
 def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, capsys):

@@ -205,6 +205,33 @@ def test_model_file_round_trip(tmp_path, gen):
     assert back.landmark_names == ("a", "b") and back.metadata == {"note": "x"}
 
 
+def test_export_meshes_writes_mean_modes_and_samples(tmp_path, gen):
+    from torchmorph.io import export_meshes, load_mesh
+
+    m = _random_model(gen)
+    paths = export_meshes(tmp_path, m, n_samples=2, seed=5, modes=2, sd=2.5)
+    assert [p.name for p in paths] == ["mean.ply", "mode_01_plus2.5sd.ply", "mode_01_minus2.5sd.ply",
+                                       "mode_02_plus2.5sd.ply", "mode_02_minus2.5sd.ply", "sample_000.ply",
+                                       "sample_001.ply"]
+    got = {p.stem: load_mesh(p, dtype=torch.float64).vertices for p in paths}
+    assert torch.allclose(got["mean"], m.mean, atol=1e-5)            # PLY stores float32
+    for k in range(2):                       # mean +- 2.5 sd along mode k: the decoder's shape, symmetric
+        c = torch.zeros(1, k + 1, dtype=m.mean.dtype)
+        c[0, k] = 2.5
+        plus, minus = got[f"mode_{k + 1:02d}_plus2.5sd"], got[f"mode_{k + 1:02d}_minus2.5sd"]
+        assert torch.allclose(plus, m(c)[0], atol=1e-5) and torch.allclose(plus + minus, 2 * m.mean, atol=1e-4)
+        moved = (plus - m.mean).norm(dim=-1)
+        assert torch.allclose(moved, 2.5 * m.stddev[k] * m.components[k].norm(dim=-1), atol=1e-4)
+    again = export_meshes(tmp_path / "again", m, n_samples=2, seed=5)  # the seed decides the samples
+    assert torch.equal(load_mesh(again[1]).vertices, load_mesh(paths[5]).vertices)
+    assert torch.allclose(got["sample_000"], m.sample(2, generator=torch.Generator().manual_seed(5))[0], atol=1e-5)
+    for bad, says in ((dict(modes=9), "modes must be in"), (dict(n_samples=-1), "n_samples"),
+                      (dict(sd=0.0), "sd must be"), (dict(sd=float("inf")), "sd must be")):
+        with pytest.raises(ValueError, match=says):
+            export_meshes(tmp_path / "bad", m, **bad)
+    assert not (tmp_path / "bad").exists()                           # refused before writing
+
+
 def test_model_npz_round_trip_and_plain_numpy_decoding(tmp_path, gen):
     m = _random_model(gen)
     m.fit_report = {"missing_fraction": 0.1, "history": [0.5, 0.25]}

@@ -63,6 +63,40 @@ command("info", "print vertex/face counts and the bounding box of a mesh (and it
                 "sizes, variances and landmarks")(_info)
 
 
+def _export(args) -> int:
+    from pathlib import Path
+
+    from .io import export_meshes, load_any_model
+
+    model = load_any_model(args.model)
+    if args.modes > model.num_components:
+        raise TorchmorphError(f"--modes {args.modes}: {args.model} has {model.num_components} components")
+    if not model.faces.numel() and args.format == ".stl":
+        raise TorchmorphError(f"{args.model}: the model has no faces, and an STL file holds only triangles; "
+                              f"use --format ply or off")
+    out = Path(args.out)
+    paths = export_meshes(out, model, n_samples=args.samples, seed=args.seed, ext=args.format, modes=args.modes,
+                          sd=args.sd)
+    print(f"wrote {len(paths)} meshes to {out}/: the mean, {args.modes} modes at +-{args.sd:g} sd, "
+          f"{args.samples} random samples ({model.num_vertices:,} vertices each)")
+    return 0
+
+
+def _export_configure(p):
+    p.add_argument("model", help="model file (.pt or .npz; or the Surrey Face Model's .npz)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--modes", type=_number(int, 0, True), default=3,
+                   help="write the first K modes at +sd and -sd (default 3; 0: none)")
+    p.add_argument("--sd", type=_number(float, 0), default=3.0, help="standard deviations of the mode meshes (default 3)")
+    p.add_argument("--samples", type=_number(int, 0, True), default=0, help="random shapes to write (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random shapes")
+    p.add_argument("--format", choices=(".ply", ".obj", ".off", ".stl"), default=".ply", help="mesh format (default .ply)")
+
+
+_export.configure = _export_configure
+command("export", "write a model's mean, its modes at +-S standard deviations and random shapes as meshes")(_export)
+
+
 def _parse_center(text):
     if text is None:
         return None
@@ -409,15 +443,11 @@ def _fit_landmarks(p, scan, model, lm_dir):
 def _save_fit_outputs(out, stem: str, r, model, sd) -> None:
     """The fit's PLY (coloured by the posterior spread ``sd``: blue sure, red unsure), then its
     npz, written last: it marks the scan done."""
-    import numpy as np
-
-    from .io import save_fit, save_mesh
+    from .io import heat_colors, save_fit, save_mesh
     from .structures import Mesh
 
-    heat = sd / max(float(sd.max()), 1e-12)
-    colors = np.stack([255 * heat, np.full_like(heat, 64), 255 * (1 - heat), np.full_like(heat, 255)], 1)
     save_mesh(out / f"{stem}_fit.ply", Mesh(r.reconstruction.detach().cpu(), model.faces.cpu()),
-              vertex_colors=colors.astype(np.uint8))
+              vertex_colors=heat_colors(sd))
     save_fit(out / f"{stem}.npz", r)
 
 

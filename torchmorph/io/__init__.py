@@ -1,9 +1,9 @@
 """File input/output: the only place that reads or writes mesh, landmark and model files."""
 from ._atomic import atomic_path, atomic_write_bytes, atomic_write_text
 from .landmarks import LANDMARK_EXTENSIONS, load_landmarks, save_landmarks
-from .meshes import MESH_EXTENSIONS, load_mesh, save_mesh
+from .meshes import MESH_EXTENSIONS, heat_colors, load_mesh, save_mesh
 
-__all__ = ["load_mesh", "save_mesh", "load_landmarks", "save_landmarks", "MESH_EXTENSIONS",
+__all__ = ["load_mesh", "save_mesh", "heat_colors", "load_landmarks", "save_landmarks", "MESH_EXTENSIONS",
            "LANDMARK_EXTENSIONS", "atomic_path", "atomic_write_text", "atomic_write_bytes"]
 from .models import export_meshes, load_any_model, load_model, load_sfm_model, save_model
 

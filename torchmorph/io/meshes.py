@@ -215,6 +215,14 @@ def merge_coincident_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple:
     return v[first[by_appearance].numpy()], rank[inv].numpy()[faces]
 
 
+def heat_colors(values) -> np.ndarray:
+    """RGBA ``(N, 4)`` uint8 vertex colours of ``values`` ``(N,)`` (>= 0): blue at 0, red at the
+    largest (all blue where every value is 0), for :func:`save_mesh`."""
+    v = np.asarray(values.detach().cpu() if isinstance(values, torch.Tensor) else values, dtype=np.float64)
+    heat = v / max(float(v.max()) if v.size else 0.0, 1e-12)
+    return np.stack([255 * heat, np.full_like(heat, 64), 255 * (1 - heat), np.full_like(heat, 255)], 1).astype(np.uint8)
+
+
 def save_mesh(path, mesh: Mesh, *, binary: bool = True, vertex_colors=None) -> None:
     """Write ``mesh`` atomically; the format follows the extension.
 

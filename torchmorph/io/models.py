@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -167,16 +168,42 @@ def load_sfm_model(path):
     return load_sfm(path).model()
 
 
-def export_meshes(folder, model, n_samples: int = 0, seed: int = 0, ext: str = ".ply") -> list:
-    """Write the model's mean and ``n_samples`` random shapes as meshes; returns the paths."""
-    from .meshes import save_mesh
+def export_meshes(folder, model, n_samples: int = 0, seed: int = 0, ext: str = ".ply", modes: int = 0,
+                  sd: float = 3.0) -> list:
+    """Write the model's mean, its first ``modes`` modes at ``+sd`` and ``-sd`` standard
+    deviations, and ``n_samples`` random shapes (``seed``) as meshes; returns the paths.
 
+    Files: ``mean``, ``mode_01_plus3sd`` / ``mode_01_minus3sd`` ... and ``sample_000`` ...
+    with ``ext`` (``.ply``, ``.obj``, ``.off``, ``.stl``). The mode meshes are coloured by how
+    far each vertex moved from the mean (blue: not, red: the most; PLY, OFF and OBJ). A model
+    without faces gives point clouds (PLY, OFF, OBJ).
+
+    Raises:
+        ValueError: ``modes`` beyond the model's components, a negative count, or ``sd`` not a
+            positive number.
+    """
+    from .meshes import heat_colors, save_mesh
+
+    if not 0 <= modes <= model.num_components:
+        raise ValueError(f"modes must be in [0, {model.num_components}] (the model's components), got {modes}")
+    if n_samples < 0:
+        raise ValueError(f"n_samples must be 0 or more, got {n_samples}")
+    if not 0 < sd < math.inf:
+        raise ValueError(f"sd must be a positive number, got {sd}")
     folder = Path(folder)
-    paths = [folder / f"mean{ext}"]
-    save_mesh(paths[0], model.mesh())
-    g = torch.Generator().manual_seed(seed)
-    for i, x in enumerate(model.sample(n_samples, generator=g) if n_samples else []):
-        p = folder / f"sample_{i:03d}{ext}"
-        save_mesh(p, model.mesh(x))
-        paths.append(p)
-    return paths
+    mean = model.mean.detach().cpu()
+    shapes = [(folder / f"mean{ext}", mean, None)]
+    tag = f"{sd:g}sd"
+    with torch.no_grad():
+        for k in range(modes):
+            for sign, word in ((1.0, "plus"), (-1.0, "minus")):
+                c = torch.zeros(1, k + 1, dtype=model.mean.dtype, device=model.mean.device)
+                c[0, k] = sign * sd
+                x = model(c)[0].cpu()
+                shapes.append((folder / f"mode_{k + 1:02d}_{word}{tag}{ext}", x, heat_colors((x - mean).norm(dim=-1))))
+        g = torch.Generator().manual_seed(seed)
+        for i, x in enumerate(model.sample(n_samples, generator=g) if n_samples else []):
+            shapes.append((folder / f"sample_{i:03d}{ext}", x.cpu(), None))
+    for p, x, colors in shapes:
+        save_mesh(p, model.mesh(x), vertex_colors=colors)
+    return [p for p, _, _ in shapes]

@@ -95,14 +95,14 @@ def check_on_surface(vertices: Tensor, faces: Tensor, points: Tensor, name: str)
 
     if faces is None or not faces.numel():
         return
-    v, limit = vertices, LANDMARK_MEDIAN_OFFSET * landmark_size(points.double())
+    v, size = vertices, landmark_size(points.double())
     d = nearest_neighbors(points.to(v.dtype), v[:: max(1, v.shape[0] // 20_000)]).distances
-    if float(d.median()) <= limit:
+    if float(d.median()) <= LANDMARK_MEDIAN_OFFSET * size:
         return
     med = float(closest_point_on_mesh(points.double(), v.double(), faces).distances.median())
-    if med > limit:
+    if med > LANDMARK_MEDIAN_OFFSET * size:
         raise LandmarkError(f"{name} lie off their mesh's surface: the median one {med:.4g} units from it, "
-                            f"{med / limit * LANDMARK_MEDIAN_OFFSET:.2g} of the landmarks' size (at most "
+                            f"{med / size:.2g} of the landmarks' size (at most "
                             f"{LANDMARK_MEDIAN_OFFSET}); landmarks in other units than their mesh (cm against "
                             f"mm), of another scan, or in another frame?")
 

@@ -28,7 +28,8 @@ import torch
 from torch import Tensor
 
 from .._checks import check_finite, check_landmark_extent, check_spread, prefixed_warnings
-from ..align import SimilarityTransform, ThinPlateSpline, check_landmarks, check_near_mesh, check_on_surface, fit_tps, procrustes
+from ..align import (SimilarityTransform, ThinPlateSpline, check_landmarks, check_near_mesh, check_on_surface, fit_tps,
+                     procrustes)
 from ..align.tps import MIN_CONTROL_POINTS
 from ..errors import (DegenerateError, DegenerateWarning, LandmarkError, LandmarkWarning, MeshError, NonFiniteError,
                       ShapeError)

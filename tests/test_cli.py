@@ -191,21 +191,27 @@ def test_options_no_scan_can_use_fail_before_any_work(tmp_path, capsys, monkeypa
 
 
 def test_correspond_cli(tmp_path, capsys):
-    pop = procedural_faces(3, seed=1, resolution=48)
+    pop = procedural_faces(4, seed=1, resolution=48)
     ref_dir, scans = tmp_path / "ref", tmp_path / "scans"
     save_mesh(ref_dir / "ref.ply", pop.mesh(0))
     save_landmarks(ref_dir / "ref.json", pop.landmarks(0))
-    for i in (1, 2):
+    for i in (1, 2, 3):
         s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=128, n_heights=128, seed=i)
-        save_mesh(scans / f"s{i}.ply", s.mesh)
-        save_landmarks(scans / f"s{i}.json", s.landmarks)
+        k = 0.001 if i == 3 else 1.0                                    # s3 and its landmarks in metres
+        save_mesh(scans / f"s{i}.ply", s.mesh.with_vertices(s.mesh.vertices * k))
+        save_landmarks(scans / f"s{i}.json", s.landmarks.with_points(s.landmarks.points * k))
     save_mesh(scans / "nolm.ply", pop.mesh(1))                         # no landmark file: fails, others go on
     out = tmp_path / "out"
     rc = main(["correspond", "--reference", str(ref_dir / "ref.ply"), "--scans", str(scans), "--out", str(out),
                "--no-progress"])                                   # refinement is the default
-    assert rc == 1 and "nolm" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert rc == 1 and "nolm" in err
     summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["scans"]) == {"s1", "s2"} and len(summary["failed"]) == 1
+    assert set(summary["scans"]) == {"s1", "s2", "s3"} and len(summary["failed"]) == 1
+    # corresponded alike (a similarity), but a scan unlike the others in size is named
+    assert set(summary["size_outliers"]) == {"s3"} and summary["size_outliers"]["s3"] == pytest.approx(1e-3, rel=0.2)
+    assert "warning: s3 is 0.00" in err and "other units?" in err and summary["coverage_outliers"] == {}
+    assert summary["scans"]["s3"]["coverage"] == pytest.approx(summary["scans"]["s1"]["coverage"], abs=0.2)
     fail = summary["failed"][0]
     assert fail["file"].endswith("nolm.ply") and fail["error"] == "MissingFileError" and "landmark" in fail["message"]
     assert str(scans / "nolm.*") in fail["message"]                       # where it looked
@@ -220,9 +226,9 @@ def test_correspond_cli(tmp_path, capsys):
     base = ["correspond", "--reference", str(ref_dir / "ref.ply"), "--scans", str(scans), "--out", str(out),
             "--no-progress"]
     main(base)
-    assert "2 already done" in capsys.readouterr().err                  # same options: resumed
+    assert "3 already done" in capsys.readouterr().err                  # same options: resumed
     main(base + ["--no-refine"])
-    assert "2 done, 0 already done" in capsys.readouterr().err          # other options: redone
+    assert "3 done, 0 already done" in capsys.readouterr().err          # other options: redone
     # a summary that is not one (edited, or another tool's file): one line naming it, the file kept
     for text in ("{not json", "[1, 2]"):
         (out / "summary.json").write_text(text)
@@ -498,8 +504,12 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     a, b = np.load(out / "ordered.npz"), np.load(out / "shuffled.npz")
     assert np.array_equal(a["valid"], b["valid"]) and np.allclose(a["points"][a["valid"]], b["points"][b["valid"]])
     # the swapped pair: named on stderr with its file, and in the summary; the others clean
-    assert f"warning: {scans / 'swapped.ply'}: scan landmarks: 2 lie far" in err and err.count("warning:") == 1
-    summary = json.loads((out / "summary.json").read_text())["scans"]
+    # (and, once all are done, as the scan that covers far less of the reference than the others)
+    assert f"warning: {scans / 'swapped.ply'}: scan landmarks: 2 lie far" in err and err.count("warning:") == 2
+    assert "warning: swapped covers 0." in err
+    whole = json.loads((out / "summary.json").read_text())
+    assert set(whole["coverage_outliers"]) == {"swapped"} and whole["size_outliers"] == {}
+    summary = whole["scans"]
     assert summary["swapped"]["suspect_landmarks"] == ["right_eye_outer", "left_eye_outer"]
     assert summary["swapped"]["swapped_landmarks"] == [["right_eye_outer", "left_eye_outer"]]
     assert summary["ordered"]["suspect_landmarks"] == summary["shuffled"]["suspect_landmarks"] == []
@@ -521,6 +531,17 @@ def test_size_outliers_flag_scans_in_other_units():
     assert set(got) == {"metres", "half"}
     assert abs(got["metres"] - 1.1 / 1000) < 1e-9 and abs(got["half"] - 1.1 / 2) < 1e-9     # median 1.1
     assert size_outliers(["a", "b"], [1.0, 1.2]) == {}
+
+
+def test_coverage_outliers_flag_scans_that_cover_little_of_the_reference():
+    from torchmorph.workflow import COVERAGE_OUTLIER_FRACTION, coverage_outliers
+
+    cov = [0.95, 0.9, 0.97, 0.25, 0.6]                 # median 0.9: 0.25 is flagged, 0.6 (2/3) is not
+    assert COVERAGE_OUTLIER_FRACTION == 0.6
+    assert coverage_outliers(list("abcde"), cov) == {"d": pytest.approx(0.25 / 0.9)}
+    assert coverage_outliers(list("abcde"), cov, fraction=0.7) == {"d": pytest.approx(0.25 / 0.9),
+                                                                   "e": pytest.approx(0.6 / 0.9)}
+    assert coverage_outliers(["a", "b"], [0.9, 0.1]) == {}                   # fewer than 3: no median to speak of
 
 
 @pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 3 scans: imputation may not settle

@@ -272,15 +272,27 @@ def _correspond(args) -> int:
         _save_correspondence_outputs(out, p.stem, c, ref)
         suspects = row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names)
         swapped = [row_labels(pair, ref_lm.names) for pair in c.diagnostics["swapped_landmarks"]]
-        return {"file": str(p), "coverage": c.coverage, "seconds": dt,
+        return {"file": str(p), "coverage": c.coverage, "seconds": dt, "scale": float(c.transform.scale[0]),
                 "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
                 "landmark_rms_tps": c.diagnostics["landmark_rms_tps"], "suspect_landmarks": suspects,
                 "swapped_landmarks": swapped,
                 "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
 
     def finish(summary: dict) -> None:
-        cov = [s["coverage"] for s in summary["scans"].values()]
+        from .workflow import coverage_outliers, size_outliers
+
+        done = summary["scans"]
+        cov = [s["coverage"] for s in done.values()]
         summary["mean_coverage"] = float(np.mean(cov)) if cov else None
+        # scans unlike the others: wrong landmarks, other units (records of earlier versions lack a scale)
+        summary["coverage_outliers"] = coverage_outliers(list(done), cov)
+        scaled = {k: s["scale"] for k, s in done.items() if s.get("scale")}
+        summary["size_outliers"] = size_outliers(list(scaled), list(scaled.values())) if len(scaled) >= 3 else {}
+        for k, ratio in summary["coverage_outliers"].items():
+            print(f"warning: {k} covers {ratio:.2g} of the median scan's share of the reference (wrong landmarks, "
+                  f"or a scan of less of the face?)", file=sys.stderr)
+        for k, ratio in summary["size_outliers"].items():
+            print(f"warning: {k} is {ratio:.3g}x the median scan size (other units?)", file=sys.stderr)
 
     return run_recorded(scans, work, out=out, options=options, header=header, overwrite=args.overwrite,
                         inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file],

@@ -109,6 +109,23 @@ def size_outliers(names: Sequence[str], scales: Sequence[float], factor: float =
     return {n: med / s for n, s in zip(names, scales) if s > 0 and not 1 / factor <= med / s <= factor}
 
 
+#: A scan that covers less of the reference than this fraction of the median scan's share is
+#: reported (:func:`coverage_outliers`): the demo's simulated scans cover 0.96-1.0 of their
+#: reference; landmarks in cm on a scan in mm gave 0.25 where its correct ones give 0.75.
+COVERAGE_OUTLIER_FRACTION = 0.6
+
+
+def coverage_outliers(names: Sequence[str], coverages: Sequence[float],
+                      fraction: float = COVERAGE_OUTLIER_FRACTION) -> dict:
+    """Scans whose coverage (the share of the reference's vertices found on them) is below
+    ``fraction`` of the median scan's: ``{name: coverage / median coverage}`` (none among fewer
+    than 3 scans). Wrong landmarks, another person's file, or a scan of a smaller part."""
+    if len(coverages) < 3:
+        return {}
+    med = float(np.median(coverages))
+    return {n: c / med for n, c in zip(names, coverages) if med > 0 and c < fraction * med}
+
+
 class _Stamps:
     """``stamps.json`` in a build folder: per stage and scan, the fingerprint of what its cached
     file was made from. A cached file is reused only under the same fingerprint (same input scan,
@@ -193,6 +210,10 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     odd = size_outliers(names, scales)
     for name, ratio in odd.items():
         log(f"warning: {name} is {ratio:.3g}x the median scan size (other units?); the model keeps sizes as given")
+    sparse = coverage_outliers(names, [float(m.float().mean()) for m in masks])
+    for name, ratio in sparse.items():
+        log(f"warning: {name} covers {ratio:.2g} of the median scan's share of the reference (wrong landmarks, or "
+            f"a scan of less of the face?); its missing vertices are imputed")
     shapes = torch.stack(pts).to(ref.vertices.dtype)
     mask = torch.stack(masks)
     with _timed(timings, "fit"):                                # 4. model
@@ -201,7 +222,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     save_model(out / "model.pt", model, {"reference": names[ref_i], "scans": list(names),
                                         "reference_vertex_ids": torch.nonzero(keep).reshape(-1).tolist()})
     with _timed(timings, "evaluate"):     # 5. on the aligned shapes, missing vertices filled by the model
-        metrics = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "suspect_landmarks": suspects,
+        metrics = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "coverage_outliers": sparse,
+                   "suspect_landmarks": suspects,
                    "reference": names[ref_i],
                    "reference_vertices": ref.num_vertices, **_model_metrics(model, aligned, mask, keep, opt)}
         err_map = None

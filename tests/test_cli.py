@@ -378,6 +378,7 @@ def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
     assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm", "shrunk"}
     assert "empty" in m["skipped"]["broken"] and "landmark file" in m["skipped"]["nolm"]
     assert set(m["size_outliers"]) == {"f3"} and 0.0008 < m["size_outliers"]["f3"] < 0.0012   # warned: units
+    assert m["coverage_outliers"] == {}                                 # f3 is only smaller: covered alike
     model = load_model(out / "model.pt")
     assert model.landmark_names == pop.topology.landmark_names
     assert model.metadata["scans"] == [f"f{i}" for i in range(4)]

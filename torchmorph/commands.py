@@ -169,7 +169,8 @@ def _clean_configure(p):
     p.add_argument("--fill-holes", type=_number(int, 0, True), default=None, help="max hole size in edges")
     p.add_argument("--target-vertices", type=_number(int, 0, True), default=None,
                    help="decimate/remesh to about this many")
-    p.add_argument("--remesh", choices=["decimate", "isotropic"], default="decimate")
+    p.add_argument("--remesh", choices=["decimate", "isotropic"], default="decimate",
+                   help="how --target-vertices is reached (default decimate)")
     p.add_argument("--smooth-steps", type=_number(int, 0, True), default=0, help="Taubin smoothing steps")
     p.add_argument("--crop-radius", type=_number(float, 0), default=None,
                    help="keep within this radius of --crop-center")
@@ -344,14 +345,18 @@ def _correspond_configure(p):
     p.add_argument("--kernel", choices=["cubic", "linear"], default="cubic",
                    help="kernel of the landmark TPS (the paper's cubic; the refinement has its own)")
     p.add_argument("--regularization", type=_number(float, 0, True), default=0.0, help="landmark TPS regularization")
-    p.add_argument("--target", choices=["vertex", "surface"], default="vertex")
-    p.add_argument("--localize", choices=["barycentric", "inverse_tps"], default="barycentric")
+    p.add_argument("--target", choices=["vertex", "surface"], default="vertex",
+                   help="without refinement: each reference vertex's nearest scan vertex (the paper) or closest "
+                        "surface point (refinement always takes the surface)")
+    p.add_argument("--localize", choices=["barycentric", "inverse_tps"], default="barycentric",
+                   help="without refinement: the matches in the scan's coordinates exactly, through the hit "
+                        "triangle, or by the paper's inverse TPS (refinement localises exactly)")
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="dense non-rigid refinement (default; --no-refine: the paper's landmark TPS only, "
                         "then --target and --localize apply)")
     p.add_argument("--device", default="cpu", help="torch device of the geometry, e.g. cuda (default: cpu)")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="redo scans already done")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 _correspond.configure = _correspond_configure
@@ -475,12 +480,12 @@ def _fit_configure(p):
     p.add_argument("--noise-std", type=_number(float, 0), default=1.0,
                    help="the model's mismatch with a scan along the normal, model units (default 1; "
                         "about 3 for a model from ~1.7 mm correspondences, see fit_scan)")
-    p.add_argument("--max-iter", type=_number(int, 1, True), default=30)
+    p.add_argument("--max-iter", type=_number(int, 1, True), default=30, help="fit iterations at most (default 30)")
     p.add_argument("--outlier-threshold", type=_number(float, 0, finite=False), default=10.0,
                    help="reject matches farther (model units)")
     p.add_argument("--device", default="cpu", help="torch device of the fit, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="redo scans already done")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 _fit.configure = _fit_configure
@@ -509,10 +514,10 @@ def _demo_configure(p):
                    help="scanner rays per 360 degrees and rows")
     p.add_argument("--face-resolution", type=_number(int, 19, True), default=96,
                    help="procedural face grid columns (19 or more)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated faces and scans")
     p.add_argument("--overwrite", action="store_true", help="redo finished stages")
     p.add_argument("--device", default="cpu", help="torch device of the correspondence, e.g. cuda (default: cpu)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 _demo.configure = _demo_configure
@@ -585,14 +590,16 @@ def _build_configure(p):
     p.add_argument("--scans", required=True, help="folder of scans with landmark files (same stems)")
     p.add_argument("--landmarks", help="folder of landmark files (default: next to the scans)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--reference", default=None, help="reference scan stem, or fewest_vertices / medoid")
+    p.add_argument("--reference", default=None,
+                   help="reference scan stem, or fewest_vertices (the paper's rule, the default) / medoid")
     p.add_argument("--components", type=_components, default=0.98,
                    help="number of components, or a variance fraction below 1 (default 0.98)")
-    p.add_argument("--no-clean", action="store_true")
+    p.add_argument("--no-clean", action="store_true", help="use the scans as they are (cleaned already)")
     p.add_argument("--no-refine", action="store_true", help="the paper's landmark TPS only")
     p.add_argument("--device", default="cpu", help="torch device of the correspondence, e.g. cuda (default: cpu)")
-    p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--overwrite", action="store_true", help="redo every stage (default: reuse finished ones made "
+                                                            "from the same scans and options)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 _build.configure = _build_configure
@@ -612,7 +619,7 @@ def _run_configure(p):
     p.add_argument("config", help="YAML config (merged over base.yaml in its folder)")
     p.add_argument("overrides", nargs="*", help="dotted overrides, e.g. demo.scans=8 seed=1")
     p.add_argument("--resume", action="store_true", help="continue the newest unfinished run of this name")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 _run.configure = _run_configure

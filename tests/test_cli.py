@@ -236,8 +236,12 @@ def test_correspond_cli(tmp_path, capsys):
         err = capsys.readouterr().err
         assert str(out / "summary.json") in err and "delete it to start over" in err
         assert (out / "summary.json").read_text() == text
-    # a device the machine lacks, or no device at all: one line, before any work
+    # an option the refinement cannot take: one line, before any work
     fresh = tmp_path / "fresh"
+    assert main(base[:-2] + [str(fresh), "--localize", "inverse_tps", "--no-progress"]) == 2
+    assert "--localize inverse_tps is the paper's path: add --no-refine" in capsys.readouterr().err
+    assert not fresh.exists()
+    # a device the machine lacks, or no device at all: one line, before any work
     missing = ["nonsense"] if torch.cuda.is_available() else ["cuda", "nonsense"]
     for device in missing:
         assert main(["correspond", "--reference", str(ref_dir / "ref.ply"), "--scans", str(scans), "--out", str(fresh),

@@ -557,6 +557,8 @@ def test_bad_input_raises(face):
             correspond(ref, lm, ref, lm.points, **kw)
         with pytest.raises(ValueError, match=says):
             correspond_batch(ref, lm, [ref], [lm.points], **kw)
+    with pytest.raises(ValueError, match="localize='inverse_tps' is the paper's path"):    # not silently ignored
+        correspond(ref, lm, ref, lm.points, refine="tps", localize="inverse_tps")
     same = lm.points[:1].expand_as(lm.points).clone()
     with pytest.raises(DegenerateError, match="scan landmarks: all .* points coincide"):
         correspond(ref, lm, ref, same)

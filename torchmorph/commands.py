@@ -238,6 +238,9 @@ def _correspond(args) -> int:
 
     scans = unique_stems(mesh_files(Path(args.scans)))      # before any work
     device = _device(args.device)
+    if args.refine and args.localize == "inverse_tps":
+        raise TorchmorphError("--localize inverse_tps is the paper's path: add --no-refine (the refinement "
+                              "localises its matches exactly)")
     ref, ref_lm, ref_lm_file = _load_reference(args.reference, args.reference_landmarks)
     try:                                                    # its landmarks fail every scan alike: say so once
         check_reference(ref, ref_lm)

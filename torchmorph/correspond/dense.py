@@ -166,7 +166,8 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
             ``relative_threshold`` times the reference's bounding-box diagonal.
         kernel, regularization: the landmark TPS (``"cubic"`` is the paper's ``U(r) = r^3``).
         target: ``"vertex"`` (nearest warped-scan vertex, the paper) or ``"surface"``.
-        localize: ``"barycentric"`` (exact) or ``"inverse_tps"`` (the paper's).
+        localize: ``"barycentric"`` (exact) or ``"inverse_tps"`` (the paper's; not with ``refine``,
+            which localises exactly).
         reject_boundary: reject matches on the scan's boundary (holes, borders), except for
             reference vertices on the reference's own boundary.
         max_normal_angle: reject matches whose normals differ by more (degrees); None: off.
@@ -188,6 +189,9 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     """
     t0 = time.perf_counter()
     _check_options(target, localize, threshold, relative_threshold, max_normal_angle)
+    if refine is not None and localize == "inverse_tps":
+        raise ValueError("localize='inverse_tps' is the paper's path (refine=None); the refinement localises its "
+                         "matches exactly, through the hit triangle")
     ref_lm, scan_lm = _checked_landmarks(reference, reference_landmarks, scan, scan_landmarks)
     dt = reference.vertices.dtype
     R = reference.vertices

@@ -85,11 +85,14 @@ def test_fit_cli_takes_the_surrey_model_and_an_unnamed_ibug68_file(data, tmp_pat
     assert float(d[d < 10].median()) < 1.5                  # mm: james's face lies on the fit
 
 
-def test_fit_sfm_to_the_whole_head_james_without_landmarks(data):
+@pytest.mark.parametrize("cleaned", [False, True])
+def test_fit_sfm_to_the_whole_head_james_without_landmarks(data, cleaned):
     """james.obj is a whole head (hair, neck, ears) and the SFM only a face, so pairing the
     scan's points with the model (coarse_align's ``subset="data"``) blows the model up over the
     head. ``"auto"`` also pairs the model's points with the scan and keeps the better residual:
-    turned and scaled at random, the landmark-free fit lands where the landmarks put it."""
+    turned and scaled at random, the landmark-free fit lands where the landmarks put it, also
+    once cleaned (a 58-vertex piece at the neck gone, which moves the reverse search's starts:
+    with them pruned after 10 iterations, not 20, the face was lost in every pose tried)."""
     from scipy.spatial.transform import Rotation
 
     from torchmorph import Landmarks, Mesh
@@ -100,6 +103,10 @@ def test_fit_sfm_to_the_whole_head_james_without_landmarks(data):
 
     model = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz")
     james = load_mesh(data / "menpo3d" / "james.obj")
+    if cleaned:
+        from torchmorph.clean import clean_mesh
+
+        james = clean_mesh(james).mesh
     lm = torch.from_numpy(np.load(data / "menpo3d" / "james_landmarks_ibug68.npy")).float()
     R = torch.from_numpy(Rotation.random(random_state=3).as_matrix()).float()
     head = Mesh(1.7 * james.vertices @ R.T + torch.tensor([40.0, -300.0, 25.0]), james.faces)

@@ -40,12 +40,13 @@ with them and the forward search alone, both before the fit's own speed-ups). On
 scans the forward search alone runs (see :data:`FORWARD_FIT_ENOUGH`): 0.7-0.9 s on a
 102k-vertex half scan, 1.8-2.2 s with the reverse one too (3.7 s with exact pairs, run side by
 side in two threads), and the landmark-free fit of a 196k-vertex scan against a 54k-vertex
-model takes 3.7-3.9 s (7.0 s with exact pairs). On james.obj, turned and scaled at random, the pose comes within
-1.7-1.9 mm (mean over the model) of the landmark fit's in 8 poses (1.7 mm with exact pairs; the
-starts turn with the data's axes), and the fit without landmarks lies 1.6-1.7 mm (mean) from
-the fit with them, as close to james's surface (median 0.58-0.60 mm against 0.55-0.57, 4 poses);
-with exact pairs and 6 survivors instead of 12 the reverse search loses it
-(133 mm), with 150 early samples instead of 300 it does not. One real head is thin evidence:
+model takes 3.7-3.9 s (7.0 s with exact pairs). On james.obj (raw and cleaned), turned and
+scaled at random in 16 poses, the reverse search finds the face every time with its starts
+pruned after :data:`REVERSE_PRUNE_AFTER` = 20 iterations, 8 times in 16 after 10 (an earlier
+pass had measured 8 of 8 in other poses, and 1.7-1.9 mm from the landmark fit's pose); the
+fit without landmarks then lies 1.1-2.3 mm (mean) from the fit with 21 control landmarks. With
+exact pairs and 6 survivors instead of 12 the reverse search lost it (133 mm), with 150 early
+samples instead of 300 it did not. One real head is thin evidence:
 pass landmarks where a wrong pose would cost much.
 """
 from __future__ import annotations
@@ -97,7 +98,7 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
                  template_samples: int = 4000, iterations: int = 60,
                  keep: float = 0.95, candidates: int = 1, prune_after: int = 10,
                  survivors: int = 12, anchor_offset: float = 0.25, early_samples: Optional[int] = 300,
-                 seed: int = 0) -> SimilarityTransform:
+                 reverse_prune_after: Optional[int] = None, seed: int = 0) -> SimilarityTransform:
     """Similarity ``template -> data`` without landmarks (see the module docstring).
 
     Args:
@@ -129,6 +130,8 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
             extents along its two main axes (a partial scan's centroid is not the template's).
         early_samples: the first ``prune_after`` iterations use only this many of the data
             points (None: all ``num_samples``).
+        reverse_prune_after: ``prune_after`` of the ``"template"`` search (None:
+            :data:`REVERSE_PRUNE_AFTER`, or ``prune_after`` where that is larger).
         seed: sampling seed.
 
     Returns:
@@ -153,8 +156,10 @@ def coarse_align(template: Tensor, data: Tensor, *, template_normals: Optional[T
         found.append((T, float(score[0] / T.scale[0])))         # data units -> template units
     # the template inside the data (roles swapped), unless the data was found to lie within the template
     if subset == "template" or (subset == "auto" and found[0][1] >= FORWARD_FIT_ENOUGH * _mean_radius(template)):
+        late = max(prune_after, REVERSE_PRUNE_AFTER) if reverse_prune_after is None else reverse_prune_after
         T, score = _search(data, template, data_normals, template_normals, template_samples, num_samples,
-                           anchors="axes", anchor_offset=REVERSE_ANCHOR_OFFSETS, labels=("data", "template"), **run)
+                           anchors="axes", anchor_offset=REVERSE_ANCHOR_OFFSETS, labels=("data", "template"),
+                           **dict(run, prune_after=late))
         found.append((T.inverse(), float(score[0])))            # already in template units
     found.sort(key=lambda f: f[1])                  # each search keeps its own ranking; the better one first
     T = SimilarityTransform(*(torch.cat([getattr(t, k) for t, _ in found])
@@ -181,6 +186,13 @@ def _mean_radius(x: Tensor) -> float:
 #: template samples, so that a pose ends at the exact ICP's fixed point (an exact copy of the
 #: template: found to 1e-6 of its size, 0.03 mm off with approximate pairs to the end).
 EXACT_ITERATIONS = 10
+
+#: ``prune_after`` of the reverse search (a face template inside a head): its 312 starts are
+#: ranked on ``early_samples`` template points, and after 10 iterations the start that ends at
+#: the face was often among the pruned, where a larger template hugging the cranium was not.
+#: james.obj (raw and cleaned, 8 random poses each) against the SFM mean: the best pose right
+#: 8 of 16 times after 10 iterations, 11 with 24 survivors, 16 after 20 (0.19 s more a search).
+REVERSE_PRUNE_AFTER = 20
 
 #: Fractions of the data's half extents at which ``subset="template"`` places the template's
 #: centroid (along each axis, both ways). On james.obj (a head) against the SFM mean, with

@@ -394,9 +394,10 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             finds it: measured on 9 SFM faces, complete, blob-occluded and single-view scans
             27/27, half faces 18/18 (17/18 without the retry of :data:`RETRY_POSES`) and lower
             faces 9/9 (pass landmarks where a wrong pose would cost much). A whole head with
-            hair and neck works too: james.obj against the SFM, turned at random, lands 1.6-1.7
-            mm (mean) from its fit with landmarks and as close to the scan's surface (median
-            0.58-0.60 mm against 0.55-0.57).
+            hair and neck works too: james.obj (raw and cleaned) against the SFM, in 8 random
+            poses each, lands 1.1-2.3 mm (mean) from its fit with 21 control landmarks (with
+            the reverse search pruned after 10 iterations, as before
+            :data:`~torchmorph.align.coarse.REVERSE_PRUNE_AFTER`, the face was found in 8 of 16).
         max_iter: iteration cap. tol: stop when an iteration lowers the RMS point-to-plane
             residual by less than this fraction and its step moves no model point by more than
             :data:`SETTLED_STEP` of the model's radius (both it and the iteration before on all

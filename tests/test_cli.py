@@ -632,3 +632,46 @@ def test_build_from_loaders_holds_one_raw_scan_at_a_time_and_equals_in_memory(tm
     a, b = load_model(tmp_path / "mem" / "model.pt"), load_model(tmp_path / "lazy" / "model.pt")
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
     assert m["scans"] == 4 and m["skipped"] == {"f9": "FileFormatError: f9.ply: cannot parse as PLY (truncated)"}
+
+
+def test_fit_writes_predicted_landmarks_that_correspond_takes(tmp_path, capsys):
+    """Scans without landmark files: ``fit --write-landmarks`` puts the model's landmarks on each
+    scan (OUT/landmarks/<stem>.json), and ``correspond --landmarks OUT/landmarks`` uses them as
+    the control points, as clicked ones would be."""
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(15, seed=3, resolution=40)
+    t = pop.topology
+    model = fit_pca(pop.vertices[:12], t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                    landmark_names=t.landmark_names)
+    save_model(tmp_path / "model.pt", model)
+    scans = tmp_path / "scans"
+    sims = {}
+    for i in (12, 13, 14):
+        sims[i] = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=160, n_heights=160, seed=i)
+        save_mesh(scans / f"f{i}.ply", sims[i].mesh)                   # no landmark files
+    out = tmp_path / "fit"
+    assert main(["fit", str(scans), "--model", str(tmp_path / "model.pt"), "--out", str(out), "--write-landmarks",
+                 "--no-progress"]) == 0
+    summary = json.loads((out / "summary.json").read_text())["scans"]
+    for i in (12, 13, 14):
+        assert summary[f"f{i}"]["pose"] == "coarse_align" and summary[f"f{i}"]["predicted_off_scan"] == []
+        got = load_landmarks(out / "landmarks" / f"f{i}.json")
+        assert got.names == t.landmark_names and summary[f"f{i}"]["predicted_landmarks"].endswith(f"f{i}.json")
+        truth = sims[i].transform.apply(pop.landmarks(i).points[None].double())[0]
+        assert float((got.points.double() - truth).norm(dim=-1).mean()) < 1.0                 # mm
+    ref = tmp_path / "ref"
+    save_mesh(ref / "ref.ply", pop.mesh(0))
+    save_landmarks(ref / "ref.json", pop.landmarks(0))
+    assert main(["correspond", "--reference", str(ref / "ref.ply"), "--scans", str(scans), "--landmarks",
+                 str(out / "landmarks"), "--out", str(tmp_path / "corr"), "--no-progress"]) == 0
+    corr = json.loads((tmp_path / "corr" / "summary.json").read_text())
+    assert corr["failed"] == [] and corr["mean_coverage"] > 0.7 and corr["coverage_outliers"] == {}
+    capsys.readouterr()
+    bare = fit_pca(pop.vertices[:12], t.faces)                         # a model without landmarks: said first
+    save_model(tmp_path / "bare.pt", bare)
+    assert main(["fit", str(scans), "--model", str(tmp_path / "bare.pt"), "--out", str(tmp_path / "fit2"),
+                 "--write-landmarks", "--no-progress"]) == 2
+    assert "the model has no landmarks, so --write-landmarks has none to write" in capsys.readouterr().err
+    assert not (tmp_path / "fit2").exists()

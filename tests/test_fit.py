@@ -471,3 +471,40 @@ def test_fit_scan_without_landmarks_tries_the_next_pose_when_it_does_not_converg
     assert first.converged and {h["start"] for h in first.history} == {0}
     alone = fit_scan(m, s.mesh, noise_std=0.1, max_iter=8, initial_pose=good)
     assert torch.equal(first.reconstruction, alone.reconstruction)
+
+
+def test_predict_landmarks_puts_the_models_landmarks_on_the_scan():
+    """A model of procedural faces (exact correspondences) fitted without landmarks to scans of
+    a held-out face: its landmarks land on the scan near the true points; on a half scan those
+    of the missing half are left out (named), and every kept one lies on the scan's surface."""
+    from torchmorph.data import procedural_faces
+    from torchmorph.fit import predict_landmarks
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(14, seed=3, resolution=40)
+    t = pop.topology
+    model = fit_pca(pop.vertices[:12], t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                    landmark_names=t.landmark_names)
+    s = simulate_scan(pop.mesh(13), pop.landmarks(13), n_angles=160, n_heights=160, seed=13)
+    truth = s.transform.apply(pop.landmarks(13).points[None].double())[0]
+    whole = predict_landmarks(model, s.mesh, noise_std=1.0)
+    assert whole.landmarks.names == t.landmark_names and whole.off_scan == [] and bool(whole.on_scan.all())
+    err = (whole.landmarks.points.double() - truth).norm(dim=-1)
+    assert float(err.mean()) < 0.6 and float(err.max()) < 2.0          # mm; the faces differ by ~5-8 mm there
+    again = predict_landmarks(model, s.mesh, result=whole.fit)           # a given fit is used, not redone
+    assert torch.equal(again.landmarks.points, whole.landmarks.points) and again.fit is whole.fit
+    half, _, _ = cut_scan(s.mesh, s.true_points(pop.mesh(13)), "left_half")
+    part = predict_landmarks(model, half, noise_std=1.0)
+    gone = set(part.off_scan)
+    assert {"left_ear", "left_eye_outer", "left_brow_outer"} <= gone and not gone & {"right_ear", "right_eye_outer"}
+    assert part.landmarks.names == tuple(n for n in t.landmark_names if n not in gone)
+    on_surface = SurfaceIndex(half.vertices.double(), half.faces).query(part.landmarks.points.double()).distances
+    assert float(on_surface.max()) < 1e-4
+    err = (part.landmarks.points.double() - truth[part.on_scan]).norm(dim=-1)
+    assert float(err.mean()) < 2.0
+    with pytest.raises(LandmarkError, match="the model has no landmarks"):
+        predict_landmarks(fit_pca(pop.vertices[:12], t.faces), s.mesh)
+    with pytest.raises(MeshError, match="no faces"):
+        predict_landmarks(model, Mesh(s.mesh.vertices, torch.zeros(0, 3, dtype=torch.long)))
+    with pytest.raises(ValueError, match="max_distance must be positive"):
+        predict_landmarks(model, s.mesh, result=whole.fit, max_distance=0.0)

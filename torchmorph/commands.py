@@ -386,13 +386,16 @@ def _fit(args) -> int:
     if lm_dir is not None and (args.no_landmarks or not has_lm):
         raise LandmarkError(f"{args.model}: the model has no landmarks, so --landmarks cannot be used"
                             if not has_lm else "--landmarks and --no-landmarks exclude each other")
+    if args.write_landmarks and not has_lm:
+        raise LandmarkError(f"{args.model}: the model has no landmarks, so --write-landmarks has none to write")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
                   units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
     options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
                    outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks,
-                   rms_units="scan", pose_search="forward-first, retried")   # records before these are redone
+                   rms_units="scan", pose_search="forward-first, retried",   # records before these are redone
+                   write_landmarks=args.write_landmarks)
 
     def work(p: Path) -> dict:
         scan = load_mesh(p)
@@ -405,9 +408,10 @@ def _fit(args) -> int:
                          outlier_threshold=args.outlier_threshold).to("cpu")
             dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
+        written = _write_predicted_landmarks(out, p.stem, model, scan, r, notes) if args.write_landmarks else {}
         _save_fit_outputs(out, p.stem, r, model, sd)
         last = r.history[-1] if r.history else {}
-        return {"file": str(p), "landmarks": str(lm_file) if lm_file else None,
+        return {"file": str(p), "landmarks": str(lm_file) if lm_file else None, **written,
                 "landmarks_used": None if lm is None else len(lm),
                 "pose": "landmarks" if lm is not None else "coarse_align",
                 "coarse_pose": None if lm is not None else last.get("start", 0),   # > 0: retried, see RETRY_POSES
@@ -420,6 +424,25 @@ def _fit(args) -> int:
     return run_recorded(inputs, work, out=out, options=options, header=header,
                         inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.model],
                         overwrite=args.overwrite, progress=not args.no_progress, desc="fit")
+
+
+def _write_predicted_landmarks(out, stem: str, model, scan, r, notes: list) -> dict:
+    """The model's landmarks on ``scan`` from fit ``r`` (:func:`~torchmorph.fit.predict_landmarks`)
+    into ``out/landmarks/<stem>.json``, where ``correspond`` and ``build`` find them with
+    ``--landmarks out/landmarks``; what the fit's record says of them. A point cloud has no
+    surface to put them on: noted, nothing written."""
+    from .fit import predict_landmarks
+    from .io import save_landmarks
+
+    if scan.num_faces == 0:
+        notes.append("a point cloud: no landmarks written (they need a surface to lie on)")
+        return {"predicted_landmarks": None}
+    pred = predict_landmarks(model, scan, result=r)
+    path = out / "landmarks" / f"{stem}.json"
+    save_landmarks(path, pred.landmarks)
+    if pred.off_scan:
+        notes.append(f"{len(pred.off_scan)} predicted landmarks lie off the scan, not written: {pred.off_scan}")
+    return {"predicted_landmarks": str(path), "predicted_off_scan": pred.off_scan}
 
 
 def _fit_landmarks(p, scan, model, lm_dir):
@@ -479,6 +502,10 @@ def _fit_configure(p):
     p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan; a scan "
                                        "without one is posed by coarse alignment)")
     p.add_argument("--no-landmarks", action="store_true", help="pose every scan by coarse alignment")
+    p.add_argument("--write-landmarks", action="store_true",
+                   help="write the model's landmarks as fitted onto each scan's surface to OUT/landmarks/<stem>.json "
+                        "(those farther than 2%% of the model's size are left out), for correspond or build "
+                        "--landmarks OUT/landmarks")
     p.add_argument("--components", type=_number(int, 1, True), default=None, help="use the first K components")
     p.add_argument("--noise-std", type=_number(float, 0), default=1.0,
                    help="the model's mismatch with a scan along the normal, model units (default 1; "

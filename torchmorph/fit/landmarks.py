@@ -1,0 +1,108 @@
+"""Landmarks of a scan predicted by a fitted model: the step of the paper done by hand (about 23
+control points clicked on every scan), done by a model that carries them.
+
+The model is fitted to the scan (:func:`~torchmorph.fit.fit_scan`, landmark-free unless
+landmarks are given), its landmark vertices are read off the fitted shape, and each is moved to
+the closest point of the scan's surface; those farther from the surface than ``max_distance``
+(in a hole, beyond a partial scan's border) are left out of the result's landmarks, so that what
+is written down lies on the scan. How good that is, against clicked landmarks and as control
+points of a correspondence: ``experiments/predict_landmarks.py``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from ..errors import LandmarkError
+from ..model import PCAModel
+from ..structures import Landmarks, Mesh
+from .scan import FitResult, fit_scan
+
+#: Default ``max_distance`` of :func:`predict_landmarks`, as a share of the model mean's
+#: bounding-box diagonal (about 5 mm on a face model 250 mm across), in the scan's units.
+PREDICTED_MAX_DISTANCE = 0.02
+
+
+@dataclass
+class PredictedLandmarks:
+    """Result of :func:`predict_landmarks`.
+
+    Attributes:
+        landmarks: the predicted landmarks on the scan's surface (scan coordinates), named as
+            the model's (``vertex <id>`` for a model without names), only those within
+            ``max_distance`` of the surface, in the model's order.
+        names: ``(L,)`` the names of every model landmark.
+        model_points: ``(L, 3)`` every model landmark on the fitted shape (scan coordinates).
+        distances: ``(L,)`` from each of those to the scan's surface (scan units).
+        on_scan: ``(L,)`` which of them ``landmarks`` holds.
+        fit: the model fit they come from.
+    """
+
+    landmarks: Landmarks
+    names: tuple
+    model_points: Tensor
+    distances: Tensor
+    on_scan: Tensor
+    fit: FitResult
+
+    @property
+    def off_scan(self) -> list:
+        """The names of the model landmarks left out (farther than ``max_distance``)."""
+        return [n for n, ok in zip(self.names, self.on_scan.tolist()) if not ok]
+
+
+def predict_landmarks(model: PCAModel, scan: Mesh, *, result: Optional[FitResult] = None,
+                      max_distance: Optional[float] = None, **fit_kwargs) -> PredictedLandmarks:
+    """The model's landmarks on ``scan``, from a fit of the model to it.
+
+    Args:
+        model: a model with landmarks (``model.landmark_ids``; e.g. one built by ``torchmorph
+            build``, which carries the reference's, or the Surrey Face Model's iBUG rows).
+        scan: a triangle mesh (a point cloud has no surface to put them on).
+        result: a :func:`~torchmorph.fit.fit_scan` result of ``model`` on ``scan`` to use;
+            default: fitted here, with ``fit_kwargs`` (landmark-free unless ``landmarks`` are
+            among them).
+        max_distance: the farthest a model landmark may lie from the scan's surface and be kept
+            (scan units); default :data:`PREDICTED_MAX_DISTANCE` of the model's size, scaled by
+            the fitted pose into the scan's units.
+
+    Returns:
+        :class:`PredictedLandmarks`.
+
+    Raises:
+        LandmarkError: the model has no landmarks, or none lies within ``max_distance``.
+        MeshError: a scan without faces. As :func:`~torchmorph.fit.fit_scan` otherwise.
+    """
+    from ..errors import MeshError
+    from ..ops import closest_point_on_mesh
+
+    if not model.landmark_ids.numel():
+        raise LandmarkError("the model has no landmarks to predict (build it with landmarks, or give "
+                            "fit_pca landmark_ids)")
+    if scan.num_faces == 0:
+        raise MeshError("the scan has no faces (a point cloud): predicted landmarks need a surface to lie on")
+    if max_distance is not None and not max_distance > 0:
+        raise ValueError(f"max_distance must be positive, got {max_distance}")
+    if result is None:
+        result = fit_scan(model, scan, **fit_kwargs)
+    ids = model.landmark_ids.to(result.reconstruction.device)
+    pts = result.reconstruction[ids].detach().cpu()
+    if max_distance is None:
+        mean = model.mean.detach()
+        size = float((mean.max(0).values - mean.min(0).values).norm())
+        max_distance = PREDICTED_MAX_DISTANCE * size * float(result.transform.scale.reshape(-1)[0])
+    sp = closest_point_on_mesh(pts.double().cpu(), scan.vertices.double().cpu(), scan.faces.cpu())
+    dist = sp.distances.to(pts.dtype)
+    on = dist <= max_distance
+    if not bool(on.any()):
+        raise LandmarkError(f"none of the model's {ids.numel()} landmarks lies within {max_distance:.3g} of the "
+                            f"scan's surface after the fit (nearest {float(dist.min()):.3g}): a fit in the wrong "
+                            f"place, or a scan of another part")
+    names = tuple(model.landmark_names) if model.landmark_names else \
+        tuple(f"vertex {int(i)}" for i in model.landmark_ids)
+    keep = torch.nonzero(on).reshape(-1)
+    lm = Landmarks(sp.points[keep].to(scan.vertices.dtype), tuple(names[i] for i in keep.tolist()))
+    return PredictedLandmarks(lm, names, pts, dist, on.cpu(), result)

@@ -125,7 +125,7 @@ def test_info_describes_a_model_file(tmp_path, capsys):
     assert "a model file carries its own landmarks" in capsys.readouterr().err
     # export: the mean, the modes at +-sd and samples as meshes of the model's topology
     assert main(["export", str(tmp_path / "m.npz"), "--out", str(tmp_path / "meshes"), "--modes", "2",
-                 "--samples", "1", "--format", ".obj"]) == 0
+                 "--samples", "1", "--format", "obj"]) == 0
     assert "wrote 6 meshes" in capsys.readouterr().out
     names = sorted(p.name for p in (tmp_path / "meshes").iterdir())
     assert names == ["mean.obj", "mode_01_minus3sd.obj", "mode_01_plus3sd.obj", "mode_02_minus3sd.obj",

@@ -90,7 +90,8 @@ def _export_configure(p):
     p.add_argument("--sd", type=_number(float, 0), default=3.0, help="standard deviations of the mode meshes (default 3)")
     p.add_argument("--samples", type=_number(int, 0, True), default=0, help="random shapes to write (default 0)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random shapes")
-    p.add_argument("--format", choices=(".ply", ".obj", ".off", ".stl"), default=".ply", help="mesh format (default .ply)")
+    p.add_argument("--format", type=lambda t: "." + t.lower().lstrip("."), choices=(".ply", ".obj", ".off", ".stl"),
+                   default=".ply", help="mesh format: ply (default), obj, off or stl")
 
 
 _export.configure = _export_configure

@@ -1,6 +1,7 @@
 """Reconstruction of partial scans with fit_scan, and its speed at scale.
 
     python experiments/reconstruct_partial.py [key=value ...]   (overrides of configs/partial_reconstruction.yaml)
+    python experiments/reconstruct_partial.py --speed-only      (the speed part alone)
 
 Table (``torchmorph run configs/partial_reconstruction.yaml``): two models from the same simulated
 training scans, one through the full pipeline (clean, refined correspondence, PCA with missing
@@ -89,8 +90,15 @@ def speed(d: Path):
 
 
 def main():
+    args = sys.argv[1:]
+    if {"-h", "--help"} & set(args):
+        print(__doc__)
+        return
     d = require_data()
-    cfg = load_config(REPO / "configs" / "partial_reconstruction.yaml", sys.argv[1:] + [f"data_dir={d}"])
+    if args == ["--speed-only"]:
+        speed(d)
+        return
+    cfg = load_config(REPO / "configs" / "partial_reconstruction.yaml", args + [f"data_dir={d}"])
     run_dir = run_config(cfg, progress=False)
     print(f"(table and per-stage results in {run_dir})")
     speed(d)

@@ -148,10 +148,14 @@ def test_fit_cli_on_device_agrees_with_cpu(tmp_path, faces):
     got = {}
     for tag, device in RUNS:
         assert main(["fit", str(tmp_path / "s.ply"), "--model", str(tmp_path / "model.pt"), "--out",
-                     str(tmp_path / tag), "--device", device, "--no-progress"]) == 0
+                     str(tmp_path / tag), "--device", device, "--write-landmarks", "--no-progress"]) == 0
         got[tag] = np.load(tmp_path / tag / "s.npz")["reconstruction"]
     size = float((faces.vertices[5].max(0).values - faces.vertices[5].min(0).values).norm())
     assert np.abs(got["device"] - got["cpu"]).max() < 1e-3 * size
+    from torchmorph.io import load_landmarks                         # the predicted landmarks agree too
+
+    a, b = (load_landmarks(tmp_path / tag / "landmarks" / "s.json") for tag in ("cpu", "device"))
+    assert a.names == b.names and float((a.points - b.points).norm(dim=-1).max()) < 1e-3 * size
 
 
 def test_fit_scans_and_coarse_align_on_device_agree_with_cpu(faces):

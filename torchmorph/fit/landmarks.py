@@ -39,6 +39,8 @@ class PredictedLandmarks:
         distances: ``(L,)`` from each of those to the scan's surface (scan units).
         on_scan: ``(L,)`` which of them ``landmarks`` holds.
         fit: the model fit they come from.
+
+    The tensors lie on the scan's device (the surface search runs on the CPU).
     """
 
     landmarks: Landmarks
@@ -104,5 +106,6 @@ def predict_landmarks(model: PCAModel, scan: Mesh, *, result: Optional[FitResult
     names = tuple(model.landmark_names) if model.landmark_names else \
         tuple(f"vertex {int(i)}" for i in model.landmark_ids)
     keep = torch.nonzero(on).reshape(-1)
-    lm = Landmarks(sp.points[keep].to(scan.vertices.dtype), tuple(names[i] for i in keep.tolist()))
-    return PredictedLandmarks(lm, names, pts, dist, on.cpu(), result)
+    dev = scan.vertices.device                          # the surface search ran on the CPU; results go back
+    lm = Landmarks(sp.points[keep].to(device=dev, dtype=scan.vertices.dtype), tuple(names[i] for i in keep.tolist()))
+    return PredictedLandmarks(lm, names, pts.to(dev), dist.to(dev), on.to(dev), result)

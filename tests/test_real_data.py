@@ -121,3 +121,24 @@ def test_fit_sfm_to_the_whole_head_james_without_landmarks(data, cleaned):
     T = coarse_align(X, V, template_normals=compute_vertex_normals(X, model.faces),
                      data_normals=sign * compute_vertex_normals(V, head.faces), subset="data")
     assert float((T.apply(X[None])[0] - with_lm.transform.to(torch.float64).apply(X[None])[0]).norm(dim=-1).mean()) > 50
+
+
+def test_predicted_landmarks_on_james_lie_near_his_annotation(data, tmp_path):
+    """``fit --no-landmarks --write-landmarks`` with the Surrey Face Model on the real head: its
+    iBUG landmarks, put on james's surface, lie nearer james's annotation than the mean shape's
+    in the same pose: the fitted shape, not the pose alone, places them."""
+    import shutil
+
+    from torchmorph.cli import main
+
+    shutil.copy(data / "menpo3d" / "james.obj", tmp_path / "james.obj")
+    out = tmp_path / "fit"
+    assert main(["fit", str(tmp_path / "james.obj"), "--model", str(data / "sfm" / "sfm_shape_3448.npz"),
+                 "--out", str(out), "--noise-std", "3", "--no-landmarks", "--write-landmarks", "--no-progress"]) == 0
+    got = load_landmarks(out / "landmarks" / "james.json")
+    truth = load_landmarks(data / "menpo3d" / "james_landmarks_ibug68.npy").points.double()
+    rows = [int(n.split("_")[1]) for n in got.names]
+    assert len(rows) >= 45                                       # of the SFM's 50 rows
+    err = (got.points.double() - truth[rows]).norm(dim=-1)
+    # mm; measured 3.58 mean, 3.07 median; the model's mean shape in the fit's pose: 4.73 and 4.49
+    assert float(err.mean()) < 4.2 and float(err.median()) < 3.6

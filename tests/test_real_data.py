@@ -140,5 +140,6 @@ def test_predicted_landmarks_on_james_lie_near_his_annotation(data, tmp_path):
     rows = [int(n.split("_")[1]) for n in got.names]
     assert len(rows) >= 45                                       # of the SFM's 50 rows
     err = (got.points.double() - truth[rows]).norm(dim=-1)
-    # mm; measured 3.58 mean, 3.07 median; the model's mean shape in the fit's pose: 4.73 and 4.49
+    # mm; measured 3.38 mean, 2.96 median (3.58, 3.07 before moving onto the surface); the mean shape in the
+    # fit's pose: 4.73 and 4.49
     assert float(err.mean()) < 4.2 and float(err.median()) < 3.6

@@ -5,8 +5,13 @@ The model is fitted to the scan (:func:`~torchmorph.fit.fit_scan`, landmark-free
 landmarks are given), its landmark vertices are read off the fitted shape, and each is moved to
 the closest point of the scan's surface; those farther from the surface than ``max_distance``
 (in a hole, beyond a partial scan's border) are left out of the result's landmarks, so that what
-is written down lies on the scan. How good that is, against clicked landmarks and as control
-points of a correspondence: ``experiments/predict_landmarks.py``.
+is written down lies on the scan.
+
+Measured (``experiments/predict_landmarks.py``): a model of 100 SFM faces on scans of 6
+held-out faces in random poses puts the 23 control points 0.60 mm (mean; p90 1.21) from the
+true points on complete scans, 0.89 mm on half faces (84 of 138 kept), 0.53 mm with the lower
+face missing; 1 mm of 3-D picking noise is 1.6 mm on that measure. The Surrey Face Model on the
+real head james.obj: 3.25-3.49 mm from james's annotation over its 50 iBUG rows (4 poses).
 """
 from __future__ import annotations
 

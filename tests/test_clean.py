@@ -112,6 +112,17 @@ def test_landmark_off_the_scan_raises(dirty_scan):
         clean_mesh(s.mesh, Landmarks(far, s.landmarks.names))
 
 
+def test_landmarks_in_other_units_shrunk_onto_the_surface_raise(dirty_scan):
+    """Landmarks in cm on a scan in mm centred on its nose tip lie within the snapping tolerance
+    of the surface; snapped, they would pass every later check. Most lie off it: an error."""
+    s = dirty_scan
+    tip = s.landmarks.points[s.landmarks.names.index("nose_tip")]
+    mesh = Mesh(s.mesh.vertices - tip, s.mesh.faces)
+    with pytest.raises(LandmarkError, match="the landmarks lie off their mesh's surface: the median one"):
+        clean_mesh(mesh, Landmarks((s.landmarks.points - tip) / 10, s.landmarks.names))
+    clean_mesh(mesh, Landmarks(s.landmarks.points - tip, s.landmarks.names))       # in mm: fine
+
+
 def _patch_copy(mesh: Mesh, center, n_faces: int, shift) -> tuple:
     """The mesh with a copy of the ``n_faces`` faces nearest ``center`` moved by ``shift`` (a
     separate small piece), and the centroid of the copied face nearest ``center``."""

@@ -377,7 +377,7 @@ def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
     cap = capsys.readouterr()
     assert "skipped broken" in cap.err and "skipped nolm" in cap.err
     assert "warning: f3 is 0.00" in cap.out and "other units?" in cap.out
-    assert "skipped shrunk: LandmarkError: the scan's landmarks span" in cap.out     # its correspondence failed
+    assert "skipped shrunk: LandmarkError: the landmarks lie off their mesh's surface" in cap.out   # cleaning said so
     m = json.loads((out / "metrics.json").read_text())
     assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm", "shrunk"}
     assert "empty" in m["skipped"]["broken"] and "landmark file" in m["skipped"]["nolm"]

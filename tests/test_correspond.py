@@ -578,7 +578,7 @@ def test_bad_input_raises(face):
         correspond(ref, lm, ref, tip + (lm.points - tip) / 1000)
     # in cm on a scan in mm: their extent passes (face landmarks on a whole body span as little
     # of it), but most lie off the surface
-    with pytest.raises(LandmarkError, match="scan landmarks lie off their mesh's surface: the median one .*cm against mm"):
+    with pytest.raises(LandmarkError, match="scan landmarks lie off their mesh's surface: the median one .*cm or m against mm"):
         correspond(ref, lm, ref, tip + (lm.points - tip) / 10)
     holes = lm.points.clone()
     near = torch.cdist(lm.points[:5], ref.vertices).argmin(1)

@@ -99,12 +99,18 @@ def check_on_surface(vertices: Tensor, faces: Tensor, points: Tensor, name: str)
     d = nearest_neighbors(points.to(v.dtype), v[:: max(1, v.shape[0] // 20_000)]).distances
     if float(d.median()) <= LANDMARK_MEDIAN_OFFSET * size:
         return
-    med = float(closest_point_on_mesh(points.double(), v.double(), faces).distances.median())
+    check_surface_distances(closest_point_on_mesh(points.double(), v.double(), faces).distances, points, name)
+
+
+def check_surface_distances(distances: Tensor, points: Tensor, name: str) -> None:
+    """:func:`check_on_surface` on the landmarks' surface distances ``(L,)``, where a caller has
+    them already."""
+    med, size = float(distances.median()), landmark_size(points.double())
     if med > LANDMARK_MEDIAN_OFFSET * size:
         raise LandmarkError(f"{name} lie off their mesh's surface: the median one {med:.4g} units from it, "
                             f"{med / size:.2g} of the landmarks' size (at most "
-                            f"{LANDMARK_MEDIAN_OFFSET}); landmarks in other units than their mesh (cm against "
-                            f"mm), of another scan, or in another frame?")
+                            f"{LANDMARK_MEDIAN_OFFSET}); landmarks in other units than their mesh (cm or m "
+                            f"against mm), of another scan, or in another frame?")
 
 
 def row_labels(rows: Sequence[int], names: Optional[Sequence[str]]) -> list:

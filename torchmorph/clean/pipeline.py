@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ..align.outliers import check_surface_distances
 from ..errors import LandmarkError, MeshError
 from ..ops import closest_point_on_mesh, nearest_neighbors
 from ..structures import Landmarks, Mesh
@@ -375,6 +376,8 @@ def _carry_landmarks(landmarks: Landmarks, raw_v: np.ndarray, raw_f: np.ndarray,
             i = int(off[0])
             raise LandmarkError(f"{_landmark_label(landmarks, i)} lies {float(raw_d[i]):.4g} units off the scan's "
                                 f"surface (at most {max_offset:.4g}: wrong file, units or frame?)")
+        if pts.shape[0] >= 3:               # before snapping, which would put cm landmarks on a mm scan's surface
+            check_surface_distances(raw_d, pts, "the landmarks")
         sp = closest_point_on_mesh(pts.double(), mesh.vertices.double(), mesh.faces)
         removed = sp.distances.double() - raw_d                # how much farther cleaning put the surface
         # on the raw surface (within the picking tolerance): onto the cleaned surface; off it (in

@@ -232,7 +232,10 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
     reported. A landmark outside the crop region, or that cleaning left farther from the surface
     by more than the tolerance, lies in a removed part; one farther than ``landmark_max_offset``
     times the diagonal (default 0.1) from the raw surface is not on this scan. Either raises an
-    error naming it.
+    error naming it. So do 3-D landmarks whose median lies farther off the raw surface than
+    :data:`~torchmorph.align.outliers.LANDMARK_MEDIAN_OFFSET` of their own size, checked before
+    snapping (landmarks in cm on a scan in mm, shrunk about a point of its surface, would
+    otherwise all be snapped onto it).
 
     Args:
         mesh: the raw scan.

@@ -101,6 +101,22 @@ def test_folders_as_inputs_and_two_scans_of_one_stem(tmp_path, capsys):
     assert "two scans named 'f0'" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
+def test_info_says_how_far_landmarks_lie_off_the_surface(tmp_path, capsys):
+    """``info MESH --landmarks FILE``: the landmarks' distances from the surface, and the median
+    as a share of their size, the figure ``clean`` and ``correspond`` hold to 0.1."""
+    pop = procedural_faces(1, seed=2, resolution=40)
+    mesh, lm = pop.mesh(0), pop.landmarks(0)
+    tip = lm.points[lm.names.index("nose_tip")]
+    save_mesh(tmp_path / "f.ply", mesh.with_vertices(mesh.vertices - tip))
+    got = {}
+    for tag, k in (("mm", 1.0), ("cm", 10.0)):
+        save_landmarks(tmp_path / f"{tag}.json", lm.with_points((lm.points - tip) / k))
+        assert main(["info", str(tmp_path / "f.ply"), "--landmarks", str(tmp_path / f"{tag}.json")]) == 0
+        got[tag] = json.loads(capsys.readouterr().out)["landmark_surface_distance"]
+    assert got["mm"]["max"] < 1e-4 and got["mm"]["median_over_landmark_size"] < 1e-5     # on the mesh's vertices
+    assert got["cm"]["median_over_landmark_size"] > 0.1
+
+
 def test_info_describes_a_model_file(tmp_path, capsys):
     import torch
 

@@ -28,6 +28,14 @@ def _info(args) -> int:
             lm = load_landmarks(args.landmarks, mesh=mesh)
             out["landmarks"] = len(lm)
             out["landmark_names"] = list(lm.names) if lm.names else None
+            if mesh.num_faces and len(lm) >= 2:          # how far they lie off the surface (units, frame)
+                from .align import landmark_size
+                from .ops import closest_point_on_mesh
+
+                d = closest_point_on_mesh(lm.points.double(), mesh.vertices.double(), mesh.faces).distances
+                size = landmark_size(lm.points.double())
+                out["landmark_surface_distance"] = {"median": float(d.median()), "max": float(d.max()),
+                                                    "median_over_landmark_size": float(d.median()) / max(size, 1e-300)}
     out["torch"] = torch.__version__
     print(json.dumps(out, indent=1))
     return 0

@@ -85,8 +85,9 @@ def _export(args) -> int:
     out = Path(args.out)
     paths = export_meshes(out, model, n_samples=args.samples, seed=args.seed, ext=args.format, modes=args.modes,
                           sd=args.sd)
-    print(f"wrote {len(paths)} meshes to {out}/: the mean, {args.modes} modes at +-{args.sd:g} sd, "
-          f"{args.samples} random samples ({model.num_vertices:,} vertices each)")
+    print(f"wrote {len(paths)} meshes to {out}/: the mean, {args.modes} mode{'s' * (args.modes != 1)} at "
+          f"+-{args.sd:g} sd, {args.samples} random sample{'s' * (args.samples != 1)} "
+          f"({model.num_vertices:,} vertices each)")
     return 0
 
 

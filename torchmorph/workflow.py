@@ -55,10 +55,10 @@ class BuildOptions:
 def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: Callable = print) -> list:
     """The scans' landmarks in one order, so that row ``i`` is the same point on every scan.
 
-    Named landmarks are matched by name: the names on every scan, in the first scan's order
-    (a name missing from some scan is left out, logged with the scans that lack it). Unnamed ones are taken in file
-    order, and their counts must agree; where some scans' are named and others' not, all are
-    taken in order, and the named ones must agree on their names and order.
+    Named landmarks are matched by name: the names on every scan, in the first scan's order (a
+    name missing from some scan is left out, logged with the scans that lack it). Unnamed ones
+    are taken in file order, and their counts must agree; where some scans' are named and
+    others' not, all are taken in order, and the named ones must agree on names and order.
 
     Raises:
         LandmarkError: fewer than 5 names common to all scans, (unnamed) counts that differ, or

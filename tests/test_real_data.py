@@ -92,7 +92,8 @@ def test_fit_sfm_to_the_whole_head_james_without_landmarks(data, cleaned):
     head. ``"auto"`` also pairs the model's points with the scan and keeps the better residual:
     turned and scaled at random, the landmark-free fit lands where the landmarks put it, also
     once cleaned (a 58-vertex piece at the neck gone, which moves the reverse search's starts:
-    with them pruned after 10 iterations, not 20, the face was lost in every pose tried)."""
+    with them pruned after 10 iterations, not 20, the face was lost in all 16 poses of a set,
+    and in this one)."""
     from scipy.spatial.transform import Rotation
 
     from torchmorph import Landmarks, Mesh

@@ -230,6 +230,7 @@ def test_correspond_cli(tmp_path, capsys):
     assert summary["scans"]["s3"]["coverage"] == pytest.approx(summary["scans"]["s1"]["coverage"], abs=0.2)
     fail = summary["failed"][0]
     assert fail["file"].endswith("nolm.ply") and fail["error"] == "MissingFileError" and "landmark" in fail["message"]
+    assert "torchmorph fit --write-landmarks" in fail["message"]                 # how to get them without clicking
     assert str(scans / "nolm.*") in fail["message"]                       # where it looked
     ref_size = float((pop.mesh(0).vertices.max(0).values - pop.mesh(0).vertices.min(0).values).norm())
     assert summary["reference"]["bbox_diagonal"] == pytest.approx(ref_size, rel=1e-6)

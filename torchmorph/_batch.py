@@ -132,7 +132,8 @@ def require_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Pat
 
         d = folder if folder is not None else mesh_path.parent
         raise MissingFileError(d / f"{mesh_path.stem}.* (or {mesh_path.stem}_landmarks.*)",
-                               f"landmark file of {mesh_path}")
+                               message=f"landmark file of {mesh_path} does not exist (a model with landmarks can "
+                                       f"place them: torchmorph fit --write-landmarks)")
     return found
 
 

@@ -29,10 +29,10 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from _common import require_data, truth_model
-from torchmorph import Landmarks, Mesh
+from torchmorph import Mesh
 from torchmorph.align import SimilarityTransform
 from torchmorph.correspond import correspond, prepare_reference, RefineConfig
-from torchmorph.data import IBUG_CONTROL_23, load_sfm
+from torchmorph.data import load_sfm
 from torchmorph.errors import TorchmorphError
 from torchmorph.evaluate.correspondence import make_case, score, sfm_reference, summarize
 from torchmorph.evaluate.reconstruction import cut_scan
@@ -45,9 +45,8 @@ CUTS = ("complete", "left_half", "lower_face")
 def landmark_model(sfm):
     """The truth model (100 SFM faces, 60 components) with the 23 control points as landmarks."""
     sub, m = truth_model(sfm)
-    ids = sfm.control_vertex_ids()                 # the subdivision keeps the SFM's vertices first
-    names = tuple(f"ibug_{r}" for r in IBUG_CONTROL_23)
-    return sub, PCAModel(m.mean, m.components, m.stddev, m.faces, ids, names)
+    ctrl = sfm.control_landmarks()                 # the subdivision keeps the SFM's vertices first
+    return sub, PCAModel(m.mean, m.components, m.stddev, m.faces, ctrl.vertex_ids, ctrl.names)
 
 
 def random_pose(seed: int) -> SimilarityTransform:
@@ -98,9 +97,9 @@ def simulated(sfm, n_faces: int, resolution: int):
 
 
 def as_control_points(sfm, model, n_scans: int):
-    sub2, reference, ref_lm = sfm_reference(sfm, levels=2)
-    names = tuple(f"ibug_{r}" for r in IBUG_CONTROL_23)
-    ref_lm = Landmarks(ref_lm.points if isinstance(ref_lm, Landmarks) else ref_lm, names)
+    sub2, reference, _ = sfm_reference(sfm, levels=2)
+    ref_lm = sfm.control_landmarks(reference.vertices)             # named ibug_<row>, as the model's
+    names = ref_lm.names
     prepared = prepare_reference(reference.vertices, reference.faces, ref_lm.points, RefineConfig())
     print(f"part 2: the SFM benchmark's reference ({reference.num_vertices:,} vertices) corresponded (refined) onto "
           f"{n_scans} of its 512 x 512 scans, with their clicked landmarks (1 mm picking noise) and with predicted ones")
@@ -114,7 +113,7 @@ def as_control_points(sfm, model, n_scans: int):
         p = predict_landmarks(model, case.scan, noise_std=1.0)
         t_pred = time.perf_counter() - t
         used.append(len(p.landmarks))
-        for kind, lm in (("clicked", Landmarks(case.landmarks.points, names)), ("predicted", p.landmarks)):
+        for kind, lm in (("clicked", case.landmarks), ("predicted", p.landmarks)):
             have = [n for n in names if n in lm.names]
             t = time.perf_counter()
             c = correspond(reference, ref_lm.select(have), case.scan, lm.select(have), refine="tps",

@@ -29,13 +29,13 @@ def _info(args) -> int:
             out["landmarks"] = len(lm)
             out["landmark_names"] = list(lm.names) if lm.names else None
             if mesh.num_faces and len(lm) >= 2:          # how far they lie off the surface (units, frame)
-                from .align import landmark_size
+                from .align.outliers import surface_offset
                 from .ops import closest_point_on_mesh
 
                 d = closest_point_on_mesh(lm.points.double(), mesh.vertices.double(), mesh.faces).distances
-                size = landmark_size(lm.points.double())
-                out["landmark_surface_distance"] = {"median": float(d.median()), "max": float(d.max()),
-                                                    "median_over_landmark_size": float(d.median()) / max(size, 1e-300)}
+                med, ratio = surface_offset(d, lm.points)
+                out["landmark_surface_distance"] = {"median": med, "max": float(d.max()),
+                                                    "median_over_landmark_size": ratio}
     out["torch"] = torch.__version__
     print(json.dumps(out, indent=1))
     return 0
@@ -293,20 +293,16 @@ def _correspond(args) -> int:
                 "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
 
     def finish(summary: dict) -> None:
-        from .workflow import coverage_outliers, size_outliers
+        from .workflow import scan_outliers
 
         done = summary["scans"]
         cov = [s["coverage"] for s in done.values()]
         summary["mean_coverage"] = float(np.mean(cov)) if cov else None
         # scans unlike the others: wrong landmarks, other units (records of earlier versions lack a scale)
-        summary["coverage_outliers"] = coverage_outliers(list(done), cov)
-        scaled = {k: s["scale"] for k, s in done.items() if s.get("scale")}
-        summary["size_outliers"] = size_outliers(list(scaled), list(scaled.values())) if len(scaled) >= 3 else {}
-        for k, ratio in summary["coverage_outliers"].items():
-            print(f"warning: {k} covers {ratio:.2g} of the median scan's share of the reference (wrong landmarks, "
-                  f"or a scan of less of the face?)", file=sys.stderr)
-        for k, ratio in summary["size_outliers"].items():
-            print(f"warning: {k} is {ratio:.3g}x the median scan size (other units?)", file=sys.stderr)
+        summary["size_outliers"], summary["coverage_outliers"], lines = scan_outliers(
+            {k: s["scale"] for k, s in done.items() if s.get("scale")}, {k: s["coverage"] for k, s in done.items()})
+        for line in lines:
+            print(line, file=sys.stderr)
 
     return run_recorded(scans, work, out=out, options=options, header=header, overwrite=args.overwrite,
                         inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file],

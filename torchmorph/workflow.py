@@ -102,8 +102,8 @@ def size_outliers(names: Sequence[str], scales: Sequence[float], factor: float =
     """Scans whose size differs from the median scan's by more than ``factor`` (either way):
     ``{name: size / median size}``. ``scales`` are the scan -> reference Procrustes scales (a
     scan twice the size has half the scale). Faces differ in size by about 10%; a factor of
-    1000 is other units."""
-    if not scales:
+    1000 is other units. None among fewer than 3 scans (no median to speak of)."""
+    if len(scales) < 3:
         return {}
     med = float(np.median(scales))
     return {n: med / s for n, s in zip(names, scales) if s > 0 and not 1 / factor <= med / s <= factor}
@@ -124,6 +124,19 @@ def coverage_outliers(names: Sequence[str], coverages: Sequence[float],
         return {}
     med = float(np.median(coverages))
     return {n: c / med for n, c in zip(names, coverages) if med > 0 and c < fraction * med}
+
+
+def scan_outliers(scales: dict, coverages: dict, *, size_note: str = "", coverage_note: str = "") -> tuple:
+    """``(size_outliers, coverage_outliers, warning lines)`` of scans given as ``{name: scale}``
+    and ``{name: coverage}`` (:func:`size_outliers`, :func:`coverage_outliers`), each line with
+    ``size_note`` / ``coverage_note`` (what the caller does with such a scan) appended: the lines
+    ``correspond`` and ``build`` print."""
+    size = size_outliers(list(scales), list(scales.values()))
+    cover = coverage_outliers(list(coverages), list(coverages.values()))
+    lines = [f"warning: {n} is {r:.3g}x the median scan size (other units?){size_note}" for n, r in size.items()]
+    lines += [f"warning: {n} covers {r:.2g} of the median scan's share of the reference (wrong landmarks, or a scan "
+              f"of less of the face?){coverage_note}" for n, r in cover.items()]
+    return size, cover, lines
 
 
 class _Stamps:
@@ -207,13 +220,11 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     ref_i = kept.index(ref_i)                                  # the scans a correspondence failed for: left out
     names, cleaned, lms = [names[k] for k in kept], [cleaned[k] for k in kept], [lms[k] for k in kept]
     # the model keeps each scan's size: a scan in other units (m among mm) would pass for a giant
-    odd = size_outliers(names, scales)
-    for name, ratio in odd.items():
-        log(f"warning: {name} is {ratio:.3g}x the median scan size (other units?); the model keeps sizes as given")
-    sparse = coverage_outliers(names, [float(m.float().mean()) for m in masks])
-    for name, ratio in sparse.items():
-        log(f"warning: {name} covers {ratio:.2g} of the median scan's share of the reference (wrong landmarks, or "
-            f"a scan of less of the face?); its missing vertices are imputed")
+    odd, sparse, lines = scan_outliers(dict(zip(names, scales)),
+                                       {n: float(m.float().mean()) for n, m in zip(names, masks)}, size_note="; the model keeps sizes as given",
+                                       coverage_note="; its missing vertices are imputed")
+    for line in lines:
+        log(line)
     shapes = torch.stack(pts).to(ref.vertices.dtype)
     mask = torch.stack(masks)
     with _timed(timings, "fit"):                                # 4. model

@@ -95,20 +95,27 @@ def check_on_surface(vertices: Tensor, faces: Tensor, points: Tensor, name: str)
 
     if faces is None or not faces.numel():
         return
-    v, size = vertices, landmark_size(points.double())
+    v = vertices
     d = nearest_neighbors(points.to(v.dtype), v[:: max(1, v.shape[0] // 20_000)]).distances
-    if float(d.median()) <= LANDMARK_MEDIAN_OFFSET * size:
+    if surface_offset(d, points)[1] <= LANDMARK_MEDIAN_OFFSET:     # an upper bound already within the limit
         return
     check_surface_distances(closest_point_on_mesh(points.double(), v.double(), faces).distances, points, name)
+
+
+def surface_offset(distances: Tensor, points: Tensor) -> tuple:
+    """``(median distance, median distance / landmark size)`` of landmarks ``points`` ``(L, 3)``
+    from their surface (``distances`` ``(L,)``): the figure :data:`LANDMARK_MEDIAN_OFFSET` bounds."""
+    med = float(distances.median())
+    return med, med / max(landmark_size(points.double()), 1e-300)
 
 
 def check_surface_distances(distances: Tensor, points: Tensor, name: str) -> None:
     """:func:`check_on_surface` on the landmarks' surface distances ``(L,)``, where a caller has
     them already."""
-    med, size = float(distances.median()), landmark_size(points.double())
-    if med > LANDMARK_MEDIAN_OFFSET * size:
+    med, ratio = surface_offset(distances, points)
+    if ratio > LANDMARK_MEDIAN_OFFSET:
         raise LandmarkError(f"{name} lie off their mesh's surface: the median one {med:.4g} units from it, "
-                            f"{med / size:.2g} of the landmarks' size (at most "
+                            f"{ratio:.2g} of the landmarks' size (at most "
                             f"{LANDMARK_MEDIAN_OFFSET}); landmarks in other units than their mesh (cm or m "
                             f"against mm), of another scan, or in another frame?")
 

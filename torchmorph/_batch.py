@@ -33,32 +33,298 @@ class BatchSummary:
         return 1 if self.failed else 0
 
 
+#: What a batch records as an item's failure before going on to the next (anything else is a
+#: bug and stops the batch).
+ITEM_ERRORS = (TorchmorphError, OSError, ValueError, RuntimeError, MemoryError)
+
+
+class BatchJob:
+    """A batch command's work on one item, in this process or in worker processes (``jobs > 1``).
+
+    A subclass keeps its options in ``self.args`` (picklable: an ``argparse.Namespace``), builds
+    what it works with in :meth:`setup` (a loaded model, a prepared reference) and works in
+    :meth:`__call__`. It travels to a worker as its arguments alone, and each worker runs
+    :meth:`setup` once of its own; in this process :meth:`setup` runs on construction, so that
+    a bad model or reference stops the command before any work.
+    """
+
+    def __init__(self, args):
+        self.args = args
+        self.setup()
+
+    def setup(self) -> None:
+        """Build the state :meth:`__call__` needs from ``self.args``."""
+
+    def __call__(self, item):
+        raise NotImplementedError
+
+    def __getstate__(self):
+        return {"args": self.args}
+
+    def __setstate__(self, state):
+        self.args = state["args"]
+        self.setup()
+
+
 def run_batch(items: Iterable, work: Callable, is_done: Callable, *, desc: str, verbose_errors: bool = False,
-              progress: bool = True) -> BatchSummary:
-    """Run ``work(item)`` for each item not ``is_done(item)``; a failing item is reported and skipped."""
+              progress: bool = True, jobs: int = 1, on_done: Optional[Callable] = None) -> BatchSummary:
+    """Run ``work(item)`` for each item not ``is_done(item)``; a failing item (:data:`ITEM_ERRORS`)
+    is reported and skipped. ``on_done(item, result)`` runs here, in this process, after each
+    item's work (an error it raises fails that item too).
+
+    ``jobs > 1``: the items run in that many worker processes (spawned, each with its share of
+    this process's torch threads, ``torch.get_num_threads() // jobs`` and at least 1: by default
+    the cores, shared), one item at a time each, and ``work`` must be a :class:`BatchJob`.
+    A worker that dies (killed, e.g. out of memory) fails none of the items it did not run: each
+    item it was running is run again alone, in a fresh worker, and only an item whose own
+    worker dies is a failure (``WorkerDied``). Interrupted (``KeyboardInterrupt``), the workers
+    are stopped the same way: their unfinished files are removed (:func:`~torchmorph.io.atomic_path`)
+    and the items already done stay done.
+    """
     from tqdm import tqdm
 
     items = list(items)
     summary = BatchSummary()
-    bar = tqdm(items, desc=desc, unit="file", disable=not progress, file=sys.stderr)
-    for item in bar:
+    bar = tqdm(total=len(items), desc=desc, unit="file", disable=not progress, file=sys.stderr)
+    todo = []
+    for item in items:
         if is_done(item):
             summary.skipped.append(item)
-            continue
-        try:
-            work(item)
-            summary.done.append(item)
-        except (TorchmorphError, OSError, ValueError, RuntimeError, MemoryError) as e:
-            summary.failed.append((item, type(e).__name__, str(e)))
-            tqdm.write(f"failed: {summary.failure_lines()[-1]}", file=sys.stderr)
-            if verbose_errors:
-                traceback.print_exc()
+            bar.update()
+        else:
+            todo.append(item)
+
+    def failed(item, kind: str, text: str, tb: Optional[str] = None) -> None:
+        summary.failed.append((item, kind, text))
+        tqdm.write(f"failed: {summary.failure_lines()[-1]}", file=sys.stderr)
+        if verbose_errors and tb:
+            print(tb, file=sys.stderr)
+
+    def finished(item, outcome: tuple) -> None:
+        """Record one item's outcome: ``("ok", result)`` or ``("failed", kind, text, traceback)``."""
+        if outcome[0] == "ok":
+            try:
+                if on_done is not None:
+                    on_done(item, outcome[1])
+                summary.done.append(item)
+            except ITEM_ERRORS as e:
+                failed(item, type(e).__name__, str(e), traceback.format_exc())
+        else:
+            failed(item, *outcome[1:])
+        bar.update()
+
+    if jobs > 1 and len(todo) > 1:
+        _run_in_workers(todo, work, jobs, finished)
+    else:
+        for item in todo:
+            finished(item, _outcome(work, item))
     bar.close()
     print(f"{desc}: {len(summary.done)} done, {len(summary.skipped)} already done (skipped), "
           f"{len(summary.failed)} failed", file=sys.stderr)
     for line in summary.failure_lines():
         print(f"  failed: {line}", file=sys.stderr)
     return summary
+
+
+def map_items(job: BatchJob, items: Sequence, jobs: int, on_result: Callable, label: Callable = str) -> None:
+    """``on_result(item, job(item))`` for each item, in the order they finish: here (``jobs <=
+    1``: an error stops it, as a plain loop would) or in ``jobs`` worker processes (see
+    :func:`run_batch`), where an error in ``job`` stops it as a
+    :class:`~torchmorph.errors.TorchmorphError` naming ``label(item)``, the error type and its
+    message (a worker that dies twice on an item too)."""
+    if jobs <= 1 or len(items) <= 1:
+        for item in items:
+            on_result(item, job(item))
+        return
+
+    def finished(item, outcome: tuple) -> None:
+        if outcome[0] != "ok":
+            raise TorchmorphError(f"{label(item)}: {outcome[1]}: {outcome[2]}")
+        on_result(item, outcome[1])
+
+    _run_in_workers(list(items), job, jobs, finished)
+
+
+def _outcome(work: Callable, item) -> tuple:
+    """``("ok", work(item))``, or ``("failed", error type name, message, traceback)`` for the
+    errors a batch goes on after (:data:`ITEM_ERRORS`)."""
+    try:
+        return ("ok", work(item))
+    except ITEM_ERRORS as e:
+        return ("failed", type(e).__name__, str(e), traceback.format_exc())
+
+
+#: Whether this worker process is working on an item now (see :func:`_worker_main`).
+_WORKER = {"busy": False}
+
+
+def _worker_main(conn, payload: bytes, threads: int) -> None:
+    """A worker process: items from ``conn`` (None: stop), each item's outcome back on it.
+
+    It says ``("ready",)`` first, once started. Ctrl-C (SIGINT, sent to the whole process group)
+    is the parent's to handle. SIGTERM, the parent's stop, interrupts the item being worked on as
+    Ctrl-C would (its temporary files are removed on the way out) and ends an idle worker. The job
+    is unpickled, its setup run, on the first item: a setup error is that item's failure."""
+    import os
+    import pickle
+    import signal
+
+    import torch
+
+    def stop(signum, frame):
+        if _WORKER["busy"]:
+            raise KeyboardInterrupt
+        os._exit(130)
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, stop)
+    torch.set_num_threads(threads)
+    conn.send(("ready",))
+    job = None
+    while True:
+        try:
+            item = conn.recv()
+        except (EOFError, OSError):                 # the parent is gone
+            return
+        if item is None:
+            return
+        _WORKER["busy"] = True
+        try:
+            if job is None:
+                try:
+                    job = pickle.loads(payload)
+                except ITEM_ERRORS as e:
+                    conn.send(("failed", type(e).__name__, str(e), traceback.format_exc()))
+                    continue
+            outcome = _outcome(job, item)
+        except KeyboardInterrupt:
+            conn.send(("interrupted",))
+            return
+        finally:
+            _WORKER["busy"] = False
+        conn.send(outcome)
+
+
+class _Worker:
+    """One spawned worker process, its own pipe (a worker killed mid-item leaves no shared lock
+    held, so the others go on) and the item it is working on."""
+
+    def __init__(self, ctx, payload: bytes, threads: int):
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child, payload, threads), daemon=True)
+        self.proc.start()
+        child.close()
+        self.item = None
+        self.ready = False
+
+    def give(self, item) -> None:
+        self.item = item
+        self.conn.send(item)
+
+    def receive(self):
+        """The next message, or None where the process died without one."""
+        try:
+            if self.conn.poll():
+                return self.conn.recv()
+        except (EOFError, OSError):
+            pass
+        return None
+
+
+def _run_in_workers(todo: list, job: BatchJob, jobs: int, finished: Callable) -> None:
+    """:func:`run_batch`'s items in worker processes; ``finished(item, outcome)`` per item."""
+    import pickle
+
+    if not isinstance(job, BatchJob):
+        raise TypeError("work in worker processes (jobs > 1) must be a BatchJob (it is sent to them)")
+
+    payload = pickle.dumps(job)
+    import torch
+
+    threads = max(1, torch.get_num_threads() // jobs)         # this process's threads, shared among them
+    lost = _pool_round(list(todo), payload, jobs, threads, finished)
+    for item in lost:                        # again, alone: the system may have killed its worker for another's memory
+        if _pool_round([item], payload, 1, threads, finished):
+            finished(item, ("failed", "WorkerDied", f"{item}: the worker process running it died (killed by the "
+                                                    f"system: out of memory?); rerun it with fewer --jobs", None))
+
+
+def _pool_round(queue: list, payload: bytes, width: int, threads: int, finished: Callable) -> list:
+    """Run the items of ``queue`` in ``width`` worker processes, one item at a time each; returns
+    the items whose worker died while running them (they are not ``finished``; a dead worker is
+    replaced). Interrupted, the workers are stopped (see :func:`_worker_main`) before it goes on.
+
+    Raises:
+        TorchmorphError: a worker process could not start (its error is on stderr)."""
+    import multiprocessing as mp
+    from multiprocessing.connection import wait
+
+    ctx = mp.get_context("spawn")
+    workers = [_Worker(ctx, payload, threads) for _ in range(min(width, len(queue)))]
+    lost: list = []
+    try:
+        while True:
+            for k, w in enumerate(workers):
+                if w.item is None and queue:
+                    if not w.proc.is_alive():             # died between items (its last outcome came back)
+                        w = workers[k] = _Worker(ctx, payload, threads)
+                    try:
+                        w.give(queue[0])
+                    except OSError:                       # died just now: a new one takes the item
+                        w.proc.kill()
+                        w.proc.join()
+                        w = workers[k] = _Worker(ctx, payload, threads)
+                        w.give(queue[0])
+                    queue.pop(0)
+            busy = [w for w in workers if w.item is not None]
+            if not busy:
+                break
+            ready = set(wait([w.conn for w in busy] + [w.proc.sentinel for w in busy]))
+            for w in workers:
+                if w.item is None or not ({w.conn, w.proc.sentinel} & ready):
+                    continue
+                msg = w.receive()
+                if msg is None:                           # died: its item is lost (a new worker starts for the next)
+                    if not w.ready:
+                        raise TorchmorphError(
+                            f"a worker process could not start (exit code {w.proc.exitcode}; its error is above). "
+                            f"A Python script that runs batches with jobs > 1 must guard its work with "
+                            f"if __name__ == '__main__': (worker processes import the script)")
+                    lost.append(w.item)
+                    w.item = None
+                    w.proc.join()
+                elif msg[0] == "ready":
+                    w.ready = True
+                else:
+                    item, w.item = w.item, None
+                    finished(item, msg)
+    except BaseException:                            # interrupted, or a failed start: stop every worker
+        _stop(workers)
+        raise
+    for w in workers:
+        try:
+            w.conn.send(None)
+        except OSError:
+            pass
+    for w in workers:
+        w.proc.join()
+    return lost
+
+
+def _stop(workers: list, grace: float = 30.0) -> None:
+    """Stop the workers now: SIGTERM (an item under way is interrupted, its temporary files
+    removed), then, after ``grace`` seconds (a long call in C code holds a signal), SIGKILL."""
+    import time
+
+    for w in workers:
+        if w.proc.is_alive():
+            w.proc.terminate()
+    end = time.monotonic() + grace
+    for w in workers:
+        w.proc.join(max(0.0, end - time.monotonic()))
+        if w.proc.is_alive():
+            w.proc.kill()
+            w.proc.join()
 
 
 def mesh_files(folder: Path) -> list:
@@ -206,14 +472,16 @@ def recorded_done(records: dict, stem: str, output: Path, stamp: str) -> bool:
 
 
 def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Callable, options: dict, header: dict,
-                 overwrite: bool, progress: bool, desc: str, finish: Optional[Callable] = None) -> int:
+                 overwrite: bool, progress: bool, desc: str, finish: Optional[Callable] = None, jobs: int = 1) -> int:
     """:func:`run_batch` over scan files, resumable through ``out/summary.json``.
 
     ``work(path)`` writes ``out/<stem>.npz`` (and whatever else) and returns the scan's record;
     the record, stamped with :func:`input_stamp` of ``inputs_of(path)`` and ``options``, goes
-    into the summary, which is rewritten (atomically) after every scan. A scan whose npz exists
-    and whose recorded stamp matches is skipped unless ``overwrite``. ``header`` updates the
-    summary's top level; ``finish(summary)`` adds totals before the last write.
+    into the summary, which is rewritten (atomically, by this process) after every scan. A scan
+    whose npz exists and whose recorded stamp matches is skipped unless ``overwrite``.
+    ``header`` updates the summary's top level; ``finish(summary)`` adds totals before the last
+    write, which lists the scans in the order of ``items`` (worker processes, ``jobs > 1``,
+    finish them in any order; scans of earlier runs that are not among ``items`` follow).
 
     Returns:
         The exit code: 1 if any scan failed, else 0.
@@ -223,6 +491,7 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     """
     from .io import atomic_write_text
 
+    items = list(items)
     path = out / "summary.json"
     summary = {"scans": {}}
     if path.is_file():
@@ -239,14 +508,17 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     def stamp(p: Path) -> str:
         return input_stamp(inputs_of(p), options, digests)
 
-    def record(p: Path) -> None:
-        summary["scans"][p.stem] = dict(work(p), stamp=stamp(p))
+    def record(p: Path, rec: dict) -> None:
+        summary["scans"][p.stem] = dict(rec, stamp=stamp(p))
         atomic_write_text(path, json.dumps(summary, indent=1))
 
-    res = run_batch(items, record, lambda p: not overwrite and recorded_done(summary["scans"], p.stem,
+    res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary["scans"], p.stem,
                                                                              out / f"{p.stem}.npz", stamp(p)),
-                    desc=desc, progress=progress)
+                    desc=desc, progress=progress, jobs=jobs, on_done=record)
     summary["failed"] = res.failure_records()
+    order = {p.stem: i for i, p in enumerate(items)}
+    scans = summary["scans"]
+    summary["scans"] = {k: scans[k] for k in sorted(scans, key=lambda k: order.get(k, len(order)))}
     if finish is not None:
         finish(summary)
     atomic_write_text(path, json.dumps(summary, indent=1))

@@ -5,6 +5,7 @@ import argparse
 import json
 import sys
 
+from ._batch import BatchJob
 from .cli import command
 from ._checks import check_spread
 from .errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, MissingFileError, TorchmorphError
@@ -116,52 +117,64 @@ def _parse_center(text):
     return int(text) if text.lstrip("-").isdigit() else text
 
 
-def _clean(args) -> int:
-    from pathlib import Path
+class _CleanJob(BatchJob):
+    """``clean``'s work on one mesh file (see :class:`~torchmorph._batch.BatchJob`)."""
 
-    from ._batch import find_landmark_file, input_stamp, run_batch, scan_inputs
-    from .clean import clean_mesh
-    from .io import atomic_write_text, load_landmarks, load_mesh, save_landmarks, save_mesh
+    def setup(self) -> None:
+        from pathlib import Path
 
-    inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
-    lm_dir = _landmark_folder(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    steps = dict(merge_tolerance=args.merge_tolerance or None, spike_threshold=args.spike_threshold or None,
-                 min_component_faces=args.min_component_faces or None,
-                 min_component_diameter=args.min_component_diameter or None, fill_holes=args.fill_holes,
-                 target_vertices=args.target_vertices, remesh=args.remesh, smooth_steps=args.smooth_steps,
-                 crop_radius=args.crop_radius, crop_center=_parse_center(args.crop_center))
+        a = self.args
+        self.lm_dir = _landmark_folder(a)
+        self.out = Path(a.out)
+        self.steps = dict(merge_tolerance=a.merge_tolerance or None, spike_threshold=a.spike_threshold or None,
+                          min_component_faces=a.min_component_faces or None,
+                          min_component_diameter=a.min_component_diameter or None, fill_holes=a.fill_holes,
+                          target_vertices=a.target_vertices, remesh=a.remesh, smooth_steps=a.smooth_steps,
+                          crop_radius=a.crop_radius, crop_center=_parse_center(a.crop_center))
+        self.digests: dict = {}                 # file -> sha1, hashed once in this process
 
-    def report_path(p: Path) -> Path:
-        return out / f"{p.stem}.report.json"
+    def report_path(self, p):
+        return self.out / f"{p.stem}.report.json"
 
-    digests: dict = {}                      # file -> sha1, hashed once in this run
+    def stamp(self, p) -> str:
+        from ._batch import find_landmark_file, input_stamp
 
-    def stamp(p: Path) -> str:
-        return input_stamp([p, find_landmark_file(p, lm_dir)], steps, digests)
+        return input_stamp([p, find_landmark_file(p, self.lm_dir)], self.steps, self.digests)
 
-    def work(p: Path):
-        mesh = load_mesh(p)
-        lm_file = find_landmark_file(p, lm_dir)
-        lm = load_landmarks(lm_file, mesh=mesh) if lm_file else None
-        res = clean_mesh(mesh, lm, **steps)
-        save_mesh(out / f"{p.stem}.ply", res.mesh)
-        if res.landmarks is not None:
-            save_landmarks(out / f"{p.stem}_landmarks.json" if res.landmarks.names else out / f"{p.stem}_landmarks.txt",
-                           res.landmarks)
-        rep = res.report.to_dict()
-        rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None, stamp=stamp(p))
-        atomic_write_text(report_path(p), json.dumps(rep, indent=1))   # written last: marks the file done
-
-    def done(p: Path) -> bool:          # the same input and steps as the report says it was made from
+    def done(self, p) -> bool:
+        """The same input and steps as ``p``'s report says it was made from."""
         try:
-            return json.loads(report_path(p).read_text()).get("stamp") == stamp(p)
+            return json.loads(self.report_path(p).read_text()).get("stamp") == self.stamp(p)
         except (OSError, ValueError):
             return False
 
-    summary = run_batch(inputs, work, lambda p: not args.overwrite and done(p), desc="clean",
-                        progress=not args.no_progress)
+    def __call__(self, p) -> None:
+        from ._batch import find_landmark_file
+        from .clean import clean_mesh
+        from .io import atomic_write_text, load_landmarks, load_mesh, save_landmarks, save_mesh
+
+        mesh = load_mesh(p)
+        lm_file = find_landmark_file(p, self.lm_dir)
+        lm = load_landmarks(lm_file, mesh=mesh) if lm_file else None
+        res = clean_mesh(mesh, lm, **self.steps)
+        save_mesh(self.out / f"{p.stem}.ply", res.mesh)
+        if res.landmarks is not None:
+            save_landmarks(self.out / f"{p.stem}_landmarks.json" if res.landmarks.names else
+                           self.out / f"{p.stem}_landmarks.txt", res.landmarks)
+        rep = res.report.to_dict()
+        rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None, stamp=self.stamp(p))
+        atomic_write_text(self.report_path(p), json.dumps(rep, indent=1))   # written last: marks the file done
+
+
+def _clean(args) -> int:
+    from ._batch import run_batch, scan_inputs
+
+    inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
+    jobs = _jobs(args)
+    job = _CleanJob(args)
+    job.out.mkdir(parents=True, exist_ok=True)
+    summary = run_batch(inputs, job, lambda p: not args.overwrite and job.done(p), desc="clean",
+                        progress=not args.no_progress, jobs=jobs)
     return summary.exit_code
 
 
@@ -187,6 +200,7 @@ def _clean_configure(p):
     p.add_argument("--crop-center", default=None, help="landmark name or index, or x,y,z")
     p.add_argument("--overwrite", action="store_true", help="redo files already done")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _jobs_option(p)
 
 
 _clean.configure = _clean_configure
@@ -220,6 +234,21 @@ def _device(name: str):
         raise TorchmorphError(f"--device {name}: {e}") from e
 
 
+def _jobs(args) -> int:
+    """``--jobs N`` checked before any work: 1 on a GPU (one device runs one scan at a time, faster
+    than several processes sharing it)."""
+    if args.jobs > 1 and getattr(args, "device", "cpu") != "cpu":
+        raise TorchmorphError(f"--jobs {args.jobs} with --device {args.device}: worker processes run on the CPU "
+                              f"(one GPU works through the scans one at a time)")
+    return args.jobs
+
+
+def _jobs_option(p) -> None:
+    p.add_argument("-j", "--jobs", type=_number(int, 1, True), default=1,
+                   help="scans worked on at once, each in its own process (default 1; the CPU's cores are shared "
+                        "among them; memory grows with each)")
+
+
 def _landmark_folder(args):
     """``--landmarks DIR`` as a Path (None when not given), checked before any work: a folder that
     does not exist would fail every scan alike."""
@@ -234,56 +263,59 @@ def _landmark_folder(args):
     return folder
 
 
-def _correspond(args) -> int:
-    import time
-    from pathlib import Path
+class _CorrespondJob(BatchJob):
+    """``correspond``'s work on one scan (see :class:`~torchmorph._batch.BatchJob`): the reference
+    loaded, checked and prepared once per process."""
 
-    import numpy as np
+    def setup(self) -> None:
+        from pathlib import Path
 
-    from ._batch import (find_landmark_file, mesh_files, reported_warnings, require_landmark_file, run_recorded,
-                         unique_stems)
-    from .align import row_labels
-    from .correspond import RefineConfig, check_reference, correspond, prepare_reference
-    from .io import load_landmarks, load_mesh
+        from .correspond import RefineConfig, check_reference
 
-    scans = unique_stems(mesh_files(Path(args.scans)))      # before any work
-    device = _device(args.device)
-    if args.refine and args.localize == "inverse_tps":
-        raise TorchmorphError("--localize inverse_tps is the paper's path: add --no-refine (the refinement "
-                              "localises its matches exactly)")
-    ref, ref_lm, ref_lm_file = _load_reference(args.reference, args.reference_landmarks)
-    try:                                                    # its landmarks fail every scan alike: say so once
-        check_reference(ref, ref_lm)
-    except (LandmarkError, DegenerateError, MeshError) as e:
-        raise type(e)(f"{args.reference} with {ref_lm_file}: {e}") from e
-    lm_dir = _landmark_folder(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg = RefineConfig() if args.refine else None
-    ref_dev, ref_lm_dev = ref.to(device), ref_lm.to(device)             # the reference moved once
-    prepared = prepare_reference(ref_dev.vertices, ref_dev.faces, ref_lm_dev.points, cfg) if cfg else None
-    # residuals and match distances are in the reference's units (scans come in mm, m or um)
-    header = {"reference": {"file": str(args.reference), "landmarks": str(ref_lm_file), "vertices": ref.num_vertices,
-                            "bbox_diagonal": float((ref.vertices.max(0).values - ref.vertices.min(0).values).norm()),
-                            "units": "landmark residuals and match distances are in the reference's units"}}
-    options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
-                   regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
+        a = self.args
+        self.device = _device(a.device)
+        self.ref, self.ref_lm, self.ref_lm_file = _load_reference(a.reference, a.reference_landmarks)
+        try:                                                # its landmarks fail every scan alike: say so once
+            check_reference(self.ref, self.ref_lm)
+        except (LandmarkError, DegenerateError, MeshError) as e:
+            raise type(e)(f"{a.reference} with {self.ref_lm_file}: {e}") from e
+        self.lm_dir = _landmark_folder(a)
+        self.out = Path(a.out)
+        self.cfg = RefineConfig() if a.refine else None
+        self.ref_dev, self.ref_lm_dev = self.ref.to(self.device), self.ref_lm.to(self.device)   # moved once
+        self.prepared = None                # the refinement's reference structures: on the first scan
 
-    def work(p: Path) -> dict:
+    def prepare(self):
+        from .correspond import prepare_reference
+
+        if self.prepared is None and self.cfg is not None:
+            self.prepared = prepare_reference(self.ref_dev.vertices, self.ref_dev.faces, self.ref_lm_dev.points,
+                                              self.cfg)
+        return self.prepared
+
+    def __call__(self, p) -> dict:
+        import time
+
+        from ._batch import reported_warnings, require_landmark_file
+        from .align import row_labels
+        from .correspond import correspond
+        from .io import load_landmarks, load_mesh
+
+        a, ref_lm = self.args, self.ref_lm
         scan = load_mesh(p)
-        lm_file = require_landmark_file(p, lm_dir)
+        lm_file = require_landmark_file(p, self.lm_dir)
         lm = load_landmarks(lm_file, mesh=scan)
         lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
                                          f"matched by name; unnamed ones by order): ")
         check_spread(lm.points, str(lm_file))
         t = time.perf_counter()
         with reported_warnings(p, LandmarkWarning):
-            c = correspond(ref_dev, ref_lm_dev, scan.to(device), lm.to(device), threshold=args.threshold,
-                           relative_threshold=args.relative_threshold, kernel=args.kernel,
-                           regularization=args.regularization, target=args.target, localize=args.localize,
-                           refine=cfg, prepared=prepared).to("cpu")
+            c = correspond(self.ref_dev, self.ref_lm_dev, scan.to(self.device), lm.to(self.device),
+                           threshold=a.threshold, relative_threshold=a.relative_threshold, kernel=a.kernel,
+                           regularization=a.regularization, target=a.target, localize=a.localize,
+                           refine=self.cfg, prepared=self.prepare()).to("cpu")
         dt = time.perf_counter() - t
-        _save_correspondence_outputs(out, p.stem, c, ref)
+        _save_correspondence_outputs(self.out, p.stem, c, self.ref)
         suspects = row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names)
         swapped = [row_labels(pair, ref_lm.names) for pair in c.diagnostics["swapped_landmarks"]]
         return {"file": str(p), "coverage": c.coverage, "seconds": dt, "scale": float(c.transform.scale[0]),
@@ -291,6 +323,30 @@ def _correspond(args) -> int:
                 "landmark_rms_tps": c.diagnostics["landmark_rms_tps"], "suspect_landmarks": suspects,
                 "swapped_landmarks": swapped,
                 "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
+
+
+def _correspond(args) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from ._batch import find_landmark_file, mesh_files, run_recorded, unique_stems
+
+    scans = unique_stems(mesh_files(Path(args.scans)))      # before any work
+    jobs = _jobs(args)
+    if args.refine and args.localize == "inverse_tps":
+        raise TorchmorphError("--localize inverse_tps is the paper's path: add --no-refine (the refinement "
+                              "localises its matches exactly)")
+    job = _CorrespondJob(args)
+    ref, out = job.ref, job.out
+    out.mkdir(parents=True, exist_ok=True)
+    # residuals and match distances are in the reference's units (scans come in mm, m or um)
+    header = {"reference": {"file": str(args.reference), "landmarks": str(job.ref_lm_file),
+                            "vertices": ref.num_vertices,
+                            "bbox_diagonal": float((ref.vertices.max(0).values - ref.vertices.min(0).values).norm()),
+                            "units": "landmark residuals and match distances are in the reference's units"}}
+    options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
+                   regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
 
     def finish(summary: dict) -> None:
         from .workflow import scan_outliers
@@ -304,9 +360,9 @@ def _correspond(args) -> int:
         for line in lines:
             print(line, file=sys.stderr)
 
-    return run_recorded(scans, work, out=out, options=options, header=header, overwrite=args.overwrite,
-                        inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.reference, ref_lm_file],
-                        progress=not args.no_progress, desc="correspond", finish=finish)
+    return run_recorded(scans, job, out=out, options=options, header=header, overwrite=args.overwrite,
+                        inputs_of=lambda p: [p, find_landmark_file(p, job.lm_dir), args.reference, job.ref_lm_file],
+                        progress=not args.no_progress, desc="correspond", finish=finish, jobs=jobs)
 
 
 def _load_reference(path, landmarks_path=None) -> tuple:
@@ -366,56 +422,53 @@ def _correspond_configure(p):
     p.add_argument("--device", default="cpu", help="torch device of the geometry, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="redo scans already done")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _jobs_option(p)
 
 
 _correspond.configure = _correspond_configure
 command("correspond", "dense correspondence of a reference onto every scan in a folder")(_correspond)
 
 
-def _fit(args) -> int:
-    import time
-    from pathlib import Path
+class _FitJob(BatchJob):
+    """``fit``'s work on one scan (see :class:`~torchmorph._batch.BatchJob`): the model loaded once
+    per process."""
 
-    from ._batch import find_landmark_file, reported_warnings, run_recorded, scan_inputs
-    from .fit import fit_scan
-    from .io import load_any_model, load_mesh
+    def setup(self) -> None:
+        from pathlib import Path
 
-    inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
-    lm_dir = _landmark_folder(args)
-    device = _device(args.device)
-    # a torchmorph model (.pt, .npz), or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
-    model = load_any_model(args.model)
-    if args.components:
-        model = model.truncate(min(args.components, model.num_components))
-    model = model.to(device)
-    has_lm = model.landmark_ids.numel() > 0
-    if lm_dir is not None and (args.no_landmarks or not has_lm):
-        raise LandmarkError(f"{args.model}: the model has no landmarks, so --landmarks cannot be used"
-                            if not has_lm else "--landmarks and --no-landmarks exclude each other")
-    if args.write_landmarks and not has_lm:
-        raise LandmarkError(f"{args.model}: the model has no landmarks, so --write-landmarks has none to write")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
-                  units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
-    options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
-                   outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks,
-                   rms_units="scan", pose_search="forward-first, retried",   # records before these are redone
-                   write_landmarks=args.write_landmarks)
+        from .io import load_any_model
 
-    def work(p: Path) -> dict:
+        a = self.args
+        self.lm_dir = _landmark_folder(a)
+        self.device = _device(a.device)
+        # a torchmorph model (.pt, .npz), or the Surrey Face Model's .npz (its landmarks: iBUG-68 rows, ibug_<row>)
+        model = load_any_model(a.model)
+        if a.components:
+            model = model.truncate(min(a.components, model.num_components))
+        self.model = model.to(self.device)
+        self.has_lm = self.model.landmark_ids.numel() > 0
+        self.out = Path(a.out)
+
+    def __call__(self, p) -> dict:
+        import time
+
+        from ._batch import reported_warnings
+        from .fit import fit_scan
+        from .io import load_mesh
+
+        a, model, device = self.args, self.model, self.device
         scan = load_mesh(p)
         with reported_warnings(p, LandmarkWarning) as notes:        # a file short of landmarks warns here too
-            lm, ids, lm_file = ((None, None, None) if not has_lm or args.no_landmarks
-                                else _fit_landmarks(p, scan, model, lm_dir))
+            lm, ids, lm_file = ((None, None, None) if not self.has_lm or a.no_landmarks
+                                else _fit_landmarks(p, scan, model, self.lm_dir))
             t = time.perf_counter()
             r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device),
-                         None if ids is None else ids.to(device), noise_std=args.noise_std, max_iter=args.max_iter,
-                         outlier_threshold=args.outlier_threshold).to("cpu")
+                         None if ids is None else ids.to(device), noise_std=a.noise_std, max_iter=a.max_iter,
+                         outlier_threshold=a.outlier_threshold).to("cpu")
             dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
-        written = _write_predicted_landmarks(out, p.stem, model, scan, r, notes) if args.write_landmarks else {}
-        _save_fit_outputs(out, p.stem, r, model, sd)
+        written = _write_predicted_landmarks(self.out, p.stem, model, scan, r, notes) if a.write_landmarks else {}
+        _save_fit_outputs(self.out, p.stem, r, model, sd)
         last = r.history[-1] if r.history else {}
         return {"file": str(p), "landmarks": str(lm_file) if lm_file else None, **written,
                 "landmarks_used": None if lm is None else len(lm),
@@ -427,9 +480,29 @@ def _fit(args) -> int:
                 "scale": float(r.transform.scale[0]), "seconds": dt, "mean_stddev": float(sd.mean()),
                 "warnings": notes}
 
-    return run_recorded(inputs, work, out=out, options=options, header=header,
-                        inputs_of=lambda p: [p, find_landmark_file(p, lm_dir), args.model],
-                        overwrite=args.overwrite, progress=not args.no_progress, desc="fit")
+
+def _fit(args) -> int:
+    from ._batch import find_landmark_file, run_recorded, scan_inputs
+
+    inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
+    jobs = _jobs(args)
+    job = _FitJob(args)
+    model, has_lm = job.model, job.has_lm
+    if job.lm_dir is not None and (args.no_landmarks or not has_lm):
+        raise LandmarkError(f"{args.model}: the model has no landmarks, so --landmarks cannot be used"
+                            if not has_lm else "--landmarks and --no-landmarks exclude each other")
+    if args.write_landmarks and not has_lm:
+        raise LandmarkError(f"{args.model}: the model has no landmarks, so --write-landmarks has none to write")
+    job.out.mkdir(parents=True, exist_ok=True)
+    header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
+                  units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
+    options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
+                   outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks,
+                   rms_units="scan", pose_search="forward-first, retried",   # records before these are redone
+                   write_landmarks=args.write_landmarks)
+    return run_recorded(inputs, job, out=job.out, options=options, header=header,
+                        inputs_of=lambda p: [p, find_landmark_file(p, job.lm_dir), args.model],
+                        overwrite=args.overwrite, progress=not args.no_progress, desc="fit", jobs=jobs)
 
 
 def _write_predicted_landmarks(out, stem: str, model, scan, r, notes: list) -> dict:
@@ -522,6 +595,7 @@ def _fit_configure(p):
     p.add_argument("--device", default="cpu", help="torch device of the fit, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="redo scans already done")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _jobs_option(p)
 
 
 _fit.configure = _fit_configure
@@ -535,9 +609,10 @@ def _demo(args) -> int:
     from .workflow import run_demo
 
     device = _device(args.device)                      # before any work
+    jobs = _jobs(args)
     out = Path(args.out)
     run_demo(out, args.scans, args.resolution, args.face_resolution, args.seed, overwrite=args.overwrite,
-             progress=not args.no_progress, device=device)
+             progress=not args.no_progress, device=device, jobs=jobs)
     print((out / "summary.txt").read_text())
     print(f"wrote {out / 'model.pt'}, {out / 'metrics.json'}, {out / 'summary.txt'}, {out / 'figures'}/")
     return 0
@@ -554,6 +629,7 @@ def _demo_configure(p):
     p.add_argument("--overwrite", action="store_true", help="redo finished stages")
     p.add_argument("--device", default="cpu", help="torch device of the correspondence, e.g. cuda (default: cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _jobs_option(p)
 
 
 _demo.configure = _demo_configure
@@ -599,7 +675,8 @@ def _build(args) -> int:
         ref = stems.index(ref)
     opts = BuildOptions(clean=not args.no_clean, reference="fewest_vertices" if ref is None else ref,
                         refine=not args.no_refine,
-                        n_components=args.components, overwrite=args.overwrite, device=str(device))
+                        n_components=args.components, overwrite=args.overwrite, device=str(device),
+                        jobs=_jobs(args))
     build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())
@@ -636,6 +713,7 @@ def _build_configure(p):
     p.add_argument("--overwrite", action="store_true", help="redo every stage (default: reuse finished ones made "
                                                             "from the same scans and options)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _jobs_option(p)
 
 
 _build.configure = _build_configure

@@ -17,7 +17,7 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from ._batch import fingerprint, reported_warnings
+from ._batch import BatchJob, fingerprint, map_items, reported_warnings
 from ._checks import available_device
 from .clean import clean_mesh
 from .align import aligned_residuals, check_landmarks, row_labels
@@ -50,6 +50,7 @@ class BuildOptions:
     seed: int = 0
     overwrite: bool = False
     device: str = "cpu"                          # of the correspondence stage (cleaning and PCA: the CPU)
+    jobs: int = 1                                # scans cleaned / corresponded at once, in worker processes
 
 
 def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: Callable = print) -> list:
@@ -156,10 +157,10 @@ class _Stamps:
         atomic_write_text(self.path, json.dumps(self.data, indent=1, sort_keys=True))
 
 
-def _progress(items, desc, enabled):
+def _progress(total: int, desc, enabled):
     from tqdm import tqdm
 
-    return tqdm(items, desc=desc, disable=not enabled, unit="scan")
+    return tqdm(total=total, desc=desc, disable=not enabled, unit="scan")
 
 
 def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], Mesh]]],
@@ -190,11 +191,16 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
         The metrics dict (also written to ``metrics.json``).
 
     Raises:
-        ValueError: ``options.device`` is not a device of this machine (before any work).
+        ValueError: ``options.device`` is not a device of this machine, or ``options.jobs`` is
+            below 1 or above 1 with a GPU (before any work).
         TorchmorphError: fewer than 3 scans are left after cleaning or correspondence.
     """
     opt = options or BuildOptions()
     available_device(opt.device)                                # a device this machine lacks: before any work
+    if opt.jobs < 1:
+        raise ValueError(f"jobs {opt.jobs}: must be at least 1")
+    if opt.jobs > 1 and torch.device(opt.device).type != "cpu":
+        raise ValueError(f"jobs {opt.jobs} with device {opt.device}: worker processes run on the CPU")
     out = Path(out)
     landmarks = match_landmarks(names, landmarks, log)
     (out / "cleaned").mkdir(parents=True, exist_ok=True)
@@ -298,30 +304,52 @@ class _Scan:
 
 def _clean_stage(names, meshes, landmarks, out: Path, opt: BuildOptions, stamps: "_Stamps", progress: bool,
                  log: Callable, skipped: dict):
-    """Clean every scan into ``out/cleaned`` (reused where its stamp matches); a scan that fails
-    to load or to clean is logged and added to ``skipped``. Returns ``(kept names, scans (_Scan),
-    landmarks, stamps by name, skipped)``."""
-    cleaned, lms, kept, clean_stamp = [], [], [], {}
-    for name, item, lm in _progress(list(zip(names, meshes, landmarks)), "clean", progress):
-        try:
-            scan, lm, clean_stamp[name] = _clean_one(name, item, lm, out, opt, stamps)
-        except _Skipped as e:
-            skipped[name] = str(e)
-            log(f"skipped {name}: {e}")
-            continue
-        cleaned.append(scan)
-        lms.append(lm)
-        kept.append(name)
-    return kept, cleaned, lms, clean_stamp, skipped
+    """Clean every scan into ``out/cleaned`` (reused where its stamp matches; ``opt.jobs`` scans
+    at a time, each in a worker process, where more than 1); a scan that fails to load or to
+    clean is logged and added to ``skipped``. Returns ``(kept names, scans (_Scan), landmarks,
+    stamps by name, skipped)``, in the order of ``names``."""
+    results: dict = {}
+
+    def done(item, result) -> None:
+        i, name = item[0], item[1]
+        if result[0] == "skipped":
+            skipped[name] = result[1]
+            log(f"skipped {name}: {result[1]}")
+        else:
+            scan, lm, stamp, made = result[1:]
+            if made:
+                stamps.record("clean", name, stamp)           # after its files: an interrupted scan is redone
+            results[i] = (name, scan, lm, stamp)
+        bar.update()
+
+    items = [(i, name, item, lm) for i, (name, item, lm) in enumerate(zip(names, meshes, landmarks))]
+    with _progress(len(items), "clean", progress) as bar:
+        map_items(_CleanJob(dict(out=out, opt=opt, stamps=stamps)), items, opt.jobs, done, label=lambda it: it[1])
+    kept = [results[i] for i in sorted(results)]
+    return ([k[0] for k in kept], [k[1] for k in kept], [k[2] for k in kept], {k[0]: k[3] for k in kept},
+            skipped)
 
 
 class _Skipped(Exception):
     """A scan left out of the build (the reason is the message)."""
 
 
+class _CleanJob(BatchJob):
+    """:func:`_clean_one` of an item ``(index, name, mesh or its loader, landmarks)``: ``("kept",
+    _Scan, landmarks, stamp, whether it was cleaned now)`` or ``("skipped", reason)``."""
+
+    def __call__(self, item) -> tuple:
+        _, name, mesh, lm = item
+        try:
+            return ("kept", *_clean_one(name, mesh, lm, self.args["out"], self.args["opt"], self.args["stamps"]))
+        except _Skipped as e:
+            return ("skipped", str(e))
+
+
 def _clean_one(name: str, item, lm: Landmarks, out: Path, opt: BuildOptions, stamps: "_Stamps") -> tuple:
-    """One scan of :func:`_clean_stage`: ``(_Scan, its landmarks, its stamp)``; its raw (and
-    cleaned) mesh are released on return, before the next scan is loaded.
+    """One scan of :func:`_clean_stage`: ``(_Scan, its landmarks, its stamp, whether it was
+    cleaned now: the caller records the stamp)``; its raw (and cleaned) mesh are released on
+    return, before the next scan is loaded.
 
     Raises:
         _Skipped: it could not be loaded or cleaned.
@@ -334,68 +362,95 @@ def _clean_one(name: str, item, lm: Landmarks, out: Path, opt: BuildOptions, sta
     dtype = mesh.vertices.dtype
     stamp = fingerprint(mesh.vertices, mesh.faces, lm.points, list(lm.names or ()), opt.clean, opt.clean_steps)
     if not opt.clean:                                  # the scan as given: held, or loaded again when needed
-        return _Scan(mesh.num_vertices, held=None if callable(item) else mesh, load=item), lm, stamp
+        return _Scan(mesh.num_vertices, held=None if callable(item) else mesh, load=item), lm, stamp, False
     if mp.is_file() and lp.is_file() and not opt.overwrite and stamps.matches("clean", name, stamp):
         lm = Landmarks(torch.from_numpy(np.load(lp)).to(dtype), lm.names)
-        return _Scan(mesh_file_counts(mp)[0], load=partial(load_mesh, mp, dtype=dtype)), lm, stamp   # our own PLY
+        return _Scan(mesh_file_counts(mp)[0], load=partial(load_mesh, mp, dtype=dtype)), lm, stamp, False
     try:
         r = clean_mesh(mesh, lm, **opt.clean_steps)
     except TorchmorphError as e:
         raise _Skipped(f"{type(e).__name__}: {e}") from e
     save_mesh(mp, r.mesh)
     save_landmarks(lp, r.landmarks)
-    stamps.record("clean", name, stamp)
-    return _Scan(r.mesh.num_vertices, load=partial(load_mesh, mp, dtype=dtype)), r.landmarks, stamp
+    return _Scan(r.mesh.num_vertices, load=partial(load_mesh, mp, dtype=dtype)), r.landmarks, stamp, True
 
 
 def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt: BuildOptions, stamps: "_Stamps",
                       clean_stamp: dict, progress: bool, log: Callable, skipped: dict):
     """Correspond reference ``ref_i`` (mesh ``ref``) onto every cleaned scan into
     ``out/correspondence`` (reused where its stamp matches; a scan is read only when it is
-    corresponded). A scan whose correspondence fails (e.g. landmarks in other units than the
-    scan) is logged, added to ``skipped`` and left out. Returns ``(points, valid masks,
-    similarity scales, suspect landmarks, kept)``: ``kept`` the indices of the scans done, the
-    suspects ``{scan: [landmark names (rows where unnamed)]}`` for scans with any (see
+    corresponded; ``opt.jobs`` scans at a time, each in a worker process, where more than 1). A
+    scan whose correspondence fails (e.g. landmarks in other units than the scan) is logged,
+    added to ``skipped`` and left out. Returns ``(points, valid masks, similarity scales,
+    suspect landmarks, kept)`` in the order of ``names``: ``kept`` the indices of the scans
+    done, the suspects ``{scan: [landmark names (rows where unnamed)]}`` for scans with any (see
     :func:`~torchmorph.align.check_landmarks`; a reused correspondence is checked again from
     the landmarks)."""
-    dev = available_device(opt.device)
-    ref_lm, ref = lms[ref_i].to(dev), ref.to(dev)                      # the reference moved once
-    cfg = RefineConfig(seed=opt.seed) if opt.refine else None
-    prepared = prepare_reference(ref.vertices, ref.faces, ref_lm.points, cfg) if cfg else None
-    pts, masks, scales, suspects, kept = [], [], [], {}, []
     corr_options = dict(reference=names[ref_i], rule=opt.reference, relative_threshold=opt.relative_threshold,
-                        target=opt.target, refine=asdict(cfg) if cfg else None)
-    for i, (name, scan, lm) in enumerate(_progress(list(zip(names, cleaned, lms)), "correspond", progress)):
-        path = out / "correspondence" / f"{name}.npz"
-        stamp = fingerprint(clean_stamp[name], clean_stamp[names[ref_i]], corr_options)
-        if path.is_file() and not opt.overwrite and stamps.matches("correspond", name, stamp):
-            d = np.load(path)
-            pts.append(torch.from_numpy(d["points"]))
-            masks.append(torch.from_numpy(d["valid"]))
-            scales.append(float(d["scale"].reshape(-1)[0]))
-            rows = _recheck_landmarks(name, lms[ref_i], lm)
-        else:
-            try:
-                with reported_warnings(name, LandmarkWarning):
-                    c = correspond(ref, ref_lm, ref if i == ref_i else scan.mesh().to(dev), lm.to(dev),
-                                   relative_threshold=opt.relative_threshold, target=opt.target, refine=cfg,
-                                   prepared=prepared).to("cpu")
-            except TorchmorphError as e:
-                if i == ref_i:                         # the reference onto itself: nothing can go on
-                    raise
-                skipped[name] = f"{type(e).__name__}: {e}"
-                log(f"skipped {name}: {skipped[name]}")
-                continue
-            save_correspondence(path, c)
-            stamps.record("correspond", name, stamp)
-            pts.append(c.points)
-            masks.append(c.valid)
-            scales.append(float(c.transform.scale[0]))
-            rows = c.diagnostics["suspect_landmarks"]
-        if rows:
-            suspects[name] = row_labels(rows, ref_lm.names)
-        kept.append(i)
-    return pts, masks, scales, suspects, kept
+                        target=opt.target, refine=asdict(RefineConfig(seed=opt.seed)) if opt.refine else None)
+    results, todo = {}, []
+    with _progress(len(names), "correspond", progress) as bar:
+        for i, (name, scan, lm) in enumerate(zip(names, cleaned, lms)):
+            path = out / "correspondence" / f"{name}.npz"
+            stamp = fingerprint(clean_stamp[name], clean_stamp[names[ref_i]], corr_options)
+            if path.is_file() and not opt.overwrite and stamps.matches("correspond", name, stamp):
+                d = np.load(path)
+                results[i] = (torch.from_numpy(d["points"]), torch.from_numpy(d["valid"]),
+                              float(d["scale"].reshape(-1)[0]), _recheck_landmarks(name, lms[ref_i], lm))
+                bar.update()
+            else:
+                todo.append((i, name, None if i == ref_i else scan, lm, stamp))
+
+        def done(item, result) -> None:
+            i, name, stamp = item[0], item[1], item[4]
+            if result[0] == "skipped":
+                skipped[name] = result[1]
+                log(f"skipped {name}: {result[1]}")
+            else:
+                stamps.record("correspond", name, stamp)      # after its file
+                pts, valid, scale, rows = result[1:]
+                results[i] = (torch.from_numpy(pts), torch.from_numpy(valid), scale, rows)
+            bar.update()
+
+        job = _CorrespondJob(dict(ref=ref, ref_lm=lms[ref_i], out=out, opt=opt))
+        map_items(job, todo, opt.jobs, done, label=lambda it: it[1])
+    kept = sorted(results)
+    suspects = {names[i]: row_labels(results[i][3], lms[ref_i].names) for i in kept if results[i][3]}
+    return ([results[i][0] for i in kept], [results[i][1] for i in kept], [results[i][2] for i in kept], suspects,
+            kept)
+
+
+class _CorrespondJob(BatchJob):
+    """One scan of :func:`_correspond_stage`, an item ``(index, name, _Scan or None for the
+    reference itself, landmarks, stamp)``: its correspondence written to
+    ``out/correspondence/<name>.npz``; ``("done", points, valid, scale, suspect rows)`` or
+    ``("skipped", reason)``. The reference is moved to the device and prepared once per process."""
+
+    def setup(self) -> None:
+        a = self.args
+        self.dev = available_device(a["opt"].device)
+        self.ref, self.ref_lm = a["ref"].to(self.dev), a["ref_lm"].to(self.dev)
+        self.cfg = RefineConfig(seed=a["opt"].seed) if a["opt"].refine else None
+        self.prepared = None
+
+    def __call__(self, item) -> tuple:
+        _, name, scan, lm, _ = item
+        opt = self.args["opt"]
+        if self.cfg is not None and self.prepared is None:
+            self.prepared = prepare_reference(self.ref.vertices, self.ref.faces, self.ref_lm.points, self.cfg)
+        try:
+            with reported_warnings(name, LandmarkWarning):
+                c = correspond(self.ref, self.ref_lm, self.ref if scan is None else scan.mesh().to(self.dev),
+                               lm.to(self.dev), relative_threshold=opt.relative_threshold, target=opt.target,
+                               refine=self.cfg, prepared=self.prepared).to("cpu")
+        except TorchmorphError as e:
+            if scan is None:                           # the reference onto itself: nothing can go on
+                raise
+            return ("skipped", f"{type(e).__name__}: {e}")
+        save_correspondence(self.args["out"] / "correspondence" / f"{name}.npz", c)
+        # plain arrays back from a worker (a tensor would travel as shared memory)
+        return ("done", c.points.numpy(), c.valid.numpy(), float(c.transform.scale[0]),
+                c.diagnostics["suspect_landmarks"])
 
 
 def _recheck_landmarks(name: str, ref_lm: Landmarks, scan_lm: Landmarks) -> list:
@@ -471,7 +526,8 @@ def _summary(m: dict) -> str:
 
 
 def run_demo(out: Path, scans: int = 20, resolution: int = 320, face_resolution: int = 96, seed: int = 0,
-             overwrite: bool = False, progress: bool = True, log: Callable = print, device: str = "cpu") -> dict:
+             overwrite: bool = False, progress: bool = True, log: Callable = print, device: str = "cpu",
+             jobs: int = 1) -> dict:
     """The main job on generated data: procedural faces -> simulated raw scans (written to
     ``out/raw_scans``) -> :func:`build_model` (its correspondence on ``device``), scored against
     the simulator's ground truth."""
@@ -502,6 +558,6 @@ def run_demo(out: Path, scans: int = 20, resolution: int = 320, face_resolution:
         face, bary = raw_ref.source_face[nn.indices], raw_ref.barycentric[nn.indices]
         return sampled_points(pop.mesh(i), face, bary, sims[i].transform)
 
-    opts = BuildOptions(seed=seed, overwrite=overwrite, device=str(device))
+    opts = BuildOptions(seed=seed, overwrite=overwrite, device=str(device), jobs=jobs)
     return build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], out, opts,
                        ground_truth=ground_truth, progress=progress, log=log)

@@ -34,7 +34,7 @@ from torch import Tensor
 from .._checks import as_batch, check_finite, check_points
 from ..errors import MeshError
 from .grid import PointGrid
-from .knn import FEW_QUERIES, nearest_neighbors
+from .knn import FEW_QUERIES, nearest_neighbors, tree_workers
 
 #: Number of nearest-site candidate triangles tried first.
 DEFAULT_CANDIDATES = 16
@@ -295,7 +295,8 @@ class SurfaceIndex:
             dist = dist.to(qn.dtype)
         else:
             ub = np.inf if within is None else within
-            dist, idx = self._cpu_tree().query(qn.cpu().double().numpy(), k=k, workers=-1, distance_upper_bound=ub)
+            dist, idx = self._cpu_tree().query(qn.cpu().double().numpy(), k=k, workers=tree_workers(),
+                                               distance_upper_bound=ub)
             dist, idx = np.asarray(dist).reshape(len(qn), k), np.asarray(idx).reshape(len(qn), k)
             idx = torch.from_numpy(np.where(np.isfinite(dist), idx, -1).astype(np.int64)).to(qn.device)
             dist = torch.from_numpy(dist).to(device=qn.device, dtype=qn.dtype)
@@ -451,7 +452,7 @@ class SurfaceIndex:
         if grid is not None:
             return grid.within(qn, radius * (1 + 1e-9))
         lists = self._cpu_tree().query_ball_point(qn.cpu().double().numpy(),
-                                                  r=radius.cpu().double().numpy() * (1 + 1e-9), workers=-1)
+                                                  r=radius.cpu().double().numpy() * (1 + 1e-9), workers=tree_workers())
         counts = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
         sites = torch.from_numpy(np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])).to(qn.device)
         return torch.repeat_interleave(torch.arange(len(lists)), torch.from_numpy(counts)).to(qn.device), sites
@@ -575,7 +576,7 @@ class _RingSearch:
         for stage, k in enumerate(sorted({min(k, n) for k in RING_STAGES})):
             qt = qn[todo]
             m = qt.shape[0]
-            dv, vi = self.tree.query(q64[todo.cpu().numpy()], k=k, workers=-1)
+            dv, vi = self.tree.query(q64[todo.cpu().numpy()], k=k, workers=tree_workers())
             dv = torch.from_numpy(np.asarray(dv).reshape(m, k)).to(qn.device)
             vi = torch.from_numpy(np.asarray(vi).reshape(m, k).astype(np.int64)).to(qn.device)
             beyond = dv[:, 0] - self.radius > far + self.slack if far is not None else None
@@ -609,7 +610,7 @@ class _RingSearch:
                 return rest
         # still uncertified (a dense cluster of vertices): every vertex within the radius
         f, b, d, r = f[left], b[left], d[left], r[left]
-        lists = self.tree.query_ball_point(q64[todo.cpu().numpy()], r=r.cpu().numpy(), workers=-1)
+        lists = self.tree.query_ball_point(q64[todo.cpu().numpy()], r=r.cpu().numpy(), workers=tree_workers())
         counts = torch.tensor([len(x) for x in lists], dtype=torch.int64, device=qn.device)
         verts = torch.from_numpy(np.concatenate([np.asarray(x, dtype=np.int64) for x in lists])).to(qn.device)
         owner = torch.repeat_interleave(torch.arange(len(lists), device=qn.device), counts)

@@ -206,6 +206,12 @@ class PointIndex:
         return i, _distances_to(queries, p, i)
 
 
+def tree_workers() -> int:
+    """Threads of scipy's k-d tree searches: torch's (``torch.set_num_threads``), so that a
+    process limited to its share of the cores (a batch worker, ``--jobs``) keeps to it."""
+    return torch.get_num_threads()
+
+
 def _build_tree(p: Tensor):
     from scipy.spatial import cKDTree
 
@@ -217,7 +223,7 @@ def _tree_query(tree, q: Tensor, p: Tensor, k: int = 1, max_distance: Optional[f
     # scipy keeps only d^2 < bound^2: a bound just past max_distance keeps d == max_distance (even 0;
     # the square of the absolute slack must not underflow); the caller masks d > max_distance exactly
     ub = np.inf if max_distance is None else float(max_distance) * (1 + 1e-12) + 1e-150
-    d, i = tree.query(q.detach().cpu().double().numpy(), k=k, workers=-1, distance_upper_bound=ub)
+    d, i = tree.query(q.detach().cpu().double().numpy(), k=k, workers=tree_workers(), distance_upper_bound=ub)
     d, i = np.asarray(d).reshape(len(q), k), np.asarray(i).reshape(len(q), k)
     i = torch.from_numpy(np.where(np.isfinite(d), i, -1).astype(np.int64)).to(q.device)
     if q.requires_grad or p.requires_grad:

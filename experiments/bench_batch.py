@@ -10,8 +10,8 @@ start-up and the workers' own), once per ``--jobs`` value, into fresh folders:
 scans, ``fit`` of a model of the procedural faces to the raw scans without landmarks. Prints the
 wall time per command and per scan, the speed-up over ``--jobs 1``, the peak memory of one worker
 (or of the process, for one job), and how far the outputs lie from those of ``--jobs 1`` (one
-process on all cores against workers on ``cores / jobs`` threads each: the same arithmetic up
-to the order of floating-point sums).
+process on torch's threads against workers on an N-th of them each: the same arithmetic up to
+the order of floating-point sums, which a threshold or a fold can turn into another match).
 """
 from __future__ import annotations
 

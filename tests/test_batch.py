@@ -189,3 +189,21 @@ def test_build_with_jobs_builds_the_model_one_process_builds(tmp_path, capsys):
     before = {p: p.stat().st_mtime_ns for p in two.rglob("*.np*")}
     assert main(["build", "--scans", str(scans), "--out", str(two), "--no-progress", "--jobs", "2"]) == 0
     assert {p: p.stat().st_mtime_ns for p in two.rglob("*.np*")} == before
+
+
+def test_a_script_without_a_main_guard_is_told_so(tmp_path):
+    """Spawned workers import the script that started them: one that runs ``--jobs`` work at its
+    top level cannot start them. The command stops with an error saying what to do."""
+    import subprocess
+    import sys
+
+    pop = procedural_faces(3, seed=2, resolution=32)
+    write_scan_folder(tmp_path / "s", pop, [1, 2])
+    script = tmp_path / "unguarded.py"
+    script.write_text("import sys\nfrom torchmorph.cli import main\n"
+                      f"sys.exit(main(['clean', {str(tmp_path / 's')!r}, '--out', {str(tmp_path / 'o')!r}, "
+                      f"'--no-progress', '--jobs', '2']))\n")
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2
+    assert "a worker process could not start" in p.stderr and "if __name__ == '__main__':" in p.stderr
+    assert not list((tmp_path / "o").glob("*.ply"))

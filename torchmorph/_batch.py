@@ -75,10 +75,10 @@ def run_batch(items: Iterable, work: Callable, is_done: Callable, *, desc: str, 
     ``jobs > 1``: the items run in that many worker processes (spawned, each with its share of
     this process's torch threads, ``torch.get_num_threads() // jobs`` and at least 1: by default
     the cores, shared), one item at a time each, and ``work`` must be a :class:`BatchJob`.
-    A worker that dies (killed, e.g. out of memory) fails none of the items it did not run: each
-    item it was running is run again alone, in a fresh worker, and only an item whose own
-    worker dies is a failure (``WorkerDied``). Interrupted (``KeyboardInterrupt``), the workers
-    are stopped the same way: their unfinished files are removed (:func:`~torchmorph.io.atomic_path`)
+    A worker that dies (killed by the system, e.g. out of memory) loses only the item it was
+    running: that item runs again alone, in a fresh worker, after the others, and fails
+    (``WorkerDied``) only where that worker dies too. Interrupted (``KeyboardInterrupt``), the
+    workers are stopped: their unfinished files are removed (:func:`~torchmorph.io.atomic_path`)
     and the items already done stay done.
     """
     from tqdm import tqdm
@@ -235,12 +235,11 @@ def _run_in_workers(todo: list, job: BatchJob, jobs: int, finished: Callable) ->
     """:func:`run_batch`'s items in worker processes; ``finished(item, outcome)`` per item."""
     import pickle
 
-    if not isinstance(job, BatchJob):
-        raise TypeError("work in worker processes (jobs > 1) must be a BatchJob (it is sent to them)")
-
-    payload = pickle.dumps(job)
     import torch
 
+    if not isinstance(job, BatchJob):
+        raise TypeError("work in worker processes (jobs > 1) must be a BatchJob (it is sent to them)")
+    payload = pickle.dumps(job)
     threads = max(1, torch.get_num_threads() // jobs)         # this process's threads, shared among them
     lost = _pool_round(list(todo), payload, jobs, threads, finished)
     for item in lost:                        # again, alone: the system may have killed its worker for another's memory
@@ -286,10 +285,14 @@ def _pool_round(queue: list, payload: bytes, width: int, threads: int, finished:
                 msg = w.receive()
                 if msg is None:                           # died: its item is lost (a new worker starts for the next)
                     if not w.ready:
+                        w.proc.join()
+                        code = w.proc.exitcode
                         raise TorchmorphError(
-                            f"a worker process could not start (exit code {w.proc.exitcode}; its error is above). "
-                            f"A Python script that runs batches with jobs > 1 must guard its work with "
-                            f"if __name__ == '__main__': (worker processes import the script)")
+                            f"a worker process was killed while it started (signal {-code}: out of memory?); "
+                            f"use fewer --jobs" if code is not None and code < 0 else
+                            f"a worker process could not start (exit code {code}; its error is above). A Python "
+                            f"script that runs batches with jobs > 1 must guard its work with if __name__ == "
+                            f"'__main__': (worker processes import the script)")
                     lost.append(w.item)
                     w.item = None
                     w.proc.join()

@@ -245,8 +245,8 @@ def _jobs(args) -> int:
 
 def _jobs_option(p) -> None:
     p.add_argument("-j", "--jobs", type=_number(int, 1, True), default=1,
-                   help="scans worked on at once, each in its own process (default 1; the CPU's cores are shared "
-                        "among them; memory grows with each)")
+                   help="scans worked on at once, each in a worker process of its own (default 1; torch's threads "
+                        "are shared among them, memory grows with each; CPU only)")
 
 
 def _landmark_folder(args):

@@ -43,8 +43,9 @@ def _untimed(x):
 
 
 def test_jobs_give_what_one_process_gives(tmp_path, capsys):
-    """clean, correspond and fit with ``--jobs 2``: every output file equal to the one-process
-    run's, the summaries too (scans in input order), a failing scan failed alike."""
+    """clean, correspond and fit with ``--jobs 2`` (or as many as this process has threads, so
+    that each worker has one): every output file equal to the one-process run's on one thread,
+    the summaries too (scans in input order), a failing scan failed alike."""
     pop = procedural_faces(5, seed=2, resolution=40)
     ref_dir, scans = tmp_path / "ref", tmp_path / "scans"
     save_mesh(ref_dir / "ref.ply", pop.mesh(0))
@@ -64,10 +65,11 @@ def test_jobs_give_what_one_process_gives(tmp_path, capsys):
         "fit": lambda out, j: ["fit", str(scans), "--model", str(tmp_path / "model.pt"), "--out", str(out),
                                "--no-progress", "--jobs", j],
     }
+    jobs = max(2, torch.get_num_threads())                 # this process's threads // jobs = 1 per worker
     for name, argv in runs.items():
         one, two = tmp_path / f"{name}_1", tmp_path / f"{name}_2"
         assert main_one_thread(argv(one, "1")) == 1
-        assert main_one_thread(argv(two, "2")) == 1
+        assert main(argv(two, str(jobs))) == 1            # here: its workers on one thread each
         err = capsys.readouterr().err
         assert err.count("f0_broken.ply") >= 2 and "4 done, 0 already done (skipped), 1 failed" in err, name
         files = sorted(p.name for p in one.rglob("*") if p.is_file())
@@ -87,7 +89,7 @@ def test_jobs_give_what_one_process_gives(tmp_path, capsys):
             else:
                 assert a.read_bytes() == b.read_bytes(), f
         # resumed alike: nothing redone
-        assert main(argv(two, "2")) == 1
+        assert main(argv(two, str(jobs))) == 1
         assert "0 done, 4 already done (skipped), 1 failed" in capsys.readouterr().err, name
 
 

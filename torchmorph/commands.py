@@ -237,7 +237,13 @@ def _device(name: str):
 def _jobs(args) -> int:
     """``--jobs N`` checked before any work: 1 on a GPU (one device runs one scan at a time, faster
     than several processes sharing it)."""
-    if args.jobs > 1 and getattr(args, "device", "cpu") != "cpu":
+    import torch
+
+    try:
+        on_cpu = torch.device(getattr(args, "device", "cpu")).type == "cpu"
+    except RuntimeError:                    # no such device: --device's own check says so
+        on_cpu = True
+    if args.jobs > 1 and not on_cpu:
         raise TorchmorphError(f"--jobs {args.jobs} with --device {args.device}: worker processes run on the CPU "
                               f"(one GPU works through the scans one at a time)")
     return args.jobs

@@ -130,16 +130,21 @@ class _Job(BatchJob):
                 time.sleep(0.05)
         if item == "bad":
             raise ValueError("bad item")
+        if item == "unpicklable":
+            return lambda: None
         return (item, os.getpid())
 
 
 def test_a_dead_worker_fails_only_its_own_item(tmp_path):
     got = {}
-    s = run_batch(["a", "die", "b", "bad", "c", "d"], _Job({"folder": tmp_path}), lambda item: item == "d",
-                  desc="t", progress=False, jobs=2, on_done=lambda item, r: got.setdefault(item, r))
+    s = run_batch(["a", "die", "b", "bad", "c", "unpicklable", "d"], _Job({"folder": tmp_path}),
+                  lambda item: item == "d", desc="t", progress=False, jobs=2,
+                  on_done=lambda item, r: got.setdefault(item, r))
     assert sorted(s.done) == ["a", "b", "c"] and s.skipped == ["d"]
-    assert sorted((item, kind) for item, kind, _ in s.failed) == [("bad", "ValueError"), ("die", "WorkerDied")]
-    assert "out of memory?" in dict((i, t) for i, _, t in s.failed)["die"]
+    kinds, texts = ({i: k for i, k, _ in s.failed}, {i: t for i, _, t in s.failed})
+    assert sorted(kinds) == ["bad", "die", "unpicklable"]
+    assert kinds["bad"] == "ValueError" and kinds["die"] == "WorkerDied" and "out of memory?" in texts["die"]
+    assert "could not be sent back from the worker" in texts["unpicklable"]        # a result that cannot travel
     assert {k: v[0] for k, v in got.items()} == {"a": "a", "b": "b", "c": "c"}
     assert os.getpid() not in {v[1] for v in got.values()}                 # worked elsewhere
 

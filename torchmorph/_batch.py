@@ -202,7 +202,10 @@ def _worker_main(conn, payload: bytes, threads: int) -> None:
             return
         finally:
             _WORKER["busy"] = False
-        conn.send(outcome)
+        try:
+            conn.send(outcome)
+        except (pickle.PicklingError, TypeError, AttributeError) as e:     # a result that cannot travel back
+            conn.send(("failed", type(e).__name__, f"its result could not be sent back from the worker: {e}", None))
 
 
 class _Worker:

@@ -109,10 +109,8 @@ def test_jobs_on_a_gpu_or_below_one_fail_before_any_work(tmp_path, capsys):
 
 class _Job(BatchJob):
     """A test job: ``die`` kills its worker, ``slow`` holds a temporary file open until stopped,
-    ``fast`` waits for ``slow`` to be under way; others return their name. ``setup`` counts."""
-
-    def setup(self):
-        self.pid = os.getpid()
+    ``fast`` waits for ``slow`` to be under way, ``bad`` raises, ``unpicklable`` returns what cannot
+    travel back; others return their name and the process they ran in."""
 
     def __call__(self, item):
         folder = self.args["folder"]

@@ -69,7 +69,8 @@ def max_difference(a: Path, b: Path) -> tuple:
     from torchmorph.io import load_mesh
 
     worst, other = 0.0, 0
-    for f in sorted(a.glob("*.ply")) if not any(a.glob("*.npz")) else []:      # clean's: meshes alone
+    meshes = [] if any(a.glob("*.npz")) else sorted(a.glob("*.ply"))        # clean's outputs: meshes alone
+    for f in meshes:
         x, y = load_mesh(f), load_mesh(b / f.name)
         if x.vertices.shape != y.vertices.shape or x.faces.shape != y.faces.shape:
             other += max(x.num_vertices, y.num_vertices)

@@ -41,7 +41,7 @@ ITEM_ERRORS = (TorchmorphError, OSError, ValueError, RuntimeError, MemoryError)
 class BatchJob:
     """A batch command's work on one item, in this process or in worker processes (``jobs > 1``).
 
-    A subclass keeps its options in ``self.args`` (picklable: an ``argparse.Namespace``), builds
+    A subclass keeps its options in ``self.args`` (picklable: an ``argparse.Namespace``, a dict), builds
     what it works with in :meth:`setup` (a loaded model, a prepared reference) and works in
     :meth:`__call__`. It travels to a worker as its arguments alone, and each worker runs
     :meth:`setup` once of its own; in this process :meth:`setup` runs on construction, so that
@@ -142,7 +142,7 @@ def map_items(job: BatchJob, items: Sequence, jobs: int, on_result: Callable, la
             raise TorchmorphError(f"{label(item)}: {outcome[1]}: {outcome[2]}")
         on_result(item, outcome[1])
 
-    _run_in_workers(list(items), job, jobs, finished)
+    _run_in_workers(items, job, jobs, finished)
 
 
 def _outcome(work: Callable, item) -> tuple:
@@ -235,7 +235,8 @@ class _Worker:
 
 
 def _run_in_workers(todo: list, job: BatchJob, jobs: int, finished: Callable) -> None:
-    """:func:`run_batch`'s items in worker processes; ``finished(item, outcome)`` per item."""
+    """:func:`run_batch`'s items in worker processes; ``finished(item, outcome)`` per item
+    (``todo`` itself is left as it is)."""
     import pickle
 
     import torch
@@ -268,11 +269,9 @@ def _pool_round(queue: list, payload: bytes, width: int, threads: int, finished:
         while True:
             for k, w in enumerate(workers):
                 if w.item is None and queue:
-                    if not w.proc.is_alive():             # died between items (its last outcome came back)
-                        w = workers[k] = _Worker(ctx, payload, threads)
                     try:
                         w.give(queue[0])
-                    except OSError:                       # died just now: a new one takes the item
+                    except OSError:                       # died between items (its pipe is closed): a new one
                         w.proc.kill()
                         w.proc.join()
                         w = workers[k] = _Worker(ctx, payload, threads)

@@ -3,10 +3,12 @@ import re
 from pathlib import Path
 
 import pytest
+import torch
 
 from torchmorph.cli import main
 from torchmorph.config import load_config
 from torchmorph.errors import ConfigError
+from torchmorph.io import load_model
 
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
 
@@ -96,18 +98,25 @@ def test_bad_configs_fail_before_work(tmp_path):
     assert load_config(ok).device == "cpu" and load_config(ok, ["device=cpu"]).device == "cpu"
     with pytest.raises(ConfigError, match=r"ok.yaml.*key 'device'"):
         load_config(ok, ["device=nonsense"])
-    import torch
-
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match=r"ok.yaml.*key 'device': 'cuda': CUDA is not available"):
             load_config(ok, ["device=cuda"])
     assert main(["run", str(bad), f"out_root={tmp_path / 'runs'}"]) == 2
     assert not (tmp_path / "runs").exists()                # nothing was started
+    # worker processes on a GPU: refused, naming the key (whether or not this machine has CUDA)
+    import torchmorph.config as config
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(config, "_check_device", lambda name, source: None)
+        with pytest.raises(ConfigError, match=r"ok.yaml.*key 'jobs' is 2 with device 'cuda:0'"):
+            load_config(ok, ["device=cuda:0", "jobs=2"])
+        assert load_config(ok, ["device=cuda:0", "jobs=1"]).jobs == 1
 
 
 
 @pytest.mark.parametrize("key, bad, good, says", [
     ("seed", "-1", "0", "must be at least 0, got -1"),
+    ("jobs", "0", "2", "must be at least 1, got 0"),
     ("demo.scans", "2", "3", "must be at least 3"),
     ("correspondence.methods", "[paper,tps]", "[surface]", "must be a non-empty list of ['paper'"),
     ("correspondence.methods", "[]", "[paper,refined]", "must be a non-empty list"),
@@ -143,3 +152,74 @@ def test_missing_data_fails_before_the_run_folder_is_made(tmp_path, capsys, monk
     err = capsys.readouterr().err
     assert f"{tmp_path / 'data' / first}: face data file of the" in err and "$TORCHMORPH_DATA" in err
     assert not (tmp_path / "runs").exists()
+
+
+def _one_thread_run(argv: list) -> None:
+    """``torchmorph argv`` in a fresh process on one torch thread: its workers (``jobs=2``) have one
+    thread each too, so that a run and its workers do the same arithmetic as one process. (Not in
+    this process: raising torch's thread count again after a solve breaks torch 2.13's batched LU.)"""
+    import subprocess
+    import sys
+
+    code = "import sys, torch\ntorch.set_num_threads(1)\nfrom torchmorph.cli import main\nsys.exit(main(sys.argv[1:]))"
+    p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    return p.stdout
+
+
+def _untimed(x):
+    if isinstance(x, dict):
+        return {k: _untimed(v) for k, v in x.items() if "seconds" not in k}
+    return [_untimed(v) for v in x] if isinstance(x, list) else x
+
+
+@pytest.mark.parametrize("name", ["partial_reconstruction", "sfm_correspondence"])
+def test_a_run_in_worker_processes_gives_what_one_process_gives(name, tmp_path, data):
+    """``jobs=2``: the partial experiment's training scans and held-out faces, the benchmark's
+    scans in two workers; every stage, the metrics and the saved models equal one process's
+    (times aside). Resumed in workers after an interrupt, only the missing stages are redone."""
+    path = [p for p in CONFIGS if p.stem == name][0]
+    exp = load_config(path).experiment
+    small = SMALL[exp] + (["partial.faces=2"] if exp == "partial_reconstruction" else ["correspondence.scans=3"])
+    dirs = {}
+    for jobs in (1, 2):
+        out = _one_thread_run(["run", str(path), f"out_root={tmp_path / str(jobs)}", f"jobs={jobs}", *small,
+                               "--no-progress"])
+        assert ("2 worker processes of 1 torch thread each" in out) == (jobs == 2)
+        dirs[jobs] = next((tmp_path / str(jobs) / name).iterdir())
+    one, two = dirs[1], dirs[2]
+    stages = sorted(p.name for p in (one / "stages").iterdir())
+    assert stages == sorted(p.name for p in (two / "stages").iterdir()) and len(stages) >= 3
+    for f in stages:
+        assert _untimed(json.loads((one / "stages" / f).read_text())) == \
+            _untimed(json.loads((two / "stages" / f).read_text())), f
+    assert _untimed(json.loads((one / "metrics.json").read_text())) == \
+        _untimed(json.loads((two / "metrics.json").read_text()))
+    models = sorted((one / "models").glob("*.pt")) if exp == "partial_reconstruction" else []
+    assert len(models) == (2 if exp == "partial_reconstruction" else 0)
+    for m in models:
+        a, b = load_model(m).state_dict(), load_model(two / "models" / m.name).state_dict()
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), m.name
+    # interrupted after the first stages: resumed in workers, the rest is redone alike
+    gone = stages[:1] if exp == "correspondence_benchmark" else [s for s in stages if s.startswith("cut_")]
+    kept = {f: (two / "stages" / f).stat().st_mtime_ns for f in stages if f not in gone}
+    (two / "DONE").unlink()
+    for f in gone:
+        (two / "stages" / f).unlink()
+    out = _one_thread_run(["run", str(path), f"out_root={tmp_path / '2'}", "jobs=2", *small, "--no-progress",
+                           "--resume"])
+    assert all(f"stage {f[:-5]}: reused" in out for f in kept) and not any(f"{f[:-5]}: reused" in out for f in gone)
+    assert {f: (two / "stages" / f).stat().st_mtime_ns for f in kept} == kept
+    for f in gone:
+        assert _untimed(json.loads((one / "stages" / f).read_text())) == \
+            _untimed(json.loads((two / "stages" / f).read_text())), f
+
+
+def test_the_demo_run_passes_jobs_on(tmp_path, monkeypatch):
+    import torchmorph.workflow as workflow
+
+    seen = {}
+    monkeypatch.setattr(workflow, "run_demo", lambda *a, **k: seen.update(k) or {})
+    path = [p for p in CONFIGS if p.stem == "demo"][0]
+    assert main(["run", str(path), f"out_root={tmp_path}", "jobs=3", "--no-progress"]) == 0
+    assert seen["jobs"] == 3 and seen["device"] == "cpu"

@@ -90,6 +90,10 @@ class RunConfig:
     out_root: str = "runs"
     data_dir: Optional[str] = None
     device: str = "cpu"          # torch device of the correspondences and fits (e.g. cuda); scoring on the CPU
+    # worker processes for the per-scan work (the demo's cleaning and correspondence, the
+    # correspondence benchmark's scans, the partial experiment's training scans and held-out
+    # faces), each with its share of torch's threads; CPU only. The other experiments have one item.
+    jobs: int = 1
     demo: DemoConfig = field(default_factory=DemoConfig)
     correspondence: CorrespondenceConfig = field(default_factory=CorrespondenceConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -199,6 +203,11 @@ def load_config(path, overrides: Sequence[str] = ()) -> RunConfig:
         raise ConfigError(f"{source}: key 'data_dir': folder {cfg.data_dir!r} does not exist")
     _check_values(cfg, source)
     _check_device(cfg.device, source)
+    import torch
+
+    if cfg.jobs > 1 and torch.device(cfg.device).type != "cpu":
+        raise ConfigError(f"{source}: key 'jobs' is {cfg.jobs} with device {cfg.device!r}: worker processes run "
+                          f"on the CPU (one GPU works through the scans one at a time); set jobs=1 or device=cpu")
     return cfg
 
 
@@ -224,7 +233,7 @@ def _check_values(cfg: RunConfig, source: str) -> None:
         return not v or (len(v) >= 5 and len(set(v)) == len(v) and all(_is_int(r) and 0 <= r < 68 for r in v))
 
     rules = {
-        "seed": at_least(0),
+        "seed": at_least(0), "jobs": at_least(1),
         "demo.scans": at_least(3), "demo.resolution": at_least(1), "demo.face_resolution": at_least(19),
         "correspondence.scans": at_least(1), "correspondence.resolution": at_least(1),
         "correspondence.methods": names_of(CORRESPONDENCE_METHODS), "correspondence.relative_threshold": positive,

@@ -17,8 +17,10 @@ from typing import Callable
 import numpy as np
 import torch
 
+from ._batch import BatchJob, map_items
 from .align import procrustes
 from .config import RunConfig, to_dict
+from .data import load_sfm
 from .errors import ConfigError, MissingFileError, TorchmorphError
 from .io import atomic_write_text
 from .structures import Mesh
@@ -49,9 +51,11 @@ class Run:
             # its finished stages were made under its own config: resuming under another would mix them
             was = yaml.safe_load((self.dir / "config.yaml").read_text())
             was = was if isinstance(was, dict) else {"config.yaml": was}
-            # the device changes where the stages run, not what they hold: a GPU run resumes on the CPU
-            diff = _differences({k: v for k, v in was.items() if k != "device"},
-                                {k: v for k, v in to_dict(cfg).items() if k != "device"})
+            # the device and the worker count change where the stages run, not what they hold: a
+            # GPU run resumes on the CPU, a run in 4 workers in one process
+            where = ("device", "jobs")
+            diff = _differences({k: v for k, v in was.items() if k not in where},
+                                {k: v for k, v in to_dict(cfg).items() if k not in where})
             if diff:
                 raise ConfigError(f"cannot resume {self.dir}: its config differs in {', '.join(diff)}; "
                                   f"run without --resume for a new run")
@@ -66,15 +70,33 @@ class Run:
 
     def stage(self, key: str, fn: Callable[[], dict]) -> dict:
         """``fn()``'s JSON result, computed once: a finished stage is read back, not redone."""
-        path = self.dir / "stages" / f"{key}.json"
-        if path.is_file():
-            self.log(f"stage {key}: reused")
-            return json.loads(path.read_text())
-        t = time.perf_counter()
-        res = fn()
-        atomic_write_text(path, json.dumps(res, indent=1))
-        self.log(f"stage {key}: {time.perf_counter() - t:.1f} s")
+        res = self.stored(key)
+        if res is None:
+            t = time.perf_counter()
+            res = fn()
+            self.store(key, res, time.perf_counter() - t)
         return res
+
+    def stored(self, key: str):
+        """Stage ``key``'s result when it is finished (logged as reused), else None."""
+        path = self.dir / "stages" / f"{key}.json"
+        if not path.is_file():
+            return None
+        self.log(f"stage {key}: reused")
+        return json.loads(path.read_text())
+
+    def store(self, key: str, res: dict, seconds: float) -> None:
+        """Record stage ``key``'s result ``res`` (JSON-ready), made in ``seconds``."""
+        atomic_write_text(self.dir / "stages" / f"{key}.json", json.dumps(res, indent=1))
+        self.log(f"stage {key}: {seconds:.1f} s")
+
+    def workers(self) -> str:
+        """A note for the log on the run's ``jobs``: empty for 1 (this process)."""
+        if self.cfg.jobs <= 1:
+            return ""
+        threads = max(1, torch.get_num_threads() // self.cfg.jobs)
+        return (f"{self.cfg.jobs} worker processes of {threads} torch thread{'s' * (threads > 1)} each: the times "
+                f"per scan are a worker's")
 
     def finish(self, metrics: dict) -> Path:
         atomic_write_text(self.dir / "metrics.json", json.dumps(metrics, indent=1))
@@ -126,48 +148,33 @@ def _demo(run: Run, progress: bool) -> dict:
 
     c = run.cfg.demo
     return run_demo(run.dir / "demo", c.scans, c.resolution, c.face_resolution, run.cfg.seed, progress=progress,
-                    log=run.log, device=run.cfg.device)
+                    log=run.log, device=run.cfg.device, jobs=run.cfg.jobs)
 
 
 def _sfm(run: Run):
-    from .data import load_sfm
-
     return load_sfm(_data(run.cfg) / _SFM)
 
 
 def _correspondence(run: Run, progress: bool) -> dict:
-    from .correspond import RefineConfig, correspond, prepare_reference
-    from .evaluate.correspondence import HEADER, format_row, make_case, score, sfm_reference, summarize
+    from .evaluate.correspondence import HEADER, format_row, summarize
 
-    c, seed = run.cfg.correspondence, run.cfg.seed
-    sfm = _sfm(run)
-    sub, reference, ref_lm = sfm_reference(sfm, c.subdivision_levels, seed)
-    refine = RefineConfig(seed=seed)                    # the run's seed for the reference's and the scans' samples
-    methods = {"paper": dict(target="vertex", localize="inverse_tps"),
-               "surface": dict(target="surface", localize="barycentric"), "refined": dict(refine=refine)}
-    dev = torch.device(run.cfg.device)
-    ref_d, ref_lm_d = reference.to(dev), ref_lm.to(dev)              # the reference moved once
-    prepared = prepare_reference(ref_d.vertices, ref_d.faces, ref_lm_d, refine)
+    c = run.cfg.correspondence
+    job = _BenchmarkScan(run.cfg)                     # the data and the reference, checked here first
+    results = {i: res for i in range(c.scans) if (res := run.stored(f"scan_{i:03d}")) is not None}
+    if run.workers():
+        run.log(run.workers())
+
+    def done(i: int, made: tuple) -> None:
+        results[i] = made[0]
+        run.store(f"scan_{i:03d}", made[0], made[1])
+
+    map_items(job, [i for i in range(c.scans) if i not in results], run.cfg.jobs, done,
+              label=lambda i: f"scan {i}")
     rows = {m: [] for m in c.methods}
     times = {m: [] for m in c.methods}
     for i in range(c.scans):
-        def one(i=i):
-            face = sub(sfm.sample(1, seed=seed + i)[0])
-            case = make_case(face, sub.faces, sfm.control_landmarks(face), c.resolution, seed=10_000 + seed + i)
-            out = {}
-            for m in c.methods:
-                t = time.perf_counter()
-                corr = correspond(ref_d, ref_lm_d, case.scan.to(dev), case.landmarks.to(dev),
-                                  relative_threshold=c.relative_threshold,
-                                  prepared=prepared if m == "refined" else None, **methods[m]).to("cpu")
-                r = score(case, corr, reference.num_vertices)
-                r["err"] = r["err"].tolist()
-                r.pop("ids")                            # not used by the run; keeps the stage file small
-                out[m] = dict(r, seconds=time.perf_counter() - t)
-            return out
-        res = run.stage(f"scan_{i:03d}", one)
         for m in c.methods:
-            r = dict(res[m])
+            r = dict(results[i][m])
             times[m].append(r.pop("seconds"))
             r["err"] = np.asarray(r["err"])
             rows[m].append(r)
@@ -176,6 +183,60 @@ def _correspondence(run: Run, progress: bool) -> dict:
     for m in c.methods:
         run.log(format_row(m, summary[m]))
     return {"methods": summary, "scans": c.scans, "resolution": c.resolution}
+
+
+class _SFMReferenceJob(BatchJob):
+    """Work on simulated SFM scans against the run's reference (``args``: the :class:`RunConfig`):
+    the SFM, the reference (subdivided ``levels(cfg)`` times) moved to the run's device and
+    prepared for the refinement, built once per process."""
+
+    @staticmethod
+    def levels(cfg: RunConfig) -> int:
+        raise NotImplementedError
+
+    def setup(self) -> None:
+        from .correspond import RefineConfig, prepare_reference
+        from .evaluate.correspondence import sfm_reference
+
+        cfg = self.args
+        self.sfm = load_sfm(_data(cfg) / _SFM)
+        self.sub, self.reference, ref_lm = sfm_reference(self.sfm, self.levels(cfg), cfg.seed)
+        self.refine = RefineConfig(seed=cfg.seed)       # the run's seed for the reference's and the scans' samples
+        dev = torch.device(cfg.device)
+        self.ref_d, self.ref_lm_d = self.reference.to(dev), ref_lm.to(dev)    # the reference moved once
+        self.prepared = prepare_reference(self.ref_d.vertices, self.ref_d.faces, self.ref_lm_d, self.refine)
+
+
+class _BenchmarkScan(_SFMReferenceJob):
+    """Scan ``i`` of the correspondence benchmark, corresponded by each method: ``({method: its
+    scores and seconds}, seconds in all)``, JSON-ready."""
+
+    @staticmethod
+    def levels(cfg: RunConfig) -> int:
+        return cfg.correspondence.subdivision_levels
+
+    def __call__(self, i: int) -> tuple:
+        from .correspond import correspond
+        from .evaluate.correspondence import make_case, score
+
+        cfg, c, dev = self.args, self.args.correspondence, torch.device(self.args.device)
+        start = time.perf_counter()
+        face = self.sub(self.sfm.sample(1, seed=cfg.seed + i)[0])
+        case = make_case(face, self.sub.faces, self.sfm.control_landmarks(face), c.resolution,
+                         seed=10_000 + cfg.seed + i)
+        methods = {"paper": dict(target="vertex", localize="inverse_tps"),
+                   "surface": dict(target="surface", localize="barycentric"), "refined": dict(refine=self.refine)}
+        out = {}
+        for m in c.methods:
+            t = time.perf_counter()
+            corr = correspond(self.ref_d, self.ref_lm_d, case.scan.to(dev), case.landmarks.to(dev),
+                              relative_threshold=c.relative_threshold,
+                              prepared=self.prepared if m == "refined" else None, **methods[m]).to("cpu")
+            r = score(case, corr, self.reference.num_vertices)
+            r["err"] = r["err"].tolist()
+            r.pop("ids")                                # not used by the run; keeps the stage file small
+            out[m] = dict(r, seconds=time.perf_counter() - t)
+        return out, time.perf_counter() - start
 
 
 def _model_quality(run: Run, progress: bool) -> dict:
@@ -215,33 +276,31 @@ def _model_quality(run: Run, progress: bool) -> dict:
 def _partial(run: Run, progress: bool) -> dict:
     """Partial-scan reconstruction: models from simulated training scans (the full pipeline, and
     ground-truth correspondences), fitted to cut scans of held-out faces; then the real scan."""
-    from .evaluate.correspondence import sfm_reference
-    from .io import load_model
-
-    c, seed = run.cfg.partial, run.cfg.seed
-    sfm = _sfm(run)
-    sub, reference, ref_lm = sfm_reference(sfm, c.subdivision_levels, seed)
+    c = run.cfg.partial
     mdir = run.dir / "models"
-    built = run.stage("models", lambda: _partial_models(run, sfm, sub, reference, ref_lm, mdir))
+    if run.workers():
+        run.log(run.workers())
+    built = run.stage("models", lambda: _partial_models(run, mdir))
     run.log(f"models: {built['scans']} training scans corresponded (coverage {built['coverage']:.1%}, error "
             f"{built['correspondence_error_mm']:.2f} mm, {built['correspond_seconds']:.1f} s/scan); "
             f"{built['model_vertices']} vertices, {built['components']} components")
-    models = {"pipeline": load_model(mdir / "pipeline.pt"), "ground_truth": load_model(mdir / "ground_truth.pt")}
-    keep = torch.tensor(built["keep"])
-    remap = torch.full((reference.num_vertices,), -1, dtype=torch.int64)
-    remap[keep] = torch.arange(keep.numel())
-    lm_ids = remap[sfm.control_vertex_ids()]            # subdivision keeps the original vertices first
+    rows = {cut: res["rows"] for cut in c.cuts if (res := run.stored(f"cut_{cut}")) is not None}
+    todo = [(cut, i) for cut in c.cuts if cut not in rows for i in range(c.faces)]
+    made = {cut: {} for cut, _ in todo}
 
-    fitted = {k: _on(m, torch.device(run.cfg.device)) for k, m in models.items()}     # what fit_scan gets
+    def done(item: tuple, result: tuple) -> None:
+        (cut, i), (row, notes, seconds) = item, result
+        for note in notes:
+            run.log(note)
+        made[cut][i] = row, seconds
+        if len(made[cut]) == c.faces:                   # the cut's stage: all its faces, in order
+            rows[cut] = [made[cut][k][0] for k in range(c.faces)]
+            run.store(f"cut_{cut}", {"rows": rows[cut]}, sum(t for _, t in made[cut].values()))
 
-    def one(cut: str) -> dict:
-        return {"rows": [_partial_face(run, sfm, sub, cut, i, models, keep, lm_ids, fitted)
-                         for i in range(c.faces)]}
-
-    results = {}
-    for cut in c.cuts:
-        rows = run.stage(f"cut_{cut}", lambda cut=cut: one(cut))["rows"]
-        results[cut] = {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+    if todo:
+        map_items(_HeldOutFace(dict(cfg=run.cfg, models=str(mdir), keep=built["keep"])), todo, run.cfg.jobs, done,
+                  label=lambda it: f"held-out face {it[1]} ({it[0]})")
+    results = {cut: {k: float(np.mean([r[k] for r in rows[cut]])) for k in rows[cut][0]} for cut in c.cuts}
     run.log(_partial_table(results))
     if c.james:
         results["james"] = run.stage("james", lambda: _partial_james(run))
@@ -264,41 +323,61 @@ def _on(model, device: torch.device):
     return model if model.mean.device == device else copy.deepcopy(model).to(device)
 
 
-def _partial_models(run: Run, sfm, sub, reference: Mesh, ref_lm, mdir: Path) -> dict:
+class _TrainingScan(_SFMReferenceJob):
+    """Training scan ``j`` of the partial experiment, simulated and corresponded with refinement:
+    ``{"points", "valid", "face"}`` (numpy arrays: the correspondence and the true face), its error
+    against the truth and its seconds, or ``{"skipped": reason}``."""
+
+    @staticmethod
+    def levels(cfg: RunConfig) -> int:
+        return cfg.partial.subdivision_levels
+
+    def __call__(self, j: int) -> dict:
+        from .correspond import correspond
+        from .evaluate.correspondence import make_case
+
+        cfg, dev = self.args, torch.device(self.args.device)
+        face = self.sub(self.sfm.sample(1, seed=cfg.seed + 1000 + j)[0])
+        # one scanner, one unit: training scans differ by a rigid motion only
+        try:
+            case = make_case(face, self.sub.faces, self.sfm.control_landmarks(face), cfg.partial.train_resolution,
+                             seed=20_000 + cfg.seed + j, scale=(1.0, 1.0))
+        except TorchmorphError as e:                                # as build_model: report, skip
+            return {"skipped": str(e)}
+        t = time.perf_counter()
+        corr = correspond(self.ref_d, self.ref_lm_d, case.scan.to(dev), case.landmarks.to(dev), refine=self.refine,
+                          prepared=self.prepared).to("cpu")
+        seconds = time.perf_counter() - t
+        truth = case.transform.to(torch.float64).apply(face.double()[None])[0]
+        err = float((corr.points.double() - truth).norm(dim=-1)[corr.valid].mean())
+        return {"points": corr.points.numpy(), "valid": corr.valid.numpy(), "face": face.numpy(), "error": err,
+                "seconds": seconds}
+
+
+def _partial_models(run: Run, mdir: Path) -> dict:
     """The partial experiment's two models, saved in ``mdir``: from the training scans' refined
     correspondences (the pipeline) and from their true correspondences."""
-    from .correspond import RefineConfig, correspond, prepare_reference
-    from .evaluate.correspondence import make_case
     from .io import save_model
     from .model import fit_pca
     from .workflow import model_from_correspondences
 
-    c, seed = run.cfg.partial, run.cfg.seed
-    refine = RefineConfig(seed=seed)
-    dev = torch.device(run.cfg.device)
-    ref_d, ref_lm_d = reference.to(dev), ref_lm.to(dev)              # the reference moved once
-    prepared = prepare_reference(ref_d.vertices, ref_d.faces, ref_lm_d, refine)
+    c = run.cfg.partial
+    job = _TrainingScan(run.cfg)                      # the data and the reference, checked here first
+    made = {}
+    map_items(job, list(range(c.train_scans)), run.cfg.jobs, made.__setitem__, label=lambda j: f"training scan {j}")
     pts, masks, truths, errs, secs, skipped = [], [], [], [], [], {}
     for j in range(c.train_scans):
-        face = sub(sfm.sample(1, seed=seed + 1000 + j)[0])
-        # one scanner, one unit: training scans differ by a rigid motion only
-        try:
-            case = make_case(face, sub.faces, sfm.control_landmarks(face), c.train_resolution,
-                             seed=20_000 + seed + j, scale=(1.0, 1.0))
-        except TorchmorphError as e:                                # as build_model: report, skip
-            run.log(f"training scan {j} skipped: {e}")
-            skipped[j] = str(e)
+        r = made[j]
+        if "skipped" in r:
+            run.log(f"training scan {j} skipped: {r['skipped']}")
+            skipped[j] = r["skipped"]
             continue
-        t = time.perf_counter()
-        corr = correspond(ref_d, ref_lm_d, case.scan.to(dev), case.landmarks.to(dev), refine=refine,
-                          prepared=prepared).to("cpu")
-        secs.append(time.perf_counter() - t)
-        truth = case.transform.to(torch.float64).apply(face.double()[None])[0]
-        errs.append(float((corr.points.double() - truth).norm(dim=-1)[corr.valid].mean()))
-        pts.append(corr.points)
-        masks.append(corr.valid)
-        truths.append(face)
-    pipeline, keep, _ = model_from_correspondences(reference, torch.stack(pts).float(), torch.stack(masks),
+        pts.append(torch.from_numpy(r["points"]))
+        masks.append(torch.from_numpy(r["valid"]))
+        truths.append(torch.from_numpy(r["face"]))
+        errs.append(r["error"])
+        secs.append(r["seconds"])
+    pipeline, keep, _ = model_from_correspondences(job.reference, torch.stack(pts).float(), torch.stack(masks),
                                                    c.components)
     truth_model = fit_pca(torch.stack(truths)[:, keep], pipeline.faces, n_components=c.components, align="gpa")
     mdir.mkdir(exist_ok=True)
@@ -310,56 +389,76 @@ def _partial_models(run: Run, sfm, sub, reference: Mesh, ref_lm, mdir: Path) -> 
             "model_vertices": pipeline.num_vertices, "components": pipeline.num_components, "skipped": skipped}
 
 
-def _partial_face(run: Run, sfm, sub, cut: str, i: int, models: dict, keep, lm_ids, fitted: dict) -> dict:
-    """Held-out face ``i`` scanned, cut (``cut``) and reconstructed by each model (``fitted``: the
-    same models on the run's device, for ``fit_scan``); its errors next to the oracle,
-    surface-oracle and mean-shape baselines (one row of the experiment's table)."""
-    from .evaluate.correspondence import make_case
-    from .evaluate.reconstruction import (cut_scan, observed_vertices, oracle_posterior, posed_mean, split_errors,
-                                         surface_oracle_posterior)
-    from .fit import fit_scan
-    from .ops import SurfaceIndex
+class _HeldOutFace(BatchJob):
+    """Held-out face ``i`` of the partial experiment, an item ``(cut, i)``: scanned, cut and
+    reconstructed by each model (``args``: ``cfg``, the :class:`RunConfig`; ``models``, the folder
+    of the two saved models; ``keep``, the reference vertices they have). ``(row, log lines,
+    seconds)``: its errors next to the oracle, surface-oracle and mean-shape baselines (one row of
+    the experiment's table). The models, on the run's device for ``fit_scan``, are loaded once per process."""
 
-    c, seed, dev = run.cfg.partial, run.cfg.seed, torch.device(run.cfg.device)
-    face = sub(sfm.sample(1, seed=seed + 5000 + i)[0])
-    frontal = cut == "frontal"
-    for attempt in range(10):                   # a landmark in a scanner hole: scan again
-        try:
-            case = make_case(face, sub.faces, sfm.control_landmarks(face),
-                             c.frontal_resolution if frontal else c.test_resolution,
-                             seed=30_000 + seed + i + 1000 * attempt, view="frontal" if frontal else "cylindrical")
-            break
-        except TorchmorphError as e:
-            run.log(f"held-out face {i} ({cut}): scan rejected ({e}); scanning again")
-    else:
-        raise TorchmorphError(f"held-out face {i}: no usable scan in 10 attempts")
-    T = case.transform.to(torch.float64)
-    part, ids, info = cut_scan(case.scan, T.inverse().apply(case.true_points), "complete" if frontal else cut,
-                               seed=seed + i)
-    truth = T.apply(face.double()[keep][None])[0]
-    observed = observed_vertices(truth, Mesh(torch.nan_to_num(case.true_points[ids]), part.faces), case.spacing)
-    obs_ids = torch.nonzero(observed).reshape(-1)
-    # landmarks picked where the scan still is (those of a cut-away part are unknown)
-    lm = case.landmarks.points
-    lm_ok = (lm_ids >= 0) & observed_vertices(lm.double(), part, 2 * case.spacing)
-    row = {"scan_vertices": part.num_vertices, "missing_fraction": info["missing_fraction"],
-           "observed_model_vertices": float(observed.float().mean())}
-    truth_surface = SurfaceIndex(truth, models["pipeline"].faces)   # both models share the topology
-    for name, model in models.items():
-        t = time.perf_counter()
-        noise = c.pipeline_noise_std if name == "pipeline" else c.noise_std
-        r = fit_scan(fitted[name], part.to(dev), lm[lm_ok].to(dev), lm_ids[lm_ok].to(dev), noise_std=noise,
-                     max_iter=c.max_iter, seed=seed + i).to("cpu")
-        row[f"{name}_seconds"] = time.perf_counter() - t
-        row[f"{name}_iterations"] = len(r.history)
-        for k, v in split_errors(r.reconstruction, truth, observed, T, truth_surface).items():
-            row[f"{name}_fit_{k}"] = v
-        for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], noise)),
-                        ("surface_oracle", surface_oracle_posterior(model, obs_ids, truth, noise)),
-                        ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
-            for k, v in split_errors(x, truth, observed, T, truth_surface).items():
-                row[f"{name}_{base}_{k}"] = v
-    return row
+    def setup(self) -> None:
+        from .evaluate.correspondence import sfm_reference
+        from .io import load_model
+
+        cfg, mdir = self.args["cfg"], Path(self.args["models"])
+        self.sfm = load_sfm(_data(cfg) / _SFM)
+        self.sub, reference, _ = sfm_reference(self.sfm, cfg.partial.subdivision_levels, cfg.seed)
+        self.models = {"pipeline": load_model(mdir / "pipeline.pt"), "ground_truth": load_model(mdir / "ground_truth.pt")}
+        self.keep = torch.tensor(self.args["keep"])
+        remap = torch.full((reference.num_vertices,), -1, dtype=torch.int64)
+        remap[self.keep] = torch.arange(self.keep.numel())
+        self.lm_ids = remap[self.sfm.control_vertex_ids()]          # subdivision keeps the original vertices first
+        self.fitted = {k: _on(m, torch.device(cfg.device)) for k, m in self.models.items()}   # what fit_scan gets
+
+    def __call__(self, item: tuple) -> tuple:
+        from .evaluate.correspondence import make_case
+        from .evaluate.reconstruction import (cut_scan, observed_vertices, oracle_posterior, posed_mean,
+                                             split_errors, surface_oracle_posterior)
+        from .fit import fit_scan
+        from .ops import SurfaceIndex
+
+        start, (cut, i) = time.perf_counter(), item
+        cfg = self.args["cfg"]
+        c, seed, dev, sub, notes = cfg.partial, cfg.seed, torch.device(cfg.device), self.sub, []
+        face = sub(self.sfm.sample(1, seed=seed + 5000 + i)[0])
+        frontal = cut == "frontal"
+        for attempt in range(10):                   # a landmark in a scanner hole: scan again
+            try:
+                case = make_case(face, sub.faces, self.sfm.control_landmarks(face),
+                                 c.frontal_resolution if frontal else c.test_resolution,
+                                 seed=30_000 + seed + i + 1000 * attempt, view="frontal" if frontal else "cylindrical")
+                break
+            except TorchmorphError as e:
+                notes.append(f"held-out face {i} ({cut}): scan rejected ({e}); scanning again")
+        else:
+            raise TorchmorphError(f"held-out face {i}: no usable scan in 10 attempts")
+        T = case.transform.to(torch.float64)
+        part, ids, info = cut_scan(case.scan, T.inverse().apply(case.true_points), "complete" if frontal else cut,
+                                   seed=seed + i)
+        truth = T.apply(face.double()[self.keep][None])[0]
+        observed = observed_vertices(truth, Mesh(torch.nan_to_num(case.true_points[ids]), part.faces), case.spacing)
+        obs_ids = torch.nonzero(observed).reshape(-1)
+        # landmarks picked where the scan still is (those of a cut-away part are unknown)
+        lm, lm_ids = case.landmarks.points, self.lm_ids
+        lm_ok = (lm_ids >= 0) & observed_vertices(lm.double(), part, 2 * case.spacing)
+        row = {"scan_vertices": part.num_vertices, "missing_fraction": info["missing_fraction"],
+               "observed_model_vertices": float(observed.float().mean())}
+        truth_surface = SurfaceIndex(truth, self.models["pipeline"].faces)   # both models share the topology
+        for name, model in self.models.items():
+            t = time.perf_counter()
+            noise = c.pipeline_noise_std if name == "pipeline" else c.noise_std
+            r = fit_scan(self.fitted[name], part.to(dev), lm[lm_ok].to(dev), lm_ids[lm_ok].to(dev), noise_std=noise,
+                         max_iter=c.max_iter, seed=seed + i).to("cpu")
+            row[f"{name}_seconds"] = time.perf_counter() - t
+            row[f"{name}_iterations"] = len(r.history)
+            for k, v in split_errors(r.reconstruction, truth, observed, T, truth_surface).items():
+                row[f"{name}_fit_{k}"] = v
+            for base, x in (("oracle", oracle_posterior(model, obs_ids, truth[obs_ids], noise)),
+                            ("surface_oracle", surface_oracle_posterior(model, obs_ids, truth, noise)),
+                            ("mean", posed_mean(model, obs_ids, truth[obs_ids]))):
+                for k, v in split_errors(x, truth, observed, T, truth_surface).items():
+                    row[f"{name}_{base}_{k}"] = v
+        return row, notes, time.perf_counter() - start
 
 
 def _partial_table(results: dict) -> str:

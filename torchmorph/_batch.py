@@ -58,6 +58,11 @@ class BatchJob:
     def __call__(self, item):
         raise NotImplementedError
 
+    def outputs(self, item) -> list:
+        """The files :meth:`__call__` writes for ``item`` (where a failed rerun finds those of an
+        earlier run, made from other input, :func:`run_recorded` sets them aside)."""
+        return []
+
     def __getstate__(self):
         return {"args": self.args}
 
@@ -67,10 +72,12 @@ class BatchJob:
 
 
 def run_batch(items: Iterable, work: Callable, is_done: Callable, *, desc: str, verbose_errors: bool = False,
-              progress: bool = True, jobs: int = 1, on_done: Optional[Callable] = None) -> BatchSummary:
+              progress: bool = True, jobs: int = 1, on_done: Optional[Callable] = None,
+              on_failed: Optional[Callable] = None) -> BatchSummary:
     """Run ``work(item)`` for each item not ``is_done(item)``; a failing item (:data:`ITEM_ERRORS`)
     is reported and skipped. ``on_done(item, result)`` runs here, in this process, after each
-    item's work (an error it raises fails that item too).
+    item's work (an error it raises fails that item too); ``on_failed(item)`` after an item's
+    failure, returning a note for its message ("" for none).
 
     ``jobs > 1``: the items run in that many worker processes (spawned, each with its share of
     this process's torch threads, ``torch.get_num_threads() // jobs`` and at least 1: by default
@@ -95,6 +102,10 @@ def run_batch(items: Iterable, work: Callable, is_done: Callable, *, desc: str, 
             todo.append(item)
 
     def failed(item, kind: str, text: str, tb: Optional[str] = None) -> None:
+        try:
+            text += on_failed(item) if on_failed is not None else ""
+        except ITEM_ERRORS as e:                   # e.g. its input is gone: the failure says so already
+            text += f" (its earlier outputs were not checked: {type(e).__name__}: {e})"
         summary.failed.append((item, kind, text))
         tqdm.write(f"failed: {summary.failure_lines()[-1]}", file=sys.stderr)
         if verbose_errors and tb:
@@ -381,6 +392,20 @@ def unique_stems(files: Sequence[Path]) -> list:
     return list(dict.fromkeys(files))
 
 
+def refuse_inputs_in(out: Path, folders: dict) -> None:
+    """Stop before any work where the folder a command writes ``out`` is one it reads: a
+    :class:`~torchmorph.errors.TorchmorphError` naming it. ``folders``: what it reads, ``{folder:
+    what is there}`` (e.g. the scans' folders and their landmark files' folder). Outputs, named by
+    the scans' stems, would overwrite those files (``clean raw --out raw`` would replace each raw
+    PLY scan by its cleaned copy) or be read as inputs by the next run."""
+    out_r = Path(out).resolve()
+    for folder, what in folders.items():
+        if folder is not None and Path(folder).resolve() == out_r:
+            raise TorchmorphError(f"{out}: the command writes its outputs there, and it is the folder of the {what}; "
+                                  f"the outputs, named by the scans' stems, would overwrite them or be read as inputs "
+                                  f"next time (choose another --out)")
+
+
 def find_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Optional[Path]:
     """The landmark file of ``mesh_path``: same stem, any landmark extension, next to it or in
     ``folder`` (``<stem>_landmarks.<ext>`` is accepted too)."""
@@ -476,6 +501,29 @@ def recorded_done(records: dict, stem: str, output: Path, stamp: str) -> bool:
     return output.is_file() and records.get(stem, {}).get("stamp") == stamp
 
 
+def set_aside(files: Sequence[Path], out: Path) -> list:
+    """Move ``files`` (under ``out``) into ``out/stale/`` (the same relative paths; an older file
+    set aside there is replaced): the outputs of an earlier run of a scan that its rerun did not
+    make, made from other input, kept but out of the way of the commands that read ``out``.
+    Returns the paths moved, relative to ``out``."""
+    import os
+
+    moved = []
+    for f in files:
+        if f.is_file():
+            rel = f.relative_to(out)
+            (out / "stale" / rel).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(f, out / "stale" / rel)
+            moved.append(str(rel))
+    return moved
+
+
+def stale_note(moved: list, out: Path) -> str:
+    """What a failure's message adds for the earlier outputs :func:`set_aside` moved ("" for none)."""
+    return (f" (its outputs of an earlier run, made from other input or options, are moved to {out / 'stale'}: "
+            f"{', '.join(moved)})" if moved else "")
+
+
 def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Callable, options: dict, header: dict,
                  overwrite: bool, progress: bool, desc: str, finish: Optional[Callable] = None, jobs: int = 1) -> int:
     """:func:`run_batch` over scan files, resumable through ``out/summary.json``.
@@ -483,7 +531,11 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     ``work(path)`` writes ``out/<stem>.npz`` (and whatever else) and returns the scan's record;
     the record, stamped with :func:`input_stamp` of ``inputs_of(path)`` and ``options``, goes
     into the summary, which is rewritten (atomically, by this process) after every scan. A scan
-    whose npz exists and whose recorded stamp matches is skipped unless ``overwrite``.
+    whose npz exists and whose recorded stamp matches is skipped unless ``overwrite``. A scan
+    that fails where its record holds another stamp (its input or the options changed) has the
+    outputs of that earlier run (``work.outputs(path)``, a :class:`BatchJob`'s) moved into
+    ``out/stale/`` (:func:`set_aside`) and its record dropped, so that nothing downstream takes
+    them for this input's.
     ``header`` updates the summary's top level; ``finish(summary)`` adds totals before the last
     write, which lists the scans in the order of ``items`` (worker processes, ``jobs > 1``,
     finish them in any order; scans of earlier runs that are not among ``items`` follow).
@@ -517,9 +569,18 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
         summary["scans"][p.stem] = dict(rec, stamp=stamp(p))
         atomic_write_text(path, json.dumps(summary, indent=1))
 
+    def stale(p: Path) -> str:
+        was = summary["scans"].get(p.stem)
+        if was is None or was.get("stamp") == stamp(p) or not isinstance(work, BatchJob):
+            return ""
+        note = stale_note(set_aside(work.outputs(p), out), out)
+        del summary["scans"][p.stem]
+        atomic_write_text(path, json.dumps(summary, indent=1))
+        return note
+
     res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary["scans"], p.stem,
                                                                              out / f"{p.stem}.npz", stamp(p)),
-                    desc=desc, progress=progress, jobs=jobs, on_done=record)
+                    desc=desc, progress=progress, jobs=jobs, on_done=record, on_failed=stale)
     summary["failed"] = res.failure_records()
     order = {p.stem: i for i, p in enumerate(items)}
     scans = summary["scans"]

@@ -143,13 +143,30 @@ class _CleanJob(BatchJob):
 
     def done(self, p) -> bool:
         """The same input and steps as ``p``'s report says it was made from."""
+        return self.recorded_stamp(p) == self.stamp(p)
+
+    def recorded_stamp(self, p):
+        """The stamp in ``p``'s report (None where there is none)."""
         try:
-            return json.loads(self.report_path(p).read_text()).get("stamp") == self.stamp(p)
-        except (OSError, ValueError):
-            return False
+            return json.loads(self.report_path(p).read_text()).get("stamp")
+        except (OSError, ValueError, AttributeError):
+            return None
+
+    def outputs(self, p) -> list:
+        return [self.out / f"{p.stem}.ply", self.out / f"{p.stem}_landmarks.json", self.out / f"{p.stem}_landmarks.txt",
+                self.report_path(p)]
+
+    def stale(self, p) -> str:
+        """After ``p`` failed: its outputs of an earlier run set aside where they were made from
+        other input or steps (:func:`~torchmorph._batch.set_aside`; the report too, so the files
+        left hold no other scan's)."""
+        from ._batch import set_aside, stale_note
+
+        was = self.recorded_stamp(p)
+        return stale_note(set_aside(self.outputs(p), self.out), self.out) if was not in (None, self.stamp(p)) else ""
 
     def __call__(self, p) -> None:
-        from ._batch import find_landmark_file
+        from ._batch import find_landmark_file, set_aside
         from .clean import clean_mesh
         from .io import atomic_write_text, load_landmarks, load_mesh, save_landmarks, save_mesh
 
@@ -158,23 +175,30 @@ class _CleanJob(BatchJob):
         lm = load_landmarks(lm_file, mesh=mesh) if lm_file else None
         res = clean_mesh(mesh, lm, **self.steps)
         save_mesh(self.out / f"{p.stem}.ply", res.mesh)
-        if res.landmarks is not None:
-            save_landmarks(self.out / f"{p.stem}_landmarks.json" if res.landmarks.names else
-                           self.out / f"{p.stem}_landmarks.txt", res.landmarks)
+        lm_out = None if res.landmarks is None else (self.out / f"{p.stem}_landmarks.json" if res.landmarks.names
+                                                     else self.out / f"{p.stem}_landmarks.txt")
+        if lm_out is not None:
+            save_landmarks(lm_out, res.landmarks)
+        # an earlier run's landmark file that this one did not write (no landmarks now, or unnamed ones
+        # where they were named): not this scan's now
+        moved = set_aside([f for f in self.outputs(p)[1:3] if f != lm_out], self.out)
         rep = res.report.to_dict()
         rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None, stamp=self.stamp(p))
+        if moved:
+            rep["set_aside"] = [str(self.out / "stale" / m) for m in moved]
         atomic_write_text(self.report_path(p), json.dumps(rep, indent=1))   # written last: marks the file done
 
 
 def _clean(args) -> int:
-    from ._batch import run_batch, scan_inputs
+    from ._batch import refuse_inputs_in, run_batch, scan_inputs
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     jobs = _jobs(args)
     job = _CleanJob(args)
+    refuse_inputs_in(job.out, {**{p.parent: "input scans" for p in inputs}, job.lm_dir: "landmark files (--landmarks)"})
     job.out.mkdir(parents=True, exist_ok=True)
     summary = run_batch(inputs, job, lambda p: not args.overwrite and job.done(p), desc="clean",
-                        progress=not args.no_progress, jobs=jobs)
+                        progress=not args.no_progress, jobs=jobs, on_failed=job.stale)
     return summary.exit_code
 
 
@@ -299,6 +323,9 @@ class _CorrespondJob(BatchJob):
                                               self.cfg)
         return self.prepared
 
+    def outputs(self, p) -> list:
+        return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_corresponded.ply"]
+
     def __call__(self, p) -> dict:
         import time
 
@@ -336,7 +363,7 @@ def _correspond(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, mesh_files, run_recorded, unique_stems
+    from ._batch import find_landmark_file, mesh_files, refuse_inputs_in, run_recorded, unique_stems
 
     scans = unique_stems(mesh_files(Path(args.scans)))      # before any work
     jobs = _jobs(args)
@@ -345,6 +372,7 @@ def _correspond(args) -> int:
                               "localises its matches exactly)")
     job = _CorrespondJob(args)
     ref, out = job.ref, job.out
+    refuse_inputs_in(out, {Path(args.scans): "scans (--scans)", job.lm_dir: "landmark files (--landmarks)"})
     out.mkdir(parents=True, exist_ok=True)
     # residuals and match distances are in the reference's units (scans come in mm, m or um)
     header = {"reference": {"file": str(args.reference), "landmarks": str(job.ref_lm_file),
@@ -455,10 +483,13 @@ class _FitJob(BatchJob):
         self.has_lm = self.model.landmark_ids.numel() > 0
         self.out = Path(a.out)
 
+    def outputs(self, p) -> list:
+        return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_fit.ply", self.out / "landmarks" / f"{p.stem}.json"]
+
     def __call__(self, p) -> dict:
         import time
 
-        from ._batch import reported_warnings
+        from ._batch import reported_warnings, set_aside
         from .fit import fit_scan
         from .io import load_mesh
 
@@ -475,6 +506,10 @@ class _FitJob(BatchJob):
         sd = r.reconstruction_stddev.detach().cpu().numpy()
         written = _write_predicted_landmarks(self.out, p.stem, model, scan, r, notes) if a.write_landmarks else {}
         _save_fit_outputs(self.out, p.stem, r, model, sd)
+        if not written.get("predicted_landmarks"):             # none now: an earlier run's are not this fit's
+            moved = set_aside([self.out / "landmarks" / f"{p.stem}.json"], self.out)
+            notes += [f"{moved[0]} of an earlier run moved to {self.out / 'stale'} (no landmarks written now)"] \
+                if moved else []
         last = r.history[-1] if r.history else {}
         return {"file": str(p), "landmarks": str(lm_file) if lm_file else None, **written,
                 "landmarks_used": None if lm is None else len(lm),
@@ -488,7 +523,7 @@ class _FitJob(BatchJob):
 
 
 def _fit(args) -> int:
-    from ._batch import find_landmark_file, run_recorded, scan_inputs
+    from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     jobs = _jobs(args)
@@ -499,6 +534,9 @@ def _fit(args) -> int:
                             if not has_lm else "--landmarks and --no-landmarks exclude each other")
     if args.write_landmarks and not has_lm:
         raise LandmarkError(f"{args.model}: the model has no landmarks, so --write-landmarks has none to write")
+    refuse_inputs_in(job.out, {p.parent: "input scans" for p in inputs})
+    if args.write_landmarks:                                # the predicted ones would replace the given ones
+        refuse_inputs_in(job.out / "landmarks", {job.lm_dir: "landmark files (--landmarks)"})
     job.out.mkdir(parents=True, exist_ok=True)
     header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
                   units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
@@ -646,7 +684,7 @@ def _build(args) -> int:
     from functools import partial
     from pathlib import Path
 
-    from ._batch import mesh_files, require_landmark_file, unique_stems
+    from ._batch import mesh_files, refuse_inputs_in, require_landmark_file, unique_stems
     from .io import load_landmarks, load_mesh
     from .io.meshes import check_mesh_file
     from .workflow import BuildOptions, build_model
@@ -655,6 +693,9 @@ def _build(args) -> int:
     files = unique_stems(mesh_files(folder))
     device = _device(args.device)                      # before any work
     lm_dir = _landmark_folder(args)
+    # the build's cleaned copies go to OUT/cleaned, its correspondences to OUT/correspondence
+    for sub in ("cleaned", "correspondence"):
+        refuse_inputs_in(Path(args.out) / sub, {folder: "scans (--scans)", lm_dir: "landmark files (--landmarks)"})
     meshes, lms, kept, skipped = [], [], [], {}
     for p in files:            # a scan without landmarks, empty or too big is reported and left out now
         try:

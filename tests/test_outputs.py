@@ -1,0 +1,174 @@
+"""What the batch commands write never overwrites what they read, and a rerun leaves no output of
+an earlier run where a downstream command would take it for the new input's."""
+import json
+
+import pytest
+import torch
+
+from torchmorph.cli import main
+from torchmorph.data import procedural_faces
+from torchmorph.io import save_landmarks, save_mesh, save_model
+from torchmorph.model import fit_pca
+
+from conftest import write_scan_folder
+
+BROKEN = b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2"
+
+
+@pytest.fixture
+def pop():
+    return procedural_faces(6, seed=3, resolution=40)
+
+
+def _model(pop, path):
+    t = pop.topology
+    save_model(path, fit_pca(pop.vertices, t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                             landmark_names=t.landmark_names))
+    return path
+
+
+def _files(folder):
+    return {p: p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_an_output_folder_that_holds_the_inputs_is_refused_before_any_work(tmp_path, pop, capsys):
+    """``clean raw --out raw`` replaced each raw PLY scan by its cleaned copy; now every batch
+    command whose outputs would land among its inputs stops first, naming the folder, and no
+    file changes."""
+    raw = tmp_path / "raw"
+    write_scan_folder(raw, pop, [1, 2, 3])
+    write_scan_folder(tmp_path / "b" / "cleaned", pop, [1, 2, 3])      # build writes OUT/cleaned
+    model = _model(pop, tmp_path / "model.pt")
+    save_mesh(tmp_path / "ref.ply", pop.mesh(0))
+    save_landmarks(tmp_path / "ref.json", pop.landmarks(0))
+    (tmp_path / "lm").mkdir()
+    (tmp_path / "fit" / "landmarks").mkdir(parents=True)
+    before = _files(tmp_path)
+    for argv, what in (
+            (["clean", str(raw), "--out", str(raw)], "input scans"),
+            (["clean", str(raw / "f1.ply"), "--out", str(raw / ".." / "raw" / ".")], "input scans"),
+            (["clean", str(raw), "--out", str(tmp_path / "lm"), "--landmarks", str(tmp_path / "lm")],
+             "landmark files (--landmarks)"),
+            (["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(raw), "--out", str(raw)],
+             "scans (--scans)"),
+            (["fit", str(raw / "f2.ply"), "--model", str(model), "--out", str(raw)], "input scans"),
+            (["fit", str(raw), "--model", str(model), "--out", str(tmp_path / "fit"), "--write-landmarks",
+              "--landmarks", str(tmp_path / "fit" / "landmarks")], "landmark files (--landmarks)"),
+            (["build", "--scans", str(tmp_path / "b" / "cleaned"), "--out", str(tmp_path / "b")], "scans (--scans)")):
+        assert main(argv + ["--no-progress"]) == 2, argv
+        err = capsys.readouterr().err
+        assert "the command writes its outputs there, and it is the folder of the " + what in err, argv
+        assert _files(tmp_path) == before, argv
+    # an output folder beside the inputs is fine, and leaves them as they were
+    assert main(["clean", str(raw), "--out", str(tmp_path / "cleaned"), "--no-progress"]) == 0
+    assert {p: b for p, b in _files(tmp_path).items() if "cleaned" not in p.parts[-2:]} == \
+        {p: b for p, b in before.items() if "cleaned" not in p.parts[-2:]}
+    assert len(list((tmp_path / "cleaned").glob("*.ply"))) == 3
+
+
+def _record(out, stem):
+    return json.loads((out / "summary.json").read_text())["scans"].get(stem)
+
+
+def test_a_failed_rerun_sets_the_earlier_outputs_aside(tmp_path, pop, capsys):
+    """correspond, fit and clean: a scan changed into a broken file fails on the rerun; its
+    outputs of the earlier run, made from the old scan, move to OUT/stale/ (its record is
+    dropped, the failure says where they went), so that ``build`` or ``correspond`` reading OUT
+    does not take them for the new scan's; the other scans' outputs stay."""
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, [1, 2, 3])
+    model = _model(pop, tmp_path / "model.pt")
+    save_mesh(tmp_path / "ref.ply", pop.mesh(0))
+    save_landmarks(tmp_path / "ref.json", pop.landmarks(0))
+    runs = {
+        "correspond": (["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(scans)],
+                       ["f2.npz", "f2_corresponded.ply"]),
+        "fit": (["fit", str(scans), "--model", str(model), "--write-landmarks"],
+                ["f2.npz", "f2_fit.ply", "landmarks/f2.json"]),
+        "clean": (["clean", str(scans)], ["f2.ply", "f2_landmarks.json", "f2.report.json"]),
+    }
+    for name, (argv, outputs) in runs.items():
+        out = tmp_path / name
+        assert main(argv + ["--out", str(out), "--no-progress"]) == 0
+        assert all((out / f).is_file() for f in outputs)
+    good = (scans / "f2.ply").read_bytes()
+    (scans / "f2.ply").write_bytes(BROKEN)
+    capsys.readouterr()
+    for name, (argv, outputs) in runs.items():
+        out = tmp_path / name
+        made = {f: (out / f).read_bytes() for f in outputs}
+        others = {p: b for p, b in _files(out).items() if "f2" not in p.name and p.name != "summary.json"}
+        assert main(argv + ["--out", str(out), "--no-progress"]) == 1, name
+        err = capsys.readouterr().err
+        assert f"its outputs of an earlier run, made from other input or options, are moved to {out / 'stale'}: " \
+               f"{', '.join(outputs)}" in err, name
+        assert not any((out / f).exists() for f in outputs), name
+        assert {f: (out / "stale" / f).read_bytes() for f in outputs} == made, name      # kept, aside
+        assert {p: b for p, b in _files(out).items() if "stale" not in p.parts and p.name != "summary.json"} \
+            == others, name
+        if name != "clean":
+            s = json.loads((out / "summary.json").read_text())
+            assert "f2" not in s["scans"] and set(s["scans"]) == {"f1", "f3"}
+            assert "moved to" in s["failed"][0]["message"] and s["failed"][0]["file"].endswith("f2.ply")
+        # failing again: nothing more to set aside, what is aside stays
+        assert main(argv + ["--out", str(out), "--no-progress"]) == 1
+        assert "moved to" not in capsys.readouterr().err
+        assert {f: (out / "stale" / f).read_bytes() for f in outputs} == made, name
+    # the scan restored: done again, in place
+    (scans / "f2.ply").write_bytes(good)
+    for name, (argv, outputs) in runs.items():
+        out = tmp_path / name
+        assert main(argv + ["--out", str(out), "--no-progress"]) == 0
+        assert all((out / f).is_file() for f in outputs) and "1 done, 2 already done" in capsys.readouterr().err
+
+
+def test_a_failure_under_the_same_input_keeps_the_outputs_in_place(tmp_path, pop, capsys, monkeypatch):
+    """``--overwrite`` redoes a scan whose outputs match its input: a failure then (out of
+    memory, say) leaves them where they are, and its record too."""
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, [1, 2])
+    model = _model(pop, tmp_path / "model.pt")
+    argv = ["fit", str(scans), "--model", str(model), "--out", str(tmp_path / "fit"), "--no-progress"]
+    assert main(argv) == 0
+    made = _files(tmp_path / "fit")
+    import torchmorph.fit as fit
+
+    def fail(*args, **kwargs):
+        raise MemoryError("no room")
+
+    monkeypatch.setattr(fit, "fit_scan", fail)
+    assert main(argv + ["--overwrite"]) == 1
+    err = capsys.readouterr().err
+    assert "MemoryError: no room" in err and "moved to" not in err
+    assert not (tmp_path / "fit" / "stale").exists()
+    after = _files(tmp_path / "fit")
+    summary = tmp_path / "fit" / "summary.json"
+    assert {p: b for p, b in after.items() if p != summary} == {p: b for p, b in made.items() if p != summary}
+    assert set(json.loads(summary.read_text())["scans"]) == {"f1", "f2"}
+
+
+def test_a_rerun_that_writes_fewer_outputs_sets_the_rest_aside(tmp_path, pop, capsys):
+    """fit without ``--write-landmarks`` after a run with it, clean of a scan whose landmark file
+    is gone: the earlier run's landmark files are not this run's; they move to OUT/stale/ and the
+    record or report says so."""
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, [1, 2])
+    model = _model(pop, tmp_path / "model.pt")
+    fit_out, clean_out = tmp_path / "fit", tmp_path / "clean"
+    assert main(["fit", str(scans), "--model", str(model), "--out", str(fit_out), "--write-landmarks",
+                 "--no-progress"]) == 0
+    assert main(["clean", str(scans), "--out", str(clean_out), "--no-progress"]) == 0
+    lm = {s: (fit_out / "landmarks" / f"{s}.json").read_bytes() for s in ("f1", "f2")}
+    assert main(["fit", str(scans), "--model", str(model), "--out", str(fit_out), "--no-progress"]) == 0
+    for s in ("f1", "f2"):
+        assert not (fit_out / "landmarks" / f"{s}.json").exists()
+        assert (fit_out / "stale" / "landmarks" / f"{s}.json").read_bytes() == lm[s]
+        assert any(f"landmarks/{s}.json of an earlier run moved to" in w for w in _record(fit_out, s)["warnings"])
+    cleaned_lm = (clean_out / "f1_landmarks.json").read_bytes()
+    (scans / "f1.json").unlink()
+    assert main(["clean", str(scans / "f1.ply"), "--out", str(clean_out), "--no-progress"]) == 0
+    assert not (clean_out / "f1_landmarks.json").exists()
+    assert (clean_out / "stale" / "f1_landmarks.json").read_bytes() == cleaned_lm
+    rep = json.loads((clean_out / "f1.report.json").read_text())
+    assert rep["landmarks"] is None and rep["set_aside"] == [str(clean_out / "stale" / "f1_landmarks.json")]
+    assert (clean_out / "f2_landmarks.json").is_file()                 # the other scan's stay

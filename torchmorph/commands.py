@@ -152,9 +152,12 @@ class _CleanJob(BatchJob):
         except (OSError, ValueError, AttributeError):
             return None
 
+    def landmark_outputs(self, p) -> list:
+        """Where ``p``'s cleaned landmarks go: named ones, unnamed ones."""
+        return [self.out / f"{p.stem}_landmarks.json", self.out / f"{p.stem}_landmarks.txt"]
+
     def outputs(self, p) -> list:
-        return [self.out / f"{p.stem}.ply", self.out / f"{p.stem}_landmarks.json", self.out / f"{p.stem}_landmarks.txt",
-                self.report_path(p)]
+        return [self.out / f"{p.stem}.ply", *self.landmark_outputs(p), self.report_path(p)]
 
     def stale(self, p) -> str:
         """After ``p`` failed: its outputs of an earlier run set aside where they were made from
@@ -175,13 +178,13 @@ class _CleanJob(BatchJob):
         lm = load_landmarks(lm_file, mesh=mesh) if lm_file else None
         res = clean_mesh(mesh, lm, **self.steps)
         save_mesh(self.out / f"{p.stem}.ply", res.mesh)
-        lm_out = None if res.landmarks is None else (self.out / f"{p.stem}_landmarks.json" if res.landmarks.names
-                                                     else self.out / f"{p.stem}_landmarks.txt")
+        named, unnamed = self.landmark_outputs(p)
+        lm_out = None if res.landmarks is None else named if res.landmarks.names else unnamed
         if lm_out is not None:
             save_landmarks(lm_out, res.landmarks)
         # an earlier run's landmark file that this one did not write (no landmarks now, or unnamed ones
         # where they were named): not this scan's now
-        moved = set_aside([f for f in self.outputs(p)[1:3] if f != lm_out], self.out)
+        moved = set_aside([f for f in (named, unnamed) if f != lm_out], self.out)
         rep = res.report.to_dict()
         rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None, stamp=self.stamp(p))
         if moved:

@@ -172,3 +172,38 @@ def test_a_rerun_that_writes_fewer_outputs_sets_the_rest_aside(tmp_path, pop, ca
     rep = json.loads((clean_out / "f1.report.json").read_text())
     assert rep["landmarks"] is None and rep["set_aside"] == [str(clean_out / "stale" / "f1_landmarks.json")]
     assert (clean_out / "f2_landmarks.json").is_file()                 # the other scan's stay
+
+
+def test_processes_writing_into_one_folder_at_once_keep_each_others_records(tmp_path, pop):
+    """Two ``fit`` commands at once into one OUT (array jobs on a cluster), each on its own scans:
+    the summary ends with every scan's record and the one failure; a later run of only some
+    scans keeps the failure of a scan it did not try, and a rerun that does it clears it."""
+    import subprocess
+    import sys
+
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, [0, 1, 2, 3, 4, 5])
+    (scans / "f6.ply").write_bytes(BROKEN)
+    model = _model(pop, tmp_path / "model.pt")
+    out = tmp_path / "fit"
+
+    def fit(files):
+        return [sys.executable, "-m", "torchmorph", "fit", *[str(scans / f"f{i}.ply") for i in files], "--model",
+                str(model), "--out", str(out), "--no-progress"]
+
+    procs = [subprocess.Popen(fit(files), stderr=subprocess.PIPE, text=True) for files in ([0, 2, 4, 6], [1, 3, 5])]
+    codes = [p.wait() for p in procs]
+    assert codes == [1, 0], [p.stderr.read() for p in procs]
+    s = json.loads((out / "summary.json").read_text())
+    assert set(s["scans"]) == {f"f{i}" for i in range(6)}
+    assert [f["file"] for f in s["failed"]] == [str(scans / "f6.ply")]
+    assert all((out / f"f{i}.npz").is_file() for i in range(6))
+    assert main(fit([0, 1])[3:]) == 0                                      # only some: f6 still failed
+    assert [f["file"] for f in json.loads((out / "summary.json").read_text())["failed"]] == [str(scans / "f6.ply")]
+    (scans / "f6.ply").unlink()
+    write_scan_folder(scans, pop, [5], stem="f6-")
+    (scans / "f6-5.ply").rename(scans / "f6.ply")
+    (scans / "f6-5.json").rename(scans / "f6.json")
+    assert main(fit([6])[3:]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["failed"] == [] and set(s["scans"]) == {f"f{i}" for i in range(7)}

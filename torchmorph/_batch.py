@@ -524,6 +524,62 @@ def stale_note(moved: list, out: Path) -> str:
             f"{', '.join(moved)})" if moved else "")
 
 
+@contextmanager
+def _exclusive(lock: Path):
+    """Hold an exclusive lock on the file ``lock`` (``fcntl.flock``; made where missing, left
+    in place) until the block ends. Where ``fcntl`` is missing (Windows), no lock."""
+    try:
+        import fcntl
+    except ImportError:                     # pragma: no cover - not POSIX
+        yield
+        return
+    with open(lock, "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+class _SummaryFile:
+    """A batch command's ``out/summary.json``, shared with any other process writing into
+    ``out`` at the same time (array jobs on a cluster, one scan each): every change is made under
+    an exclusive lock (``out/.summary.lock``) to the file as it is then, re-read, so that each
+    keeps the others' records; each write is atomic.
+
+    Raises:
+        FileFormatError: the file is not a JSON object with ``"scans"``.
+    """
+
+    def __init__(self, path: Path, header: dict):
+        self.path, self.header = path, header
+        self.data = self._read()
+
+    def _read(self) -> dict:
+        if not self.path.is_file():
+            return {"scans": {}}
+        try:
+            data = json.loads(self.path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise FileFormatError(self.path, f"is not a summary this command wrote ({e}); delete it to start "
+                                             f"over") from e
+        if not isinstance(data, dict) or not isinstance(data.get("scans"), dict):
+            raise FileFormatError(self.path, 'is not a summary this command wrote (no "scans" object); '
+                                             'delete it to start over')
+        return data
+
+    @contextmanager
+    def change(self):
+        """The summary as it is now, to change in the block; written back when it ends."""
+        from .io import atomic_write_text
+
+        with _exclusive(self.path.with_name(".summary.lock")):
+            self.data = self._read()
+            self.data.update(self.header)
+            yield self.data
+            atomic_write_text(self.path, json.dumps(self.data, indent=1))
+
+
 def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Callable, options: dict, header: dict,
                  overwrite: bool, progress: bool, desc: str, finish: Optional[Callable] = None, jobs: int = 1) -> int:
     """:func:`run_batch` over scan files, resumable through ``out/summary.json``.
@@ -538,7 +594,9 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     them for this input's.
     ``header`` updates the summary's top level; ``finish(summary)`` adds totals before the last
     write, which lists the scans in the order of ``items`` (worker processes, ``jobs > 1``,
-    finish them in any order; scans of earlier runs that are not among ``items`` follow).
+    finish them in any order; scans of earlier runs that are not among ``items`` follow), and
+    under ``"failed"`` this run's failures and the earlier ones of scans neither done since nor
+    tried here. Several processes may write into one ``out`` at once (:class:`_SummaryFile`).
 
     Returns:
         The exit code: 1 if any scan failed, else 0.
@@ -546,46 +604,36 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     Raises:
         FileFormatError: an existing ``summary.json`` is not a JSON object with ``"scans"``.
     """
-    from .io import atomic_write_text
-
     items = list(items)
-    path = out / "summary.json"
-    summary = {"scans": {}}
-    if path.is_file():
-        try:
-            summary = json.loads(path.read_text())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise FileFormatError(path, f"is not a summary this command wrote ({e}); delete it to start over") from e
-        if not isinstance(summary, dict) or not isinstance(summary.get("scans"), dict):
-            raise FileFormatError(path, 'is not a summary this command wrote (no "scans" object); '
-                                        'delete it to start over')
-    summary.update(header)
+    summary = _SummaryFile(out / "summary.json", header)
     digests: dict = {}                      # file -> sha1, hashed once in this run
 
     def stamp(p: Path) -> str:
         return input_stamp(inputs_of(p), options, digests)
 
     def record(p: Path, rec: dict) -> None:
-        summary["scans"][p.stem] = dict(rec, stamp=stamp(p))
-        atomic_write_text(path, json.dumps(summary, indent=1))
+        with summary.change() as s:
+            s["scans"][p.stem] = dict(rec, stamp=stamp(p))
 
     def stale(p: Path) -> str:
-        was = summary["scans"].get(p.stem)
-        if was is None or was.get("stamp") == stamp(p) or not isinstance(work, BatchJob):
-            return ""
-        note = stale_note(set_aside(work.outputs(p), out), out)
-        del summary["scans"][p.stem]
-        atomic_write_text(path, json.dumps(summary, indent=1))
-        return note
+        with summary.change() as s:
+            was = s["scans"].get(p.stem)
+            if was is None or was.get("stamp") == stamp(p) or not isinstance(work, BatchJob):
+                return ""
+            del s["scans"][p.stem]
+            return stale_note(set_aside(work.outputs(p), out), out)
 
-    res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary["scans"], p.stem,
+    res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary.data["scans"], p.stem,
                                                                              out / f"{p.stem}.npz", stamp(p)),
                     desc=desc, progress=progress, jobs=jobs, on_done=record, on_failed=stale)
-    summary["failed"] = res.failure_records()
-    order = {p.stem: i for i, p in enumerate(items)}
-    scans = summary["scans"]
-    summary["scans"] = {k: scans[k] for k in sorted(scans, key=lambda k: order.get(k, len(order)))}
-    if finish is not None:
-        finish(summary)
-    atomic_write_text(path, json.dumps(summary, indent=1))
+    with summary.change() as s:
+        # failures: this run's, and another run's where its scan was not done since (by stem: outputs are)
+        here = {p.stem for p in res.done + [f[0] for f in res.failed]}
+        s["failed"] = [r for r in s.get("failed", []) if isinstance(r, dict) and Path(str(r.get("file"))).stem
+                       not in here | set(s["scans"])] + res.failure_records()
+        order = {p.stem: i for i, p in enumerate(items)}
+        scans = s["scans"]
+        s["scans"] = {k: scans[k] for k in sorted(scans, key=lambda k: order.get(k, len(order)))}
+        if finish is not None:
+            finish(s)
     return res.exit_code

@@ -3,7 +3,8 @@
 A run writes to ``<out_root>/<name>/<timestamp>/``: ``config.yaml`` (resolved), ``log.txt``,
 ``metrics.json``, ``figures/`` and per-stage results under ``stages/``. With ``resume=True`` the
 newest unfinished run of that name is continued and finished stages are not redone. Seeds make
-runs reproducible.
+runs reproducible. With ``jobs`` > 1 the per-scan work runs in that many worker processes
+(:func:`torchmorph._batch.map_items`), each scan's work the same as in one process.
 """
 from __future__ import annotations
 

@@ -44,11 +44,16 @@ def test_clean_batch_resumable_and_reports_failures(scan_dir, tmp_path, capsys):
         assert m.num_vertices == rep["steps"][-1]["vertices_after"]
         assert len(lm) == 23 and len(rep["landmark_displacement"]) == 23
     assert not (out / "broken.report.json").exists()
+    summary = json.loads((out / "summary.json").read_text())         # what was done, what failed and why
+    assert list(summary["scans"]) == ["face0", "face1"] and summary["scans"]["face0"]["report"] == "face0.report.json"
+    assert summary["scans"]["face1"]["vertices"][1] == load_mesh(out / "face1.ply").num_vertices
+    assert [(f["file"], f["error"]) for f in summary["failed"]] == [(files[0], "FileFormatError")]
     before = (out / "face0.ply").stat().st_mtime_ns
     good = [f for f in files if "broken" not in f]
     rc = main(["clean", *good, "--out", str(out), "--no-progress"])
     assert rc == 0 and "2 already done" in capsys.readouterr().err
     assert (out / "face0.ply").stat().st_mtime_ns == before
+    assert len(json.loads((out / "summary.json").read_text())["failed"]) == 1      # broken.ply: not tried again
     # other steps, or a changed input: done again (the report's stamp names what it was made from)
     rc = main(["clean", *good, "--out", str(out), "--spike-threshold", "8", "--no-progress"])
     assert rc == 0 and "2 done, 0 already done" in capsys.readouterr().err

@@ -72,8 +72,8 @@ def _record(out, stem):
 
 def test_a_failed_rerun_sets_the_earlier_outputs_aside(tmp_path, pop, capsys):
     """correspond, fit and clean: a scan changed into a broken file fails on the rerun; its
-    outputs of the earlier run, made from the old scan, move to OUT/stale/ (its record is
-    dropped, the failure says where they went), so that ``build`` or ``correspond`` reading OUT
+    outputs of the earlier run, made from the old scan, move to OUT/stale/ (its summary record
+    is dropped, the failure says where they went), so that ``build`` or ``correspond`` reading OUT
     does not take them for the new scan's; the other scans' outputs stay."""
     scans = tmp_path / "scans"
     write_scan_folder(scans, pop, [1, 2, 3])
@@ -106,10 +106,9 @@ def test_a_failed_rerun_sets_the_earlier_outputs_aside(tmp_path, pop, capsys):
         assert {f: (out / "stale" / f).read_bytes() for f in outputs} == made, name      # kept, aside
         assert {p: b for p, b in _files(out).items() if "stale" not in p.parts and p.name != "summary.json"} \
             == others, name
-        if name != "clean":
-            s = json.loads((out / "summary.json").read_text())
-            assert "f2" not in s["scans"] and set(s["scans"]) == {"f1", "f3"}
-            assert "moved to" in s["failed"][0]["message"] and s["failed"][0]["file"].endswith("f2.ply")
+        s = json.loads((out / "summary.json").read_text())
+        assert "f2" not in s["scans"] and set(s["scans"]) == {"f1", "f3"}, name
+        assert "moved to" in s["failed"][0]["message"] and s["failed"][0]["file"].endswith("f2.ply"), name
         # failing again: nothing more to set aside, what is aside stays
         assert main(argv + ["--out", str(out), "--no-progress"]) == 1
         assert "moved to" not in capsys.readouterr().err

@@ -541,7 +541,7 @@ def _exclusive(lock: Path):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
-class _SummaryFile:
+class SummaryFile:
     """A batch command's ``out/summary.json``, shared with any other process writing into
     ``out`` at the same time (array jobs on a cluster, one scan each): every change is made under
     an exclusive lock (``out/.summary.lock``) to the file as it is then, re-read, so that each
@@ -579,6 +579,21 @@ class _SummaryFile:
             yield self.data
             atomic_write_text(self.path, json.dumps(self.data, indent=1))
 
+    def close(self, res: BatchSummary, items: Sequence[Path], finish: Optional[Callable] = None) -> None:
+        """The last write of a batch over ``items`` with outcome ``res``: under ``"failed"`` its
+        failures and the earlier ones of scans neither done since nor tried in it (by stem:
+        outputs are named by it), the scans listed in the order of ``items`` (others after);
+        ``finish(summary)`` adds totals."""
+        with self.change() as s:
+            here = {p.stem for p in res.done + [f[0] for f in res.failed]}
+            s["failed"] = [r for r in s.get("failed", []) if isinstance(r, dict) and Path(str(r.get("file"))).stem
+                           not in here | set(s["scans"])] + res.failure_records()
+            order = {p.stem: i for i, p in enumerate(items)}
+            scans = s["scans"]
+            s["scans"] = {k: scans[k] for k in sorted(scans, key=lambda k: order.get(k, len(order)))}
+            if finish is not None:
+                finish(s)
+
 
 def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Callable, options: dict, header: dict,
                  overwrite: bool, progress: bool, desc: str, finish: Optional[Callable] = None, jobs: int = 1) -> int:
@@ -596,7 +611,7 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     write, which lists the scans in the order of ``items`` (worker processes, ``jobs > 1``,
     finish them in any order; scans of earlier runs that are not among ``items`` follow), and
     under ``"failed"`` this run's failures and the earlier ones of scans neither done since nor
-    tried here. Several processes may write into one ``out`` at once (:class:`_SummaryFile`).
+    tried here. Several processes may write into one ``out`` at once (:class:`SummaryFile`).
 
     Returns:
         The exit code: 1 if any scan failed, else 0.
@@ -605,7 +620,7 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
         FileFormatError: an existing ``summary.json`` is not a JSON object with ``"scans"``.
     """
     items = list(items)
-    summary = _SummaryFile(out / "summary.json", header)
+    summary = SummaryFile(out / "summary.json", header)
     digests: dict = {}                      # file -> sha1, hashed once in this run
 
     def stamp(p: Path) -> str:
@@ -626,14 +641,5 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary.data["scans"], p.stem,
                                                                              out / f"{p.stem}.npz", stamp(p)),
                     desc=desc, progress=progress, jobs=jobs, on_done=record, on_failed=stale)
-    with summary.change() as s:
-        # failures: this run's, and another run's where its scan was not done since (by stem: outputs are)
-        here = {p.stem for p in res.done + [f[0] for f in res.failed]}
-        s["failed"] = [r for r in s.get("failed", []) if isinstance(r, dict) and Path(str(r.get("file"))).stem
-                       not in here | set(s["scans"])] + res.failure_records()
-        order = {p.stem: i for i, p in enumerate(items)}
-        scans = s["scans"]
-        s["scans"] = {k: scans[k] for k in sorted(scans, key=lambda k: order.get(k, len(order)))}
-        if finish is not None:
-            finish(s)
+    summary.close(res, items, finish)
     return res.exit_code

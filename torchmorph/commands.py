@@ -168,7 +168,7 @@ class _CleanJob(BatchJob):
         was = self.recorded_stamp(p)
         return stale_note(set_aside(self.outputs(p), self.out), self.out) if was not in (None, self.stamp(p)) else ""
 
-    def __call__(self, p) -> None:
+    def __call__(self, p) -> dict:
         from ._batch import find_landmark_file, set_aside
         from .clean import clean_mesh
         from .io import atomic_write_text, load_landmarks, load_mesh, save_landmarks, save_mesh
@@ -190,19 +190,39 @@ class _CleanJob(BatchJob):
         if moved:
             rep["set_aside"] = [str(self.out / "stale" / m) for m in moved]
         atomic_write_text(self.report_path(p), json.dumps(rep, indent=1))   # written last: marks the file done
+        steps = res.report.steps
+        return {"file": str(p), "report": self.report_path(p).name, "landmarks": rep["landmarks"],
+                "vertices": [steps[0].vertices_before, steps[-1].vertices_after] if steps else None,
+                "faces": [steps[0].faces_before, steps[-1].faces_after] if steps else None,
+                "seconds": res.report.seconds}
 
 
 def _clean(args) -> int:
-    from ._batch import refuse_inputs_in, run_batch, scan_inputs
+    from ._batch import SummaryFile, refuse_inputs_in, run_batch, scan_inputs
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     jobs = _jobs(args)
     job = _CleanJob(args)
     refuse_inputs_in(job.out, {**{p.parent: "input scans" for p in inputs}, job.lm_dir: "landmark files (--landmarks)"})
+    # what was done and what failed (resuming goes by each scan's report, which holds its stamp)
+    summary = SummaryFile(job.out / "summary.json", {"steps": job.steps})
     job.out.mkdir(parents=True, exist_ok=True)
-    summary = run_batch(inputs, job, lambda p: not args.overwrite and job.done(p), desc="clean",
-                        progress=not args.no_progress, jobs=jobs, on_failed=job.stale)
-    return summary.exit_code
+
+    def record(p, rec: dict) -> None:
+        with summary.change() as s:
+            s["scans"][p.stem] = rec
+
+    def stale(p) -> str:
+        note = job.stale(p)
+        if note:                                            # its outputs are gone from OUT: so is its record
+            with summary.change() as s:
+                s["scans"].pop(p.stem, None)
+        return note
+
+    res = run_batch(inputs, job, lambda p: not args.overwrite and job.done(p), desc="clean",
+                    progress=not args.no_progress, jobs=jobs, on_done=record, on_failed=stale)
+    summary.close(res, inputs)
+    return res.exit_code
 
 
 def _clean_configure(p):

@@ -1,4 +1,5 @@
 import json
+import re
 
 import numpy as np
 import pytest
@@ -398,11 +399,20 @@ def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
     assert main(["build", "--scans", str(scans), "--out", str(out), "--no-progress"]) == 0
     cap = capsys.readouterr()
     assert "skipped broken" in cap.err and "skipped nolm" in cap.err
-    assert "warning: f3 is 0.00" in cap.out and "other units?" in cap.out
     assert "skipped shrunk: LandmarkError: the landmarks lie off their mesh's surface" in cap.out   # cleaning said so
     m = json.loads((out / "metrics.json").read_text())
-    assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm", "shrunk"}
+    # f3, in metres among millimetres, would be the model's first mode: left out, saying why
+    assert m["scans"] == 3 and set(m["skipped"]) == {"broken", "nolm", "shrunk", "f3"}
     assert "empty" in m["skipped"]["broken"] and "landmark file" in m["skipped"]["nolm"]
+    assert re.search(r"its landmarks span 0\.000\d+ times the median scan's \(other units\?", m["skipped"]["f3"])
+    assert "--keep-size-outliers" in m["skipped"]["f3"] and "skipped f3: its landmarks span 0.000" in cap.out
+    assert m["size_outliers"] == {} and load_model(out / "model.pt").metadata["scans"] == ["f0", "f1", "f2"]
+    # kept on request: warned, with its size as given
+    assert main(["build", "--scans", str(scans), "--out", str(out), "--no-progress", "--keep-size-outliers"]) == 0
+    cap = capsys.readouterr()
+    assert "warning: f3 is 0.00" in cap.out and "other units?" in cap.out
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scans"] == 4 and set(m["skipped"]) == {"broken", "nolm", "shrunk"}
     assert set(m["size_outliers"]) == {"f3"} and 0.0008 < m["size_outliers"]["f3"] < 0.0012   # warned: units
     assert m["coverage_outliers"] == {}                                 # f3 is only smaller: covered alike
     model = load_model(out / "model.pt")
@@ -548,6 +558,20 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
                "--scans", str(scans), "--out", str(tmp_path / "out4"), "--no-progress"])
     assert rc == 2 and not (tmp_path / "out4").exists()
     assert f"{ref_lm}: correspondence needs at least 5 reference landmarks" in capsys.readouterr().err
+
+
+def test_unit_outliers_are_scans_whose_landmarks_span_other_sizes():
+    from torchmorph.structures import Landmarks
+    from torchmorph.workflow import UNIT_FACTOR, unit_outliers
+
+    base = torch.randn(23, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 40
+    sizes = {"a": 1.0, "b": 1.1, "c": 0.9, "d": 1.05, "e": 0.95, "child": 0.6, "metres": 1e-3, "cm": 0.1,
+             "inch": 1 / 2.54}
+    lms = [Landmarks(base * k + torch.tensor([5.0, -3.0, 100.0]) * k) for k in sizes.values()]
+    got = unit_outliers(list(sizes), lms)
+    assert set(got) == {"metres", "cm", "inch"}                       # the median span is c's
+    assert got["metres"] == pytest.approx(1e-3 / 0.9) and got["inch"] == pytest.approx(1 / 2.54 / 0.9)
+    assert 1 / UNIT_FACTOR < 0.6 / 0.9 and unit_outliers(["a", "metres"], lms[:1] + lms[6:7]) == {}   # no median of 2
 
 
 def test_size_outliers_flag_scans_in_other_units():

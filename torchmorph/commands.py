@@ -746,7 +746,7 @@ def _build(args) -> int:
     opts = BuildOptions(clean=not args.no_clean, reference="fewest_vertices" if ref is None else ref,
                         refine=not args.no_refine,
                         n_components=args.components, overwrite=args.overwrite, device=str(device),
-                        jobs=_jobs(args))
+                        jobs=_jobs(args), keep_size_outliers=args.keep_size_outliers)
     build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())
@@ -779,6 +779,9 @@ def _build_configure(p):
                    help="number of components, or a variance fraction below 1 (default 0.98)")
     p.add_argument("--no-clean", action="store_true", help="use the scans as they are (cleaned already)")
     p.add_argument("--no-refine", action="store_true", help="the paper's landmark TPS only")
+    p.add_argument("--keep-size-outliers", action="store_true",
+                   help="keep scans whose landmarks span over twice (or under half) the median scan's (default: "
+                        "left out as scans in other units)")
     p.add_argument("--device", default="cpu", help="torch device of the correspondence, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="redo every stage (default: reuse finished ones made "
                                                             "from the same scans and options)")

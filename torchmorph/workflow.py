@@ -51,6 +51,7 @@ class BuildOptions:
     overwrite: bool = False
     device: str = "cpu"                          # of the correspondence stage (cleaning and PCA: the CPU)
     jobs: int = 1                                # scans cleaned / corresponded at once, in worker processes
+    keep_size_outliers: bool = False             # keep scans in other units (see unit_outliers)
 
 
 def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: Callable = print) -> list:
@@ -108,6 +109,26 @@ def size_outliers(names: Sequence[str], scales: Sequence[float], factor: float =
         return {}
     med = float(np.median(scales))
     return {n: med / s for n, s in zip(names, scales) if s > 0 and not 1 / factor <= med / s <= factor}
+
+
+#: Scans whose landmarks span more than this factor more (or less) than the median scan's are in
+#: other units: left out of a build (:func:`unit_outliers`). The nearest unit mix-up is inches
+#: among centimetres (2.54 times); adult faces differ in size by about 10%, a small child's face
+#: is about 0.7 times an adult's.
+UNIT_FACTOR = 2.0
+
+
+def unit_outliers(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
+    """Scans whose landmarks (matched rows, :func:`match_landmarks`) span more than
+    :data:`UNIT_FACTOR` times more or less than the median scan's (the RMS distance to their
+    centroid): ``{name: span / median span}``; a scan in metres among millimetres is 0.001.
+    None among fewer than 3 scans."""
+    if len(landmarks) < 3:
+        return {}
+    spans = [float((lm.points.double() - lm.points.double().mean(0)).norm(dim=-1).square().mean().sqrt())
+             for lm in landmarks]
+    med = float(np.median(spans))
+    return {n: s / med for n, s in zip(names, spans) if med > 0 and not 1 / UNIT_FACTOR <= s / med <= UNIT_FACTOR}
 
 
 #: A scan that covers less of the reference than this fraction of the median scan's share is
@@ -182,9 +203,10 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
             (N_ref, 3)`` true correspondents (NaN where unknown), to score the correspondence.
 
     Landmarks are matched across scans by name where they are named (:func:`match_landmarks`).
-    A scan that fails cleaning (e.g. a landmark on a piece that cleaning removes) or its
-    correspondence (e.g. landmarks in other units than the scan) is reported, left out and
-    listed under ``skipped`` in the metrics; the others go on. ``skipped``: scans
+    A scan in other units than the others (:func:`unit_outliers`, unless
+    ``options.keep_size_outliers``), or one that fails cleaning (e.g. a landmark on a piece that
+    cleaning removes) or its correspondence (e.g. landmarks in other units than the scan) is
+    reported, left out and listed under ``skipped`` in the metrics; the others go on. ``skipped``: scans
     already left out by the caller (name -> reason, e.g. an unreadable file), listed with them.
 
     Returns:
@@ -203,6 +225,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
         raise ValueError(f"jobs {opt.jobs} with device {opt.device}: worker processes run on the CPU")
     out = Path(out)
     landmarks = match_landmarks(names, landmarks, log)
+    given = len(landmarks)
     (out / "cleaned").mkdir(parents=True, exist_ok=True)
     (out / "correspondence").mkdir(exist_ok=True)
     t0 = time.perf_counter()
@@ -211,8 +234,18 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     with _timed(timings, "clean"):                              # 1. clean (resumable per scan)
         names, cleaned, lms, clean_stamp, skipped = _clean_stage(names, meshes, landmarks, out, opt, stamps,
                                                                  progress, log, dict(skipped or {}))
+    # a scan in m among mm would pass for a giant (its own first mode); its landmarks are on its
+    # surface by now (cleaning checks them), so the scan as a whole is in other units
+    units = {} if opt.keep_size_outliers else unit_outliers(names, lms)
+    for n, r in units.items():
+        skipped[n] = (f"its landmarks span {r:.3g} times the median scan's (other units? a scan in m among mm is "
+                      f"0.001): left out; rescale it and its landmarks to the others' units, or keep it "
+                      f"(--keep-size-outliers)")
+        log(f"skipped {n}: {skipped[n]}")
+    kept_i = [i for i, n in enumerate(names) if n not in units]
+    names, cleaned, lms = [names[i] for i in kept_i], [cleaned[i] for i in kept_i], [lms[i] for i in kept_i]
     if len(names) < 3:
-        raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {len(landmarks)} given are left "
+        raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "
                               f"after cleaning")
     ref_i = select_reference(cleaned, opt.reference, landmarks=[l.points for l in lms])    # 2. reference
     ref, ref_lm = cleaned[ref_i].mesh(), lms[ref_i]
@@ -221,7 +254,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
         pts, masks, scales, suspects, kept = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt, stamps,
                                                                clean_stamp, progress, log, skipped)
     if len(kept) < 3:
-        raise TorchmorphError(f"a model needs at least 3 scans; {len(kept)} of {len(landmarks)} given are left "
+        raise TorchmorphError(f"a model needs at least 3 scans; {len(kept)} of {given} given are left "
                               f"after correspondence")
     ref_i = kept.index(ref_i)                                  # the scans a correspondence failed for: left out
     names, cleaned, lms = [names[k] for k in kept], [cleaned[k] for k in kept], [lms[k] for k in kept]

@@ -59,6 +59,15 @@ def test_an_output_folder_that_holds_the_inputs_is_refused_before_any_work(tmp_p
         err = capsys.readouterr().err
         assert "the command writes its outputs there, and it is the folder of the " + what in err, argv
         assert _files(tmp_path) == before, argv
+    # another command's output folder: its summary would take the other's records
+    assert main(["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(raw), "--out",
+                 str(tmp_path / "corr"), "--no-progress"]) == 0
+    before = _files(tmp_path)
+    for argv in (["fit", str(raw), "--model", str(model)], ["clean", str(raw)]):
+        assert main(argv + ["--out", str(tmp_path / "corr"), "--no-progress"]) == 2
+        assert "summary.json: is the summary of `torchmorph correspond`, not of " \
+               f"`{argv[0]}`: their outputs would mix" in capsys.readouterr().err
+        assert _files(tmp_path) == before
     # an output folder beside the inputs is fine, and leaves them as they were
     assert main(["clean", str(raw), "--out", str(tmp_path / "cleaned"), "--no-progress"]) == 0
     assert {p: b for p, b in _files(tmp_path).items() if "cleaned" not in p.parts[-2:]} == \

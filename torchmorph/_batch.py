@@ -547,13 +547,20 @@ class SummaryFile:
     an exclusive lock (``out/.summary.lock``) to the file as it is then, re-read, so that each
     keeps the others' records; each write is atomic.
 
+    ``header`` updates the file's top level at every change, ``header["command"]`` among it: the
+    command that writes the file (one of another command is refused).
+
     Raises:
-        FileFormatError: the file is not a JSON object with ``"scans"``.
+        FileFormatError: the file is not a JSON object with ``"scans"``, or another command's.
     """
 
     def __init__(self, path: Path, header: dict):
         self.path, self.header = path, header
         self.data = self._read()
+        was = self.data.get("command", header["command"])      # summaries before the key: any command's
+        if was != header["command"]:
+            raise FileFormatError(path, f"is the summary of `torchmorph {was}`, not of `{header['command']}`: their "
+                                        f"outputs would mix; choose another --out")
 
     def _read(self) -> dict:
         if not self.path.is_file():
@@ -607,7 +614,8 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     outputs of that earlier run (``work.outputs(path)``, a :class:`BatchJob`'s) moved into
     ``out/stale/`` (:func:`set_aside`) and its record dropped, so that nothing downstream takes
     them for this input's.
-    ``header`` updates the summary's top level; ``finish(summary)`` adds totals before the last
+    ``header`` updates the summary's top level, with ``"command": desc`` (the command's name: a
+    summary of another command in ``out`` stops it first); ``finish(summary)`` adds totals before the last
     write, which lists the scans in the order of ``items`` (worker processes, ``jobs > 1``,
     finish them in any order; scans of earlier runs that are not among ``items`` follow), and
     under ``"failed"`` this run's failures and the earlier ones of scans neither done since nor
@@ -620,7 +628,7 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
         FileFormatError: an existing ``summary.json`` is not a JSON object with ``"scans"``.
     """
     items = list(items)
-    summary = SummaryFile(out / "summary.json", header)
+    summary = SummaryFile(out / "summary.json", {"command": desc, **header})
     digests: dict = {}                      # file -> sha1, hashed once in this run
 
     def stamp(p: Path) -> str:

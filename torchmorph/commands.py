@@ -205,7 +205,7 @@ def _clean(args) -> int:
     job = _CleanJob(args)
     refuse_inputs_in(job.out, {**{p.parent: "input scans" for p in inputs}, job.lm_dir: "landmark files (--landmarks)"})
     # what was done and what failed (resuming goes by each scan's report, which holds its stamp)
-    summary = SummaryFile(job.out / "summary.json", {"steps": job.steps})
+    summary = SummaryFile(job.out / "summary.json", {"command": "clean", "steps": job.steps})
     job.out.mkdir(parents=True, exist_ok=True)
 
     def record(p, rec: dict) -> None:

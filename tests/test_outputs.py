@@ -33,8 +33,8 @@ def _files(folder):
 
 def test_an_output_folder_that_holds_the_inputs_is_refused_before_any_work(tmp_path, pop, capsys):
     """``clean raw --out raw`` replaced each raw PLY scan by its cleaned copy; now every batch
-    command whose outputs would land among its inputs stops first, naming the folder, and no
-    file changes."""
+    command whose outputs would land among its inputs, or in another command's output folder,
+    stops first, naming the folder, and no file changes."""
     raw = tmp_path / "raw"
     write_scan_folder(raw, pop, [1, 2, 3])
     write_scan_folder(tmp_path / "b" / "cleaned", pop, [1, 2, 3])      # build writes OUT/cleaned
@@ -70,8 +70,7 @@ def test_an_output_folder_that_holds_the_inputs_is_refused_before_any_work(tmp_p
         assert _files(tmp_path) == before
     # an output folder beside the inputs is fine, and leaves them as they were
     assert main(["clean", str(raw), "--out", str(tmp_path / "cleaned"), "--no-progress"]) == 0
-    assert {p: b for p, b in _files(tmp_path).items() if "cleaned" not in p.parts[-2:]} == \
-        {p: b for p, b in before.items() if "cleaned" not in p.parts[-2:]}
+    assert {p: b for p, b in _files(tmp_path).items() if p.parent != tmp_path / "cleaned"} == before
     assert len(list((tmp_path / "cleaned").glob("*.ply"))) == 3
 
 

@@ -43,6 +43,7 @@ def test_an_output_folder_that_holds_the_inputs_is_refused_before_any_work(tmp_p
     save_landmarks(tmp_path / "ref.json", pop.landmarks(0))
     (tmp_path / "lm").mkdir()
     (tmp_path / "fit" / "landmarks").mkdir(parents=True)
+    write_scan_folder(tmp_path / "lm2" / "landmarks", pop, [1])           # fit --write-landmarks writes OUT/landmarks
     before = _files(tmp_path)
     for argv, what in (
             (["clean", str(raw), "--out", str(raw)], "input scans"),
@@ -54,6 +55,8 @@ def test_an_output_folder_that_holds_the_inputs_is_refused_before_any_work(tmp_p
             (["fit", str(raw / "f2.ply"), "--model", str(model), "--out", str(raw)], "input scans"),
             (["fit", str(raw), "--model", str(model), "--out", str(tmp_path / "fit"), "--write-landmarks",
               "--landmarks", str(tmp_path / "fit" / "landmarks")], "landmark files (--landmarks)"),
+            (["fit", str(tmp_path / "lm2" / "landmarks" / "f1.ply"), "--model", str(model), "--out",
+              str(tmp_path / "lm2"), "--write-landmarks"], "input scans and their landmark files"),
             (["build", "--scans", str(tmp_path / "b" / "cleaned"), "--out", str(tmp_path / "b")], "scans (--scans)")):
         assert main(argv + ["--no-progress"]) == 2, argv
         err = capsys.readouterr().err

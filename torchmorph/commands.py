@@ -559,7 +559,8 @@ def _fit(args) -> int:
         raise LandmarkError(f"{args.model}: the model has no landmarks, so --write-landmarks has none to write")
     refuse_inputs_in(job.out, {p.parent: "input scans" for p in inputs})
     if args.write_landmarks:                                # the predicted ones would replace the given ones
-        refuse_inputs_in(job.out / "landmarks", {job.lm_dir: "landmark files (--landmarks)"})
+        refuse_inputs_in(job.out / "landmarks", {**{p.parent: "input scans and their landmark files" for p in inputs},
+                                                 job.lm_dir: "landmark files (--landmarks)"})
     job.out.mkdir(parents=True, exist_ok=True)
     header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
                   units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")

@@ -217,3 +217,39 @@ def test_processes_writing_into_one_folder_at_once_keep_each_others_records(tmp_
     assert main(fit([6])[3:]) == 0
     s = json.loads((out / "summary.json").read_text())
     assert s["failed"] == [] and set(s["scans"]) == {f"f{i}" for i in range(7)}
+
+
+def test_a_build_sets_aside_the_cache_of_a_scan_it_now_leaves_out(tmp_path, pop, capsys):
+    """``build`` again after a scan became unreadable: its cleaned copy and correspondence of the
+    earlier build move to OUT/stale/ (its stamps dropped, ``skipped`` says so); the others are
+    reused; the scan restored is cleaned and corresponded again."""
+    scans, out = tmp_path / "scans", tmp_path / "model"
+    write_scan_folder(scans, pop, [0, 1, 2, 3])
+    argv = ["build", "--scans", str(scans), "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    cached = {f: (out / f).read_bytes() for f in ("cleaned/f3.ply", "cleaned/f3_landmarks.npy", "correspondence/f3.npz")}
+    kept = {p: p.stat().st_mtime_ns for p in (out / "cleaned").glob("f[0-2]*")}
+    good = (scans / "f3.ply").read_bytes()
+    (scans / "f3.ply").write_bytes(BROKEN)
+    assert main(argv) == 0
+    capsys.readouterr()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scans"] == 3 and "moved to" in m["skipped"]["f3"] and "cleaned/f3.ply" in m["skipped"]["f3"]
+    assert {f: (out / "stale" / f).read_bytes() for f in cached} == cached and not any((out / f).exists() for f in cached)
+    stamps = json.loads((out / "stamps.json").read_text())
+    assert "f3" not in stamps["clean"] and "f3" not in stamps["correspond"]
+    assert {p: p.stat().st_mtime_ns for p in (out / "cleaned").glob("f[0-2]*")} == kept      # the others reused
+    (scans / "f3.ply").write_bytes(good)
+    assert main(argv) == 0
+    assert json.loads((out / "metrics.json").read_text())["scans"] == 4 and (out / "cleaned" / "f3.ply").is_file()
+    # a scan the cleaning now refuses (its landmarks shrunk onto the nose tip, off the surface)
+    from torchmorph.io import load_landmarks
+
+    lm = load_landmarks(scans / "f2.json")
+    tip = lm.points[lm.names.index("nose_tip")]
+    save_landmarks(scans / "f2.json", lm.with_points(tip + (lm.points - tip) / 1000))
+    assert main(argv) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert "LandmarkError" in m["skipped"]["f2"] and "moved to" in m["skipped"]["f2"]
+    assert (out / "stale" / "cleaned" / "f2.ply").is_file() and not (out / "cleaned" / "f2.ply").exists()
+    assert (out / "stale" / "correspondence" / "f2.npz").is_file()

@@ -17,7 +17,7 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from ._batch import BatchJob, fingerprint, map_items, reported_warnings
+from ._batch import BatchJob, fingerprint, map_items, reported_warnings, set_aside
 from ._checks import available_device
 from .clean import clean_mesh
 from .align import aligned_residuals, check_landmarks, row_labels
@@ -177,6 +177,30 @@ class _Stamps:
         self.data.setdefault(stage, {})[name] = stamp
         atomic_write_text(self.path, json.dumps(self.data, indent=1, sort_keys=True))
 
+    def set_aside(self, out: Path, name: str, stamp: Optional[str], stages: dict) -> str:
+        """After scan ``name`` failed at the first of ``stages`` (``{stage: its cached files}``,
+        that stage and those after it) under input ``stamp`` (None: unreadable): where the stage's
+        recorded stamp is another (an earlier run, other input or options), its cached files and
+        the later stages' are moved to ``out/stale/`` (:func:`~torchmorph._batch.set_aside`) and
+        their stamps dropped. Returns a note for the reason it was left out ("" for none)."""
+        first = next(iter(stages))
+        was = self.data.get(first, {}).get(name)
+        if was is None or was == stamp:
+            return ""
+        moved = set_aside([f for files in stages.values() for f in files], out)
+        for stage in stages:
+            self.data.get(stage, {}).pop(name, None)
+        atomic_write_text(self.path, json.dumps(self.data, indent=1, sort_keys=True))
+        return (f" (its cached files of an earlier run, made from other input or options, are moved to "
+                f"{out / 'stale'}: {', '.join(moved)})" if moved else "")
+
+
+def _cached(out: Path, name: str, first: str = "clean") -> dict:
+    """Scan ``name``'s cached files in a build folder, by stage, from stage ``first`` on."""
+    stages = {"clean": [out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"],
+              "correspond": [out / "correspondence" / f"{name}.npz"]}
+    return dict(list(stages.items())[list(stages).index(first):])
+
 
 def _progress(total: int, desc, enabled):
     from tqdm import tqdm
@@ -231,9 +255,15 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     t0 = time.perf_counter()
     timings = {}
     stamps = _Stamps(out)
+    skipped = dict(skipped or {})
+    for name in skipped:                # left out by the caller (unreadable now): not what was cached
+        note = stamps.set_aside(out, name, None, _cached(out, name))
+        if note:
+            skipped[name] += note
+            log(f"skipped {name}:{note}")
     with _timed(timings, "clean"):                              # 1. clean (resumable per scan)
         names, cleaned, lms, clean_stamp, skipped = _clean_stage(names, meshes, landmarks, out, opt, stamps,
-                                                                 progress, log, dict(skipped or {}))
+                                                                 progress, log, skipped)
     # a scan in m among mm would pass for a giant (its own first mode); its landmarks are on its
     # surface by now (cleaning checks them), so the scan as a whole is in other units
     units = {} if opt.keep_size_outliers else unit_outliers(names, lms)
@@ -346,8 +376,8 @@ def _clean_stage(names, meshes, landmarks, out: Path, opt: BuildOptions, stamps:
     def done(item, result) -> None:
         i, name = item[0], item[1]
         if result[0] == "skipped":
-            skipped[name] = result[1]
-            log(f"skipped {name}: {result[1]}")
+            skipped[name] = result[1] + stamps.set_aside(out, name, result[2], _cached(out, name))
+            log(f"skipped {name}: {skipped[name]}")
         else:
             scan, lm, stamp, made = result[1:]
             if made:
@@ -364,19 +394,24 @@ def _clean_stage(names, meshes, landmarks, out: Path, opt: BuildOptions, stamps:
 
 
 class _Skipped(Exception):
-    """A scan left out of the build (the reason is the message)."""
+    """A scan left out of the build (the reason is the message; ``stamp``: its input's, None
+    where it could not be read)."""
+
+    def __init__(self, reason: str, stamp: Optional[str] = None):
+        super().__init__(reason)
+        self.stamp = stamp
 
 
 class _CleanJob(BatchJob):
     """:func:`_clean_one` of an item ``(index, name, mesh or its loader, landmarks)``: ``("kept",
-    _Scan, landmarks, stamp, whether it was cleaned now)`` or ``("skipped", reason)``."""
+    _Scan, landmarks, stamp, whether it was cleaned now)`` or ``("skipped", reason, stamp)``."""
 
     def __call__(self, item) -> tuple:
         _, name, mesh, lm = item
         try:
             return ("kept", *_clean_one(name, mesh, lm, self.args["out"], self.args["opt"], self.args["stamps"]))
         except _Skipped as e:
-            return ("skipped", str(e))
+            return ("skipped", str(e), e.stamp)
 
 
 def _clean_one(name: str, item, lm: Landmarks, out: Path, opt: BuildOptions, stamps: "_Stamps") -> tuple:
@@ -402,7 +437,7 @@ def _clean_one(name: str, item, lm: Landmarks, out: Path, opt: BuildOptions, sta
     try:
         r = clean_mesh(mesh, lm, **opt.clean_steps)
     except TorchmorphError as e:
-        raise _Skipped(f"{type(e).__name__}: {e}") from e
+        raise _Skipped(f"{type(e).__name__}: {e}", stamp) from e
     save_mesh(mp, r.mesh)
     save_landmarks(lp, r.landmarks)
     return _Scan(r.mesh.num_vertices, load=partial(load_mesh, mp, dtype=dtype)), r.landmarks, stamp, True
@@ -437,8 +472,8 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
         def done(item, result) -> None:
             i, name, stamp = item[0], item[1], item[4]
             if result[0] == "skipped":
-                skipped[name] = result[1]
-                log(f"skipped {name}: {result[1]}")
+                skipped[name] = result[1] + stamps.set_aside(out, name, stamp, _cached(out, name, "correspond"))
+                log(f"skipped {name}: {skipped[name]}")
             else:
                 stamps.record("correspond", name, stamp)      # after its file
                 pts, valid, scale, rows = result[1:]

@@ -253,3 +253,36 @@ def test_a_build_sets_aside_the_cache_of_a_scan_it_now_leaves_out(tmp_path, pop,
     assert "LandmarkError" in m["skipped"]["f2"] and "moved to" in m["skipped"]["f2"]
     assert (out / "stale" / "cleaned" / "f2.ply").is_file() and not (out / "cleaned" / "f2.ply").exists()
     assert (out / "stale" / "correspondence" / "f2.npz").is_file()
+
+
+def test_outputs_in_another_topology_are_not_mixed_into_one_folder(tmp_path, pop, capsys):
+    """``correspond`` with another reference mesh, ``fit`` with a model of another mesh, into an
+    OUT made with the first: refused before any work (their outputs, in the reference's or the
+    model's topology, would sit beside each other's); the same mesh with other landmarks or
+    fewer components is a rerun like any other."""
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, [1, 2])
+    coarse = procedural_faces(4, seed=3, resolution=30)
+    for name, p in (("ref", pop), ("other", coarse)):
+        save_mesh(tmp_path / f"{name}.ply", p.mesh(0))
+        save_landmarks(tmp_path / f"{name}.json", p.landmarks(0))
+    model, other = _model(pop, tmp_path / "model.pt"), _model(coarse, tmp_path / "other.pt")
+    corr, fit = tmp_path / "corr", tmp_path / "fit"
+    assert main(["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(scans), "--out", str(corr),
+                 "--no-progress"]) == 0
+    assert main(["fit", str(scans), "--model", str(model), "--out", str(fit), "--no-progress"]) == 0
+    before = _files(tmp_path)
+    for argv, of in ((["correspond", "--reference", str(tmp_path / "other.ply"), "--scans", str(scans), "--out",
+                       str(corr)], "reference"),
+                     (["fit", str(scans), "--model", str(other), "--out", str(fit)], "model")):
+        assert main(argv + ["--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert f"summary.json: its scans' outputs are in the topology of another {of}" in err and "they would mix" in err
+        assert _files(tmp_path) == before
+    lm = pop.landmarks(0)
+    save_landmarks(tmp_path / "ref.json", lm.with_points(lm.points + 0.5))
+    assert main(["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(scans), "--out", str(corr),
+                 "--no-progress"]) == 0
+    assert main(["fit", str(scans), "--model", str(model), "--out", str(fit), "--components", "3",
+                 "--no-progress"]) == 0
+    assert capsys.readouterr().err.count("2 done, 0 already done") == 2          # both redone, in place

@@ -467,6 +467,13 @@ def fingerprint(*parts) -> str:
     return h.hexdigest()[:20]
 
 
+def topology(num_vertices: int, faces, of: str) -> dict:
+    """The summary's record of the topology a batch writes its outputs in (``of``: the reference's,
+    the model's): vertex and face counts and a fingerprint of the faces (``faces`` None: none)."""
+    return {"of": of, "vertices": int(num_vertices), "faces": 0 if faces is None else int(faces.shape[0]),
+            "fingerprint": fingerprint(int(num_vertices), faces)}
+
+
 def input_stamp(files, options: dict, digests: Optional[dict] = None) -> str:
     """Fingerprint of what a batch item's output is made from: its input files (path and a
     sha1 of the content; None for an absent one) and the options. An item is done only under
@@ -548,7 +555,8 @@ class SummaryFile:
     keeps the others' records; each write is atomic.
 
     ``header`` updates the file's top level at every change, ``header["command"]`` among it: the
-    command that writes the file (one of another command is refused).
+    command that writes the file (one of another command is refused), and ``header["topology"]``
+    where the outputs are in a mesh's topology (:func:`topology`; one in another is refused).
 
     Raises:
         FileFormatError: the file is not a JSON object with ``"scans"``, or another command's.
@@ -561,6 +569,12 @@ class SummaryFile:
         if was != header["command"]:
             raise FileFormatError(path, f"is the summary of `torchmorph {was}`, not of `{header['command']}`: their "
                                         f"outputs would mix; choose another --out")
+        was, now = self.data.get("topology"), header.get("topology")
+        if was is not None and now is not None and was != now:
+            raise FileFormatError(path, f"its scans' outputs are in the topology of another {now['of']} ({was['vertices']} "
+                                        f"vertices, {was['faces']} faces, fingerprint {was['fingerprint']}) than this "
+                                        f"run's ({now['vertices']}, {now['faces']}, {now['fingerprint']}): they would "
+                                        f"mix; choose another --out")
 
     def _read(self) -> dict:
         if not self.path.is_file():

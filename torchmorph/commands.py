@@ -386,7 +386,7 @@ def _correspond(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, mesh_files, refuse_inputs_in, run_recorded, unique_stems
+    from ._batch import find_landmark_file, mesh_files, refuse_inputs_in, run_recorded, topology, unique_stems
 
     scans = unique_stems(mesh_files(Path(args.scans)))      # before any work
     jobs = _jobs(args)
@@ -398,7 +398,8 @@ def _correspond(args) -> int:
     refuse_inputs_in(out, {Path(args.scans): "scans (--scans)", job.lm_dir: "landmark files (--landmarks)"})
     out.mkdir(parents=True, exist_ok=True)
     # residuals and match distances are in the reference's units (scans come in mm, m or um)
-    header = {"reference": {"file": str(args.reference), "landmarks": str(job.ref_lm_file),
+    header = {"topology": topology(ref.num_vertices, ref.faces, "reference"),
+              "reference": {"file": str(args.reference), "landmarks": str(job.ref_lm_file),
                             "vertices": ref.num_vertices,
                             "bbox_diagonal": float((ref.vertices.max(0).values - ref.vertices.min(0).values).norm()),
                             "units": "landmark residuals and match distances are in the reference's units"}}
@@ -546,7 +547,7 @@ class _FitJob(BatchJob):
 
 
 def _fit(args) -> int:
-    from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs
+    from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs, topology
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     jobs = _jobs(args)
@@ -562,7 +563,8 @@ def _fit(args) -> int:
         refuse_inputs_in(job.out / "landmarks", {**{p.parent: "input scans and their landmark files" for p in inputs},
                                                  job.lm_dir: "landmark files (--landmarks)"})
     job.out.mkdir(parents=True, exist_ok=True)
-    header = dict(model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
+    header = dict(topology=topology(model.num_vertices, model.faces, "model"),
+                  model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
                   units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
     options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
                    outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks,

@@ -286,3 +286,19 @@ def test_outputs_in_another_topology_are_not_mixed_into_one_folder(tmp_path, pop
     assert main(["fit", str(scans), "--model", str(model), "--out", str(fit), "--components", "3",
                  "--no-progress"]) == 0
     assert capsys.readouterr().err.count("2 done, 0 already done") == 2          # both redone, in place
+
+
+def test_an_export_sets_aside_the_meshes_of_an_earlier_one_it_does_not_rewrite(tmp_path, pop, capsys):
+    model, out = _model(pop, tmp_path / "model.pt"), tmp_path / "meshes"
+    assert main(["export", str(model), "--out", str(out), "--modes", "3", "--samples", "2"]) == 0
+    first = _files(out)
+    assert len(first) == 1 + 6 + 2
+    assert main(["export", str(model), "--out", str(out), "--modes", "1"]) == 0
+    assert sorted(p.name for p in out.iterdir() if p.is_file()) == ["mean.ply", "mode_01_minus3sd.ply",
+                                                                    "mode_01_plus3sd.ply"]
+    aside = sorted(p.name for p in (out / "stale").iterdir())
+    assert aside == sorted(p.name for p in first if not p.name.startswith(("mean", "mode_01")))
+    assert all((out / "stale" / p.name).read_bytes() == b for p, b in first.items() if p.name in aside)
+    assert "moved 6 meshes of an earlier export" in capsys.readouterr().out
+    assert main(["export", str(model), "--out", str(out), "--modes", "1", "--format", "obj"]) == 0
+    assert sorted(p.suffix for p in out.iterdir() if p.is_file()) == [".obj"] * 3

@@ -89,6 +89,16 @@ def _export(args) -> int:
     print(f"wrote {len(paths)} meshes to {out}/: the mean, {args.modes} mode{'s' * (args.modes != 1)} at "
           f"+-{args.sd:g} sd, {args.samples} random sample{'s' * (args.samples != 1)} "
           f"({model.num_vertices:,} vertices each)")
+    # an earlier export's meshes that this one did not rewrite (more modes or samples, another
+    # format or sd) would pass for this model's
+    from ._batch import set_aside
+
+    written = {Path(p).resolve() for p in paths}
+    earlier = [f for pattern in ("mean.*", "mode_[0-9][0-9]_*sd.*", "sample_[0-9][0-9][0-9].*")
+               for f in sorted(out.glob(pattern)) if f.resolve() not in written]
+    moved = set_aside(earlier, out)
+    if moved:
+        print(f"moved {len(moved)} meshes of an earlier export to {out / 'stale'}/: {', '.join(moved)}")
     return 0
 
 

@@ -293,12 +293,13 @@ def test_an_export_sets_aside_the_meshes_of_an_earlier_one_it_does_not_rewrite(t
     assert main(["export", str(model), "--out", str(out), "--modes", "3", "--samples", "2"]) == 0
     first = _files(out)
     assert len(first) == 1 + 6 + 2
+    (out / "mean.txt").write_text("the user's own notes")                # not a mesh: stays
     assert main(["export", str(model), "--out", str(out), "--modes", "1"]) == 0
-    assert sorted(p.name for p in out.iterdir() if p.is_file()) == ["mean.ply", "mode_01_minus3sd.ply",
+    assert sorted(p.name for p in out.iterdir() if p.is_file()) == ["mean.ply", "mean.txt", "mode_01_minus3sd.ply",
                                                                     "mode_01_plus3sd.ply"]
     aside = sorted(p.name for p in (out / "stale").iterdir())
     assert aside == sorted(p.name for p in first if not p.name.startswith(("mean", "mode_01")))
     assert all((out / "stale" / p.name).read_bytes() == b for p, b in first.items() if p.name in aside)
     assert "moved 6 meshes of an earlier export" in capsys.readouterr().out
     assert main(["export", str(model), "--out", str(out), "--modes", "1", "--format", "obj"]) == 0
-    assert sorted(p.suffix for p in out.iterdir() if p.is_file()) == [".obj"] * 3
+    assert sorted(p.suffix for p in out.iterdir() if p.is_file()) == [".obj"] * 3 + [".txt"]

@@ -92,10 +92,11 @@ def _export(args) -> int:
     # an earlier export's meshes that this one did not rewrite (more modes or samples, another
     # format or sd) would pass for this model's
     from ._batch import set_aside
+    from .io import MESH_EXTENSIONS
 
     written = {Path(p).resolve() for p in paths}
     earlier = [f for pattern in ("mean.*", "mode_[0-9][0-9]_*sd.*", "sample_[0-9][0-9][0-9].*")
-               for f in sorted(out.glob(pattern)) if f.resolve() not in written]
+               for f in sorted(out.glob(pattern)) if f.suffix.lower() in MESH_EXTENSIONS and f.resolve() not in written]
     moved = set_aside(earlier, out)
     if moved:
         print(f"moved {len(moved)} meshes of an earlier export to {out / 'stale'}/: {', '.join(moved)}")

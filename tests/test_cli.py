@@ -721,3 +721,26 @@ def test_fit_writes_predicted_landmarks_that_correspond_takes(tmp_path, capsys):
                  "--write-landmarks", "--no-progress"]) == 2
     assert "the model has no landmarks, so --write-landmarks has none to write" in capsys.readouterr().err
     assert not (tmp_path / "fit2").exists()
+
+
+def test_a_fit_that_does_not_converge_says_so_and_what_to_try(tmp_path, capsys):
+    """One iteration cannot settle a fit from the coarse pose: the scan's record and stderr say
+    it did not converge, how far its last step moved the model, and to try a larger noise."""
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(8, seed=3, resolution=40)
+    save_model(tmp_path / "model.pt", fit_pca(pop.vertices[:7], pop.topology.faces))
+    s = simulate_scan(pop.mesh(7), pop.landmarks(7), n_angles=128, n_heights=128, seed=7)
+    save_mesh(tmp_path / "scans" / "f7.ply", s.mesh)
+    out = tmp_path / "fit"
+    argv = ["fit", str(tmp_path / "scans"), "--model", str(tmp_path / "model.pt"), "--out", str(out), "--no-progress"]
+    assert main(argv + ["--max-iter", "1"]) == 0
+    rec = json.loads((out / "summary.json").read_text())["scans"]["f7"]
+    assert rec["converged"] is False
+    says = "the fit did not converge in 1 iterations: its last steps still moved the model by up to "
+    assert any(says in w and "try a larger one" in w for w in rec["warnings"])
+    assert f"warning: {tmp_path / 'scans' / 'f7.ply'}: {says}" in capsys.readouterr().err
+    assert main(argv + ["--overwrite"]) == 0                          # the default settles it: nothing said
+    rec = json.loads((out / "summary.json").read_text())["scans"]["f7"]
+    assert rec["converged"] is True and rec["warnings"] == [] and "did not converge" not in capsys.readouterr().err

@@ -438,8 +438,6 @@ def reported_warnings(source, category):
     """Warnings of ``category`` raised inside the block, written as one ``warning: SOURCE:
     message`` line each to stderr (beside a progress bar); the others pass through. Yields the
     list that holds the messages once the block ends."""
-    from tqdm import tqdm
-
     from ._checks import caught_warnings
 
     messages: list = []
@@ -447,7 +445,14 @@ def reported_warnings(source, category):
         yield messages
     for w in caught:
         messages.append(str(w.message))
-        tqdm.write(f"warning: {source}: {w.message}", file=sys.stderr)
+        warning_line(source, str(w.message))
+
+
+def warning_line(source, message: str) -> None:
+    """One ``warning: SOURCE: message`` line on stderr, beside a progress bar."""
+    from tqdm import tqdm
+
+    tqdm.write(f"warning: {source}: {message}", file=sys.stderr)
 
 
 def fingerprint(*parts) -> str:

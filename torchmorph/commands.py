@@ -524,7 +524,7 @@ class _FitJob(BatchJob):
     def __call__(self, p) -> dict:
         import time
 
-        from ._batch import reported_warnings, set_aside
+        from ._batch import reported_warnings, set_aside, warning_line
         from .fit import fit_scan
         from .io import load_mesh
 
@@ -546,6 +546,9 @@ class _FitJob(BatchJob):
             notes += [f"{moved[0]} of an earlier run moved to {self.out / 'stale'} (no landmarks written now)"] \
                 if moved else []
         last = r.history[-1] if r.history else {}
+        if not r.converged and r.history:
+            notes.append(_unsettled(r, a.noise_std))
+            warning_line(p, notes[-1])
         return {"file": str(p), "landmarks": str(lm_file) if lm_file else None, **written,
                 "landmarks_used": None if lm is None else len(lm),
                 "pose": "landmarks" if lm is not None else "coarse_align",
@@ -555,6 +558,16 @@ class _FitJob(BatchJob):
                 "matches": last.get("matches"),
                 "scale": float(r.transform.scale[0]), "seconds": dt, "mean_stddev": float(sd.mean()),
                 "warnings": notes}
+
+
+def _unsettled(r, noise_std: float) -> str:
+    """What a fit that did not converge says of it: how far its last steps still moved the model,
+    and the option that usually settles it."""
+    steps = [h["max_step"] for h in r.history[-3:]]
+    return (f"the fit did not converge in {len(r.history)} iterations: its last steps still moved the model by up "
+            f"to {max(steps):.3g} model units; a --noise-std (now {noise_std:g}) below the model's mismatch with "
+            f"this scan lets the fit swing: try a larger one (the Surrey Face Model settles on the real head james "
+            f"at 4 in 7 iterations, and swings at 1 for 30)")
 
 
 def _fit(args) -> int:

@@ -738,8 +738,8 @@ def test_a_fit_that_does_not_converge_says_so_and_what_to_try(tmp_path, capsys):
     assert main(argv + ["--max-iter", "1"]) == 0
     rec = json.loads((out / "summary.json").read_text())["scans"]["f7"]
     assert rec["converged"] is False
-    says = "the fit did not converge in 1 iterations: its last steps still moved the model by up to "
-    assert any(says in w and "try a larger one" in w for w in rec["warnings"])
+    says = "the fit did not converge in 1 iterations: its last steps would still move the model by up to "
+    assert any(says in w and "try a larger one, or more --max-iter" in w for w in rec["warnings"])
     assert f"warning: {tmp_path / 'scans' / 'f7.ply'}: {says}" in capsys.readouterr().err
     assert main(argv + ["--overwrite"]) == 0                          # the default settles it: nothing said
     rec = json.loads((out / "summary.json").read_text())["scans"]["f7"]

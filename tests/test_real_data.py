@@ -144,3 +144,19 @@ def test_predicted_landmarks_on_james_lie_near_his_annotation(data, tmp_path):
     # mm; measured 3.38 mean, 2.96 median (3.58, 3.07 before moving onto the surface); the mean shape in the
     # fit's pose: 4.73 and 4.49
     assert float(err.mean()) < 4.2 and float(err.median()) < 3.6
+
+
+def test_a_weakly_regularised_fit_of_the_sfm_to_james_settles(data):
+    """At noise 1 (the fit's default) the Surrey Face Model cannot match the real head james
+    (its own residual there is about 4 mm), and the fit without landmarks swung by 13-21 mm every
+    iteration for all 30, never converging. With its steps shortened after a rise of the
+    residual (``STEP_SCALES``) it settles, with a lower residual than the swinging fit had."""
+    from torchmorph.fit import fit_scan
+    from torchmorph.io import load_sfm_model
+
+    model = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz")
+    james = load_mesh(data / "menpo3d" / "james.obj")
+    r = fit_scan(model, james, noise_std=1.0, max_iter=30)
+    assert r.converged and len(r.history) < 30
+    assert r.history[-1]["rms"] < 1.1                        # model units (mm); 1.13-1.41 while it swung
+    assert min(h["step_scale"] for h in r.history) < 1       # it had to shorten its steps

@@ -564,10 +564,9 @@ def _unsettled(r, noise_std: float) -> str:
     """What a fit that did not converge says of it: how far its last steps still moved the model,
     and the option that usually settles it."""
     steps = [h["max_step"] for h in r.history[-3:]]
-    return (f"the fit did not converge in {len(r.history)} iterations: its last steps still moved the model by up "
-            f"to {max(steps):.3g} model units; a --noise-std (now {noise_std:g}) below the model's mismatch with "
-            f"this scan lets the fit swing: try a larger one (the Surrey Face Model settles on the real head james "
-            f"at 4 in 7 iterations, and swings at 1 for 30)")
+    return (f"the fit did not converge in {len(r.history)} iterations: its last steps would still move the model by "
+            f"up to {max(steps):.3g} model units; a --noise-std (now {noise_std:g}) below the model's mismatch with "
+            f"this scan can keep a fit from settling: try a larger one, or more --max-iter")
 
 
 def _fit(args) -> int:

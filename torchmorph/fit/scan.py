@@ -39,9 +39,9 @@ class FitResult:
             Iterations while the fit slides pair only :data:`EARLY_FRACTION` of the samples.
         history: per iteration: matches used (of the samples paired: fewer while sliding, see
             :data:`EARLY_FRACTION`), RMS point-to-plane residual (model units), mean match
-            distance, ``max_step`` (how far the step moved any model point) and ``start``
-            (which coarse pose the fit started from: 0, or more after a retry, see
-            :data:`RETRY_POSES`).
+            distance, ``max_step`` (how far the full Gauss-Newton step moves any model point),
+            ``step_scale`` (the share of it taken, see :data:`STEP_SCALES`) and ``start`` (which
+            coarse pose the fit started from: 0, or more after a retry, see :data:`RETRY_POSES`).
     """
 
     coefficients: Tensor
@@ -148,6 +148,12 @@ SETTLED_STEP = 0.1
 #: moves by at most 0.06 mm in its means, 0.19 in its 95th percentiles (each iteration still
 #: builds one AABB tree of the model, 0.11 s).
 EARLY_FRACTION = 0.25
+#: ``(smallest share, growth)`` of the Gauss-Newton step: after an iteration whose residual rose
+#: (on the same samples) the next step is halved, down to the smallest share, otherwise it grows
+#: back to the full step. Without it a weakly regularised fit to a scan the model cannot match
+#: swung for ever: the Surrey Face Model on the real head james, no landmarks, noise 1, moved by
+#: 13-21 mm every iteration for 30 (with it: settled in 17, RMS 1.08 against 1.38).
+STEP_SCALES = (1 / 16, 1.5)
 #: Without landmarks or a given pose, a fit that has not converged after ``max_iter``
 #: iterations from the coarse search's best pose starts again from its next best, up to this
 #: many poses in all, and the first fit stands unless another converges with an RMS residual
@@ -457,6 +463,8 @@ class _Problem:
     last_rms: Optional[float] = None            # the last iteration's on all the samples
     retries: list = field(default_factory=list)  # further coarse poses (no landmarks, no given pose)
     start: int = 0                              # which of the coarse poses this fit started from
+    step_scale: float = 1.0                     # the share of the Gauss-Newton step taken (STEP_SCALES)
+    rms_before: Optional[tuple] = None          # (sliding, RMS residual) of the iteration before
 
 
 def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequence] = None,
@@ -609,10 +617,19 @@ def _lockstep_iteration(active: list, it: int, model: PCAModel, boundary, run: d
     H = torch.stack([h for h, _ in systems])
     delta = -torch.linalg.solve(H, torch.stack([gr for _, gr in systems])[..., None])[..., 0]
     for (_, p), H_b, d_b, (rms, matches, mean_d) in zip(active, H, delta, stats):
-        p.T, p.c, move = p.gn.apply(p.T, p.c, d_b)
+        # a step after which the residual rose (on the same samples: a sliding fit pairs fewer)
+        # overshot: the next steps are shortened (halved, down to STEP_SCALES[0]) until it falls
+        # again, then lengthened back (STEP_SCALES[1] times, up to the full step)
+        if p.rms_before is not None and p.rms_before[0] == p.sliding and rms > p.rms_before[1]:
+            p.step_scale = max(0.5 * p.step_scale, STEP_SCALES[0])
+        else:
+            p.step_scale = min(STEP_SCALES[1] * p.step_scale, 1.0)
+        p.rms_before = (p.sliding, rms)
+        p.T, p.c, move = p.gn.apply(p.T, p.c, d_b * p.step_scale)
+        move /= p.step_scale                         # the full step's: how far the fit still is from settled
         p.H = H_b
         p.history.append({"iteration": it, "matches": matches, "rms": rms, "mean_distance": mean_d,
-                          "max_step": move, "start": p.start})
+                          "max_step": move, "step_scale": p.step_scale, "start": p.start})
         # converged once an iteration no longer lowers the residual: near the optimum a few
         # pairs flip in and out of the rejections and the RMS jitters by a few percent for ever
         # ... unless the step still moves the model far (SETTLED_STEP): the residual rose mid-slide

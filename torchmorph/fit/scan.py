@@ -152,7 +152,7 @@ EARLY_FRACTION = 0.25
 #: (on the same samples) the next step is halved, down to the smallest share, otherwise it grows
 #: back to the full step. Without it a weakly regularised fit to a scan the model cannot match
 #: swung for ever: the Surrey Face Model on the real head james, no landmarks, noise 1, moved by
-#: 13-21 mm every iteration for 30 (with it: settled in 17, RMS 1.08 against 1.38).
+#: 13-21 mm every iteration for 30 (with it: settled in 11, RMS 0.92 against 1.38).
 STEP_SCALES = (1 / 16, 1.5)
 #: Without landmarks or a given pose, a fit that has not converged after ``max_iter``
 #: iterations from the coarse search's best pose starts again from its next best, up to this

@@ -69,3 +69,25 @@ def write_scan_folder(folder, pop, indices, stem: str = "f") -> list:
         save_landmarks(folder / f"{stem}{i}.json", s.landmarks)
         sims.append(s)
     return sims
+
+
+def main_one_thread(argv: list):
+    """``torchmorph argv`` in a fresh process on one torch thread, as each worker of ``--jobs`` /
+    ``jobs=`` is where this process has as many threads as workers: the same arithmetic
+    everywhere, so that outputs can be compared bit for bit. (Not in this process: raising
+    torch's thread count again after a solve breaks torch 2.13's batched LU here.) Its stderr is
+    written to this process's; returns the ``CompletedProcess`` (stdout captured)."""
+    import subprocess
+    import sys
+
+    code = "import sys, torch\ntorch.set_num_threads(1)\nfrom torchmorph.cli import main\nsys.exit(main(sys.argv[1:]))"
+    p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
+    sys.stderr.write(p.stderr)
+    return p
+
+
+def untimed(x):
+    """``x`` (JSON-like) without its timings: every key holding "seconds", at any depth."""
+    if isinstance(x, dict):
+        return {k: untimed(v) for k, v in x.items() if "seconds" not in k}
+    return [untimed(v) for v in x] if isinstance(x, list) else x

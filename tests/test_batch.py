@@ -13,33 +13,13 @@ from torchmorph.cli import main
 from torchmorph.data import procedural_faces
 from torchmorph.io import atomic_path, save_landmarks, save_mesh
 
-from conftest import write_scan_folder
-
-
-def main_one_thread(argv: list) -> int:
-    """``torchmorph argv`` in a fresh process on one torch thread, as each of its 2 workers on 2
-    cores is (``--jobs 2``): the same arithmetic everywhere, so that the outputs can be compared
-    bit for bit. (Not in this process: raising torch's thread count again after a solve breaks
-    torch 2.13's batched LU here.)"""
-    import subprocess
-    import sys
-
-    code = "import sys, torch\ntorch.set_num_threads(1)\nfrom torchmorph.cli import main\nsys.exit(main(sys.argv[1:]))"
-    p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
-    sys.stderr.write(p.stderr)
-    return p.returncode
+from conftest import main_one_thread, untimed, write_scan_folder
 
 
 def _records(out):
     s = json.loads((out / "summary.json").read_text())
     scans = {k: {f: v for f, v in r.items() if f != "seconds"} for k, r in s["scans"].items()}
     return list(s["scans"]), scans, [(f["file"], f["error"]) for f in s["failed"]]
-
-
-def _untimed(x):
-    if isinstance(x, dict):
-        return {k: _untimed(v) for k, v in x.items() if k != "seconds"}
-    return [_untimed(v) for v in x] if isinstance(x, list) else x
 
 
 def test_jobs_give_what_one_process_gives(tmp_path, capsys):
@@ -68,7 +48,7 @@ def test_jobs_give_what_one_process_gives(tmp_path, capsys):
     jobs = max(2, torch.get_num_threads())                 # this process's threads // jobs = 1 per worker
     for name, argv in runs.items():
         one, two = tmp_path / f"{name}_1", tmp_path / f"{name}_2"
-        assert main_one_thread(argv(one, "1")) == 1
+        assert main_one_thread(argv(one, "1")).returncode == 1
         assert main(argv(two, str(jobs))) == 1            # here: its workers on one thread each
         err = capsys.readouterr().err
         assert err.count("f0_broken.ply") >= 2 and "4 done, 0 already done (skipped), 1 failed" in err, name
@@ -85,7 +65,7 @@ def test_jobs_give_what_one_process_gives(tmp_path, capsys):
                 assert _records(one) == _records(two), name
                 assert _records(two)[0] == ["f1", "f2", "f3", "f4"]            # input order, whatever finished first
             elif f.endswith(".report.json"):                                 # clean's: all but the timings
-                assert _untimed(json.loads(a.read_text())) == _untimed(json.loads(b.read_text())), f
+                assert untimed(json.loads(a.read_text())) == untimed(json.loads(b.read_text())), f
             else:
                 assert a.read_bytes() == b.read_bytes(), f
         # resumed alike: nothing redone
@@ -173,12 +153,13 @@ def test_build_with_jobs_builds_the_model_one_process_builds(tmp_path, capsys):
     save_landmarks(scans / "f9.json", pop.landmarks(0))
     outs = {j: tmp_path / f"model_{j}" for j in ("1", "2")}
     for j, out in outs.items():
-        assert main_one_thread(["build", "--scans", str(scans), "--out", str(out), "--no-progress", "--jobs", j]) == 0
+        assert main_one_thread(["build", "--scans", str(scans), "--out", str(out), "--no-progress", "--jobs",
+                                j]).returncode == 0
     capsys.readouterr()
     one, two = outs["1"], outs["2"]
     a, b = load_model(one / "model.pt"), load_model(two / "model.pt")
     assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
-    ma, mb = (_untimed(json.loads((o / "metrics.json").read_text())) for o in (one, two))
+    ma, mb = (untimed(json.loads((o / "metrics.json").read_text())) for o in (one, two))
     ma.pop("timings_s"), mb.pop("timings_s")
     assert ma == mb and "f9" in ma["skipped"] and ma["scans"] == 5
     assert (one / "stamps.json").read_text() == (two / "stamps.json").read_text()

@@ -55,7 +55,7 @@ def test_clean_batch_resumable_and_reports_failures(scan_dir, tmp_path, capsys):
     assert rc == 0 and "2 already done" in capsys.readouterr().err
     assert (out / "face0.ply").stat().st_mtime_ns == before
     assert len(json.loads((out / "summary.json").read_text())["failed"]) == 1      # broken.ply: not tried again
-    # other steps, or a changed input: done again (the report's stamp names what it was made from)
+    # other steps, or a changed input: done again (the summary's stamp names what it was made from)
     rc = main(["clean", *good, "--out", str(out), "--spike-threshold", "8", "--no-progress"])
     assert rc == 0 and "2 done, 0 already done" in capsys.readouterr().err
     import os

@@ -10,6 +10,8 @@ from torchmorph.config import load_config
 from torchmorph.errors import ConfigError
 from torchmorph.io import load_model
 
+from conftest import main_one_thread, untimed
+
 CONFIGS = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
 
 #: overrides that make each experiment small enough for CI
@@ -154,25 +156,6 @@ def test_missing_data_fails_before_the_run_folder_is_made(tmp_path, capsys, monk
     assert not (tmp_path / "runs").exists()
 
 
-def _one_thread_run(argv: list) -> None:
-    """``torchmorph argv`` in a fresh process on one torch thread: its workers (``jobs=2``) have one
-    thread each too, so that a run and its workers do the same arithmetic as one process. (Not in
-    this process: raising torch's thread count again after a solve breaks torch 2.13's batched LU.)"""
-    import subprocess
-    import sys
-
-    code = "import sys, torch\ntorch.set_num_threads(1)\nfrom torchmorph.cli import main\nsys.exit(main(sys.argv[1:]))"
-    p = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr
-    return p.stdout
-
-
-def _untimed(x):
-    if isinstance(x, dict):
-        return {k: _untimed(v) for k, v in x.items() if "seconds" not in k}
-    return [_untimed(v) for v in x] if isinstance(x, list) else x
-
-
 @pytest.mark.parametrize("name", ["partial_reconstruction", "sfm_correspondence"])
 def test_a_run_in_worker_processes_gives_what_one_process_gives(name, tmp_path, data):
     """``jobs=2``: the partial experiment's training scans and held-out faces, the benchmark's
@@ -183,18 +166,20 @@ def test_a_run_in_worker_processes_gives_what_one_process_gives(name, tmp_path, 
     small = SMALL[exp] + (["partial.faces=2"] if exp == "partial_reconstruction" else ["correspondence.scans=3"])
     dirs = {}
     for jobs in (1, 2):
-        out = _one_thread_run(["run", str(path), f"out_root={tmp_path / str(jobs)}", f"jobs={jobs}", *small,
-                               "--no-progress"])
+        p = main_one_thread(["run", str(path), f"out_root={tmp_path / str(jobs)}", f"jobs={jobs}", *small,
+                             "--no-progress"])
+        assert p.returncode == 0, p.stderr
+        out = p.stdout
         assert ("2 worker processes of 1 torch thread each" in out) == (jobs == 2)
         dirs[jobs] = next((tmp_path / str(jobs) / name).iterdir())
     one, two = dirs[1], dirs[2]
     stages = sorted(p.name for p in (one / "stages").iterdir())
     assert stages == sorted(p.name for p in (two / "stages").iterdir()) and len(stages) >= 3
     for f in stages:
-        assert _untimed(json.loads((one / "stages" / f).read_text())) == \
-            _untimed(json.loads((two / "stages" / f).read_text())), f
-    assert _untimed(json.loads((one / "metrics.json").read_text())) == \
-        _untimed(json.loads((two / "metrics.json").read_text()))
+        assert untimed(json.loads((one / "stages" / f).read_text())) == \
+            untimed(json.loads((two / "stages" / f).read_text())), f
+    assert untimed(json.loads((one / "metrics.json").read_text())) == \
+        untimed(json.loads((two / "metrics.json").read_text()))
     models = sorted((one / "models").glob("*.pt")) if exp == "partial_reconstruction" else []
     assert len(models) == (2 if exp == "partial_reconstruction" else 0)
     for m in models:
@@ -206,13 +191,15 @@ def test_a_run_in_worker_processes_gives_what_one_process_gives(name, tmp_path, 
     (two / "DONE").unlink()
     for f in gone:
         (two / "stages" / f).unlink()
-    out = _one_thread_run(["run", str(path), f"out_root={tmp_path / '2'}", "jobs=2", *small, "--no-progress",
-                           "--resume"])
+    p = main_one_thread(["run", str(path), f"out_root={tmp_path / '2'}", "jobs=2", *small, "--no-progress",
+                         "--resume"])
+    assert p.returncode == 0, p.stderr
+    out = p.stdout
     assert all(f"stage {f[:-5]}: reused" in out for f in kept) and not any(f"{f[:-5]}: reused" in out for f in gone)
     assert {f: (two / "stages" / f).stat().st_mtime_ns for f in kept} == kept
     for f in gone:
-        assert _untimed(json.loads((one / "stages" / f).read_text())) == \
-            _untimed(json.loads((two / "stages" / f).read_text())), f
+        assert untimed(json.loads((one / "stages" / f).read_text())) == \
+            untimed(json.loads((two / "stages" / f).read_text())), f
 
 
 def test_the_demo_run_passes_jobs_on(tmp_path, monkeypatch):

@@ -625,14 +625,13 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
                  overwrite: bool, progress: bool, desc: str, finish: Optional[Callable] = None, jobs: int = 1) -> int:
     """:func:`run_batch` over scan files, resumable through ``out/summary.json``.
 
-    ``work(path)`` writes ``out/<stem>.npz`` (and whatever else) and returns the scan's record;
+    ``work`` (a :class:`BatchJob`) writes ``work.outputs(path)`` and returns the scan's record;
     the record, stamped with :func:`input_stamp` of ``inputs_of(path)`` and ``options``, goes
     into the summary, which is rewritten (atomically, by this process) after every scan. A scan
-    whose npz exists and whose recorded stamp matches is skipped unless ``overwrite``. A scan
-    that fails where its record holds another stamp (its input or the options changed) has the
-    outputs of that earlier run (``work.outputs(path)``, a :class:`BatchJob`'s) moved into
-    ``out/stale/`` (:func:`set_aside`) and its record dropped, so that nothing downstream takes
-    them for this input's.
+    whose first output exists and whose recorded stamp matches is skipped unless ``overwrite``.
+    A scan that fails where its record holds another stamp (its input or the options changed)
+    has the outputs of that earlier run moved into ``out/stale/`` (:func:`set_aside`) and its
+    record dropped, so that nothing downstream takes them for this input's.
     ``header`` updates the summary's top level, with ``"command": desc`` (the command's name: a
     summary of another command in ``out`` stops it first); ``finish(summary)`` adds totals before the last
     write, which lists the scans in the order of ``items`` (worker processes, ``jobs > 1``,
@@ -646,6 +645,8 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     Raises:
         FileFormatError: an existing ``summary.json`` is not a JSON object with ``"scans"``.
     """
+    if not isinstance(work, BatchJob):
+        raise TypeError("run_recorded's work must be a BatchJob (its outputs mark a scan done)")
     items = list(items)
     summary = SummaryFile(out / "summary.json", {"command": desc, **header})
     digests: dict = {}                      # file -> sha1, hashed once in this run
@@ -660,13 +661,13 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     def stale(p: Path) -> str:
         with summary.change() as s:
             was = s["scans"].get(p.stem)
-            if was is None or was.get("stamp") == stamp(p) or not isinstance(work, BatchJob):
+            if was is None or was.get("stamp") == stamp(p):
                 return ""
             del s["scans"][p.stem]
             return stale_note(set_aside(work.outputs(p), out), out)
 
     res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary.data["scans"], p.stem,
-                                                                             out / f"{p.stem}.npz", stamp(p)),
+                                                                             work.outputs(p)[0], stamp(p)),
                     desc=desc, progress=progress, jobs=jobs, on_done=record, on_failed=stale)
     summary.close(res, items, finish)
     return res.exit_code

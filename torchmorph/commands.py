@@ -142,26 +142,9 @@ class _CleanJob(BatchJob):
                           min_component_diameter=a.min_component_diameter or None, fill_holes=a.fill_holes,
                           target_vertices=a.target_vertices, remesh=a.remesh, smooth_steps=a.smooth_steps,
                           crop_radius=a.crop_radius, crop_center=_parse_center(a.crop_center))
-        self.digests: dict = {}                 # file -> sha1, hashed once in this process
 
     def report_path(self, p):
         return self.out / f"{p.stem}.report.json"
-
-    def stamp(self, p) -> str:
-        from ._batch import find_landmark_file, input_stamp
-
-        return input_stamp([p, find_landmark_file(p, self.lm_dir)], self.steps, self.digests)
-
-    def done(self, p) -> bool:
-        """The same input and steps as ``p``'s report says it was made from."""
-        return self.recorded_stamp(p) == self.stamp(p)
-
-    def recorded_stamp(self, p):
-        """The stamp in ``p``'s report (None where there is none)."""
-        try:
-            return json.loads(self.report_path(p).read_text()).get("stamp")
-        except (OSError, ValueError, AttributeError):
-            return None
 
     def landmark_outputs(self, p) -> list:
         """Where ``p``'s cleaned landmarks go: named ones, unnamed ones."""
@@ -169,15 +152,6 @@ class _CleanJob(BatchJob):
 
     def outputs(self, p) -> list:
         return [self.out / f"{p.stem}.ply", *self.landmark_outputs(p), self.report_path(p)]
-
-    def stale(self, p) -> str:
-        """After ``p`` failed: its outputs of an earlier run set aside where they were made from
-        other input or steps (:func:`~torchmorph._batch.set_aside`; the report too, so the files
-        left hold no other scan's)."""
-        from ._batch import set_aside, stale_note
-
-        was = self.recorded_stamp(p)
-        return stale_note(set_aside(self.outputs(p), self.out), self.out) if was not in (None, self.stamp(p)) else ""
 
     def __call__(self, p) -> dict:
         from ._batch import find_landmark_file, set_aside
@@ -197,10 +171,10 @@ class _CleanJob(BatchJob):
         # where they were named): not this scan's now
         moved = set_aside([f for f in (named, unnamed) if f != lm_out], self.out)
         rep = res.report.to_dict()
-        rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None, stamp=self.stamp(p))
+        rep.update(input=str(p), landmarks=str(lm_file) if lm_file else None)
         if moved:
             rep["set_aside"] = [str(self.out / "stale" / m) for m in moved]
-        atomic_write_text(self.report_path(p), json.dumps(rep, indent=1))   # written last: marks the file done
+        atomic_write_text(self.report_path(p), json.dumps(rep, indent=1))
         steps = res.report.steps
         return {"file": str(p), "report": self.report_path(p).name, "landmarks": rep["landmarks"],
                 "vertices": [steps[0].vertices_before, steps[-1].vertices_after] if steps else None,
@@ -209,31 +183,16 @@ class _CleanJob(BatchJob):
 
 
 def _clean(args) -> int:
-    from ._batch import SummaryFile, refuse_inputs_in, run_batch, scan_inputs
+    from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     jobs = _jobs(args)
     job = _CleanJob(args)
     refuse_inputs_in(job.out, {**{p.parent: "input scans" for p in inputs}, job.lm_dir: "landmark files (--landmarks)"})
-    # what was done and what failed (resuming goes by each scan's report, which holds its stamp)
-    summary = SummaryFile(job.out / "summary.json", {"command": "clean", "steps": job.steps})
     job.out.mkdir(parents=True, exist_ok=True)
-
-    def record(p, rec: dict) -> None:
-        with summary.change() as s:
-            s["scans"][p.stem] = rec
-
-    def stale(p) -> str:
-        note = job.stale(p)
-        if note:                                            # its outputs are gone from OUT: so is its record
-            with summary.change() as s:
-                s["scans"].pop(p.stem, None)
-        return note
-
-    res = run_batch(inputs, job, lambda p: not args.overwrite and job.done(p), desc="clean",
-                    progress=not args.no_progress, jobs=jobs, on_done=record, on_failed=stale)
-    summary.close(res, inputs)
-    return res.exit_code
+    return run_recorded(inputs, job, out=job.out, options=job.steps, header={"steps": job.steps},
+                        inputs_of=lambda p: [p, find_landmark_file(p, job.lm_dir)], overwrite=args.overwrite,
+                        progress=not args.no_progress, desc="clean", jobs=jobs)
 
 
 def _clean_configure(p):
@@ -741,6 +700,7 @@ def _build(args) -> int:
     folder = Path(args.scans)
     files = unique_stems(mesh_files(folder))
     device = _device(args.device)                      # before any work
+    jobs = _jobs(args)
     lm_dir = _landmark_folder(args)
     # the build's cleaned copies go to OUT/cleaned, its correspondences to OUT/correspondence
     for sub in ("cleaned", "correspondence"):
@@ -772,7 +732,7 @@ def _build(args) -> int:
     opts = BuildOptions(clean=not args.no_clean, reference="fewest_vertices" if ref is None else ref,
                         refine=not args.no_refine,
                         n_components=args.components, overwrite=args.overwrite, device=str(device),
-                        jobs=_jobs(args), keep_size_outliers=args.keep_size_outliers)
+                        jobs=jobs, keep_size_outliers=args.keep_size_outliers)
     build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())

@@ -91,13 +91,12 @@ class Run:
         atomic_write_text(self.dir / "stages" / f"{key}.json", json.dumps(res, indent=1))
         self.log(f"stage {key}: {seconds:.1f} s")
 
-    def workers(self) -> str:
-        """A note for the log on the run's ``jobs``: empty for 1 (this process)."""
-        if self.cfg.jobs <= 1:
-            return ""
-        threads = max(1, torch.get_num_threads() // self.cfg.jobs)
-        return (f"{self.cfg.jobs} worker processes of {threads} torch thread{'s' * (threads > 1)} each: the times "
-                f"per scan are a worker's")
+    def log_workers(self) -> None:
+        """Say in the log how the run's ``jobs`` > 1 share the work (nothing for 1: this process)."""
+        if self.cfg.jobs > 1:
+            threads = max(1, torch.get_num_threads() // self.cfg.jobs)
+            self.log(f"{self.cfg.jobs} worker processes of {threads} torch thread{'s' * (threads > 1)} each: the "
+                     f"times per scan are a worker's")
 
     def finish(self, metrics: dict) -> Path:
         atomic_write_text(self.dir / "metrics.json", json.dumps(metrics, indent=1))
@@ -162,8 +161,7 @@ def _correspondence(run: Run, progress: bool) -> dict:
     c = run.cfg.correspondence
     job = _BenchmarkScan(run.cfg)                     # the data and the reference, checked here first
     results = {i: res for i in range(c.scans) if (res := run.stored(f"scan_{i:03d}")) is not None}
-    if run.workers():
-        run.log(run.workers())
+    run.log_workers()
 
     def done(i: int, made: tuple) -> None:
         results[i] = made[0]
@@ -279,8 +277,7 @@ def _partial(run: Run, progress: bool) -> dict:
     ground-truth correspondences), fitted to cut scans of held-out faces; then the real scan."""
     c = run.cfg.partial
     mdir = run.dir / "models"
-    if run.workers():
-        run.log(run.workers())
+    run.log_workers()
     built = run.stage("models", lambda: _partial_models(run, mdir))
     run.log(f"models: {built['scans']} training scans corresponded (coverage {built['coverage']:.1%}, error "
             f"{built['correspondence_error_mm']:.2f} mm, {built['correspond_seconds']:.1f} s/scan); "

@@ -17,7 +17,7 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from ._batch import BatchJob, fingerprint, map_items, reported_warnings, set_aside
+from ._batch import BatchJob, fingerprint, map_items, reported_warnings, set_aside, stale_note
 from ._checks import available_device
 from .clean import clean_mesh
 from .align import aligned_residuals, check_landmarks, row_labels
@@ -175,6 +175,9 @@ class _Stamps:
 
     def record(self, stage: str, name: str, stamp: str) -> None:
         self.data.setdefault(stage, {})[name] = stamp
+        self._write()
+
+    def _write(self) -> None:
         atomic_write_text(self.path, json.dumps(self.data, indent=1, sort_keys=True))
 
     def set_aside(self, out: Path, name: str, stamp: Optional[str], stages: dict) -> str:
@@ -190,9 +193,8 @@ class _Stamps:
         moved = set_aside([f for files in stages.values() for f in files], out)
         for stage in stages:
             self.data.get(stage, {}).pop(name, None)
-        atomic_write_text(self.path, json.dumps(self.data, indent=1, sort_keys=True))
-        return (f" (its cached files of an earlier run, made from other input or options, are moved to "
-                f"{out / 'stale'}: {', '.join(moved)})" if moved else "")
+        self._write()
+        return stale_note(moved, out)
 
 
 def _cached(out: Path, name: str, first: str = "clean") -> dict:

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from torchmorph.errors import LandmarkError, MeshError, ModelFileError, ShapeError
+from torchmorph.errors import (DegenerateError, DegenerateWarning, LandmarkError, MeshError, ModelFileError,
+                               NonFiniteError, ShapeError)
 from torchmorph.evaluate import compactness, generalization, specificity
 from torchmorph.io import load_any_model, load_model, load_sfm_model, save_model
 from torchmorph.model import PCAModel, fit_pca
@@ -63,6 +64,55 @@ def test_model_parts_are_checked(gen):
     with pytest.raises(LandmarkError, match="3 landmark names for 2 landmark ids"):
         PCAModel(m.mean, m.components, m.stddev, m.faces, torch.tensor([0, 5]), ["a", "b", "c"])
 
+
+
+def test_bad_decoder_and_encoder_input_is_named(gen):
+    m = _random_model(gen)
+    c = torch.randn(2, m.num_components, generator=gen, dtype=torch.float64)
+    x = m(c)
+    # coefficients of another dtype decode in the model's (float64 ones on a float32 model once
+    # failed inside einsum), gradients too
+    m32 = _random_model(gen, dtype=torch.float32)
+    c64 = c.clone().requires_grad_()
+    y = m32(c64)
+    assert y.dtype == torch.float32 and torch.equal(y, m32(c.float()))
+    y.sum().backward()
+    assert c64.grad.dtype == torch.float64 and torch.isfinite(c64.grad).all()
+    assert torch.equal(m(c.round().long()), m(c.round()))               # integer coefficients decode as floats
+    with pytest.raises(NonFiniteError, match=r"points contains 6 NaN/inf value\(s\), first at index \(0, 7, 0\)"):
+        m.encode(torch.where(torch.arange(m.num_vertices)[:, None] == 7, float("nan"), x))
+    mask = torch.ones(2, m.num_vertices, dtype=torch.bool)
+    mask[:, 7] = False                                                  # NaN where not observed is missing data
+    assert torch.allclose(m.encode(torch.where(~mask[..., None], float("nan"), x), mask=mask), c, atol=1e-8)
+    with pytest.raises(ShapeError, match="mask must be"):
+        m.encode(x, mask=mask[:, :5])
+    few = torch.zeros_like(mask)
+    few[1, :2] = True                                                   # 6 coordinates for 8 coefficients
+    few[0] = True
+    with pytest.raises(DegenerateError, match=r"shape\(s\) \[1\] \(of 2\) do not determine all 8"):
+        m.encode(x, mask=few)
+    # with noise the MAP estimate exists; nothing observed leaves the prior's mean, 0
+    assert torch.allclose(m.encode(x, mask=torch.zeros_like(mask), noise_variance=1.0), torch.zeros_like(c))
+    with pytest.raises(ShapeError, match=r"vertex ids must lie in \[0, 39\]"):
+        m.posterior(torch.tensor([40]), x[0, :1], 1.0)
+    with pytest.raises(NonFiniteError, match="points"):
+        m.posterior(torch.tensor([3]), torch.full((1, 3), float("nan"), dtype=x.dtype), 1.0)
+    with pytest.raises(ShapeError, match="vertex ids"):
+        m.marginal(torch.tensor([-1, 2]))
+    with pytest.raises(ValueError, match="n must be an integer of at least 0"):
+        m.sample(-1)
+
+
+def test_degenerate_training_shapes(gen):
+    X = torch.randn(1, 20, 3, generator=gen, dtype=torch.float64)
+    with pytest.raises(DegenerateError, match="the 4 shapes do not vary"):
+        fit_pca(X.repeat(4, 1, 1))
+    # 5 shapes on a line through shape space: one direction; asking for 3 keeps 1, with a warning
+    line = X + torch.linspace(-1, 1, 5, dtype=X.dtype)[:, None, None] * torch.randn(1, 20, 3, generator=gen, dtype=X.dtype)
+    with pytest.warns(DegenerateWarning, match="3 components asked for, the 5 shapes vary in 1 directions only"):
+        m = fit_pca(line, n_components=3)
+    assert m.num_components == 1 and torch.isfinite(m.components).all()
+    assert torch.allclose(m.project(line), line, atol=1e-10)
 
 def test_log_prob_and_variance(gen):
     m = _random_model(gen)

@@ -255,6 +255,24 @@ def test_a_build_sets_aside_the_cache_of_a_scan_it_now_leaves_out(tmp_path, pop,
     assert (out / "stale" / "correspondence" / "f2.npz").is_file()
 
 
+
+def test_a_second_build_into_a_folder_in_use_is_refused(tmp_path, pop, capsys):
+    """While one build writes into OUT (here: its lock held, as that process would), another into
+    the same OUT stops before any work, naming the folder; the first one's files stay as they were."""
+    from torchmorph._batch import exclusive
+
+    scans, out = tmp_path / "scans", tmp_path / "model"
+    write_scan_folder(scans, pop, [0, 1, 2])
+    argv = ["build", "--scans", str(scans), "--out", str(out), "--no-progress"]
+    assert main(argv) == 0
+    before = _files(out)
+    with exclusive(out / ".build.lock"):
+        assert main(argv + ["--overwrite"]) == 2                           # would rewrite every file
+    err = capsys.readouterr().err
+    assert f"{out}: another build is writing into this folder now" in err
+    assert _files(out) == before
+    assert main(argv) == 0                                                  # the lock is free again
+
 def test_outputs_in_another_topology_are_not_mixed_into_one_folder(tmp_path, pop, capsys):
     """``correspond`` with another reference mesh, ``fit`` with a model of another mesh, into an
     OUT made with the first: refused before any work (their outputs, in the reference's or the

@@ -537,16 +537,21 @@ def stale_note(moved: list, out: Path) -> str:
 
 
 @contextmanager
-def _exclusive(lock: Path):
+def exclusive(lock: Path, busy: Optional[Callable[[], Exception]] = None):
     """Hold an exclusive lock on the file ``lock`` (``fcntl.flock``; made where missing, left
-    in place) until the block ends. Where ``fcntl`` is missing (Windows), no lock."""
+    in place) until the block ends: waiting for another process's, or with ``busy``, raising
+    ``busy()`` at once where another process holds it. Where ``fcntl`` is missing (Windows),
+    no lock."""
     try:
         import fcntl
     except ImportError:                     # pragma: no cover - not POSIX
         yield
         return
     with open(lock, "a+") as f:
-        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | (0 if busy is None else fcntl.LOCK_NB))
+        except BlockingIOError:
+            raise busy() from None
         try:
             yield
         finally:
@@ -599,7 +604,7 @@ class SummaryFile:
         """The summary as it is now, to change in the block; written back when it ends."""
         from .io import atomic_write_text
 
-        with _exclusive(self.path.with_name(".summary.lock")):
+        with exclusive(self.path.with_name(".summary.lock")):
             self.data = self._read()
             self.data.update(self.header)
             yield self.data

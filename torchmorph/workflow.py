@@ -17,7 +17,7 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from ._batch import BatchJob, fingerprint, map_items, reported_warnings, set_aside, stale_note
+from ._batch import BatchJob, exclusive, fingerprint, map_items, reported_warnings, set_aside, stale_note
 from ._checks import available_device
 from .clean import clean_mesh
 from .align import aligned_residuals, check_landmarks, row_labels
@@ -241,7 +241,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     Raises:
         ValueError: ``options.device`` is not a device of this machine, or ``options.jobs`` is
             below 1 or above 1 with a GPU (before any work).
-        TorchmorphError: fewer than 3 scans are left after cleaning or correspondence.
+        TorchmorphError: fewer than 3 scans are left after cleaning or correspondence, or
+            another build is writing into ``out`` now (before any work).
     """
     opt = options or BuildOptions()
     available_device(opt.device)                                # a device this machine lacks: before any work
@@ -251,9 +252,18 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
         raise ValueError(f"jobs {opt.jobs} with device {opt.device}: worker processes run on the CPU")
     out = Path(out)
     landmarks = match_landmarks(names, landmarks, log)
-    given = len(landmarks)
     (out / "cleaned").mkdir(parents=True, exist_ok=True)
     (out / "correspondence").mkdir(exist_ok=True)
+    # one build at a time in a folder: two would overwrite each other's cache, stamps and model
+    with exclusive(out / ".build.lock", lambda: TorchmorphError(f"{out}: another build is writing into this folder "
+                                                                  f"now; wait for it, or choose another --out")):
+        return _build_locked(names, meshes, landmarks, out, opt, ground_truth, progress, log, skipped)
+
+
+def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground_truth, progress, log,
+                  skipped) -> dict:
+    """:func:`build_model`'s work, under the folder's lock."""
+    given = len(landmarks)
     t0 = time.perf_counter()
     timings = {}
     stamps = _Stamps(out)

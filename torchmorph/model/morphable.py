@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from .._checks import check_faces, check_finite, check_index_range, check_points
-from ..errors import LandmarkError, ShapeError
+from ..errors import DegenerateError, LandmarkError, ShapeError
 from ..structures import Mesh
 
 
@@ -76,14 +76,16 @@ class PCAModel(nn.Module):
 
     # -- decoder -------------------------------------------------------------------------------
     def forward(self, coefficients: Tensor) -> Tensor:
-        """Decode standardised coefficients ``(B, K')`` (``K' <= K``; the rest are 0) to ``(B, N, 3)``;
-        any leading dimensions: ``(K',)`` gives one shape ``(N, 3)``."""
+        """Decode standardised coefficients ``(B, K')`` (``K' <= K``; the rest are 0) to ``(B, N, 3)``
+        in the model's dtype (coefficients of another are cast, gradients flow through); any
+        leading dimensions: ``(K',)`` gives one shape ``(N, 3)``."""
         if coefficients.ndim == 0:
             raise ShapeError("coefficients must be (..., K')", "(B, K')", coefficients.shape)
         k = coefficients.shape[-1]
         if k > self.num_components:
             raise ShapeError("too many coefficients", f"(B, <= {self.num_components})", coefficients.shape)
-        return self.mean + torch.einsum("...k,knd->...nd", coefficients * self.stddev[:k], self.components[:k])
+        c = coefficients.to(self.mean.dtype)                          # shapes come in the model's dtype
+        return self.mean + torch.einsum("...k,knd->...nd", c * self.stddev[:k], self.components[:k])
 
     decode = forward
 
@@ -93,11 +95,22 @@ class PCAModel(nn.Module):
 
         Minimises ``sum_n w_n |decode(c)_n - x_n|^2 + noise_variance * |c|^2`` (the second term:
         the MAP estimate under ``c ~ N(0, I)``). ``mask`` ``(B, N)`` bool or ``weights`` ``(B, N)``
-        restrict it to observed vertices; with neither and no noise it is a plain projection.
+        restrict it to observed vertices (points there may be NaN); with neither and no noise it is
+        a plain projection.
+
+        Raises:
+            ShapeError: ``points``, ``mask`` or ``weights`` of the wrong shape. NonFiniteError: a
+            point that counts (non-zero weight) is NaN or inf. DegenerateError: without noise,
+            the observed vertices of a shape do not determine all ``K`` coefficients.
         """
         check_points(points, "points", batched=True)
         if points.shape[1] != self.num_vertices:
             raise ShapeError("points must have the model's vertices", f"(B, {self.num_vertices}, 3)", points.shape)
+        for name, m in (("mask", mask), ("weights", weights)):
+            if m is not None and tuple(m.shape) != tuple(points.shape[:2]):
+                raise ShapeError(f"{name} must be (B, N)", f"{tuple(points.shape[:2])}", m.shape)
+        w = None if mask is None and weights is None else (mask if weights is None else weights).to(points.dtype)
+        check_finite(points if w is None else torch.where(w[..., None] != 0, points, 0.0), "points")
         d = points - self.mean
         Q = self.components * self.stddev[:, None, None]                     # (K, N, 3) scaled basis
         if mask is None and weights is None:
@@ -105,11 +118,20 @@ class PCAModel(nn.Module):
                 return torch.einsum("bnd,knd->bk", d, self.components) / self.stddev
             w = torch.ones(points.shape[:2], dtype=points.dtype, device=points.device)
         else:
-            w = (mask.to(points.dtype) if weights is None else weights.to(points.dtype))
             d = torch.nan_to_num(d) * w[..., None]
         G = torch.einsum("knd,bn,jnd->bkj", Q, w, Q).double()                 # (B, K, K)
         G = G + noise_variance * torch.eye(self.num_components, dtype=G.dtype, device=G.device)
         rhs = torch.einsum("knd,bnd->bk", Q, d).double()
+        if noise_variance == 0.0:
+            # rank-deficient where the observed vertices are too few (a full mask never is)
+            L, info = torch.linalg.cholesky_ex(G)
+            cond = torch.diagonal(L, dim1=-2, dim2=-1).square()
+            bad = (info > 0) | (cond.min(-1).values <= 1e-12 * cond.max(-1).values)
+            if bool(bad.any()):
+                items = torch.nonzero(bad).reshape(-1).tolist()
+                raise DegenerateError(f"the observed vertices of shape(s) {items[:10]} (of {len(bad)}) do not "
+                                      f"determine all {self.num_components} coefficients; pass noise_variance > 0 "
+                                      f"for the MAP estimate under the prior")
         return torch.linalg.solve(G, rhs[..., None])[..., 0].to(points.dtype)
 
     def project(self, points: Tensor, mask: Optional[Tensor] = None, noise_variance: float = 0.0) -> Tensor:
@@ -118,6 +140,8 @@ class PCAModel(nn.Module):
 
     def sample(self, n: int, generator: Optional[torch.Generator] = None) -> Tensor:
         """``n`` random shapes ``(n, N, 3)``."""
+        if not isinstance(n, int) or n < 0:
+            raise ValueError(f"n must be an integer of at least 0, got {n!r}")
         c = torch.randn(n, self.num_components, generator=generator, dtype=self.mean.dtype)
         return self.forward(c.to(self.mean.device))
 
@@ -136,6 +160,7 @@ class PCAModel(nn.Module):
     def marginal(self, vertex_ids: Tensor) -> "PCAModel":
         """The model of vertices ``vertex_ids`` ``(M,)`` alone (faces kept where all corners are)."""
         ids = torch.as_tensor(vertex_ids, dtype=torch.int64, device=self.mean.device)
+        check_index_range(ids, self.num_vertices, "vertex ids", ShapeError)
         B = (self.components[:, ids] * self.stddev[:, None, None]).double()     # (K, M, 3)
         comps, sd = _orthonormal_basis(B)
         remap = torch.full((self.num_vertices,), -1, dtype=torch.int64, device=ids.device)
@@ -162,9 +187,11 @@ class PCAModel(nn.Module):
         if noise_variance <= 0:
             raise ValueError("noise_variance must be > 0 (use a small value for near-exact observations)")
         ids = torch.as_tensor(vertex_ids, dtype=torch.int64, device=self.mean.device)
+        check_index_range(ids, self.num_vertices, "vertex ids", ShapeError)
         check_points(points, "points", batched=False)
         if points.shape[0] != ids.shape[0]:
             raise ShapeError("one point per observed vertex", f"({ids.shape[0]}, 3)", points.shape)
+        check_finite(points, "points")
         K = self.num_components
         sd = self.stddev.double()
         Q = (self.components[:, ids].double() * sd[:, None, None]).reshape(K, -1)   # (K, 3M)

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from .._checks import check_points
 from ..align import procrustes
-from ..errors import ConvergenceWarning, ShapeError
+from ..errors import ConvergenceWarning, DegenerateError, DegenerateWarning, ShapeError
 from .morphable import PCAModel
 
 #: Variance fraction that sets the rank of the missing-data model when ``n_components`` is None.
@@ -29,6 +29,9 @@ IMPUTATION_VARIANCE = 0.98
 RELAX = 1.8
 #: Above this many shapes (and when fewer components are asked for) PCA uses randomized SVD.
 RANDOMIZED_MIN_SHAPES = 500
+#: A component whose standard deviation is below this fraction of the first's is round-off (the
+#: shapes do not vary along it): never kept, even when ``n_components`` asks for it.
+ZERO_VARIANCE = 1e-6
 
 
 def _pca(X: Tensor, k: Optional[int], randomized: Optional[bool] = None) -> tuple[Tensor, Tensor, Tensor]:
@@ -129,7 +132,9 @@ def fit_pca(shapes: Tensor, faces: Optional[Tensor] = None, mask: Optional[Tenso
     Raises:
         ShapeError: fewer than 2 shapes, or a mask of the wrong shape; ValueError: a vertex
         observed in fewer than 2 shapes, an unknown ``align``, or ``n_components`` neither an
-        integer of at least 1 nor a fraction in (0, 1).
+        integer of at least 1 nor a fraction in (0, 1); DegenerateError: the shapes are all the
+        same. More components asked for than the shapes vary in: the others are kept, with a
+        :class:`~torchmorph.errors.DegenerateWarning`.
     """
     t0 = time.perf_counter()
     check_points(shapes, "shapes", batched=True)
@@ -158,7 +163,15 @@ def fit_pca(shapes: Tensor, faces: Optional[Tensor] = None, mask: Optional[Tenso
         X, report = _impute(X, M, n_components, max_iter, tol, report)
     mean, comps, sd = _pca(X, None if n_components is None or isinstance(n_components, float) else int(n_components),
                            randomized)
+    if not bool(sd.max() > 0):
+        raise DegenerateError(f"the {S} shapes do not vary{' after alignment' if align == 'gpa' else ''}: a model "
+                              f"needs shapes that differ")
     k = _n_components(n_components, sd)
+    varies = int((sd > ZERO_VARIANCE * sd.max()).sum())   # the others' directions are round-off
+    if k > varies:
+        warnings.warn(f"fit_pca: {k} components asked for, the {S} shapes vary in {varies} directions only: "
+                      f"keeping {varies}", DegenerateWarning, stacklevel=2)
+        k = varies
     comps, sd = comps[:k], sd[:k]
     model = PCAModel(mean.reshape(N, 3), comps.reshape(-1, N, 3), sd, faces, landmark_ids, landmark_names)
     report["components"] = k

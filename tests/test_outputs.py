@@ -219,6 +219,75 @@ def test_processes_writing_into_one_folder_at_once_keep_each_others_records(tmp_
     assert s["failed"] == [] and set(s["scans"]) == {f"f{i}" for i in range(7)}
 
 
+
+def test_summary_records_go_through_a_journal_that_loses_nothing(tmp_path, monkeypatch):
+    """A scan's record is a line appended to ``.summary.journal`` (not a rewrite of the whole
+    summary); every reader sees it at once, a line cut short by a killed process is ignored, the
+    journal is folded into ``summary.json`` once it is large and at the end, and a journal whose
+    summary was deleted (to start over) is not taken for records."""
+    from torchmorph._batch import BatchSummary, SummaryFile
+
+    path = tmp_path / "summary.json"
+    journal = tmp_path / ".summary.journal"
+    sf = SummaryFile(path, {"command": "fit"})
+    assert json.loads(path.read_text()) == {"scans": {}, "command": "fit"}     # the command on disk before any work
+    sf.set("a", {"stamp": "1"})
+    sf.set("b", {"stamp": "2"})
+    sf.set("b", None)                                                       # dropped again
+    assert json.loads(path.read_text())["scans"] == {}                      # not rewritten per scan ...
+    assert SummaryFile(path, {"command": "fit"}).data["scans"] == {"a": {"stamp": "1"}}   # ... yet seen by all
+    with open(journal, "ab") as f:
+        f.write(b'{"stem": "c", "rec')                                       # a writer killed mid-line
+    sf.set("d", {"stamp": "4"})
+    assert set(SummaryFile(path, {"command": "fit"}).data["scans"]) == {"a", "d"}
+    monkeypatch.setattr(SummaryFile, "FOLD_MIN_BYTES", 200)
+    for i in range(10):
+        sf.set(f"e{i}", {"stamp": str(i)})
+    folded = json.loads(path.read_text())["scans"]
+    assert {"a", "d", "e0"} <= set(folded) and journal.stat().st_size < 200        # folded when large
+    sf.close(BatchSummary(), [])
+    assert not journal.exists()
+    assert set(json.loads(path.read_text())["scans"]) == {"a", "d"} | {f"e{i}" for i in range(10)}
+    sf.set("f", {"stamp": "6"})
+    path.unlink()                                                           # the user starts over
+    assert SummaryFile(path, {"command": "fit"}).data["scans"] == {}
+
+
+def test_an_interrupted_batch_leaves_its_records_in_the_summary(tmp_path):
+    """Ctrl-C in the third scan: the two done are in ``summary.json`` itself (the journal folded
+    on the way out), and a rerun skips them."""
+    from torchmorph._batch import BatchJob, run_recorded
+
+    class Write(BatchJob):
+        def __call__(self, p):
+            if p.stem == "s2" and self.args["stop"]:
+                raise KeyboardInterrupt
+            self.outputs(p)[0].write_text("x")
+            self.args["done"].append(p.stem)
+            return {"file": str(p)}
+
+        def outputs(self, p):
+            return [self.args["out"] / f"{p.stem}.txt"]
+
+    items = []
+    for i in range(4):
+        items.append(tmp_path / f"s{i}.in")
+        items[-1].write_text(str(i))
+    out = tmp_path / "out"
+    out.mkdir()
+
+    def run(stop):
+        job = Write({"out": out, "stop": stop, "done": []})
+        code = run_recorded(items, job, out=out, inputs_of=lambda p: [p], options={}, header={}, overwrite=False,
+                            progress=False, desc="t")
+        return code, job.args["done"]
+
+    with pytest.raises(KeyboardInterrupt):
+        run(True)
+    assert set(json.loads((out / "summary.json").read_text())["scans"]) == {"s0", "s1"}
+    assert not (out / ".summary.journal").exists()
+    assert run(False) == (0, ["s2", "s3"])
+
 def test_a_build_sets_aside_the_cache_of_a_scan_it_now_leaves_out(tmp_path, pop, capsys):
     """``build`` again after a scan became unreadable: its cleaned copy and correspondence of the
     earlier build move to OUT/stale/ (its stamps dropped, ``skipped`` says so); the others are

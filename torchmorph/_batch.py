@@ -560,20 +560,37 @@ def exclusive(lock: Path, busy: Optional[Callable[[], Exception]] = None):
 
 class SummaryFile:
     """A batch command's ``out/summary.json``, shared with any other process writing into
-    ``out`` at the same time (array jobs on a cluster, one scan each): every change is made under
-    an exclusive lock (``out/.summary.lock``) to the file as it is then, re-read, so that each
-    keeps the others' records; each write is atomic.
+    ``out`` at the same time (array jobs on a cluster, one scan each), under an exclusive lock
+    (``out/.summary.lock``).
 
-    ``header`` updates the file's top level at every change, ``header["command"]`` among it: the
+    A scan's record is one line appended to a journal (``out/.summary.journal``): constant
+    work per scan however many records there are (rewriting the summary each time cost 150 ms
+    at 10,000 records, held under the lock that every process waits for). The journal is folded
+    into ``summary.json`` (an atomic rewrite) when it reaches :data:`FOLD_SHARE` of the summary's
+    size (at least :data:`FOLD_MIN_BYTES`), at :meth:`close` and when a batch is interrupted;
+    reading applies it on top of the file, so records are never lost between folds, and a line
+    cut short by a killed process is ignored. Folding twice is harmless (each line sets or drops
+    one scan's record, in order). A journal without its summary (deleted to start over) is
+    ignored.
+
+    ``header`` updates the file's top level at every fold, ``header["command"]`` among it: the
     command that writes the file (one of another command is refused), and ``header["topology"]``
     where the outputs are in a mesh's topology (:func:`topology`; one in another is refused).
+    Both are written when the file is opened, before any work.
 
     Raises:
         FileFormatError: the file is not a JSON object with ``"scans"``, or another command's.
     """
 
+    #: The journal is folded into the summary once its size reaches this share of the summary's.
+    FOLD_SHARE = 0.125
+    #: ... and at least this many bytes (about 200 records).
+    FOLD_MIN_BYTES = 64 * 1024
+
     def __init__(self, path: Path, header: dict):
         self.path, self.header = path, header
+        self.journal, self.lock = path.with_name(".summary.journal"), path.with_name(".summary.lock")
+        self._held = False
         self.data = self._read()
         was = self.data.get("command", header["command"])      # summaries before the key: any command's
         if was != header["command"]:
@@ -585,30 +602,98 @@ class SummaryFile:
                                         f"vertices, {was['faces']} faces, fingerprint {was['fingerprint']}) than this "
                                         f"run's ({now['vertices']}, {now['faces']}, {now['fingerprint']}): they would "
                                         f"mix; choose another --out")
+        if any(self.data.get(k) != v for k, v in header.items()):
+            self.fold()                      # the command and topology on disk before any work
 
     def _read(self) -> dict:
-        if not self.path.is_file():
-            return {"scans": {}}
-        try:
-            data = json.loads(self.path.read_text())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise FileFormatError(self.path, f"is not a summary this command wrote ({e}); delete it to start "
-                                             f"over") from e
-        if not isinstance(data, dict) or not isinstance(data.get("scans"), dict):
-            raise FileFormatError(self.path, 'is not a summary this command wrote (no "scans" object); '
-                                             'delete it to start over')
+        """The summary as it is now: the file with the journal's lines applied."""
+        data = {"scans": {}}
+        if self.path.is_file():
+            try:
+                data = json.loads(self.path.read_text())
+            except (ValueError, UnicodeDecodeError) as e:
+                raise FileFormatError(self.path, f"is not a summary this command wrote ({e}); delete it to start "
+                                                 f"over") from e
+            if not isinstance(data, dict) or not isinstance(data.get("scans"), dict):
+                raise FileFormatError(self.path, 'is not a summary this command wrote (no "scans" object); '
+                                                 'delete it to start over')
+        if self.path.is_file() and self.journal.is_file():     # without the file: a journal left from before
+            for line in self.journal.read_bytes().split(b"\n"):
+                try:
+                    op = json.loads(line)
+                except ValueError:              # empty, or cut short by a killed process
+                    continue
+                if isinstance(op, dict) and isinstance(op.get("stem"), str):
+                    if op.get("record") is None:
+                        data["scans"].pop(op["stem"], None)
+                    else:
+                        data["scans"][op["stem"]] = op["record"]
         return data
 
     @contextmanager
-    def change(self):
-        """The summary as it is now, to change in the block; written back when it ends."""
+    def _locked(self):
+        if self._held:                          # already ours (flock would wait on itself)
+            yield
+            return
+        with exclusive(self.lock):
+            self._held = True
+            try:
+                yield
+            finally:
+                self._held = False
+
+    def _fold_locked(self) -> None:
         from .io import atomic_write_text
 
-        with exclusive(self.path.with_name(".summary.lock")):
+        self.data.update(self.header)
+        atomic_write_text(self.path, json.dumps(self.data, indent=1))
+        self.journal.unlink(missing_ok=True)    # after the write: a kill between leaves lines folded twice
+
+    @contextmanager
+    def current(self):
+        """The summary as it is now, read under the lock, which the block holds (to look up a
+        record and :meth:`set` it accordingly, with no other process in between)."""
+        with self._locked():
             self.data = self._read()
-            self.data.update(self.header)
             yield self.data
-            atomic_write_text(self.path, json.dumps(self.data, indent=1))
+
+    def set(self, stem: str, record: Optional[dict]) -> None:
+        """Set scan ``stem``'s record (None: drop it): a line appended to the journal, which is
+        folded into the file once it is large (see the class)."""
+        import os
+
+        line = json.dumps({"stem": stem, "record": record}).encode() + b"\n"
+        with self._locked():
+            with open(self.journal, "a+b") as f:
+                f.seek(0, os.SEEK_END)
+                if f.tell():
+                    f.seek(-1, os.SEEK_END)
+                    if f.read(1) != b"\n":     # a line cut short: end it, so this one reads
+                        line = b"\n" + line
+                f.write(line)
+                size = f.tell()
+            if record is None:
+                self.data["scans"].pop(stem, None)
+            else:
+                self.data["scans"][stem] = record
+            if size >= max(self.FOLD_MIN_BYTES, self.FOLD_SHARE * (self.path.stat().st_size if self.path.is_file()
+                                                                   else 0)):
+                self.data = self._read()
+                self._fold_locked()
+
+    @contextmanager
+    def change(self):
+        """The summary as it is now, to change in the block; written back (the journal folded
+        into it) when it ends."""
+        with self._locked():
+            self.data = self._read()
+            yield self.data
+            self._fold_locked()
+
+    def fold(self) -> None:
+        """Write the journal's records into ``summary.json`` now."""
+        with self.change():
+            pass
 
     def close(self, res: BatchSummary, items: Sequence[Path], finish: Optional[Callable] = None) -> None:
         """The last write of a batch over ``items`` with outcome ``res``: under ``"failed"`` its
@@ -632,7 +717,7 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
 
     ``work`` (a :class:`BatchJob`) writes ``work.outputs(path)`` and returns the scan's record;
     the record, stamped with :func:`input_stamp` of ``inputs_of(path)`` and ``options``, goes
-    into the summary, which is rewritten (atomically, by this process) after every scan. A scan
+    into the summary after every scan (:meth:`SummaryFile.set`). A scan
     whose first output exists and whose recorded stamp matches is skipped unless ``overwrite``.
     A scan that fails where its record holds another stamp (its input or the options changed)
     has the outputs of that earlier run moved into ``out/stale/`` (:func:`set_aside`) and its
@@ -660,19 +745,22 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
         return input_stamp(inputs_of(p), options, digests)
 
     def record(p: Path, rec: dict) -> None:
-        with summary.change() as s:
-            s["scans"][p.stem] = dict(rec, stamp=stamp(p))
+        summary.set(p.stem, dict(rec, stamp=stamp(p)))
 
     def stale(p: Path) -> str:
-        with summary.change() as s:
+        with summary.current() as s:
             was = s["scans"].get(p.stem)
             if was is None or was.get("stamp") == stamp(p):
                 return ""
-            del s["scans"][p.stem]
+            summary.set(p.stem, None)
             return stale_note(set_aside(work.outputs(p), out), out)
 
-    res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary.data["scans"], p.stem,
-                                                                             work.outputs(p)[0], stamp(p)),
-                    desc=desc, progress=progress, jobs=jobs, on_done=record, on_failed=stale)
+    try:
+        res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary.data["scans"], p.stem,
+                                                                                 work.outputs(p)[0], stamp(p)),
+                        desc=desc, progress=progress, jobs=jobs, on_done=record, on_failed=stale)
+    except BaseException:
+        summary.fold()                          # interrupted: the records so far in summary.json too
+        raise
     summary.close(res, items, finish)
     return res.exit_code

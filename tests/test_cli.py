@@ -744,3 +744,93 @@ def test_a_fit_that_does_not_converge_says_so_and_what_to_try(tmp_path, capsys):
     assert main(argv + ["--overwrite"]) == 0                          # the default settles it: nothing said
     rec = json.loads((out / "summary.json").read_text())["scans"]["f7"]
     assert rec["converged"] is True and rec["warnings"] == [] and "did not converge" not in capsys.readouterr().err
+
+
+@pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # few scans: imputation may not settle
+def test_model_from_a_correspond_folder_is_the_model_build_makes(tmp_path, capsys):
+    """``correspond`` then ``model`` (correspondence elsewhere, e.g. an array job, the model here)
+    gives the model ``build --no-clean`` gives on the same reference, bit for bit; a template that
+    is none of the scans serves as the reference too, from any working directory and after the
+    folder moved (``--reference``); a scan in other units is left out."""
+    from torchmorph.io import load_model
+    from torchmorph.structures import Mesh
+
+    pop = procedural_faces(7, seed=3, resolution=40)
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, range(5))
+    assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "b"), "--no-clean", "--reference", "f0",
+                 "--no-progress"]) == 0
+    assert main(["correspond", "--reference", str(scans / "f0.ply"), "--scans", str(scans), "--out",
+                 str(tmp_path / "c"), "--no-progress"]) == 0
+    assert main(["model", "--correspondences", str(tmp_path / "c"), "--out", str(tmp_path / "m")]) == 0
+    a, b = load_model(tmp_path / "b" / "model.pt"), load_model(tmp_path / "m" / "model.pt")
+    for k in ("mean", "components", "stddev", "faces", "landmark_ids"):
+        assert torch.equal(getattr(a, k), getattr(b, k)), k
+    assert a.landmark_names == b.landmark_names
+    mb, mm = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("b", "m"))
+    assert mm["scans"] == 5 and mm["generalization_mm"] == mb["generalization_mm"]
+    assert "torchmorph model: 5 scans" in capsys.readouterr().out
+    # records not yet folded into summary.json count (here one, as a `correspond` still running
+    # would leave it, drops f4): the model reads the journal too
+    (tmp_path / "c" / ".summary.journal").write_text(json.dumps({"stem": "f4", "record": None}) + "\n")
+    assert main(["model", "--correspondences", str(tmp_path / "c"), "--out", str(tmp_path / "m4")]) == 0
+    assert json.loads((tmp_path / "m4" / "metrics.json").read_text())["scans"] == 4
+    (tmp_path / "c" / ".summary.journal").unlink()
+    # a template (the population's mean face, none of the scans) as the reference; one scan in metres
+    t = pop.topology
+    tdir = tmp_path / "template"
+    mean = pop.vertices[:6].mean(0)
+    save_mesh(tdir / "mean.ply", Mesh(mean, t.faces))
+    save_landmarks(tdir / "mean.json", pop.landmarks(0).with_points(mean[torch.as_tensor(t.landmark_ids)]))
+    s5 = write_scan_folder(tmp_path / "tmp5", pop, [5])[0]
+    save_mesh(scans / "f5.ply", Mesh(s5.mesh.vertices / 1000, s5.mesh.faces))
+    save_landmarks(scans / "f5.json", s5.landmarks.with_points(s5.landmarks.points / 1000))
+    assert main(["correspond", "--reference", str(tdir / "mean.ply"), "--scans", str(scans), "--out",
+                 str(tmp_path / "ct"), "--no-progress"]) == 0
+    capsys.readouterr()
+    moved = tmp_path / "elsewhere"
+    tdir.rename(moved)
+    assert main(["model", "--correspondences", str(tmp_path / "ct"), "--out", str(tmp_path / "mt")]) == 2
+    assert "mean.ply" in capsys.readouterr().err                          # the reference is gone
+    assert main(["model", "--correspondences", str(tmp_path / "ct"), "--out", str(tmp_path / "mt"), "--reference",
+                 str(moved / "mean.ply")]) == 0
+    err = capsys.readouterr().err
+    m = json.loads((tmp_path / "mt" / "metrics.json").read_text())
+    assert m["scans"] == 5 and list(m["skipped"]) == ["f5"] and "other units" in err
+    model = load_model(tmp_path / "mt" / "model.pt")
+    assert model.faces.shape[0] <= t.faces.shape[0] and model.landmark_names == pop.landmarks(0).names
+    # the template's topology kept, and in it the model's mean is the scanned faces' mean (the
+    # faces share the template's topology: the ground truth), up to a rigid motion
+    from torchmorph.align import procrustes
+
+    assert model.num_vertices == mean.shape[0]
+    truth = pop.vertices[:5].mean(0).to(model.mean.dtype)
+    T = procrustes(model.mean[None], truth[None], scaling=False)
+    err = (T.apply(model.mean[None])[0] - truth).norm(dim=-1)
+    assert float(err.mean()) < 0.6             # 0.37 measured; the template itself lies 1.02 mm off, face 0 8.3
+
+def test_model_command_names_what_is_wrong_with_its_folder(tmp_path, capsys):
+    pop = procedural_faces(4, seed=3, resolution=40)
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, range(3))
+    out = tmp_path / "m"
+    assert main(["model", "--correspondences", str(scans), "--out", str(out)]) == 2
+    assert "no summary.json: not an output folder of `torchmorph correspond`" in capsys.readouterr().err
+    c = tmp_path / "c"
+    assert main(["correspond", "--reference", str(scans / "f0.ply"), "--scans", str(scans), "--out", str(c),
+                 "--no-progress"]) == 0
+    (c / "f1.npz").write_bytes(b"PK\x03\x04 cut short")
+    capsys.readouterr()
+    assert main(["model", "--correspondences", str(c), "--out", str(out)]) == 2
+    assert f"{c / 'f1.npz'}: cannot read as a correspondence" in capsys.readouterr().err
+    (c / "f1.npz").unlink()                                                 # two left: too few
+    assert main(["model", "--correspondences", str(c), "--out", str(out)]) == 2
+    assert "a model needs at least 3 corresponded scans, 2 of 3 recorded are left" in capsys.readouterr().err
+    assert main(["model", "--correspondences", str(c), "--out", str(out), "--reference", str(scans / "f2.ply")]) == 2
+    assert "is not the reference the correspondences" in capsys.readouterr().err
+    s = json.loads((c / "summary.json").read_text())
+    s["command"] = "fit"
+    (c / "summary.json").write_text(json.dumps(s))
+    assert main(["model", "--correspondences", str(c), "--out", str(out)]) == 2
+    assert "is not the summary of `torchmorph correspond`" in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())                       # nothing written

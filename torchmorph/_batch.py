@@ -558,6 +558,38 @@ def exclusive(lock: Path, busy: Optional[Callable[[], Exception]] = None):
             fcntl.flock(f, fcntl.LOCK_UN)
 
 
+def read_summary(path: Path) -> dict:
+    """A batch command's summary as it is now: ``path`` (``summary.json``) with the records of its
+    journal (``.summary.journal`` beside it, see :class:`SummaryFile`) applied; nothing written.
+
+    Raises:
+        FileFormatError: the file is not a JSON object with ``"scans"``.
+    """
+    data = {"scans": {}}
+    journal = path.with_name(".summary.journal")
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise FileFormatError(path, f"is not a summary this command wrote ({e}); delete it to start "
+                                        f"over") from e
+        if not isinstance(data, dict) or not isinstance(data.get("scans"), dict):
+            raise FileFormatError(path, 'is not a summary this command wrote (no "scans" object); '
+                                        'delete it to start over')
+    if path.is_file() and journal.is_file():            # without the file: a journal left from before
+        for line in journal.read_bytes().split(b"\n"):
+            try:
+                op = json.loads(line)
+            except ValueError:                  # empty, or cut short by a killed process
+                continue
+            if isinstance(op, dict) and isinstance(op.get("stem"), str):
+                if op.get("record") is None:
+                    data["scans"].pop(op["stem"], None)
+                else:
+                    data["scans"][op["stem"]] = op["record"]
+    return data
+
+
 class SummaryFile:
     """A batch command's ``out/summary.json``, shared with any other process writing into
     ``out`` at the same time (array jobs on a cluster, one scan each), under an exclusive lock
@@ -606,29 +638,7 @@ class SummaryFile:
             self.fold()                      # the command and topology on disk before any work
 
     def _read(self) -> dict:
-        """The summary as it is now: the file with the journal's lines applied."""
-        data = {"scans": {}}
-        if self.path.is_file():
-            try:
-                data = json.loads(self.path.read_text())
-            except (ValueError, UnicodeDecodeError) as e:
-                raise FileFormatError(self.path, f"is not a summary this command wrote ({e}); delete it to start "
-                                                 f"over") from e
-            if not isinstance(data, dict) or not isinstance(data.get("scans"), dict):
-                raise FileFormatError(self.path, 'is not a summary this command wrote (no "scans" object); '
-                                                 'delete it to start over')
-        if self.path.is_file() and self.journal.is_file():     # without the file: a journal left from before
-            for line in self.journal.read_bytes().split(b"\n"):
-                try:
-                    op = json.loads(line)
-                except ValueError:              # empty, or cut short by a killed process
-                    continue
-                if isinstance(op, dict) and isinstance(op.get("stem"), str):
-                    if op.get("record") is None:
-                        data["scans"].pop(op["stem"], None)
-                    else:
-                        data["scans"][op["stem"]] = op["record"]
-        return data
+        return read_summary(self.path)
 
     @contextmanager
     def _locked(self):

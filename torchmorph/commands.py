@@ -370,6 +370,9 @@ def _correspond(args) -> int:
     # residuals and match distances are in the reference's units (scans come in mm, m or um)
     header = {"topology": topology(ref.num_vertices, ref.faces, "reference"),
               "reference": {"file": str(args.reference), "landmarks": str(job.ref_lm_file),
+                            # where `torchmorph model` finds them from any working directory
+                            "path": str(Path(args.reference).resolve()),
+                            "landmarks_path": str(Path(job.ref_lm_file).resolve()),
                             "vertices": ref.num_vertices,
                             "bbox_diagonal": float((ref.vertices.max(0).values - ref.vertices.min(0).values).norm()),
                             "units": "landmark residuals and match distances are in the reference's units"}}
@@ -777,6 +780,37 @@ def _build_configure(p):
 
 _build.configure = _build_configure
 command("build", "build and evaluate a model from a folder of landmarked scans")(_build)
+
+
+def _model(args) -> int:
+    from pathlib import Path
+
+    from .workflow import BuildOptions, model_from_folder
+
+    folder, out = Path(args.correspondences), Path(args.out)
+    opts = BuildOptions(n_components=args.components, keep_size_outliers=args.keep_size_outliers)
+    model_from_folder(folder, out, opts, reference=args.reference, reference_landmarks=args.reference_landmarks,
+                      log=lambda line: print(line, file=sys.stderr))
+    print((out / "summary.txt").read_text())
+    return 0
+
+
+def _model_configure(p):
+    p.add_argument("--correspondences", required=True,
+                   help="output folder of `torchmorph correspond` (its summary.json and per-scan .npz files)")
+    p.add_argument("--out", required=True, help="output folder (model.pt, metrics.json, summary.txt, figures/)")
+    p.add_argument("--components", type=_components, default=0.98,
+                   help="number of components, or a variance fraction below 1 (default 0.98)")
+    p.add_argument("--reference", help="the reference mesh (default: the file the summary names)")
+    p.add_argument("--reference-landmarks", help="its landmarks (default: the file the summary names, or same "
+                                                 "stem next to --reference)")
+    p.add_argument("--keep-size-outliers", action="store_true",
+                   help="keep scans over twice (or under half) the median scan's size (default: left out as scans "
+                        "in other units)")
+
+
+_model.configure = _model_configure
+command("model", "build and evaluate a model from the correspondences of `torchmorph correspond`")(_model)
 
 
 def _run(args) -> int:

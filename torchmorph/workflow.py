@@ -254,11 +254,16 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     landmarks = match_landmarks(names, landmarks, log)
     (out / "cleaned").mkdir(parents=True, exist_ok=True)
     (out / "correspondence").mkdir(exist_ok=True)
-    # one build at a time in a folder: two would overwrite each other's cache, stamps and model
-    with exclusive(out / ".build.lock", lambda: TorchmorphError(f"{out}: another build is writing into this folder "
-                                                                  f"now; wait for it, or choose another --out")):
+    with _one_build_at_a_time(out):
         return _build_locked(names, meshes, landmarks, out, opt, ground_truth, progress, log, skipped)
 
+
+
+def _one_build_at_a_time(out: Path):
+    """Hold ``out/.build.lock`` for a build (or ``model``) into ``out``: two at once would overwrite
+    each other's cache, stamps and model; the second stops at once, naming the folder."""
+    return exclusive(out / ".build.lock", lambda: TorchmorphError(f"{out}: another build is writing into this folder "
+                                                                    f"now; wait for it, or choose another --out"))
 
 def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground_truth, progress, log,
                   skipped) -> dict:
@@ -308,19 +313,29 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
         log(line)
     shapes = torch.stack(pts).to(ref.vertices.dtype)
     mask = torch.stack(masks)
+    head = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "coverage_outliers": sparse,
+            "suspect_landmarks": suspects, "reference": names[ref_i], "reference_vertices": ref.num_vertices}
+    score = None if ground_truth is None else (lambda: _score(ground_truth, names, ref_i, ref, cleaned, shapes, mask))
+    return _model_outputs(out, ref, ref_lm, names, shapes, mask, opt, head, timings, t0, score)
+
+
+def _model_outputs(out: Path, ref: Mesh, ref_lm: Landmarks, names: Sequence[str], shapes: torch.Tensor,
+                   mask: torch.Tensor, opt: BuildOptions, head: dict, timings: dict, t0: float,
+                   score: Optional[Callable] = None) -> dict:
+    """The model of corresponded ``shapes`` ``(S, N_ref, 3)`` (found where ``mask``) in
+    reference ``ref``'s topology, saved to ``out/model.pt`` with its evaluation (``head`` first,
+    then :func:`_model_metrics`, ``score()``'s ground-truth error where given, the timings since
+    ``t0``) in ``metrics.json`` and ``summary.txt``, and its figures. Returns the metrics."""
     with _timed(timings, "fit"):                                # 4. model
         model, keep, aligned = model_from_correspondences(ref, shapes, mask, opt.n_components, opt.align,
                                                           landmarks=ref_lm)
-    save_model(out / "model.pt", model, {"reference": names[ref_i], "scans": list(names),
+    save_model(out / "model.pt", model, {"reference": head["reference"], "scans": list(names),
                                         "reference_vertex_ids": torch.nonzero(keep).reshape(-1).tolist()})
     with _timed(timings, "evaluate"):     # 5. on the aligned shapes, missing vertices filled by the model
-        metrics = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "coverage_outliers": sparse,
-                   "suspect_landmarks": suspects,
-                   "reference": names[ref_i],
-                   "reference_vertices": ref.num_vertices, **_model_metrics(model, aligned, mask, keep, opt)}
+        metrics = {**head, **_model_metrics(model, aligned, mask, keep, opt)}
         err_map = None
-        if ground_truth is not None:
-            metrics["correspondence_error"], err_map = _score(ground_truth, names, ref_i, ref, cleaned, shapes, mask)
+        if score is not None:
+            metrics["correspondence_error"], err_map = score()
     with _timed(timings, "figures"):                            # 6. figures
         _write_figures(out / "figures", model, opt.modes_in_figure, metrics,
                        err_map[keep] if err_map is not None else None)
@@ -329,6 +344,102 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=1))
     atomic_write_text(out / "summary.txt", _summary(metrics))
     return metrics
+
+
+def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] = None,
+                      reference: Optional[Path] = None, reference_landmarks: Optional[Path] = None,
+                      log: Callable = print) -> dict:
+    """Build, evaluate and save the model of a ``torchmorph correspond`` output folder: steps
+    4-6 of :func:`build_model` (PCA with missing-data imputation after a rigid alignment; its
+    metrics, figures, ``model.pt``, ``metrics.json`` and ``summary.txt`` in ``out``) on the
+    correspondences the folder's ``summary.json`` records, so that correspondence can run
+    elsewhere (an array job on a cluster, a template as the reference) and the model here.
+
+    The reference (and its landmarks, the model's) is the file the summary names, unless
+    ``reference`` / ``reference_landmarks`` are given (the folder was moved); it must be in the
+    topology the summary records. Scans whose correspondence scale puts them in other units than
+    the median scan's (more than :data:`UNIT_FACTOR` times either way, as :func:`unit_outliers`)
+    are left out, unless ``options.keep_size_outliers``; ``metrics.json`` lists them under
+    ``skipped``. Only ``options.n_components``, ``align``, ``metric_ks``,
+    ``specificity_samples``, ``modes_in_figure``, ``seed`` and ``keep_size_outliers`` apply.
+
+    Raises:
+        MissingFileError: no ``summary.json`` in ``folder``, or the reference file is missing.
+        FileFormatError: the summary is not ``correspond``'s, a correspondence file is corrupt or
+            in another topology, or the reference is not the one the correspondences were made on.
+        TorchmorphError: fewer than 3 scans, or another build is writing into ``out``.
+    """
+    from ._batch import read_summary, topology
+    from .errors import FileFormatError, MissingFileError
+    from .io import load_landmarks
+
+    opt = options or BuildOptions()
+    folder, out, t0 = Path(folder), Path(out), time.perf_counter()
+    path = folder / "summary.json"
+    if not path.is_file():
+        raise MissingFileError(path, message="no summary.json: not an output folder of `torchmorph correspond`")
+    try:
+        summary = read_summary(path)                    # with the records not yet folded into it
+        if summary.get("command") != "correspond" or not isinstance(summary.get("scans"), dict):
+            raise ValueError(f"it is the summary of `{summary.get('command')}`")
+        given = summary["reference"]
+        ref_file = Path(reference or given.get("path", given["file"]))
+        lm_file = reference_landmarks or (given.get("landmarks_path", given["landmarks"]) if reference is None else None)
+    except FileFormatError:
+        raise
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise FileFormatError(path, f"is not the summary of `torchmorph correspond` ({e})") from e
+    ref = load_mesh(ref_file)
+    if topology(ref.num_vertices, ref.faces, "reference") != summary.get("topology"):
+        raise FileFormatError(ref_file, f"is not the reference the correspondences in {folder} were made on (its "
+                                        f"topology differs from the one their summary records)")
+    if lm_file is None:
+        from ._batch import find_landmark_file
+        lm_file = find_landmark_file(ref_file, None)
+        if lm_file is None:
+            raise MissingFileError(ref_file, "landmark file for the reference (pass --reference-landmarks)")
+    ref_lm = load_landmarks(lm_file, mesh=ref)
+    names, pts, masks, scales = [], [], [], []
+    for name in summary["scans"]:
+        f = folder / f"{name}.npz"
+        if not f.is_file():
+            continue
+        try:
+            with np.load(f) as d:
+                p, v, sc = d["points"], d["valid"], float(np.asarray(d["scale"]).reshape(-1)[0])
+        except Exception as e:                          # zip / pickle / key errors of a corrupt file
+            raise FileFormatError(f, f"cannot read as a correspondence ({type(e).__name__}: {e})") from e
+        if p.shape != (ref.num_vertices, 3) or v.shape != (ref.num_vertices,):
+            raise FileFormatError(f, f"holds {p.shape[0]} points, the reference {ref.num_vertices} vertices")
+        names.append(name)
+        pts.append(torch.from_numpy(p))
+        masks.append(torch.from_numpy(v).bool())
+        scales.append(sc)
+    skipped = {}
+    if not opt.keep_size_outliers and len(scales) >= 3:
+        med = float(np.median(scales))
+        for n, sc in zip(names, scales):
+            if sc > 0 and not 1 / UNIT_FACTOR <= med / sc <= UNIT_FACTOR:
+                skipped[n] = (f"{med / sc:.3g} times the median scan's size (other units?): left out; rescale the scan "
+                              f"and its landmarks to the others' units and correspond it again, or keep it "
+                              f"(--keep-size-outliers)")
+                log(f"skipped {n}: {skipped[n]}")
+    kept = [i for i, n in enumerate(names) if n not in skipped]
+    if len(kept) < 3:
+        raise TorchmorphError(f"{folder}: a model needs at least 3 corresponded scans, {len(kept)} of "
+                              f"{len(summary['scans'])} recorded are left")
+    names, pts, masks, scales = ([x[i] for i in kept] for x in (names, pts, masks, scales))
+    odd, sparse, lines = scan_outliers(dict(zip(names, scales)), {n: float(m.float().mean()) for n, m in zip(names, masks)},
+                                       size_note="; the model keeps sizes as given",
+                                       coverage_note="; its missing vertices are imputed")
+    for line in lines:
+        log(line)
+    out.mkdir(parents=True, exist_ok=True)
+    with _one_build_at_a_time(out):
+        head = {"scans": len(names), "skipped": skipped, "size_outliers": odd, "coverage_outliers": sparse,
+                "correspondences": str(folder), "reference": str(ref_file), "reference_vertices": ref.num_vertices}
+        return _model_outputs(out, ref, ref_lm, names, torch.stack(pts).to(ref.vertices.dtype), torch.stack(masks),
+                              opt, head, {}, t0)
 
 
 @contextmanager

@@ -822,7 +822,7 @@ def test_model_command_names_what_is_wrong_with_its_folder(tmp_path, capsys):
     (c / "f1.npz").write_bytes(b"PK\x03\x04 cut short")
     capsys.readouterr()
     assert main(["model", "--correspondences", str(c), "--out", str(out)]) == 2
-    assert f"{c / 'f1.npz'}: cannot read as a correspondence" in capsys.readouterr().err
+    assert f"{c / 'f1.npz'}: cannot read as a correspondence (corrupt" in capsys.readouterr().err
     (c / "f1.npz").unlink()                                                 # two left: too few
     assert main(["model", "--correspondences", str(c), "--out", str(out)]) == 2
     assert "a model needs at least 3 corresponded scans, 2 of 3 recorded are left" in capsys.readouterr().err

@@ -328,3 +328,49 @@ def test_mesh_submesh_keeps_order_and_drops_cut_faces():
     assert torch.equal(sub.vertices, v[:4])
     sub, ids = m.submesh(torch.tensor([True, False, True, True, True]), drop_unreferenced=True)
     assert ids.tolist() == [2, 3, 4] and sub.faces.tolist() == [[0, 1, 2]]          # vertex 0 lost its faces
+
+
+def test_correspondence_and_fit_files_load_back_as_what_was_saved(tmp_path):
+    """``save_correspondence`` / ``load_correspondence`` and ``save_fit`` / ``load_fit`` round trip:
+    every array, the transform, the landmark TPS and refined deformation (they map points as
+    before), the diagnostics and the fit's history; a bad file names itself."""
+    from torchmorph.correspond import correspond
+    from torchmorph.data import procedural_faces
+    from torchmorph.fit import fit_scan
+    from torchmorph.io import load_correspondence, load_fit, save_correspondence, save_fit
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(6, seed=2, resolution=40)
+    ref, lm, scan, scan_lm = pop.mesh(0), pop.landmarks(0), pop.mesh(1), pop.landmarks(1)
+    for refine in (None, "tps"):
+        c = correspond(ref, lm, scan, scan_lm, refine=refine)
+        save_correspondence(tmp_path / "c.npz", c)
+        back = load_correspondence(tmp_path / "c.npz")
+        for k in ("points", "valid", "distances", "face_index", "barycentric"):     # NaN where missing
+            torch.testing.assert_close(getattr(back, k), getattr(c, k), rtol=0, atol=0, equal_nan=True)
+        for k in ("scale", "rotation", "translation"):
+            assert torch.equal(getattr(back.transform, k), getattr(c.transform, k))
+        x = ref.vertices[::7]
+        assert torch.equal(back.tps(x), c.tps(x)) and back.tps.kernel == c.tps.kernel
+        assert (back.deformation is None) == (c.deformation is None)
+        if c.deformation is not None:
+            assert torch.equal(back.deformation(x), c.deformation(x))
+        assert back.coverage == c.coverage and back.diagnostics["coverage"] == c.diagnostics["coverage"]
+        assert back.diagnostics.keys() == c.diagnostics.keys() - {"timings"}   # a file depends on its inputs alone
+    t = pop.topology
+    model = fit_pca(pop.vertices[2:], t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                    landmark_names=t.landmark_names)
+    r = fit_scan(model, scan, scan_lm, max_iter=5)
+    save_fit(tmp_path / "f.npz", r)
+    f = load_fit(tmp_path / "f.npz")
+    for k in ("coefficients", "reconstruction", "reconstruction_stddev"):
+        assert torch.equal(getattr(f, k), getattr(r, k)), k
+    assert torch.equal(f.transform.apply(x[None]), r.transform.apply(x[None]))
+    assert f.converged == r.converged and f.history == r.history and len(f.history) == len(r.history) > 0
+    with pytest.raises(FileFormatError, match=r"f\.npz: is not a correspondence file: it lacks points"):
+        load_correspondence(tmp_path / "f.npz")
+    (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 cut")
+    with pytest.raises(FileFormatError, match=r"bad\.npz: cannot read as a fit"):
+        load_fit(tmp_path / "bad.npz")
+    with pytest.raises(MissingFileError, match="gone.npz"):
+        load_fit(tmp_path / "gone.npz")

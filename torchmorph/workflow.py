@@ -371,7 +371,7 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
     """
     from ._batch import read_summary, topology
     from .errors import FileFormatError, MissingFileError
-    from .io import load_landmarks
+    from .io import load_correspondence, load_landmarks
 
     opt = options or BuildOptions()
     folder, out, t0 = Path(folder), Path(out), time.perf_counter()
@@ -404,17 +404,13 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
         f = folder / f"{name}.npz"
         if not f.is_file():
             continue
-        try:
-            with np.load(f) as d:
-                p, v, sc = d["points"], d["valid"], float(np.asarray(d["scale"]).reshape(-1)[0])
-        except Exception as e:                          # zip / pickle / key errors of a corrupt file
-            raise FileFormatError(f, f"cannot read as a correspondence ({type(e).__name__}: {e})") from e
-        if p.shape != (ref.num_vertices, 3) or v.shape != (ref.num_vertices,):
-            raise FileFormatError(f, f"holds {p.shape[0]} points, the reference {ref.num_vertices} vertices")
+        c = load_correspondence(f)
+        if c.points.shape[0] != ref.num_vertices:
+            raise FileFormatError(f, f"holds {c.points.shape[0]} points, the reference {ref.num_vertices} vertices")
         names.append(name)
-        pts.append(torch.from_numpy(p))
-        masks.append(torch.from_numpy(v).bool())
-        scales.append(sc)
+        pts.append(c.points)
+        masks.append(c.valid)
+        scales.append(float(c.transform.scale.reshape(-1)[0]))
     skipped = {}
     if not opt.keep_size_outliers and len(scales) >= 3:
         med = float(np.median(scales))

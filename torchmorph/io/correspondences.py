@@ -1,12 +1,19 @@
 """Result files: ``.npz`` with the arrays of a
 :class:`~torchmorph.correspond.Correspondence` or a :class:`~torchmorph.fit.FitResult`
-(written atomically)."""
+(written atomically), and their loaders, which give the objects back."""
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import torch
 
+from ..errors import FileFormatError, MissingFileError
 from ._atomic import atomic_path
+
+#: The arrays of a thin-plate spline, saved as ``<prefix>_<name>``.
+_TPS_ARRAYS = ("control_points", "target_points", "weights", "affine", "center", "scale")
 
 
 def _save_npz(path, arrays: dict) -> None:
@@ -16,22 +23,133 @@ def _save_npz(path, arrays: dict) -> None:
                            for k, v in arrays.items()})
 
 
+def _json_ready(x):
+    """``x`` with tensors and arrays as (nested) lists and anything else JSON lacks as text."""
+    if isinstance(x, dict):
+        return {str(k): _json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_ready(v) for v in x]
+    if isinstance(x, (torch.Tensor, np.ndarray)):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    return str(x)
+
+
+def _tps_arrays(prefix: str, tps) -> dict:
+    out = {f"{prefix}_{k}": getattr(tps, k) for k in _TPS_ARRAYS}
+    out[f"{prefix}_kernel"] = np.asarray(tps.kernel)
+    out[f"{prefix}_regularization"] = np.asarray(float(tps.regularization))
+    return out
+
+
 def save_correspondence(path, corr) -> None:
-    """Write ``points, valid, distances, face_index, barycentric``, the global transform
-    (``scale, rotation, translation``) and each landmark's residual after it
-    (``landmark_residuals``, reference units; empty where not recorded) of ``corr`` to ``path``
-    (``.npz``)."""
+    """Write a :class:`~torchmorph.correspond.Correspondence` to ``path`` (``.npz``): ``points,
+    valid, distances, face_index, barycentric``, the global transform (``scale, rotation,
+    translation``), each landmark's residual after it (``landmark_residuals``, reference units;
+    empty where not recorded), the landmark TPS (``tps_*``), the refined deformation where there
+    is one (``deformation_*``) and the diagnostics but their timings (``diagnostics_json``, as
+    JSON text: the file depends on its inputs alone, bit for bit). :func:`load_correspondence`
+    reads it back."""
     res = np.asarray(corr.diagnostics.get("landmark_residuals", []), dtype=np.float64)
-    _save_npz(path, dict(points=corr.points, valid=corr.valid, distances=corr.distances, face_index=corr.face_index,
-                         barycentric=corr.barycentric, scale=corr.transform.scale, rotation=corr.transform.rotation,
-                         translation=corr.transform.translation, landmark_residuals=res))
+    arrays = dict(points=corr.points, valid=corr.valid, distances=corr.distances, face_index=corr.face_index,
+                  barycentric=corr.barycentric, scale=corr.transform.scale, rotation=corr.transform.rotation,
+                  translation=corr.transform.translation, landmark_residuals=res,
+                  diagnostics_json=np.asarray(json.dumps(_json_ready({k: v for k, v in corr.diagnostics.items()
+                                                                      if k != "timings"}))))
+    if corr.tps is not None:
+        arrays.update(_tps_arrays("tps", corr.tps))
+    if corr.deformation is not None:
+        arrays.update(_tps_arrays("deformation", corr.deformation))
+    _save_npz(path, arrays)
 
 
 def save_fit(path, result) -> None:
     """Write a :class:`~torchmorph.fit.FitResult` to ``path`` (``.npz``): ``coefficients``,
-    ``reconstruction``, ``reconstruction_stddev``, ``converged`` and the model -> scan transform
-    (``scale, rotation, translation``)."""
+    ``reconstruction``, ``reconstruction_stddev``, ``converged``, the model -> scan transform
+    (``scale, rotation, translation``) and the iterations (``history_json``, JSON text).
+    :func:`load_fit` reads it back."""
     T = result.transform
     _save_npz(path, dict(coefficients=result.coefficients, reconstruction=result.reconstruction,
                          reconstruction_stddev=result.reconstruction_stddev, converged=bool(result.converged),
-                         scale=T.scale, rotation=T.rotation, translation=T.translation))
+                         scale=T.scale, rotation=T.rotation, translation=T.translation,
+                         history_json=np.asarray(json.dumps(_json_ready(result.history)))))
+
+
+def _read_npz(path, what: str, required: tuple) -> dict:
+    """The arrays of ``path`` as a dict, or an error naming the file (missing, corrupt, or lacking
+    one of ``required``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingFileError(path, f"{what} file")
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            arrays = {k: d[k] for k in d.files}
+    except Exception as e:                  # zip, format and pickle errors of a corrupt file
+        raise FileFormatError(path, f"cannot read as a {what} (corrupt, truncated or another format: "
+                                    f"{type(e).__name__}: {e})") from e
+    lacking = [k for k in required if k not in arrays]
+    if lacking:
+        raise FileFormatError(path, f"is not a {what} file: it lacks {', '.join(lacking)}")
+    return arrays
+
+
+def _tps_from(arrays: dict, prefix: str):
+    from ..align import ThinPlateSpline
+
+    if f"{prefix}_weights" not in arrays:
+        return None
+    t = {k: torch.from_numpy(arrays[f"{prefix}_{k}"]) for k in _TPS_ARRAYS}
+    return ThinPlateSpline(**t, kernel=str(arrays[f"{prefix}_kernel"]),
+                           regularization=float(arrays[f"{prefix}_regularization"]))
+
+
+def _json_from(arrays: dict, key: str, default):
+    return json.loads(str(arrays[key])) if key in arrays else default
+
+
+def load_correspondence(path):
+    """The :class:`~torchmorph.correspond.Correspondence` :func:`save_correspondence` wrote to
+    ``path`` (as the ``correspond`` command writes per scan): its arrays, transform, landmark TPS,
+    refined deformation (None without refinement) and diagnostics (JSON types: lists for
+    tensors; without the timings). A file written before the TPS and diagnostics were saved loads with ``tps`` None
+    and the diagnostics its ``landmark_residuals`` alone.
+
+    Raises:
+        MissingFileError: no such file. FileFormatError: corrupt, or not a correspondence file.
+    """
+    from ..align import SimilarityTransform
+    from ..correspond import Correspondence
+
+    a = _read_npz(path, "correspondence", ("points", "valid", "distances", "face_index", "barycentric", "scale",
+                                           "rotation", "translation"))
+    n = a["points"].shape[0] if a["points"].ndim == 2 else -1
+    if a["points"].shape != (n, 3) or a["valid"].shape != (n,) or a["barycentric"].shape != (n, 3):
+        raise FileFormatError(path, f"is not a correspondence file: points {a['points'].shape}, valid "
+                                    f"{a['valid'].shape}, barycentric {a['barycentric'].shape} do not agree")
+    t = {k: torch.from_numpy(a[k]) for k in a if a[k].dtype.kind in "fiub"}
+    diagnostics = _json_from(a, "diagnostics_json", {"landmark_residuals": a.get("landmark_residuals",
+                                                                                  np.zeros(0)).tolist()})
+    return Correspondence(t["points"], t["valid"].bool(), t["distances"], t["face_index"], t["barycentric"],
+                          SimilarityTransform(t["scale"], t["rotation"], t["translation"]), _tps_from(a, "tps"),
+                          _tps_from(a, "deformation"), diagnostics)
+
+
+def load_fit(path):
+    """The :class:`~torchmorph.fit.FitResult` :func:`save_fit` wrote to ``path`` (as the ``fit``
+    command writes per scan); ``history`` empty for a file written before it was saved.
+
+    Raises:
+        MissingFileError: no such file. FileFormatError: corrupt, or not a fit file.
+    """
+    from ..align import SimilarityTransform
+    from ..fit import FitResult
+
+    a = _read_npz(path, "fit", ("coefficients", "reconstruction", "reconstruction_stddev", "converged", "scale",
+                                "rotation", "translation"))
+    t = {k: torch.from_numpy(a[k]) for k in a if a[k].dtype.kind in "fiub"}
+    return FitResult(t["coefficients"], SimilarityTransform(t["scale"], t["rotation"], t["translation"]),
+                     t["reconstruction"], t["reconstruction_stddev"], bool(a["converged"]),
+                     _json_from(a, "history_json", []))

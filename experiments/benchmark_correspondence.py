@@ -33,6 +33,7 @@ from torchmorph.evaluate.correspondence import (BENCHMARK_SCAN, HEADER, format_r
                                                  summarize)
 from torchmorph.io import load_landmarks, load_mesh
 from torchmorph.ops import SurfaceIndex
+from torchmorph.workflow import CONTROL_PRESETS
 
 METHODS = {
     "paper (vertex, inverse TPS)": dict(target="vertex", localize="inverse_tps"),
@@ -93,8 +94,28 @@ def real_pair(d, with_trimesh=False):
     for name, kw in METHODS.items():
         r = held_out_landmark_error(template, lt, james, lj, IBUG_CONTROL_23, **kw)
         print_held_out(name, r, f"coverage {100 * r['coverage']:.1f}%, {r['seconds']:.2f} s")
+    control_sets(template, lt, james, lj)
     if with_trimesh:
         trimesh_sumner(template, lt, james, lj)
+
+
+def control_sets(template, lt, james, lj, folds: int = 4):
+    """Which landmarks to take as control points (``--control-points``): refined correspondence
+    of the real pair with each preset of :data:`~torchmorph.workflow.CONTROL_PRESETS` and with
+    all 68, scored at the inner landmarks (off the jaw line, not in ``ibug23``), each held out in
+    one of ``folds`` folds (the others of the set stay controls)."""
+    jaw = set(range(17))
+    inner = [r for r in range(68) if r not in IBUG_CONTROL_23 and r not in jaw]
+    sets = {**{k: list(v) for k, v in CONTROL_PRESETS.items()}, "all 68": list(range(68))}
+    print(f"  control points, refined; error at {len(inner)} inner landmarks held out in {folds} folds:")
+    for name, rows in sets.items():
+        errs = []
+        for k in range(folds):
+            held = set(inner[k::folds])
+            r = held_out_landmark_error(template, lt, james, lj, [i for i in rows if i not in held], refine="tps")
+            errs += [e for i, e in zip(r["rows"], r["errors"]) if i in held]
+        print(f"    {name:<14} {len(rows):>2} rows: mean {np.mean(errs):.2f} mm, median {np.median(errs):.2f}, "
+              f"max {np.max(errs):.2f} ({len(errs)} scored)")
 
 
 def print_held_out(name: str, r: dict, extra: str) -> None:

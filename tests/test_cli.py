@@ -834,3 +834,54 @@ def test_model_command_names_what_is_wrong_with_its_folder(tmp_path, capsys):
     assert main(["model", "--correspondences", str(c), "--out", str(out)]) == 2
     assert "is not the summary of `torchmorph correspond`" in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir())                       # nothing written
+
+
+def test_control_points_pick_the_landmarks_the_correspondence_uses(tmp_path, capsys):
+    """``--control-points`` (names or rows): ``correspond`` gives what ``correspond()`` gives with
+    those landmarks alone, for named and unnamed files; changing them redoes the scans; ``build``
+    corresponds with them and its model keeps all the reference's landmarks; a bad selection
+    stops before any work, naming the file."""
+    from torchmorph.correspond import RefineConfig, correspond
+    from torchmorph.io import load_correspondence, load_model
+
+    pop = procedural_faces(5, seed=3, resolution=40)
+    scans = tmp_path / "scans"
+    sims = write_scan_folder(scans, pop, range(4))
+    names = list(sims[0].landmarks.names)
+    pick = names[:3] + names[10:17]                                         # 10 of the 23
+    rows = [names.index(n) for n in pick]
+    out = tmp_path / "c"
+    argv = ["correspond", "--reference", str(scans / "f0.ply"), "--scans", str(scans), "--out", str(out),
+            "--no-progress"]
+    assert main(argv + ["--control-points", ",".join(pick)]) == 0
+    ref, ref_lm = load_mesh(scans / "f0.ply"), load_landmarks(scans / "f0.json")
+    scan, scan_lm = load_mesh(scans / "f2.ply"), load_landmarks(scans / "f2.json")
+    want = correspond(ref, ref_lm.select(pick), scan, scan_lm.select(pick), relative_threshold=0.02,
+                      refine=RefineConfig())
+    got = load_correspondence(out / "f2.npz")
+    torch.testing.assert_close(got.points, want.points, rtol=0, atol=0, equal_nan=True)
+    assert len(got.diagnostics["landmark_residuals"]) == 10
+    assert main(argv) == 0 and "4 done, 0 already done" in capsys.readouterr().err   # all landmarks: redone
+    # unnamed files: rows of both
+    plain = tmp_path / "plain"
+    for i in range(3):
+        save_mesh(plain / f"f{i}.ply", load_mesh(scans / f"f{i}.ply"))
+        np.save(plain / f"f{i}.npy", load_landmarks(scans / f"f{i}.json").points.numpy())
+    assert main(["correspond", "--reference", str(plain / "f0.ply"), "--scans", str(plain), "--out",
+                 str(tmp_path / "p"), "--no-progress", "--control-points", ",".join(map(str, rows))]) == 0
+    torch.testing.assert_close(load_correspondence(tmp_path / "p" / "f2.npz").points, want.points, rtol=0, atol=0,
+                               equal_nan=True)
+    # build: corresponded with them, the model with all 23 landmarks
+    assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "b"), "--no-progress",
+                 "--control-points", ",".join(pick)]) == 0
+    assert load_model(tmp_path / "b" / "model.pt").landmark_names == tuple(names)
+    assert len(load_correspondence(tmp_path / "b" / "correspondence" / "f1.npz").diagnostics["landmark_residuals"]) == 10
+    capsys.readouterr()
+    for bad, says in ((["--control-points", "ibug23"], "control points 'ibug23' are rows of iBUG-68 files; it has 23"),
+                      (["--control-points", "nose_tip,nope,a,b,c"], "no landmark named 'nope'"),
+                      (["--control-points", ",".join(pick[:4])], "4 control points; the thin-plate spline needs at least 5"),
+                      (["--control-points", ",".join(pick + pick[:1])], "control points name a landmark twice")):
+        assert main(argv[:-1] + ["--out", str(tmp_path / "x"), "--no-progress"] + bad) == 2, bad
+        err = capsys.readouterr().err
+        assert says in err and "f0.json" in err, err
+    assert not (tmp_path / "x").exists()

@@ -297,7 +297,13 @@ class _CorrespondJob(BatchJob):
 
         a = self.args
         self.device = _device(a.device)
+        from .workflow import control_rows, parse_control_points
+
         self.ref, self.ref_lm, self.ref_lm_file = _load_reference(a.reference, a.reference_landmarks)
+        self.n_ref_landmarks = len(self.ref_lm)
+        self.rows = control_rows(self.ref_lm, parse_control_points(a.control_points), str(self.ref_lm_file))
+        if self.rows is not None:                           # the control points alone (--control-points)
+            self.ref_lm = self.ref_lm.select(self.rows)
         try:                                                # its landmarks fail every scan alike: say so once
             check_reference(self.ref, self.ref_lm)
         except (LandmarkError, DegenerateError, MeshError) as e:
@@ -331,6 +337,11 @@ class _CorrespondJob(BatchJob):
         scan = load_mesh(p)
         lm_file = require_landmark_file(p, self.lm_dir)
         lm = load_landmarks(lm_file, mesh=scan)
+        if self.rows is not None and not (lm.names and ref_lm.names):     # unnamed: the same rows
+            if len(lm) != self.n_ref_landmarks:
+                raise LandmarkError(f"{lm_file}: {len(lm)} landmarks, the reference's file {self.n_ref_landmarks} "
+                                    f"(unnamed landmarks are matched by order; --control-points picks rows of both)")
+            lm = lm.select(self.rows)
         lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
                                          f"matched by name; unnamed ones by order): ")
         check_spread(lm.points, str(lm_file))
@@ -378,6 +389,8 @@ def _correspond(args) -> int:
                             "units": "landmark residuals and match distances are in the reference's units"}}
     options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
                    regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
+    if args.control_points is not None:         # (absent otherwise: the stamps of earlier runs hold)
+        options["control_points"] = args.control_points
 
     def finish(summary: dict) -> None:
         from .workflow import scan_outliers
@@ -450,6 +463,7 @@ def _correspond_configure(p):
     p.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
                    help="dense non-rigid refinement (default; --no-refine: the paper's landmark TPS only, "
                         "then --target and --localize apply)")
+    _control_points_option(p)
     p.add_argument("--device", default="cpu", help="torch device of the geometry, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="redo scans already done")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -698,7 +712,7 @@ def _build(args) -> int:
     from ._batch import mesh_files, refuse_inputs_in, require_landmark_file, unique_stems
     from .io import load_landmarks, load_mesh
     from .io.meshes import check_mesh_file
-    from .workflow import BuildOptions, build_model
+    from .workflow import BuildOptions, build_model, parse_control_points
 
     folder = Path(args.scans)
     files = unique_stems(mesh_files(folder))
@@ -735,7 +749,8 @@ def _build(args) -> int:
     opts = BuildOptions(clean=not args.no_clean, reference="fewest_vertices" if ref is None else ref,
                         refine=not args.no_refine,
                         n_components=args.components, overwrite=args.overwrite, device=str(device),
-                        jobs=jobs, keep_size_outliers=args.keep_size_outliers)
+                        jobs=jobs, keep_size_outliers=args.keep_size_outliers,
+                        control_points=parse_control_points(args.control_points))
     build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())
@@ -758,6 +773,23 @@ def _components(text):
                                      f"got {text}")
 
 
+def _control_points(text):
+    """``--control-points``, parsed (see :func:`~torchmorph.workflow.parse_control_points`)."""
+    from .workflow import parse_control_points
+
+    try:
+        return parse_control_points(text) and text
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _control_points_option(p, note: str = "") -> None:
+    p.add_argument("--control-points", type=_control_points, default=None,
+                   help="the landmarks the correspondence uses: ibug23 (the paper's ~23 of an iBUG-68 file), "
+                        "ibug68-inner (all but the jaw contour between the jaw ends), or names / 0-based rows, "
+                        f"comma-separated (default: all{note})")
+
+
 def _build_configure(p):
     p.add_argument("--scans", required=True, help="folder of scans with landmark files (same stems)")
     p.add_argument("--landmarks", help="folder of landmark files (default: next to the scans)")
@@ -768,6 +800,7 @@ def _build_configure(p):
                    help="number of components, or a variance fraction below 1 (default 0.98)")
     p.add_argument("--no-clean", action="store_true", help="use the scans as they are (cleaned already)")
     p.add_argument("--no-refine", action="store_true", help="the paper's landmark TPS only")
+    _control_points_option(p, "; the model keeps all the reference's landmarks")
     p.add_argument("--keep-size-outliers", action="store_true",
                    help="keep scans whose landmarks span over twice (or under half) the median scan's (default: "
                         "left out as scans in other units)")

@@ -21,6 +21,7 @@ from ._batch import BatchJob, exclusive, fingerprint, map_items, reported_warnin
 from ._checks import available_device
 from .clean import clean_mesh
 from .align import aligned_residuals, check_landmarks, row_labels
+from .data.sfm import IBUG_CONTROL_23
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
 from .evaluate.figures import plot_curves, plot_error_map, plot_modes
@@ -52,6 +53,7 @@ class BuildOptions:
     device: str = "cpu"                          # of the correspondence stage (cleaning and PCA: the CPU)
     jobs: int = 1                                # scans cleaned / corresponded at once, in worker processes
     keep_size_outliers: bool = False             # keep scans in other units (see unit_outliers)
+    control_points: Optional[tuple] = None       # the landmarks the correspondence uses (parse_control_points)
 
 
 def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: Callable = print) -> list:
@@ -98,6 +100,64 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: C
             raise LandmarkError(f"{name} has {n} landmarks, {names[0]} has {counts[0]} (unnamed landmarks are "
                                 f"matched by order, so their counts must agree; name them to match by name)")
     return list(landmarks)
+
+
+#: Named subsets of iBUG-68 landmark files (0-based rows) for ``control_points``: ``ibug23`` the
+#: 23 control points of the SFM benchmark (:data:`~torchmorph.data.sfm.IBUG_CONTROL_23`: around
+#: the eyes, nose, mouth, brows, jaw ends and chin, the paper's ~23); ``ibug68-inner`` all but the
+#: jaw contour between the jaw ends (rows 1-15, an outline traced in 2-D rather than 3-D points:
+#: 11-12 mm from where the template's fall on james). Measured on template -> james, refined,
+#: held-out inner landmarks (4 folds of the 31 off the jaw line and not in ``ibug23``): controls
+#: ``ibug23`` 2.13 mm, all 68 1.69, ``ibug68-inner`` 1.53.
+CONTROL_PRESETS = {"ibug23": IBUG_CONTROL_23, "ibug68-inner": (0, 16, *range(17, 68))}
+
+
+def parse_control_points(spec: Optional[str]) -> Optional[tuple]:
+    """``--control-points``: a preset of :data:`CONTROL_PRESETS`, or a comma-separated list of
+    landmark names or 0-based rows (mixed: each item an integer is a row). None: all."""
+    if spec is None:
+        return None
+    spec = spec.strip()
+    if spec in CONTROL_PRESETS:
+        return (spec,)
+    keys = tuple(k.strip() for k in spec.split(",") if k.strip())
+    if not keys:
+        raise ValueError(f"control points {spec!r}: no names or rows (presets: {', '.join(CONTROL_PRESETS)})")
+    return tuple(int(k) if k.lstrip("-").isdigit() else k for k in keys)
+
+
+def control_rows(landmarks: Landmarks, keys: Optional[tuple], what: str) -> Optional[list]:
+    """The rows of ``landmarks`` (``what``'s, named in errors) that ``keys``
+    (:func:`parse_control_points`) select, in that order; None for all.
+
+    Raises:
+        LandmarkError: a preset on a file without 68 landmarks, an unknown name, a row out of
+            range, a row twice, or fewer than 5 rows (a TPS needs them).
+    """
+    if keys is None:
+        return None
+    if len(keys) == 1 and keys[0] in CONTROL_PRESETS:
+        if len(landmarks) != 68:
+            raise LandmarkError(f"{what}: control points {keys[0]!r} are rows of iBUG-68 files; it has "
+                                f"{len(landmarks)} landmarks")
+        rows = list(CONTROL_PRESETS[keys[0]])
+    else:
+        rows = []
+        for k in keys:
+            if isinstance(k, str):
+                if not landmarks.names or k not in landmarks.names:
+                    raise LandmarkError(f"{what}: no landmark named {k!r} for the control points (its names: "
+                                        f"{list(landmarks.names) if landmarks.names else 'none, pass rows'})")
+                rows.append(landmarks.names.index(k))
+            elif not 0 <= k < len(landmarks):
+                raise LandmarkError(f"{what}: control point row {k} out of range for {len(landmarks)} landmarks")
+            else:
+                rows.append(k)
+    if len(set(rows)) != len(rows):
+        raise LandmarkError(f"{what}: control points name a landmark twice: {list(keys)}")
+    if len(rows) < 5:
+        raise LandmarkError(f"{what}: {len(rows)} control points; the thin-plate spline needs at least 5")
+    return rows
 
 
 def size_outliers(names: Sequence[str], scales: Sequence[float], factor: float = 1.5) -> dict:
@@ -252,6 +312,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
         raise ValueError(f"jobs {opt.jobs} with device {opt.device}: worker processes run on the CPU")
     out = Path(out)
     landmarks = match_landmarks(names, landmarks, log)
+    if landmarks:                        # a bad selection: before any work (rows of the matched order)
+        control_rows(landmarks[0], opt.control_points, names[0])
     (out / "cleaned").mkdir(parents=True, exist_ok=True)
     (out / "correspondence").mkdir(exist_ok=True)
     with _one_build_at_a_time(out):
@@ -575,6 +637,11 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
     the landmarks)."""
     corr_options = dict(reference=names[ref_i], rule=opt.reference, relative_threshold=opt.relative_threshold,
                         target=opt.target, refine=asdict(RefineConfig(seed=opt.seed)) if opt.refine else None)
+    if opt.control_points is not None:          # (absent otherwise: the stamps of earlier builds hold)
+        corr_options["control_points"] = list(opt.control_points)
+    # the control points of the correspondence (the model keeps all the reference's landmarks)
+    rows = control_rows(lms[ref_i], opt.control_points, names[ref_i])
+    lms = lms if rows is None else [lm.select(rows) for lm in lms]
     results, todo = {}, []
     with _progress(len(names), "correspond", progress) as bar:
         for i, (name, scan, lm) in enumerate(zip(names, cleaned, lms)):

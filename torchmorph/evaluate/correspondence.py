@@ -190,5 +190,6 @@ def score_held_out(reference: Mesh, reference_landmarks: Tensor, scan_landmarks:
     return {"mean": part(err), "median": float(err.median()) if err.numel() else float("nan"),
             "max": float(err.max()) if err.numel() else float("nan"), "found": int(err.numel()),
             "held_out": int(held.sum()), "jaw_contour_mean": part(err[contour]), "jaw_contour_found": int(contour.sum()),
-            "other_mean": part(err[~contour]), "errors": err.tolist(), "control_mean": part(every[is_ctrl & ok]),
+            "other_mean": part(err[~contour]), "errors": err.tolist(),
+            "rows": torch.nonzero(held & ok).reshape(-1).tolist(), "control_mean": part(every[is_ctrl & ok]),
             "all_mean": part(every[ok])}

@@ -294,11 +294,10 @@ class _CorrespondJob(BatchJob):
         from pathlib import Path
 
         from .correspond import RefineConfig, check_reference
+        from .workflow import control_rows, parse_control_points
 
         a = self.args
         self.device = _device(a.device)
-        from .workflow import control_rows, parse_control_points
-
         self.ref, self.ref_lm, self.ref_lm_file = _load_reference(a.reference, a.reference_landmarks)
         self.n_ref_landmarks = len(self.ref_lm)
         self.rows = control_rows(self.ref_lm, parse_control_points(a.control_points), str(self.ref_lm_file))

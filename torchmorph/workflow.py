@@ -320,12 +320,12 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
         return _build_locked(names, meshes, landmarks, out, opt, ground_truth, progress, log, skipped)
 
 
-
 def _one_build_at_a_time(out: Path):
     """Hold ``out/.build.lock`` for a build (or ``model``) into ``out``: two at once would overwrite
     each other's cache, stamps and model; the second stops at once, naming the folder."""
     return exclusive(out / ".build.lock", lambda: TorchmorphError(f"{out}: another build is writing into this folder "
                                                                     f"now; wait for it, or choose another --out"))
+
 
 def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground_truth, progress, log,
                   skipped) -> dict:
@@ -474,14 +474,10 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
         masks.append(c.valid)
         scales.append(float(c.transform.scale.reshape(-1)[0]))
     skipped = {}
-    if not opt.keep_size_outliers and len(scales) >= 3:
-        med = float(np.median(scales))
-        for n, sc in zip(names, scales):
-            if sc > 0 and not 1 / UNIT_FACTOR <= med / sc <= UNIT_FACTOR:
-                skipped[n] = (f"{med / sc:.3g} times the median scan's size (other units?): left out; rescale the scan "
-                              f"and its landmarks to the others' units and correspond it again, or keep it "
-                              f"(--keep-size-outliers)")
-                log(f"skipped {n}: {skipped[n]}")
+    for n, r in ({} if opt.keep_size_outliers else size_outliers(names, scales, UNIT_FACTOR)).items():
+        skipped[n] = (f"{r:.3g} times the median scan's size (other units?): left out; rescale the scan and its "
+                      f"landmarks to the others' units and correspond it again, or keep it (--keep-size-outliers)")
+        log(f"skipped {n}: {skipped[n]}")
     kept = [i for i, n in enumerate(names) if n not in skipped]
     if len(kept) < 3:
         raise TorchmorphError(f"{folder}: a model needs at least 3 corresponded scans, {len(kept)} of "

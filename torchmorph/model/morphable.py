@@ -95,8 +95,8 @@ class PCAModel(nn.Module):
 
         Minimises ``sum_n w_n |decode(c)_n - x_n|^2 + noise_variance * |c|^2`` (the second term:
         the MAP estimate under ``c ~ N(0, I)``). ``mask`` ``(B, N)`` bool or ``weights`` ``(B, N)``
-        restrict it to observed vertices (points there may be NaN); with neither and no noise it is
-        a plain projection.
+        restrict it to observed vertices (the points of unobserved ones may be NaN); with neither
+        and no noise it is a plain projection.
 
         Raises:
             ShapeError: ``points``, ``mask`` or ``weights`` of the wrong shape. NonFiniteError: a

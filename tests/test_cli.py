@@ -748,8 +748,9 @@ def test_a_fit_that_does_not_converge_says_so_and_what_to_try(tmp_path, capsys):
 
 @pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # few scans: imputation may not settle
 def test_model_from_a_correspond_folder_is_the_model_build_makes(tmp_path, capsys):
-    """``correspond`` then ``model`` (correspondence elsewhere, e.g. an array job, the model here)
-    gives the model ``build --no-clean`` gives on the same reference, bit for bit; a template that
+    """``correspond`` then ``model`` (correspondence elsewhere, here two array jobs of some scans
+    each, the model here) gives the model ``build --no-clean`` gives on the same reference, bit
+    for bit; a template that
     is none of the scans serves as the reference too, from any working directory and after the
     folder moved (``--reference``); a scan in other units is left out."""
     from torchmorph.io import load_model
@@ -760,8 +761,9 @@ def test_model_from_a_correspond_folder_is_the_model_build_makes(tmp_path, capsy
     write_scan_folder(scans, pop, range(5))
     assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "b"), "--no-clean", "--reference", "f0",
                  "--no-progress"]) == 0
-    assert main(["correspond", "--reference", str(scans / "f0.ply"), "--scans", str(scans), "--out",
-                 str(tmp_path / "c"), "--no-progress"]) == 0
+    for part in ([1, 3], [0, 2, 4]):                     # two array jobs, some scans each, into one folder
+        assert main(["correspond", "--reference", str(scans / "f0.ply"), "--scans",
+                     *[str(scans / f"f{i}.ply") for i in part], "--out", str(tmp_path / "c"), "--no-progress"]) == 0
     assert main(["model", "--correspondences", str(tmp_path / "c"), "--out", str(tmp_path / "m")]) == 0
     a, b = load_model(tmp_path / "b" / "model.pt"), load_model(tmp_path / "m" / "model.pt")
     for k in ("mean", "components", "stddev", "faces", "landmark_ids"):

@@ -366,16 +366,24 @@ def _correspond(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, mesh_files, refuse_inputs_in, run_recorded, topology, unique_stems
+    from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs, topology
 
-    scans = unique_stems(mesh_files(Path(args.scans)))      # before any work
+    from .io import MESH_EXTENSIONS
+
+    for given in map(Path, args.scans):                     # a typo stops the command, not each scan
+        if not given.exists():
+            raise MissingFileError(given, "scan file" if given.suffix.lower() in MESH_EXTENSIONS else "folder of scans")
+        if given.is_file() and given.suffix.lower() not in MESH_EXTENSIONS:
+            raise MissingFileError(given, message=f"is a file, not a folder of scans nor a mesh file "
+                                                  f"({' '.join(MESH_EXTENSIONS)})")
+    scans = scan_inputs(args.scans)                         # folders give their mesh files; before any work
     jobs = _jobs(args)
     if args.refine and args.localize == "inverse_tps":
         raise TorchmorphError("--localize inverse_tps is the paper's path: add --no-refine (the refinement "
                               "localises its matches exactly)")
     job = _CorrespondJob(args)
     ref, out = job.ref, job.out
-    refuse_inputs_in(out, {Path(args.scans): "scans (--scans)", job.lm_dir: "landmark files (--landmarks)"})
+    refuse_inputs_in(out, {**{p.parent: "scans (--scans)" for p in scans}, job.lm_dir: "landmark files (--landmarks)"})
     out.mkdir(parents=True, exist_ok=True)
     # residuals and match distances are in the reference's units (scans come in mm, m or um)
     header = {"topology": topology(ref.num_vertices, ref.faces, "reference"),
@@ -443,7 +451,8 @@ def _save_correspondence_outputs(out, stem: str, c, ref) -> None:
 def _correspond_configure(p):
     p.add_argument("--reference", required=True, help="reference mesh")
     p.add_argument("--reference-landmarks", help="its landmarks (default: same stem next to it)")
-    p.add_argument("--scans", required=True, help="folder of scans")
+    p.add_argument("--scans", required=True, nargs="+",
+                   help="scans: folders of them, or files (an array job may give each process some)")
     p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--threshold", type=_number(float, 0, finite=False), default=None,

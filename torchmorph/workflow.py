@@ -414,8 +414,9 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
     """Build, evaluate and save the model of a ``torchmorph correspond`` output folder: steps
     4-6 of :func:`build_model` (PCA with missing-data imputation after a rigid alignment; its
     metrics, figures, ``model.pt``, ``metrics.json`` and ``summary.txt`` in ``out``) on the
-    correspondences the folder's ``summary.json`` records, so that correspondence can run
-    elsewhere (an array job on a cluster, a template as the reference) and the model here.
+    correspondences the folder's ``summary.json`` records (in the order of their names), so that
+    correspondence can run elsewhere (an array job on a cluster, a template as the reference)
+    and the model here.
 
     The reference (and its landmarks, the model's) is the file the summary names, unless
     ``reference`` / ``reference_landmarks`` are given (the folder was moved); it must be in the
@@ -462,8 +463,8 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
             raise MissingFileError(ref_file, "landmark file for the reference (pass --reference-landmarks)")
     ref_lm = load_landmarks(lm_file, mesh=ref)
     names, pts, masks, scales = [], [], [], []
-    for name in summary["scans"]:
-        f = folder / f"{name}.npz"
+    for name in sorted(summary["scans"]):      # by name, whichever process recorded a scan last (the
+        f = folder / f"{name}.npz"            # first shape sets the alignment's frame)
         if not f.is_file():
             continue
         c = load_correspondence(f)

@@ -887,3 +887,34 @@ def test_control_points_pick_the_landmarks_the_correspondence_uses(tmp_path, cap
         err = capsys.readouterr().err
         assert says in err and "f0.json" in err, err
     assert not (tmp_path / "x").exists()
+
+
+def test_info_describes_correspondence_and_fit_files(tmp_path, capsys):
+    """``info`` on a ``correspond`` or ``fit`` result file reports what the file holds (by its
+    loader: coverage, control points, pose; convergence, iterations), not an error that it is
+    no model."""
+    from torchmorph.io import load_correspondence, load_fit, save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(5, seed=3, resolution=40)
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, range(3))
+    assert main(["correspond", "--reference", str(scans / "f0.ply"), "--scans", str(scans), "--out",
+                 str(tmp_path / "c"), "--no-progress"]) == 0
+    t = pop.topology
+    save_model(tmp_path / "m.pt", fit_pca(pop.vertices, t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                                          landmark_names=t.landmark_names))
+    assert main(["fit", str(scans / "f1.ply"), "--model", str(tmp_path / "m.pt"), "--out", str(tmp_path / "f"),
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["info", str(tmp_path / "c" / "f1.npz")]) == 0
+    got = json.loads(capsys.readouterr().out)
+    c = load_correspondence(tmp_path / "c" / "f1.npz")
+    assert got["correspondence"] and got["coverage"] == c.coverage and got["control_points"] == 23 and got["refined"]
+    assert got["scan_to_reference"]["scale"] == pytest.approx(float(c.transform.scale[0]))
+    assert main(["info", str(tmp_path / "f" / "f1.npz")]) == 0
+    got = json.loads(capsys.readouterr().out)
+    r = load_fit(tmp_path / "f" / "f1.npz")
+    assert got["fit"] and got["converged"] == r.converged and got["iterations"] == len(r.history) > 0
+    assert got["components"] == r.coefficients.numel()
+    assert main(["info", str(tmp_path / "m.pt")]) == 0 and json.loads(capsys.readouterr().out)["model"]

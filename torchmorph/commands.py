@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import Optional
 
 from ._batch import BatchJob
 from .cli import command
@@ -18,7 +19,9 @@ def _info(args) -> int:
 
     from .io import load_landmarks, load_mesh
 
-    if Path(args.mesh).suffix.lower() in (".pt", ".npz"):
+    if Path(args.mesh).suffix.lower() == ".npz" and _result_kind(args.mesh):
+        out = _result_info(args)
+    elif Path(args.mesh).suffix.lower() in (".pt", ".npz"):
         out = _model_info(args)
     else:
         mesh = load_mesh(args.mesh)
@@ -40,6 +43,43 @@ def _info(args) -> int:
     out["torch"] = torch.__version__
     print(json.dumps(out, indent=1))
     return 0
+
+
+def _result_kind(path) -> Optional[str]:
+    """``"correspondence"`` or ``"fit"`` for a per-scan result file of ``correspond`` / ``fit``
+    (by the arrays it holds), else None (a model, or unreadable: the model reader says why)."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            keys = set(d.files)
+    except Exception:                       # corrupt or not an npz: left to the model reader's message
+        return None
+    return "correspondence" if {"points", "valid", "barycentric"} <= keys else \
+        "fit" if {"coefficients", "reconstruction"} <= keys else None
+
+
+def _result_info(args) -> dict:
+    """What ``info`` prints of a correspondence or fit file."""
+    from .io import load_correspondence, load_fit
+
+    if args.landmarks:
+        raise TorchmorphError(f"--landmarks {args.landmarks}: {args.mesh} is a result file, not a mesh")
+    pose = lambda T: {"scale": float(T.scale.reshape(-1)[0]), "translation": T.translation.reshape(-1).tolist()}  # noqa: E731
+    if _result_kind(args.mesh) == "correspondence":
+        c = load_correspondence(args.mesh)
+        d = c.diagnostics
+        return {"file": str(args.mesh), "correspondence": True, "reference_vertices": int(c.points.shape[0]),
+                "coverage": c.coverage, "refined": c.deformation is not None,
+                "control_points": None if c.tps is None else c.tps.num_control_points,
+                "scan_to_reference": pose(c.transform),
+                **{k: d[k] for k in ("landmark_rms_procrustes", "landmark_rms_tps", "suspect_landmarks") if k in d}}
+    r = load_fit(args.mesh)
+    return {"file": str(args.mesh), "fit": True, "model_vertices": int(r.reconstruction.shape[0]),
+            "components": int(r.coefficients.numel()), "converged": r.converged, "iterations": len(r.history),
+            "final_rms": r.history[-1]["rms"] if r.history else None,
+            "coefficient_norm": float(r.coefficients.norm()), "model_to_scan": pose(r.transform),
+            "stddev_mean": float(r.reconstruction_stddev.mean())}
 
 
 def _model_info(args) -> dict:
@@ -66,10 +106,11 @@ def _model_info(args) -> dict:
             "missing_fraction": (model.fit_report or {}).get("missing_fraction")}
 
 
-_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off), or a model (.pt .npz)"),
+_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off), a model (.pt .npz), or a "
+                                                         "result .npz of correspond or fit"),
                              p.add_argument("--landmarks", help="landmark file (of a mesh)"))
-command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks), or a model's "
-                "sizes, variances and landmarks")(_info)
+command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks), a model's "
+                "sizes, variances and landmarks, or a correspondence's or fit's summary")(_info)
 
 
 def _export(args) -> int:

@@ -830,6 +830,13 @@ def test_model_command_names_what_is_wrong_with_its_folder(tmp_path, capsys):
     assert "a model needs at least 3 corresponded scans, 2 of 3 recorded are left" in capsys.readouterr().err
     assert main(["model", "--correspondences", str(c), "--out", str(out), "--reference", str(scans / "f2.ply")]) == 2
     assert "is not the reference the correspondences" in capsys.readouterr().err
+    # f1 again, without refinement: two scans refined, one not
+    assert main(["correspond", "--reference", str(scans / "f0.ply"), "--scans", str(scans / "f1.ply"), "--out",
+                 str(c), "--no-progress", "--no-refine"]) == 0
+    capsys.readouterr()
+    assert main(["model", "--correspondences", str(c), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "its scans were corresponded with different options: 2 (f0, f2) with" in err and '"refine": false' in err
     s = json.loads((c / "summary.json").read_text())
     s["command"] = "fit"
     (c / "summary.json").write_text(json.dumps(s))

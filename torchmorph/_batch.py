@@ -726,8 +726,9 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     """:func:`run_batch` over scan files, resumable through ``out/summary.json``.
 
     ``work`` (a :class:`BatchJob`) writes ``work.outputs(path)`` and returns the scan's record;
-    the record, stamped with :func:`input_stamp` of ``inputs_of(path)`` and ``options``, goes
-    into the summary after every scan (:meth:`SummaryFile.set`). A scan
+    the record, stamped with :func:`input_stamp` of ``inputs_of(path)`` and ``options`` and
+    holding ``options`` too (as JSON), goes into the summary after every scan
+    (:meth:`SummaryFile.set`). A scan
     whose first output exists and whose recorded stamp matches is skipped unless ``overwrite``.
     A scan that fails where its record holds another stamp (its input or the options changed)
     has the outputs of that earlier run moved into ``out/stale/`` (:func:`set_aside`) and its
@@ -754,8 +755,10 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     def stamp(p: Path) -> str:
         return input_stamp(inputs_of(p), options, digests)
 
-    def record(p: Path, rec: dict) -> None:
-        summary.set(p.stem, dict(rec, stamp=stamp(p)))
+    recorded_options = json.loads(json.dumps(options, sort_keys=True, default=str))
+
+    def record(p: Path, rec: dict) -> None:         # with its options: a folder may mix runs of other ones
+        summary.set(p.stem, dict(rec, stamp=stamp(p), options=recorded_options))
 
     def stale(p: Path) -> str:
         with summary.current() as s:

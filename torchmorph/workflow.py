@@ -429,7 +429,8 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
     Raises:
         MissingFileError: no ``summary.json`` in ``folder``, or the reference file is missing.
         FileFormatError: the summary is not ``correspond``'s, a correspondence file is corrupt or
-            in another topology, or the reference is not the one the correspondences were made on.
+            in another topology, the reference is not the one the correspondences were made on, or
+            the scans were corresponded with different options.
         TorchmorphError: fewer than 3 scans, or another build is writing into ``out``.
     """
     from ._batch import read_summary, topology
@@ -474,6 +475,17 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
         pts.append(c.points)
         masks.append(c.valid)
         scales.append(float(c.transform.scale.reshape(-1)[0]))
+    # one set of options for all (a rerun with other options redoes only the scans it is given)
+    groups: dict = {}
+    for n in names:
+        o = summary["scans"][n].get("options")
+        if o is not None:                      # (records of earlier versions hold none)
+            groups.setdefault(json.dumps(o, sort_keys=True), []).append(n)
+    if len(groups) > 1:
+        parts = "; ".join(f"{len(v)} ({', '.join(v[:3])}{', ...' if len(v) > 3 else ''}) with {k}"
+                          for k, v in sorted(groups.items(), key=lambda kv: -len(kv[1])))
+        raise FileFormatError(path, f"its scans were corresponded with different options: {parts}; correspond "
+                                    f"them all again with one set (--overwrite), or model them apart")
     skipped = {}
     for n, r in ({} if opt.keep_size_outliers else size_outliers(names, scales, UNIT_FACTOR)).items():
         skipped[n] = (f"{r:.3g} times the median scan's size (other units?): left out; rescale the scan and its "

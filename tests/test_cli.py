@@ -830,6 +830,14 @@ def test_model_command_names_what_is_wrong_with_its_folder(tmp_path, capsys):
     assert "a model needs at least 3 corresponded scans, 2 of 3 recorded are left" in capsys.readouterr().err
     assert main(["model", "--correspondences", str(c), "--out", str(out), "--reference", str(scans / "f2.ply")]) == 2
     assert "is not the reference the correspondences" in capsys.readouterr().err
+    # the reference changed in place since (same topology, one vertex moved): its correspondences are refused
+    ref_bytes = (scans / "f0.ply").read_bytes()
+    m0 = load_mesh(scans / "f0.ply")
+    save_mesh(scans / "f0.ply", type(m0)(m0.vertices + torch.eye(3)[0] * (torch.arange(m0.num_vertices) == 0)[:, None],
+                                         m0.faces))
+    assert main(["model", "--correspondences", str(c), "--out", str(out)]) == 2
+    assert "is not the file 2 of the 2 correspondences" in capsys.readouterr().err
+    (scans / "f0.ply").write_bytes(ref_bytes)
     # f1 again, without refinement: two scans refined, one not
     assert main(["correspond", "--reference", str(scans / "f0.ply"), "--scans", str(scans / "f1.ply"), "--out",
                  str(c), "--no-progress", "--no-refine"]) == 0

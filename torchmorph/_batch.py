@@ -487,8 +487,6 @@ def input_stamp(files, options: dict, digests: Optional[dict] = None) -> str:
     its path being part of the stamp; hashing a 600k-vertex PLY takes about 0.03 s).
     ``digests``: optional dict (path -> sha1) that one command run shares, so that it hashes
     each file once (the reference is in every scan's stamp)."""
-    import hashlib
-
     rec = []
     for f in files:
         if f is None:
@@ -497,15 +495,22 @@ def input_stamp(files, options: dict, digests: Optional[dict] = None) -> str:
         path = Path(f).resolve()
         digest = None if digests is None else digests.get(str(path))
         if digest is None and path.is_file():
-            h = hashlib.sha1()
-            with open(path, "rb") as fh:
-                for block in iter(lambda: fh.read(1 << 20), b""):
-                    h.update(block)
-            digest = h.hexdigest()
+            digest = file_sha1(path)
             if digests is not None:
                 digests[str(path)] = digest
         rec.append([str(path), digest])
     return fingerprint(rec, options)
+
+
+def file_sha1(path: Path) -> str:
+    """The sha1 (hex) of a file's content, read in 1 MB blocks."""
+    import hashlib
+
+    h = hashlib.sha1()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def recorded_done(records: dict, stem: str, output: Path, stamp: str) -> bool:

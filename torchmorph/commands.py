@@ -334,12 +334,15 @@ class _CorrespondJob(BatchJob):
     def setup(self) -> None:
         from pathlib import Path
 
+        from ._batch import file_sha1
         from .correspond import RefineConfig, check_reference
         from .workflow import control_rows, parse_control_points
 
         a = self.args
         self.device = _device(a.device)
         self.ref, self.ref_lm, self.ref_lm_file = _load_reference(a.reference, a.reference_landmarks)
+        # in each record: `model` takes only correspondences made on the reference it is given
+        self.ref_sha1 = file_sha1(Path(a.reference))
         self.n_ref_landmarks = len(self.ref_lm)
         self.rows = control_rows(self.ref_lm, parse_control_points(a.control_points), str(self.ref_lm_file))
         if self.rows is not None:                           # the control points alone (--control-points)
@@ -395,7 +398,8 @@ class _CorrespondJob(BatchJob):
         _save_correspondence_outputs(self.out, p.stem, c, self.ref)
         suspects = row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names)
         swapped = [row_labels(pair, ref_lm.names) for pair in c.diagnostics["swapped_landmarks"]]
-        return {"file": str(p), "coverage": c.coverage, "seconds": dt, "scale": float(c.transform.scale[0]),
+        return {"file": str(p), "reference_sha1": self.ref_sha1, "coverage": c.coverage, "seconds": dt,
+                "scale": float(c.transform.scale[0]),
                 "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
                 "landmark_rms_tps": c.diagnostics["landmark_rms_tps"], "suspect_landmarks": suspects,
                 "swapped_landmarks": swapped,
@@ -408,7 +412,6 @@ def _correspond(args) -> int:
     import numpy as np
 
     from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs, topology
-
     from .io import MESH_EXTENSIONS
 
     for given in map(Path, args.scans):                     # a typo stops the command, not each scan

@@ -429,11 +429,11 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
     Raises:
         MissingFileError: no ``summary.json`` in ``folder``, or the reference file is missing.
         FileFormatError: the summary is not ``correspond``'s, a correspondence file is corrupt or
-            in another topology, the reference is not the one the correspondences were made on, or
-            the scans were corresponded with different options.
+            in another topology, the reference is not the file (or content) the correspondences
+            were made on, or the scans were corresponded with different options.
         TorchmorphError: fewer than 3 scans, or another build is writing into ``out``.
     """
-    from ._batch import read_summary, topology
+    from ._batch import file_sha1, read_summary, topology
     from .errors import FileFormatError, MissingFileError
     from .io import load_correspondence, load_landmarks
 
@@ -475,6 +475,13 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
         pts.append(c.points)
         masks.append(c.valid)
         scales.append(float(c.transform.scale.reshape(-1)[0]))
+    # made on this reference file, as it is now (records of earlier versions hold no digest)
+    sha1 = file_sha1(ref_file)
+    other = [n for n in names if summary["scans"][n].get("reference_sha1") not in (None, sha1)]
+    if other:
+        raise FileFormatError(ref_file, f"is not the file {len(other)} of the {len(names)} correspondences in "
+                                        f"{folder} were made on ({', '.join(other[:5])}{', ...' if len(other) > 5 else ''}: "
+                                        f"it changed since, or is another): correspond them again onto it")
     # one set of options for all (a rerun with other options redoes only the scans it is given)
     groups: dict = {}
     for n in names:

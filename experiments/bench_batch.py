@@ -12,6 +12,7 @@ wall time per command and per scan, the speed-up over ``--jobs 1``, the peak mem
 (or of the process, for one job), and how far the outputs lie from those of ``--jobs 1`` (one
 process on torch's threads against workers on an N-th of them each: the same arithmetic up to
 the order of floating-point sums, which a threshold or a fold can turn into another match).
+First, what one scan's record in ``summary.json`` costs with many records there (array jobs).
 """
 from __future__ import annotations
 
@@ -89,12 +90,41 @@ def max_difference(a: Path, b: Path) -> tuple:
     return worst, other
 
 
+def summary_records(counts=(1_000, 10_000), n: int = 500) -> None:
+    """The cost of one scan's record in ``summary.json`` at ``counts`` records already there: a
+    rewrite of the whole file under the lock (what each record cost before the journal, and what
+    a fold costs now) against :meth:`~torchmorph._batch.SummaryFile.set` (a journal line, folds
+    included), ``n`` records each."""
+    from torchmorph._batch import SummaryFile
+
+    rec = {"file": "/data/scans/subject_00000.ply", "stamp": "a" * 20, "seconds": 1.234, "converged": True,
+           "rms_residual": 0.91, "pose": "landmarks", "coarse_pose": 0, "iterations": 11, "warnings": [],
+           "options": {"noise_std": 1.0, "max_iter": 30}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for count in counts:
+            s = SummaryFile(Path(tmp) / f"summary_{count}.json", {"command": "fit"})
+            with s.change() as x:
+                x["scans"] = {f"s{i:06d}": dict(rec) for i in range(count)}
+            t = time.perf_counter()
+            for k in range(20):
+                with s.change() as x:
+                    x["scans"][f"rewrite{k}"] = dict(rec)
+            rewrite = (time.perf_counter() - t) / 20
+            t = time.perf_counter()
+            for k in range(n):
+                s.set(f"line{k}", dict(rec))
+            line = (time.perf_counter() - t) / n
+            print(f"summary record at {count:,} records: whole-file rewrite {1000 * rewrite:.1f} ms, journal line "
+                  f"{1000 * line:.2f} ms (folds included)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scans", type=int, default=12)
     ap.add_argument("--resolution", type=int, default=320, help="rays per 360 degrees and per height (the demo's)")
     ap.add_argument("--jobs", type=int, nargs="+", default=[1, 2])
     a = ap.parse_args()
+    summary_records()
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         write_scans(d, a.scans, a.resolution)

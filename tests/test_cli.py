@@ -933,3 +933,33 @@ def test_info_describes_correspondence_and_fit_files(tmp_path, capsys):
     assert got["fit"] and got["converged"] == r.converged and got["iterations"] == len(r.history) > 0
     assert got["components"] == r.coefficients.numel()
     assert main(["info", str(tmp_path / "m.pt")]) == 0 and json.loads(capsys.readouterr().out)["model"]
+
+
+def test_scan_inputs_follow_one_rule_in_every_batch_command(tmp_path, capsys):
+    """``clean``, ``fit`` and ``correspond`` read their scan arguments alike (``scan_inputs``): a
+    folder that does not exist or a file that is not a mesh stops the command before any work,
+    naming it; a mesh file that is missing fails as its scan, the others go on."""
+    pop = procedural_faces(4, seed=3, resolution=40)
+    scans = tmp_path / "scans"
+    write_scan_folder(scans, pop, range(2))
+    (tmp_path / "notes.txt").write_text("not a scan")
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    t = pop.topology
+    save_model(tmp_path / "m.pt", fit_pca(pop.vertices, t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                                          landmark_names=t.landmark_names))
+    commands = {"clean": lambda given, out: ["clean", *given, "--out", out],
+                "fit": lambda given, out: ["fit", *given, "--model", str(tmp_path / "m.pt"), "--out", out],
+                "correspond": lambda given, out: ["correspond", "--reference", str(scans / "f0.ply"), "--scans", *given,
+                                                  "--out", out]}
+    for name, argv in commands.items():
+        out = str(tmp_path / f"out_{name}")
+        for given, says in (([str(tmp_path / "gone")], "gone: folder of scans does not exist"),
+                            ([str(tmp_path / "notes.txt")], "notes.txt: is a file, not a folder of scans nor a mesh")):
+            assert main(argv([str(scans / "f1.ply"), *given], out) + ["--no-progress"]) == 2, (name, given)
+            assert says in capsys.readouterr().err
+            assert not (tmp_path / f"out_{name}").exists()
+        assert main(argv([str(scans / "f1.ply"), str(tmp_path / "missing.ply")], out) + ["--no-progress"]) == 1
+        err = capsys.readouterr().err
+        assert "missing.ply" in err and "1 done" in err, (name, err)

@@ -367,15 +367,25 @@ def mesh_files(folder: Path) -> list:
 
 def scan_inputs(paths: Iterable) -> list:
     """The mesh files a batch command works on: a folder among ``paths`` gives its mesh files
-    (:func:`mesh_files`), a file stays as given; a path given twice counts once.
+    (:func:`mesh_files`), a mesh file stays as given (one that is missing or unreadable fails as
+    its scan); a path given twice counts once.
 
     Raises:
-        MissingFileError: a folder without mesh files. TorchmorphError: two scans of one stem
-            (:func:`unique_stems`).
+        MissingFileError: a folder without mesh files, a path without a mesh extension that does
+            not exist (a folder mistyped), or a file that is not a mesh. TorchmorphError: two
+            scans of one stem (:func:`unique_stems`).
     """
+    from .errors import MissingFileError
+
     files: list = []
     for p in map(Path, paths):
-        files += mesh_files(p) if p.is_dir() else [p]
+        if p.is_dir() or (not p.exists() and p.suffix.lower() not in MESH_EXTENSIONS):
+            files += mesh_files(p)                     # (a missing folder: an error naming it)
+        elif p.suffix.lower() not in MESH_EXTENSIONS:
+            raise MissingFileError(p, message=f"is a file, not a folder of scans nor a mesh file "
+                                              f"({' '.join(MESH_EXTENSIONS)})")
+        else:
+            files.append(p)
     return unique_stems(files)
 
 
@@ -601,8 +611,9 @@ class SummaryFile:
     (``out/.summary.lock``).
 
     A scan's record is one line appended to a journal (``out/.summary.journal``): constant
-    work per scan however many records there are (rewriting the summary each time cost 150 ms
-    at 10,000 records, held under the lock that every process waits for). The journal is folded
+    work per scan however many records there are (rewriting the summary each time costs about
+    300 ms at 10,000 records, held under the lock that every process waits for; a line 0.06 ms:
+    ``experiments/bench_batch.py``). The journal is folded
     into ``summary.json`` (an atomic rewrite) when it reaches :data:`FOLD_SHARE` of the summary's
     size (at least :data:`FOLD_MIN_BYTES`), at :meth:`close` and when a batch is interrupted;
     reading applies it on top of the file, so records are never lost between folds, and a line

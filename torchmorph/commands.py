@@ -4,7 +4,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import Optional
 
 from ._batch import BatchJob
 from .cli import command
@@ -17,10 +16,11 @@ def _info(args) -> int:
 
     import torch
 
-    from .io import load_landmarks, load_mesh
+    from .io import load_landmarks, load_mesh, result_kind
 
-    if Path(args.mesh).suffix.lower() == ".npz" and _result_kind(args.mesh):
-        out = _result_info(args)
+    kind = result_kind(args.mesh) if Path(args.mesh).suffix.lower() == ".npz" else None
+    if kind is not None:
+        out = _result_info(args, kind)
     elif Path(args.mesh).suffix.lower() in (".pt", ".npz"):
         out = _model_info(args)
     else:
@@ -45,28 +45,14 @@ def _info(args) -> int:
     return 0
 
 
-def _result_kind(path) -> Optional[str]:
-    """``"correspondence"`` or ``"fit"`` for a per-scan result file of ``correspond`` / ``fit``
-    (by the arrays it holds), else None (a model, or unreadable: the model reader says why)."""
-    import numpy as np
-
-    try:
-        with np.load(path, allow_pickle=False) as d:
-            keys = set(d.files)
-    except Exception:                       # corrupt or not an npz: left to the model reader's message
-        return None
-    return "correspondence" if {"points", "valid", "barycentric"} <= keys else \
-        "fit" if {"coefficients", "reconstruction"} <= keys else None
-
-
-def _result_info(args) -> dict:
-    """What ``info`` prints of a correspondence or fit file."""
+def _result_info(args, kind: str) -> dict:
+    """What ``info`` prints of a correspondence or fit file (``kind``, :func:`~torchmorph.io.result_kind`)."""
     from .io import load_correspondence, load_fit
 
     if args.landmarks:
         raise TorchmorphError(f"--landmarks {args.landmarks}: {args.mesh} is a result file, not a mesh")
     pose = lambda T: {"scale": float(T.scale.reshape(-1)[0]), "translation": T.translation.reshape(-1).tolist()}  # noqa: E731
-    if _result_kind(args.mesh) == "correspondence":
+    if kind == "correspondence":
         c = load_correspondence(args.mesh)
         d = c.diagnostics
         return {"file": str(args.mesh), "correspondence": True, "reference_vertices": int(c.points.shape[0]),
@@ -336,7 +322,7 @@ class _CorrespondJob(BatchJob):
 
         from ._batch import file_sha1
         from .correspond import RefineConfig, check_reference
-        from .workflow import control_rows, parse_control_points
+        from .workflow import control_rows
 
         a = self.args
         self.device = _device(a.device)
@@ -344,7 +330,7 @@ class _CorrespondJob(BatchJob):
         # in each record: `model` takes only correspondences made on the reference it is given
         self.ref_sha1 = file_sha1(Path(a.reference))
         self.n_ref_landmarks = len(self.ref_lm)
-        self.rows = control_rows(self.ref_lm, parse_control_points(a.control_points), str(self.ref_lm_file))
+        self.rows = control_rows(self.ref_lm, a.control_points, str(self.ref_lm_file))
         if self.rows is not None:                           # the control points alone (--control-points)
             self.ref_lm = self.ref_lm.select(self.rows)
         try:                                                # its landmarks fail every scan alike: say so once
@@ -412,14 +398,7 @@ def _correspond(args) -> int:
     import numpy as np
 
     from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs, topology
-    from .io import MESH_EXTENSIONS
 
-    for given in map(Path, args.scans):                     # a typo stops the command, not each scan
-        if not given.exists():
-            raise MissingFileError(given, "scan file" if given.suffix.lower() in MESH_EXTENSIONS else "folder of scans")
-        if given.is_file() and given.suffix.lower() not in MESH_EXTENSIONS:
-            raise MissingFileError(given, message=f"is a file, not a folder of scans nor a mesh file "
-                                                  f"({' '.join(MESH_EXTENSIONS)})")
     scans = scan_inputs(args.scans)                         # folders give their mesh files; before any work
     jobs = _jobs(args)
     if args.refine and args.localize == "inverse_tps":
@@ -441,7 +420,7 @@ def _correspond(args) -> int:
     options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
                    regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
     if args.control_points is not None:         # (absent otherwise: the stamps of earlier runs hold)
-        options["control_points"] = args.control_points
+        options["control_points"] = list(args.control_points)
 
     def finish(summary: dict) -> None:
         from .workflow import scan_outliers
@@ -764,7 +743,7 @@ def _build(args) -> int:
     from ._batch import mesh_files, refuse_inputs_in, require_landmark_file, unique_stems
     from .io import load_landmarks, load_mesh
     from .io.meshes import check_mesh_file
-    from .workflow import BuildOptions, build_model, parse_control_points
+    from .workflow import BuildOptions, build_model
 
     folder = Path(args.scans)
     files = unique_stems(mesh_files(folder))
@@ -802,7 +781,7 @@ def _build(args) -> int:
                         refine=not args.no_refine,
                         n_components=args.components, overwrite=args.overwrite, device=str(device),
                         jobs=jobs, keep_size_outliers=args.keep_size_outliers,
-                        control_points=parse_control_points(args.control_points))
+                        control_points=args.control_points)
     build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())
@@ -826,11 +805,11 @@ def _components(text):
 
 
 def _control_points(text):
-    """``--control-points``, parsed (see :func:`~torchmorph.workflow.parse_control_points`)."""
+    """``--control-points`` as :func:`~torchmorph.workflow.parse_control_points` reads it."""
     from .workflow import parse_control_points
 
     try:
-        return parse_control_points(text) and text
+        return parse_control_points(text)
     except ValueError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
 

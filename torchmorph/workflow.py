@@ -420,7 +420,8 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
 
     The reference (and its landmarks, the model's) is the file the summary names, unless
     ``reference`` / ``reference_landmarks`` are given (the folder was moved); it must be in the
-    topology the summary records. Scans whose correspondence scale puts them in other units than
+    topology the summary records, with the content (sha1) each scan's record holds, and the
+    scans must share one set of options (both checked before any correspondence is read). Scans whose correspondence scale puts them in other units than
     the median scan's (more than :data:`UNIT_FACTOR` times either way, as :func:`unit_outliers`)
     are left out, unless ``options.keep_size_outliers``; ``metrics.json`` lists them under
     ``skipped``. Only ``options.n_components``, ``align``, ``metric_ks``,
@@ -442,15 +443,13 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
     path = folder / "summary.json"
     if not path.is_file():
         raise MissingFileError(path, message="no summary.json: not an output folder of `torchmorph correspond`")
+    summary = read_summary(path)                        # with the records not yet folded into it
     try:
-        summary = read_summary(path)                    # with the records not yet folded into it
-        if summary.get("command") != "correspond" or not isinstance(summary.get("scans"), dict):
+        if summary.get("command") != "correspond":
             raise ValueError(f"it is the summary of `{summary.get('command')}`")
         given = summary["reference"]
         ref_file = Path(reference or given.get("path", given["file"]))
         lm_file = reference_landmarks or (given.get("landmarks_path", given["landmarks"]) if reference is None else None)
-    except FileFormatError:
-        raise
     except (ValueError, KeyError, TypeError, AttributeError) as e:
         raise FileFormatError(path, f"is not the summary of `torchmorph correspond` ({e})") from e
     ref = load_mesh(ref_file)
@@ -463,18 +462,9 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
         if lm_file is None:
             raise MissingFileError(ref_file, "landmark file for the reference (pass --reference-landmarks)")
     ref_lm = load_landmarks(lm_file, mesh=ref)
-    names, pts, masks, scales = [], [], [], []
-    for name in sorted(summary["scans"]):      # by name, whichever process recorded a scan last (the
-        f = folder / f"{name}.npz"            # first shape sets the alignment's frame)
-        if not f.is_file():
-            continue
-        c = load_correspondence(f)
-        if c.points.shape[0] != ref.num_vertices:
-            raise FileFormatError(f, f"holds {c.points.shape[0]} points, the reference {ref.num_vertices} vertices")
-        names.append(name)
-        pts.append(c.points)
-        masks.append(c.valid)
-        scales.append(float(c.transform.scale.reshape(-1)[0]))
+    # by name, whichever process recorded a scan last (the first shape sets the alignment's frame)
+    names = [n for n in sorted(summary["scans"]) if (folder / f"{n}.npz").is_file()]
+    # the records checked before any correspondence is read:
     # made on this reference file, as it is now (records of earlier versions hold no digest)
     sha1 = file_sha1(ref_file)
     other = [n for n in names if summary["scans"][n].get("reference_sha1") not in (None, sha1)]
@@ -493,6 +483,15 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
                           for k, v in sorted(groups.items(), key=lambda kv: -len(kv[1])))
         raise FileFormatError(path, f"its scans were corresponded with different options: {parts}; correspond "
                                     f"them all again with one set (--overwrite), or model them apart")
+    pts, masks, scales = [], [], []
+    for name in names:
+        c = load_correspondence(folder / f"{name}.npz")
+        if c.points.shape[0] != ref.num_vertices:
+            raise FileFormatError(folder / f"{name}.npz", f"holds {c.points.shape[0]} points, the reference "
+                                                          f"{ref.num_vertices} vertices")
+        pts.append(c.points)
+        masks.append(c.valid)
+        scales.append(float(c.transform.scale.reshape(-1)[0]))
     skipped = {}
     for n, r in ({} if opt.keep_size_outliers else size_outliers(names, scales, UNIT_FACTOR)).items():
         skipped[n] = (f"{r:.3g} times the median scan's size (other units?): left out; rescale the scan and its "

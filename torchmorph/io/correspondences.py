@@ -12,6 +12,11 @@ import torch
 from ..errors import FileFormatError, MissingFileError
 from ._atomic import atomic_path
 
+#: The arrays a correspondence file and a fit file hold at least (what their loaders require).
+_CORRESPONDENCE_ARRAYS = ("points", "valid", "distances", "face_index", "barycentric", "scale", "rotation",
+                          "translation")
+_FIT_ARRAYS = ("coefficients", "reconstruction", "reconstruction_stddev", "converged", "scale", "rotation",
+               "translation")
 #: The arrays of a thin-plate spline, saved as ``<prefix>_<name>``.
 _TPS_ARRAYS = ("control_points", "target_points", "weights", "affine", "center", "scale")
 
@@ -123,8 +128,7 @@ def load_correspondence(path):
     from ..align import SimilarityTransform
     from ..correspond import Correspondence
 
-    a = _read_npz(path, "correspondence", ("points", "valid", "distances", "face_index", "barycentric", "scale",
-                                           "rotation", "translation"))
+    a = _read_npz(path, "correspondence", _CORRESPONDENCE_ARRAYS)
     n = a["points"].shape[0] if a["points"].ndim == 2 else -1
     if a["points"].shape != (n, 3) or a["valid"].shape != (n,) or a["barycentric"].shape != (n, 3):
         raise FileFormatError(path, f"is not a correspondence file: points {a['points'].shape}, valid "
@@ -147,9 +151,20 @@ def load_fit(path):
     from ..align import SimilarityTransform
     from ..fit import FitResult
 
-    a = _read_npz(path, "fit", ("coefficients", "reconstruction", "reconstruction_stddev", "converged", "scale",
-                                "rotation", "translation"))
+    a = _read_npz(path, "fit", _FIT_ARRAYS)
     t = {k: torch.from_numpy(a[k]) for k in a if a[k].dtype.kind in "fiub"}
     return FitResult(t["coefficients"], SimilarityTransform(t["scale"], t["rotation"], t["translation"]),
                      t["reconstruction"], t["reconstruction_stddev"], bool(a["converged"]),
                      _json_from(a, "history_json", []))
+
+
+def result_kind(path) -> "str | None":
+    """``"correspondence"`` or ``"fit"`` where ``path`` is an ``.npz`` holding the arrays
+    :func:`load_correspondence` or :func:`load_fit` require, else None (another file, such as a
+    model, or one that cannot be read: its own reader says why)."""
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            keys = set(d.files)
+    except Exception:                       # corrupt, or not an npz
+        return None
+    return "correspondence" if keys >= set(_CORRESPONDENCE_ARRAYS) else "fit" if keys >= set(_FIT_ARRAYS) else None

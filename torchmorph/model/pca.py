@@ -133,8 +133,8 @@ def fit_pca(shapes: Tensor, faces: Optional[Tensor] = None, mask: Optional[Tenso
         ShapeError: fewer than 2 shapes, or a mask of the wrong shape; ValueError: a vertex
         observed in fewer than 2 shapes, an unknown ``align``, or ``n_components`` neither an
         integer of at least 1 nor a fraction in (0, 1); DegenerateError: the shapes are all the
-        same. More components asked for than the shapes vary in: the others are kept, with a
-        :class:`~torchmorph.errors.DegenerateWarning`.
+        same. More components asked for than the shapes vary in: only those they vary in are
+        kept, with a :class:`~torchmorph.errors.DegenerateWarning`.
     """
     t0 = time.perf_counter()
     check_points(shapes, "shapes", batched=True)

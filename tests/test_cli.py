@@ -7,6 +7,7 @@ import torch
 
 from torchmorph.cli import main
 from torchmorph.data import procedural_faces, simulate_scan
+from torchmorph import Landmarks, Mesh
 from torchmorph.io import load_landmarks, load_mesh, save_landmarks, save_mesh
 
 from conftest import write_scan_folder
@@ -744,6 +745,38 @@ def test_a_fit_that_does_not_converge_says_so_and_what_to_try(tmp_path, capsys):
     assert main(argv + ["--overwrite"]) == 0                          # the default settles it: nothing said
     rec = json.loads((out / "summary.json").read_text())["scans"]["f7"]
     assert rec["converged"] is True and rec["warnings"] == [] and "did not converge" not in capsys.readouterr().err
+
+
+def test_fit_cli_defaults_follow_the_model_units(tmp_path, capsys):
+    """A model and scans in metres fit as in millimetres (the default noise and cut are shares of
+    the model's size, recorded in model units); a --noise-std in mm on it warns once, before any work."""
+    import torch
+
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(8, seed=3, resolution=40)
+    t = pop.topology
+    ids = torch.as_tensor(t.landmark_ids)
+    for unit, f in (("mm", 1.0), ("m", 1e-3)):
+        save_model(tmp_path / f"model_{unit}.pt", fit_pca(pop.vertices[:7] * f, t.faces, landmark_ids=ids,
+                                                          landmark_names=t.landmark_names))
+        s = simulate_scan(pop.mesh(7), pop.landmarks(7), n_angles=128, n_heights=128, seed=7)
+        save_mesh(tmp_path / unit / "f7.ply", Mesh(s.mesh.vertices * f, s.mesh.faces))
+        save_landmarks(tmp_path / unit / "f7.json", Landmarks(s.landmarks.points * f, s.landmarks.names))
+        assert main(["fit", str(tmp_path / unit), "--model", str(tmp_path / f"model_{unit}.pt"), "--out",
+                     str(tmp_path / f"fit_{unit}"), "--no-progress"]) == 0
+    got = {u: np.load(tmp_path / f"fit_{u}" / "f7.npz")["reconstruction"] for u in ("mm", "m")}
+    assert np.abs(got["m"] / 1e-3 - got["mm"]).max() < 0.01                          # mm
+    diag = Mesh(pop.vertices[:7].mean(0) * 1e-3, t.faces).bounding_box_diagonal()
+    opts = json.loads((tmp_path / "fit_m" / "summary.json").read_text())["scans"]["f7"]["options"]
+    assert opts["noise_std"] == pytest.approx(0.004 * diag, rel=0.05) and opts["outlier_threshold"] == pytest.approx(
+        0.04 * diag, rel=0.05)
+    capsys.readouterr()
+    assert main(["fit", str(tmp_path / "m"), "--model", str(tmp_path / "model_m.pt"), "--out", str(tmp_path / "fit_1"),
+                 "--noise-std", "1", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("noise_std 1 is") == 1 and f"warning: {tmp_path / 'model_m.pt'}: " in err
 
 
 @pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # few scans: imputation may not settle

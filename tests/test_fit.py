@@ -508,3 +508,39 @@ def test_predict_landmarks_puts_the_models_landmarks_on_the_scan():
         predict_landmarks(model, Mesh(s.mesh.vertices, torch.zeros(0, 3, dtype=torch.long)))
     with pytest.raises(ValueError, match="max_distance must be positive"):
         predict_landmarks(model, s.mesh, result=whole.fit, max_distance=0.0)
+
+
+def test_fit_defaults_follow_the_model_units(data):
+    """The default noise and outlier cut are shares of the model's size, so a model and scan in
+    metres or micrometres fit as in millimetres; a noise in mm given to a model in metres warns."""
+    from torchmorph.errors import UnitsWarning
+    from torchmorph.fit import fit_scale
+    from torchmorph.fit.scan import NOISE_STD_SHARE, OUTLIER_SHARE
+    from torchmorph.model import PCAModel
+
+    m, x, _, _ = _scan_of_model_face(data, k=10, seed=2)
+    half, _, _ = cut_scan(Mesh(x, m.faces), x, "left_half")
+    lm_ok = x[m.landmark_ids][:, 0] < 0
+    lm, ids = x[m.landmark_ids][lm_ok], m.landmark_ids[lm_ok]
+    diag = Mesh(m.mean, m.faces).bounding_box_diagonal()
+    assert fit_scale(m) == pytest.approx((NOISE_STD_SHARE * diag, OUTLIER_SHARE * diag))
+    assert fit_scale(m, 0.5, 7.0) == (0.5, 7.0)
+
+    def scaled(f):
+        return (PCAModel(m.mean * f, m.components, m.stddev * f, m.faces, m.landmark_ids, m.landmark_names),
+                Mesh(half.vertices * f, half.faces), lm * f)
+
+    mm = fit_scan(m, half, lm, ids, max_iter=10)
+    noise, cut = fit_scale(m)
+    explicit = fit_scan(m, half, lm, ids, max_iter=10, noise_std=noise, outlier_threshold=cut)
+    assert torch.equal(mm.reconstruction, explicit.reconstruction)          # the defaults are those values
+    for f in (1e-3, 1e3):
+        model, scan, lm_f = scaled(f)
+        r = fit_scan(model, scan, lm_f, ids, max_iter=10)
+        assert float(((r.reconstruction / f - mm.reconstruction).norm(dim=-1)).max()) < 5e-3        # mm
+        assert len(r.history) == len(mm.history) and r.converged == mm.converged
+    model, scan, lm_m = scaled(1e-3)
+    with pytest.warns(UnitsWarning, match="times the model's size"):
+        r = fit_scan(model, scan, lm_m, ids, max_iter=10, noise_std=1.0)   # 1 m on a 0.26 m face: the prior wins
+    err = lambda rec: float((rec - x).norm(dim=-1).mean())   # noqa: E731
+    assert err(mm.reconstruction) < 0.1 and err(r.reconstruction / 1e-3) > 10 * err(mm.reconstruction)

@@ -2,7 +2,8 @@
 from . import errors
 from .align import SimilarityTransform, fit_tps, generalized_procrustes, procrustes
 from .errors import (ConfigError, DegenerateError, DegenerateWarning, FileFormatError, LandmarkError,
-                     LandmarkWarning, MeshError, MeshTooLargeError, MissingFileError, NonFiniteError, ShapeError, TorchmorphError)
+                     LandmarkWarning, MeshError, MeshTooLargeError, MissingFileError, NonFiniteError, ShapeError, TorchmorphError,
+                     UnitsWarning)
 from .structures import Landmarks, Mesh
 
 __version__ = "0.1.0"
@@ -10,5 +11,5 @@ __version__ = "0.1.0"
 __all__ = ["Mesh", "Landmarks", "SimilarityTransform", "procrustes", "generalized_procrustes", "fit_tps",
            "TorchmorphError", "ShapeError", "MeshError", "LandmarkError", "DegenerateError",
            "FileFormatError", "MeshTooLargeError", "MissingFileError", "NonFiniteError", "ConfigError",
-           "DegenerateWarning", "LandmarkWarning",
+           "DegenerateWarning", "LandmarkWarning", "UnitsWarning",
            "errors", "__version__"]

@@ -108,10 +108,17 @@ def check_spread(points: Tensor, name: str, rel_tol: float = 1e-6) -> None:
 LANDMARK_EXTENT_RATIO = 20.0
 
 
+def bounding_box_diagonal(points: Tensor) -> float:
+    """Length of the diagonal of the axis-aligned bounding box of ``points`` ``(N, 3)`` (in
+    their units and dtype): the size that relative thresholds and defaults are shares of."""
+    p = points.detach()
+    return float(torch.linalg.vector_norm(p.max(0).values - p.min(0).values))
+
+
 def _relative_extent(points: Tensor, vertices: Tensor) -> float:
     """RMS radius of ``points`` over the bounding-box diagonal of ``vertices``."""
-    p, v = points.detach().double(), vertices.detach().double()
-    diag = float((v.max(0).values - v.min(0).values).norm())
+    p = points.detach().double()
+    diag = bounding_box_diagonal(vertices.double())
     return float((p - p.mean(0)).pow(2).sum(-1).mean().sqrt()) / max(diag, 1e-300)
 
 

@@ -7,7 +7,7 @@ import sys
 
 from ._batch import BatchJob
 from .cli import command
-from ._checks import check_spread
+from ._checks import bounding_box_diagonal, check_spread
 from .errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, MissingFileError, TorchmorphError
 
 
@@ -85,7 +85,7 @@ def _model_info(args) -> dict:
             "rms_vertex_displacement_first": [round(float(v) / model.num_vertices ** 0.5, 4) for v in model.stddev[:5]],
             "variance_explained_by_first": {str(k): round(float(share[k - 1]), 4)
                                             for k in (1, 2, 5, 10, 20, 50) if k <= model.num_components},
-            "bbox_diagonal": float((mean.max(0).values - mean.min(0).values).norm()),
+            "bbox_diagonal": bounding_box_diagonal(mean),
             "landmarks": int(model.landmark_ids.numel()),
             "landmark_names": list(model.landmark_names) if model.landmark_names else None,
             "scans": len(meta["scans"]) if isinstance(meta.get("scans"), list) else None,
@@ -415,7 +415,7 @@ def _correspond(args) -> int:
                             "path": str(Path(args.reference).resolve()),
                             "landmarks_path": str(Path(job.ref_lm_file).resolve()),
                             "vertices": ref.num_vertices,
-                            "bbox_diagonal": float((ref.vertices.max(0).values - ref.vertices.min(0).values).norm()),
+                            "bbox_diagonal": ref.bounding_box_diagonal(),
                             "units": "landmark residuals and match distances are in the reference's units"}}
     options = dict(threshold=args.threshold, relative_threshold=args.relative_threshold, kernel=args.kernel,
                    regularization=args.regularization, target=args.target, localize=args.localize, refine=args.refine)
@@ -505,6 +505,21 @@ _correspond.configure = _correspond_configure
 command("correspond", "dense correspondence of a reference onto every scan in a folder")(_correspond)
 
 
+def _fit_scale(model, args, warn: bool = False) -> tuple:
+    """``fit``'s noise and outlier cut in the model's units (the options, or their defaults: shares
+    of the model's size, :func:`~torchmorph.fit.scan.fit_scale`); its warning of a noise beyond the
+    model's size only where ``warn`` (once, before any work, not in every worker or scan)."""
+    import warnings
+
+    from .errors import UnitsWarning
+    from .fit.scan import fit_scale
+
+    with warnings.catch_warnings():
+        if not warn:
+            warnings.simplefilter("ignore", UnitsWarning)
+        return fit_scale(model, args.noise_std, args.outlier_threshold)
+
+
 class _FitJob(BatchJob):
     """``fit``'s work on one scan (see :class:`~torchmorph._batch.BatchJob`): the model loaded once
     per process."""
@@ -524,14 +539,17 @@ class _FitJob(BatchJob):
         self.model = model.to(self.device)
         self.has_lm = self.model.landmark_ids.numel() > 0
         self.out = Path(a.out)
+        self.noise_std, self.outlier_threshold = _fit_scale(self.model, a)
 
     def outputs(self, p) -> list:
         return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_fit.ply", self.out / "landmarks" / f"{p.stem}.json"]
 
     def __call__(self, p) -> dict:
         import time
+        import warnings
 
         from ._batch import reported_warnings, set_aside, warning_line
+        from .errors import UnitsWarning
         from .fit import fit_scan
         from .io import load_mesh
 
@@ -541,9 +559,11 @@ class _FitJob(BatchJob):
             lm, ids, lm_file = ((None, None, None) if not self.has_lm or a.no_landmarks
                                 else _fit_landmarks(p, scan, model, self.lm_dir))
             t = time.perf_counter()
-            r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device),
-                         None if ids is None else ids.to(device), noise_std=a.noise_std, max_iter=a.max_iter,
-                         outlier_threshold=a.outlier_threshold).to("cpu")
+            with warnings.catch_warnings():          # a noise beyond the model's size: warned once by _fit
+                warnings.simplefilter("ignore", UnitsWarning)
+                r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device),
+                             None if ids is None else ids.to(device), noise_std=self.noise_std, max_iter=a.max_iter,
+                             outlier_threshold=self.outlier_threshold).to("cpu")
             dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
         written = _write_predicted_landmarks(self.out, p.stem, model, scan, r, notes) if a.write_landmarks else {}
@@ -554,7 +574,7 @@ class _FitJob(BatchJob):
                 if moved else []
         last = r.history[-1] if r.history else {}
         if not r.converged and r.history:
-            notes.append(_unsettled(r, a.noise_std))
+            notes.append(_unsettled(r, self.noise_std))
             warning_line(p, notes[-1])
         return {"file": str(p), "landmarks": str(lm_file) if lm_file else None, **written,
                 "landmarks_used": None if lm is None else len(lm),
@@ -577,7 +597,8 @@ def _unsettled(r, noise_std: float) -> str:
 
 
 def _fit(args) -> int:
-    from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs, topology
+    from ._batch import find_landmark_file, refuse_inputs_in, reported_warnings, run_recorded, scan_inputs, topology
+    from .errors import UnitsWarning
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     jobs = _jobs(args)
@@ -596,8 +617,10 @@ def _fit(args) -> int:
     header = dict(topology=topology(model.num_vertices, model.faces, "model"),
                   model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
                   units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
-    options = dict(components=model.num_components, noise_std=args.noise_std, max_iter=args.max_iter,
-                   outlier_threshold=args.outlier_threshold, no_landmarks=args.no_landmarks,
+    with reported_warnings(args.model, UnitsWarning):       # a noise beyond the model's size: once, before any work
+        noise_std, outlier_threshold = _fit_scale(model, args, warn=True)
+    options = dict(components=model.num_components, noise_std=noise_std, max_iter=args.max_iter,
+                   outlier_threshold=outlier_threshold, no_landmarks=args.no_landmarks,
                    rms_units="scan", pose_search="forward-first, retried",   # records before these are redone
                    write_landmarks=args.write_landmarks)
     return run_recorded(inputs, job, out=job.out, options=options, header=header,
@@ -686,12 +709,13 @@ def _fit_configure(p):
                         "(those farther than 2%% of the model's size are left out), for correspond or build "
                         "--landmarks OUT/landmarks")
     p.add_argument("--components", type=_number(int, 1, True), default=None, help="use the first K components")
-    p.add_argument("--noise-std", type=_number(float, 0), default=1.0,
-                   help="the model's mismatch with a scan along the normal, model units (default 1; "
-                        "about 3 for a model from ~1.7 mm correspondences, see fit_scan)")
+    p.add_argument("--noise-std", type=_number(float, 0), default=None,
+                   help="the model's mismatch with a scan along the normal, model units (default 0.4%% of the "
+                        "model's size, its mean's bounding-box diagonal: 1.05 mm on the SFM; about 3 mm for a "
+                        "model from ~1.7 mm correspondences, see fit_scan)")
     p.add_argument("--max-iter", type=_number(int, 1, True), default=30, help="fit iterations at most (default 30)")
-    p.add_argument("--outlier-threshold", type=_number(float, 0, finite=False), default=10.0,
-                   help="reject matches farther (model units)")
+    p.add_argument("--outlier-threshold", type=_number(float, 0, finite=False), default=None,
+                   help="reject matches farther, model units (default 4%% of the model's size: 10.5 mm on the SFM)")
     p.add_argument("--device", default="cpu", help="torch device of the fit, e.g. cuda (default: cpu)")
     p.add_argument("--overwrite", action="store_true", help="redo scans already done")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -97,6 +97,10 @@ class DegenerateWarning(UserWarning):
     """Valid but degenerate input (coincident or collinear points, ...)."""
 
 
+class UnitsWarning(UserWarning):
+    """An option given in absolute units is implausible for the data's size (other units?)."""
+
+
 class LandmarkWarning(UserWarning):
     """Landmarks that look misplaced, swapped or out of order: valid input, but far likelier an
     annotation error than a face (see :func:`torchmorph.align.landmark_suspects`)."""

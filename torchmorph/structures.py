@@ -12,7 +12,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._checks import check_faces, check_finite, check_points
+from ._checks import bounding_box_diagonal, check_faces, check_finite, check_points
 from .errors import LandmarkError, MeshError, ShapeError
 
 
@@ -107,8 +107,7 @@ class Mesh:
 
     def bounding_box_diagonal(self) -> float:
         """Length of the axis-aligned bounding box diagonal, in the mesh's units."""
-        v = self.vertices
-        return float(torch.linalg.vector_norm(v.max(0).values - v.min(0).values))
+        return bounding_box_diagonal(self.vertices)
 
     @classmethod
     def from_trimesh(cls, mesh, dtype: torch.dtype = torch.float32) -> "Mesh":

@@ -9,7 +9,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_points, check_same_shape
+from .._checks import bounding_box_diagonal, check_finite, check_points, check_same_shape
 from ..errors import LandmarkError, LandmarkWarning
 from .tps import MIN_CONTROL_POINTS
 
@@ -74,7 +74,7 @@ def check_near_mesh(vertices: Tensor, points: Tensor, name: str) -> None:
     from ..ops import nearest_neighbors
 
     v = vertices
-    diag = float((v.max(0).values - v.min(0).values).norm())
+    diag = bounding_box_diagonal(v)
     # every k-th vertex is enough at this tolerance (a 580k-vertex scan: 20k of them, a few ms)
     d = nearest_neighbors(points.to(v.dtype), v[:: max(1, v.shape[0] // 20_000)]).distances
     i = int(d.argmax())

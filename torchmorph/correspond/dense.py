@@ -268,8 +268,7 @@ def _threshold(reference: Mesh, threshold: Optional[float], relative_threshold: 
     bounding-box diagonal."""
     if threshold is not None:
         return threshold
-    R = reference.vertices
-    return relative_threshold * float((R.max(0).values - R.min(0).values).norm())
+    return relative_threshold * reference.bounding_box_diagonal()
 
 
 def _accept_and_localize(reference: Mesh, scan: Mesh, match: tuple, T, tps, reject_boundary: bool,

@@ -26,6 +26,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from .._checks import bounding_box_diagonal
 from ..align import ThinPlateSpline, fit_tps_smoothing, smoothing_objective
 from ..errors import DegenerateWarning, MeshError
 from ..ops import PointIndex, SurfaceIndex, boundary_edges, nearest_neighbors
@@ -156,7 +157,7 @@ def prepare_reference(vertices: Tensor, faces: Tensor, landmarks: Tensor, config
         warnings.warn(f"the reference's faces are not wound coherently ({conflicts} edges run the same way by both "
                       f"their faces): its normals flip there, and the refinement pairs by normals; clean it first "
                       f"(clean_mesh rewinds them)", DegenerateWarning, stacklevel=2)
-    size = float((vertices.max(0).values - vertices.min(0).values).norm())
+    size = bounding_box_diagonal(vertices)
     g = torch.Generator().manual_seed(config.seed)
     nodes = farthest_point_sampling(vertices.detach(), config.num_nodes)
     samples = torch.randperm(vertices.shape[0], generator=g)[: config.num_samples].to(vertices.device)

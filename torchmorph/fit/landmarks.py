@@ -21,6 +21,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from .._checks import bounding_box_diagonal
 from ..errors import LandmarkError
 from ..model import PCAModel
 from ..structures import Landmarks, Mesh
@@ -98,9 +99,7 @@ def predict_landmarks(model: PCAModel, scan: Mesh, *, result: Optional[FitResult
     ids = model.landmark_ids.to(result.reconstruction.device)
     pts = result.reconstruction[ids].detach().cpu()
     if max_distance is None:
-        mean = model.mean.detach()
-        size = float((mean.max(0).values - mean.min(0).values).norm())
-        max_distance = PREDICTED_MAX_DISTANCE * size * float(result.transform.scale.reshape(-1)[0])
+        max_distance = PREDICTED_MAX_DISTANCE * bounding_box_diagonal(model.mean) * float(result.transform.scale.reshape(-1)[0])
     sp = closest_point_on_mesh(pts.double().cpu(), scan.vertices.double().cpu(), scan.faces.cpu())
     dist = sp.distances.to(pts.dtype)
     on = dist <= max_distance

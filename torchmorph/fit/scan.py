@@ -11,15 +11,17 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Optional, Sequence, Union
 
 import torch
 from torch import Tensor
 
-from .._checks import check_finite, check_index_range, check_landmark_extent, check_spread, prefixed_warnings
+from .._checks import (bounding_box_diagonal, check_finite, check_index_range, check_landmark_extent, check_spread,
+                       prefixed_warnings)
 from ..align import SimilarityTransform, check_landmarks, coarse_align, procrustes
-from ..errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, NonFiniteError
+from ..errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, NonFiniteError, UnitsWarning
 from ..model import PCAModel
 from ..ops import SurfaceIndex, boundary_edges
 from ..structures import Landmarks, Mesh, compute_face_normals, compute_vertex_normals, orientation_sign
@@ -192,6 +194,38 @@ def _skew(v: Tensor) -> Tensor:
                         torch.stack([-v[:, 1], v[:, 0], z], -1)], 1)
 
 
+#: Defaults of the observation noise (``noise_std``) and of the outlier cut
+#: (``outlier_threshold``), as shares of the model's size (the bounding-box diagonal of its mean,
+#: the size correspond's relative threshold is a share of), so that a model in metres or
+#: micrometres fits as one in millimetres: 1.05 mm and 10.5 mm on the Surrey Face Model (262 mm),
+#: 0.99 and 9.9 mm on the demo's faces (248 mm), near the fixed 1 and 10 model units they replace.
+#: With those, a half-face scan of an SFM face (30 components, landmarks) was fitted 0.03 mm
+#: (observed half) / 0.07 mm (missing half) off in mm, but 6.3 / 6.3 mm in metres (a noise of 1 m:
+#: the prior won, the posed mean shape came out) and 0.40 / 1.77 mm in micrometres (a cut of 10 um).
+NOISE_STD_SHARE = 0.004
+OUTLIER_SHARE = 0.04
+#: A ``noise_std`` above this share of the model's size (26 mm on the SFM) lets the prior
+#: decide (the fit returns about the mean shape): it warns (:class:`~torchmorph.errors.UnitsWarning`),
+#: as given in other units than the model's (mm for a model in metres).
+NOISE_STD_WARN_SHARE = 0.1
+
+
+def fit_scale(model: PCAModel, noise_std: Optional[float] = None,
+              outlier_threshold: Optional[float] = None) -> tuple[float, float]:
+    """``(noise_std, outlier_threshold)`` of a fit of ``model`` in its units: each as given,
+    or where None its default share of the model's size (:data:`NOISE_STD_SHARE`,
+    :data:`OUTLIER_SHARE`). A given ``noise_std`` above :data:`NOISE_STD_WARN_SHARE` of that
+    size warns (:class:`~torchmorph.errors.UnitsWarning`)."""
+    size = bounding_box_diagonal(model.mean)
+    if noise_std is not None and math.isfinite(noise_std) and noise_std > NOISE_STD_WARN_SHARE * size:
+        warnings.warn(f"noise_std {noise_std:g} is {noise_std / size:.2g} times the model's size ({size:.4g}, the "
+                      f"diagonal of its mean's bounding box): the prior decides and the fit returns about the mean "
+                      f"shape; given in other units than the model's? (its default: {NOISE_STD_SHARE:g} of the size, "
+                      f"{NOISE_STD_SHARE * size:.3g})", UnitsWarning, stacklevel=3)
+    return (NOISE_STD_SHARE * size if noise_std is None else float(noise_std),
+            OUTLIER_SHARE * size if outlier_threshold is None else float(outlier_threshold))
+
+
 def _check_options(noise_std: float, regularization: float, outlier_threshold: Optional[float] = None,
                    max_normal_angle: Optional[float] = None) -> None:
     """Raise ``ValueError`` for an option no fit can use (a zero noise divides by zero); the
@@ -312,7 +346,7 @@ def _landmark_ids(model: PCAModel, model_landmark_ids) -> Tensor:
     return torch.as_tensor(ids, dtype=torch.int64, device=model.mean.device)
 
 
-def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std: float = 1.0,
+def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std: Optional[float] = None,
                regularization: float = 1.0, max_iter: int = 20, tol: float = 1e-6,
                update_pose: bool = True, normals: Optional[Tensor] = None) -> FitResult:
     """Fit ``model`` to known correspondences: model vertex ``vertex_ids[i]`` is at ``points[i]``
@@ -325,7 +359,8 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
     surface (the start pose still comes from the known correspondences).
 
     Args:
-        vertex_ids: ``(M,)``. points: ``(M, 3)``. noise_std: per-coordinate noise (model units).
+        vertex_ids: ``(M,)``. points: ``(M, 3)``. noise_std: per-coordinate noise (model units;
+            default :data:`NOISE_STD_SHARE` of the model's size, see :func:`fit_scale`).
         tol: stop when a step moves no model point by more than this (model units).
         normals: optional ``(M, 3)``: observe only the normal offsets.
 
@@ -338,6 +373,7 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
     if ids.shape[0] < 3:
         raise LandmarkError(f"fit_points needs at least 3 corresponding points, got {ids.shape[0]}")
     check_index_range(ids, model.num_vertices, "vertex ids", LandmarkError)
+    noise_std, _ = fit_scale(model, noise_std)
     _check_options(noise_std, regularization)
     if normals is not None and normals.shape != points.shape:
         raise LandmarkError(f"{tuple(normals.shape)} normals for {tuple(points.shape)} points")
@@ -371,8 +407,8 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
 
 
 def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tensor] = None,
-             model_landmark_ids: Optional[Tensor] = None, *, max_iter: int = 30, noise_std: float = 1.0,
-             outlier_threshold: float = 10.0, regularization: float = 1.0, max_normal_angle: float = 60.0,
+             model_landmark_ids: Optional[Tensor] = None, *, max_iter: int = 30, noise_std: Optional[float] = None,
+             outlier_threshold: Optional[float] = None, regularization: float = 1.0, max_normal_angle: float = 60.0,
              num_samples: int = NUM_SAMPLES, tol: float = 1e-3, landmark_weight: float = LANDMARK_WEIGHT,
              point_weight: float = 0.0, update_pose: bool = True, initial_pose: Optional[SimilarityTransform] = None,
              seed: int = 0) -> FitResult:
@@ -409,11 +445,14 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             :data:`SETTLED_STEP` of the model's radius (both it and the iteration before on all
             the samples, see :data:`EARLY_FRACTION`).
         noise_std: observation noise (model units) of a sampled scan point along the normal: set
-            it to the model's mismatch with such scans, not only the scanner's noise. Measured on
+            it to the model's mismatch with such scans, not only the scanner's noise. Default
+            :data:`NOISE_STD_SHARE` of the model's size (1.05 mm on the SFM; see :func:`fit_scale`).
+            Measured on
             the partial-scan experiment (mm): 0.3 for a model from true correspondences (it spans
             a held-out face to ~0.2 mm), 3 for one from the pipeline's ~1.7 mm correspondences,
             4 for those SFM-trained models fitted to the real scan james.
-        outlier_threshold: reject matches farther than this (model units).
+        outlier_threshold: reject matches farther than this (model units; default
+            :data:`OUTLIER_SHARE` of the model's size, 10.5 mm on the SFM).
         regularization: prior precision multiplier (1: the Bayesian posterior).
         max_normal_angle: reject matches whose normals differ by more (degrees), once the scan's
             orientation agrees with the model's (a scan wound the other way is read reversed).
@@ -468,7 +507,8 @@ class _Problem:
 
 
 def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequence] = None,
-              model_landmark_ids=None, *, max_iter: int = 30, noise_std: float = 1.0, outlier_threshold: float = 10.0,
+              model_landmark_ids=None, *, max_iter: int = 30, noise_std: Optional[float] = None,
+              outlier_threshold: Optional[float] = None,
               regularization: float = 1.0, max_normal_angle: float = 60.0, num_samples: int = NUM_SAMPLES,
               tol: float = 1e-3, landmark_weight: float = LANDMARK_WEIGHT, point_weight: float = 0.0,
               update_pose: bool = True, initial_poses: Optional[Sequence] = None, seed: int = 0) -> list:
@@ -499,6 +539,7 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         raise MeshError("fit_scan needs a model with faces (closest points on its surface)")
     if max_iter < 1:
         raise ValueError(f"max_iter must be at least 1, got {max_iter}")
+    noise_std, outlier_threshold = fit_scale(model, noise_std, outlier_threshold)
     _check_options(noise_std, regularization, outlier_threshold, max_normal_angle)
     if landmarks is not None and len(landmarks) != len(scans):
         raise LandmarkError(f"{len(scans)} scans but {len(landmarks)} landmark sets")

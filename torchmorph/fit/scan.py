@@ -198,7 +198,7 @@ def _skew(v: Tensor) -> Tensor:
 #: (``outlier_threshold``), as shares of the model's size (the bounding-box diagonal of its mean,
 #: the size correspond's relative threshold is a share of), so that a model in metres or
 #: micrometres fits as one in millimetres: 1.05 mm and 10.5 mm on the Surrey Face Model (262 mm),
-#: 0.99 and 9.9 mm on the demo's faces (248 mm), near the fixed 1 and 10 model units they replace.
+#: 0.98 and 9.8 mm on the demo's model (246 mm), near the fixed 1 and 10 model units they replace.
 #: With those, a half-face scan of an SFM face (30 components, landmarks) was fitted 0.03 mm
 #: (observed half) / 0.07 mm (missing half) off in mm, but 6.3 / 6.3 mm in metres (a noise of 1 m:
 #: the prior won, the posed mean shape came out) and 0.40 / 1.77 mm in micrometres (a cut of 10 um).

@@ -134,7 +134,9 @@ def test_info_describes_a_model_file(tmp_path, capsys):
     t = pop.topology
     model = fit_pca(pop.vertices, t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
                     landmark_names=t.landmark_names)
-    for ext in (".pt", ".npz"):
+    import importlib.util
+
+    for ext in (".pt", ".npz") + ((".h5",) if importlib.util.find_spec("h5py") else ()):   # .h5: statismo's
         save_model(tmp_path / f"m{ext}", model)
         assert main(["info", str(tmp_path / f"m{ext}")]) == 0
         out = json.loads(capsys.readouterr().out)

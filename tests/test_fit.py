@@ -514,7 +514,7 @@ def test_fit_defaults_follow_the_model_units(data):
     """The default noise and outlier cut are shares of the model's size, so a model and scan in
     metres or micrometres fit as in millimetres; a noise in mm given to a model in metres warns."""
     from torchmorph.errors import UnitsWarning
-    from torchmorph.fit import fit_scale
+    from torchmorph.fit import fit_distances
     from torchmorph.fit.scan import NOISE_STD_SHARE, OUTLIER_SHARE
     from torchmorph.model import PCAModel
 
@@ -523,15 +523,15 @@ def test_fit_defaults_follow_the_model_units(data):
     lm_ok = x[m.landmark_ids][:, 0] < 0
     lm, ids = x[m.landmark_ids][lm_ok], m.landmark_ids[lm_ok]
     diag = Mesh(m.mean, m.faces).bounding_box_diagonal()
-    assert fit_scale(m) == pytest.approx((NOISE_STD_SHARE * diag, OUTLIER_SHARE * diag))
-    assert fit_scale(m, 0.5, 7.0) == (0.5, 7.0)
+    assert fit_distances(m) == pytest.approx((NOISE_STD_SHARE * diag, OUTLIER_SHARE * diag))
+    assert fit_distances(m, 0.5, 7.0) == (0.5, 7.0)
 
     def scaled(f):
         return (PCAModel(m.mean * f, m.components, m.stddev * f, m.faces, m.landmark_ids, m.landmark_names),
                 Mesh(half.vertices * f, half.faces), lm * f)
 
     mm = fit_scan(m, half, lm, ids, max_iter=10)
-    noise, cut = fit_scale(m)
+    noise, cut = fit_distances(m)
     explicit = fit_scan(m, half, lm, ids, max_iter=10, noise_std=noise, outlier_threshold=cut)
     assert torch.equal(mm.reconstruction, explicit.reconstruction)          # the defaults are those values
     for f in (1e-3, 1e3):

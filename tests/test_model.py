@@ -330,6 +330,104 @@ def test_bad_model_npz_files_name_the_file(tmp_path, gen):
         load_model(pickled)
 
 
+def _bfm_like_file(path, m, version=(1, 0), scaled=False, model_path="shape", cells_rows=False):
+    """A statismo file as the Basel Face Models lay it out (the shape model under /shape, no
+    torchmorph group), written with h5py directly."""
+    h5py = pytest.importorskip("h5py", reason="statismo files need h5py (pip install h5py)")
+    N, K = m.num_vertices, m.num_components
+    basis = m.components.reshape(K, 3 * N).T.numpy()
+    var = (m.stddev ** 2).numpy()
+    with h5py.File(path, "w") as f:
+        g = f.create_group(model_path)
+        g["model/mean"] = m.mean.reshape(-1).numpy()
+        g["model/pcaBasis"] = basis * np.sqrt(var) if scaled else basis
+        g["model/pcaVariance"] = var
+        g["model/noiseVariance"] = np.array([0.25])
+        rep = g.create_group("representer")
+        rep.attrs["name"], rep.attrs["datasetType"] = "itkStandardMeshRepresenter", "POLYGON_MESH"
+        rep["points"] = m.mean.numpy().T
+        rep["cells"] = m.faces.numpy() if cells_rows else m.faces.numpy().T
+        f["version/majorVersion"], f["version/minorVersion"] = np.int32(version[0]), np.int32(version[1])
+
+
+def test_statismo_files_round_trip_and_read_the_basel_layout(tmp_path, gen):
+    """save_model(.h5) writes scalismo's layout (the arrays and shapes its StatismoIO reads:
+    mean (3N,), an orthonormal pcaBasis (3N, K), pcaVariance, representer points (3, N) and
+    cells (3, F), version 0.9) and reads it back, landmarks kept; a Basel-Face-Model-like file
+    (the model under /shape, format 1.0 or the old 0.8 with the basis scaled by sqrt(variance))
+    reads as the same model."""
+    h5py = pytest.importorskip("h5py", reason="statismo files need h5py (pip install h5py)")
+    m = _random_model(gen, dtype=torch.float32)
+    m.fit_report = {"missing_fraction": 0.1}
+    save_model(tmp_path / "m.h5", m, {"note": "x"})
+    with h5py.File(tmp_path / "m.h5", "r") as f:
+        N, K = m.num_vertices, m.num_components
+        assert f["model/mean"].shape == (3 * N,) and f["model/pcaBasis"].shape == (3 * N, K)
+        B = np.asarray(f["model/pcaBasis"], np.float64)
+        assert np.allclose(B.T @ B, np.eye(K), atol=1e-5)                       # orthonormal columns
+        assert np.allclose(f["model/pcaVariance"], (m.stddev ** 2).numpy())
+        assert f["representer/points"].shape == (3, N) and np.array_equal(f["representer/cells"], m.faces.numpy().T)
+        assert f["representer"].attrs["datasetType"] == "POLYGON_MESH"
+        assert (int(np.asarray(f["version/majorVersion"])), int(np.asarray(f["version/minorVersion"]))) == (0, 9)
+        c = np.random.default_rng(0).standard_normal(K)                    # decoding as statismo does
+        x = np.asarray(f["model/mean"]) + B @ (np.sqrt(np.asarray(f["model/pcaVariance"])) * c)
+        assert np.allclose(x.reshape(N, 3), m(torch.from_numpy(c).float()[None])[0].numpy(), atol=1e-4)
+    for reader in (load_model, load_any_model):
+        back = reader(tmp_path / "m.h5")
+        assert torch.equal(back.mean, m.mean) and torch.equal(back.components, m.components)
+        assert torch.allclose(back.stddev, m.stddev, rtol=1e-6) and torch.equal(back.faces, m.faces)
+        assert back.landmark_names == ("a", "b") and torch.equal(back.landmark_ids, m.landmark_ids)
+        assert back.fit_report == m.fit_report and back.metadata["note"] == "x"
+    for kw in (dict(), dict(version=(0, 8), scaled=True), dict(cells_rows=True)):
+        _bfm_like_file(tmp_path / "bfm.h5", m, **kw)
+        bfm = load_any_model(tmp_path / "bfm.h5")
+        assert torch.allclose(bfm.components, m.components, atol=1e-6) and torch.allclose(bfm.stddev, m.stddev)
+        assert torch.equal(bfm.mean, m.mean) and torch.equal(bfm.faces, m.faces) and bfm.landmark_ids.numel() == 0
+        assert bfm.metadata["statismo"]["model_path"] == "/shape" and bfm.metadata["statismo"]["noise_variance"] == 0.25
+
+
+def test_bad_statismo_files_name_the_file_and_the_problem(tmp_path, gen):
+    h5py = pytest.importorskip("h5py", reason="statismo files need h5py (pip install h5py)")
+    m = _random_model(gen, dtype=torch.float32)
+    (tmp_path / "junk.h5").write_bytes(b"not an hdf5 file")
+    with pytest.raises(ModelFileError, match="junk.h5: cannot read as HDF5"):
+        load_any_model(tmp_path / "junk.h5")
+    with h5py.File(tmp_path / "empty.h5", "w") as f:
+        f["color/model/x"] = np.zeros(3)
+    with pytest.raises(ModelFileError, match=r"empty.h5: no statismo model at '/' or '/shape' .*\['color'\]"):
+        load_any_model(tmp_path / "empty.h5")
+    cases = {"nobasis": lambda f: f.__delitem__("shape/model/pcaBasis"),
+             "wrongsize": lambda f: (f.__delitem__("shape/model/pcaVariance"),
+                                     f.__setitem__("shape/model/pcaVariance", np.ones(m.num_components + 1))),
+             "notunit": lambda f: f["shape/model/pcaBasis"].write_direct(2 * np.asarray(f["shape/model/pcaBasis"])),
+             "vtk": lambda f: f["shape/representer"].attrs.__setitem__("name", "vtkPolyDataRepresenter"),
+             "version": lambda f: f["version/majorVersion"].write_direct(np.array(7, dtype=np.int32)),
+             "nan": lambda f: f["shape/model/mean"].write_direct(np.full(3 * m.num_vertices, np.nan, np.float32))}
+    says = {"nobasis": r"not a statismo model \(missing \['/shape/model/pcaBasis'\]\)",
+            "wrongsize": r"model/pcaBasis is \(120, 8\), expected \(3N, K\) = \(120, 9\)",
+            "notunit": "columns are not unit length", "vtk": "embeds a VTK file",
+            "version": "unsupported statismo version 7.0", "nan": "corrupt model"}
+    for name, spoil in cases.items():
+        _bfm_like_file(tmp_path / f"{name}.h5", m)
+        with h5py.File(tmp_path / f"{name}.h5", "r+") as f:
+            spoil(f)
+        with pytest.raises(ModelFileError, match=f"{name}.h5: .*{says[name]}"):
+            load_any_model(tmp_path / f"{name}.h5")
+
+
+
+def test_statismo_files_without_h5py_say_what_to_install(tmp_path, gen, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "h5py", None)                    # as if not installed
+    with pytest.raises(ModelFileError, match=r"m.h5: writing statismo .h5 model files needs h5py: pip install h5py"):
+        save_model(tmp_path / "m.h5", _random_model(gen))
+    assert not (tmp_path / "m.h5").exists()
+    (tmp_path / "x.h5").write_bytes(b"\x89HDF")
+    with pytest.raises(ModelFileError, match=r"x.h5: reading statismo .h5 model files needs h5py"):
+        load_any_model(tmp_path / "x.h5")
+
+
 class _Evil:
     def __reduce__(self):
         return (os.system, ("touch PWNED_BY_MODEL_FILE",))

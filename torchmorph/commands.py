@@ -17,11 +17,12 @@ def _info(args) -> int:
     import torch
 
     from .io import load_landmarks, load_mesh, result_kind
+    from .io.statismo import STATISMO_EXTENSIONS
 
     kind = result_kind(args.mesh) if Path(args.mesh).suffix.lower() == ".npz" else None
     if kind is not None:
         out = _result_info(args, kind)
-    elif Path(args.mesh).suffix.lower() in (".pt", ".npz"):
+    elif Path(args.mesh).suffix.lower() in (".pt", ".npz", *STATISMO_EXTENSIONS):
         out = _model_info(args)
     else:
         mesh = load_mesh(args.mesh)
@@ -69,7 +70,7 @@ def _result_info(args, kind: str) -> dict:
 
 
 def _model_info(args) -> dict:
-    """What ``info`` prints of a model file (a torchmorph model, or the Surrey Face Model's .npz)."""
+    """What ``info`` prints of a model file (a torchmorph model, a statismo .h5, or the Surrey Face Model's .npz)."""
     from .io import load_any_model
 
     if args.landmarks:
@@ -505,19 +506,19 @@ _correspond.configure = _correspond_configure
 command("correspond", "dense correspondence of a reference onto every scan in a folder")(_correspond)
 
 
-def _fit_scale(model, args, warn: bool = False) -> tuple:
+def _fit_distances(model, args, warn: bool = False) -> tuple:
     """``fit``'s noise and outlier cut in the model's units (the options, or their defaults: shares
-    of the model's size, :func:`~torchmorph.fit.scan.fit_scale`); its warning of a noise beyond the
+    of the model's size, :func:`~torchmorph.fit.scan.fit_distances`); its warning of a noise beyond the
     model's size only where ``warn`` (once, before any work, not in every worker or scan)."""
     import warnings
 
     from .errors import UnitsWarning
-    from .fit.scan import fit_scale
+    from .fit.scan import fit_distances
 
     with warnings.catch_warnings():
         if not warn:
             warnings.simplefilter("ignore", UnitsWarning)
-        return fit_scale(model, args.noise_std, args.outlier_threshold)
+        return fit_distances(model, args.noise_std, args.outlier_threshold)
 
 
 class _FitJob(BatchJob):
@@ -539,7 +540,7 @@ class _FitJob(BatchJob):
         self.model = model.to(self.device)
         self.has_lm = self.model.landmark_ids.numel() > 0
         self.out = Path(a.out)
-        self.noise_std, self.outlier_threshold = _fit_scale(self.model, a)
+        self.noise_std, self.outlier_threshold = _fit_distances(self.model, a)
 
     def outputs(self, p) -> list:
         return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_fit.ply", self.out / "landmarks" / f"{p.stem}.json"]
@@ -618,7 +619,7 @@ def _fit(args) -> int:
                   model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
                   units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
     with reported_warnings(args.model, UnitsWarning):       # a noise beyond the model's size: once, before any work
-        noise_std, outlier_threshold = _fit_scale(model, args, warn=True)
+        noise_std, outlier_threshold = _fit_distances(model, args, warn=True)
     options = dict(components=model.num_components, noise_std=noise_std, max_iter=args.max_iter,
                    outlier_threshold=outlier_threshold, no_landmarks=args.no_landmarks,
                    rms_units="scan", pose_search="forward-first, retried",   # records before these are redone

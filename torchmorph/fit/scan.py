@@ -210,7 +210,7 @@ OUTLIER_SHARE = 0.04
 NOISE_STD_WARN_SHARE = 0.1
 
 
-def fit_scale(model: PCAModel, noise_std: Optional[float] = None,
+def fit_distances(model: PCAModel, noise_std: Optional[float] = None,
               outlier_threshold: Optional[float] = None) -> tuple[float, float]:
     """``(noise_std, outlier_threshold)`` of a fit of ``model`` in its units: each as given,
     or where None its default share of the model's size (:data:`NOISE_STD_SHARE`,
@@ -360,7 +360,7 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
 
     Args:
         vertex_ids: ``(M,)``. points: ``(M, 3)``. noise_std: per-coordinate noise (model units;
-            default :data:`NOISE_STD_SHARE` of the model's size, see :func:`fit_scale`).
+            default :data:`NOISE_STD_SHARE` of the model's size, see :func:`fit_distances`).
         tol: stop when a step moves no model point by more than this (model units).
         normals: optional ``(M, 3)``: observe only the normal offsets.
 
@@ -373,7 +373,7 @@ def fit_points(model: PCAModel, vertex_ids: Tensor, points: Tensor, *, noise_std
     if ids.shape[0] < 3:
         raise LandmarkError(f"fit_points needs at least 3 corresponding points, got {ids.shape[0]}")
     check_index_range(ids, model.num_vertices, "vertex ids", LandmarkError)
-    noise_std, _ = fit_scale(model, noise_std)
+    noise_std, _ = fit_distances(model, noise_std)
     _check_options(noise_std, regularization)
     if normals is not None and normals.shape != points.shape:
         raise LandmarkError(f"{tuple(normals.shape)} normals for {tuple(points.shape)} points")
@@ -446,7 +446,7 @@ def fit_scan(model: PCAModel, scan: Mesh, landmarks: Union[None, Landmarks, Tens
             the samples, see :data:`EARLY_FRACTION`).
         noise_std: observation noise (model units) of a sampled scan point along the normal: set
             it to the model's mismatch with such scans, not only the scanner's noise. Default
-            :data:`NOISE_STD_SHARE` of the model's size (1.05 mm on the SFM; see :func:`fit_scale`).
+            :data:`NOISE_STD_SHARE` of the model's size (1.05 mm on the SFM; see :func:`fit_distances`).
             Measured on
             the partial-scan experiment (mm): 0.3 for a model from true correspondences (it spans
             a held-out face to ~0.2 mm), 3 for one from the pipeline's ~1.7 mm correspondences,
@@ -539,7 +539,7 @@ def fit_scans(model: PCAModel, scans: Sequence[Mesh], landmarks: Optional[Sequen
         raise MeshError("fit_scan needs a model with faces (closest points on its surface)")
     if max_iter < 1:
         raise ValueError(f"max_iter must be at least 1, got {max_iter}")
-    noise_std, outlier_threshold = fit_scale(model, noise_std, outlier_threshold)
+    noise_std, outlier_threshold = fit_distances(model, noise_std, outlier_threshold)
     _check_options(noise_std, regularization, outlier_threshold, max_normal_angle)
     if landmarks is not None and len(landmarks) != len(scans):
         raise LandmarkError(f"{len(scans)} scans but {len(landmarks)} landmark sets")

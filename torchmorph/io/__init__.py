@@ -7,7 +7,10 @@ __all__ = ["load_mesh", "save_mesh", "heat_colors", "load_landmarks", "save_land
            "LANDMARK_EXTENSIONS", "atomic_path", "atomic_write_text", "atomic_write_bytes"]
 from .models import export_meshes, load_any_model, load_model, load_sfm_model, save_model
 
-__all__ += ["save_model", "load_model", "load_any_model", "load_sfm_model", "export_meshes"]
+from .statismo import load_statismo, save_statismo
+
+__all__ += ["save_model", "load_model", "load_any_model", "load_sfm_model", "export_meshes", "load_statismo",
+            "save_statismo"]
 from .correspondences import load_correspondence, load_fit, result_kind, save_correspondence, save_fit
 
 __all__ += ["save_correspondence", "save_fit", "load_correspondence", "load_fit", "result_kind"]

@@ -1,6 +1,8 @@
 """Model files, written atomically, never able to run code when read:
 
 * ``.pt``: tensors and a versioned metadata dict, loaded with ``torch.load(weights_only=True)``;
+* ``.h5`` / ``.hdf5``: statismo's format (scalismo, the Basel Face Models; :mod:`.statismo`,
+  with h5py);
 * ``.npz``: the same as plain NumPy arrays (read with ``allow_pickle=False``), for code that does
   not use torch: ``mean (N, 3)``, ``components (K, N, 3)`` (orthonormal rows), ``stddev (K,)``,
   ``eigenvalues (K,)`` (``stddev ** 2``, the Surrey / Basel models' name), ``faces (F, 3)``,
@@ -30,12 +32,19 @@ NPZ_ARRAYS = ("mean", "components", "stddev", "eigenvalues", "faces", "landmark_
 
 def save_model(path, model, metadata: dict | None = None) -> None:
     """Write a :class:`~torchmorph.model.PCAModel` to ``path`` atomically: ``.npz`` as plain
-    NumPy arrays (see the module docstring), any other name (``.pt``) in torch's format.
+    NumPy arrays (see the module docstring), ``.h5`` / ``.hdf5`` as a statismo file that
+    scalismo reads (:func:`~torchmorph.io.statismo.save_statismo`, needs h5py), any other name
+    (``.pt``) in torch's format.
 
     ``metadata`` (JSON-like: str, numbers, lists, dicts) is stored beside the tensors.
     """
+    from .statismo import STATISMO_EXTENSIONS, save_statismo
+
     path = Path(path)
     names = list(model.landmark_names) if model.landmark_names else None
+    if path.suffix.lower() in STATISMO_EXTENSIONS:
+        save_statismo(path, model, metadata)
+        return
     if path.suffix.lower() == ".npz":
         arrays = {k: getattr(model, k).detach().cpu().numpy() for k in ("mean", "components", "stddev", "faces",
                                                                         "landmark_ids")}
@@ -68,15 +77,21 @@ def _plain(obj):
 
 
 def load_model(path, map_location=None):
-    """Read a model written by :func:`save_model` (``.pt`` or ``.npz``).
+    """Read a model written by :func:`save_model` (``.pt``, ``.npz``, or a statismo ``.h5``:
+    :func:`~torchmorph.io.statismo.load_statismo`, which reads any statismo shape model).
 
     Raises:
         MissingFileError: no such file. ModelFileError: not a torchmorph model, an unknown
         version, corrupt, or holding anything but tensors and plain data (e.g. a pickle payload).
     """
+    from .statismo import STATISMO_EXTENSIONS, load_statismo
+
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(path, "model file")
+    if path.suffix.lower() in STATISMO_EXTENSIONS:
+        model = load_statismo(path)
+        return model if map_location is None else model.to(map_location)
     if path.suffix.lower() == ".npz":
         model = _load_npz(path)
         return model if map_location is None else model.to(map_location)
@@ -142,8 +157,8 @@ def _load_npz(path: Path):
 
 
 def load_any_model(path):
-    """A torchmorph model (``.pt`` or ``.npz``), or the Surrey Face Model's ``.npz`` (an ``.npz``
-    that is not a torchmorph one)."""
+    """A torchmorph model (``.pt`` or ``.npz``), a statismo ``.h5`` (scalismo's, the Basel Face
+    Models' shape model), or the Surrey Face Model's ``.npz`` (an ``.npz`` that is not a torchmorph one)."""
     path = Path(path)
     if path.suffix.lower() == ".npz" and path.is_file():
         try:

@@ -46,8 +46,9 @@ def _h5py(path: Path, doing: str):
 
 
 def save_statismo(path, model, metadata: dict | None = None) -> None:
-    """Write ``model`` as a statismo 0.9 file (as scalismo writes one), atomically; the
-    landmarks and ``metadata`` (JSON) under ``torchmorph/``."""
+    """Write ``model`` as a statismo 0.9 file (as scalismo writes one: float32 arrays, so a
+    float64 model comes back in float32), atomically; the landmarks and ``metadata`` (JSON)
+    under ``torchmorph/``."""
     path = Path(path)
     h5py = _h5py(path, "writing")
     mean = model.mean.detach().cpu().double().numpy()

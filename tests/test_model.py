@@ -402,11 +402,16 @@ def test_bad_statismo_files_name_the_file_and_the_problem(tmp_path, gen):
              "notunit": lambda f: f["shape/model/pcaBasis"].write_direct(2 * np.asarray(f["shape/model/pcaBasis"])),
              "vtk": lambda f: f["shape/representer"].attrs.__setitem__("name", "vtkPolyDataRepresenter"),
              "version": lambda f: f["version/majorVersion"].write_direct(np.array(7, dtype=np.int32)),
-             "nan": lambda f: f["shape/model/mean"].write_direct(np.full(3 * m.num_vertices, np.nan, np.float32))}
+             "nan": lambda f: f["shape/model/mean"].write_direct(np.full(3 * m.num_vertices, np.nan, np.float32)),
+             "text": lambda f: (f.__delitem__("shape/model/mean"), f.__setitem__("shape/model/mean", "a string")),
+             "twoversions": lambda f: (f.__delitem__("version/minorVersion"),
+                                       f.__setitem__("version/minorVersion", np.array([0, 9])))}
     says = {"nobasis": r"not a statismo model \(missing \['/shape/model/pcaBasis'\]\)",
             "wrongsize": r"model/pcaBasis is \(120, 8\), expected \(3N, K\) = \(120, 9\)",
             "notunit": "columns are not unit length", "vtk": "embeds a VTK file",
-            "version": "unsupported statismo version 7.0", "nan": "corrupt model"}
+            "version": "unsupported statismo version 7.0", "nan": "corrupt model",
+            "text": "/shape/model/mean is not an array of numbers",
+            "twoversions": r"version/minorVersion must be one integer, got \[0.0, 9.0\]"}
     for name, spoil in cases.items():
         _bfm_like_file(tmp_path / f"{name}.h5", m)
         with h5py.File(tmp_path / f"{name}.h5", "r+") as f:

@@ -130,17 +130,20 @@ def load_statismo(path, model_path: str | None = None):
         if name in ("vtkPolyDataRepresenter", "itkMeshRepresenter") or "points" not in rep:
             raise ModelFileError(path, f"its representer ({name or 'unnamed'}) embeds a VTK file or has no points: "
                                        f"only the standard representers (points and cells) are read")
-        major, minor = (int(np.asarray(f[f"version/{k}"])) if f.get(f"version/{k}") is not None else None
-                        for k in ("majorVersion", "minorVersion"))
-        mean, basis = np.asarray(f[f"{root}/model/mean"], np.float64), np.asarray(f[f"{root}/model/pcaBasis"], np.float64)
-        var = np.asarray(f[f"{root}/model/pcaVariance"], np.float64).reshape(-1)
-        cells = np.asarray(rep["cells"], np.int64) if "cells" in rep else np.zeros((3, 0), np.int64)
+        major, minor = (_version(f, f"version/{k}", path) for k in ("majorVersion", "minorVersion"))
+        mean, basis = (_array(f, f"{root}/model/{k}", path) for k in ("mean", "pcaBasis"))
+        var = _array(f, f"{root}/model/pcaVariance", path).reshape(-1)
+        cells = _array(f, f"{root}/representer/cells", path, np.int64) if "cells" in rep else np.zeros((3, 0), np.int64)
         extra = f.get("torchmorph") if root == "" else None
-        ids = np.asarray(extra["landmark_ids"], np.int64) if extra is not None else np.zeros(0, np.int64)
-        names = [_text(n) for n in extra["landmark_names"]] if extra is not None else []
-        info = json.loads(_text(extra["info"][()])) if extra is not None and "info" in extra else {}
-        noise = float(np.asarray(f[f"{root}/model/noiseVariance"]).reshape(-1)[0]) \
-            if f.get(f"{root}/model/noiseVariance") is not None else None
+        try:
+            ids = np.asarray(extra["landmark_ids"], np.int64) if extra is not None else np.zeros(0, np.int64)
+            names = [_text(n) for n in extra["landmark_names"]] if extra is not None else []
+            info = json.loads(_text(extra["info"][()])) if extra is not None and "info" in extra else {}
+        except (KeyError, TypeError, ValueError, OSError) as e:
+            raise ModelFileError(path, f"corrupt torchmorph/ group (landmarks or info: {type(e).__name__}: {e})") from e
+        noise = _array(f, f"{root}/model/noiseVariance", path).reshape(-1) \
+            if f.get(f"{root}/model/noiseVariance") is not None else np.zeros(0)
+        noise = float(noise[0]) if noise.size else None
     mean = mean.reshape(-1)
     if mean.size % 3:
         raise ModelFileError(path, f"model/mean holds {mean.size} values, not 3 per point")
@@ -171,6 +174,24 @@ def load_statismo(path, model_path: str | None = None):
     model.metadata = {**(model.metadata or {}), "statismo": {"model_path": root or "/", "version": [major, minor],
                                                            "representer": name, "noise_variance": noise}}
     return model
+
+
+def _array(f, key: str, path: Path, dtype=np.float64) -> np.ndarray:
+    """Dataset ``key`` as an array of ``dtype``, or an error naming it."""
+    try:
+        return np.asarray(f[key], dtype)
+    except (TypeError, ValueError, OSError) as e:
+        raise ModelFileError(path, f"{key} is not an array of numbers ({type(e).__name__}: {e})") from e
+
+
+def _version(f, key: str, path: Path):
+    """The integer at ``key``, None where the file has none."""
+    if f.get(key) is None:
+        return None
+    v = _array(f, key, path).reshape(-1)
+    if v.size != 1 or not np.isfinite(v[0]) or v[0] != int(v[0]):
+        raise ModelFileError(path, f"{key} must be one integer, got {v.tolist()[:4]}")
+    return int(v[0])
 
 
 def _text(x) -> str:

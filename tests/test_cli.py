@@ -348,6 +348,12 @@ def test_fit_cli_reconstructs_scans_reports_failures_and_resumes(tmp_path, capsy
     rc = main(["fit", files[1], "--model", str(tmp_path / "model.pt"), "--out", str(tmp_path / "nowhere"),
                "--device", "nonsense", "--no-progress"])
     assert rc == 2 and "--device nonsense: " in capsys.readouterr().err and not (tmp_path / "nowhere").exists()
+    pytest.importorskip("h5py", reason="statismo files need h5py")
+    save_model(tmp_path / "model.h5", model)                           # statismo's format (float32 variances)
+    rc = main(["fit", files[1], "--model", str(tmp_path / "model.h5"), "--out", str(tmp_path / "fit_h5"),
+               "--noise-std", "2", "--no-progress"])
+    assert rc == 0 and np.allclose(np.load(tmp_path / "fit_h5" / "f12.npz")["reconstruction"],
+                                   np.load(out / "f12.npz")["reconstruction"], atol=1e-3)
 
 
 def test_fit_cli_landmark_errors_name_the_file(tmp_path, capsys):

@@ -755,6 +755,47 @@ def test_a_fit_that_does_not_converge_says_so_and_what_to_try(tmp_path, capsys):
     assert rec["converged"] is True and rec["warnings"] == [] and "did not converge" not in capsys.readouterr().err
 
 
+def test_fit_cli_model_landmarks_pose_a_model_without_its_own(tmp_path, capsys):
+    """A model file without landmarks (a Basel Face Model's .h5, say) given the landmarks of its
+    mean (positions, named, or vertex ids) poses scans by their landmark files: the fit of a
+    model that carries those landmarks, bit for bit; landmarks off the mean stop it, named."""
+    import torch
+
+    from torchmorph.evaluate.reconstruction import cut_scan
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(8, seed=3, resolution=40)
+    t = pop.topology
+    ids = torch.as_tensor(t.landmark_ids)
+    bare = fit_pca(pop.vertices[:7], t.faces)
+    save_model(tmp_path / "bare.pt", bare)
+    save_model(tmp_path / "with.pt", bare.with_landmarks(ids, t.landmark_names))
+    s = simulate_scan(pop.mesh(7), pop.landmarks(7), n_angles=128, n_heights=128, seed=7)
+    save_mesh(tmp_path / "scans" / "f7.ply", cut_scan(s.mesh, s.true_points(pop.mesh(7)), "left_half")[0])
+    save_landmarks(tmp_path / "scans" / "f7.json", s.landmarks)
+    on_mean = bare.mean[ids] + 0.01 * torch.randn(len(ids), 3, generator=torch.Generator().manual_seed(0))
+    save_landmarks(tmp_path / "mean_lm.json", Landmarks(on_mean, t.landmark_names))
+    np.save(tmp_path / "mean_ids.npy", ids.numpy())                 # vertex ids, unnamed: matched by order
+    argv = lambda model, out, *extra: ["fit", str(tmp_path / "scans"), "--model", str(tmp_path / model),  # noqa: E731
+                                       "--out", str(tmp_path / out), "--no-progress", *extra]
+    assert main(argv("with.pt", "fit_with")) == 0
+    want = np.load(tmp_path / "fit_with" / "f7.npz")["reconstruction"]
+    for out, f in (("fit_named", "mean_lm.json"), ("fit_ids", "mean_ids.npy")):
+        assert main(argv("bare.pt", out, "--model-landmarks", str(tmp_path / f))) == 0
+        rec = json.loads((tmp_path / out / "summary.json").read_text())["scans"]["f7"]
+        assert rec["pose"] == "landmarks" and rec["landmarks_used"] == len(ids)
+        assert np.array_equal(np.load(tmp_path / out / "f7.npz")["reconstruction"], want)
+    assert main(argv("bare.pt", "fit_bare")) == 0                         # without them: coarse alignment
+    assert json.loads((tmp_path / "fit_bare" / "summary.json").read_text())["scans"]["f7"]["pose"] == "coarse_align"
+    save_landmarks(tmp_path / "off.json", Landmarks(on_mean + torch.tensor([0.0, 0.0, 50.0]), t.landmark_names))
+    capsys.readouterr()
+    assert main(argv("bare.pt", "fit_off", "--model-landmarks", str(tmp_path / "off.json"))) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'off.json'}: {len(ids)} of {len(ids)} lie off the model's mean" in err
+    assert not (tmp_path / "fit_off").exists()
+
+
 def test_fit_cli_defaults_follow_the_model_units(tmp_path, capsys):
     """A model and scans in metres fit as in millimetres (the default noise and cut are shares of
     the model's size, recorded in model units); a --noise-std in mm on it warns once, before any work."""

@@ -544,3 +544,19 @@ def test_fit_defaults_follow_the_model_units(data):
         r = fit_scan(model, scan, lm_m, ids, max_iter=10, noise_std=1.0)   # 1 m on a 0.26 m face: the prior wins
     err = lambda rec: float((rec - x).norm(dim=-1).mean())   # noqa: E731
     assert err(mm.reconstruction) < 0.1 and err(r.reconstruction / 1e-3) > 10 * err(mm.reconstruction)
+
+
+def test_model_with_landmarks_snaps_to_the_mean_and_refuses_others(data):
+    from torchmorph import Landmarks
+    from torchmorph.fit import model_with_landmarks
+
+    m = load_sfm_model(data / "sfm" / "sfm_shape_3448.npz").truncate(5)
+    ids = m.landmark_ids[:6]
+    got = model_with_landmarks(m, Landmarks(m.mean[ids] + 0.2, tuple("abcdef")))
+    assert torch.equal(got.landmark_ids, ids) and got.landmark_names == tuple("abcdef")
+    assert torch.equal(got.mean, m.mean) and torch.equal(got.components, m.components)
+    with pytest.raises(LandmarkError, match=r"lm.json: 1 of 6 lie off the model's mean .*\['c'\]"):
+        model_with_landmarks(m, Landmarks(m.mean[ids] + torch.tensor([[0.0, 0, 0]] * 2 + [[0, 0, 40.0]] + [[0, 0, 0]] * 3),
+                                          tuple("abcdef")), "lm.json")
+    with pytest.raises(LandmarkError, match="two landmarks fall on one vertex"):
+        model_with_landmarks(m, Landmarks(m.mean[ids[[0, 0, 1]]]))

@@ -537,6 +537,12 @@ class _FitJob(BatchJob):
         model = load_any_model(a.model)
         if a.components:
             model = model.truncate(min(a.components, model.num_components))
+        if a.model_landmarks:                   # e.g. a Basel Face Model's: its file holds none
+            from .fit import model_with_landmarks
+            from .io import load_landmarks
+
+            model = model_with_landmarks(model, load_landmarks(a.model_landmarks, mesh=model.mesh()),
+                                         str(a.model_landmarks))
         self.model = model.to(self.device)
         self.has_lm = self.model.landmark_ids.numel() > 0
         self.out = Path(a.out)
@@ -625,7 +631,8 @@ def _fit(args) -> int:
                    rms_units="scan", pose_search="forward-first, retried",   # records before these are redone
                    write_landmarks=args.write_landmarks)
     return run_recorded(inputs, job, out=job.out, options=options, header=header,
-                        inputs_of=lambda p: [p, find_landmark_file(p, job.lm_dir), args.model],
+                        inputs_of=lambda p: [p, find_landmark_file(p, job.lm_dir), args.model,
+                                             *([args.model_landmarks] if args.model_landmarks else [])],
                         overwrite=args.overwrite, progress=not args.no_progress, desc="fit", jobs=jobs)
 
 
@@ -705,6 +712,10 @@ def _fit_configure(p):
     p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan; a scan "
                                        "without one is posed by coarse alignment)")
     p.add_argument("--no-landmarks", action="store_true", help="pose every scan by coarse alignment")
+    p.add_argument("--model-landmarks", metavar="FILE",
+                   help="landmarks of the model's mean (positions on it, or its vertex ids), named as the scans' "
+                        "landmark files: they replace the model's own, e.g. for a Basel Face Model .h5, which has "
+                        "none")
     p.add_argument("--write-landmarks", action="store_true",
                    help="write the model's landmarks as fitted onto each scan's surface to OUT/landmarks/<stem>.json "
                         "(those farther than 2%% of the model's size are left out), for correspond or build "

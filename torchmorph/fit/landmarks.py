@@ -32,6 +32,46 @@ from .scan import FitResult, fit_scan
 PREDICTED_MAX_DISTANCE = 0.02
 
 
+#: :func:`model_with_landmarks` refuses a landmark farther than this share of the model mean's
+#: bounding-box diagonal from the mean's nearest vertex (5 mm on a face 250 mm across; a
+#: landmark on the surface lies within an edge of a vertex): it is on another shape, in another
+#: frame or in other units.
+MODEL_LANDMARK_MAX_DISTANCE = 0.02
+
+
+def model_with_landmarks(model: PCAModel, landmarks: Landmarks, source: str = "the landmarks") -> PCAModel:
+    """``model`` with ``landmarks`` of its mean as its landmarks (replacing any it has): each at
+    its vertex id where the landmarks hold them (a vertex-id file), else at the mean's vertex
+    nearest to it; named as the landmarks are. Then :func:`~torchmorph.fit.fit_scan` and
+    ``torchmorph fit`` pose scans by their landmarks of those names.
+
+    Raises:
+        LandmarkError: a landmark farther than :data:`MODEL_LANDMARK_MAX_DISTANCE` of the
+        model's size from the mean's nearest vertex (``source`` names them), or two landmarks on
+        one vertex.
+    """
+    from ..ops import nearest_neighbors
+
+    mean = model.mean.detach()
+    if landmarks.vertex_ids is not None:
+        ids = landmarks.vertex_ids.to(torch.int64)
+    else:
+        pts = landmarks.points.to(device=mean.device, dtype=mean.dtype)
+        nn = nearest_neighbors(pts[None], mean[None])
+        ids, d = nn.indices.reshape(-1), nn.distances.reshape(-1)
+        size = bounding_box_diagonal(mean)
+        far = torch.nonzero(d > MODEL_LANDMARK_MAX_DISTANCE * size).reshape(-1).tolist()
+        if far:
+            label = lambda i: landmarks.names[i] if landmarks.names else f"row {i}"  # noqa: E731
+            raise LandmarkError(f"{source}: {len(far)} of {len(landmarks)} lie off the model's mean (beyond "
+                                f"{MODEL_LANDMARK_MAX_DISTANCE:g} of its size, {MODEL_LANDMARK_MAX_DISTANCE * size:.3g} "
+                                f"units, from any vertex): {[label(i) for i in far[:5]]} at "
+                                f"{[round(float(d[i]), 3) for i in far[:5]]}; landmarks of another shape, frame or units?")
+    if torch.unique(ids).numel() < ids.numel():
+        raise LandmarkError(f"{source}: two landmarks fall on one vertex of the model")
+    return model.with_landmarks(ids, landmarks.names)
+
+
 @dataclass
 class PredictedLandmarks:
     """Result of :func:`predict_landmarks`.

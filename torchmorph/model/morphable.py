@@ -211,6 +211,14 @@ class PCAModel(nn.Module):
         post.fit_report = {"posterior_mean_coefficients": mu.tolist()}
         return post
 
+    def with_landmarks(self, landmark_ids: Tensor, landmark_names: Optional[Sequence[str]] = None) -> "PCAModel":
+        """The same model with other landmarks: vertex ids ``(L,)`` and optional names (a model
+        file without them, such as a Basel Face Model's, given the landmarks of its mean)."""
+        m = PCAModel(self.mean, self.components, self.stddev, self.faces,
+                     torch.as_tensor(landmark_ids, dtype=torch.int64, device=self.mean.device), landmark_names)
+        m.fit_report, m.metadata = self.fit_report, getattr(self, "metadata", {})
+        return m
+
     def _like(self, mean, components, stddev, faces, landmark_ids) -> "PCAModel":
         return PCAModel(mean, components, stddev, faces, landmark_ids, self.landmark_names)
 

@@ -139,7 +139,8 @@ def predict_landmarks(model: PCAModel, scan: Mesh, *, result: Optional[FitResult
     ids = model.landmark_ids.to(result.reconstruction.device)
     pts = result.reconstruction[ids].detach().cpu()
     if max_distance is None:
-        max_distance = PREDICTED_MAX_DISTANCE * bounding_box_diagonal(model.mean) * float(result.transform.scale.reshape(-1)[0])
+        scale = float(result.transform.scale.reshape(-1)[0])            # model -> scan units
+        max_distance = PREDICTED_MAX_DISTANCE * bounding_box_diagonal(model.mean) * scale
     sp = closest_point_on_mesh(pts.double().cpu(), scan.vertices.double().cpu(), scan.faces.cpu())
     dist = sp.distances.to(pts.dtype)
     on = dist <= max_distance

@@ -211,7 +211,7 @@ NOISE_STD_WARN_SHARE = 0.1
 
 
 def fit_distances(model: PCAModel, noise_std: Optional[float] = None,
-              outlier_threshold: Optional[float] = None) -> tuple[float, float]:
+                  outlier_threshold: Optional[float] = None) -> tuple[float, float]:
     """``(noise_std, outlier_threshold)`` of a fit of ``model`` in its units: each as given,
     or where None its default share of the model's size (:data:`NOISE_STD_SHARE`,
     :data:`OUTLIER_SHARE`). A given ``noise_std`` above :data:`NOISE_STD_WARN_SHARE` of that

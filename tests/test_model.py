@@ -425,7 +425,7 @@ def test_statismo_files_without_h5py_say_what_to_install(tmp_path, gen, monkeypa
     import sys
 
     monkeypatch.setitem(sys.modules, "h5py", None)                    # as if not installed
-    with pytest.raises(ModelFileError, match=r"m.h5: writing statismo .h5 model files needs h5py: pip install h5py"):
+    with pytest.raises(ModelFileError, match=r"m.h5: writing statismo .h5 model files needs h5py: pip install 'torchmorph\[h5\]'"):
         save_model(tmp_path / "m.h5", _random_model(gen))
     assert not (tmp_path / "m.h5").exists()
     (tmp_path / "x.h5").write_bytes(b"\x89HDF")

@@ -41,7 +41,8 @@ def _h5py(path: Path, doing: str):
     try:
         import h5py
     except ImportError as e:
-        raise ModelFileError(path, f"{doing} statismo .h5 model files needs h5py: pip install h5py") from e
+        raise ModelFileError(path, f"{doing} statismo .h5 model files needs h5py: pip install 'torchmorph[h5]' "
+                                   f"(or pip install h5py)") from e
     return h5py
 
 
@@ -120,31 +121,49 @@ def load_statismo(path, model_path: str | None = None):
     except OSError as e:
         raise ModelFileError(path, f"cannot read as HDF5 (corrupt, truncated or another format: {e})") from e
     with f:
-        root = _model_path(f, path, model_path)
-        need = [f"{root}/{k}" for k in ("model/mean", "model/pcaBasis", "model/pcaVariance", "representer")]
-        missing = [k for k in need if f.get(k) is None]
-        if missing:
-            raise ModelFileError(path, f"not a statismo model (missing {missing})")
-        rep = f[f"{root}/representer"]
-        name = _text(rep.attrs.get("name", ""))
-        if name in ("vtkPolyDataRepresenter", "itkMeshRepresenter") or "points" not in rep:
-            raise ModelFileError(path, f"its representer ({name or 'unnamed'}) embeds a VTK file or has no points: "
-                                       f"only the standard representers (points and cells) are read")
-        major, minor = (_version(f, f"version/{k}", path) for k in ("majorVersion", "minorVersion"))
-        mean, basis = (_array(f, f"{root}/model/{k}", path) for k in ("mean", "pcaBasis"))
-        var = _array(f, f"{root}/model/pcaVariance", path).reshape(-1)
-        cells = _array(f, f"{root}/representer/cells", path, np.int64) if "cells" in rep else np.zeros((3, 0), np.int64)
-        extra = f.get("torchmorph") if root == "" else None
-        try:
-            ids = np.asarray(extra["landmark_ids"], np.int64) if extra is not None else np.zeros(0, np.int64)
-            names = [_text(n) for n in extra["landmark_names"]] if extra is not None else []
-            info = json.loads(_text(extra["info"][()])) if extra is not None and "info" in extra else {}
-        except (KeyError, TypeError, ValueError, OSError) as e:
-            raise ModelFileError(path, f"corrupt torchmorph/ group (landmarks or info: {type(e).__name__}: {e})") from e
-        noise = _array(f, f"{root}/model/noiseVariance", path).reshape(-1) \
-            if f.get(f"{root}/model/noiseVariance") is not None else np.zeros(0)
-        noise = float(noise[0]) if noise.size else None
-    mean = mean.reshape(-1)
+        d = _read(f, path, _model_path(f, path, model_path))
+    model = _model(path, _tensors(path, d), d["names"] or None, d["info"])
+    model.metadata = {**(model.metadata or {}), "statismo": {"model_path": d["root"] or "/", "version": d["version"],
+                                                           "representer": d["representer"],
+                                                           "noise_variance": d["noise"]}}
+    return model
+
+
+def _read(f, path: Path, root: str) -> dict:
+    """The arrays of the model at ``root`` (and torchmorph's landmarks and info at ``/``)."""
+    need = [f"{root}/{k}" for k in ("model/mean", "model/pcaBasis", "model/pcaVariance", "representer")]
+    missing = [k for k in need if f.get(k) is None]
+    if missing:
+        raise ModelFileError(path, f"not a statismo model (missing {missing})")
+    rep = f[f"{root}/representer"]
+    name = _text(rep.attrs.get("name", ""))
+    if name in ("vtkPolyDataRepresenter", "itkMeshRepresenter") or "points" not in rep:
+        raise ModelFileError(path, f"its representer ({name or 'unnamed'}) embeds a VTK file or has no points: "
+                                   f"only the standard representers (points and cells) are read")
+    d = {"root": root, "representer": name,
+         "version": [_version(f, f"version/{k}", path) for k in ("majorVersion", "minorVersion")],
+         "mean": _array(f, f"{root}/model/mean", path).reshape(-1), "basis": _array(f, f"{root}/model/pcaBasis", path),
+         "var": _array(f, f"{root}/model/pcaVariance", path).reshape(-1),
+         "cells": _array(f, f"{root}/representer/cells", path, np.int64) if "cells" in rep else np.zeros((3, 0), np.int64)}
+    noise = _array(f, f"{root}/model/noiseVariance", path).reshape(-1) \
+        if f.get(f"{root}/model/noiseVariance") is not None else np.zeros(0)
+    d["noise"] = float(noise[0]) if noise.size else None
+    extra = f.get("torchmorph") if root == "" else None          # save_statismo's landmarks and info
+    try:
+        d["ids"] = np.asarray(extra["landmark_ids"], np.int64) if extra is not None else np.zeros(0, np.int64)
+        d["names"] = [_text(n) for n in extra["landmark_names"]] if extra is not None else []
+        d["info"] = json.loads(_text(extra["info"][()])) if extra is not None and "info" in extra else {}
+    except (KeyError, TypeError, ValueError, OSError) as e:
+        raise ModelFileError(path, f"corrupt torchmorph/ group (landmarks or info: {type(e).__name__}: {e})") from e
+    return d
+
+
+def _tensors(path: Path, d: dict) -> dict:
+    """:class:`~torchmorph.model.PCAModel`'s tensors from :func:`_read`'s arrays, checked: 3
+    values per point, a ``(3N, K)`` basis of unit columns (0.8's divided by ``sqrt(variance)``),
+    ``(3, F)`` cells (``(F, 3)`` taken too), finite non-negative variances."""
+    mean, basis, var, cells = d["mean"], d["basis"], d["var"], d["cells"]
+    major, minor = d["version"]
     if mean.size % 3:
         raise ModelFileError(path, f"model/mean holds {mean.size} values, not 3 per point")
     N, K = mean.size // 3, var.size
@@ -166,14 +185,10 @@ def load_statismo(path, model_path: str | None = None):
                                    f"orthonormal basis of format {major}.{minor}")
     if np.any(var < 0) or not np.all(np.isfinite(var)):
         raise ModelFileError(path, "model/pcaVariance holds negative or non-finite variances")
-    st = {"mean": torch.from_numpy(mean.reshape(N, 3)).float(),
-          "components": torch.from_numpy(np.ascontiguousarray(basis.T.reshape(K, N, 3))).float(),
-          "stddev": torch.from_numpy(np.sqrt(var)).float(), "faces": torch.from_numpy(np.ascontiguousarray(cells.T)),
-          "landmark_ids": torch.from_numpy(ids)}
-    model = _model(path, st, names or None, info)
-    model.metadata = {**(model.metadata or {}), "statismo": {"model_path": root or "/", "version": [major, minor],
-                                                           "representer": name, "noise_variance": noise}}
-    return model
+    return {"mean": torch.from_numpy(mean.reshape(N, 3)).float(),
+            "components": torch.from_numpy(np.ascontiguousarray(basis.T.reshape(K, N, 3))).float(),
+            "stddev": torch.from_numpy(np.sqrt(var)).float(), "faces": torch.from_numpy(np.ascontiguousarray(cells.T)),
+            "landmark_ids": torch.from_numpy(d["ids"])}
 
 
 def _array(f, key: str, path: Path, dtype=np.float64) -> np.ndarray:

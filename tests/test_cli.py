@@ -755,6 +755,42 @@ def test_a_fit_that_does_not_converge_says_so_and_what_to_try(tmp_path, capsys):
     assert rec["converged"] is True and rec["warnings"] == [] and "did not converge" not in capsys.readouterr().err
 
 
+def test_convert_writes_a_model_in_another_format_with_landmarks_given(tmp_path, capsys):
+    """``convert`` between .pt, .npz and statismo .h5 keeps the model (float32 arrays; the
+    variances through float32), and --model-landmarks stores landmarks of its mean in it."""
+    import importlib.util
+
+    import torch
+
+    from torchmorph.io import load_any_model, save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(6, seed=2, resolution=24)
+    t = pop.topology
+    bare = fit_pca(pop.vertices, t.faces)
+    save_model(tmp_path / "bare.pt", bare)
+    chain = ["bare.pt", "m.npz"] + (["m.h5", "back.pt"] if importlib.util.find_spec("h5py") else ["back.pt"])
+    for a, b in zip(chain, chain[1:]):
+        assert main(["convert", str(tmp_path / a), str(tmp_path / b)]) == 0
+        assert f"wrote {tmp_path / b}: {bare.num_vertices:,} vertices" in capsys.readouterr().out
+    back = load_any_model(tmp_path / "back.pt")
+    assert torch.equal(back.mean, bare.mean) and torch.equal(back.components, bare.components)
+    assert torch.allclose(back.stddev, bare.stddev, rtol=1e-6) and torch.equal(back.faces, bare.faces)
+    ids = torch.as_tensor(t.landmark_ids)
+    save_landmarks(tmp_path / "lm.json", Landmarks(bare.mean[ids], t.landmark_names))
+    assert main(["convert", str(tmp_path / "bare.pt"), str(tmp_path / "with.npz"), "--model-landmarks",
+                 str(tmp_path / "lm.json")]) == 0
+    with_lm = load_any_model(tmp_path / "with.npz")
+    assert torch.equal(with_lm.landmark_ids, ids) and with_lm.landmark_names == tuple(t.landmark_names)
+    capsys.readouterr()
+    for argv, says in ((["bare.pt", "m.obj"], "m.obj: unknown model extension '.obj'"),
+                       (["bare.pt", "bare.pt"], "bare.pt: is the input"),
+                       (["nothere.pt", "x.pt"], "nothere.pt: model file does not exist")):
+        assert main(["convert", *(str(tmp_path / x) for x in argv)]) == 2
+        assert says in capsys.readouterr().err
+    assert not (tmp_path / "m.obj").exists() and not (tmp_path / "x.pt").exists()
+
+
 def test_fit_cli_model_landmarks_pose_a_model_without_its_own(tmp_path, capsys):
     """A model file without landmarks (a Basel Face Model's .h5, say) given the landmarks of its
     mean (positions, named, or vertex ids) poses scans by their landmark files: the fit of a

@@ -147,6 +147,47 @@ _export.configure = _export_configure
 command("export", "write a model's mean, its modes at +-S standard deviations and random shapes as meshes")(_export)
 
 
+def _with_model_landmarks(model, path):
+    """``model`` with the landmarks of its mean in file ``path`` (positions or vertex ids) as its own."""
+    from .fit import model_with_landmarks
+    from .io import load_landmarks
+
+    return model_with_landmarks(model, load_landmarks(path, mesh=model.mesh()), str(path))
+
+
+def _convert(args) -> int:
+    from pathlib import Path
+
+    from .io import load_any_model, save_model
+    from .io.statismo import STATISMO_EXTENSIONS
+
+    src, dst = Path(args.model), Path(args.out)
+    kinds = (".pt", ".npz", *STATISMO_EXTENSIONS)
+    if dst.suffix.lower() not in kinds:
+        raise TorchmorphError(f"{dst}: unknown model extension {dst.suffix!r}; expected one of {', '.join(kinds)}")
+    if dst.exists() and dst.resolve() == src.resolve():
+        raise TorchmorphError(f"{dst}: is the input; choose another output file")
+    model = load_any_model(src)
+    if args.model_landmarks:
+        model = _with_model_landmarks(model, args.model_landmarks)
+    save_model(dst, model, getattr(model, "metadata", None))
+    print(f"wrote {dst}: {model.num_vertices:,} vertices, {model.faces.shape[0]:,} faces, {model.num_components} "
+          f"components, {model.landmark_ids.numel()} landmarks")
+    return 0
+
+
+def _convert_configure(p):
+    p.add_argument("model", help="model file: .pt, .npz, a statismo .h5 (scalismo's, a Basel Face Model's), or the "
+                                 "Surrey Face Model's .npz")
+    p.add_argument("out", help="the file to write: .pt, .npz, or .h5 (statismo's format, which scalismo reads)")
+    p.add_argument("--model-landmarks", metavar="FILE",
+                   help="landmarks of the model's mean (positions on it, or its vertex ids) to store as its own")
+
+
+_convert.configure = _convert_configure
+command("convert", "write a model file in another format (.pt, .npz, statismo .h5), optionally with landmarks")(_convert)
+
+
 def _parse_center(text):
     if text is None:
         return None
@@ -538,11 +579,7 @@ class _FitJob(BatchJob):
         if a.components:
             model = model.truncate(min(a.components, model.num_components))
         if a.model_landmarks:                   # e.g. a Basel Face Model's: its file holds none
-            from .fit import model_with_landmarks
-            from .io import load_landmarks
-
-            model = model_with_landmarks(model, load_landmarks(a.model_landmarks, mesh=model.mesh()),
-                                         str(a.model_landmarks))
+            model = _with_model_landmarks(model, a.model_landmarks)
         self.model = model.to(self.device)
         self.has_lm = self.model.landmark_ids.numel() > 0
         self.out = Path(a.out)

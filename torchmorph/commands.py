@@ -90,11 +90,12 @@ def _model_info(args) -> dict:
             "landmarks": int(model.landmark_ids.numel()),
             "landmark_names": list(model.landmark_names) if model.landmark_names else None,
             "scans": len(meta["scans"]) if isinstance(meta.get("scans"), list) else None,
-            "missing_fraction": (model.fit_report or {}).get("missing_fraction")}
+            "missing_fraction": (model.fit_report or {}).get("missing_fraction"),
+            **({"statismo": meta["statismo"]} if "statismo" in meta else {})}   # a statismo file's path, version
 
 
-_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off), a model (.pt .npz), or a "
-                                                         "result .npz of correspond or fit"),
+_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off), a model (.pt .npz .h5), "
+                                                         "or a result .npz of correspond or fit"),
                              p.add_argument("--landmarks", help="landmark file (of a mesh)"))
 command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks), a model's "
                 "sizes, variances and landmarks, or a correspondence's or fit's summary")(_info)

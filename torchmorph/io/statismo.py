@@ -30,6 +30,7 @@ import torch
 
 from ..errors import ModelFileError
 from ._atomic import atomic_path
+from .models import _model, _plain
 
 #: The file extensions read and written as statismo files.
 STATISMO_EXTENSIONS = (".h5", ".hdf5")
@@ -77,12 +78,6 @@ def save_statismo(path, model, metadata: dict | None = None) -> None:
             f["torchmorph/info"] = json.dumps({"fit_report": _plain(model.fit_report), "metadata": _plain(metadata or {})})
 
 
-def _plain(obj):
-    from .models import _plain as plain
-
-    return plain(obj)
-
-
 def _model_path(f, path: Path, model_path: str | None) -> str:
     """The group holding ``model/`` and ``representer/``: ``model_path``, else ``/`` or ``/shape``."""
     tried = [model_path] if model_path is not None else ["/", "/shape"]
@@ -110,7 +105,6 @@ def load_statismo(path, model_path: str | None = None):
         an unsupported representer or version.
     """
     from ..errors import MissingFileError
-    from .models import _model
 
     path = Path(path)
     if not path.is_file():

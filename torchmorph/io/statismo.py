@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import ModelFileError
+from ..errors import MissingFileError, ModelFileError
 from ._atomic import atomic_path
 from .models import _model, _plain
 
@@ -104,8 +104,6 @@ def load_statismo(path, model_path: str | None = None):
         model there, arrays missing or of inconsistent sizes, a basis that is not orthonormal,
         an unsupported representer or version.
     """
-    from ..errors import MissingFileError
-
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(path, "model file")

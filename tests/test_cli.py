@@ -262,6 +262,10 @@ def test_correspond_cli(tmp_path, capsys):
         err = capsys.readouterr().err
         assert str(out / "summary.json") in err and "delete it to start over" in err
         assert (out / "summary.json").read_text() == text
+    # a threshold far beyond the reference's size (mm on a reference in m?): said once, not per scan
+    main(base[:-2] + [str(tmp_path / "wide"), "--threshold", "500", "--no-refine", "--no-progress"])
+    err = capsys.readouterr().err
+    assert err.count("threshold 500 is") == 1 and f"warning: {ref_dir / 'ref.ply'}: threshold 500 is" in err
     # an option the refinement cannot take: one line, before any work
     fresh = tmp_path / "fresh"
     assert main(base[:-2] + [str(fresh), "--localize", "inverse_tps", "--no-progress"]) == 2

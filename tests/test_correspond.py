@@ -437,6 +437,26 @@ def test_similarity_copy_has_zero_error(face, kw):
     assert float(c.transform.scale[0]) == pytest.approx(1000.0, rel=1e-9)
 
 
+def test_a_threshold_in_other_units_than_the_reference_warns(face):
+    """A finite threshold over half the reference's size (mm given to a reference in metres)
+    accepts about everything: UnitsWarning; inf, the default and a face-sized one do not warn."""
+    import warnings
+
+    from torchmorph.errors import UnitsWarning
+
+    ref, lm = face.mesh(0), face.landmarks(0)
+    metres = Mesh(ref.vertices / 1000, ref.faces)
+    scan, scan_lm = _similar(ref, lm, seed=1)                     # in metres
+    with pytest.warns(UnitsWarning, match=r"threshold 5 is .* times the reference's size .* inf accepts every match"):
+        correspond(metres, lm.points / 1000, scan, scan_lm, threshold=5.0)
+    with pytest.warns(UnitsWarning, match="threshold 5 is"):
+        correspond_batch(metres, lm.points / 1000, [scan], [scan_lm], threshold=5.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UnitsWarning)
+        for t in (None, float("inf"), 0.005):
+            correspond(metres, lm.points / 1000, scan, scan_lm, threshold=t)
+
+
 @pytest.mark.parametrize("kw", [dict(refine="tps"), dict(target="vertex", max_normal_angle=45.0),
                                 dict(target="surface", max_normal_angle=45.0)])
 def test_scan_wound_the_other_way_is_corresponded_the_same(face, kw):

@@ -399,9 +399,11 @@ class _CorrespondJob(BatchJob):
 
     def __call__(self, p) -> dict:
         import time
+        import warnings
 
         from ._batch import reported_warnings, require_landmark_file
         from .align import row_labels
+        from .errors import UnitsWarning
         from .correspond import correspond
         from .io import load_landmarks, load_mesh
 
@@ -418,7 +420,8 @@ class _CorrespondJob(BatchJob):
                                          f"matched by name; unnamed ones by order): ")
         check_spread(lm.points, str(lm_file))
         t = time.perf_counter()
-        with reported_warnings(p, LandmarkWarning):
+        with reported_warnings(p, LandmarkWarning), warnings.catch_warnings():
+            warnings.simplefilter("ignore", UnitsWarning)          # a threshold beyond the reference: warned once
             c = correspond(self.ref_dev, self.ref_lm_dev, scan.to(self.device), lm.to(self.device),
                            threshold=a.threshold, relative_threshold=a.relative_threshold, kernel=a.kernel,
                            regularization=a.regularization, target=a.target, localize=a.localize,
@@ -440,7 +443,9 @@ def _correspond(args) -> int:
 
     import numpy as np
 
-    from ._batch import find_landmark_file, refuse_inputs_in, run_recorded, scan_inputs, topology
+    from ._batch import find_landmark_file, refuse_inputs_in, reported_warnings, run_recorded, scan_inputs, topology
+    from .correspond.dense import acceptance_threshold
+    from .errors import UnitsWarning
 
     scans = scan_inputs(args.scans)                         # folders give their mesh files; before any work
     jobs = _jobs(args)
@@ -449,6 +454,8 @@ def _correspond(args) -> int:
                               "localises its matches exactly)")
     job = _CorrespondJob(args)
     ref, out = job.ref, job.out
+    with reported_warnings(args.reference, UnitsWarning):     # a threshold beyond the reference's size: once
+        acceptance_threshold(ref, args.threshold, args.relative_threshold)
     refuse_inputs_in(out, {**{p.parent: "scans (--scans)" for p in scans}, job.lm_dir: "landmark files (--landmarks)"})
     out.mkdir(parents=True, exist_ok=True)
     # residuals and match distances are in the reference's units (scans come in mm, m or um)

@@ -32,13 +32,18 @@ from ..align import (SimilarityTransform, ThinPlateSpline, check_landmarks, chec
                      procrustes)
 from ..align.tps import MIN_CONTROL_POINTS
 from ..errors import (DegenerateError, DegenerateWarning, LandmarkError, LandmarkWarning, MeshError, NonFiniteError,
-                      ShapeError)
+                      ShapeError, UnitsWarning)
 from ..ops import SurfaceIndex, barycentric_interpolate, boundary_edges, boundary_vertex_flags, nearest_neighbors
 from ..structures import Landmarks, Mesh, compute_vertex_normals, orientation_sign
 from .refine import PreparedReference, RefineConfig, RefineResult, prepare_reference, refine_deformation
 
 #: Default acceptance threshold, as a fraction of the reference's bounding-box diagonal.
 DEFAULT_RELATIVE_THRESHOLD = 0.02
+#: A finite ``threshold`` above this share of the reference's size (131 mm on a 262 mm face)
+#: accepts about every match: it warns (:class:`~torchmorph.errors.UnitsWarning`), as given in
+#: other units than the reference's (mm for a reference in metres); ``inf`` accepts every match
+#: without a warning.
+THRESHOLD_WARN_SHARE = 0.5
 
 
 @dataclass
@@ -195,7 +200,7 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
     ref_lm, scan_lm = _checked_landmarks(reference, reference_landmarks, scan, scan_landmarks)
     dt = reference.vertices.dtype
     R = reference.vertices
-    thr = _threshold(reference, threshold, relative_threshold)
+    thr = acceptance_threshold(reference, threshold, relative_threshold)
     diag: dict = {"threshold": thr, "timings": {}}
 
     # (2) global and (3) local alignment of the landmarks
@@ -263,12 +268,18 @@ def _checked_landmarks(reference: Mesh, reference_landmarks, scan: Mesh, scan_la
     return ref_lm, scan_lm
 
 
-def _threshold(reference: Mesh, threshold: Optional[float], relative_threshold: float) -> float:
+def acceptance_threshold(reference: Mesh, threshold: Optional[float], relative_threshold: float) -> float:
     """The acceptance distance: ``threshold``, else ``relative_threshold`` times the reference's
-    bounding-box diagonal."""
-    if threshold is not None:
-        return threshold
-    return relative_threshold * reference.bounding_box_diagonal()
+    bounding-box diagonal (a finite ``threshold`` above :data:`THRESHOLD_WARN_SHARE` of it warns)."""
+    size = reference.bounding_box_diagonal()
+    if threshold is None:
+        return relative_threshold * size
+    if math.isfinite(threshold) and threshold > THRESHOLD_WARN_SHARE * size:
+        warnings.warn(f"threshold {threshold:g} is {threshold / size:.2g} times the reference's size ({size:.4g}, the "
+                      f"diagonal of its bounding box): about every match is accepted, false ones too; given in other "
+                      f"units than the reference's? (the default: {DEFAULT_RELATIVE_THRESHOLD:g} of the size, "
+                      f"{DEFAULT_RELATIVE_THRESHOLD * size:.3g}; inf accepts every match)", UnitsWarning, stacklevel=3)
+    return threshold
 
 
 def _accept_and_localize(reference: Mesh, scan: Mesh, match: tuple, T, tps, reject_boundary: bool,
@@ -511,7 +522,7 @@ def _correspond_batched(reference: Mesh, reference_landmarks, scans: Sequence[Me
         except (LandmarkError, MeshError, ShapeError, NonFiniteError, DegenerateError) as e:
             raise type(e)(f"scan {i}: {e}") from e
     R, dt, B = reference.vertices, reference.vertices.dtype, len(scans)
-    thr = _threshold(reference, threshold, relative_threshold)
+    thr = acceptance_threshold(reference, threshold, relative_threshold)
     ref_lm = pairs[0][0].to(dt)[None].expand(B, -1, -1)
     scan_lm = torch.stack([lm.to(dt) for _, lm in pairs])
     # (2), (3): every scan's Procrustes and landmark TPS in one batched solve each

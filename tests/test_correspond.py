@@ -511,7 +511,7 @@ def test_threshold_boundary_and_normal_rejections(face):
     far = removed & (v[:, 0] < -25)
     assert not bool(c.valid[far].any())                      # they project onto the cut: boundary
     c_nob = correspond(ref, lm, scan, lm.points, target="surface", reject_boundary=False,
-                       threshold=1e6)
+                       threshold=float("inf"))
     assert bool(c_nob.valid[far].all())                      # accepted when the rejection is off
     # threshold: a small bump of 4 mm on the scan; threshold 2 mm rejects the bump's vertices
     bump = v.clone()

@@ -168,7 +168,9 @@ def correspond(reference: Mesh, reference_landmarks: Union[Landmarks, Tensor], s
         scan_landmarks: ``(L, 3)`` the same control points on the scan (row for row; where
             both are named :class:`Landmarks`, matched by name: the scan's may hold more).
         threshold: acceptance distance in reference units; default
-            ``relative_threshold`` times the reference's bounding-box diagonal.
+            ``relative_threshold`` times the reference's bounding-box diagonal. A finite one
+            over :data:`THRESHOLD_WARN_SHARE` of that diagonal warns
+            (:class:`~torchmorph.errors.UnitsWarning`: other units than the reference's?).
         kernel, regularization: the landmark TPS (``"cubic"`` is the paper's ``U(r) = r^3``).
         target: ``"vertex"`` (nearest warped-scan vertex, the paper) or ``"surface"``.
         localize: ``"barycentric"`` (exact) or ``"inverse_tps"`` (the paper's; not with ``refine``,

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import contextmanager
 
 from ._batch import BatchJob
 from .cli import command
@@ -356,6 +357,19 @@ def _landmark_folder(args):
     return folder
 
 
+@contextmanager
+def _units_said_once():
+    """:class:`~torchmorph.errors.UnitsWarning` silenced: a command says it once, before any work
+    (the value that warns is the same for every scan), not in every scan or worker."""
+    import warnings
+
+    from .errors import UnitsWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UnitsWarning)
+        yield
+
+
 class _CorrespondJob(BatchJob):
     """``correspond``'s work on one scan (see :class:`~torchmorph._batch.BatchJob`): the reference
     loaded, checked and prepared once per process."""
@@ -399,11 +413,9 @@ class _CorrespondJob(BatchJob):
 
     def __call__(self, p) -> dict:
         import time
-        import warnings
 
         from ._batch import reported_warnings, require_landmark_file
         from .align import row_labels
-        from .errors import UnitsWarning
         from .correspond import correspond
         from .io import load_landmarks, load_mesh
 
@@ -420,8 +432,7 @@ class _CorrespondJob(BatchJob):
                                          f"matched by name; unnamed ones by order): ")
         check_spread(lm.points, str(lm_file))
         t = time.perf_counter()
-        with reported_warnings(p, LandmarkWarning), warnings.catch_warnings():
-            warnings.simplefilter("ignore", UnitsWarning)          # a threshold beyond the reference: warned once
+        with reported_warnings(p, LandmarkWarning), _units_said_once():     # the threshold's: by _correspond
             c = correspond(self.ref_dev, self.ref_lm_dev, scan.to(self.device), lm.to(self.device),
                            threshold=a.threshold, relative_threshold=a.relative_threshold, kernel=a.kernel,
                            regularization=a.regularization, target=a.target, localize=a.localize,
@@ -555,21 +566,6 @@ _correspond.configure = _correspond_configure
 command("correspond", "dense correspondence of a reference onto every scan in a folder")(_correspond)
 
 
-def _fit_distances(model, args, warn: bool = False) -> tuple:
-    """``fit``'s noise and outlier cut in the model's units (the options, or their defaults: shares
-    of the model's size, :func:`~torchmorph.fit.scan.fit_distances`); its warning of a noise beyond the
-    model's size only where ``warn`` (once, before any work, not in every worker or scan)."""
-    import warnings
-
-    from .errors import UnitsWarning
-    from .fit.scan import fit_distances
-
-    with warnings.catch_warnings():
-        if not warn:
-            warnings.simplefilter("ignore", UnitsWarning)
-        return fit_distances(model, args.noise_std, args.outlier_threshold)
-
-
 class _FitJob(BatchJob):
     """``fit``'s work on one scan (see :class:`~torchmorph._batch.BatchJob`): the model loaded once
     per process."""
@@ -577,6 +573,7 @@ class _FitJob(BatchJob):
     def setup(self) -> None:
         from pathlib import Path
 
+        from .fit.scan import fit_distances
         from .io import load_any_model
 
         a = self.args
@@ -591,17 +588,16 @@ class _FitJob(BatchJob):
         self.model = model.to(self.device)
         self.has_lm = self.model.landmark_ids.numel() > 0
         self.out = Path(a.out)
-        self.noise_std, self.outlier_threshold = _fit_distances(self.model, a)
+        with _units_said_once():               # by _fit, before any work
+            self.noise_std, self.outlier_threshold = fit_distances(self.model, a.noise_std, a.outlier_threshold)
 
     def outputs(self, p) -> list:
         return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_fit.ply", self.out / "landmarks" / f"{p.stem}.json"]
 
     def __call__(self, p) -> dict:
         import time
-        import warnings
 
         from ._batch import reported_warnings, set_aside, warning_line
-        from .errors import UnitsWarning
         from .fit import fit_scan
         from .io import load_mesh
 
@@ -611,8 +607,7 @@ class _FitJob(BatchJob):
             lm, ids, lm_file = ((None, None, None) if not self.has_lm or a.no_landmarks
                                 else _fit_landmarks(p, scan, model, self.lm_dir))
             t = time.perf_counter()
-            with warnings.catch_warnings():          # a noise beyond the model's size: warned once by _fit
-                warnings.simplefilter("ignore", UnitsWarning)
+            with _units_said_once():
                 r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device),
                              None if ids is None else ids.to(device), noise_std=self.noise_std, max_iter=a.max_iter,
                              outlier_threshold=self.outlier_threshold).to("cpu")
@@ -651,6 +646,7 @@ def _unsettled(r, noise_std: float) -> str:
 def _fit(args) -> int:
     from ._batch import find_landmark_file, refuse_inputs_in, reported_warnings, run_recorded, scan_inputs, topology
     from .errors import UnitsWarning
+    from .fit.scan import fit_distances
 
     inputs = scan_inputs(args.inputs)                        # folders give their mesh files; before any work
     jobs = _jobs(args)
@@ -670,9 +666,9 @@ def _fit(args) -> int:
                   model=str(args.model), components=model.num_components, model_landmarks=model.landmark_ids.numel(),
                   units="rms_residual (point to plane) and mean_stddev are in the scan's units; scale: model -> scan")
     with reported_warnings(args.model, UnitsWarning):       # a noise beyond the model's size: once, before any work
-        noise_std, outlier_threshold = _fit_distances(model, args, warn=True)
-    options = dict(components=model.num_components, noise_std=noise_std, max_iter=args.max_iter,
-                   outlier_threshold=outlier_threshold, no_landmarks=args.no_landmarks,
+        fit_distances(model, args.noise_std, args.outlier_threshold)
+    options = dict(components=model.num_components, noise_std=job.noise_std, max_iter=args.max_iter,
+                   outlier_threshold=job.outlier_threshold, no_landmarks=args.no_landmarks,
                    rms_units="scan", pose_search="forward-first, retried",   # records before these are redone
                    write_landmarks=args.write_landmarks)
     return run_recorded(inputs, job, out=job.out, options=options, header=header,

@@ -434,9 +434,8 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
             were made on, or the scans were corresponded with different options.
         TorchmorphError: fewer than 3 scans, or another build is writing into ``out``.
     """
-    from ._batch import file_sha1, read_summary, topology
-    from .errors import FileFormatError, MissingFileError
-    from .io import load_correspondence, load_landmarks
+    from ._batch import read_summary
+    from .errors import MissingFileError
 
     opt = options or BuildOptions()
     folder, out, t0 = Path(folder), Path(out), time.perf_counter()
@@ -444,6 +443,42 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
     if not path.is_file():
         raise MissingFileError(path, message="no summary.json: not an output folder of `torchmorph correspond`")
     summary = read_summary(path)                        # with the records not yet folded into it
+    ref_file, ref, ref_lm = _recorded_reference(summary, path, folder, reference, reference_landmarks)
+    # by name, whichever process recorded a scan last (the first shape sets the alignment's frame)
+    names = [n for n in sorted(summary["scans"]) if (folder / f"{n}.npz").is_file()]
+    _check_records(summary["scans"], names, ref_file, path, folder)      # before any correspondence is read
+    pts, masks, scales = _recorded_shapes(folder, names, ref)
+    skipped = {}
+    for n, r in ({} if opt.keep_size_outliers else size_outliers(names, scales, UNIT_FACTOR)).items():
+        skipped[n] = (f"{r:.3g} times the median scan's size (other units?): left out; rescale the scan and its "
+                      f"landmarks to the others' units and correspond it again, or keep it (--keep-size-outliers)")
+        log(f"skipped {n}: {skipped[n]}")
+    kept = [i for i, n in enumerate(names) if n not in skipped]
+    if len(kept) < 3:
+        raise TorchmorphError(f"{folder}: a model needs at least 3 corresponded scans, {len(kept)} of "
+                              f"{len(summary['scans'])} recorded are left")
+    names, pts, masks, scales = ([x[i] for i in kept] for x in (names, pts, masks, scales))
+    coverage = {n: float(m.float().mean()) for n, m in zip(names, masks)}
+    odd, sparse, lines = scan_outliers(dict(zip(names, scales)), coverage, size_note="; the model keeps sizes as given",
+                                       coverage_note="; its missing vertices are imputed")
+    for line in lines:
+        log(line)
+    out.mkdir(parents=True, exist_ok=True)
+    with _one_build_at_a_time(out):
+        head = {"scans": len(names), "skipped": skipped, "size_outliers": odd, "coverage_outliers": sparse,
+                "correspondences": str(folder), "reference": str(ref_file), "reference_vertices": ref.num_vertices}
+        return _model_outputs(out, ref, ref_lm, names, torch.stack(pts).to(ref.vertices.dtype), torch.stack(masks),
+                              opt, head, {}, t0)
+
+
+def _recorded_reference(summary: dict, path: Path, folder: Path, reference: Optional[Path],
+                        reference_landmarks: Optional[Path]) -> tuple:
+    """``(file, mesh, landmarks)`` of the reference a ``correspond`` summary (``path``) records,
+    or of ``reference`` / ``reference_landmarks`` where given; checked to be in the recorded topology."""
+    from ._batch import find_landmark_file, topology
+    from .errors import FileFormatError, MissingFileError
+    from .io import load_landmarks
+
     try:
         if summary.get("command") != "correspond":
             raise ValueError(f"it is the summary of `{summary.get('command')}`")
@@ -457,32 +492,50 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
         raise FileFormatError(ref_file, f"is not the reference the correspondences in {folder} were made on (its "
                                         f"topology differs from the one their summary records)")
     if lm_file is None:
-        from ._batch import find_landmark_file
         lm_file = find_landmark_file(ref_file, None)
         if lm_file is None:
             raise MissingFileError(ref_file, "landmark file for the reference (pass --reference-landmarks)")
-    ref_lm = load_landmarks(lm_file, mesh=ref)
-    # by name, whichever process recorded a scan last (the first shape sets the alignment's frame)
-    names = [n for n in sorted(summary["scans"]) if (folder / f"{n}.npz").is_file()]
-    # the records checked before any correspondence is read:
-    # made on this reference file, as it is now (records of earlier versions hold no digest)
+    return ref_file, ref, load_landmarks(lm_file, mesh=ref)
+
+
+def _check_records(records: dict, names: Sequence[str], ref_file: Path, path: Path, folder: Path) -> None:
+    """The scans ``names`` of a ``correspond`` summary (``path``, its per-scan ``records``) were
+    made on ``ref_file`` as it is now (records of earlier versions hold no digest), and with one set
+    of options (a rerun with other options redoes only the scans it is given; earlier records hold none).
+
+    Raises:
+        FileFormatError: either is not so, naming the scans.
+    """
+    from ._batch import file_sha1
+    from .errors import FileFormatError
+
     sha1 = file_sha1(ref_file)
-    other = [n for n in names if summary["scans"][n].get("reference_sha1") not in (None, sha1)]
+    other = [n for n in names if records[n].get("reference_sha1") not in (None, sha1)]
     if other:
         raise FileFormatError(ref_file, f"is not the file {len(other)} of the {len(names)} correspondences in "
                                         f"{folder} were made on ({', '.join(other[:5])}{', ...' if len(other) > 5 else ''}: "
                                         f"it changed since, or is another): correspond them again onto it")
-    # one set of options for all (a rerun with other options redoes only the scans it is given)
     groups: dict = {}
     for n in names:
-        o = summary["scans"][n].get("options")
-        if o is not None:                      # (records of earlier versions hold none)
-            groups.setdefault(json.dumps(o, sort_keys=True), []).append(n)
+        if records[n].get("options") is not None:
+            groups.setdefault(json.dumps(records[n]["options"], sort_keys=True), []).append(n)
     if len(groups) > 1:
         parts = "; ".join(f"{len(v)} ({', '.join(v[:3])}{', ...' if len(v) > 3 else ''}) with {k}"
                           for k, v in sorted(groups.items(), key=lambda kv: -len(kv[1])))
         raise FileFormatError(path, f"its scans were corresponded with different options: {parts}; correspond "
                                     f"them all again with one set (--overwrite), or model them apart")
+
+
+def _recorded_shapes(folder: Path, names: Sequence[str], ref: Mesh) -> tuple:
+    """``(points, found, scales)`` lists of the correspondence files ``folder/<name>.npz``: each
+    scan's ``(N_ref, 3)`` points, ``(N_ref,)`` mask and scan -> reference scale.
+
+    Raises:
+        FileFormatError: a file is corrupt, not a correspondence, or not in ``ref``'s topology.
+    """
+    from .errors import FileFormatError
+    from .io import load_correspondence
+
     pts, masks, scales = [], [], []
     for name in names:
         c = load_correspondence(folder / f"{name}.npz")
@@ -492,27 +545,7 @@ def model_from_folder(folder: Path, out: Path, options: Optional[BuildOptions] =
         pts.append(c.points)
         masks.append(c.valid)
         scales.append(float(c.transform.scale.reshape(-1)[0]))
-    skipped = {}
-    for n, r in ({} if opt.keep_size_outliers else size_outliers(names, scales, UNIT_FACTOR)).items():
-        skipped[n] = (f"{r:.3g} times the median scan's size (other units?): left out; rescale the scan and its "
-                      f"landmarks to the others' units and correspond it again, or keep it (--keep-size-outliers)")
-        log(f"skipped {n}: {skipped[n]}")
-    kept = [i for i, n in enumerate(names) if n not in skipped]
-    if len(kept) < 3:
-        raise TorchmorphError(f"{folder}: a model needs at least 3 corresponded scans, {len(kept)} of "
-                              f"{len(summary['scans'])} recorded are left")
-    names, pts, masks, scales = ([x[i] for i in kept] for x in (names, pts, masks, scales))
-    odd, sparse, lines = scan_outliers(dict(zip(names, scales)), {n: float(m.float().mean()) for n, m in zip(names, masks)},
-                                       size_note="; the model keeps sizes as given",
-                                       coverage_note="; its missing vertices are imputed")
-    for line in lines:
-        log(line)
-    out.mkdir(parents=True, exist_ok=True)
-    with _one_build_at_a_time(out):
-        head = {"scans": len(names), "skipped": skipped, "size_outliers": odd, "coverage_outliers": sparse,
-                "correspondences": str(folder), "reference": str(ref_file), "reference_vertices": ref.num_vertices}
-        return _model_outputs(out, ref, ref_lm, names, torch.stack(pts).to(ref.vertices.dtype), torch.stack(masks),
-                              opt, head, {}, t0)
+    return pts, masks, scales
 
 
 @contextmanager

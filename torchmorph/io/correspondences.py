@@ -11,6 +11,7 @@ import torch
 
 from ..errors import FileFormatError, MissingFileError
 from ._atomic import atomic_path
+from .models import _plain
 
 #: The arrays a correspondence file and a fit file hold at least (what their loaders require).
 _CORRESPONDENCE_ARRAYS = ("points", "valid", "distances", "face_index", "barycentric", "scale", "rotation",
@@ -26,21 +27,6 @@ def _save_npz(path, arrays: dict) -> None:
         with open(tmp, "wb") as f:
             np.savez(f, **{k: v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else np.asarray(v)
                            for k, v in arrays.items()})
-
-
-def _json_ready(x):
-    """``x`` with tensors and arrays as (nested) lists and anything else JSON lacks as text."""
-    if isinstance(x, dict):
-        return {str(k): _json_ready(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_ready(v) for v in x]
-    if isinstance(x, (torch.Tensor, np.ndarray)):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if x is None or isinstance(x, (bool, int, float, str)):
-        return x
-    return str(x)
 
 
 def _tps_arrays(prefix: str, tps) -> dict:
@@ -62,7 +48,7 @@ def save_correspondence(path, corr) -> None:
     arrays = dict(points=corr.points, valid=corr.valid, distances=corr.distances, face_index=corr.face_index,
                   barycentric=corr.barycentric, scale=corr.transform.scale, rotation=corr.transform.rotation,
                   translation=corr.transform.translation, landmark_residuals=res,
-                  diagnostics_json=np.asarray(json.dumps(_json_ready({k: v for k, v in corr.diagnostics.items()
+                  diagnostics_json=np.asarray(json.dumps(_plain({k: v for k, v in corr.diagnostics.items()
                                                                       if k != "timings"}))))
     if corr.tps is not None:
         arrays.update(_tps_arrays("tps", corr.tps))
@@ -80,7 +66,7 @@ def save_fit(path, result) -> None:
     _save_npz(path, dict(coefficients=result.coefficients, reconstruction=result.reconstruction,
                          reconstruction_stddev=result.reconstruction_stddev, converged=bool(result.converged),
                          scale=T.scale, rotation=T.rotation, translation=T.translation,
-                         history_json=np.asarray(json.dumps(_json_ready(result.history)))))
+                         history_json=np.asarray(json.dumps(_plain(result.history)))))
 
 
 def _read_npz(path, what: str, required: tuple) -> dict:

@@ -64,16 +64,19 @@ def save_model(path, model, metadata: dict | None = None) -> None:
 
 
 def _plain(obj):
-    """Keep only what ``weights_only`` loading accepts (no numpy scalars, no tensors inside)."""
+    """``obj`` as plain data, what JSON and ``weights_only`` loading take: tensors and arrays as
+    (nested) lists, numpy scalars as numbers, anything else but None, bool, int, float, str as text."""
     if isinstance(obj, dict):
         return {str(k): _plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [_plain(v) for v in obj]
-    if isinstance(obj, (np.generic,)):
-        return obj.item()
-    if isinstance(obj, torch.Tensor):
+    if isinstance(obj, (torch.Tensor, np.ndarray)):
         return obj.tolist()
-    return obj
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    return str(obj)
 
 
 def load_model(path, map_location=None):
@@ -89,11 +92,8 @@ def load_model(path, map_location=None):
     path = Path(path)
     if not path.is_file():
         raise MissingFileError(path, "model file")
-    if path.suffix.lower() in STATISMO_EXTENSIONS:
-        model = load_statismo(path)
-        return model if map_location is None else model.to(map_location)
-    if path.suffix.lower() == ".npz":
-        model = _load_npz(path)
+    if path.suffix.lower() in (".npz", *STATISMO_EXTENSIONS):
+        model = load_statismo(path) if path.suffix.lower() in STATISMO_EXTENSIONS else _load_npz(path)
         return model if map_location is None else model.to(map_location)
     import zipfile
 

@@ -1,5 +1,5 @@
 """Statismo / scalismo model files (``.h5``): the format of the Basel Face Model 2017 and 2019,
-of scalismo and of statismo, read and written with h5py (``pip install h5py``; an optional
+of scalismo and of statismo, read and written with h5py (``pip install 'torchmorph[h5]'``; an optional
 dependency, asked for only when such a file is read or written).
 
 The layout, as scalismo's ``StatismoIO`` reads and writes it (format 0.9; 0.8 and 1.x are read

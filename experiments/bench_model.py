@@ -1,5 +1,5 @@
 """Benchmark: PCA fit time and peak memory (vs scikit-learn), metrics at the paper's scale, decode
-throughput.
+throughput, loading a Basel-Face-Model-size statismo ``.h5`` (time and peak memory; needs h5py).
 
     python experiments/bench_model.py [--skip-large]
 
@@ -50,6 +50,45 @@ def bench_fit(S, N, k, randomized):
     return m, X
 
 
+def bench_statismo(N=53_149, K=199, F=105_694):
+    """A random orthonormal model of the Basel Face Model 2017's shape size, written at /shape as
+    that file has it (float32, format 1.0) and read by load_model."""
+    try:
+        import h5py
+    except ImportError:
+        print("statismo load: h5py not installed (pip install 'torchmorph[h5]')")
+        return
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    from torchmorph.io import load_model
+
+    rng = np.random.default_rng(0)
+    mean = (rng.standard_normal(3 * N) * 50).astype(np.float32)
+    basis = np.linalg.qr(rng.standard_normal((3 * N, K), dtype=np.float32))[0]
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "bfm_size.h5"
+        with h5py.File(path, "w") as f:
+            g = f.create_group("shape")
+            g["model/mean"], g["model/pcaBasis"] = mean, basis
+            g["model/pcaVariance"] = np.linspace(1e4, 1, K, dtype=np.float32)
+            g["model/noiseVariance"] = np.float32([0])
+            rep = g.create_group("representer")
+            rep.attrs["name"] = "itkStandardMeshRepresenter"
+            rep["points"], rep["cells"] = mean.reshape(N, 3).T, rng.integers(0, N, (3, F), dtype=np.int32)
+            f["version/majorVersion"], f["version/minorVersion"] = 1, 0
+        del basis
+        gc.collect()
+        with PeakMemory() as pm:
+            t = time.perf_counter()
+            m = load_model(path)
+            dt = time.perf_counter() - t
+    print(f"load_model of a statismo .h5 of {N:,} vertices x {K} components (Basel Face Model size): {dt:.2f} s, "
+          f"peak extra memory {mb(pm.extra)} (the model itself {mb(m.components.numel() * 4)})")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--skip-large", action="store_true")
@@ -74,6 +113,7 @@ def main():
     c = torch.randn(1024, m.num_components)
     td = best_time(lambda: m(c), repeat=5)
     print(f"decode B=1,024 x {m.num_vertices:,} vertices: {td * 1e3:.1f} ms ({1024 / td:,.0f} shapes/s)")
+    bench_statismo()
     if not a.skip_large:
         del X, m
         bench_fit(1000, 50_000, 100, True)

@@ -386,6 +386,39 @@ def test_statismo_files_round_trip_and_read_the_basel_layout(tmp_path, gen):
         assert bfm.metadata["statismo"]["model_path"] == "/shape" and bfm.metadata["statismo"]["noise_variance"] == 0.25
 
 
+def test_check_finite_counts_nan_and_inf_and_passes_sums_that_overflow():
+    """check_finite's fast path (a finite sum) never hides a NaN or inf, and finite values whose
+    sum overflows (float32 near its maximum, float16) still pass."""
+    from torchmorph._checks import check_finite
+
+    big = torch.full((4, 3), 3e38)                                      # finite; the sum is inf
+    assert check_finite(big, "x") is big and check_finite(torch.full((300,), 6e4, dtype=torch.float16), "h") is not None
+    assert check_finite(torch.arange(5), "ints") is not None
+    for bad, n in ((float("nan"), 1), (float("inf"), 1), (-float("inf"), 1)):
+        x = big.clone()
+        x[2, 1] = bad
+        with pytest.raises(NonFiniteError, match=rf"x contains {n} NaN/inf value\(s\), first at index \(2, 1\)"):
+            check_finite(x, "x")
+    x = torch.zeros(6, dtype=torch.float64)
+    x[1], x[4] = float("inf"), -float("inf")                            # the sum is NaN
+    with pytest.raises(NonFiniteError, match=r"x contains 2 NaN/inf value\(s\), first at index \(1,\)"):
+        check_finite(x, "x")
+
+
+def test_statismo_basis_is_read_transposed_in_blocks(tmp_path, gen):
+    """The basis is read a block of rows at a time into its transpose (one copy in memory, not
+    two): any block size gives the dataset's exact transpose, contiguous, in float32."""
+    h5py = pytest.importorskip("h5py", reason="statismo files need h5py (pip install h5py)")
+    from torchmorph.io.statismo import _transposed
+
+    a = np.random.default_rng(1).standard_normal((123, 9))
+    with h5py.File(tmp_path / "a.h5", "w") as f:
+        f["x"] = a
+        for rows in (1, 7, 122, 123, 1 << 14):
+            t = _transposed(f, "x", tmp_path / "a.h5", rows=rows)
+            assert t.flags.c_contiguous and t.dtype == np.float32 and np.array_equal(t, a.T.astype(np.float32))
+
+
 def test_bad_statismo_files_name_the_file_and_the_problem(tmp_path, gen):
     h5py = pytest.importorskip("h5py", reason="statismo files need h5py (pip install h5py)")
     m = _random_model(gen, dtype=torch.float32)

@@ -39,8 +39,10 @@ def check_points(x: Tensor, name: str, *, batched: Optional[bool] = None, dim: i
 
 def check_finite(x: Tensor, name: str) -> Tensor:
     """Raise :class:`NonFiniteError` if ``x`` holds NaN or inf, naming how many and where."""
+    if not (x.is_floating_point() or x.is_complex()) or bool(torch.isfinite(x.detach().sum())):
+        return x                                # a finite sum has no NaN or inf: no mask allocated
     bad = ~torch.isfinite(x)
-    if bool(bad.any()):
+    if bool(bad.any()):                         # else the sum overflowed
         n = int(bad.sum())
         first = [int(i) for i in torch.nonzero(bad)[0].tolist()]
         raise NonFiniteError(f"{name} contains {n} NaN/inf value(s), first at index {tuple(first)}")

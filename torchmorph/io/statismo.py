@@ -134,7 +134,8 @@ def _read(f, path: Path, root: str) -> dict:
                                    f"only the standard representers (points and cells) are read")
     d = {"root": root, "representer": name,
          "version": [_version(f, f"version/{k}", path) for k in ("majorVersion", "minorVersion")],
-         "mean": _array(f, f"{root}/model/mean", path).reshape(-1), "basis": _array(f, f"{root}/model/pcaBasis", path),
+         "mean": _array(f, f"{root}/model/mean", path, np.float32).reshape(-1),
+         "basis_t": _transposed(f, f"{root}/model/pcaBasis", path),
          "var": _array(f, f"{root}/model/pcaVariance", path).reshape(-1),
          "cells": _array(f, f"{root}/representer/cells", path, np.int64) if "cells" in rep else np.zeros((3, 0), np.int64)}
     noise = _array(f, f"{root}/model/noiseVariance", path).reshape(-1) \
@@ -154,31 +155,31 @@ def _tensors(path: Path, d: dict) -> dict:
     """:class:`~torchmorph.model.PCAModel`'s tensors from :func:`_read`'s arrays, checked: 3
     values per point, a ``(3N, K)`` basis of unit columns (0.8's divided by ``sqrt(variance)``),
     ``(3, F)`` cells (``(F, 3)`` taken too), finite non-negative variances."""
-    mean, basis, var, cells = d["mean"], d["basis"], d["var"], d["cells"]
+    mean, basis_t, var, cells = d["mean"], d["basis_t"], d["var"], d["cells"]
     major, minor = d["version"]
     if mean.size % 3:
         raise ModelFileError(path, f"model/mean holds {mean.size} values, not 3 per point")
     N, K = mean.size // 3, var.size
-    if basis.shape != (3 * N, K):
-        raise ModelFileError(path, f"model/pcaBasis is {basis.shape}, expected (3N, K) = {(3 * N, K)} for {N} points "
+    if basis_t.shape[::-1] != (3 * N, K):
+        raise ModelFileError(path, f"model/pcaBasis is {basis_t.shape[::-1]}, expected (3N, K) = {(3 * N, K)} for {N} points "
                                    f"and {K} variances")
     if cells.ndim == 2 and cells.shape[0] != 3 and cells.shape[1] == 3:
         cells = cells.T                         # (F, 3), as some exporters write them
     if cells.ndim != 2 or cells.shape[0] != 3:
         raise ModelFileError(path, f"representer/cells is {cells.shape}, expected (3, F) triangles")
     if (major, minor) == (0, 8):                # old statismo: the basis holds U sqrt(lambda)
-        basis = basis / np.where(var > 1e-16, np.sqrt(np.clip(var, 0, None)), 1.0)
+        basis_t /= np.where(var > 1e-16, np.sqrt(np.clip(var, 0, None)), 1.0).astype(np.float32)[:, None]
     elif not (major == 1 or (major, minor) == (0, 9) or major is None):
         raise ModelFileError(path, f"unsupported statismo version {major}.{minor} (read: 0.8, 0.9, 1.x)")
-    norms = np.linalg.norm(basis, axis=0)
+    norms = np.sqrt(np.einsum("ij,ij->i", basis_t, basis_t))    # no (K, 3N) temporary
     if K and not np.all(np.abs(norms - 1) <= UNIT_TOLERANCE):
         worst = float(norms[np.argmax(np.abs(norms - 1))])
         raise ModelFileError(path, f"model/pcaBasis's columns are not unit length (one is {worst:.4g}): not an "
                                    f"orthonormal basis of format {major}.{minor}")
     if np.any(var < 0) or not np.all(np.isfinite(var)):
         raise ModelFileError(path, "model/pcaVariance holds negative or non-finite variances")
-    return {"mean": torch.from_numpy(mean.reshape(N, 3)).float(),
-            "components": torch.from_numpy(np.ascontiguousarray(basis.T.reshape(K, N, 3))).float(),
+    return {"mean": torch.from_numpy(mean.reshape(N, 3)),
+            "components": torch.from_numpy(basis_t.reshape(K, N, 3)),
             "stddev": torch.from_numpy(np.sqrt(var)).float(), "faces": torch.from_numpy(np.ascontiguousarray(cells.T)),
             "landmark_ids": torch.from_numpy(d["ids"])}
 
@@ -189,6 +190,21 @@ def _array(f, key: str, path: Path, dtype=np.float64) -> np.ndarray:
         return np.asarray(f[key], dtype)
     except (TypeError, ValueError, OSError) as e:
         raise ModelFileError(path, f"{key} is not an array of numbers ({type(e).__name__}: {e})") from e
+
+
+def _transposed(f, key: str, path: Path, rows: int = 1 << 14) -> np.ndarray:
+    """2-D dataset ``key`` ``(R, C)`` transposed, as a contiguous float32 ``(C, R)`` array: read
+    ``rows`` rows at a time, so that a Basel-size basis is held once, not also untransposed."""
+    d = f[key]
+    if not hasattr(d, "shape") or len(d.shape) != 2:
+        return _array(f, key, path, np.float32).T               # its error, or a shape _tensors names
+    out = np.empty(d.shape[::-1], np.float32)
+    try:
+        for i in range(0, d.shape[0], rows):
+            out[:, i:i + rows] = np.asarray(d[i:i + rows], np.float32).T
+    except (TypeError, ValueError, OSError) as e:
+        raise ModelFileError(path, f"{key} is not an array of numbers ({type(e).__name__}: {e})") from e
+    return out
 
 
 def _version(f, key: str, path: Path):

@@ -158,7 +158,7 @@ def _landmarks(gen, names=True):
     return Landmarks(pts, tuple(f"eye_{i}" for i in range(7)) if names else None)
 
 
-@pytest.mark.parametrize("ext", [".npy", ".txt", ".csv", ".json", ".pp", ".ljson"])
+@pytest.mark.parametrize("ext", [".npy", ".txt", ".csv", ".json", ".pp", ".ljson", ".fcsv", ".mrk.json"])
 @pytest.mark.parametrize("names", [True, False])
 def test_landmark_round_trip(tmp_path, gen, ext, names):
     lm = _landmarks(gen, names)
@@ -291,6 +291,93 @@ def test_meshlab_pp_leaves_out_inactive_points(tmp_path):
     (tmp_path / "c.pp").write_text('<PickedPoints><point x="0" y="0" z="0" active="0" name="a"/></PickedPoints>')
     with pytest.raises(FileFormatError, match=r"c.pp: all 1 points are inactive"):
         load_landmarks(tmp_path / "c.pp")
+
+
+_SLICER_FCSV = '''# Markups fiducial file version = 5.6
+# CoordinateSystem = LPS
+# columns = id,x,y,z,ow,ox,oy,oz,vis,sel,lock,label,desc,associatedNodeID
+vtkMRMLMarkupsFiducialNode_0,-31.5,12.25,80,0,0,0,1,1,1,0,nose tip,,vtkMRMLModelNode4
+vtkMRMLMarkupsFiducialNode_1,40.125,-2.5e1,7.5,0,0,0,1,0,1,1,"eye, outer ""L""",a note,vtkMRMLModelNode4
+'''
+
+
+def test_3d_slicer_fcsv_reader(tmp_path):
+    """A .fcsv as Slicer 4.11-5.x writes it: positions as written, labels as names (quoted ones
+    with commas and quotes too), hidden or locked points kept; Slicer 4.10's numeric
+    CoordinateSystem and Slicer 3's unversioned label,x,y,z rows read alike; a short row or one
+    labelled among unlabelled ones is an error naming the file and line."""
+    (tmp_path / "a.fcsv").write_text(_SLICER_FCSV)
+    lm = load_landmarks(tmp_path / "a.fcsv", dtype=torch.float64)
+    assert lm.names == ("nose tip", 'eye, outer "L"')
+    assert lm.points.tolist() == [[-31.5, 12.25, 80.0], [40.125, -25.0, 7.5]]
+    flipped = lm.points * torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64)
+    for version, system, as_written in (("4.10.2", "0", True), ("4.10.2", "RAS", True), ("4.10.2", "1", False),
+                                        ("5.6", "RAS", False), ("4.11", "0", False), ("5.6", "1", True)):
+        (tmp_path / "b.fcsv").write_text(_SLICER_FCSV.replace("= 5.6", f"= {version}").replace("= LPS", f"= {system}"))
+        b = load_landmarks(tmp_path / "b.fcsv", dtype=torch.float64).points    # in the mesh file's frame
+        assert torch.equal(b, lm.points if as_written else flipped), (version, system)
+    (tmp_path / "b.fcsv").write_text(_SLICER_FCSV.replace("= LPS", "= IJK"))
+    with pytest.raises(FileFormatError, match="b.fcsv: unknown coordinate system 'IJK'"):
+        load_landmarks(tmp_path / "b.fcsv")
+    (tmp_path / "c.fcsv").write_text("F-1,1,2,3,1,1\nF-2,4,5,6,1,1\n")           # Slicer 3: no header
+    c = load_landmarks(tmp_path / "c.fcsv", dtype=torch.float64)
+    assert c.names == ("F-1", "F-2") and c.points.tolist() == [[1, 2, 3], [4, 5, 6]]
+    (tmp_path / "d.fcsv").write_text(_SLICER_FCSV.replace(",nose tip,", ",,"))
+    with pytest.raises(FileFormatError, match=r"d.fcsv: some points have a label and some do not .*row 0"):
+        load_landmarks(tmp_path / "d.fcsv")
+    (tmp_path / "e.fcsv").write_text(_SLICER_FCSV.replace("-31.5,12.25,80", "-31.5,twelve,80"))
+    with pytest.raises(FileFormatError, match=r"e.fcsv: line 4: expected x, y, z in columns 2-4"):
+        load_landmarks(tmp_path / "e.fcsv")
+    (tmp_path / "f.fcsv").write_text("# Markups fiducial file version = 5.6\n")
+    with pytest.raises(FileFormatError, match="f.fcsv: contains no landmarks"):
+        load_landmarks(tmp_path / "f.fcsv")
+
+
+def _mrk(points, kind="Fiducial"):
+    return json.dumps({"@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
+                                  "Resources/Schema/markups-schema-v1.0.3.json#",
+                       "markups": [{"type": kind, "coordinateSystem": "LPS", "coordinateUnits": "mm",
+                                    "controlPoints": points}]})
+
+
+def test_3d_slicer_mrk_json_reader(tmp_path):
+    """A .mrk.json's point lists: labels as names; points skipped while placing (positionStatus
+    missing / undefined) left out where the labels name the rest, an error where they do not; a
+    file of lines or curves only, or a position that is not 3 numbers, is an error naming it."""
+    pts = [{"id": "1", "label": "a", "position": [1.0, 2.0, 3.0], "positionStatus": "defined"},
+           {"id": "2", "label": "b", "position": [0.0, 0.0, 0.0], "positionStatus": "missing"},
+           {"id": "3", "label": "c", "position": [4, 5, 6]}]                     # no status: placed
+    (tmp_path / "a.mrk.json").write_text(_mrk(pts))
+    lm = load_landmarks(tmp_path / "a.mrk.json", dtype=torch.float64)
+    assert lm.names == ("a", "c") and lm.points.tolist() == [[1, 2, 3], [4, 5, 6]]
+    (tmp_path / "ras.mrk.json").write_text(_mrk(pts).replace('"LPS"', '"RAS"'))
+    assert load_landmarks(tmp_path / "ras.mrk.json", dtype=torch.float64).points.tolist() == [[-1, -2, 3], [-4, -5, 6]]
+    (tmp_path / "b.mrk.json").write_text(_mrk([{**p, "label": ""} for p in pts]))
+    with pytest.raises(FileFormatError, match=r"b.mrk.json: 1 point\(s\) are not placed and the points have no "
+                                              r"labels"):
+        load_landmarks(tmp_path / "b.mrk.json")
+    (tmp_path / "c.mrk.json").write_text(_mrk([{**p, "positionStatus": "undefined"} for p in pts]))
+    with pytest.raises(FileFormatError, match="c.mrk.json: none of its 3 points is placed"):
+        load_landmarks(tmp_path / "c.mrk.json")
+    (tmp_path / "d.mrk.json").write_text(_mrk(pts, kind="Curve"))
+    with pytest.raises(FileFormatError, match=r"d.mrk.json: a 3D Slicer markups file without a point list "
+                                              r"\(its markups: \['Curve'\]\)"):
+        load_landmarks(tmp_path / "d.mrk.json")
+    (tmp_path / "e.mrk.json").write_text(_mrk([{**pts[0], "position": [1, 2]}]))
+    with pytest.raises(FileFormatError, match=r"e.mrk.json: control point 'a': expected a position"):
+        load_landmarks(tmp_path / "e.mrk.json")
+    unnamed = load_landmarks(tmp_path / "a.mrk.json")                             # a plain .json is unchanged
+    save_landmarks(tmp_path / "plain.json", unnamed)
+    assert json.loads((tmp_path / "plain.json").read_text()) == {"a": [1.0, 2.0, 3.0], "c": [4.0, 5.0, 6.0]}
+
+
+@pytest.mark.parametrize("name", ["scan.fcsv", "scan.mrk.json", "scan_landmarks.mrk.json"])
+def test_slicer_landmark_files_are_found_next_to_their_scan(tmp_path, name):
+    from torchmorph._batch import find_landmark_file
+
+    (tmp_path / "scan.ply").write_bytes(b"")
+    (tmp_path / name).write_text(_SLICER_FCSV if name.endswith(".fcsv") else _mrk([]))
+    assert find_landmark_file(tmp_path / "scan.ply") == tmp_path / name
 
 
 def test_mesh_too_large_for_memory_is_refused_before_loading(tmp_path, gen, monkeypatch):

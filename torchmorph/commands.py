@@ -134,7 +134,7 @@ def _export(args) -> int:
 
 
 def _export_configure(p):
-    p.add_argument("model", help="model file (.pt or .npz; or the Surrey Face Model's .npz)")
+    p.add_argument("model", help="model file (.pt, .npz or a statismo .h5; or the Surrey Face Model's .npz)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--modes", type=_number(int, 0, True), default=3,
                    help="write the first K modes at +sd and -sd (default 3; 0: none)")
@@ -747,8 +747,8 @@ def _save_fit_outputs(out, stem: str, r, model, sd) -> None:
 
 def _fit_configure(p):
     p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial), or folders of them")
-    p.add_argument("--model", required=True, help="model file (.pt or .npz, e.g. runs/demo/model.pt; or the "
-                                                  "Surrey Face Model's .npz, whose landmarks are iBUG-68 rows)")
+    p.add_argument("--model", required=True, help="model file (.pt, .npz or a statismo .h5, e.g. runs/demo/model.pt; "
+                                                  "or the Surrey Face Model's .npz, whose landmarks are iBUG-68 rows)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--landmarks", help="folder of scan landmark files (default: next to each scan; a scan "
                                        "without one is posed by coarse alignment)")

@@ -1,4 +1,5 @@
-"""Landmark files: .npy, .txt/.csv, .json, MeshLab PickPoints .pp, menpo .ljson.
+"""Landmark files: .npy, .txt/.csv, .json, MeshLab PickPoints .pp, menpo .ljson, 3D Slicer
+markups (.fcsv, .mrk.json).
 
 Formats and what each holds:
 
@@ -11,6 +12,21 @@ Formats and what each holds:
 * ``.ljson``: menpo's landmark JSON (``landmarks.points`` and ``labels`` with masks); a
   point in group ``g`` at position ``k`` of its mask is named ``g_k``; points written as
   null (missing, e.g. occluded) are left out where the labels name the rest.
+* ``.fcsv``: 3D Slicer's markups CSV (``# Markups fiducial file version = ...`` and columns
+  ``id,x,y,z,...,label,...``; an unversioned Slicer 3 file is ``label,x,y,z,...``); the labels
+  are the names (all empty: unnamed).
+* ``.mrk.json``: 3D Slicer's markups JSON: the control points of its point lists (type
+  ``Fiducial`` or ``PointList``), named by label; points not placed (``positionStatus``
+  ``missing`` or ``undefined``, skipped while placing) are left out where the labels name the
+  rest. Any other ``.json`` is read as above.
+
+Slicer's markups are read in the frame of the mesh file they were placed on. Slicer reads a
+plain mesh file (PLY, OBJ, STL without a ``SPACE=`` header) as LPS since version 4.11 and as
+RAS before, and writes markups in the coordinate system their file states (LPS by default
+since 4.11, RAS before): positions are taken as written where the two agree, the defaults, and
+with x and y negated where the file states the other (an ``.fcsv`` of Slicer 4.11 on, or any
+``.mrk.json``, saved as RAS; an ``.fcsv`` of Slicer 4.10 or before saved as LPS). Written files
+state LPS and Slicer 4.11, so Slicer shows them on their mesh file.
 
 Vertex-id landmarks need the ``mesh`` they index into.
 """
@@ -30,7 +46,9 @@ from ..errors import FileFormatError, MissingFileError, TorchmorphError
 from ..structures import Landmarks, Mesh
 from ._atomic import atomic_path, atomic_write_text
 
-LANDMARK_EXTENSIONS = (".npy", ".txt", ".csv", ".json", ".pp", ".ljson")
+LANDMARK_EXTENSIONS = (".npy", ".txt", ".csv", ".json", ".pp", ".ljson", ".fcsv", ".mrk.json")
+#: The columns of a Slicer ``.fcsv`` (version 4.11 on), as Slicer writes and reads them.
+FCSV_COLUMNS = ("id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc", "associatedNodeID")
 _NUM = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^[-+]?(nan|inf|infinity)$", re.I)
 
 
@@ -84,6 +102,8 @@ def _unique_keys(path: Path):
 
 def _read_json(path: Path):
     data = json.loads(path.read_text(encoding="utf-8"), object_pairs_hook=_unique_keys(path))
+    if isinstance(data, dict) and isinstance(data.get("markups"), list):
+        return _read_slicer_json(path, data)
     if isinstance(data, dict):
         names = list(data.keys())
         vals = list(data.values())
@@ -151,8 +171,99 @@ def _read_ljson(path: Path):
     return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, names
 
 
+def _slicer_names(path: Path, labels: list, rows: list, skipped: list):
+    """``(points, None, names)`` of a Slicer file's placed points and their labels: names where
+    every label is set, unnamed where none is; ``skipped``, the labels of points not placed, only
+    where the others are named (else they could not be matched)."""
+    if any(labels) and not all(labels):
+        first = labels.index("")
+        raise FileFormatError(path, f"some points have a label and some do not (the first unlabelled: row {first}); "
+                                    f"label all of them, or none")
+    if skipped and not rows:
+        raise FileFormatError(path, f"none of its {len(skipped)} points is placed (positionStatus missing or "
+                                    f"undefined)")
+    if skipped and not all(labels):
+        raise FileFormatError(path, f"{len(skipped)} point(s) are not placed and the points have no labels, so the "
+                                    f"others cannot be matched by name; label the points, or place all of them")
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 3), None, (labels if all(labels) and labels else None)
+
+
+def _read_fcsv(path: Path):
+    """3D Slicer's markups CSV (see the module docstring)."""
+    import csv
+
+    versioned, system, rows, labels = None, None, [], []
+    for lineno, raw in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        line = raw.strip()
+        if line.startswith("#"):
+            m = re.match(r"#\s*(Markups fiducial file version|CoordinateSystem)\s*=\s*(.*)", line, re.I)
+            if m and m.group(1).lower().startswith("markups"):
+                versioned = m.group(2).strip()
+            elif m:
+                system = m.group(2).strip()
+            continue
+        if not line:
+            continue
+        fields = next(csv.reader([line]))
+        at, label_at = (1, 11) if versioned else (1, 0)      # Slicer 3: label,x,y,z,sel,vis
+        try:
+            rows.append([float(fields[at + k]) for k in range(3)])
+        except (IndexError, ValueError):
+            raise FileFormatError(path, f"line {lineno}: expected x, y, z in columns {at + 1}-{at + 3} "
+                                        f"({', '.join(FCSV_COLUMNS) if versioned else 'label,x,y,z,sel,vis'}), "
+                                        f"got {raw.strip()!r}") from None
+        labels.append(fields[label_at].strip() if len(fields) > label_at else "")
+    meshes_in = "LPS" if versioned and _version_at_least(versioned, (4, 11)) else "RAS"
+    return _slicer_names(path, labels, _slicer_frame(path, rows, system, meshes_in), [])
+
+
+def _version_at_least(text: str, least: tuple) -> bool:
+    """Whether version ``text`` (``"4.10.2"``, ``"5.6"``) is at least ``least``."""
+    nums = [int(n) for n in re.findall(r"\d+", text)[:2]]
+    return tuple(nums) >= least
+
+
+def _slicer_frame(path: Path, rows: list, system, meshes_in: str) -> list:
+    """Slicer positions ``rows``, written in coordinate system ``system`` (``LPS`` / ``RAS``,
+    ``1`` / ``0``; None: not stated, taken as the meshes'), in the frame Slicer reads plain mesh
+    files in, ``meshes_in`` (see the module docstring)."""
+    if system is None:
+        return rows
+    named = {"0": "RAS", "1": "LPS"}.get(str(system).strip(), str(system).strip().upper())
+    if named not in ("LPS", "RAS"):
+        raise FileFormatError(path, f"unknown coordinate system {system!r} (Slicer writes LPS or RAS)")
+    return rows if named == meshes_in else [[-x, -y, z] for x, y, z in rows]
+
+
+def _read_slicer_json(path: Path, data: dict):
+    """3D Slicer's markups JSON (see the module docstring)."""
+    lists = [m for m in data["markups"] if isinstance(m, dict) and m.get("type") in ("Fiducial", "PointList")]
+    if not lists:
+        types = sorted({str(m.get("type")) for m in data["markups"] if isinstance(m, dict)})
+        raise FileFormatError(path, f"a 3D Slicer markups file without a point list (its markups: {types or 'none'}); "
+                                    f"landmarks are read from point lists (type Fiducial)")
+    rows, labels, skipped = [], [], []
+    for m in lists:
+        first = len(rows)
+        for i, cp in enumerate(m.get("controlPoints") or []):
+            label = str(cp.get("label") or "").strip()
+            if cp.get("positionStatus", "defined") != "defined":
+                skipped.append(label or str(i))
+                continue
+            pos = cp.get("position")
+            if not (isinstance(pos, list) and len(pos) == 3 and all(isinstance(c, (int, float)) and
+                                                                    not isinstance(c, bool) for c in pos)):
+                got = repr(pos)
+                raise FileFormatError(path, f"control point {label or i!r}: expected a position [x, y, z] (3 "
+                                            f"numbers), got {got if len(got) <= 60 else got[:57] + '...'}")
+            rows.append([float(c) for c in pos])
+            labels.append(label)
+        rows[first:] = _slicer_frame(path, rows[first:], m.get("coordinateSystem"), "LPS")   # Slicer 4.11 on
+    return _slicer_names(path, labels, rows, skipped)
+
+
 _READERS = {".npy": None, ".txt": _read_text, ".csv": _read_text, ".json": _read_json,
-            ".pp": _read_pp, ".ljson": _read_ljson}
+            ".pp": _read_pp, ".ljson": _read_ljson, ".fcsv": _read_fcsv}
 
 
 def load_landmarks(path, mesh: Union[None, Mesh, Callable[[], Mesh]] = None,
@@ -226,7 +337,8 @@ def save_landmarks(path, landmarks: Landmarks, *, as_vertex_ids: bool = False) -
         path: target file (see :data:`LANDMARK_EXTENSIONS`).
         landmarks: what to write.
         as_vertex_ids: write ``landmarks.vertex_ids`` instead of positions (.npy, .txt,
-            .csv, .json only).
+            .csv, .json only). A name ending ``.mrk.json`` is written as 3D Slicer's markups
+            JSON, any other ``.json`` as ``{name: [x, y, z]}`` (or a list).
 
     Raises:
         FileFormatError: unknown extension, or ids requested where there are none.
@@ -237,8 +349,9 @@ def save_landmarks(path, landmarks: Landmarks, *, as_vertex_ids: bool = False) -
         raise FileFormatError(path, f"unknown landmark extension {ext!r}")
     pts = landmarks.points.detach().cpu().double().numpy()
     names = landmarks.names
+    slicer = ext == ".fcsv" or path.name.lower().endswith(".mrk.json")
     if as_vertex_ids:
-        if landmarks.vertex_ids is None or ext in (".pp", ".ljson"):
+        if landmarks.vertex_ids is None or ext in (".pp", ".ljson") or slicer:
             raise FileFormatError(path, "vertex ids cannot be written: none stored or format "
                                         "holds positions only")
         ids = landmarks.vertex_ids.cpu().numpy()
@@ -255,6 +368,9 @@ def save_landmarks(path, landmarks: Landmarks, *, as_vertex_ids: bool = False) -
             lines = [sep.join(([names[i]] if names else []) + [repr(float(c)) for c in p])
                      for i, p in enumerate(pts)]
         atomic_write_text(path, "\n".join(lines) + "\n")
+        return
+    if slicer:
+        atomic_write_text(path, _fcsv_text(pts, names) if ext == ".fcsv" else _slicer_json_text(pts, names))
         return
     if ext == ".json":
         vals = [int(i) for i in ids] if as_vertex_ids else [[float(c) for c in p] for p in pts]
@@ -274,6 +390,32 @@ def _pp_text(pts: np.ndarray, names) -> str:
         ET.SubElement(root, "point", x=repr(float(p[0])), y=repr(float(p[1])), z=repr(float(p[2])),
                       active="1", name=names[i] if names else str(i))
     return "<!DOCTYPE PickedPoints>\n" + ET.tostring(root, encoding="unicode")
+
+
+def _fcsv_text(pts: np.ndarray, names) -> str:
+    """Slicer's markups CSV, as Slicer 4.11+ writes it (coordinates as they are, said to be LPS:
+    see the module docstring; unnamed points get empty labels)."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    buf.write("# Markups fiducial file version = 4.11\n# CoordinateSystem = LPS\n")
+    buf.write("# columns = " + ",".join(FCSV_COLUMNS) + "\n")
+    w = csv.writer(buf, lineterminator="\n")
+    for i, p in enumerate(pts):
+        w.writerow([f"{i + 1}", *(repr(float(c)) for c in p), 0, 0, 0, 1, 1, 1, 0, names[i] if names else "", "", ""])
+    return buf.getvalue()
+
+
+def _slicer_json_text(pts: np.ndarray, names) -> str:
+    """Slicer's markups JSON: one point list (see :func:`_fcsv_text` for the coordinates)."""
+    points = [{"id": str(i + 1), "label": names[i] if names else "", "position": [float(c) for c in p],
+               "positionStatus": "defined"} for i, p in enumerate(pts)]
+    obj = {"@schema": "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/"
+                      "Schema/markups-schema-v1.0.3.json#",
+           "markups": [{"type": "Fiducial", "coordinateSystem": "LPS", "coordinateUnits": "mm",
+                        "controlPoints": points}]}
+    return json.dumps(obj, indent=1)
 
 
 def _ljson_text(pts: np.ndarray, names) -> str:

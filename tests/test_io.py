@@ -277,6 +277,12 @@ def test_menpo_ljson_reader(tmp_path):
     (tmp_path / "d.ljson").write_text(json.dumps(obj))
     with pytest.raises(FileFormatError, match="d.ljson: all 3 points are null"):
         load_landmarks(tmp_path / "d.ljson")
+    for labels, says in (("chin", "labels must be a list of objects"), ([{"label": "chin", "mask": [0, 3]}],
+                         r"label 'chin': mask entry 3 is not a row of its 3 points"),
+                         ([{"mask": [0]}], r"cannot parse \(KeyError: 'label'\)")):
+        (tmp_path / "e.ljson").write_text(json.dumps({**obj, "labels": labels}))
+        with pytest.raises(FileFormatError, match=f"e.ljson: {says}"):
+            load_landmarks(tmp_path / "e.ljson")
 
 
 def test_meshlab_pp_leaves_out_inactive_points(tmp_path):
@@ -366,6 +372,9 @@ def test_3d_slicer_mrk_json_reader(tmp_path):
     (tmp_path / "e.mrk.json").write_text(_mrk([{**pts[0], "position": [1, 2]}]))
     with pytest.raises(FileFormatError, match=r"e.mrk.json: control point 'a': expected a position"):
         load_landmarks(tmp_path / "e.mrk.json")
+    (tmp_path / "f.mrk.json").write_text(_mrk(pts[:2]).replace('"controlPoints": [', '"controlPoints": [7, '))
+    with pytest.raises(FileFormatError, match="f.mrk.json: a point list's controlPoints must be a list of objects"):
+        load_landmarks(tmp_path / "f.mrk.json")
     unnamed = load_landmarks(tmp_path / "a.mrk.json")                             # a plain .json is unchanged
     save_landmarks(tmp_path / "plain.json", unnamed)
     assert json.loads((tmp_path / "plain.json").read_text()) == {"a": [1.0, 2.0, 3.0], "c": [4.0, 5.0, 6.0]}

@@ -152,9 +152,15 @@ def _read_ljson(path: Path):
             raise FileFormatError(path, f"point {i}: expected 3 coordinates, got {len(p)}")
     names: list = [None] * len(pts)
     labels = data.get("labels", [])
+    if not isinstance(labels, list) or not all(isinstance(lab, dict) and isinstance(lab.get("mask", []), list)
+                                               for lab in labels):
+        raise FileFormatError(path, "labels must be a list of objects ({\"label\": ..., \"mask\": [row, ...]})")
     if not (len(labels) == 1 and labels[0].get("label") == "all"):
         for lab in labels:
             for k, idx in enumerate(lab.get("mask", [])):
+                if not (isinstance(idx, int) and 0 <= idx < len(pts)):
+                    raise FileFormatError(path, f"label {lab.get('label')!r}: mask entry {idx!r} is not a row of "
+                                                f"its {len(pts)} points")
                 names[idx] = f"{lab['label']}_{k}"
     if any(n is None for n in names):
         names = None
@@ -244,8 +250,11 @@ def _read_slicer_json(path: Path, data: dict):
                                     f"landmarks are read from point lists (type Fiducial)")
     rows, labels, skipped = [], [], []
     for m in lists:
-        first = len(rows)
-        for i, cp in enumerate(m.get("controlPoints") or []):
+        first, points = len(rows), m.get("controlPoints") or []
+        if not isinstance(points, list) or not all(isinstance(cp, dict) for cp in points):
+            raise FileFormatError(path, "a point list's controlPoints must be a list of objects "
+                                        "({\"label\": ..., \"position\": [x, y, z]})")
+        for i, cp in enumerate(points):
             label = str(cp.get("label") or "").strip()
             if cp.get("positionStatus", "defined") != "defined":
                 skipped.append(label or str(i))
@@ -306,7 +315,8 @@ def load_landmarks(path, mesh: Union[None, Mesh, Callable[[], Mesh]] = None,
             pts, ids, names = _READERS[ext](path)
     except FileFormatError:
         raise
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError, ET.ParseError, OSError, EOFError) as e:
+    except (ValueError, KeyError, TypeError, AttributeError, IndexError, UnicodeDecodeError, ET.ParseError, OSError,
+            EOFError) as e:                     # a structure no reader checks for: still this file's fault
         raise FileFormatError(path, f"cannot parse ({type(e).__name__}: {e})") from e
     n = len(ids) if ids is not None else len(pts)
     if n == 0:

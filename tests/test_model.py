@@ -488,6 +488,28 @@ def test_tampered_model_file_is_refused(tmp_path, monkeypatch):
         load_model(good)
 
 
+def test_damaged_model_files_are_refused_not_loaded_with_wrong_numbers(tmp_path, gen):
+    """One byte changed inside the mean's data (a disk or copy fault) is refused: the .pt by the
+    archive's CRC-32s, which torch.load alone does not check (it loaded the wrong number), the
+    .npz by np.load's. A truncated model's .pt holds its own components, not all its parent's."""
+    m = _random_model(gen, dtype=torch.float32)
+    for ext, says in ((".pt", "its record 'data/0' fails its checksum"), (".npz", "")):
+        path = tmp_path / f"m{ext}"
+        save_model(path, m)
+        raw = bytearray(path.read_bytes())
+        at = raw.find(m.mean.numpy().tobytes()[:16])
+        assert at > 0
+        raw[at + 2] ^= 0x40                                             # mean[0, 0] changes, still finite
+        path.write_bytes(bytes(raw))
+        with pytest.raises(ModelFileError, match=f"m{ext}: .*{says}"):
+            load_model(path)
+    save_model(tmp_path / "full.pt", m)
+    save_model(tmp_path / "one.pt", m.truncate(1))
+    saved = m.components[1:].numel() * 4                                   # the components left out
+    assert (tmp_path / "full.pt").stat().st_size - (tmp_path / "one.pt").stat().st_size >= 0.9 * saved
+    assert torch.equal(load_model(tmp_path / "one.pt").components, m.components[:1])
+
+
 def test_module_behaviour(gen):
     m = _random_model(gen, dtype=torch.float32)
     m64 = m.to(torch.float64)

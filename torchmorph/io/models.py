@@ -1,6 +1,7 @@
 """Model files, written atomically, never able to run code when read:
 
-* ``.pt``: tensors and a versioned metadata dict, loaded with ``torch.load(weights_only=True)``;
+* ``.pt``: tensors and a versioned metadata dict, loaded with ``torch.load(weights_only=True)``
+  once its records match their CRC-32s;
 * ``.h5`` / ``.hdf5``: statismo's format (scalismo, the Basel Face Models; :mod:`.statismo`,
   with h5py);
 * ``.npz``: the same as plain NumPy arrays (read with ``allow_pickle=False``), for code that does
@@ -56,7 +57,8 @@ def save_model(path, model, metadata: dict | None = None) -> None:
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
         return
-    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    # cloned: a view (a truncated model's components) would otherwise write its whole storage
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     payload = {"format": FORMAT, "version": VERSION, "state": state, "landmark_names": names,
                "fit_report": _plain(model.fit_report), "metadata": _plain(metadata or {})}
     with atomic_path(path) as tmp:
@@ -100,6 +102,7 @@ def load_model(path, map_location=None):
     if not zipfile.is_zipfile(path):                # torch.save writes a zip archive
         raise ModelFileError(path, "not a torchmorph model file (not a PyTorch archive: corrupt, truncated or "
                                    "another format)")
+    _check_archive(path)
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as e:
@@ -124,6 +127,23 @@ def _model(path: Path, st: dict, names, info: dict):
     model.fit_report = info.get("fit_report") or {}
     model.metadata = info.get("metadata") or {}
     return model
+
+
+def _check_archive(path: Path) -> None:
+    """Every record of the zip archive ``path`` against its CRC-32, as ``np.load`` does for an
+    ``.npz`` and ``torch.load`` does not: a ``.pt`` damaged after writing (a flipped byte in the
+    mean or the components) would otherwise load with wrong numbers and no error. About 0.1 s
+    per 100 MB."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as e:
+        raise ModelFileError(path, f"corrupt archive ({type(e).__name__}: {e})") from e
+    if bad is not None:
+        raise ModelFileError(path, f"corrupt: its record {bad.split('/', 1)[-1]!r} fails its checksum (the file "
+                                   f"was damaged after it was written)")
 
 
 def _load_npz(path: Path):

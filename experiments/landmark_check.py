@@ -9,7 +9,10 @@ it). Printed: how many landmark sets each flags among faces whose landmarks are 
 with 1 mm picking noise, procedural faces, and james / the template / the SFM mean against each
 other), on the 23 control points and on the 11 and 12 of either half face; then, on other SFM
 faces with one control point moved by 25, 30 or 40 mm across the face (in the x-y plane), how
-often each names the moved row, and how often the full check names another row too.
+often each names the moved row, and how often the full check names another row too. Last, the
+mirror check (``mirror_ratio``: a reflection's RMS over a rotation's; below ``MIRROR_RMS_SHARE``
+is refused as mirrored): its range on the right sets above, on the same sets mirrored (x -> -x),
+and with their left and right rows exchanged.
 """
 from __future__ import annotations
 
@@ -20,8 +23,9 @@ import numpy as np
 import torch
 
 from _common import require_data
-from torchmorph.align import aligned_residuals, landmark_size, landmark_suspects, mispredicted_landmarks, \
-    suspect_landmarks
+from torchmorph.align import aligned_residuals, landmark_size, landmark_suspects, mirror_ratio, \
+    mispredicted_landmarks, suspect_landmarks
+from torchmorph.align.outliers import MIRROR_RMS_SHARE
 from torchmorph.data import load_sfm, procedural_faces
 from torchmorph.data.sfm import IBUG_CONTROL_23
 
@@ -32,6 +36,39 @@ def similarity_rows(x, ref) -> list:
 
 def spline_rows(x, ref) -> list:
     return mispredicted_landmarks(x, ref).tolist()
+
+
+#: iBUG-68 rows and their mirror images (the subject's left for right): jaw, brows, nostrils,
+#: eyes, outer and inner lips; the rows on the midline map to themselves.
+IBUG_MIRROR_PAIRS = ([(i, 16 - i) for i in range(8)] + [(17 + i, 26 - i) for i in range(5)] + [(31, 35), (32, 34)]
+                     + [(36, 45), (37, 44), (38, 43), (39, 42), (40, 47), (41, 46)]
+                     + [(48, 54), (49, 53), (50, 52), (55, 59), (56, 58), (60, 64), (61, 63), (65, 67)])
+
+
+def exchanged(rows: list) -> list:
+    """Positions in ``rows`` (iBUG-68 rows, a set closed under mirroring) of each row's mirror."""
+    mirror = dict(IBUG_MIRROR_PAIRS + [(b, a) for a, b in IBUG_MIRROR_PAIRS])
+    return [rows.index(mirror.get(r, r)) for r in rows]
+
+
+def mirror_lines(sets: dict, ref_of: dict, swap: dict) -> list:
+    """One line per group of landmark sets ``{group: [(L, 3), ...]}`` against ``ref_of[group]``:
+    the mirror ratio's range as they are, mirrored, and with left and right exchanged (by the
+    positions ``swap[group]``, where given)."""
+    flip = torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64)
+    lines = []
+    for group, xs in sets.items():
+        ref = ref_of[group]
+        right = [mirror_ratio(x, ref) for x in xs]
+        mirrored = [mirror_ratio(x * flip, ref) for x in xs]
+        line = (f"  {group}: right {min(right):.2f}-{max(right):.2f} ({sum(r < MIRROR_RMS_SHARE for r in right)} "
+                f"refused of {len(xs)}); mirrored {min(mirrored):.2f}-{max(mirrored):.2f} "
+                f"({sum(r < MIRROR_RMS_SHARE for r in mirrored)} refused)")
+        if swap.get(group) is not None:
+            ex = [mirror_ratio(x[swap[group]], ref) for x in xs]
+            line += f"; left / right exchanged {min(ex):.2f}-{max(ex):.2f} ({sum(r < MIRROR_RMS_SHARE for r in ex)} refused)"
+        lines.append(line)
+    return lines
 
 
 def main():
@@ -92,6 +129,17 @@ def main():
             sim, spl, both = sim + (i in s), spl + (i in p), both + (i in full)
             other += any(j != i for j in full)
         print(f"  {dist:.0f} mm: {sim} | {spl} | {both} of {a.moved}; another row {other}")
+    print(f"the mirror check (reflection's RMS / rotation's; refused below {MIRROR_RMS_SHARE}):")
+    sets = {f"{a.faces} SFM faces, {part} ({int(m.sum())} rows)": [x[m] for x in sfm_sets] for part, m in parts.items()}
+    ref_of = {g: ref[m] for g, m in zip(sets, parts.values())}
+    swap = {g: (exchanged(rows23) if part == "all 23" else None) for g, part in zip(sets, parts)}
+    sets["119 procedural faces"], ref_of["119 procedural faces"] = [pop.landmarks(i).points.double()
+                                                                    for i in range(1, 120)], pref
+    for u, v in pairs:
+        sets[f"{u} -> {v} (23)"], ref_of[f"{u} -> {v} (23)"] = [real[u]], real[v]
+        swap[f"{u} -> {v} (23)"] = exchanged(rows23)
+    for line in mirror_lines(sets, ref_of, swap):
+        print(line)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from torchmorph import Mesh
+from torchmorph import Landmarks, Mesh
 from torchmorph.align import SimilarityTransform, fit_tps, procrustes
 from torchmorph.correspond import (RefineConfig, check_reference, closest_point_on_mesh, correspond, correspond_batch,
                                    nearest_neighbors, select_reference)
@@ -985,6 +985,49 @@ def test_landmark_checks_reject_bad_input():
         with pytest.raises(NonFiniteError, match="landmarks"):
             f(bad, ref)
         assert f(lm, ref).shape[0] in (0, 12) and f(lm, ref).shape[0] == rows_out[f]   # a near copy: none suspect
+
+
+def _mirror_names(names):
+    return tuple(n.replace("left", "@").replace("right", "left").replace("@", "right") for n in names)
+
+
+def test_mirrored_scans_are_refused_and_a_relabelled_mirror_is_not(gen):
+    """A scan mirrored with its landmarks (an axis flipped on export), or with its left and right
+    labels exchanged, fits a mirror image of the reference's landmarks better than any rotation:
+    correspond, correspond_batch and fit_scan refuse it naming both causes. The same mirror with
+    its labels exchanged back (a symmetric augmentation done right) is a face like any other:
+    corresponded, its ratio 1. A rotated, scaled copy has ratio 1; a plane of landmarks too
+    (a reflection through it changes nothing)."""
+    from torchmorph.align import mirror_ratio
+    from torchmorph.fit import fit_scan
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(8, seed=3)
+    ref, rlm = pop.mesh(0), pop.landmarks(0)
+    scan, slm = pop.mesh(1), pop.landmarks(1)
+    flip = torch.tensor([-1.0, 1.0, 1.0])
+    mirrored = Mesh(scan.vertices * flip, scan.faces.flip(-1))
+    mlm = Landmarks(slm.points * flip, slm.names)
+    swapped = Landmarks(slm.points, _mirror_names(slm.names)).matched_to(slm.names, "")
+    says = r"fit a mirror image of the reference's landmarks far better .* the scan is mirrored .* left and right"
+    for m, lm in ((mirrored, mlm), (scan, swapped)):
+        assert mirror_ratio(lm.matched_to(rlm.names, "").points, rlm.points) < 0.5
+        with pytest.raises(LandmarkError, match=says):
+            correspond(ref, rlm, m, lm)
+        with pytest.raises(LandmarkError, match=says):
+            correspond_batch(ref, rlm, [scan, m], [slm, lm])
+    relabelled = Landmarks(mlm.points, _mirror_names(mlm.names))
+    assert mirror_ratio(relabelled.matched_to(rlm.names, "").points, rlm.points) == 1.0
+    assert correspond(ref, rlm, mirrored, relabelled, refine="tps").valid.float().mean() > 0.9
+    T = SimilarityTransform(torch.tensor([3.0]), random_rotation(1, gen).float(), torch.tensor([[5.0, 1.0, -2.0]]))
+    assert mirror_ratio(T.apply(rlm.points[None])[0], rlm.points) == 1.0
+    plane = torch.randn(10, 3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.0])
+    assert mirror_ratio(plane + 0.01 * torch.randn(10, 3, generator=gen, dtype=torch.float64), plane) == \
+        pytest.approx(1.0, abs=0.05)
+    model = fit_pca(pop.vertices[2:], faces=pop.topology.faces, landmark_ids=pop.topology.landmark_ids,
+                    landmark_names=pop.topology.landmark_names)
+    with pytest.raises(LandmarkError, match=r"fit a mirror image of the model's landmarks"):
+        fit_scan(model, mirrored, mlm)
 
 
 def test_misplaced_landmarks_named_by_the_other_rows(data):

@@ -11,6 +11,7 @@ from torch import Tensor
 
 from .._checks import bounding_box_diagonal, check_finite, check_points, check_same_shape
 from ..errors import LandmarkError, LandmarkWarning
+from .procrustes import procrustes, procrustes_rms
 from .tps import MIN_CONTROL_POINTS
 
 #: A landmark is reported as suspect where its residual after the similarity alignment exceeds
@@ -43,6 +44,45 @@ LANDMARK_PREDICTION_FRACTION = 0.4
 #: it flags none with the 11 or 12 control points of either half face or the 15 of the upper
 #: face, one with the 8 of the lower face (7 with unstandardised distances, above 0.45).
 LANDMARK_PREDICTION_MIN_COUNT = 11
+
+
+#: Landmarks are a mirror image of the reference's (the scan mirrored, or its left and right
+#: labels exchanged) where the best similarity with a reflection fits them onto the reference's
+#: with an RMS below this share of the best similarity without one (:func:`mirror_ratio`).
+#: Measured on the 68 iBUG landmarks: a correct pair gives 1.00 (no reflection fits better:
+#: template -> james, james -> the SFM mean's 50); james mirrored onto the SFM mean 0.21, the
+#: template mirrored onto james 0.18, the template with its left and right rows exchanged 0.18.
+#: Landmarks in a plane give 1 (a reflection through it changes nothing), so they never trip it.
+MIRROR_RMS_SHARE = 0.5
+
+
+def mirror_ratio(landmarks: Tensor, reference: Tensor) -> float:
+    """The RMS residual of the best similarity with a reflection mapping ``landmarks (L, 3)``
+    onto ``reference (L, 3)`` over that of the best one without (float64); 1 where no reflection
+    fits better."""
+    x, y = landmarks.to(torch.float64), reference.to(torch.float64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")                 # degenerate sets: the callers' checks say so
+        proper = float(procrustes_rms(x, y, procrustes(x, y)).reshape(-1)[0])
+        best = procrustes(x, y, allow_reflection=True)
+        if float(torch.det(best.rotation.reshape(-1, 3, 3)[0])) > 0 or proper <= 0:
+            return 1.0
+        return float(procrustes_rms(x, y, best).reshape(-1)[0]) / proper
+
+
+def check_not_mirrored(landmarks: Tensor, reference: Tensor, what: str = "the scan's landmarks",
+                       against: str = "the reference's") -> None:
+    """Raise :class:`LandmarkError` where ``landmarks (L, 3)`` fit the mirror image of
+    ``reference (L, 3)`` (its landmarks, row for row) far better than the reference itself
+    (:func:`mirror_ratio` below :data:`MIRROR_RMS_SHARE`): a similarity cannot align them, so
+    the correspondence or fit would pair the subject's left with the reference's right."""
+    ratio = mirror_ratio(landmarks, reference)
+    if ratio < MIRROR_RMS_SHARE:
+        raise LandmarkError(f"{what} fit a mirror image of {against} landmarks far better than those landmarks themselves (a "
+                            f"reflection leaves {ratio:.2f} of the best rotation's RMS residual): the scan is "
+                            f"mirrored (an axis flipped on export: negate one coordinate of the scan and its "
+                            f"landmarks), or its landmarks' left and right are exchanged (named from the viewer's "
+                            f"side instead of the subject's, or the other way round)")
 
 
 def landmark_size(points: Tensor) -> float:

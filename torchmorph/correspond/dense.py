@@ -28,8 +28,8 @@ import torch
 from torch import Tensor
 
 from .._checks import check_finite, check_landmark_extent, check_spread, prefixed_warnings
-from ..align import (SimilarityTransform, ThinPlateSpline, check_landmarks, check_near_mesh, check_on_surface, fit_tps,
-                     procrustes)
+from ..align import (SimilarityTransform, ThinPlateSpline, check_landmarks, check_near_mesh, check_not_mirrored,
+                     check_on_surface, fit_tps, procrustes)
 from ..align.tps import MIN_CONTROL_POINTS
 from ..errors import (DegenerateError, DegenerateWarning, LandmarkError, LandmarkWarning, MeshError, NonFiniteError,
                       ShapeError, UnitsWarning)
@@ -127,6 +127,7 @@ def _check_inputs(reference: Mesh, ref_lm: Tensor, scan: Mesh, scan_lm: Tensor) 
     _check_landmark_set(scan, scan_lm, "scan")
     check_landmark_extent(scan_lm, scan.vertices, "the scan's landmarks", ref_lm, reference.vertices,
                           "the reference's")           # metres against mm say so before the next check
+    check_not_mirrored(scan_lm, ref_lm)
     check_on_surface(scan.vertices, scan.faces, scan_lm, "scan landmarks")
     for mesh, name in ((reference, "reference"), (scan, "scan")):
         if mesh.num_vertices > SOUP_VERTICES_PER_FACE * mesh.num_faces:

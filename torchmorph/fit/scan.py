@@ -20,7 +20,7 @@ from torch import Tensor
 
 from .._checks import (bounding_box_diagonal, check_finite, check_index_range, check_landmark_extent, check_spread,
                        prefixed_warnings)
-from ..align import SimilarityTransform, check_landmarks, coarse_align, procrustes
+from ..align import SimilarityTransform, check_landmarks, check_not_mirrored, coarse_align, procrustes
 from ..errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, NonFiniteError, UnitsWarning
 from ..model import PCAModel
 from ..ops import SurfaceIndex, boundary_edges
@@ -109,6 +109,7 @@ def _initial_pose(model: PCAModel, scan: Mesh, landmarks, model_landmark_ids, us
         check_spread(pts, "scan landmarks")
         ref = model.mean[ids]
         check_landmark_extent(pts, scan.vertices, "the scan's landmarks", ref, model.mean, "the model's")
+        check_not_mirrored(pts, ref, against="the model's")
         T = procrustes(ref[None], pts.to(dt)[None])
         by_id = dict(zip(model.landmark_ids.tolist(), model.landmark_names or ()))     # a subset keeps its names
         names = [by_id.get(i, f"vertex {i}") for i in ids.tolist()] if by_id else None

@@ -696,7 +696,8 @@ def test_build_from_loaders_holds_one_raw_scan_at_a_time_and_equals_in_memory(tm
 def test_fit_writes_predicted_landmarks_that_correspond_takes(tmp_path, capsys):
     """Scans without landmark files: ``fit --write-landmarks`` puts the model's landmarks on each
     scan (OUT/landmarks/<stem>.json), and ``correspond --landmarks OUT/landmarks`` uses them as
-    the control points, as clicked ones would be."""
+    the control points, as clicked ones would be. ``--landmarks-format .fcsv`` writes them for 3D
+    Slicer instead, the earlier run's .json set aside (correspond would find it first)."""
     from torchmorph.io import save_model
     from torchmorph.model import fit_pca
 
@@ -734,6 +735,13 @@ def test_fit_writes_predicted_landmarks_that_correspond_takes(tmp_path, capsys):
                  "--write-landmarks", "--no-progress"]) == 2
     assert "the model has no landmarks, so --write-landmarks has none to write" in capsys.readouterr().err
     assert not (tmp_path / "fit2").exists()
+    first = {i: load_landmarks(out / "landmarks" / f"f{i}.json") for i in (12, 13, 14)}
+    assert main(["fit", str(scans), "--model", str(tmp_path / "model.pt"), "--out", str(out), "--write-landmarks",
+                 "--landmarks-format", ".fcsv", "--no-progress"]) == 0          # for 3D Slicer: the fits redone
+    for i in (12, 13, 14):
+        got = load_landmarks(out / "landmarks" / f"f{i}.fcsv")
+        assert got.names == t.landmark_names and torch.allclose(got.points, first[i].points, atol=1e-4)
+        assert not (out / "landmarks" / f"f{i}.json").exists() and (out / "stale" / "landmarks" / f"f{i}.json").exists()
 
 
 def test_a_fit_that_does_not_converge_says_so_and_what_to_try(tmp_path, capsys):

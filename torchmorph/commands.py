@@ -613,10 +613,11 @@ class _FitJob(BatchJob):
                              outlier_threshold=self.outlier_threshold).to("cpu")
             dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
-        written = _write_predicted_landmarks(self.out, p.stem, model, scan, r, notes) if a.write_landmarks else {}
+        written = _write_predicted_landmarks(self.out, p.stem, model, scan, r, notes, a.landmarks_format) \
+            if a.write_landmarks else {}
         _save_fit_outputs(self.out, p.stem, r, model, sd)
         if not written.get("predicted_landmarks"):             # none now: an earlier run's are not this fit's
-            moved = set_aside([self.out / "landmarks" / f"{p.stem}.json"], self.out)
+            moved = set_aside(_landmark_files(self.out, p.stem), self.out)
             notes += [f"{moved[0]} of an earlier run moved to {self.out / 'stale'} (no landmarks written now)"] \
                 if moved else []
         last = r.history[-1] if r.history else {}
@@ -670,18 +671,28 @@ def _fit(args) -> int:
     options = dict(components=model.num_components, noise_std=job.noise_std, max_iter=args.max_iter,
                    outlier_threshold=job.outlier_threshold, no_landmarks=args.no_landmarks,
                    rms_units="scan", pose_search="forward-first, retried",   # records before these are redone
-                   write_landmarks=args.write_landmarks)
+                   write_landmarks=args.write_landmarks,
+                   **({"landmarks_format": args.landmarks_format} if args.landmarks_format != ".json" else {}))
     return run_recorded(inputs, job, out=job.out, options=options, header=header,
                         inputs_of=lambda p: [p, find_landmark_file(p, job.lm_dir), args.model,
                                              *([args.model_landmarks] if args.model_landmarks else [])],
                         overwrite=args.overwrite, progress=not args.no_progress, desc="fit", jobs=jobs)
 
 
-def _write_predicted_landmarks(out, stem: str, model, scan, r, notes: list) -> dict:
+def _landmark_files(out, stem: str, but: str = "") -> list:
+    """Scan ``stem``'s landmark files in ``out/landmarks`` in any format but ``but``."""
+    from .io import LANDMARK_EXTENSIONS
+
+    return [out / "landmarks" / f"{stem}{e}" for e in LANDMARK_EXTENSIONS if e != but]
+
+
+def _write_predicted_landmarks(out, stem: str, model, scan, r, notes: list, ext: str = ".json") -> dict:
     """The model's landmarks on ``scan`` from fit ``r`` (:func:`~torchmorph.fit.predict_landmarks`)
-    into ``out/landmarks/<stem>.json``, where ``correspond`` and ``build`` find them with
+    into ``out/landmarks/<stem><ext>``, where ``correspond`` and ``build`` find them with
     ``--landmarks out/landmarks``; what the fit's record says of them. A point cloud has no
-    surface to put them on: noted, nothing written."""
+    surface to put them on: noted, nothing written. The scan's files in other formats (an
+    earlier run's, which would be found first) are moved to ``out/stale``."""
+    from ._batch import set_aside
     from .fit import predict_landmarks
     from .io import save_landmarks
 
@@ -689,8 +700,10 @@ def _write_predicted_landmarks(out, stem: str, model, scan, r, notes: list) -> d
         notes.append("a point cloud: no landmarks written (they need a surface to lie on)")
         return {"predicted_landmarks": None}
     pred = predict_landmarks(model, scan, result=r)
-    path = out / "landmarks" / f"{stem}.json"
+    path = out / "landmarks" / f"{stem}{ext}"
     save_landmarks(path, pred.landmarks)
+    moved = set_aside(_landmark_files(out, stem, but=ext), out)
+    notes += [f"{m} of an earlier run moved to {out / 'stale'} (this run writes {ext})" for m in moved]
     if pred.off_scan:
         notes.append(f"{len(pred.off_scan)} predicted landmarks lie off the scan, not written: {pred.off_scan}")
     return {"predicted_landmarks": str(path), "predicted_off_scan": pred.off_scan}
@@ -746,6 +759,8 @@ def _save_fit_outputs(out, stem: str, r, model, sd) -> None:
 
 
 def _fit_configure(p):
+    from .io.landmarks import LANDMARK_EXTENSIONS
+
     p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial), or folders of them")
     p.add_argument("--model", required=True, help="model file (.pt, .npz or a statismo .h5, e.g. runs/demo/model.pt; "
                                                   "or the Surrey Face Model's .npz, whose landmarks are iBUG-68 rows)")
@@ -761,6 +776,9 @@ def _fit_configure(p):
                    help="write the model's landmarks as fitted onto each scan's surface to OUT/landmarks/<stem>.json "
                         "(those farther than 2%% of the model's size are left out), for correspond or build "
                         "--landmarks OUT/landmarks")
+    p.add_argument("--landmarks-format", default=".json", choices=[e for e in LANDMARK_EXTENSIONS if e != ".npy"],
+                   help="the format of --write-landmarks' files (default .json; .pp opens in MeshLab, .fcsv and "
+                        ".mrk.json in 3D Slicer; all are read back by correspond and build)")
     p.add_argument("--components", type=_number(int, 1, True), default=None, help="use the first K components")
     p.add_argument("--noise-std", type=_number(float, 0), default=None,
                    help="the model's mismatch with a scan along the normal, model units (default 0.4%% of the "

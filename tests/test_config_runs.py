@@ -82,6 +82,9 @@ def test_bad_configs_fail_before_work(tmp_path):
     bad.write_text("name: x\nexperiment: demo\ndemo:\n  scanz: 3\n")
     with pytest.raises(ConfigError, match=r"bad.yaml.*'demo.scanz'"):
         load_config(bad)
+    bad.write_text("name: x\nexperiment: demo\ndemo:\n  &scans: 3\n")          # a YAML anchor, no key: named too
+    with pytest.raises(ConfigError, match=r"bad.yaml: unknown key 'demo.None'"):
+        load_config(bad)
     bad.write_text("name: x\nexperiment: demo\ndemo:\n  scans: many\n")
     with pytest.raises(ConfigError, match=r"bad.yaml.*'demo.scans' must be int"):
         load_config(bad)

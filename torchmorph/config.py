@@ -144,7 +144,7 @@ def _build(cls, data: dict, prefix: str, source: str):
     names = {f.name for f in dataclasses.fields(cls)}
     for k in data:
         if k not in names:
-            raise ConfigError(f"{source}: unknown key {prefix + k!r} (known: {', '.join(sorted(names))})")
+            raise ConfigError(f"{source}: unknown key {prefix + str(k)!r} (known: {', '.join(sorted(names))})")
     kwargs = {}
     for f in dataclasses.fields(cls):
         if f.name not in data:

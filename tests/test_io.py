@@ -470,3 +470,78 @@ def test_correspondence_and_fit_files_load_back_as_what_was_saved(tmp_path):
         load_fit(tmp_path / "bad.npz")
     with pytest.raises(MissingFileError, match="gone.npz"):
         load_fit(tmp_path / "gone.npz")
+
+
+def _write_abs(path, X, Y, Z, valid):
+    """An FRGC .abs range image as the Minolta Vivid's software writes it."""
+    R, C = Z.shape
+    X, Y, Z = (np.where(valid, a, -999999.0) for a in (X, Y, Z))
+    rows = [" ".join(map(str, valid.astype(int).ravel()))] + [" ".join(f"{v:.6f}" for v in a.ravel()) for a in (X, Y, Z)]
+    path.write_text(f"{R} rows\n{C} columns\npixels (flag X Y Z):\n" + "\n".join(rows) + "\n")
+
+
+def test_frgc_abs_range_images_read_as_the_grid_s_triangles(tmp_path):
+    """An .abs's valid pixels, row by row, are the vertices (as written, to its 6 decimals); every
+    grid quad of valid pixels is two triangles, facing the sensor at the origin, except where a
+    depth step (here 30 mm against 0.5 mm pixels) lies between them, and around a hole; bad files
+    are errors naming the file; .abs is read only."""
+    R, C = 60, 80
+    yy, xx = np.mgrid[0:R, 0:C]
+    X, Y = (xx - C / 2) * 0.5, -(yy - R / 2) * 0.5
+    Z = -1200 + 8 * np.exp(-(X ** 2 + Y ** 2) / 200.0)                      # a bump toward the sensor
+    valid = np.ones((R, C), dtype=bool)
+    valid[20:24, 30:36] = False                                             # a hole
+    Z = np.where(X > 10, Z - 30, Z)                                         # a step between columns 60 and 61
+    _write_abs(tmp_path / "a.abs", X, Y, Z, valid)
+    m = load_mesh(tmp_path / "a.abs", dtype=torch.float64)
+    assert m.num_vertices == valid.sum()
+    assert np.abs(m.vertices.numpy() - np.stack([X[valid], Y[valid], Z[valid]], 1)).max() < 1e-6
+    upper = valid[:-1, :-1] & valid[1:, :-1] & valid[:-1, 1:]               # each quad's two triangles
+    lower = valid[:-1, 1:] & valid[1:, :-1] & valid[1:, 1:]
+    js = int(np.nonzero(X[0] > 10)[0][0]) - 1                               # the quads across the step
+    assert m.num_faces == upper.sum() + lower.sum() - upper[:, js].sum() - lower[:, js].sum()
+    z = m.vertices[:, 2][m.faces]
+    assert float((z.max(1).values - z.min(1).values).max()) < 1.0                # no face bridges the step
+    from torchmorph.structures import compute_vertex_normals
+
+    n = compute_vertex_normals(m.vertices, m.faces)
+    assert bool((n[:, 2] > 0).all())                                        # toward the sensor (+z from z < 0)
+    text = (tmp_path / "a.abs").read_text()
+    bad = {"b.abs": ("480 lines\n" + text.split("\n", 1)[1], "not an FRGC .abs range image"),
+           "c.abs": (text[: len(text) // 2], r"holds [\d,]+ values after its header, not the 4 x 60 x 80"),
+           "d.abs": (text.replace("-999999.000000", "n/a", 1), "a value that is not a number"),
+           "e.abs": ("60 rows\n80 columns\npixels (flag X Y Z):\n" + " ".join(["0"] * 4 * R * C), "no vertices")}
+    for name, (content, says) in bad.items():
+        (tmp_path / name).write_text(content)
+        with pytest.raises(FileFormatError, match=f"{name}: .*{says}"):
+            load_mesh(tmp_path / name)
+    with pytest.raises(FileFormatError, match="unknown extension '.abs'"):
+        save_mesh(tmp_path / "out.abs", m)
+
+
+def test_a_range_scan_read_from_abs_corresponds_as_its_mesh_does(tmp_path):
+    """A simulated frontal range scan of a procedural face, written as an .abs from its grid:
+    read back, it holds the scan's vertices and about its triangles, and corresponds onto another
+    face as the simulator's own mesh does (coverage and error against the truth)."""
+    from torchmorph.correspond import correspond
+    from torchmorph.data import frontal_view, procedural_faces, simulate_scan
+
+    pop = procedural_faces(2, seed=5)
+    view = frontal_view(pop.vertices[1], 120)
+    sim = simulate_scan(pop.mesh(1), pop.landmarks(1), axis=view["axis"], n_angles=view["n_angles"], n_heights=140,
+                        seed=1, range_noise=0.1, holes=2)
+    g = (sim.grid_index - sim.grid_index.min(0).values).numpy()
+    R, C = g.max(0) + 1
+    xyz, valid = np.zeros((3, R, C)), np.zeros((R, C), dtype=bool)
+    xyz[:, g[:, 0], g[:, 1]] = sim.mesh.vertices.double().numpy().T
+    valid[g[:, 0], g[:, 1]] = True
+    _write_abs(tmp_path / "scan.abs", *xyz, valid)
+    m = load_mesh(tmp_path / "scan.abs")
+    assert m.num_vertices == sim.mesh.num_vertices and abs(m.num_faces - sim.mesh.num_faces) < 0.01 * m.num_faces
+    truth = sim.transform.apply(pop.vertices[1][None].double())[0]
+    got = {}
+    for name, scan in (("simulated", sim.mesh), ("abs", m)):
+        c = correspond(pop.mesh(0), pop.landmarks(0), scan, sim.landmarks, refine="tps")
+        got[name] = (float(c.valid.float().mean()), float((c.points.double() - truth).norm(dim=-1)[c.valid].mean()))
+    assert got["simulated"][0] > 0.9 and abs(got["abs"][0] - got["simulated"][0]) < 0.01
+    assert abs(got["abs"][1] - got["simulated"][1]) < 0.05 and got["abs"][1] < 1.5

@@ -592,7 +592,7 @@ class _FitJob(BatchJob):
             self.noise_std, self.outlier_threshold = fit_distances(self.model, a.noise_std, a.outlier_threshold)
 
     def outputs(self, p) -> list:
-        return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_fit.ply", self.out / "landmarks" / f"{p.stem}.json"]
+        return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_fit.ply", *_landmark_files(self.out, p.stem)]
 
     def __call__(self, p) -> dict:
         import time

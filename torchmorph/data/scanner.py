@@ -19,6 +19,7 @@ from torch import Tensor
 
 from ..align import SimilarityTransform
 from ..errors import MeshError
+from ..io.meshes import grid_faces
 from ..structures import Landmarks, Mesh
 
 
@@ -132,28 +133,6 @@ def _intersect(V, F, tri_idx, origin, direction):
     return tt, np.stack([1 - b1 - b2, b1, b2], 1)
 
 
-def _grid_faces(valid: np.ndarray, rho: np.ndarray, jump: np.ndarray, wrap: bool) -> np.ndarray:
-    """Two triangles per grid quad whose corners are valid and within ``jump`` in radius."""
-    H, W = valid.shape
-    idx = np.full(valid.shape, -1, dtype=np.int64)
-    idx[valid] = np.arange(valid.sum())
-    jn = (np.arange(W) + 1) % W
-    if not wrap:
-        jn = jn[:-1]
-    jj = np.arange(len(jn))
-    a, b = idx[:-1][:, jj], idx[:-1][:, jn]           # row i: (i, j), (i, j+1)
-    c, d = idx[1:][:, jj], idx[1:][:, jn]             # row i+1
-    ra, rb, rc, rd = rho[:-1][:, jj], rho[:-1][:, jn], rho[1:][:, jj], rho[1:][:, jn]
-    lim = jump[:-1][:, jj]
-    faces = []
-    for (p, q, r), (rp, rq, rr) in (((a, c, b), (ra, rc, rb)), ((b, c, d), (rb, rc, rd))):
-        ok = (p >= 0) & (q >= 0) & (r >= 0)
-        spread = np.maximum(np.maximum(rp, rq), rr) - np.minimum(np.minimum(rp, rq), rr)
-        ok &= spread <= lim
-        faces.append(np.stack([p[ok], r[ok], q[ok]], 1))   # outward (toward the scanner)
-    return np.concatenate(faces)
-
-
 def _blob_mask(valid: np.ndarray, n: int, radius: Sequence[float], rng) -> np.ndarray:
     """True where a random disc (radius in pixels) removes the sample."""
     H, W = valid.shape
@@ -252,7 +231,7 @@ def simulate_scan(source: Mesh, landmarks: Optional[Landmarks] = None, *, n_angl
     keep = valid[ii, jj]
     ii, jj, tri, bary, pts, dirs = ii[keep], jj[keep], tri[keep], bary[keep], pts[keep], dirs[keep]
     rho[~valid] = np.nan
-    faces = _grid_faces(valid, np.nan_to_num(rho, nan=0.0), depth_jump * spacing, wrap=True)
+    faces = grid_faces(valid, np.nan_to_num(rho, nan=0.0), depth_jump * spacing, wrap=True)
     h = float(np.nanmedian(spacing[valid]))
     pts, outlier = _range_errors(pts, dirs, range_noise, spikes, spike_length, h, rng)
     pts, faces, tri, bary, outlier, grid = _add_floating(pts, faces, tri, bary, outlier,

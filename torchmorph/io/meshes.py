@@ -1,9 +1,11 @@
-"""Mesh files: OBJ, PLY (ascii/binary), STL, OFF, through trimesh.
+"""Mesh files: OBJ, PLY (ascii/binary), STL, OFF, through trimesh; FRGC range images (.abs),
+read as the grid's triangles.
 
 Vertex order is always the file's: nothing is merged, no seams are split.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,15 @@ from ..errors import FileFormatError, MeshTooLargeError, MissingFileError, Torch
 from ..structures import Mesh
 from ._atomic import atomic_path
 
-MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off")
+MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off", ".abs")
+#: What :func:`save_mesh` writes (an ``.abs`` is a scanner's range image, read only).
+MESH_WRITE_EXTENSIONS = (".obj", ".ply", ".stl", ".off")
+#: An ``.abs`` range image's grid is triangulated where no triangle spans a depth (z) difference
+#: above this many times the median spacing of neighbouring pixels, as the scanner simulator
+#: does: a step at the face's outline (the nose's side seen edge-on) is not bridged.
+ABS_DEPTH_JUMP = 4.0
+#: ``.abs`` pixels with this X (and flag 0) hold no point.
+ABS_INVALID = -999999.0
 
 
 def _extension(path: Path, allowed) -> str:
@@ -23,12 +33,15 @@ def _extension(path: Path, allowed) -> str:
     return ext
 
 
+#: Peak bytes per byte of an ``.abs`` file while it is read (a 640 x 480 image of 12.4 MB: 6.3,
+#: above the level before; with a quarter more as margin).
+ABS_LOAD_BYTES_PER_FILE_BYTE = 8.0
 #: Peak bytes of loading, per vertex + face of a header's counts (PLY, OFF) or per byte of the
 #: file (OBJ, STL): the peak resident memory above the level before loading a 580k-vertex,
 #: 1.15M-face mesh (re-measured, maximum resident set: PLY 138, OFF 510 per element; OBJ 6.9,
 #: STL 13.0 per byte, its corners merged), with about a quarter more as margin.
 LOAD_BYTES_PER_ELEMENT = {".ply": 180, ".off": 640}
-LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 16.5}
+LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 16.5, ".abs": ABS_LOAD_BYTES_PER_FILE_BYTE}
 
 
 def available_memory() -> int:
@@ -123,7 +136,8 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     triangle's corners apart, has its coincident corners merged: :func:`merge_coincident_vertices`).
 
     Args:
-        path: ``.obj``, ``.ply``, ``.stl`` or ``.off`` file.
+        path: ``.obj``, ``.ply``, ``.stl``, ``.off`` file, or an FRGC ``.abs`` range image
+            (:func:`_read_abs`; gunzip a ``.abs.gz`` first).
         dtype: floating dtype of the vertices.
 
     Returns:
@@ -142,6 +156,9 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
 
     path = Path(path)
     ext = check_mesh_file(path)
+    if ext == ".abs":
+        vertices, faces = _read_abs(path)
+        return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces))
     try:
         loaded = trimesh.load(str(path), file_type=ext[1:], process=False, maintain_order=True,
                               force="mesh", skip_materials=True)
@@ -159,6 +176,76 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
         return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
     except TorchmorphError as e:
         raise FileFormatError(path, str(e)) from e
+
+
+def grid_faces(valid: np.ndarray, depth: np.ndarray, jump: np.ndarray, wrap: bool = False) -> np.ndarray:
+    """Triangles of a range grid: two per quad of ``valid (H, W)`` pixels whose corners differ by
+    at most ``jump`` (``(H, W)`` or a number) in ``depth (H, W)``, indexing the valid pixels in
+    row-major order; ``wrap`` joins the last column to the first (a turntable's full circle).
+    Wound toward the scanner for a grid whose rows run down and columns across it, seen from
+    where the depth is smallest."""
+    H, W = valid.shape
+    jump = np.broadcast_to(np.asarray(jump, dtype=np.float64), valid.shape)
+    idx = np.full(valid.shape, -1, dtype=np.int64)
+    idx[valid] = np.arange(valid.sum())
+    jn = (np.arange(W) + 1) % W
+    if not wrap:
+        jn = jn[:-1]
+    jj = np.arange(len(jn))
+    a, b = idx[:-1][:, jj], idx[:-1][:, jn]           # row i: (i, j), (i, j+1)
+    c, d = idx[1:][:, jj], idx[1:][:, jn]             # row i+1
+    ra, rb, rc, rd = depth[:-1][:, jj], depth[:-1][:, jn], depth[1:][:, jj], depth[1:][:, jn]
+    lim = jump[:-1][:, jj]
+    faces = []
+    for (p, q, r), (rp, rq, rr) in (((a, c, b), (ra, rc, rb)), ((b, c, d), (rb, rc, rd))):
+        ok = (p >= 0) & (q >= 0) & (r >= 0)
+        spread = np.maximum(np.maximum(rp, rq), rr) - np.minimum(np.minimum(rp, rq), rr)
+        ok &= spread <= lim
+        faces.append(np.stack([p[ok], r[ok], q[ok]], 1))
+    return np.concatenate(faces)
+
+
+def _read_abs(path: Path) -> tuple:
+    """``(vertices (N, 3) float64, faces (F, 3))`` of an FRGC ``.abs`` range image: the lines
+    ``<R> rows``, ``<C> columns``, ``pixels (flag X Y Z):``, then ``R x C`` flags, X, Y and Z
+    values (row by row from the top; flag 0, or X = -999999, where the scanner saw nothing). The
+    valid pixels, in that order, are the vertices; the grid's quads, but those that span a depth
+    step (:data:`ABS_DEPTH_JUMP`), are the faces, wound so that they face the sensor at the
+    origin (FRGC's frame: the Minolta Vivid's, in mm)."""
+    try:
+        *head, body = path.read_bytes().split(b"\n", 3)
+        R, C = int(head[0].split()[0]), int(head[1].split()[0])
+    except (ValueError, IndexError) as e:
+        raise FileFormatError(path, "not an FRGC .abs range image (expected the lines '<R> rows', '<C> columns', "
+                                    "'pixels (flag X Y Z):' and the values)") from e
+    if not (b"row" in head[0].lower() and b"col" in head[1].lower()) or R < 2 or C < 2:
+        raise FileFormatError(path, f"not an FRGC .abs range image (its first lines: {head[0][:40]!r}, "
+                                    f"{head[1][:40]!r})")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")      # older numpy warns where newer raises: stopped short
+            values = np.fromstring(body, dtype=np.float64, sep=" ") if body.strip() else np.zeros(0)
+    except (ValueError, DeprecationWarning) as e:
+        raise FileFormatError(path, f"cannot parse as an FRGC .abs range image (a value that is not a number: "
+                                    f"{e})") from e
+    if values.size != 4 * R * C:
+        raise FileFormatError(path, f"holds {values.size:,} values after its header, not the 4 x {R} x {C} = "
+                                    f"{4 * R * C:,} of flags, X, Y and Z (truncated or not an .abs)")
+    flag, xyz = values[:R * C].reshape(R, C), values[R * C:].reshape(3, R, C)
+    valid = (flag != 0) & (xyz[0] != ABS_INVALID) & np.isfinite(xyz).all(0)
+    if not valid.any():
+        raise FileFormatError(path, "mesh has no vertices (no pixel of the range image holds a point)")
+    vertices = xyz[:, valid].T.copy()
+    step = np.concatenate([np.linalg.norm(xyz[:, :, 1:] - xyz[:, :, :-1], axis=0)[valid[:, 1:] & valid[:, :-1]],
+                           np.linalg.norm(xyz[:, 1:] - xyz[:, :-1], axis=0)[valid[1:] & valid[:-1]]])
+    spacing = float(np.median(step)) if step.size else 0.0
+    faces = grid_faces(valid, np.where(valid, xyz[2], 0.0), ABS_DEPTH_JUMP * spacing)
+    if len(faces):                              # toward the sensor at the origin
+        tri = vertices[faces]
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        if float(np.einsum("ij,ij->", normal, -tri.mean(1))) < 0:
+            faces = faces[:, ::-1].copy()
+    return vertices, faces.astype(np.int64)
 
 
 def _point_cloud(path: Path, ext: str) -> np.ndarray:
@@ -227,7 +314,7 @@ def save_mesh(path, mesh: Mesh, *, binary: bool = True, vertex_colors=None) -> N
     """Write ``mesh`` atomically; the format follows the extension.
 
     Args:
-        path: ``.obj``, ``.ply``, ``.stl`` or ``.off``.
+        path: ``.obj``, ``.ply``, ``.stl`` or ``.off`` (:data:`MESH_WRITE_EXTENSIONS`).
         mesh: the mesh.
         binary: PLY/STL encoding (ascii when False).
         vertex_colors: optional ``(N, 3|4)`` uint8 colours (PLY/OFF/OBJ).
@@ -238,7 +325,7 @@ def save_mesh(path, mesh: Mesh, *, binary: bool = True, vertex_colors=None) -> N
     import trimesh
 
     path = Path(path)
-    ext = _extension(path, MESH_EXTENSIONS)
+    ext = _extension(path, MESH_WRITE_EXTENSIONS)
     tm = trimesh.Trimesh(mesh.vertices.detach().cpu().double().numpy(),
                          mesh.faces.detach().cpu().numpy(), process=False)
     if vertex_colors is not None:

@@ -545,3 +545,41 @@ def test_a_range_scan_read_from_abs_corresponds_as_its_mesh_does(tmp_path):
         got[name] = (float(c.valid.float().mean()), float((c.points.double() - truth).norm(dim=-1)[c.valid].mean()))
     assert got["simulated"][0] > 0.9 and abs(got["abs"][0] - got["simulated"][0]) < 0.01
     assert abs(got["abs"][1] - got["simulated"][1]) < 0.05 and got["abs"][1] < 1.5
+
+
+def _vrml(shapes) -> str:
+    """A VRML 2.0 file of ``shapes``: ``(points, polygons, translation or None)`` each."""
+    out = ["#VRML V2.0 utf8"]
+    for pts, polys, shift in shapes:
+        shape = (f"Shape {{ geometry IndexedFaceSet {{ coord Coordinate {{ point [ "
+                 f"{', '.join(' '.join(repr(float(c)) for c in p) for p in pts)} ] }} "
+                 f"coordIndex [ {', '.join(' '.join(map(str, f)) + ' -1' for f in polys)} ] }} }}")
+        out.append(shape if shift is None else f"Transform {{ translation {' '.join(map(str, shift))} children [ {shape} ] }}")
+    return "\n".join(out) + "\n"
+
+
+def test_vrml_files_read_through_meshlab(tmp_path, gen):
+    """A .wrl (3dMD's and BU-3DFE's format) reads as the mesh it holds: a mesh written as VRML
+    comes back with its vertices in order and its faces; several shapes are joined in the file's
+    order, a Transform applied, a quad cut into two triangles; a broken file names the file and
+    where MeshLab stopped; .wrl is read only."""
+    m = _mesh(gen)
+    (tmp_path / "a.wrl").write_text(_vrml([(m.vertices.tolist(), m.faces.tolist(), None)]))
+    back = load_mesh(tmp_path / "a.wrl", dtype=torch.float64)
+    assert torch.allclose(back.vertices, m.vertices.double(), atol=1e-5) and torch.equal(back.faces, m.faces)
+    quad = [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]]
+    (tmp_path / "b.wrl").write_text(_vrml([(m.vertices.tolist(), m.faces.tolist(), None),
+                                            (quad, [[0, 1, 2, 3]], (10, 0, 0))]))
+    b = load_mesh(tmp_path / "b.wrl", dtype=torch.float64)
+    n = m.num_vertices
+    assert b.num_vertices == n + 4 and b.num_faces == m.num_faces + 2
+    assert b.vertices[n:].tolist() == [[10, 0, 0], [11, 0, 0], [11, 1, 0], [10, 1, 0]]
+    assert sorted(b.faces[m.num_faces:].reshape(-1).tolist()) == sorted([n, n + 2] * 2 + [n + 1, n + 3])
+    (tmp_path / "c.wrl").write_text((tmp_path / "a.wrl").read_text()[:200])
+    with pytest.raises(FileFormatError, match=r"c.wrl: cannot parse as VRML \(.*line 2"):
+        load_mesh(tmp_path / "c.wrl")
+    (tmp_path / "d.wrl").write_text("#VRML V2.0 utf8\n")
+    with pytest.raises(FileFormatError, match="d.wrl: "):
+        load_mesh(tmp_path / "d.wrl")
+    with pytest.raises(FileFormatError, match="unknown extension '.wrl'"):
+        save_mesh(tmp_path / "out.wrl", m)

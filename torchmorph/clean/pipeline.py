@@ -17,7 +17,7 @@ from ..align.outliers import check_surface_distances
 from ..errors import LandmarkError, MeshError
 from ..ops import closest_point_on_mesh, nearest_neighbors
 from ..structures import Landmarks, Mesh
-from . import _meshlab as ml
+from .. import _meshlab as ml
 
 Plane = tuple  # (point (3,), normal (3,)): keep where (x - point) . normal >= 0
 

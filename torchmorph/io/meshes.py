@@ -1,5 +1,6 @@
-"""Mesh files: OBJ, PLY (ascii/binary), STL, OFF, through trimesh; FRGC range images (.abs),
-read as the grid's triangles.
+"""Mesh files: OBJ, PLY (ascii/binary), STL, OFF, through trimesh; VRML (.wrl, as 3dMD and the
+BU-3DFE / BU-4DFE databases ship scans), read through MeshLab; FRGC range images (.abs), read
+as the grid's triangles.
 
 Vertex order is always the file's: nothing is merged, no seams are split.
 """
@@ -15,8 +16,8 @@ from ..errors import FileFormatError, MeshTooLargeError, MissingFileError, Torch
 from ..structures import Mesh
 from ._atomic import atomic_path
 
-MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off", ".abs")
-#: What :func:`save_mesh` writes (an ``.abs`` is a scanner's range image, read only).
+MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off", ".wrl", ".abs")
+#: What :func:`save_mesh` writes (``.wrl`` and ``.abs`` are read only).
 MESH_WRITE_EXTENSIONS = (".obj", ".ply", ".stl", ".off")
 #: An ``.abs`` range image's grid is triangulated where no triangle spans a depth (z) difference
 #: above this many times the median spacing of neighbouring pixels, as the scanner simulator
@@ -36,12 +37,16 @@ def _extension(path: Path, allowed) -> str:
 #: Peak bytes per byte of an ``.abs`` file while it is read (a 640 x 480 image of 12.4 MB: 6.3,
 #: above the level before; with a quarter more as margin).
 ABS_LOAD_BYTES_PER_FILE_BYTE = 8.0
+#: Peak bytes per byte of a VRML file while MeshLab reads it (a 139k-vertex, 276k-face face of
+#: 10.1 MB: 20.3 above the level before, 1.1 s; with a quarter more as margin).
+WRL_LOAD_BYTES_PER_FILE_BYTE = 25.0
 #: Peak bytes of loading, per vertex + face of a header's counts (PLY, OFF) or per byte of the
 #: file (OBJ, STL): the peak resident memory above the level before loading a 580k-vertex,
 #: 1.15M-face mesh (re-measured, maximum resident set: PLY 138, OFF 510 per element; OBJ 6.9,
 #: STL 13.0 per byte, its corners merged), with about a quarter more as margin.
 LOAD_BYTES_PER_ELEMENT = {".ply": 180, ".off": 640}
-LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 16.5, ".abs": ABS_LOAD_BYTES_PER_FILE_BYTE}
+LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 16.5, ".abs": ABS_LOAD_BYTES_PER_FILE_BYTE,
+                            ".wrl": WRL_LOAD_BYTES_PER_FILE_BYTE}
 
 
 def available_memory() -> int:
@@ -136,7 +141,8 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     triangle's corners apart, has its coincident corners merged: :func:`merge_coincident_vertices`).
 
     Args:
-        path: ``.obj``, ``.ply``, ``.stl``, ``.off`` file, or an FRGC ``.abs`` range image
+        path: ``.obj``, ``.ply``, ``.stl``, ``.off``, VRML ``.wrl`` file (every shape in it,
+            transforms applied, polygons cut into triangles), or an FRGC ``.abs`` range image
             (:func:`_read_abs`; gunzip a ``.abs.gz`` first).
         dtype: floating dtype of the vertices.
 
@@ -156,9 +162,12 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
 
     path = Path(path)
     ext = check_mesh_file(path)
-    if ext == ".abs":
-        vertices, faces = _read_abs(path)
-        return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces))
+    if ext in (".abs", ".wrl"):
+        vertices, faces = _read_abs(path) if ext == ".abs" else _read_wrl(path)
+        try:
+            return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces))
+        except TorchmorphError as e:
+            raise FileFormatError(path, str(e)) from e
     try:
         loaded = trimesh.load(str(path), file_type=ext[1:], process=False, maintain_order=True,
                               force="mesh", skip_materials=True)
@@ -203,6 +212,19 @@ def grid_faces(valid: np.ndarray, depth: np.ndarray, jump: np.ndarray, wrap: boo
         ok &= spread <= lim
         faces.append(np.stack([p[ok], r[ok], q[ok]], 1))
     return np.concatenate(faces)
+
+
+def _read_wrl(path: Path) -> tuple:
+    """``(vertices, faces)`` of a VRML file, through MeshLab's reader (:mod:`torchmorph._meshlab`)."""
+    from .. import _meshlab
+
+    try:
+        vertices, faces = _meshlab.read_mesh(str(path))
+    except ValueError as e:
+        raise FileFormatError(path, f"cannot parse as VRML ({e})") from e
+    if len(vertices) == 0:
+        raise FileFormatError(path, "mesh has no vertices")
+    return vertices, faces
 
 
 def _read_abs(path: Path) -> tuple:

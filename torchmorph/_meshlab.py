@@ -1,4 +1,5 @@
-"""The one adapter to pymeshlab: every call into its filter API is in this module.
+"""The one adapter to pymeshlab: every call into its API is in this module (the cleaning
+filters for :mod:`torchmorph.clean`, and reading VRML mesh files for :mod:`torchmorph.io`).
 
 pymeshlab renames filters and value types between releases (``AbsoluteValue`` became
 ``PureValue``, ``Percentage`` became ``PercentageValue``); the lookups below keep the rest of
@@ -13,7 +14,7 @@ def _pm():
     try:
         import pymeshlab
     except ImportError as e:  # pragma: no cover - it is a hard dependency
-        raise ImportError("torchmorph.clean needs pymeshlab: pip install pymeshlab") from e
+        raise ImportError("torchmorph needs pymeshlab (cleaning, VRML files): pip install pymeshlab") from e
     return pymeshlab
 
 
@@ -44,6 +45,24 @@ def from_meshset(ms) -> tuple[np.ndarray, np.ndarray]:
     """``(vertices (N, 3) float64, faces (F, 3) int64)`` of the current mesh."""
     m = ms.current_mesh()
     return np.asarray(m.vertex_matrix(), dtype=np.float64), np.asarray(m.face_matrix(), dtype=np.int64)
+
+
+def read_mesh(path: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices (N, 3) float64, faces (F, 3) int64)`` of a mesh file MeshLab reads (VRML
+    ``.wrl``): every shape in it, in the file's order, each shape's vertices in its own order,
+    with the file's transforms applied and polygons cut into triangles.
+
+    Raises:
+        ValueError: MeshLab cannot read it (its message, which names the line).
+    """
+    pm = _pm()
+    ms = pm.MeshSet()
+    try:
+        ms.load_new_mesh(path)
+    except pm.PyMeshLabException as e:
+        text = " ".join(str(e).split())
+        raise ValueError(text.split("Error details:", 1)[-1].strip(" -")) from e   # the line it stopped at
+    return from_meshset(ms)
 
 
 def merge_close_vertices(ms, threshold: float) -> None:
@@ -77,7 +96,7 @@ def reorient_coherently(ms) -> None:
     """Wind every face of each connected piece the same way round (needs a manifold mesh),
     where some edge is traversed the same way by both its faces (the filter costs 1.5 s on a
     1.2M-face scan; the check, 0.3 s)."""
-    from ..structures import winding_conflicts
+    from .structures import winding_conflicts
 
     if winding_conflicts(np.asarray(ms.current_mesh().face_matrix(), dtype=np.int64)):
         _filter(ms, "meshing_re_orient_faces_coherently", "re_orient_all_faces_coherentely")()

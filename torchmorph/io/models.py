@@ -57,8 +57,10 @@ def save_model(path, model, metadata: dict | None = None) -> None:
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
         return
-    # cloned: a view (a truncated model's components) would otherwise write its whole storage
-    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    # a view (a truncated model's components) is cloned: torch.save writes a tensor's whole storage
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    state = {k: v if v.untyped_storage().nbytes() == v.numel() * v.element_size() else v.clone()
+             for k, v in state.items()}
     payload = {"format": FORMAT, "version": VERSION, "state": state, "landmark_names": names,
                "fit_report": _plain(model.fit_report), "metadata": _plain(metadata or {})}
     with atomic_path(path) as tmp:

@@ -583,3 +583,51 @@ def test_vrml_files_read_through_meshlab(tmp_path, gen):
         load_mesh(tmp_path / "d.wrl")
     with pytest.raises(FileFormatError, match="unknown extension '.wrl'"):
         save_mesh(tmp_path / "out.wrl", m)
+
+
+def _write_bnt(path, xyz, valid, zmin=-1e9, column_major=False, name="bs000_N_N_0.png", order=None):
+    """A Bosphorus .bnt as its authors' read_bntfile reads it (little-endian); ``order``: the
+    points written in this order instead (each with its image coordinates)."""
+    import struct
+
+    R, C = valid.shape
+    u, v = np.meshgrid(np.arange(C) / (C - 1), np.arange(R) / (R - 1))
+    cols = [np.where(valid, a, zmin) for a in (*xyz, u, v)]
+    flat = [a.T.ravel() if column_major else a.ravel() for a in cols]
+    flat = flat if order is None else [a[order] for a in flat]
+    head = struct.pack("<HHdH", R, C, zmin, len(name)) + name.encode() + struct.pack("<I", 5 * R * C)
+    path.write_bytes(head + np.concatenate(flat).astype("<f8").tobytes())
+
+
+def test_bosphorus_bnt_range_images(tmp_path):
+    """A .bnt's points above zmin are the vertices in the file's order; the grid's order (row by
+    row, or column by column) is found from their image coordinates and gives the same
+    triangles, facing +z; a scrambled order, a count that does not match, a cut file or all
+    background are errors naming the file."""
+    R, C = 30, 40
+    yy, xx = np.mgrid[0:R, 0:C]
+    X, Y = (xx - C / 2) * 0.6, -(yy - R / 2) * 0.6
+    Z = 50 + 10 * np.exp(-(X ** 2 + Y ** 2) / 100.0)
+    valid = np.ones((R, C), dtype=bool)
+    valid[10:13, 15:19] = False
+    _write_bnt(tmp_path / "a.bnt", (X, Y, Z), valid)
+    _write_bnt(tmp_path / "b.bnt", (X, Y, Z), valid, column_major=True)
+    a, b = load_mesh(tmp_path / "a.bnt", dtype=torch.float64), load_mesh(tmp_path / "b.bnt", dtype=torch.float64)
+    assert torch.equal(a.vertices, torch.from_numpy(np.stack([X[valid], Y[valid], Z[valid]], 1)))
+    tri = lambda m: sorted(map(tuple, np.sort(np.round(m.vertices[m.faces].numpy(), 6).reshape(-1, 9), 1)))  # noqa: E731
+    assert a.num_faces > 2 * (R - 2) * (C - 2) and tri(a) == tri(b)
+    from torchmorph.structures import compute_vertex_normals
+
+    assert bool((compute_vertex_normals(a.vertices, a.faces)[:, 2] > 0).all())
+    raw = (tmp_path / "a.bnt").read_bytes()
+    bad = {"c.bnt": (raw[:20], "header is cut short"), "d.bnt": (raw[:len(raw) // 2], "truncated: a 30 x 40 grid")}
+    for name, (content, says) in bad.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(FileFormatError, match=f"{name}: .*{says}"):
+            load_mesh(tmp_path / name)
+    _write_bnt(tmp_path / "e.bnt", (X, Y, Z), np.zeros_like(valid))
+    with pytest.raises(FileFormatError, match="e.bnt: mesh has no vertices"):
+        load_mesh(tmp_path / "e.bnt")
+    _write_bnt(tmp_path / "f.bnt", (X, Y, Z), valid, order=np.random.default_rng(0).permutation(R * C))
+    with pytest.raises(FileFormatError, match="f.bnt: its points follow neither a row-by-row nor a column-by-column"):
+        load_mesh(tmp_path / "f.bnt")

@@ -1,6 +1,6 @@
 """Mesh files: OBJ, PLY (ascii/binary), STL, OFF, through trimesh; VRML (.wrl, as 3dMD and the
-BU-3DFE / BU-4DFE databases ship scans), read through MeshLab; FRGC range images (.abs), read
-as the grid's triangles.
+BU-3DFE / BU-4DFE databases ship scans), read through MeshLab; range images of the FRGC (.abs)
+and Bosphorus (.bnt) databases, read as the grid's triangles.
 
 Vertex order is always the file's: nothing is merged, no seams are split.
 """
@@ -16,8 +16,8 @@ from ..errors import FileFormatError, MeshTooLargeError, MissingFileError, Torch
 from ..structures import Mesh
 from ._atomic import atomic_path
 
-MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off", ".wrl", ".abs")
-#: What :func:`save_mesh` writes (``.wrl`` and ``.abs`` are read only).
+MESH_EXTENSIONS = (".obj", ".ply", ".stl", ".off", ".wrl", ".abs", ".bnt")
+#: What :func:`save_mesh` writes (``.wrl``, ``.abs`` and ``.bnt`` are read only).
 MESH_WRITE_EXTENSIONS = (".obj", ".ply", ".stl", ".off")
 #: An ``.abs`` range image's grid is triangulated where no triangle spans a depth (z) difference
 #: above this many times the median spacing of neighbouring pixels, as the scanner simulator
@@ -40,13 +40,17 @@ ABS_LOAD_BYTES_PER_FILE_BYTE = 8.0
 #: Peak bytes per byte of a VRML file while MeshLab reads it (a 139k-vertex, 276k-face face of
 #: 10.1 MB: 20.3 above the level before, 1.1 s; with a quarter more as margin).
 WRL_LOAD_BYTES_PER_FILE_BYTE = 25.0
+#: Peak bytes per byte of a ``.bnt`` while it is read (a 600 x 800 grid of 18.3 MB, 279k points:
+#: 10.0 above the level before, 0.13 s, most of it the triangulation's index grids; with a
+#: quarter more as margin).
+BNT_LOAD_BYTES_PER_FILE_BYTE = 12.5
 #: Peak bytes of loading, per vertex + face of a header's counts (PLY, OFF) or per byte of the
 #: file (OBJ, STL): the peak resident memory above the level before loading a 580k-vertex,
 #: 1.15M-face mesh (re-measured, maximum resident set: PLY 138, OFF 510 per element; OBJ 6.9,
 #: STL 13.0 per byte, its corners merged), with about a quarter more as margin.
 LOAD_BYTES_PER_ELEMENT = {".ply": 180, ".off": 640}
 LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 16.5, ".abs": ABS_LOAD_BYTES_PER_FILE_BYTE,
-                            ".wrl": WRL_LOAD_BYTES_PER_FILE_BYTE}
+                            ".wrl": WRL_LOAD_BYTES_PER_FILE_BYTE, ".bnt": BNT_LOAD_BYTES_PER_FILE_BYTE}
 
 
 def available_memory() -> int:
@@ -142,8 +146,9 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
 
     Args:
         path: ``.obj``, ``.ply``, ``.stl``, ``.off``, VRML ``.wrl`` file (every shape in it,
-            transforms applied, polygons cut into triangles), or an FRGC ``.abs`` range image
-            (:func:`_read_abs`; gunzip a ``.abs.gz`` first).
+            transforms applied, polygons cut into triangles), or a range image: FRGC ``.abs``
+            (:func:`_read_abs`; gunzip a ``.abs.gz`` first) or Bosphorus ``.bnt``
+            (:func:`_read_bnt`).
         dtype: floating dtype of the vertices.
 
     Returns:
@@ -162,8 +167,8 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
 
     path = Path(path)
     ext = check_mesh_file(path)
-    if ext in (".abs", ".wrl"):
-        vertices, faces = _read_abs(path) if ext == ".abs" else _read_wrl(path)
+    if ext in _READERS:
+        vertices, faces = _READERS[ext](path)
         try:
             return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces))
         except TorchmorphError as e:
@@ -257,17 +262,84 @@ def _read_abs(path: Path) -> tuple:
     valid = (flag != 0) & (xyz[0] != ABS_INVALID) & np.isfinite(xyz).all(0)
     if not valid.any():
         raise FileFormatError(path, "mesh has no vertices (no pixel of the range image holds a point)")
+    return _range_image_mesh(xyz, valid, toward=np.zeros(3))
+
+
+def _range_image_mesh(xyz: np.ndarray, valid: np.ndarray, toward=None) -> tuple:
+    """``(vertices, faces)`` of a range image, ``xyz (3, R, C)`` where ``valid (R, C)``: the valid
+    pixels row by row, and the grid's triangles (:func:`grid_faces`) but across depth (z) steps of
+    over :data:`ABS_DEPTH_JUMP` times the median spacing of neighbouring pixels; wound to face the
+    point ``toward`` (the sensor), or +z where None."""
     vertices = xyz[:, valid].T.copy()
     step = np.concatenate([np.linalg.norm(xyz[:, :, 1:] - xyz[:, :, :-1], axis=0)[valid[:, 1:] & valid[:, :-1]],
                            np.linalg.norm(xyz[:, 1:] - xyz[:, :-1], axis=0)[valid[1:] & valid[:-1]]])
     spacing = float(np.median(step)) if step.size else 0.0
     faces = grid_faces(valid, np.where(valid, xyz[2], 0.0), ABS_DEPTH_JUMP * spacing)
-    if len(faces):                              # toward the sensor at the origin
+    if len(faces):
         tri = vertices[faces]
         normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        if float(np.einsum("ij,ij->", normal, -tri.mean(1))) < 0:
+        view = (np.asarray(toward, dtype=np.float64) - tri.mean(1)) if toward is not None else np.array([0.0, 0, 1])
+        if float(np.einsum("ij,ij->", normal, np.broadcast_to(view, normal.shape))) < 0:
             faces = faces[:, ::-1].copy()
     return vertices, faces.astype(np.int64)
+
+
+#: A Bosphorus ``.bnt``'s points must follow its grid this closely: the correlation of each
+#: point's normalised image coordinates (u, v) with its column and row, for the order read.
+BNT_GRID_CORRELATION = 0.99
+
+
+def _read_bnt(path: Path) -> tuple:
+    """``(vertices, faces)`` of a Bosphorus database ``.bnt`` range image (little-endian, as its
+    authors' reader ``read_bntfile`` reads it): ``uint16`` rows and columns, the ``float64`` depth
+    ``zmin`` that marks background, a ``uint16``-counted image file name, a ``uint32`` count
+    ``5 x rows x columns``, then as many ``float64``: all x, all y, all z, all u, all v. The
+    points with z above ``zmin`` are the vertices, in the file's order; the grid is row by row,
+    checked against each point's normalised image coordinates (u, v), else column by column,
+    else an error; triangles as for ``.abs`` (:func:`_range_image_mesh`), facing +z (the viewer:
+    background is the least z)."""
+    import struct
+
+    raw = path.read_bytes()
+    try:
+        R, C, zmin, n_name = struct.unpack_from("<HHdH", raw, 0)
+        at = 14 + n_name
+        (count,) = struct.unpack_from("<I", raw, at)
+    except struct.error as e:
+        raise FileFormatError(path, f"not a Bosphorus .bnt range image (its header is cut short: {e})") from e
+    N, at = R * C, at + 4
+    if count != 5 * N or N < 4 or len(raw) < at + 8 * count:
+        raise FileFormatError(path, f"not a Bosphorus .bnt range image, or truncated: a {R} x {C} grid needs "
+                                    f"{5 * N:,} values, its header counts {count:,} and the file holds "
+                                    f"{max(len(raw) - at, 0) // 8:,}")
+    x, y, z, u, v = np.frombuffer(raw, dtype="<f8", count=count, offset=at).reshape(5, N)
+    valid = (z != zmin) & np.isfinite(z) & np.isfinite(x) & np.isfinite(y)
+    if not valid.any():
+        raise FileFormatError(path, "mesh has no vertices (every point is background, z = zmin)")
+    k = np.nonzero(valid)[0]
+    for order, (row, col) in (("row by row", (k // C, k % C)), ("column by column", (k % R, k // R))):
+        if _follows(u[k], col) and _follows(v[k], row):
+            grid = np.zeros((R, C), dtype=bool)
+            xyz = np.zeros((3, R, C))
+            grid[row, col] = True
+            xyz[:, row, col] = np.stack([x[k], y[k], z[k]])
+            return _range_image_mesh(xyz, grid)
+    raise FileFormatError(path, f"its points follow neither a row-by-row nor a column-by-column {R} x {C} grid "
+                                f"(checked by their image coordinates u, v): not a .bnt layout this reader knows")
+
+
+def _follows(coord: np.ndarray, index: np.ndarray) -> bool:
+    """Whether ``coord`` rises or falls with ``index`` (|correlation| of at least
+    :data:`BNT_GRID_CORRELATION`; a constant index, one row or column, says nothing against it)."""
+    if np.ptp(index) == 0:
+        return True
+    if np.ptp(coord) == 0:
+        return False
+    return abs(float(np.corrcoef(coord, index)[0, 1])) >= BNT_GRID_CORRELATION
+
+
+#: The formats read here rather than by trimesh.
+_READERS = {".abs": _read_abs, ".wrl": _read_wrl, ".bnt": _read_bnt}
 
 
 def _point_cloud(path: Path, ext: str) -> np.ndarray:

@@ -803,6 +803,40 @@ def test_convert_writes_a_model_in_another_format_with_landmarks_given(tmp_path,
     assert not (tmp_path / "m.obj").exists() and not (tmp_path / "x.pt").exists()
 
 
+def test_convert_writes_scans_and_landmark_files_in_other_formats(tmp_path, capsys):
+    """``convert`` of a mesh (a VRML scan to PLY) keeps its vertices and faces; of a landmark
+    file (MeshLab .pp -> 3D Slicer .fcsv -> .mrk.json, vertex ids with --mesh) its points and
+    names; an output of another kind, or an option for another kind, stops it before writing."""
+    import torch
+
+    from torchmorph.io import load_landmarks, load_mesh
+
+    pop = procedural_faces(1, seed=2, resolution=24)
+    m, lm = pop.mesh(0), pop.landmarks(0)
+    save_mesh(tmp_path / "face.ply", m)
+    assert main(["convert", str(tmp_path / "face.ply"), str(tmp_path / "face.obj")]) == 0
+    back = load_mesh(tmp_path / "face.obj")
+    assert torch.allclose(back.vertices, m.vertices, atol=1e-6) and torch.equal(back.faces, m.faces)
+    save_landmarks(tmp_path / "lm.pp", lm)
+    for a, b in (("lm.pp", "lm.fcsv"), ("lm.fcsv", "lm.mrk.json")):
+        assert main(["convert", str(tmp_path / a), str(tmp_path / b)]) == 0
+    got = load_landmarks(tmp_path / "lm.mrk.json")
+    assert got.names == lm.names and torch.allclose(got.points, lm.points, atol=1e-5)
+    save_landmarks(tmp_path / "ids.npy", lm, as_vertex_ids=True)
+    assert main(["convert", str(tmp_path / "ids.npy"), str(tmp_path / "ids.txt"), "--mesh", str(tmp_path / "face.ply")]) == 0
+    assert torch.allclose(load_landmarks(tmp_path / "ids.txt").points, lm.points, atol=1e-5)
+    capsys.readouterr()
+    for argv, says in ((["face.ply", "face.fcsv"], "face.fcsv: unknown mesh extension '.fcsv'"),
+                       (["lm.pp", "lm.ply"], "lm.ply: not a landmark file name"),
+                       (["face.ply", "face.wrl"], "face.wrl: unknown mesh extension '.wrl'"),
+                       (["notes.doc", "x.ply"], "notes.doc: neither a model, a mesh nor a landmark file"),
+                       (["face.ply", "f2.ply", "--mesh", "face.ply"], "--mesh for landmark files"),
+                       (["ids.npy", "ids.json"], "ids.npy: holds vertex ids; pass the mesh")):
+        assert main(["convert", *(x if x.startswith("--") else str(tmp_path / x) for x in argv)]) == 2
+        assert says in capsys.readouterr().err
+    assert not any((tmp_path / f).exists() for f in ("face.fcsv", "lm.ply", "face.wrl", "x.ply", "f2.ply", "ids.json"))
+
+
 def test_fit_cli_model_landmarks_pose_a_model_without_its_own(tmp_path, capsys):
     """A model file without landmarks (a Basel Face Model's .h5, say) given the landmarks of its
     mean (positions, named, or vertex ids) poses scans by their landmark files: the fit of a

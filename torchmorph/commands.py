@@ -157,18 +157,42 @@ def _with_model_landmarks(model, path):
     return model_with_landmarks(model, load_landmarks(path, mesh=model.mesh()), str(path))
 
 
+def _file_kind(path) -> str:
+    """``"model"``, ``"mesh"`` or ``"landmarks"``: what a file of this name holds (by extension;
+    the three sets do not overlap), or ``""``."""
+    from .io import LANDMARK_EXTENSIONS, MESH_EXTENSIONS
+    from .io.statismo import STATISMO_EXTENSIONS
+
+    name = path.name.lower()
+    if path.suffix.lower() in (".pt", ".npz", *STATISMO_EXTENSIONS):
+        return "model"
+    if path.suffix.lower() in MESH_EXTENSIONS:
+        return "mesh"
+    return "landmarks" if any(name.endswith(e) for e in LANDMARK_EXTENSIONS) else ""
+
+
 def _convert(args) -> int:
     from pathlib import Path
 
     from .io import load_any_model, save_model
+    from .io.meshes import MESH_WRITE_EXTENSIONS
     from .io.statismo import STATISMO_EXTENSIONS
 
     src, dst = Path(args.model), Path(args.out)
-    kinds = (".pt", ".npz", *STATISMO_EXTENSIONS)
-    if dst.suffix.lower() not in kinds:
-        raise TorchmorphError(f"{dst}: unknown model extension {dst.suffix!r}; expected one of {', '.join(kinds)}")
+    kind = _file_kind(src)
+    writes = {"model": (".pt", ".npz", *STATISMO_EXTENSIONS), "mesh": MESH_WRITE_EXTENSIONS}
+    if not kind:
+        raise TorchmorphError(f"{src}: neither a model, a mesh nor a landmark file, by its extension")
+    if kind in writes and dst.suffix.lower() not in writes[kind]:
+        raise TorchmorphError(f"{dst}: unknown {kind} extension {dst.suffix!r}; expected one of {', '.join(writes[kind])}")
+    if kind == "landmarks" and _file_kind(dst) != "landmarks":
+        raise TorchmorphError(f"{dst}: not a landmark file name (expected one of the landmark extensions)")
     if dst.exists() and dst.resolve() == src.resolve():
         raise TorchmorphError(f"{dst}: is the input; choose another output file")
+    if (args.model_landmarks and kind != "model") or (args.mesh and kind != "landmarks"):
+        raise TorchmorphError(f"{src}: --model-landmarks is for model files, --mesh for landmark files")
+    if kind != "model":
+        return _convert_file(kind, src, dst, args.mesh)
     model = load_any_model(src)
     if args.model_landmarks:
         model = _with_model_landmarks(model, args.model_landmarks)
@@ -178,16 +202,42 @@ def _convert(args) -> int:
     return 0
 
 
+def _convert_file(kind: str, src, dst, mesh) -> int:
+    """``convert`` of a mesh file (e.g. an FRGC range image or a VRML scan to PLY) or a landmark
+    file (e.g. MeshLab's .pp to 3D Slicer's .fcsv; vertex ids need the ``mesh`` they index)."""
+    from functools import partial
+
+    import torch
+
+    from .io import load_landmarks, load_mesh, save_landmarks, save_mesh
+
+    if kind == "mesh":
+        m = load_mesh(src, dtype=torch.float64)
+        save_mesh(dst, m)
+        print(f"wrote {dst}: {m.num_vertices:,} vertices, {m.num_faces:,} faces")
+        return 0
+    lm = load_landmarks(src, mesh=partial(load_mesh, mesh) if mesh else None, dtype=torch.float64)
+    save_landmarks(dst, lm)
+    print(f"wrote {dst}: {len(lm)} landmarks{', named' if lm.names else ', unnamed'}")
+    return 0
+
+
 def _convert_configure(p):
-    p.add_argument("model", help="model file: .pt, .npz, a statismo .h5 (scalismo's, a Basel Face Model's), or the "
-                                 "Surrey Face Model's .npz")
-    p.add_argument("out", help="the file to write: .pt, .npz, or .h5 (statismo's format, which scalismo reads)")
+    p.add_argument("model", metavar="INPUT",
+                   help="a model file (.pt, .npz, a statismo .h5: scalismo's, a Basel Face Model's; or the Surrey "
+                        "Face Model's .npz), a mesh file (any torchmorph reads: .wrl, .abs, .bnt scans too) or a "
+                        "landmark file")
+    p.add_argument("out", help="the file to write, of the same kind: a model .pt, .npz or .h5 (statismo's format, "
+                               "which scalismo reads); a mesh .ply, .obj, .stl or .off; a landmark file of any "
+                               "landmark format (.pp for MeshLab, .fcsv or .mrk.json for 3D Slicer, ...)")
     p.add_argument("--model-landmarks", metavar="FILE",
                    help="landmarks of the model's mean (positions on it, or its vertex ids) to store as its own")
+    p.add_argument("--mesh", help="the mesh a landmark file of vertex ids indexes into")
 
 
 _convert.configure = _convert_configure
-command("convert", "write a model file in another format (.pt, .npz, statismo .h5), optionally with landmarks")(_convert)
+command("convert", "write a model, mesh or landmark file in another format (a model as .pt, .npz or statismo "
+                   ".h5, optionally with landmarks; a scan as PLY; landmarks for MeshLab or 3D Slicer)")(_convert)
 
 
 def _parse_center(text):

@@ -34,16 +34,17 @@ def _extension(path: Path, allowed) -> str:
     return ext
 
 
-#: Peak bytes per byte of an ``.abs`` file while it is read (a 640 x 480 image of 12.4 MB: 6.3,
-#: above the level before; with a quarter more as margin).
-ABS_LOAD_BYTES_PER_FILE_BYTE = 8.0
-#: Peak bytes per byte of a VRML file while MeshLab reads it (a 139k-vertex, 276k-face face of
-#: 10.1 MB: 20.3 above the level before, 1.1 s; with a quarter more as margin).
+#: Peak bytes per byte of an ``.abs`` file while it is read: 12.2 for a 480 x 639 image of which
+#: 75% holds points (11.0 MB, 232k vertices; ``experiments/bench_io.py``, in a fresh process).
+#: The triangles grow with the share of valid pixels: a full 480 x 640 image 15.6. With a quarter
+#: more as margin.
+ABS_LOAD_BYTES_PER_FILE_BYTE = 20.0
+#: Peak bytes per byte of a VRML file while MeshLab reads it: 19.2 for the same scan's mesh
+#: (17.4 MB, 232k vertices, 462k faces; 1.9 s), with a quarter more as margin.
 WRL_LOAD_BYTES_PER_FILE_BYTE = 25.0
-#: Peak bytes per byte of a ``.bnt`` while it is read (a 600 x 800 grid of 18.3 MB, 279k points:
-#: 10.0 above the level before, 0.13 s, most of it the triangulation's index grids; with a
-#: quarter more as margin).
-BNT_LOAD_BYTES_PER_FILE_BYTE = 12.5
+#: Peak bytes per byte of a ``.bnt`` while it is read: 11.9 for the same image (11.7 MB; most of it
+#: the triangulation's index grids), a full one 15.1; with a quarter more as margin.
+BNT_LOAD_BYTES_PER_FILE_BYTE = 20.0
 #: Peak bytes of loading, per vertex + face of a header's counts (PLY, OFF) or per byte of the
 #: file (OBJ, STL): the peak resident memory above the level before loading a 580k-vertex,
 #: 1.15M-face mesh (re-measured, maximum resident set: PLY 138, OFF 510 per element; OBJ 6.9,

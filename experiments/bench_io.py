@@ -25,7 +25,7 @@ import numpy as np
 
 from _common import mb
 from torchmorph.data import frontal_view, procedural_faces, simulate_scan
-from torchmorph.io import load_mesh, save_mesh
+from torchmorph.io import save_mesh
 from torchmorph.io import meshes
 
 

@@ -66,7 +66,8 @@ def mirror_lines(sets: dict, ref_of: dict, swap: dict) -> list:
                 f"({sum(r < MIRROR_RMS_SHARE for r in mirrored)} refused)")
         if swap.get(group) is not None:
             ex = [mirror_ratio(x[swap[group]], ref) for x in xs]
-            line += f"; left / right exchanged {min(ex):.2f}-{max(ex):.2f} ({sum(r < MIRROR_RMS_SHARE for r in ex)} refused)"
+            refused = sum(r < MIRROR_RMS_SHARE for r in ex)
+            line += f"; left / right exchanged {min(ex):.2f}-{max(ex):.2f} ({refused} refused)"
         lines.append(line)
     return lines
 

@@ -184,7 +184,8 @@ def _convert(args) -> int:
     if not kind:
         raise TorchmorphError(f"{src}: neither a model, a mesh nor a landmark file, by its extension")
     if kind in writes and dst.suffix.lower() not in writes[kind]:
-        raise TorchmorphError(f"{dst}: unknown {kind} extension {dst.suffix!r}; expected one of {', '.join(writes[kind])}")
+        raise TorchmorphError(f"{dst}: unknown {kind} extension {dst.suffix!r}; expected one of "
+                              f"{', '.join(writes[kind])}")
     if kind == "landmarks" and _file_kind(dst) != "landmarks":
         raise TorchmorphError(f"{dst}: not a landmark file name (expected one of the landmark extensions)")
     if dst.exists() and dst.resolve() == src.resolve():

@@ -8,7 +8,9 @@ from .tps import (KERNELS, ThinPlateSpline, TPSInversion, fit_tps, fit_tps_smoot
                   tps_jacobian, tps_transform)
 from .transforms import SimilarityTransform
 
-__all__ = ["SimilarityTransform", "aligned_residuals", "coarse_align", "cube_rotations", "check_landmarks", "check_near_mesh", "check_not_mirrored", "mirror_ratio", "check_on_surface", "landmark_size", "landmark_suspects", "mispredicted_landmarks", "prediction_residuals", "row_labels", "suspect_landmarks", "swapped_pairs", "procrustes", "procrustes_rms", "generalized_procrustes", "GPAResult",
-           "ThinPlateSpline", "TPSInversion", "fit_tps", "fit_tps_smoothing",
-           "smoothing_objective", "tps_transform", "tps_jacobian", "tps_invert",
-           "KERNELS"]
+__all__ = ["SimilarityTransform", "aligned_residuals", "coarse_align", "cube_rotations", "check_landmarks",
+           "check_near_mesh", "check_not_mirrored", "mirror_ratio", "check_on_surface", "landmark_size",
+           "landmark_suspects", "mispredicted_landmarks", "prediction_residuals", "row_labels", "suspect_landmarks",
+           "swapped_pairs", "procrustes", "procrustes_rms", "generalized_procrustes", "GPAResult", "ThinPlateSpline",
+           "TPSInversion", "fit_tps", "fit_tps_smoothing", "smoothing_objective", "tps_transform", "tps_jacobian",
+           "tps_invert", "KERNELS"]

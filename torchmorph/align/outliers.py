@@ -78,8 +78,8 @@ def check_not_mirrored(landmarks: Tensor, reference: Tensor, what: str = "the sc
     the correspondence or fit would pair the subject's left with the reference's right."""
     ratio = mirror_ratio(landmarks, reference)
     if ratio < MIRROR_RMS_SHARE:
-        raise LandmarkError(f"{what} fit a mirror image of {against} landmarks far better than those landmarks themselves (a "
-                            f"reflection leaves {ratio:.2f} of the best rotation's RMS residual): the scan is "
+        raise LandmarkError(f"{what} fit a mirror image of {against} landmarks far better than those landmarks "
+                            f"themselves (a reflection leaves {ratio:.2f} of the best rotation's RMS residual): the scan is "
                             f"mirrored (an axis flipped on export: negate one coordinate of the scan and its "
                             f"landmarks), or its landmarks' left and right are exchanged (named from the viewer's "
                             f"side instead of the subject's, or the other way round)")

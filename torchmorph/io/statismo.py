@@ -161,8 +161,8 @@ def _tensors(path: Path, d: dict) -> dict:
         raise ModelFileError(path, f"model/mean holds {mean.size} values, not 3 per point")
     N, K = mean.size // 3, var.size
     if basis_t.shape[::-1] != (3 * N, K):
-        raise ModelFileError(path, f"model/pcaBasis is {basis_t.shape[::-1]}, expected (3N, K) = {(3 * N, K)} for {N} points "
-                                   f"and {K} variances")
+        raise ModelFileError(path, f"model/pcaBasis is {basis_t.shape[::-1]}, expected (3N, K) = {(3 * N, K)} for "
+                                   f"{N} points and {K} variances")
     if cells.ndim == 2 and cells.shape[0] != 3 and cells.shape[1] == 3:
         cells = cells.T                         # (F, 3), as some exporters write them
     if cells.ndim != 2 or cells.shape[0] != 3:

@@ -581,6 +581,10 @@ def test_vrml_files_read_through_meshlab(tmp_path, gen):
     (tmp_path / "d.wrl").write_text("#VRML V2.0 utf8\n")
     with pytest.raises(FileFormatError, match="d.wrl: "):
         load_mesh(tmp_path / "d.wrl")
+    (tmp_path / "v1.wrl").write_text("#VRML V1.0 ascii\nSeparator { Coordinate3 { point [ 0 0 0, 1 0 0, 0 1 0 ] } "
+                                     "IndexedFaceSet { coordIndex [ 0, 1, 2, -1 ] } }\n")
+    with pytest.raises(FileFormatError, match="v1.wrl: a VRML 1.0 file: only VRML 2.0"):
+        load_mesh(tmp_path / "v1.wrl")
     with pytest.raises(FileFormatError, match="unknown extension '.wrl'"):
         save_mesh(tmp_path / "out.wrl", m)
 

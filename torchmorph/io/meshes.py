@@ -221,9 +221,15 @@ def grid_faces(valid: np.ndarray, depth: np.ndarray, jump: np.ndarray, wrap: boo
 
 
 def _read_wrl(path: Path) -> tuple:
-    """``(vertices, faces)`` of a VRML file, through MeshLab's reader (:mod:`torchmorph._meshlab`)."""
+    """``(vertices, faces)`` of a VRML 2.0 file, through MeshLab's reader (:mod:`torchmorph._meshlab`;
+    VRML 1.0, which it does not read, is refused saying so)."""
     from .. import _meshlab
 
+    with open(path, "rb") as f:
+        head = f.readline(64)
+    if head.upper().startswith(b"#VRML V1"):
+        raise FileFormatError(path, "a VRML 1.0 file: only VRML 2.0 (VRML97, '#VRML V2.0 utf8') is read; convert it "
+                                    "to VRML 2.0 or PLY first (e.g. in a 3-D viewer that reads VRML 1.0)")
     try:
         vertices, faces = _meshlab.read_mesh(str(path))
     except ValueError as e:

@@ -585,6 +585,20 @@ def test_vrml_files_read_through_meshlab(tmp_path, gen):
                                      "IndexedFaceSet { coordIndex [ 0, 1, 2, -1 ] } }\n")
     with pytest.raises(FileFormatError, match="v1.wrl: a VRML 1.0 file: only VRML 2.0"):
         load_mesh(tmp_path / "v1.wrl")
+    import gzip
+
+    (tmp_path / "z.wrl").write_bytes(gzip.compress((tmp_path / "a.wrl").read_bytes()))   # VRML's own compression
+    z = load_mesh(tmp_path / "z.wrl", dtype=torch.float64)
+    assert torch.equal(z.vertices, back.vertices) and torch.equal(z.faces, back.faces)
+    from torchmorph.errors import MeshTooLargeError
+    from torchmorph.io.meshes import check_mesh_fits_in_memory
+
+    (tmp_path / "big.wrl").write_bytes(gzip.compress(b"#VRML V2.0 utf8\n" + b" " * 8 * 2 ** 20))   # 8 MiB in 8 kB
+    with pytest.raises(MeshTooLargeError, match=r"big.wrl: too large to load: 8 MiB of WRL"):   # its text's size
+        check_mesh_fits_in_memory(tmp_path / "big.wrl", available=100 * 2 ** 20)
+    (tmp_path / "zc.wrl").write_bytes((tmp_path / "z.wrl").read_bytes()[:100])
+    with pytest.raises(FileFormatError, match="zc.wrl: cannot read as gzip-compressed VRML"):
+        load_mesh(tmp_path / "zc.wrl")
     with pytest.raises(FileFormatError, match="unknown extension '.wrl'"):
         save_mesh(tmp_path / "out.wrl", m)
 

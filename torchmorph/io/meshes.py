@@ -104,6 +104,25 @@ def mesh_file_counts(path):
     return _header_counts(path, path.suffix.lower())
 
 
+#: No deflate stream expands more than about 1032 times (its longest match per bit pair).
+GZIP_MAX_RATIO = 1032
+
+
+def _gzip_size(path: Path) -> int:
+    """The uncompressed size a gzip file's trailer states (modulo 4 GiB, so at least that), or 0
+    for a file that is not gzip-compressed."""
+    try:
+        with open(path, "rb") as f:
+            if f.read(2) != b"\x1f\x8b":
+                return 0
+            f.seek(-4, 2)
+            size = int.from_bytes(f.read(4), "little")
+            # deflate packs at most about 1032:1; more is a cut file's stray bytes (its read says so)
+            return size if size <= GZIP_MAX_RATIO * f.tell() else 0
+    except OSError:
+        return 0
+
+
 def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
     """Raise :class:`MeshTooLargeError` (naming the file) when loading ``path`` would need more
     memory than is available: from the header's counts (PLY, OFF) or the file size (OBJ, STL)."""
@@ -114,7 +133,7 @@ def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
         needed = int((counts[0] + counts[1]) * LOAD_BYTES_PER_ELEMENT[ext])
         what = f"{counts[0]:,} vertices and {counts[1]:,} faces"
     else:
-        size = path.stat().st_size
+        size = _gzip_size(path) or path.stat().st_size      # a gzip-compressed VRML: its text's size
         needed = int(size * LOAD_BYTES_PER_FILE_BYTE.get(ext, max(LOAD_BYTES_PER_FILE_BYTE.values())))
         what = f"{size / 2**20:,.0f} MiB of {ext[1:].upper()}"
     avail = available_memory() if available is None else available
@@ -221,17 +240,33 @@ def grid_faces(valid: np.ndarray, depth: np.ndarray, jump: np.ndarray, wrap: boo
 
 
 def _read_wrl(path: Path) -> tuple:
-    """``(vertices, faces)`` of a VRML 2.0 file, through MeshLab's reader (:mod:`torchmorph._meshlab`;
-    VRML 1.0, which it does not read, is refused saying so)."""
+    """``(vertices, faces)`` of a VRML 2.0 file, plain or gzip-compressed, through MeshLab's reader
+    (:mod:`torchmorph._meshlab`; VRML 1.0, which it does not read, is refused saying so)."""
     from .. import _meshlab
 
+    import gzip
+    import shutil
+    import tempfile
+
     with open(path, "rb") as f:
-        head = f.readline(64)
-    if head.upper().startswith(b"#VRML V1"):
-        raise FileFormatError(path, "a VRML 1.0 file: only VRML 2.0 (VRML97, '#VRML V2.0 utf8') is read; convert it "
-                                    "to VRML 2.0 or PLY first (e.g. in a 3-D viewer that reads VRML 1.0)")
+        head = f.read(2)
+    zipped = head == b"\x1f\x8b"                  # VRML allows gzip-compressed files; MeshLab does not
+    opener = gzip.open if zipped else open
     try:
-        vertices, faces = _meshlab.read_mesh(str(path))
+        with opener(path, "rb") as f:
+            head = f.readline(64)
+        if head.upper().startswith(b"#VRML V1"):
+            raise FileFormatError(path, "a VRML 1.0 file: only VRML 2.0 (VRML97, '#VRML V2.0 utf8') is read; convert "
+                                        "it to VRML 2.0 or PLY first (e.g. in a 3-D viewer that reads VRML 1.0)")
+        with tempfile.TemporaryDirectory() as d:
+            plain = path
+            if zipped:
+                plain = Path(d) / "scan.wrl"
+                with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
+                    shutil.copyfileobj(src, dst)
+            vertices, faces = _meshlab.read_mesh(str(plain))
+    except (OSError, EOFError) as e:                # a cut gzip stream
+        raise FileFormatError(path, f"cannot read as gzip-compressed VRML ({type(e).__name__}: {e})") from e
     except ValueError as e:
         raise FileFormatError(path, f"cannot parse as VRML ({e})") from e
     if len(vertices) == 0:

@@ -587,6 +587,42 @@ def test_unit_outliers_are_scans_whose_landmarks_span_other_sizes():
     assert 1 / UNIT_FACTOR < 0.6 / 0.9 and unit_outliers(["a", "metres"], lms[:1] + lms[6:7]) == {}   # no median of 2
 
 
+def test_build_leaves_out_a_mirrored_scan_even_the_one_that_would_be_the_reference(tmp_path, capsys):
+    """A scan mirrored with its landmarks, with the fewest vertices (the paper's reference rule
+    would pick it, and every other scan would then fail as mirrored against it), is left out of
+    build before the reference is chosen, saying why; ``correspond`` onto it as the reference
+    fails the others and asks whether the reference is mirrored; mirrored_scans names the
+    smaller side whichever scan it starts from."""
+    from torchmorph.workflow import mirrored_scans
+
+    pop = procedural_faces(5, seed=6, resolution=40)
+    flip = torch.tensor([-1.0, 1.0, 1.0])
+    scans = tmp_path / "scans"
+    for i in range(5):
+        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=90 if i == 0 else 128, n_heights=128, seed=i)
+        m, lm = s.mesh, s.landmarks
+        if i == 0:                                                      # the smallest, and mirrored
+            m, lm = Mesh(m.vertices * flip, m.faces.flip(-1)), lm.with_points(lm.points * flip)
+        save_mesh(scans / f"f{i}.ply", m)
+        save_landmarks(scans / f"f{i}.json", lm)
+    out = tmp_path / "model"
+    assert main(["build", "--scans", str(scans), "--out", str(out), "--no-progress"]) == 0
+    cap = capsys.readouterr()
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["skipped"]) == {"f0"} and "mirror image of the other scans'" in m["skipped"]["f0"]
+    assert "skipped f0: its landmarks are a mirror image" in cap.out and m["scans"] == 4 and m["reference"] != "f0"
+    assert main(["correspond", "--reference", str(scans / "f0.ply"), "--scans", str(scans), "--out",
+                 str(tmp_path / "corr"), "--no-progress"]) == 1                # onto the mirrored one: said so
+    err = capsys.readouterr().err
+    assert "warning: 4 of 5 scans fit a mirror image of the reference: is the reference" in err and "f0.ply" in err
+    lms = [pop.landmarks(i) for i in range(5)]
+    lms[0] = lms[0].with_points(lms[0].points * flip)
+    for order in (range(5), [1, 0, 2, 3, 4]):
+        got = mirrored_scans([f"f{i}" for i in order], [lms[i] for i in order])
+        assert set(got) == {"f0"} and got["f0"] < 0.5
+    assert mirrored_scans(["a", "b"], lms[:2]) == {} and mirrored_scans(["a", "b", "c"], lms[1:4]) == {}
+
+
 def test_size_outliers_flag_scans_in_other_units():
     from torchmorph.workflow import size_outliers
 

@@ -545,6 +545,12 @@ def _correspond(args) -> int:
             {k: s["scale"] for k, s in done.items() if s.get("scale")}, {k: s["coverage"] for k, s in done.items()})
         for line in lines:
             print(line, file=sys.stderr)
+        mirrored = [Path(str(r.get("file"))).stem for r in summary.get("failed", [])
+                    if "fit a mirror image of the reference's" in str(r.get("message"))]
+        if len(mirrored) >= 2 and 2 * len(mirrored) > len(mirrored) + len(done):
+            print(f"warning: {len(mirrored)} of {len(mirrored) + len(done)} scans fit a mirror image of the "
+                  f"reference: is the reference {args.reference} itself mirrored, or are its landmarks' left and "
+                  f"right exchanged?", file=sys.stderr)
 
     return run_recorded(scans, job, out=out, options=options, header=header, overwrite=args.overwrite,
                         inputs_of=lambda p: [p, find_landmark_file(p, job.lm_dir), args.reference, job.ref_lm_file],

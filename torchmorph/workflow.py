@@ -20,7 +20,8 @@ import torch
 from ._batch import BatchJob, exclusive, fingerprint, map_items, reported_warnings, set_aside, stale_note
 from ._checks import available_device
 from .clean import clean_mesh
-from .align import aligned_residuals, check_landmarks, row_labels
+from .align import aligned_residuals, check_landmarks, mirror_ratio, row_labels
+from .align.outliers import MIRROR_RMS_SHARE
 from .data.sfm import IBUG_CONTROL_23
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
@@ -191,6 +192,23 @@ def unit_outliers(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
     return {n: s / med for n, s in zip(names, spans) if med > 0 and not 1 / UNIT_FACTOR <= s / med <= UNIT_FACTOR}
 
 
+def mirrored_scans(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
+    """Scans whose landmarks (matched rows) are a mirror image of most scans' (the scan mirrored,
+    or its left and right labels exchanged): :func:`~torchmorph.align.mirror_ratio` against the
+    first scan sorts the scans into two sides, and the smaller side's are returned as
+    ``{name: ratio against a scan of the larger side}``. None among fewer than 3 scans, or where
+    the sides are even (then the reference decides, in each correspondence)."""
+    if len(landmarks) < 3:
+        return {}
+    flipped = [mirror_ratio(lm.points, landmarks[0].points) < MIRROR_RMS_SHARE for lm in landmarks]
+    n = sum(flipped)
+    if n == 0 or 2 * n == len(flipped):
+        return {}
+    odd = flipped if 2 * n < len(flipped) else [not f for f in flipped]
+    right = landmarks[odd.index(False)].points
+    return {name: mirror_ratio(lm.points, right) for name, lm, o in zip(names, landmarks, odd) if o}
+
+
 #: A scan that covers less of the reference than this fraction of the median scan's share is
 #: reported (:func:`coverage_outliers`): the demo's simulated scans cover 0.96-1.0 of their
 #: reference; landmarks in cm on a scan in mm gave 0.25 where its correct ones give 0.75.
@@ -290,7 +308,8 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
 
     Landmarks are matched across scans by name where they are named (:func:`match_landmarks`).
     A scan in other units than the others (:func:`unit_outliers`, unless
-    ``options.keep_size_outliers``), or one that fails cleaning (e.g. a landmark on a piece that
+    ``options.keep_size_outliers``), a mirror image of most scans (:func:`mirrored_scans`,
+    before the reference is chosen), or one that fails cleaning (e.g. a landmark on a piece that
     cleaning removes) or its correspondence (e.g. landmarks in other units than the scan) is
     reported, left out and listed under ``skipped`` in the metrics; the others go on. ``skipped``: scans
     already left out by the caller (name -> reason, e.g. an unreadable file), listed with them.
@@ -352,6 +371,14 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
                       f"(--keep-size-outliers)")
         log(f"skipped {n}: {skipped[n]}")
     kept_i = [i for i, n in enumerate(names) if n not in units]
+    names, cleaned, lms = [names[i] for i in kept_i], [cleaned[i] for i in kept_i], [lms[i] for i in kept_i]
+    mirrored = mirrored_scans(names, lms)          # before the reference is chosen: it could be one of them
+    for n, r in mirrored.items():
+        skipped[n] = (f"its landmarks are a mirror image of the other scans' (a reflection fits them in {r:.2f} of a "
+                      f"rotation's RMS residual): the scan is mirrored (an axis flipped on export) or its landmarks' "
+                      f"left and right are exchanged: left out")
+        log(f"skipped {n}: {skipped[n]}")
+    kept_i = [i for i, n in enumerate(names) if n not in mirrored]
     names, cleaned, lms = [names[i] for i in kept_i], [cleaned[i] for i in kept_i], [lms[i] for i in kept_i]
     if len(names) < 3:
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "

@@ -275,6 +275,16 @@ class _Stamps:
         return stale_note(moved, out)
 
 
+def _left_out(reasons: dict, names: list, cleaned: list, lms: list, skipped: dict, log: Callable) -> tuple:
+    """``(names, cleaned, landmarks)`` without the scans ``reasons`` names (``{name: why}``), each
+    recorded in ``skipped`` and logged."""
+    for n, why in reasons.items():
+        skipped[n] = why
+        log(f"skipped {n}: {why}")
+    keep = [i for i, n in enumerate(names) if n not in reasons]
+    return [names[i] for i in keep], [cleaned[i] for i in keep], [lms[i] for i in keep]
+
+
 def _cached(out: Path, name: str, first: str = "clean") -> dict:
     """Scan ``name``'s cached files in a build folder, by stage, from stage ``first`` on."""
     stages = {"clean": [out / "cleaned" / f"{name}.ply", out / "cleaned" / f"{name}_landmarks.npy"],
@@ -365,21 +375,15 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
     # a scan in m among mm would pass for a giant (its own first mode); its landmarks are on its
     # surface by now (cleaning checks them), so the scan as a whole is in other units
     units = {} if opt.keep_size_outliers else unit_outliers(names, lms)
-    for n, r in units.items():
-        skipped[n] = (f"its landmarks span {r:.3g} times the median scan's (other units? a scan in m among mm is "
-                      f"0.001): left out; rescale it and its landmarks to the others' units, or keep it "
-                      f"(--keep-size-outliers)")
-        log(f"skipped {n}: {skipped[n]}")
-    kept_i = [i for i, n in enumerate(names) if n not in units]
-    names, cleaned, lms = [names[i] for i in kept_i], [cleaned[i] for i in kept_i], [lms[i] for i in kept_i]
+    reasons = {n: (f"its landmarks span {r:.3g} times the median scan's (other units? a scan in m among mm is 0.001): "
+                   f"left out; rescale it and its landmarks to the others' units, or keep it (--keep-size-outliers)")
+               for n, r in units.items()}
+    names, cleaned, lms = _left_out(reasons, names, cleaned, lms, skipped, log)
     mirrored = mirrored_scans(names, lms)          # before the reference is chosen: it could be one of them
-    for n, r in mirrored.items():
-        skipped[n] = (f"its landmarks are a mirror image of the other scans' (a reflection fits them in {r:.2f} of a "
-                      f"rotation's RMS residual): the scan is mirrored (an axis flipped on export) or its landmarks' "
-                      f"left and right are exchanged: left out")
-        log(f"skipped {n}: {skipped[n]}")
-    kept_i = [i for i, n in enumerate(names) if n not in mirrored]
-    names, cleaned, lms = [names[i] for i in kept_i], [cleaned[i] for i in kept_i], [lms[i] for i in kept_i]
+    reasons = {n: (f"its landmarks are a mirror image of the other scans' (a reflection fits them in {r:.2f} of a "
+                   f"rotation's RMS residual): the scan is mirrored (an axis flipped on export) or its landmarks' "
+                   f"left and right are exchanged: left out") for n, r in mirrored.items()}
+    names, cleaned, lms = _left_out(reasons, names, cleaned, lms, skipped, log)
     if len(names) < 3:
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "
                               f"after cleaning")

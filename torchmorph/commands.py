@@ -95,8 +95,8 @@ def _model_info(args) -> dict:
             **({"statismo": meta["statismo"]} if "statismo" in meta else {})}   # a statismo file's path, version
 
 
-_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off), a model (.pt .npz .h5), "
-                                                         "or a result .npz of correspond or fit"),
+_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off .wrl .abs .bnt), a model "
+                                                         "(.pt .npz .h5), or a result .npz of correspond or fit"),
                              p.add_argument("--landmarks", help="landmark file (of a mesh)"))
 command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks), a model's "
                 "sizes, variances and landmarks, or a correspondence's or fit's summary")(_info)

@@ -242,11 +242,11 @@ def grid_faces(valid: np.ndarray, depth: np.ndarray, jump: np.ndarray, wrap: boo
 def _read_wrl(path: Path) -> tuple:
     """``(vertices, faces)`` of a VRML 2.0 file, plain or gzip-compressed, through MeshLab's reader
     (:mod:`torchmorph._meshlab`; VRML 1.0, which it does not read, is refused saying so)."""
-    from .. import _meshlab
-
     import gzip
     import shutil
     import tempfile
+
+    from .. import _meshlab
 
     with open(path, "rb") as f:
         head = f.read(2)
@@ -266,7 +266,8 @@ def _read_wrl(path: Path) -> tuple:
                     shutil.copyfileobj(src, dst)
             vertices, faces = _meshlab.read_mesh(str(plain))
     except (OSError, EOFError) as e:                # a cut gzip stream
-        raise FileFormatError(path, f"cannot read as gzip-compressed VRML ({type(e).__name__}: {e})") from e
+        what = "gzip-compressed VRML" if zipped else "VRML"
+        raise FileFormatError(path, f"cannot read as {what} ({type(e).__name__}: {e})") from e
     except ValueError as e:
         raise FileFormatError(path, f"cannot parse as VRML ({e})") from e
     if len(vertices) == 0:

@@ -596,6 +596,8 @@ def _model_metrics(model, aligned: torch.Tensor, mask: torch.Tensor, keep: torch
             "missing_fraction": model.fit_report["missing_fraction"], "coverage_per_scan": mask.float().mean(1).tolist(),
             "ks": ks, "compactness": compactness(model).tolist(), "generalization_mm": generalization(filled, ks).tolist(),
             "specificity_mm": specificity(model, filled, ks, n_samples=opt.specificity_samples, seed=opt.seed).tolist(),
+            # the keys keep their names for readers of earlier runs; the values are in the scans' units
+            "units": "generalization_mm and specificity_mm are in the scans' units (mm for scans in mm)",
             "fit_report": {k: v for k, v in model.fit_report.items() if k != "history"}}
 
 

@@ -8,7 +8,8 @@ from torchmorph.align import SimilarityTransform, fit_tps, procrustes
 from torchmorph.correspond import (RefineConfig, check_reference, closest_point_on_mesh, correspond, correspond_batch,
                                    nearest_neighbors, select_reference)
 from torchmorph.data import procedural_faces
-from torchmorph.errors import DegenerateError, LandmarkError, MeshError, NonFiniteError, ShapeError
+from torchmorph.errors import (DegenerateError, LandmarkError, MeshError, MirroredLandmarksError, NonFiniteError,
+                               ShapeError)
 from torchmorph.evaluate.correspondence import held_out_landmark_error, region_means, score_held_out
 from torchmorph.ops import PointIndex, SurfaceIndex
 from torchmorph.structures import compute_vertex_normals
@@ -1012,10 +1013,12 @@ def test_mirrored_scans_are_refused_and_a_relabelled_mirror_is_not(gen):
     says = r"fit a mirror image of the reference's landmarks far better .* the scan is mirrored .* left and right"
     for m, lm in ((mirrored, mlm), (scan, swapped)):
         assert mirror_ratio(lm.matched_to(rlm.names, "").points, rlm.points) < 0.5
-        with pytest.raises(LandmarkError, match=says):
+        with pytest.raises(LandmarkError, match=says) as e:
             correspond(ref, rlm, m, lm)
-        with pytest.raises(LandmarkError, match=says):
+        assert isinstance(e.value, MirroredLandmarksError)                     # its own type, for the commands
+        with pytest.raises(LandmarkError, match=says) as e:
             correspond_batch(ref, rlm, [scan, m], [slm, lm])
+        assert isinstance(e.value, MirroredLandmarksError)
     relabelled = Landmarks(mlm.points, _mirror_names(mlm.names))
     assert mirror_ratio(relabelled.matched_to(rlm.names, "").points, rlm.points) == 1.0
     assert correspond(ref, rlm, mirrored, relabelled, refine="tps").valid.float().mean() > 0.9

@@ -18,12 +18,11 @@ def _info(args) -> int:
     import torch
 
     from .io import load_landmarks, load_mesh, result_kind
-    from .io.statismo import STATISMO_EXTENSIONS
 
     kind = result_kind(args.mesh) if Path(args.mesh).suffix.lower() == ".npz" else None
     if kind is not None:
         out = _result_info(args, kind)
-    elif Path(args.mesh).suffix.lower() in (".pt", ".npz", *STATISMO_EXTENSIONS):
+    elif _file_kind(args.mesh) == "model":
         out = _model_info(args)
     else:
         mesh = load_mesh(args.mesh)
@@ -157,14 +156,23 @@ def _with_model_landmarks(model, path):
     return model_with_landmarks(model, load_landmarks(path, mesh=model.mesh()), str(path))
 
 
+def _model_extensions() -> tuple:
+    """The extensions of model files: torchmorph's ``.pt`` and ``.npz``, statismo's ``.h5``."""
+    from .io.statismo import STATISMO_EXTENSIONS
+
+    return (".pt", ".npz", *STATISMO_EXTENSIONS)
+
+
 def _file_kind(path) -> str:
     """``"model"``, ``"mesh"`` or ``"landmarks"``: what a file of this name holds (by extension;
     the three sets do not overlap), or ``""``."""
-    from .io import LANDMARK_EXTENSIONS, MESH_EXTENSIONS
-    from .io.statismo import STATISMO_EXTENSIONS
+    from pathlib import Path
 
+    from .io import LANDMARK_EXTENSIONS, MESH_EXTENSIONS
+
+    path = Path(path)
     name = path.name.lower()
-    if path.suffix.lower() in (".pt", ".npz", *STATISMO_EXTENSIONS):
+    if path.suffix.lower() in _model_extensions():
         return "model"
     if path.suffix.lower() in MESH_EXTENSIONS:
         return "mesh"
@@ -176,11 +184,10 @@ def _convert(args) -> int:
 
     from .io import load_any_model, save_model
     from .io.meshes import MESH_WRITE_EXTENSIONS
-    from .io.statismo import STATISMO_EXTENSIONS
 
     src, dst = Path(args.model), Path(args.out)
     kind = _file_kind(src)
-    writes = {"model": (".pt", ".npz", *STATISMO_EXTENSIONS), "mesh": MESH_WRITE_EXTENSIONS}
+    writes = {"model": _model_extensions(), "mesh": MESH_WRITE_EXTENSIONS}
     if not kind:
         raise TorchmorphError(f"{src}: neither a model, a mesh nor a landmark file, by its extension")
     if kind in writes and dst.suffix.lower() not in writes[kind]:
@@ -545,8 +552,7 @@ def _correspond(args) -> int:
             {k: s["scale"] for k, s in done.items() if s.get("scale")}, {k: s["coverage"] for k, s in done.items()})
         for line in lines:
             print(line, file=sys.stderr)
-        mirrored = [Path(str(r.get("file"))).stem for r in summary.get("failed", [])
-                    if "fit a mirror image of the reference's" in str(r.get("message"))]
+        mirrored = [r for r in summary.get("failed", []) if r.get("error") == "MirroredLandmarksError"]
         if len(mirrored) >= 2 and 2 * len(mirrored) > len(mirrored) + len(done):
             print(f"warning: {len(mirrored)} of {len(mirrored) + len(done)} scans fit a mirror image of the "
                   f"reference: is the reference {args.reference} itself mirrored, or are its landmarks' left and "

@@ -42,6 +42,11 @@ class LandmarkError(TorchmorphError, ValueError):
     """Landmarks are invalid: too few, mismatched counts, unknown names, cropped away."""
 
 
+class MirroredLandmarksError(LandmarkError):
+    """Landmarks that a reflection fits onto the reference's (or a model's) far better than any
+    rotation: the scan is mirrored, or its landmarks' left and right are exchanged."""
+
+
 class DegenerateError(TorchmorphError, ValueError):
     """Input is degenerate in a way that makes the problem ill-posed (e.g. coplanar TPS
     control points)."""

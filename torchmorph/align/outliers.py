@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from .._checks import bounding_box_diagonal, check_finite, check_points, check_same_shape
-from ..errors import LandmarkError, LandmarkWarning
+from ..errors import LandmarkError, LandmarkWarning, MirroredLandmarksError
 from .procrustes import procrustes, procrustes_rms
 from .tps import MIN_CONTROL_POINTS
 
@@ -72,17 +72,19 @@ def mirror_ratio(landmarks: Tensor, reference: Tensor) -> float:
 
 def check_not_mirrored(landmarks: Tensor, reference: Tensor, what: str = "the scan's landmarks",
                        against: str = "the reference's") -> None:
-    """Raise :class:`LandmarkError` where ``landmarks (L, 3)`` fit the mirror image of
-    ``reference (L, 3)`` (its landmarks, row for row) far better than the reference itself
+    """Raise :class:`~torchmorph.errors.MirroredLandmarksError` (a :class:`LandmarkError`) where
+    ``landmarks (L, 3)`` fit the mirror image of ``reference (L, 3)`` (its landmarks, row for
+    row) far better than the reference itself
     (:func:`mirror_ratio` below :data:`MIRROR_RMS_SHARE`): a similarity cannot align them, so
     the correspondence or fit would pair the subject's left with the reference's right."""
     ratio = mirror_ratio(landmarks, reference)
     if ratio < MIRROR_RMS_SHARE:
-        raise LandmarkError(f"{what} fit a mirror image of {against} landmarks far better than those landmarks "
-                            f"themselves (a reflection leaves {ratio:.2f} of the best rotation's RMS residual): the scan is "
-                            f"mirrored (an axis flipped on export: negate one coordinate of the scan and its "
-                            f"landmarks), or its landmarks' left and right are exchanged (named from the viewer's "
-                            f"side instead of the subject's, or the other way round)")
+        raise MirroredLandmarksError(f"{what} fit a mirror image of {against} landmarks far better than those "
+                                     f"landmarks themselves (a reflection leaves {ratio:.2f} of the best rotation's "
+                                     f"RMS residual): the scan is mirrored (an axis flipped on export: negate one "
+                                     f"coordinate of the scan and its landmarks), or its landmarks' left and right are "
+                                     f"exchanged (named from the viewer's side instead of the subject's, or the other "
+                                     f"way round)")
 
 
 def landmark_size(points: Tensor) -> float:

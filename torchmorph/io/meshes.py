@@ -125,7 +125,8 @@ def _gzip_size(path: Path) -> int:
 
 def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
     """Raise :class:`MeshTooLargeError` (naming the file) when loading ``path`` would need more
-    memory than is available: from the header's counts (PLY, OFF) or the file size (OBJ, STL)."""
+    memory than is available: from the header's counts (PLY, OFF) or the file's size (the others;
+    a gzip-compressed VRML's text size)."""
     path = Path(path)
     ext = path.suffix.lower()
     counts = _header_counts(path, ext)
@@ -133,7 +134,7 @@ def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
         needed = int((counts[0] + counts[1]) * LOAD_BYTES_PER_ELEMENT[ext])
         what = f"{counts[0]:,} vertices and {counts[1]:,} faces"
     else:
-        size = _gzip_size(path) or path.stat().st_size      # a gzip-compressed VRML: its text's size
+        size = (_gzip_size(path) if ext == ".wrl" else 0) or path.stat().st_size
         needed = int(size * LOAD_BYTES_PER_FILE_BYTE.get(ext, max(LOAD_BYTES_PER_FILE_BYTE.values())))
         what = f"{size / 2**20:,.0f} MiB of {ext[1:].upper()}"
     avail = available_memory() if available is None else available
@@ -183,16 +184,20 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
         MeshTooLargeError: the file would not fit in the available memory (checked before
             anything is read beyond the header).
     """
-    import trimesh
-
     path = Path(path)
     ext = check_mesh_file(path)
-    if ext in _READERS:
-        vertices, faces = _READERS[ext](path)
-        try:
-            return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces))
-        except TorchmorphError as e:
-            raise FileFormatError(path, str(e)) from e
+    vertices, faces = _READERS[ext](path) if ext in _READERS else _read_trimesh(path, ext)
+    try:
+        return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
+    except TorchmorphError as e:
+        raise FileFormatError(path, str(e)) from e
+
+
+def _read_trimesh(path: Path, ext: str) -> tuple:
+    """``(vertices, faces)`` of an OBJ, PLY, STL or OFF file, through trimesh, in the file's
+    vertex order (an STL's coincident corners merged; a file without faces: its points)."""
+    import trimesh
+
     try:
         loaded = trimesh.load(str(path), file_type=ext[1:], process=False, maintain_order=True,
                               force="mesh", skip_materials=True)
@@ -206,10 +211,7 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     if ext == ".stl":           # a triangle soup: each face's corners stored apart
         del loaded
         vertices, faces = merge_coincident_vertices(vertices, faces.reshape(-1, 3))
-    try:
-        return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
-    except TorchmorphError as e:
-        raise FileFormatError(path, str(e)) from e
+    return vertices, faces
 
 
 def grid_faces(valid: np.ndarray, depth: np.ndarray, jump: np.ndarray, wrap: bool = False) -> np.ndarray:

@@ -134,8 +134,8 @@ def _model(path: Path, st: dict, names, info: dict):
 def _check_archive(path: Path) -> None:
     """Every record of the zip archive ``path`` against its CRC-32, as ``np.load`` does for an
     ``.npz`` and ``torch.load`` does not: a ``.pt`` damaged after writing (a flipped byte in the
-    mean or the components) would otherwise load with wrong numbers and no error. About 0.1 s
-    per 100 MB."""
+    mean or the components) would otherwise load with wrong numbers and no error. About 0.05 s
+    per 124 MB (a Basel-Face-Model-size ``.pt``)."""
     import zipfile
 
     try:

@@ -53,20 +53,20 @@ def save_statismo(path, model, metadata: dict | None = None) -> None:
     under ``torchmorph/``."""
     path = Path(path)
     h5py = _h5py(path, "writing")
-    mean = model.mean.detach().cpu().double().numpy()
-    comps = model.components.detach().cpu().double().numpy()
+    mean = model.mean.detach().cpu().float().numpy()              # the file's dtype: no float64 copy
+    comps = model.components.detach().cpu().float().numpy()
     N, K = mean.shape[0], comps.shape[0]
     faces = model.faces.detach().cpu().numpy()
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
-            f["model/mean"] = mean.reshape(-1).astype(np.float32)
-            f["model/pcaBasis"] = comps.reshape(K, 3 * N).T.astype(np.float32)
+            f["model/mean"] = mean.reshape(-1)
+            f["model/pcaBasis"] = np.ascontiguousarray(comps.reshape(K, 3 * N).T)
             f["model/pcaVariance"] = (model.stddev.detach().cpu().double().numpy() ** 2).astype(np.float32)
             f["model/noiseVariance"] = np.zeros(1, dtype=np.float32)
             rep = f.create_group("representer")
             rep.attrs["name"] = "itkStandardMeshRepresenter"
             rep.attrs["datasetType"] = "POLYGON_MESH" if faces.size else "POINT_SET"
-            rep["points"] = mean.T.astype(np.float32)
+            rep["points"] = np.ascontiguousarray(mean.T)
             if faces.size:
                 rep["cells"] = faces.T.astype(np.int32)
             f["version/majorVersion"] = np.int32(0)

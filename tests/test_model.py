@@ -253,6 +253,9 @@ def test_model_file_round_trip(tmp_path, gen):
     for k, v in m.state_dict().items():
         assert torch.equal(back.state_dict()[k], v)
     assert back.landmark_names == ("a", "b") and back.metadata == {"note": "x"}
+    # the same model writes the same bytes, whatever the file's (or its temporary file's) name
+    save_model(tmp_path / "other.pt", m, {"note": "x"})
+    assert (tmp_path / "other.pt").read_bytes() == (tmp_path / "m.pt").read_bytes()
 
 
 def test_export_meshes_writes_mean_modes_and_samples(tmp_path, gen):

@@ -63,8 +63,10 @@ def save_model(path, model, metadata: dict | None = None) -> None:
              for k, v in state.items()}
     payload = {"format": FORMAT, "version": VERSION, "state": state, "landmark_names": names,
                "fit_report": _plain(model.fit_report), "metadata": _plain(metadata or {})}
-    with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+    # through a file object the archive's folder is "archive/", not the temporary file's name: the
+    # same model writes the same bytes
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        torch.save(payload, f)
 
 
 def _plain(obj):

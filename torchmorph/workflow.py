@@ -853,9 +853,9 @@ def _summary(m: dict) -> str:
         c = m["correspondence_error"]
         lines.append(f"correspondence error vs ground truth: mean {c['mean_mm']:.2f} mm, median {c['median_mm']:.2f}, "
                      f"p90 {c['p90_mm']:.2f}, p99 {c['p99_mm']:.2f}")
-    lines.append("k  compactness  generalization(mm)  specificity(mm)")
+    lines.append("k  compactness  generalization  specificity   (distances in the scans' units)")
     for j, k in enumerate(m["ks"]):
-        lines.append(f"{k:<3}{m['compactness'][k - 1]:>11.3f}{m['generalization_mm'][j]:>20.3f}{m['specificity_mm'][j]:>17.3f}")
+        lines.append(f"{k:<3}{m['compactness'][k - 1]:>11.3f}{m['generalization_mm'][j]:>16.3f}{m['specificity_mm'][j]:>13.3f}")
     lines.append("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in m["timings_s"].items()))
     return "\n".join(lines) + "\n"
 

@@ -215,6 +215,42 @@ def test_options_no_scan_can_use_fail_before_any_work(tmp_path, capsys, monkeypa
         assert "does not exist" in capsys.readouterr().err
 
 
+def test_compressed_scans_go_by_their_stem_without_gz(tmp_path, capsys):
+    """Scans stored gzip-compressed (``s1.ply.gz``, ``s2.obj.gz``; FRGC ships ``.abs.gz``) are found
+    in a folder, find their landmark files (``s1.json``), write outputs named ``s1.npz`` and resume
+    by that name; ``s1.ply`` beside ``s1.ply.gz`` is two scans of one stem."""
+    import gzip
+
+    pop = procedural_faces(3, seed=2, resolution=32)
+    save_mesh(tmp_path / "ref.ply", pop.mesh(0))
+    save_landmarks(tmp_path / "ref.json", pop.landmarks(0))
+    scans = tmp_path / "scans"
+    for i, ext in ((1, ".ply"), (2, ".obj")):
+        save_mesh(tmp_path / f"s{i}{ext}", pop.mesh(i))
+        (scans / f"s{i}{ext}.gz").parent.mkdir(exist_ok=True)
+        (scans / f"s{i}{ext}.gz").write_bytes(gzip.compress((tmp_path / f"s{i}{ext}").read_bytes()))
+        save_landmarks(scans / f"s{i}.json", pop.landmarks(i))
+    base = ["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(scans), "--no-refine",
+            "--no-progress", "--out"]
+    assert main(base + [str(tmp_path / "out")]) == 0
+    assert "2 done" in capsys.readouterr().err
+    assert sorted(json.loads((tmp_path / "out" / "summary.json").read_text())["scans"]) == ["s1", "s2"]
+    plain = tmp_path / "plain"                                # the same scans uncompressed: the same results
+    for i, ext in ((1, ".ply"), (2, ".obj")):
+        plain.mkdir(exist_ok=True)
+        (plain / f"s{i}{ext}").write_bytes((tmp_path / f"s{i}{ext}").read_bytes())
+        save_landmarks(plain / f"s{i}.json", pop.landmarks(i))
+    assert main(base[:4] + [str(plain)] + base[5:] + [str(tmp_path / "out_plain")]) == 0
+    for i in (1, 2):
+        d, e = np.load(tmp_path / "out" / f"s{i}.npz"), np.load(tmp_path / "out_plain" / f"s{i}.npz")
+        assert d["valid"].mean() > 0.5 and np.array_equal(d["points"], e["points"], equal_nan=True)
+    assert main(base + [str(tmp_path / "out")]) == 0
+    assert "2 already done" in capsys.readouterr().err
+    (scans / "s1.ply").write_bytes((tmp_path / "s1.ply").read_bytes())
+    assert main(base + [str(tmp_path / "o2")]) == 2
+    assert f"{scans / 's1.ply'} and {scans / 's1.ply.gz'}: two scans named 's1'" in capsys.readouterr().err
+
+
 def test_correspond_cli(tmp_path, capsys):
     pop = procedural_faces(4, seed=1, resolution=48)
     ref_dir, scans = tmp_path / "ref", tmp_path / "scans"

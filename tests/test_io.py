@@ -649,3 +649,61 @@ def test_bosphorus_bnt_range_images(tmp_path):
     _write_bnt(tmp_path / "f.bnt", (X, Y, Z), valid, order=np.random.default_rng(0).permutation(R * C))
     with pytest.raises(FileFormatError, match="f.bnt: its points follow neither a row-by-row nor a column-by-column"):
         load_mesh(tmp_path / "f.bnt")
+
+
+def test_gzip_compressed_meshes_read_as_what_they_hold(tmp_path, gen, monkeypatch):
+    """``<name>.<ext>.gz`` of every readable format loads the same mesh as the plain file, goes by
+    the stem ``<name>``; a damaged or mislabelled one is an error naming it; one too large for the
+    memory is refused from its trailer's size, or, where the trailer lies, while it is decompressed."""
+    import gzip
+    import tempfile
+    from pathlib import Path
+
+    from torchmorph.errors import MeshTooLargeError
+    from torchmorph.io import meshes
+    from torchmorph.io.meshes import is_mesh_name, mesh_suffix, scan_stem
+
+    m = _mesh(gen)
+    for ext in (".ply", ".obj", ".off", ".stl"):
+        save_mesh(tmp_path / f"m{ext}", m)
+    R, C = 12, 16
+    yy, xx = np.mgrid[0:R, 0:C]
+    _write_abs(tmp_path / "m.abs", xx * 0.5, -yy * 0.5, -1000 + np.sin(xx / 3.0), np.ones((R, C), dtype=bool))
+    (tmp_path / "m.wrl").write_text(_vrml([(np.eye(3), [(0, 1, 2)], None)]))
+    for ext in (".ply", ".obj", ".off", ".stl", ".abs", ".wrl"):
+        gz = tmp_path / f"m{ext}.GZ"                                    # (any case)
+        gz.write_bytes(gzip.compress((tmp_path / f"m{ext}").read_bytes()))
+        assert mesh_suffix(gz) == ext and scan_stem(gz) == "m" and is_mesh_name(gz)
+        a, b = load_mesh(tmp_path / f"m{ext}", dtype=torch.float64), load_mesh(gz, dtype=torch.float64)
+        assert torch.equal(a.vertices, b.vertices) and torch.equal(a.faces, b.faces), ext
+        assert meshes.mesh_file_counts(gz) == meshes.mesh_file_counts(tmp_path / f"m{ext}")   # header through gzip
+    assert scan_stem(tmp_path / "a.b.ply") == "a.b" and scan_stem(tmp_path / "notes.gz") == "notes"
+    assert not is_mesh_name(tmp_path / "notes.gz") and not is_mesh_name(tmp_path / "m.json.gz")
+    raw = gzip.compress((tmp_path / "m.obj").read_bytes())
+    flip = bytearray(raw)
+    flip[len(raw) // 2] ^= 0xFF
+    bad = {"cut.obj.gz": (raw[: len(raw) // 2], "cannot decompress"),
+           "damaged.obj.gz": (bytes(flip), "cannot decompress|CRC check failed|mesh|parse"),
+           "plain.obj.gz": ((tmp_path / "m.obj").read_bytes(), r"named .gz but not gzip-compressed \(rename it to plain.obj\)"),
+           "nothing.obj.gz": (gzip.compress(b""), r"file is empty \(decompressed\)"),
+           "junk.abs.gz": (gzip.compress(b"hello\n" * 5), "not an FRGC .abs range image"),
+           "x.gz": (raw, "unknown extension '.gz'")}
+    for name, (content, says) in bad.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(FileFormatError, match=f"{name}: .*({says})"):
+            load_mesh(tmp_path / name)
+    # too large: the trailer's size (the uncompressed text) decides before anything is decompressed ...
+    big = tmp_path / "big.obj.gz"
+    big.write_bytes(gzip.compress(b"# padding\n" * 400_000 + (tmp_path / "m.obj").read_bytes()))
+    with pytest.raises(MeshTooLargeError, match=r"big.obj.gz: too large to load: 4 MiB of OBJ"):
+        meshes.check_mesh_fits_in_memory(big, available=10 * 2 ** 20)
+    # ... and where the trailer understates it, the decompression stops once past what could load
+    lie = bytearray(big.read_bytes())
+    lie[-4:] = (1000).to_bytes(4, "little")
+    (tmp_path / "lie.obj.gz").write_bytes(bytes(lie))
+    monkeypatch.setattr(meshes, "available_memory", lambda: 10 * 2 ** 20)
+    monkeypatch.setattr(meshes, "GZIP_CHUNK", 1 << 16)
+    before = set(Path(tempfile.gettempdir()).glob("torchmorph-*"))
+    with pytest.raises(MeshTooLargeError, match=r"lie.obj.gz: too large to load: more than 1 MiB of OBJ \(decompressed\)"):
+        load_mesh(tmp_path / "lie.obj.gz")
+    assert set(Path(tempfile.gettempdir()).glob("torchmorph-*")) == before           # its temporary copy removed

@@ -11,6 +11,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 from .errors import FileFormatError, TorchmorphError
 from .io import LANDMARK_EXTENSIONS, MESH_EXTENSIONS
+from .io.meshes import is_mesh_name, scan_stem
 
 
 @dataclass
@@ -357,7 +358,7 @@ def mesh_files(folder: Path) -> list:
     if not folder.is_dir():
         raise MissingFileError(folder, message="is a file, not a folder of scans")
     entries = list(folder.iterdir())
-    files = sorted(p for p in entries if p.is_file() and p.suffix.lower() in MESH_EXTENSIONS)
+    files = sorted(p for p in entries if p.is_file() and is_mesh_name(p))
     if not files:
         held = sorted({p.suffix.lower() or p.name for p in entries})
         raise MissingFileError(folder, message=f"no mesh file ({' '.join(MESH_EXTENSIONS)}) in this folder "
@@ -379,9 +380,9 @@ def scan_inputs(paths: Iterable) -> list:
 
     files: list = []
     for p in map(Path, paths):
-        if p.is_dir() or (not p.exists() and p.suffix.lower() not in MESH_EXTENSIONS):
+        if p.is_dir() or (not p.exists() and not is_mesh_name(p)):
             files += mesh_files(p)                     # (a missing folder: an error naming it)
-        elif p.suffix.lower() not in MESH_EXTENSIONS:
+        elif not is_mesh_name(p):
             raise MissingFileError(p, message=f"is a file, not a folder of scans nor a mesh file "
                                               f"({' '.join(MESH_EXTENSIONS)})")
         else:
@@ -395,9 +396,9 @@ def unique_stems(files: Sequence[Path]) -> list:
     outputs are named by stem, so the second would overwrite the first's."""
     seen: dict = {}
     for p in files:
-        other = seen.setdefault(p.stem, p)
+        other = seen.setdefault(scan_stem(p), p)
         if other != p:
-            raise TorchmorphError(f"{other} and {p}: two scans named {p.stem!r}; their outputs, named by stem, would "
+            raise TorchmorphError(f"{other} and {p}: two scans named {scan_stem(p)!r}; their outputs, named by stem, would "
                                   f"overwrite each other (rename one)")
     return list(dict.fromkeys(files))
 
@@ -421,7 +422,7 @@ def find_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Option
     ``folder`` (``<stem>_landmarks.<ext>`` is accepted too)."""
     where = [folder] if folder is not None else [mesh_path.parent]
     for d in where:
-        for stem in (mesh_path.stem, mesh_path.stem + "_landmarks"):
+        for stem in (scan_stem(mesh_path), scan_stem(mesh_path) + "_landmarks"):
             for ext in LANDMARK_EXTENSIONS:
                 p = d / (stem + ext)
                 if p.is_file() and p != mesh_path:
@@ -437,7 +438,8 @@ def require_landmark_file(mesh_path: Path, folder: Optional[Path] = None) -> Pat
         from .errors import MissingFileError
 
         d = folder if folder is not None else mesh_path.parent
-        raise MissingFileError(d / f"{mesh_path.stem}.* (or {mesh_path.stem}_landmarks.*)",
+        stem = scan_stem(mesh_path)
+        raise MissingFileError(d / f"{stem}.* (or {stem}_landmarks.*)",
                                message=f"landmark file of {mesh_path} does not exist (a model with landmarks can "
                                        f"place them: torchmorph fit --write-landmarks)")
     return found
@@ -727,10 +729,10 @@ class SummaryFile:
         outputs are named by it), the scans listed in the order of ``items`` (others after);
         ``finish(summary)`` adds totals."""
         with self.change() as s:
-            here = {p.stem for p in res.done + [f[0] for f in res.failed]}
-            s["failed"] = [r for r in s.get("failed", []) if isinstance(r, dict) and Path(str(r.get("file"))).stem
+            here = {scan_stem(p) for p in res.done + [f[0] for f in res.failed]}
+            s["failed"] = [r for r in s.get("failed", []) if isinstance(r, dict) and scan_stem(str(r.get("file")))
                            not in here | set(s["scans"])] + res.failure_records()
-            order = {p.stem: i for i, p in enumerate(items)}
+            order = {scan_stem(p): i for i, p in enumerate(items)}
             scans = s["scans"]
             s["scans"] = {k: scans[k] for k in sorted(scans, key=lambda k: order.get(k, len(order)))}
             if finish is not None:
@@ -774,18 +776,18 @@ def run_recorded(items: Iterable, work: Callable, *, out: Path, inputs_of: Calla
     recorded_options = json.loads(json.dumps(options, sort_keys=True, default=str))
 
     def record(p: Path, rec: dict) -> None:         # with its options: a folder may mix runs of other ones
-        summary.set(p.stem, dict(rec, stamp=stamp(p), options=recorded_options))
+        summary.set(scan_stem(p), dict(rec, stamp=stamp(p), options=recorded_options))
 
     def stale(p: Path) -> str:
         with summary.current() as s:
-            was = s["scans"].get(p.stem)
+            was = s["scans"].get(scan_stem(p))
             if was is None or was.get("stamp") == stamp(p):
                 return ""
-            summary.set(p.stem, None)
+            summary.set(scan_stem(p), None)
             return stale_note(set_aside(work.outputs(p), out), out)
 
     try:
-        res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary.data["scans"], p.stem,
+        res = run_batch(items, work, lambda p: not overwrite and recorded_done(summary.data["scans"], scan_stem(p),
                                                                                  work.outputs(p)[0], stamp(p)),
                         desc=desc, progress=progress, jobs=jobs, on_done=record, on_failed=stale)
     except BaseException:

@@ -10,6 +10,7 @@ from ._batch import BatchJob
 from .cli import command
 from ._checks import bounding_box_diagonal, check_spread
 from .errors import DegenerateError, LandmarkError, LandmarkWarning, MeshError, MissingFileError, TorchmorphError
+from .io.meshes import scan_stem
 
 
 def _info(args) -> int:
@@ -94,7 +95,7 @@ def _model_info(args) -> dict:
             **({"statismo": meta["statismo"]} if "statismo" in meta else {})}   # a statismo file's path, version
 
 
-_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off .wrl .abs .bnt), a model "
+_info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off .wrl .abs .bnt, or one of them .gz), a model "
                                                          "(.pt .npz .h5), or a result .npz of correspond or fit"),
                              p.add_argument("--landmarks", help="landmark file (of a mesh)"))
 command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks), a model's "
@@ -168,13 +169,14 @@ def _file_kind(path) -> str:
     the three sets do not overlap), or ``""``."""
     from pathlib import Path
 
-    from .io import LANDMARK_EXTENSIONS, MESH_EXTENSIONS
+    from .io import LANDMARK_EXTENSIONS
+    from .io.meshes import is_mesh_name
 
     path = Path(path)
     name = path.name.lower()
     if path.suffix.lower() in _model_extensions():
         return "model"
-    if path.suffix.lower() in MESH_EXTENSIONS:
+    if is_mesh_name(path):
         return "mesh"
     return "landmarks" if any(name.endswith(e) for e in LANDMARK_EXTENSIONS) else ""
 
@@ -273,14 +275,14 @@ class _CleanJob(BatchJob):
                           crop_radius=a.crop_radius, crop_center=_parse_center(a.crop_center))
 
     def report_path(self, p):
-        return self.out / f"{p.stem}.report.json"
+        return self.out / f"{scan_stem(p)}.report.json"
 
     def landmark_outputs(self, p) -> list:
         """Where ``p``'s cleaned landmarks go: named ones, unnamed ones."""
-        return [self.out / f"{p.stem}_landmarks.json", self.out / f"{p.stem}_landmarks.txt"]
+        return [self.out / f"{scan_stem(p)}_landmarks.json", self.out / f"{scan_stem(p)}_landmarks.txt"]
 
     def outputs(self, p) -> list:
-        return [self.out / f"{p.stem}.ply", *self.landmark_outputs(p), self.report_path(p)]
+        return [self.out / f"{scan_stem(p)}.ply", *self.landmark_outputs(p), self.report_path(p)]
 
     def __call__(self, p) -> dict:
         from ._batch import find_landmark_file, set_aside
@@ -291,7 +293,7 @@ class _CleanJob(BatchJob):
         lm_file = find_landmark_file(p, self.lm_dir)
         lm = load_landmarks(lm_file, mesh=mesh) if lm_file else None
         res = clean_mesh(mesh, lm, **self.steps)
-        save_mesh(self.out / f"{p.stem}.ply", res.mesh)
+        save_mesh(self.out / f"{scan_stem(p)}.ply", res.mesh)
         named, unnamed = self.landmark_outputs(p)
         lm_out = None if res.landmarks is None else named if res.landmarks.names else unnamed
         if lm_out is not None:
@@ -467,7 +469,7 @@ class _CorrespondJob(BatchJob):
         return self.prepared
 
     def outputs(self, p) -> list:
-        return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_corresponded.ply"]
+        return [self.out / f"{scan_stem(p)}.npz", self.out / f"{scan_stem(p)}_corresponded.ply"]
 
     def __call__(self, p) -> dict:
         import time
@@ -496,7 +498,7 @@ class _CorrespondJob(BatchJob):
                            regularization=a.regularization, target=a.target, localize=a.localize,
                            refine=self.cfg, prepared=self.prepare()).to("cpu")
         dt = time.perf_counter() - t
-        _save_correspondence_outputs(self.out, p.stem, c, self.ref)
+        _save_correspondence_outputs(self.out, scan_stem(p), c, self.ref)
         suspects = row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names)
         swapped = [row_labels(pair, ref_lm.names) for pair in c.diagnostics["swapped_landmarks"]]
         return {"file": str(p), "reference_sha1": self.ref_sha1, "coverage": c.coverage, "seconds": dt,
@@ -655,7 +657,8 @@ class _FitJob(BatchJob):
             self.noise_std, self.outlier_threshold = fit_distances(self.model, a.noise_std, a.outlier_threshold)
 
     def outputs(self, p) -> list:
-        return [self.out / f"{p.stem}.npz", self.out / f"{p.stem}_fit.ply", *_landmark_files(self.out, p.stem)]
+        stem = scan_stem(p)
+        return [self.out / f"{stem}.npz", self.out / f"{stem}_fit.ply", *_landmark_files(self.out, stem)]
 
     def __call__(self, p) -> dict:
         import time
@@ -676,11 +679,11 @@ class _FitJob(BatchJob):
                              outlier_threshold=self.outlier_threshold).to("cpu")
             dt = time.perf_counter() - t
         sd = r.reconstruction_stddev.detach().cpu().numpy()
-        written = _write_predicted_landmarks(self.out, p.stem, model, scan, r, notes, a.landmarks_format) \
+        written = _write_predicted_landmarks(self.out, scan_stem(p), model, scan, r, notes, a.landmarks_format) \
             if a.write_landmarks else {}
-        _save_fit_outputs(self.out, p.stem, r, model, sd)
+        _save_fit_outputs(self.out, scan_stem(p), r, model, sd)
         if not written.get("predicted_landmarks"):             # none now: an earlier run's are not this fit's
-            moved = set_aside(_landmark_files(self.out, p.stem), self.out)
+            moved = set_aside(_landmark_files(self.out, scan_stem(p)), self.out)
             notes += [f"{moved[0]} of an earlier run moved to {self.out / 'stale'} (no landmarks written now)"] \
                 if moved else []
         last = r.history[-1] if r.history else {}
@@ -919,8 +922,8 @@ def _build(args) -> int:
             lm = load_landmarks(lf, mesh=partial(load_mesh, p))     # the mesh read only for vertex ids
             check_spread(lm.points, str(lf))
         except (TorchmorphError, OSError) as e:
-            skipped[p.stem] = f"{type(e).__name__}: {e}"
-            print(f"skipped {p.stem}: {skipped[p.stem]}", file=sys.stderr)
+            skipped[scan_stem(p)] = f"{type(e).__name__}: {e}"
+            print(f"skipped {scan_stem(p)}: {skipped[scan_stem(p)]}", file=sys.stderr)
             continue
         meshes.append(partial(load_mesh, p))            # read when it is cleaned, one scan at a time
         lms.append(lm)
@@ -931,7 +934,7 @@ def _build(args) -> int:
     files = kept
     ref = args.reference
     if ref not in (None, "fewest_vertices", "medoid"):
-        stems = [p.stem for p in files]
+        stems = [scan_stem(p) for p in files]
         if ref not in stems:
             raise MissingFileError(ref, f"reference scan among {len(stems)} scans")
         ref = stems.index(ref)
@@ -940,7 +943,7 @@ def _build(args) -> int:
                         n_components=args.components, overwrite=args.overwrite, device=str(device),
                         jobs=jobs, keep_size_outliers=args.keep_size_outliers,
                         control_points=args.control_points)
-    build_model([p.stem for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
+    build_model([scan_stem(p) for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())
     return 0

@@ -1,6 +1,8 @@
 """Mesh files: OBJ, PLY (ascii/binary), STL, OFF, through trimesh; VRML (.wrl, as 3dMD and the
 BU-3DFE / BU-4DFE databases ship scans), read through MeshLab; range images of the FRGC (.abs)
-and Bosphorus (.bnt) databases, read as the grid's triangles.
+and Bosphorus (.bnt) databases, read as the grid's triangles. Any of them may come
+gzip-compressed (``face.abs.gz``, as FRGC distributes its scans; ``face.ply.gz``): read as what it
+holds, its stem (``face``: the name of its outputs and of its landmark file) without the ``.gz``.
 
 Vertex order is always the file's: nothing is merged, no seams are split.
 """
@@ -25,6 +27,36 @@ MESH_WRITE_EXTENSIONS = (".obj", ".ply", ".stl", ".off")
 ABS_DEPTH_JUMP = 4.0
 #: ``.abs`` pixels with this X (and flag 0) hold no point.
 ABS_INVALID = -999999.0
+
+
+#: A mesh file's name may end in this after its extension: a gzip-compressed mesh, read as the
+#: format its extension names (:func:`mesh_suffix`).
+GZIP_SUFFIX = ".gz"
+
+
+def _gzipped_name(path: Path) -> bool:
+    """Whether the name is a mesh extension followed by ``.gz`` (``face.abs.gz``)."""
+    return path.suffix.lower() == GZIP_SUFFIX and Path(path.stem).suffix.lower() in MESH_EXTENSIONS
+
+
+def mesh_suffix(path) -> str:
+    """The format extension of a mesh file's name, lower case, looking through a ``.gz``:
+    ``".abs"`` for ``face.abs.gz``, ``".ply"`` for ``face.PLY``; otherwise its last suffix."""
+    path = Path(path)
+    return Path(path.stem).suffix.lower() if _gzipped_name(path) else path.suffix.lower()
+
+
+def is_mesh_name(path) -> bool:
+    """Whether ``path``'s name is a mesh file's (:data:`MESH_EXTENSIONS`, or one of them ``.gz``)."""
+    return mesh_suffix(path) in MESH_EXTENSIONS
+
+
+def scan_stem(path) -> str:
+    """The name a scan goes by (its outputs, its landmark file, its record in a summary): the
+    file name less its extension, and less ``.gz`` first where it is compressed (``face`` for
+    ``face.abs.gz`` and for ``face.ply``)."""
+    path = Path(path)
+    return Path(path.stem).stem if _gzipped_name(path) else path.stem
 
 
 def _extension(path: Path, allowed) -> str:
@@ -54,6 +86,12 @@ LOAD_BYTES_PER_FILE_BYTE = {".obj": 8.5, ".stl": 16.5, ".abs": ABS_LOAD_BYTES_PE
                             ".wrl": WRL_LOAD_BYTES_PER_FILE_BYTE, ".bnt": BNT_LOAD_BYTES_PER_FILE_BYTE}
 
 
+def _bytes_per_file_byte(ext: str) -> float:
+    """Peak loading bytes per byte of a file of ``ext`` (:data:`LOAD_BYTES_PER_FILE_BYTE`; the
+    largest of them for PLY and OFF, whose headers usually give the counts instead)."""
+    return LOAD_BYTES_PER_FILE_BYTE.get(ext, max(LOAD_BYTES_PER_FILE_BYTE.values()))
+
+
 def available_memory() -> int:
     """Bytes of memory available to this process (``MemAvailable``; the physical size where
     that is unknown)."""
@@ -74,10 +112,13 @@ def available_memory() -> int:
 
 def _header_counts(path: Path, ext: str):
     """``(vertices, faces)`` from a PLY or OFF header, or None where the format has none."""
+    import gzip
+    import zlib
+
     try:
-        with open(path, "rb") as f:
+        with (gzip.open if _gzipped_name(path) else open)(path, "rb") as f:
             head = f.read(4096)
-    except OSError:
+    except (OSError, EOFError, zlib.error):       # (a corrupt gzip stream: its read says so)
         return None
     if ext == ".ply":
         text = head.split(b"end_header")[0].decode("latin-1")
@@ -101,7 +142,7 @@ def mesh_file_counts(path):
     """``(vertices, faces)`` as a PLY or OFF file's header states them (nothing else is read),
     or None for another format or a header without them."""
     path = Path(path)
-    return _header_counts(path, path.suffix.lower())
+    return _header_counts(path, mesh_suffix(path))
 
 
 #: No deflate stream expands more than about 1032 times (its longest match per bit pair).
@@ -126,16 +167,17 @@ def _gzip_size(path: Path) -> int:
 def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
     """Raise :class:`MeshTooLargeError` (naming the file) when loading ``path`` would need more
     memory than is available: from the header's counts (PLY, OFF) or the file's size (the others;
-    a gzip-compressed VRML's text size)."""
+    a gzip-compressed file's uncompressed size, as its trailer states)."""
     path = Path(path)
-    ext = path.suffix.lower()
+    ext = mesh_suffix(path)
     counts = _header_counts(path, ext)
     if counts is not None:
         needed = int((counts[0] + counts[1]) * LOAD_BYTES_PER_ELEMENT[ext])
         what = f"{counts[0]:,} vertices and {counts[1]:,} faces"
     else:
-        size = (_gzip_size(path) if ext == ".wrl" else 0) or path.stat().st_size
-        needed = int(size * LOAD_BYTES_PER_FILE_BYTE.get(ext, max(LOAD_BYTES_PER_FILE_BYTE.values())))
+        # (only where the name says compressed: any other file may begin with gzip's two bytes)
+        size = (_gzip_size(path) if ext == ".wrl" or _gzipped_name(path) else 0) or path.stat().st_size
+        needed = int(size * _bytes_per_file_byte(ext))
         what = f"{size / 2**20:,.0f} MiB of {ext[1:].upper()}"
     avail = available_memory() if available is None else available
     if needed > avail:
@@ -152,13 +194,23 @@ def check_mesh_file(path) -> str:
     path = Path(path)
     if path.is_dir():
         raise FileFormatError(path, "is a folder, not a mesh file")
-    ext = _extension(path, MESH_EXTENSIONS)
+    ext = mesh_suffix(path)
+    if ext not in MESH_EXTENSIONS:
+        raise FileFormatError(path, f"unknown extension {ext!r}; expected one of {', '.join(MESH_EXTENSIONS)} "
+                                    f"(or one of them {GZIP_SUFFIX}-compressed)")
     if not path.is_file():
         raise MissingFileError(path, "mesh file")
     if path.stat().st_size == 0:
         raise FileFormatError(path, "file is empty")
+    if _gzipped_name(path) and not _is_gzip(path):
+        raise FileFormatError(path, f"named {GZIP_SUFFIX} but not gzip-compressed (rename it to {path.stem})")
     check_mesh_fits_in_memory(path)
     return ext
+
+
+def _is_gzip(path: Path) -> bool:
+    with open(path, "rb") as f:
+        return f.read(2) == b"\x1f\x8b"
 
 
 def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
@@ -168,8 +220,8 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     Args:
         path: ``.obj``, ``.ply``, ``.stl``, ``.off``, VRML ``.wrl`` file (every shape in it,
             transforms applied, polygons cut into triangles), or a range image: FRGC ``.abs``
-            (:func:`_read_abs`; gunzip a ``.abs.gz`` first) or Bosphorus ``.bnt``
-            (:func:`_read_bnt`).
+            (:func:`_read_abs`) or Bosphorus ``.bnt`` (:func:`_read_bnt`); any of them may be
+            gzip-compressed, named ``<name>.<extension>.gz`` (FRGC's ``.abs.gz``).
         dtype: floating dtype of the vertices.
 
     Returns:
@@ -186,11 +238,51 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     """
     path = Path(path)
     ext = check_mesh_file(path)
-    vertices, faces = _READERS[ext](path) if ext in _READERS else _read_trimesh(path, ext)
+    vertices, faces = _read_gzipped(path, ext) if _gzipped_name(path) else _read(path, ext)
     try:
         return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
     except TorchmorphError as e:
         raise FileFormatError(path, str(e)) from e
+
+
+def _read(path: Path, ext: str) -> tuple:
+    return _READERS[ext](path) if ext in _READERS else _read_trimesh(path, ext)
+
+
+#: Bytes decompressed at a time from a ``.gz`` mesh file.
+GZIP_CHUNK = 1 << 22
+
+
+def _read_gzipped(path: Path, ext: str) -> tuple:
+    """``(vertices, faces)`` of a gzip-compressed mesh file: decompressed into a temporary
+    file (the system's temporary folder), read as ``ext``, removed. Errors name ``path``. The
+    decompression stops with a :class:`MeshTooLargeError` once the content outgrows what the
+    available memory could load (the trailer's size, which the memory check used, is modulo
+    4 GiB and may lie)."""
+    import gzip
+    import tempfile
+    import zlib
+
+    limit = available_memory() / _bytes_per_file_byte(ext)
+    with tempfile.TemporaryDirectory(prefix="torchmorph-") as d:
+        plain = Path(d) / f"scan{ext}"
+        written = 0
+        try:
+            with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
+                while chunk := src.read(GZIP_CHUNK):
+                    written += len(chunk)
+                    if written > limit:
+                        raise MeshTooLargeError(path, int(written * _bytes_per_file_byte(ext)), available_memory(),
+                                                f"more than {written / 2**20:,.0f} MiB of {ext[1:].upper()} (decompressed)")
+                    dst.write(chunk)
+        except (OSError, EOFError, zlib.error) as e:        # a cut or damaged gzip stream
+            raise FileFormatError(path, f"cannot decompress ({type(e).__name__}: {e})") from e
+        if written == 0:
+            raise FileFormatError(path, "file is empty (decompressed)")
+        try:
+            return _read(plain, ext)
+        except FileFormatError as e:
+            raise FileFormatError(path, e.problem.replace(str(plain), str(path))) from e
 
 
 def _read_trimesh(path: Path, ext: str) -> tuple:

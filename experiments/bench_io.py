@@ -4,7 +4,9 @@
 
 One frontal range scan of a procedural face (no data needed), ``width x height`` rays, written as
 each format: the range image itself as an FRGC ``.abs`` and a Bosphorus ``.bnt``, its mesh as
-PLY (binary), OBJ, STL, OFF and VRML. Each file is read in a fresh process (so that memory freed
+PLY (binary), OBJ, STL, OFF and VRML; the ``.abs``, OBJ and PLY also gzip-compressed (``.abs.gz``
+as FRGC ships its scans; their memory per file byte is per uncompressed byte, which the guard
+reads from the gzip trailer). Each file is read in a fresh process (so that memory freed
 by an earlier read cannot hide the peak): printed per format, the file's size, ``load_mesh``'s
 time (the second of two reads), the peak resident memory of the first read above the level
 before it (the readers imported), that memory per file byte and per vertex + face, and the
@@ -14,6 +16,7 @@ from the header for PLY / OFF, per file byte for the others), which must not be 
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import struct
 import subprocess
@@ -74,7 +77,7 @@ print(json.dumps({"peak": pm.extra, "elements": n, "seconds": dt}))
 
 def guard(path: Path) -> str:
     """The factor the memory guard assumes for ``path``."""
-    ext = path.suffix.lower()
+    ext = meshes.mesh_suffix(path)
     if ext in meshes.LOAD_BYTES_PER_ELEMENT:
         return f"{meshes.LOAD_BYTES_PER_ELEMENT[ext]} per vertex + face"
     return f"{meshes.LOAD_BYTES_PER_FILE_BYTE[ext]} per file byte"
@@ -106,14 +109,17 @@ def main():
         for ext in (".ply", ".obj", ".stl", ".off"):
             files[ext] = lambda p: save_mesh(p, sim.mesh)
         for ext, write in files.items():
-            path = d / f"scan{ext}"
-            write(path)
-            size = path.stat().st_size
+            write(d / f"scan{ext}")
+        for ext in (".abs", ".obj", ".ply"):                 # gzip-compressed (FRGC ships .abs.gz)
+            (d / f"scan{ext}.gz").write_bytes(gzip.compress((d / f"scan{ext}").read_bytes(), compresslevel=6))
+        for name in [*files, ".abs.gz", ".obj.gz", ".ply.gz"]:
+            path = d / f"scan{name}"
+            size = (d / f"scan{name.removesuffix('.gz')}").stat().st_size      # the uncompressed size
             out = subprocess.run([sys.executable, "-c", READ_ONCE, str(path), str(Path(__file__).parent)],
                                  capture_output=True, text=True, check=True).stdout
             r = json.loads(out.strip().splitlines()[-1])
-            print(f"{ext:8s} {mb(size):>10s} {r['seconds']:7.2f}s {mb(r['peak']):>12s} {r['peak'] / size:14.1f} "
-                  f"{r['peak'] / r['elements']:12.0f}   {guard(path)}")
+            print(f"{name:8s} {mb(path.stat().st_size):>10s} {r['seconds']:7.2f}s {mb(r['peak']):>12s} "
+                  f"{r['peak'] / size:14.1f} {r['peak'] / r['elements']:12.0f}   {guard(path)}")
 
 
 if __name__ == "__main__":

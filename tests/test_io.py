@@ -707,3 +707,30 @@ def test_gzip_compressed_meshes_read_as_what_they_hold(tmp_path, gen, monkeypatc
     with pytest.raises(MeshTooLargeError, match=r"lie.obj.gz: too large to load: more than 1 MiB of OBJ \(decompressed\)"):
         load_mesh(tmp_path / "lie.obj.gz")
     assert set(Path(tempfile.gettempdir()).glob("torchmorph-*")) == before           # its temporary copy removed
+
+
+def test_bosphorus_lm3_landmarks(tmp_path):
+    """A Bosphorus .lm3 (header, '<N> landmarks:', then a name line and an 'x y z' line each) gives
+    the named points in the file's order; it is found next to its .bnt scan; a count that does not
+    match, a bad coordinate line or no count line are errors naming the file; .lm3 is read only."""
+    from torchmorph._batch import find_landmark_file
+
+    rows = {"Outer left eyebrow": (-52.5, 29.4, -36.25), "Nose tip": (1.0, -5.0, 30.2), "Left mouth corner": (-20, -40, 5),
+            "Right mouth corner": (20.5, -40, 5), "Chin middle": (0, -70.125, 1e1)}
+    body = "".join(f"{k}\n{x} {y} {z}\n" for k, (x, y, z) in rows.items())
+    (tmp_path / "bs000_N_N_0.lm3").write_text(f"# Landmark Points File (3D)\n\n{len(rows)} landmarks:\n{body}\n")
+    lm = load_landmarks(tmp_path / "bs000_N_N_0.lm3", dtype=torch.float64)
+    assert lm.names == tuple(rows) and torch.equal(lm.points, torch.tensor(list(rows.values()), dtype=torch.float64))
+    (tmp_path / "bs000_N_N_0.bnt").write_bytes(b"")
+    assert find_landmark_file(tmp_path / "bs000_N_N_0.bnt") == tmp_path / "bs000_N_N_0.lm3"
+    bad = {"count.lm3": (f"6 landmarks:\n{body}", "says 6 landmarks but holds 10 non-empty lines after it, not 12"),
+           "coords.lm3": (f"5 landmarks:\n{body.replace('1.0 -5.0 30.2', '1.0 -5.0')}", r"line 5: expected the 'x y z' of 'Nose tip'"),
+           "none.lm3": (body, r"not a Bosphorus .lm3 landmark file \(no line '<N> landmarks:'\)"),
+           "nan.lm3": (f"5 landmarks:\n{body.replace('30.2', 'nan')}", r"1 landmark\(s\) with NaN/inf coordinates, the first 'Nose tip'")}
+    for name, (text, says) in bad.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(FileFormatError, match=f"{name}: {says}"):
+            load_landmarks(tmp_path / name)
+    with pytest.raises(FileFormatError, match="out.lm3: .lm3 landmark files are read, not written"):
+        save_landmarks(tmp_path / "out.lm3", lm)
+    assert not (tmp_path / "out.lm3").exists()

@@ -825,7 +825,7 @@ def _save_fit_outputs(out, stem: str, r, model, sd) -> None:
 
 
 def _fit_configure(p):
-    from .io.landmarks import LANDMARK_EXTENSIONS
+    from .io.landmarks import LANDMARK_EXTENSIONS, LANDMARK_READ_ONLY
 
     p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial), or folders of them")
     p.add_argument("--model", required=True, help="model file (.pt, .npz or a statismo .h5, e.g. runs/demo/model.pt; "
@@ -842,7 +842,7 @@ def _fit_configure(p):
                    help="write the model's landmarks as fitted onto each scan's surface to OUT/landmarks/<stem>.json "
                         "(those farther than 2%% of the model's size are left out), for correspond or build "
                         "--landmarks OUT/landmarks")
-    p.add_argument("--landmarks-format", default=".json", choices=[e for e in LANDMARK_EXTENSIONS if e != ".npy"],
+    p.add_argument("--landmarks-format", default=".json", choices=[e for e in LANDMARK_EXTENSIONS if e not in (".npy", *LANDMARK_READ_ONLY)],
                    help="the format of --write-landmarks' files (default .json; .pp opens in MeshLab, .fcsv and "
                         ".mrk.json in 3D Slicer; all are read back by correspond and build)")
     p.add_argument("--components", type=_number(int, 1, True), default=None, help="use the first K components")

@@ -1,5 +1,5 @@
 """Landmark files: .npy, .txt/.csv, .json, MeshLab PickPoints .pp, menpo .ljson, 3D Slicer
-markups (.fcsv, .mrk.json).
+markups (.fcsv, .mrk.json), Bosphorus .lm3.
 
 Formats and what each holds:
 
@@ -15,6 +15,10 @@ Formats and what each holds:
 * ``.fcsv``: 3D Slicer's markups CSV (``# Markups fiducial file version = ...`` and columns
   ``id,x,y,z,...,label,...``; an unversioned Slicer 3 file is ``label,x,y,z,...``); the labels
   are the names (all empty: unnamed).
+* ``.lm3``: the Bosphorus database's 3-D landmarks (read only): header lines, then ``<N>
+  landmarks:``, then N pairs of lines, a name (``Nose tip``) and its ``x y z``. A scan's file
+  holds the landmarks visible on it, so N and the names vary; they are matched by name. Read as
+  the layout that public parsers of the database's files assume (no Bosphorus file is here).
 * ``.mrk.json``: 3D Slicer's markups JSON: the control points of its point lists (type
   ``Fiducial`` or ``PointList``), named by label; points not placed (``positionStatus``
   ``missing`` or ``undefined``, skipped while placing) are left out where the labels name the
@@ -46,7 +50,9 @@ from ..errors import FileFormatError, MissingFileError, TorchmorphError
 from ..structures import Landmarks, Mesh
 from ._atomic import atomic_path, atomic_write_text
 
-LANDMARK_EXTENSIONS = (".npy", ".txt", ".csv", ".json", ".pp", ".ljson", ".fcsv", ".mrk.json")
+LANDMARK_EXTENSIONS = (".npy", ".txt", ".csv", ".json", ".pp", ".ljson", ".fcsv", ".mrk.json", ".lm3")
+#: Read, never written (:func:`save_landmarks` refuses them).
+LANDMARK_READ_ONLY = (".lm3",)
 #: The columns of a Slicer ``.fcsv`` (version 4.11 on), as Slicer writes and reads them.
 FCSV_COLUMNS = ("id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc", "associatedNodeID")
 _NUM = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^[-+]?(nan|inf|infinity)$", re.I)
@@ -223,6 +229,27 @@ def _read_fcsv(path: Path):
     return _slicer_names(path, labels, _slicer_frame(path, rows, system, meshes_in), [])
 
 
+def _read_lm3(path: Path):
+    """A Bosphorus ``.lm3`` (see the module docstring): ``(points, None, names)``."""
+    lines = path.read_text(encoding="latin-1").splitlines()
+    count = next((k for k, ln in enumerate(lines) if re.fullmatch(r"\s*\d+\s+landmarks?\s*:?\s*", ln, re.I)), None)
+    if count is None:
+        raise FileFormatError(path, "not a Bosphorus .lm3 landmark file (no line '<N> landmarks:')")
+    n = int(lines[count].split()[0])
+    body = [(k + 1, ln.strip()) for k, ln in enumerate(lines[count + 1:], count + 1) if ln.strip()]
+    if len(body) != 2 * n:
+        raise FileFormatError(path, f"says {n} landmarks but holds {len(body)} non-empty lines after it, not "
+                                    f"{2 * n} (a name line and an 'x y z' line each)")
+    pts, names = [], []
+    for (_, name), (lineno, xyz) in zip(body[0::2], body[1::2]):
+        toks = xyz.split()
+        if len(toks) != 3 or not all(_is_number(t) for t in toks):
+            raise FileFormatError(path, f"line {lineno}: expected the 'x y z' of {name!r}, got {xyz!r}")
+        pts.append([float(t) for t in toks])
+        names.append(name)
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, names
+
+
 def _version_at_least(text: str, least: tuple) -> bool:
     """Whether version ``text`` (``"4.10.2"``, ``"5.6"``) is at least ``least``."""
     nums = [int(n) for n in re.findall(r"\d+", text)[:2]]
@@ -272,7 +299,7 @@ def _read_slicer_json(path: Path, data: dict):
 
 
 _READERS = {".npy": None, ".txt": _read_text, ".csv": _read_text, ".json": _read_json,
-            ".pp": _read_pp, ".ljson": _read_ljson, ".fcsv": _read_fcsv}
+            ".pp": _read_pp, ".ljson": _read_ljson, ".fcsv": _read_fcsv, ".lm3": _read_lm3}
 
 
 def load_landmarks(path, mesh: Union[None, Mesh, Callable[[], Mesh]] = None,
@@ -357,6 +384,9 @@ def save_landmarks(path, landmarks: Landmarks, *, as_vertex_ids: bool = False) -
     ext = path.suffix.lower()
     if ext not in _READERS:
         raise FileFormatError(path, f"unknown landmark extension {ext!r}")
+    if ext in LANDMARK_READ_ONLY:
+        raise FileFormatError(path, f"{ext} landmark files are read, not written; choose another format "
+                                    f"({', '.join(e for e in LANDMARK_EXTENSIONS if e not in LANDMARK_READ_ONLY)})")
     pts = landmarks.points.detach().cpu().double().numpy()
     names = landmarks.names
     slicer = ext == ".fcsv" or path.name.lower().endswith(".mrk.json")

@@ -734,3 +734,25 @@ def test_bosphorus_lm3_landmarks(tmp_path):
     with pytest.raises(FileFormatError, match="out.lm3: .lm3 landmark files are read, not written"):
         save_landmarks(tmp_path / "out.lm3", lm)
     assert not (tmp_path / "out.lm3").exists()
+
+
+def test_bu3dfe_bnd_landmarks(tmp_path):
+    """A BU-3DFE .bnd ('index x y z' a line, tab separated) gives its positions in order, unnamed
+    (the vertex index is not used); it is found next to its .wrl scan; a line of another shape is
+    an error naming the file and the line; .bnd is read only."""
+    from torchmorph._batch import find_landmark_file
+
+    pts = np.random.default_rng(0).normal(0, 50, (83, 3)).round(4)
+    text = "".join(f"{3000 + 7 * i}\t\t{x}\t{y}\t{z}\n" for i, (x, y, z) in enumerate(pts))
+    (tmp_path / "F0001_AN01WH_F3D.bnd").write_text(text)
+    lm = load_landmarks(tmp_path / "F0001_AN01WH_F3D.bnd", dtype=torch.float64)
+    assert lm.names is None and lm.vertex_ids is None and torch.equal(lm.points, torch.from_numpy(pts))
+    (tmp_path / "F0001_AN01WH_F3D.wrl").write_bytes(b"")
+    assert find_landmark_file(tmp_path / "F0001_AN01WH_F3D.wrl") == tmp_path / "F0001_AN01WH_F3D.bnd"
+    lines = text.splitlines()
+    for name, bad_line in (("three.bnd", "12\t1.0\t2.0"), ("named.bnd", "nose 1 2 3"), ("word.bnd", "12 1 2 z")):
+        (tmp_path / name).write_text("\n".join(lines[:5] + [bad_line] + lines[5:]) + "\n")
+        with pytest.raises(FileFormatError, match=f"{name}: line 6: expected 'index x y z'"):
+            load_landmarks(tmp_path / name)
+    with pytest.raises(FileFormatError, match="out.bnd: .bnd landmark files are read, not written"):
+        save_landmarks(tmp_path / "out.bnd", lm)

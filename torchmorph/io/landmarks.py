@@ -1,5 +1,5 @@
 """Landmark files: .npy, .txt/.csv, .json, MeshLab PickPoints .pp, menpo .ljson, 3D Slicer
-markups (.fcsv, .mrk.json), Bosphorus .lm3.
+markups (.fcsv, .mrk.json), Bosphorus .lm3, BU-3DFE .bnd.
 
 Formats and what each holds:
 
@@ -19,6 +19,10 @@ Formats and what each holds:
   landmarks:``, then N pairs of lines, a name (``Nose tip``) and its ``x y z``. A scan's file
   holds the landmarks visible on it, so N and the names vary; they are matched by name. Read as
   the layout that public parsers of the database's files assume (no Bosphorus file is here).
+* ``.bnd``: the BU-3DFE database's landmarks (read only): one a line, ``index x y z``
+  (whitespace or tab separated; the index, the point's vertex in the scan's VRML file, is not
+  used: the positions are), unnamed, so matched by order (83 in BU-3DFE's scheme). Read as the
+  layout that public parsers of the database's files assume (no BU-3DFE file is here).
 * ``.mrk.json``: 3D Slicer's markups JSON: the control points of its point lists (type
   ``Fiducial`` or ``PointList``), named by label; points not placed (``positionStatus``
   ``missing`` or ``undefined``, skipped while placing) are left out where the labels name the
@@ -50,9 +54,9 @@ from ..errors import FileFormatError, MissingFileError, TorchmorphError
 from ..structures import Landmarks, Mesh
 from ._atomic import atomic_path, atomic_write_text
 
-LANDMARK_EXTENSIONS = (".npy", ".txt", ".csv", ".json", ".pp", ".ljson", ".fcsv", ".mrk.json", ".lm3")
+LANDMARK_EXTENSIONS = (".npy", ".txt", ".csv", ".json", ".pp", ".ljson", ".fcsv", ".mrk.json", ".lm3", ".bnd")
 #: Read, never written (:func:`save_landmarks` refuses them).
-LANDMARK_READ_ONLY = (".lm3",)
+LANDMARK_READ_ONLY = (".lm3", ".bnd")
 #: The columns of a Slicer ``.fcsv`` (version 4.11 on), as Slicer writes and reads them.
 FCSV_COLUMNS = ("id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc", "associatedNodeID")
 _NUM = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^[-+]?(nan|inf|infinity)$", re.I)
@@ -250,6 +254,19 @@ def _read_lm3(path: Path):
     return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, names
 
 
+def _read_bnd(path: Path):
+    """A BU-3DFE ``.bnd`` (see the module docstring): ``(points, None, None)``."""
+    pts = []
+    for lineno, raw in enumerate(path.read_text(encoding="latin-1").splitlines(), 1):
+        toks = raw.split()
+        if not toks:
+            continue
+        if len(toks) != 4 or not re.fullmatch(r"\d+", toks[0]) or not all(_is_number(t) for t in toks[1:]):
+            raise FileFormatError(path, f"line {lineno}: expected 'index x y z' (a BU-3DFE .bnd), got {raw.strip()[:60]!r}")
+        pts.append([float(t) for t in toks[1:]])
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, None
+
+
 def _version_at_least(text: str, least: tuple) -> bool:
     """Whether version ``text`` (``"4.10.2"``, ``"5.6"``) is at least ``least``."""
     nums = [int(n) for n in re.findall(r"\d+", text)[:2]]
@@ -299,7 +316,8 @@ def _read_slicer_json(path: Path, data: dict):
 
 
 _READERS = {".npy": None, ".txt": _read_text, ".csv": _read_text, ".json": _read_json,
-            ".pp": _read_pp, ".ljson": _read_ljson, ".fcsv": _read_fcsv, ".lm3": _read_lm3}
+            ".pp": _read_pp, ".ljson": _read_ljson, ".fcsv": _read_fcsv, ".lm3": _read_lm3,
+            ".bnd": _read_bnd}
 
 
 def load_landmarks(path, mesh: Union[None, Mesh, Callable[[], Mesh]] = None,

@@ -176,8 +176,8 @@ def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, 
     (tmp_path / "afile").write_text("x")
     for scans, says in (("gone", "gone: folder of scans does not exist"),
                         ("afile", "afile: is a file, not a folder of scans"),
-                        ("empty", "empty: no mesh file (.obj .ply .stl .off .wrl .abs .bnt) in this folder (it is empty)"),
-                        ("notes", "notes: no mesh file (.obj .ply .stl .off .wrl .abs .bnt) in this folder (it holds only .txt)")):
+                        ("empty", "empty: no mesh file (.obj .ply .stl .off .wrl .abs .bnt, or one of them .gz) in this folder (it is empty)"),
+                        ("notes", "notes: no mesh file (.obj .ply .stl .off .wrl .abs .bnt, or one of them .gz) in this folder (it holds only .txt)")):
         for cmd in (["correspond", "--reference", str(ref)], ["build"]):
             assert main([*cmd, "--scans", str(tmp_path / scans), "--out", str(out), "--no-progress"]) == 2
             err = capsys.readouterr().err

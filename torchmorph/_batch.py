@@ -361,7 +361,7 @@ def mesh_files(folder: Path) -> list:
     files = sorted(p for p in entries if p.is_file() and is_mesh_name(p))
     if not files:
         held = sorted({p.suffix.lower() or p.name for p in entries})
-        raise MissingFileError(folder, message=f"no mesh file ({' '.join(MESH_EXTENSIONS)}) in this folder "
+        raise MissingFileError(folder, message=f"no mesh file ({' '.join(MESH_EXTENSIONS)}, or one of them .gz) in this folder "
                                                f"({'it holds only ' + ', '.join(held[:8]) if held else 'it is empty'})")
     return files
 
@@ -384,7 +384,7 @@ def scan_inputs(paths: Iterable) -> list:
             files += mesh_files(p)                     # (a missing folder: an error naming it)
         elif not is_mesh_name(p):
             raise MissingFileError(p, message=f"is a file, not a folder of scans nor a mesh file "
-                                              f"({' '.join(MESH_EXTENSIONS)})")
+                                              f"({' '.join(MESH_EXTENSIONS)}, or one of them .gz)")
         else:
             files.append(p)
     return unique_stems(files)

@@ -707,6 +707,14 @@ def test_gzip_compressed_meshes_read_as_what_they_hold(tmp_path, gen, monkeypatc
     with pytest.raises(MeshTooLargeError, match=r"lie.obj.gz: too large to load: more than 1 MiB of OBJ \(decompressed\)"):
         load_mesh(tmp_path / "lie.obj.gz")
     assert set(Path(tempfile.gettempdir()).glob("torchmorph-*")) == before           # its temporary copy removed
+    # a PLY's header counts decide it; its decompression is not held to the per-byte factors
+    # (25 per byte would refuse this 0.57 MB binary PLY, which needs 8.1 MB of the 10 MiB)
+    g = torch.Generator().manual_seed(3)
+    ply = Mesh(torch.randn(15_000, 3, generator=g), torch.randint(0, 15_000, (30_000, 3), generator=g))
+    save_mesh(tmp_path / "p.ply", ply)
+    (tmp_path / "p.ply.gz").write_bytes(gzip.compress((tmp_path / "p.ply").read_bytes()))
+    assert (tmp_path / "p.ply").stat().st_size > 10 * 2 ** 20 / 25
+    assert torch.equal(load_mesh(tmp_path / "p.ply.gz").faces, ply.faces)
 
 
 def test_bosphorus_lm3_landmarks(tmp_path):

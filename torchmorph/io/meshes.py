@@ -258,25 +258,34 @@ def _read_gzipped(path: Path, ext: str) -> tuple:
     file (the system's temporary folder), read as ``ext``, removed. Errors name ``path``. The
     decompression stops with a :class:`MeshTooLargeError` once the content outgrows what the
     available memory could load (the trailer's size, which the memory check used, is modulo
-    4 GiB and may lie)."""
+    4 GiB and may lie; a PLY or OFF, whose header counts were checked, may not outgrow the
+    memory itself). A temporary folder without room is an ``OSError`` saying to set ``TMPDIR``."""
     import gzip
     import tempfile
     import zlib
 
-    limit = available_memory() / _bytes_per_file_byte(ext)
+    per_byte = 1.0 if ext in LOAD_BYTES_PER_ELEMENT else _bytes_per_file_byte(ext)
+    limit = available_memory() / per_byte
     with tempfile.TemporaryDirectory(prefix="torchmorph-") as d:
         plain = Path(d) / f"scan{ext}"
         written = 0
-        try:
-            with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
-                while chunk := src.read(GZIP_CHUNK):
-                    written += len(chunk)
-                    if written > limit:
-                        raise MeshTooLargeError(path, int(written * _bytes_per_file_byte(ext)), available_memory(),
-                                                f"more than {written / 2**20:,.0f} MiB of {ext[1:].upper()} (decompressed)")
+        with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
+            while True:
+                try:
+                    chunk = src.read(GZIP_CHUNK)
+                except (OSError, EOFError, zlib.error) as e:        # a cut or damaged gzip stream
+                    raise FileFormatError(path, f"cannot decompress ({type(e).__name__}: {e})") from e
+                if not chunk:
+                    break
+                written += len(chunk)
+                if written > limit:
+                    raise MeshTooLargeError(path, int(written * per_byte), available_memory(),
+                                            f"more than {written / 2**20:,.0f} MiB of {ext[1:].upper()} (decompressed)")
+                try:
                     dst.write(chunk)
-        except (OSError, EOFError, zlib.error) as e:        # a cut or damaged gzip stream
-            raise FileFormatError(path, f"cannot decompress ({type(e).__name__}: {e})") from e
+                except OSError as e:
+                    raise OSError(e.errno, f"{path}: cannot decompress into the temporary folder {d} ({e.strerror}); "
+                                           f"set TMPDIR to a folder with room") from e
         if written == 0:
             raise FileFormatError(path, "file is empty (decompressed)")
         try:

@@ -567,7 +567,7 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     save_landmarks(tmp_path / "ref" / "ref.json", pop.landmarks(0))
     lm = pop.landmarks(1)
     scans = tmp_path / "scans"
-    for stem in ("shuffled", "ordered", "short", "swapped", "collinear"):
+    for stem in ("shuffled", "ordered", "short", "few", "swapped", "collinear"):
         save_mesh(scans / f"{stem}.ply", pop.mesh(1))
     line = lm.points[:1] + torch.linspace(0, 1, len(lm), dtype=lm.points.dtype)[:, None] * (lm.points[1] - lm.points[0])
     save_landmarks(scans / "collinear.json", lm.with_points(line))
@@ -579,19 +579,34 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     save_landmarks(scans / "shuffled.json", Landmarks(torch.cat([shuffled.points, shuffled.points[:1]]),
                                                       shuffled.names + ("extra",)))
     save_landmarks(scans / "ordered.json", lm)
-    save_landmarks(scans / "short.json", lm.select(list(lm.names[1:])))
+    save_landmarks(scans / "short.json", lm.select(list(lm.names[1:])))      # one not visible: the other 22
+    save_landmarks(scans / "few.json", lm.select(list(lm.names[:4])))         # too few for a thin-plate spline
     out = tmp_path / "out"
     rc = main(["correspond", "--reference", str(tmp_path / "ref" / "ref.ply"), "--scans", str(scans), "--out",
                str(out), "--no-refine", "--no-progress"])
     assert rc == 1
     err = capsys.readouterr().err
-    assert "short.json: lacks the reference's landmarks" in err and repr(lm.names[0]) in err
+    assert (f"warning: {scans / 'short.ply'}: {scans / 'short.json'}: 1 of the reference's {len(lm)} landmarks are not "
+            f"in the file; corresponded with the other {len(lm) - 1}: missing [{lm.names[0]!r}]") in err
+    assert "few.json: lacks the reference's landmarks (named landmarks are matched by name): it names 4 of them" in err
+    # the short file's scan is corresponded as with a reference of those 22 landmarks alone
+    save_landmarks(tmp_path / "ref" / "ref22.json", pop.landmarks(0).select(list(lm.names[1:])))
+    (tmp_path / "one").mkdir()
+    for f in ("ordered.ply", "ordered.json"):
+        (tmp_path / "one" / f).write_bytes((scans / f).read_bytes())
+    assert main(["correspond", "--reference", str(tmp_path / "ref" / "ref.ply"), "--reference-landmarks",
+                 str(tmp_path / "ref" / "ref22.json"), "--scans", str(tmp_path / "one"), "--out", str(tmp_path / "out22"),
+                 "--no-refine", "--no-progress"]) == 0
+    capsys.readouterr()
+    short, as22 = np.load(out / "short.npz"), np.load(tmp_path / "out22" / "ordered.npz")
+    assert short["landmark_residuals"].shape == (len(lm) - 1,)
+    assert np.array_equal(short["valid"], as22["valid"]) and np.array_equal(short["points"], as22["points"], equal_nan=True)
     assert f"{scans / 'collinear.json'}: the {len(lm)} points lie on a line" in err
     a, b = np.load(out / "ordered.npz"), np.load(out / "shuffled.npz")
     assert np.array_equal(a["valid"], b["valid"]) and np.allclose(a["points"][a["valid"]], b["points"][b["valid"]])
     # the swapped pair: named on stderr with its file, and in the summary; the others clean
     # (and, once all are done, as the scan that covers far less of the reference than the others)
-    assert f"warning: {scans / 'swapped.ply'}: scan landmarks: 2 lie far" in err and err.count("warning:") == 2
+    assert f"warning: {scans / 'swapped.ply'}: scan landmarks: 2 lie far" in err and err.count("warning:") == 3
     assert "warning: swapped covers 0." in err
     whole = json.loads((out / "summary.json").read_text())
     assert set(whole["coverage_outliers"]) == {"swapped"} and whole["size_outliers"] == {}
@@ -599,6 +614,7 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
     assert summary["swapped"]["suspect_landmarks"] == ["right_eye_outer", "left_eye_outer"]
     assert summary["swapped"]["swapped_landmarks"] == [["right_eye_outer", "left_eye_outer"]]
     assert summary["ordered"]["suspect_landmarks"] == summary["shuffled"]["suspect_landmarks"] == []
+    assert summary["short"]["landmarks_missing"] == [lm.names[0]] and summary["ordered"]["landmarks_missing"] == []
     assert np.load(out / "swapped.npz")["landmark_residuals"].shape == (len(lm.names),)
     # a reference with too few landmarks fails every scan alike: said once, before any work
     ref_lm = tmp_path / "ref" / "four.json"

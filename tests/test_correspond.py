@@ -721,6 +721,21 @@ def test_named_landmarks_are_matched_by_name(face):
         correspond(ref, lm, scan, slm.select(list(slm.names[1:])))
 
 
+def test_a_prepared_reference_serves_scans_with_some_of_its_landmarks(face):
+    """A reference prepared once (with all its landmarks) and reused for a scan corresponded with
+    some of them refines as a reference prepared with those alone (it used the prepared set: a
+    shape error)."""
+    from torchmorph.correspond import RefineConfig, prepare_reference
+
+    ref, lm, scan, slm = face.mesh(0), face.landmarks(0), face.mesh(1), face.landmarks(1)
+    some = list(slm.names[1:-2])
+    prepared = prepare_reference(ref.vertices, ref.faces, lm.points, RefineConfig())
+    a = correspond(ref, lm.select(some), scan, slm.select(some), refine="tps", prepared=prepared)
+    b = correspond(ref, lm.select(some), scan, slm.select(some), refine="tps")
+    assert torch.equal(a.valid, b.valid) and torch.equal(a.points.nan_to_num(), b.points.nan_to_num())
+    assert a.coverage > 0.9
+
+
 def test_a_reference_wound_incoherently_is_warned_about(face):
     import warnings
 

@@ -519,11 +519,9 @@ def test_frgc_abs_range_images_read_as_the_grid_s_triangles(tmp_path):
         save_mesh(tmp_path / "out.abs", m)
 
 
-def test_a_range_scan_read_from_abs_corresponds_as_its_mesh_does(tmp_path):
-    """A simulated frontal range scan of a procedural face, written as an .abs from its grid:
-    read back, it holds the scan's vertices and about its triangles, and corresponds onto another
-    face as the simulator's own mesh does (coverage and error against the truth)."""
-    from torchmorph.correspond import correspond
+def _frontal_range_scan():
+    """``(faces, scan, xyz (3, R, C), valid (R, C))``: a simulated frontal range scan of
+    procedural face 1 of 2 and its grid, as a range image file holds it."""
     from torchmorph.data import frontal_view, procedural_faces, simulate_scan
 
     pop = procedural_faces(2, seed=5)
@@ -535,6 +533,16 @@ def test_a_range_scan_read_from_abs_corresponds_as_its_mesh_does(tmp_path):
     xyz, valid = np.zeros((3, R, C)), np.zeros((R, C), dtype=bool)
     xyz[:, g[:, 0], g[:, 1]] = sim.mesh.vertices.double().numpy().T
     valid[g[:, 0], g[:, 1]] = True
+    return pop, sim, xyz, valid
+
+
+def test_a_range_scan_read_from_abs_corresponds_as_its_mesh_does(tmp_path):
+    """A simulated frontal range scan of a procedural face, written as an .abs from its grid:
+    read back, it holds the scan's vertices and about its triangles, and corresponds onto another
+    face as the simulator's own mesh does (coverage and error against the truth)."""
+    from torchmorph.correspond import correspond
+
+    pop, sim, xyz, valid = _frontal_range_scan()
     _write_abs(tmp_path / "scan.abs", *xyz, valid)
     m = load_mesh(tmp_path / "scan.abs")
     assert m.num_vertices == sim.mesh.num_vertices and abs(m.num_faces - sim.mesh.num_faces) < 0.01 * m.num_faces
@@ -764,3 +772,31 @@ def test_bu3dfe_bnd_landmarks(tmp_path):
             load_landmarks(tmp_path / name)
     with pytest.raises(FileFormatError, match="out.bnd: .bnd landmark files are read, not written"):
         save_landmarks(tmp_path / "out.bnd", lm)
+
+
+def test_a_bosphorus_folder_corresponds_through_the_cli(tmp_path):
+    """A Bosphorus-style folder (a frontal range scan as a gzip-compressed .bnt, its visible
+    landmarks in an .lm3 in another order, one left out) corresponds through ``torchmorph
+    correspond`` onto a named reference: found by stem, matched by name, near the truth."""
+    import gzip
+
+    from torchmorph.cli import main
+
+    pop, sim, xyz, valid = _frontal_range_scan()
+    scans = tmp_path / "bosphorus"
+    scans.mkdir()
+    _write_bnt(tmp_path / "bs001.bnt", xyz, valid)
+    (scans / "bs001.bnt.gz").write_bytes(gzip.compress((tmp_path / "bs001.bnt").read_bytes()))
+    order = [r for r in np.random.default_rng(0).permutation(len(sim.landmarks)) if sim.landmarks.names[r] != "chin"]
+    body = "".join(f"{sim.landmarks.names[r]}\n{' '.join(repr(float(c)) for c in sim.landmarks.points[r])}\n" for r in order)
+    (scans / "bs001.lm3").write_text(f"# Landmark Points File (3D)\n\n{len(order)} landmarks:\n{body}")
+    save_mesh(tmp_path / "ref.ply", pop.mesh(0))
+    save_landmarks(tmp_path / "ref.json", pop.landmarks(0))
+    assert main(["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(scans), "--out",
+                 str(tmp_path / "out"), "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert list(summary["scans"]) == ["bs001"]
+    d = np.load(tmp_path / "out" / "bs001.npz")
+    truth = sim.transform.apply(pop.vertices[1][None].double())[0].numpy()
+    err = np.linalg.norm(d["points"] - truth, axis=-1)[d["valid"]]
+    assert d["valid"].mean() > 0.9 and err.mean() < 1.5

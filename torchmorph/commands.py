@@ -488,25 +488,54 @@ class _CorrespondJob(BatchJob):
                 raise LandmarkError(f"{lm_file}: {len(lm)} landmarks, the reference's file {self.n_ref_landmarks} "
                                     f"(unnamed landmarks are matched by order; --control-points picks rows of both)")
             lm = lm.select(self.rows)
-        lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
-                                         f"matched by name; unnamed ones by order): ")
-        check_spread(lm.points, str(lm_file))
-        t = time.perf_counter()
         with reported_warnings(p, LandmarkWarning), _units_said_once():     # the threshold's: by _correspond
-            c = correspond(self.ref_dev, self.ref_lm_dev, scan.to(self.device), lm.to(self.device),
-                           threshold=a.threshold, relative_threshold=a.relative_threshold, kernel=a.kernel,
-                           regularization=a.regularization, target=a.target, localize=a.localize,
+            ref_lm, missing = _reference_landmarks_on(ref_lm, lm, lm_file)
+            lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
+                                             f"matched by name; unnamed ones by order): ")
+            check_spread(lm.points, str(lm_file))
+            t = time.perf_counter()
+            c = correspond(self.ref_dev, ref_lm.to(self.device) if missing else self.ref_lm_dev, scan.to(self.device),
+                           lm.to(self.device), threshold=a.threshold, relative_threshold=a.relative_threshold,
+                           kernel=a.kernel, regularization=a.regularization, target=a.target, localize=a.localize,
                            refine=self.cfg, prepared=self.prepare()).to("cpu")
         dt = time.perf_counter() - t
         _save_correspondence_outputs(self.out, scan_stem(p), c, self.ref)
         suspects = row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names)
         swapped = [row_labels(pair, ref_lm.names) for pair in c.diagnostics["swapped_landmarks"]]
         return {"file": str(p), "reference_sha1": self.ref_sha1, "coverage": c.coverage, "seconds": dt,
+                "landmarks_missing": missing,
                 "scale": float(c.transform.scale[0]),
                 "landmark_rms_procrustes": c.diagnostics["landmark_rms_procrustes"],
                 "landmark_rms_tps": c.diagnostics["landmark_rms_tps"], "suspect_landmarks": suspects,
                 "swapped_landmarks": swapped,
                 "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
+
+
+#: The fewest of the reference's landmarks a scan's named file may hold: a thin-plate spline needs 5.
+MIN_CONTROL_POINTS = 5
+
+
+def _reference_landmarks_on(ref_lm, lm, lm_file) -> tuple:
+    """``(the reference's landmarks this scan's file names, the names it lacks)``. A named file
+    may hold only some (a scan annotated where its landmarks are visible, as the Bosphorus
+    database's files are): at least :data:`MIN_CONTROL_POINTS`, the others named in a
+    :class:`~torchmorph.errors.LandmarkWarning`. Unnamed files, or one holding them all: the
+    reference's own, nothing missing."""
+    import warnings
+
+    if not (lm.names and ref_lm.names):
+        return ref_lm, []
+    missing = [n for n in ref_lm.names if n not in lm.names]
+    if not missing:
+        return ref_lm, []
+    have = [n for n in ref_lm.names if n in lm.names]
+    if len(have) < MIN_CONTROL_POINTS:
+        raise LandmarkError(f"{lm_file}: lacks the reference's landmarks (named landmarks are matched by name): it "
+                            f"names {len(have)} of them {have}, the thin-plate spline needs {MIN_CONTROL_POINTS} or "
+                            f"more; missing {missing}")
+    warnings.warn(f"{lm_file}: {len(missing)} of the reference's {len(ref_lm.names)} landmarks are not in the file; "
+                  f"corresponded with the other {len(have)}: missing {missing}", LandmarkWarning)
+    return ref_lm.select(have), missing
 
 
 def _correspond(args) -> int:

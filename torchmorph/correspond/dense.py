@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Optional, Sequence, Union
 
 import torch
@@ -397,7 +397,9 @@ def _finish(pts, valid, dist, face, bary, T, tps, deformation, diag, t0) -> Corr
 def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_boundary, max_normal_angle, cfg,
                         prepared, diag, t0) -> Correspondence:
     t1 = time.perf_counter()
-    ref = prepared if prepared is not None else prepare_reference(reference.vertices, reference.faces, ref_lm, cfg)
+    # (a prepared reference is reused across scans; its landmarks are this call's: a scan may use some)
+    ref = replace(prepared, landmarks=ref_lm) if prepared is not None else \
+        prepare_reference(reference.vertices, reference.faces, ref_lm, cfg)
     index = SurfaceIndex(S, scan.faces)
     # the pairing compares normals: a scan wound the other way round than the reference has them
     # all reversed, and would pair nothing (its faces are read with their corners swapped)

@@ -261,7 +261,7 @@ def _read_bnd(path: Path):
         toks = raw.split()
         if not toks:
             continue
-        if len(toks) != 4 or not re.fullmatch(r"\d+", toks[0]) or not all(_is_number(t) for t in toks[1:]):
+        if len(toks) != 4 or not all(_is_number(t) for t in toks):     # (the index: any number, unused)
             raise FileFormatError(path, f"line {lineno}: expected 'index x y z' (a BU-3DFE .bnd), got {raw.strip()[:60]!r}")
         pts.append([float(t) for t in toks[1:]])
     return np.asarray(pts, dtype=np.float64).reshape(-1, 3), None, None

@@ -124,6 +124,27 @@ def test_info_says_how_far_landmarks_lie_off_the_surface(tmp_path, capsys):
     assert got["cm"]["median_over_landmark_size"] > 0.1
 
 
+def test_info_describes_a_landmark_file(tmp_path, capsys):
+    """``info FILE`` of a landmark file (any format, .lm3 too): count, names, extent; a file of
+    vertex ids says to give it with its mesh, which then reads it."""
+    pts = [[-52.5, 29.4, -36.3], [1.0, -5.0, 30.2], [-20.0, -40.0, 5.0], [20.0, -40.0, 5.0]]
+    (tmp_path / "s.lm3").write_text("4 landmarks:\n" + "".join(f"p{i}\n{x} {y} {z}\n" for i, (x, y, z) in enumerate(pts)))
+    assert main(["info", str(tmp_path / "s.lm3")]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["landmarks"] == 4 and got["landmark_names"] == ["p0", "p1", "p2", "p3"]
+    assert got["bbox_min"] == [-52.5, -40.0, -36.3] and got["bbox_max"] == [20.0, 29.4, 30.2]
+    c = np.mean(pts, 0)
+    assert got["rms_distance_to_centroid"] == pytest.approx(float(np.sqrt(((np.array(pts) - c) ** 2).sum(1).mean())))
+    np.save(tmp_path / "ids.npy", np.arange(5))
+    assert main(["info", str(tmp_path / "ids.npy")]) == 2
+    assert "ids.npy: holds vertex ids; give it with the mesh they index into: torchmorph info MESH --landmarks" in \
+        capsys.readouterr().err
+    pop = procedural_faces(1, seed=2, resolution=24)
+    save_mesh(tmp_path / "f.ply", pop.mesh(0))
+    assert main(["info", str(tmp_path / "f.ply"), "--landmarks", str(tmp_path / "ids.npy")]) == 0
+    assert json.loads(capsys.readouterr().out)["landmarks"] == 5
+
+
 def test_info_describes_a_model_file(tmp_path, capsys):
     import torch
 

@@ -25,6 +25,8 @@ def _info(args) -> int:
         out = _result_info(args, kind)
     elif _file_kind(args.mesh) == "model":
         out = _model_info(args)
+    elif _file_kind(args.mesh) == "landmarks":
+        out = _landmark_info(args)
     else:
         mesh = load_mesh(args.mesh)
         out = {"file": str(args.mesh), "vertices": mesh.num_vertices, "faces": mesh.num_faces,
@@ -45,6 +47,28 @@ def _info(args) -> int:
     out["torch"] = torch.__version__
     print(json.dumps(out, indent=1))
     return 0
+
+
+def _landmark_info(args) -> dict:
+    """What ``info`` prints of a landmark file: count, names, where the points lie."""
+    import torch
+
+    from .errors import FileFormatError
+    from .io import load_landmarks
+
+    if args.landmarks:
+        raise TorchmorphError(f"--landmarks {args.landmarks}: {args.mesh} is itself a landmark file, not a mesh")
+    try:
+        lm = load_landmarks(args.mesh, dtype=torch.float64)
+    except FileFormatError as e:
+        if "holds vertex ids" not in str(e):
+            raise
+        raise FileFormatError(args.mesh, f"holds vertex ids; give it with the mesh they index into: torchmorph info "
+                                         f"MESH --landmarks {args.mesh}") from e
+    p = lm.points.double()
+    return {"file": str(args.mesh), "landmarks": len(lm), "landmark_names": list(lm.names) if lm.names else None,
+            "bbox_min": p.min(0).values.tolist(), "bbox_max": p.max(0).values.tolist(),
+            "rms_distance_to_centroid": float((p - p.mean(0)).norm(dim=-1).square().mean().sqrt())}
 
 
 def _result_info(args, kind: str) -> dict:
@@ -96,7 +120,8 @@ def _model_info(args) -> dict:
 
 
 _info.configure = lambda p: (p.add_argument("mesh", help="mesh file (.obj .ply .stl .off .wrl .abs .bnt, or one of them .gz), a model "
-                                                         "(.pt .npz .h5), or a result .npz of correspond or fit"),
+                                                         "(.pt .npz .h5), a result .npz of correspond or fit, or a "
+                                                         "landmark file"),
                              p.add_argument("--landmarks", help="landmark file (of a mesh)"))
 command("info", "print vertex/face counts and the bounding box of a mesh (and its landmarks), a model's "
                 "sizes, variances and landmarks, or a correspondence's or fit's summary")(_info)

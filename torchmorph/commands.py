@@ -58,13 +58,11 @@ def _landmark_info(args) -> dict:
 
     if args.landmarks:
         raise TorchmorphError(f"--landmarks {args.landmarks}: {args.mesh} is itself a landmark file, not a mesh")
-    try:
-        lm = load_landmarks(args.mesh, dtype=torch.float64)
-    except FileFormatError as e:
-        if "holds vertex ids" not in str(e):
-            raise
+    def no_mesh():                      # called for a file of vertex ids alone
         raise FileFormatError(args.mesh, f"holds vertex ids; give it with the mesh they index into: torchmorph info "
-                                         f"MESH --landmarks {args.mesh}") from e
+                                         f"MESH --landmarks {args.mesh}")
+
+    lm = load_landmarks(args.mesh, mesh=no_mesh, dtype=torch.float64)
     p = lm.points.double()
     return {"file": str(args.mesh), "landmarks": len(lm), "landmark_names": list(lm.names) if lm.names else None,
             "bbox_min": p.min(0).values.tolist(), "bbox_max": p.max(0).values.tolist(),

@@ -715,6 +715,12 @@ def test_gzip_compressed_meshes_read_as_what_they_hold(tmp_path, gen, monkeypatc
     with pytest.raises(MeshTooLargeError, match=r"lie.obj.gz: too large to load: more than 1 MiB of OBJ \(decompressed\)"):
         load_mesh(tmp_path / "lie.obj.gz")
     assert set(Path(tempfile.gettempdir()).glob("torchmorph-*")) == before           # its temporary copy removed
+    # a VRML compressed under its own name goes through the same decompression, and its guard
+    lie_wrl = bytearray(gzip.compress(b"#VRML V2.0 utf8\n" + b" " * 2 * 2 ** 20))
+    lie_wrl[-4:] = (1000).to_bytes(4, "little")
+    (tmp_path / "lie.wrl").write_bytes(bytes(lie_wrl))
+    with pytest.raises(MeshTooLargeError, match=r"lie.wrl: too large to load: more than \d+ KiB of WRL \(decompressed\)"):
+        load_mesh(tmp_path / "lie.wrl")
     # a PLY's header counts decide it; its decompression is not held to the per-byte factors
     # (25 per byte would refuse this 0.57 MB binary PLY, which needs 8.1 MB of the 10 MiB)
     g = torch.Generator().manual_seed(3)

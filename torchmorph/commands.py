@@ -53,20 +53,22 @@ def _landmark_info(args) -> dict:
     """What ``info`` prints of a landmark file: count, names, where the points lie."""
     import torch
 
+    from .align import landmark_size
     from .errors import FileFormatError
     from .io import load_landmarks
 
     if args.landmarks:
         raise TorchmorphError(f"--landmarks {args.landmarks}: {args.mesh} is itself a landmark file, not a mesh")
+
     def no_mesh():                      # called for a file of vertex ids alone
         raise FileFormatError(args.mesh, f"holds vertex ids; give it with the mesh they index into: torchmorph info "
                                          f"MESH --landmarks {args.mesh}")
 
     lm = load_landmarks(args.mesh, mesh=no_mesh, dtype=torch.float64)
-    p = lm.points.double()
+    p = lm.points
     return {"file": str(args.mesh), "landmarks": len(lm), "landmark_names": list(lm.names) if lm.names else None,
             "bbox_min": p.min(0).values.tolist(), "bbox_max": p.max(0).values.tolist(),
-            "rms_distance_to_centroid": float((p - p.mean(0)).norm(dim=-1).square().mean().sqrt())}
+            "rms_distance_to_centroid": landmark_size(p)}
 
 
 def _result_info(args, kind: str) -> dict:
@@ -534,17 +536,15 @@ class _CorrespondJob(BatchJob):
                 "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
 
 
-#: The fewest of the reference's landmarks a scan's named file may hold: a thin-plate spline needs 5.
-MIN_CONTROL_POINTS = 5
-
-
 def _reference_landmarks_on(ref_lm, lm, lm_file) -> tuple:
     """``(the reference's landmarks this scan's file names, the names it lacks)``. A named file
     may hold only some (a scan annotated where its landmarks are visible, as the Bosphorus
-    database's files are): at least :data:`MIN_CONTROL_POINTS`, the others named in a
+    database's files are): at least :data:`~torchmorph.align.tps.MIN_CONTROL_POINTS`, the others named in a
     :class:`~torchmorph.errors.LandmarkWarning`. Unnamed files, or one holding them all: the
     reference's own, nothing missing."""
     import warnings
+
+    from .align.tps import MIN_CONTROL_POINTS                    # what a thin-plate spline needs
 
     if not (lm.names and ref_lm.names):
         return ref_lm, []
@@ -798,10 +798,10 @@ def _fit(args) -> int:
 
 
 def _landmark_files(out, stem: str, but: str = "") -> list:
-    """Scan ``stem``'s landmark files in ``out/landmarks`` in any format but ``but``."""
-    from .io import LANDMARK_EXTENSIONS
+    """Scan ``stem``'s landmark files in ``out/landmarks`` in any format ``fit`` writes but ``but``."""
+    from .io.landmarks import LANDMARK_WRITE_EXTENSIONS
 
-    return [out / "landmarks" / f"{stem}{e}" for e in LANDMARK_EXTENSIONS if e != but]
+    return [out / "landmarks" / f"{stem}{e}" for e in LANDMARK_WRITE_EXTENSIONS if e != but]
 
 
 def _write_predicted_landmarks(out, stem: str, model, scan, r, notes: list, ext: str = ".json") -> dict:
@@ -877,7 +877,7 @@ def _save_fit_outputs(out, stem: str, r, model, sd) -> None:
 
 
 def _fit_configure(p):
-    from .io.landmarks import LANDMARK_EXTENSIONS, LANDMARK_READ_ONLY
+    from .io.landmarks import LANDMARK_WRITE_EXTENSIONS
 
     p.add_argument("inputs", nargs="+", help="scans to fit (complete or partial), or folders of them")
     p.add_argument("--model", required=True, help="model file (.pt, .npz or a statismo .h5, e.g. runs/demo/model.pt; "
@@ -894,7 +894,7 @@ def _fit_configure(p):
                    help="write the model's landmarks as fitted onto each scan's surface to OUT/landmarks/<stem>.json "
                         "(those farther than 2%% of the model's size are left out), for correspond or build "
                         "--landmarks OUT/landmarks")
-    p.add_argument("--landmarks-format", default=".json", choices=[e for e in LANDMARK_EXTENSIONS if e not in (".npy", *LANDMARK_READ_ONLY)],
+    p.add_argument("--landmarks-format", default=".json", choices=[e for e in LANDMARK_WRITE_EXTENSIONS if e != ".npy"],
                    help="the format of --write-landmarks' files (default .json; .pp opens in MeshLab, .fcsv and "
                         ".mrk.json in 3D Slicer; all are read back by correspond and build)")
     p.add_argument("--components", type=_number(int, 1, True), default=None, help="use the first K components")

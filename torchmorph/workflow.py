@@ -20,7 +20,7 @@ import torch
 from ._batch import BatchJob, exclusive, fingerprint, map_items, reported_warnings, set_aside, stale_note
 from ._checks import available_device
 from .clean import clean_mesh
-from .align import aligned_residuals, check_landmarks, mirror_ratio, row_labels
+from .align import aligned_residuals, check_landmarks, landmark_size, mirror_ratio, row_labels
 from .align.outliers import MIRROR_RMS_SHARE
 from .data.sfm import IBUG_CONTROL_23
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
@@ -186,8 +186,7 @@ def unit_outliers(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
     None among fewer than 3 scans."""
     if len(landmarks) < 3:
         return {}
-    spans = [float((lm.points.double() - lm.points.double().mean(0)).norm(dim=-1).square().mean().sqrt())
-             for lm in landmarks]
+    spans = [landmark_size(lm.points.double()) for lm in landmarks]
     med = float(np.median(spans))
     return {n: s / med for n, s in zip(names, spans) if med > 0 and not 1 / UNIT_FACTOR <= s / med <= UNIT_FACTOR}
 
@@ -200,13 +199,15 @@ def mirrored_scans(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict
     the sides are even (then the reference decides, in each correspondence)."""
     if len(landmarks) < 3:
         return {}
-    flipped = [mirror_ratio(lm.points, landmarks[0].points) < MIRROR_RMS_SHARE for lm in landmarks]
+    ratios = [mirror_ratio(lm.points, landmarks[0].points) for lm in landmarks]
+    flipped = [r < MIRROR_RMS_SHARE for r in ratios]
     n = sum(flipped)
     if n == 0 or 2 * n == len(flipped):
         return {}
-    odd = flipped if 2 * n < len(flipped) else [not f for f in flipped]
-    right = landmarks[odd.index(False)].points
-    return {name: mirror_ratio(lm.points, right) for name, lm, o in zip(names, landmarks, odd) if o}
+    if 2 * n < len(flipped):                    # the first scan is on the larger side: its ratios stand
+        return {name: r for name, r, f in zip(names, ratios, flipped) if f}
+    right = landmarks[flipped.index(True)].points
+    return {name: mirror_ratio(lm.points, right) for name, lm, f in zip(names, landmarks, flipped) if not f}
 
 
 #: A scan that covers less of the reference than this fraction of the median scan's share is

@@ -55,8 +55,8 @@ from ..structures import Landmarks, Mesh
 from ._atomic import atomic_path, atomic_write_text
 
 LANDMARK_EXTENSIONS = (".npy", ".txt", ".csv", ".json", ".pp", ".ljson", ".fcsv", ".mrk.json", ".lm3", ".bnd")
-#: Read, never written (:func:`save_landmarks` refuses them).
-LANDMARK_READ_ONLY = (".lm3", ".bnd")
+#: What :func:`save_landmarks` writes (the databases' ``.lm3`` and ``.bnd`` are read only).
+LANDMARK_WRITE_EXTENSIONS = tuple(e for e in LANDMARK_EXTENSIONS if e not in (".lm3", ".bnd"))
 #: The columns of a Slicer ``.fcsv`` (version 4.11 on), as Slicer writes and reads them.
 FCSV_COLUMNS = ("id", "x", "y", "z", "ow", "ox", "oy", "oz", "vis", "sel", "lock", "label", "desc", "associatedNodeID")
 _NUM = re.compile(r"^[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^[-+]?(nan|inf|infinity)$", re.I)
@@ -402,9 +402,9 @@ def save_landmarks(path, landmarks: Landmarks, *, as_vertex_ids: bool = False) -
     ext = path.suffix.lower()
     if ext not in _READERS:
         raise FileFormatError(path, f"unknown landmark extension {ext!r}")
-    if ext in LANDMARK_READ_ONLY:
+    if ext not in LANDMARK_WRITE_EXTENSIONS:
         raise FileFormatError(path, f"{ext} landmark files are read, not written; choose another format "
-                                    f"({', '.join(e for e in LANDMARK_EXTENSIONS if e not in LANDMARK_READ_ONLY)})")
+                                    f"({', '.join(LANDMARK_WRITE_EXTENSIONS)})")
     pts = landmarks.points.detach().cpu().double().numpy()
     names = landmarks.names
     slicer = ext == ".fcsv" or path.name.lower().endswith(".mrk.json")

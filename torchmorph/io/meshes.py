@@ -39,6 +39,12 @@ def _gzipped_name(path: Path) -> bool:
     return path.suffix.lower() == GZIP_SUFFIX and Path(path.stem).suffix.lower() in MESH_EXTENSIONS
 
 
+def _compressed(path: Path, ext: str) -> bool:
+    """Whether the file is read through gzip: named ``.gz``, or a VRML file that is
+    gzip-compressed under its own name (VRML allows it; MeshLab does not read it so)."""
+    return _gzipped_name(path) or (ext == ".wrl" and _is_gzip(path))
+
+
 def mesh_suffix(path) -> str:
     """The format extension of a mesh file's name, lower case, looking through a ``.gz``:
     ``".abs"`` for ``face.abs.gz``, ``".ply"`` for ``face.PLY``; otherwise its last suffix."""
@@ -175,8 +181,8 @@ def check_mesh_fits_in_memory(path, available: int | None = None) -> None:
         needed = int((counts[0] + counts[1]) * LOAD_BYTES_PER_ELEMENT[ext])
         what = f"{counts[0]:,} vertices and {counts[1]:,} faces"
     else:
-        # (only where the name says compressed: any other file may begin with gzip's two bytes)
-        size = (_gzip_size(path) if ext == ".wrl" or _gzipped_name(path) else 0) or path.stat().st_size
+        # (only where the file is read so: another OBJ or STL may begin with gzip's two bytes)
+        size = (_gzip_size(path) if _compressed(path, ext) else 0) or path.stat().st_size
         needed = int(size * _bytes_per_file_byte(ext))
         what = f"{size / 2**20:,.0f} MiB of {ext[1:].upper()}"
     avail = available_memory() if available is None else available
@@ -209,8 +215,12 @@ def check_mesh_file(path) -> str:
 
 
 def _is_gzip(path: Path) -> bool:
-    with open(path, "rb") as f:
-        return f.read(2) == b"\x1f\x8b"
+    """Whether the file begins with gzip's magic bytes."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(2) == b"\x1f\x8b"
+    except OSError:
+        return False
 
 
 def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
@@ -238,7 +248,7 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     """
     path = Path(path)
     ext = check_mesh_file(path)
-    vertices, faces = _read_gzipped(path, ext) if _gzipped_name(path) else _read(path, ext)
+    vertices, faces = _read_gzipped(path, ext) if _compressed(path, ext) else _read(path, ext)
     try:
         return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
     except TorchmorphError as e:
@@ -251,6 +261,13 @@ def _read(path: Path, ext: str) -> tuple:
 
 #: Bytes decompressed at a time from a ``.gz`` mesh file.
 GZIP_CHUNK = 1 << 22
+#: Format names in messages, where the extension is not one.
+_FORMAT_NAMES = {".wrl": "VRML", ".abs": "FRGC .abs", ".bnt": "Bosphorus .bnt"}
+
+
+def _size_text(n: int) -> str:
+    """``n`` bytes as whole MiB, or KiB below one MiB."""
+    return f"{n / 2**20:,.0f} MiB" if n >= 2**20 else f"{n / 2**10:,.0f} KiB"
 
 
 def _read_gzipped(path: Path, ext: str) -> tuple:
@@ -274,13 +291,15 @@ def _read_gzipped(path: Path, ext: str) -> tuple:
                 try:
                     chunk = src.read(GZIP_CHUNK)
                 except (OSError, EOFError, zlib.error) as e:        # a cut or damaged gzip stream
-                    raise FileFormatError(path, f"cannot decompress ({type(e).__name__}: {e})") from e
+                    name = _FORMAT_NAMES.get(ext, ext[1:].upper())
+                    raise FileFormatError(path, f"cannot read as gzip-compressed {name} (cannot decompress: "
+                                                f"{type(e).__name__}: {e})") from e
                 if not chunk:
                     break
                 written += len(chunk)
                 if written > limit:
                     raise MeshTooLargeError(path, int(written * per_byte), available_memory(),
-                                            f"more than {written / 2**20:,.0f} MiB of {ext[1:].upper()} (decompressed)")
+                                            f"more than {_size_text(written)} of {ext[1:].upper()} (decompressed)")
                 try:
                     dst.write(chunk)
                 except OSError as e:
@@ -343,34 +362,20 @@ def grid_faces(valid: np.ndarray, depth: np.ndarray, jump: np.ndarray, wrap: boo
 
 
 def _read_wrl(path: Path) -> tuple:
-    """``(vertices, faces)`` of a VRML 2.0 file, plain or gzip-compressed, through MeshLab's reader
-    (:mod:`torchmorph._meshlab`; VRML 1.0, which it does not read, is refused saying so)."""
-    import gzip
-    import shutil
-    import tempfile
-
+    """``(vertices, faces)`` of a plain VRML 2.0 file, through MeshLab's reader
+    (:mod:`torchmorph._meshlab`; VRML 1.0, which it does not read, is refused saying so). A
+    gzip-compressed one comes here decompressed (:func:`_read_gzipped`)."""
     from .. import _meshlab
 
-    with open(path, "rb") as f:
-        head = f.read(2)
-    zipped = head == b"\x1f\x8b"                  # VRML allows gzip-compressed files; MeshLab does not
-    opener = gzip.open if zipped else open
     try:
-        with opener(path, "rb") as f:
+        with open(path, "rb") as f:
             head = f.readline(64)
         if head.upper().startswith(b"#VRML V1"):
             raise FileFormatError(path, "a VRML 1.0 file: only VRML 2.0 (VRML97, '#VRML V2.0 utf8') is read; convert "
                                         "it to VRML 2.0 or PLY first (e.g. in a 3-D viewer that reads VRML 1.0)")
-        with tempfile.TemporaryDirectory() as d:
-            plain = path
-            if zipped:
-                plain = Path(d) / "scan.wrl"
-                with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
-                    shutil.copyfileobj(src, dst)
-            vertices, faces = _meshlab.read_mesh(str(plain))
-    except (OSError, EOFError) as e:                # a cut gzip stream
-        what = "gzip-compressed VRML" if zipped else "VRML"
-        raise FileFormatError(path, f"cannot read as {what} ({type(e).__name__}: {e})") from e
+        vertices, faces = _meshlab.read_mesh(str(path))
+    except OSError as e:
+        raise FileFormatError(path, f"cannot read as VRML ({type(e).__name__}: {e})") from e
     except ValueError as e:
         raise FileFormatError(path, f"cannot parse as VRML ({e})") from e
     if len(vertices) == 0:

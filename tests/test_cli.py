@@ -525,6 +525,66 @@ def test_build_matches_landmarks_by_name_whatever_their_order_in_the_files(tmp_p
 
 
 @pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 4 scans: imputation may not settle
+def test_build_corresponds_each_scan_with_the_landmarks_it_has(tmp_path, capsys):
+    """Landmark files that each lack some landmarks (occluded, not clicked): every scan is
+    corresponded with the reference's landmarks it has, so a scan with all of them is corresponded
+    exactly as in a build where no file lacks any (before, a name missing on one scan was left out
+    for all), and a short scan exactly as ``correspond`` with the reference's of its names."""
+    from torchmorph.correspond import RefineConfig, correspond
+    from torchmorph.io import load_model
+
+    pop = procedural_faces(4, seed=3, resolution=40)
+    full, short = tmp_path / "full", tmp_path / "short"
+    sims = write_scan_folder(full, pop, range(4))
+    names = sims[0].landmarks.names
+    lacks = {"f1": ["nose_tip"], "f2": ["chin", "left_ear"]}                  # in the reference's order
+    for i, s in enumerate(sims):
+        keep = [n for n in names if n not in lacks.get(f"f{i}", [])]
+        save_mesh(short / f"f{i}.ply", s.mesh)
+        save_landmarks(short / f"f{i}.json", s.landmarks.select(keep[::-1] if i in (1, 2) else keep))  # another order
+    for d in (full, short):
+        for run in range(2):                                     # the second reuses every stage
+            assert main(["build", "--scans", str(d), "--out", str(tmp_path / f"m_{d.name}"), "--reference", "f0",
+                         "--no-progress"]) == 0
+            out, err = capsys.readouterr()
+            metrics = json.loads((tmp_path / f"m_{d.name}" / "metrics.json").read_text())
+            assert metrics["landmarks_missing"] == ({} if d == full else lacks) and metrics["skipped"] == {}
+            if d == short:
+                assert "landmark not on every scan: 'nose_tip' is not on f1 (on 3 of 4 scans); they are corresponded " \
+                       "without it" in out
+                assert ("warning: f2: its landmarks: 2 of the reference's 23 landmarks are not in the file; "
+                        "corresponded with the other 21: missing ['chin', 'left_ear']") in err
+    m_full, m_short = tmp_path / "m_full", tmp_path / "m_short"
+    for name in ("f0", "f3"):                                    # all landmarks: as if no file lacked any
+        a, b = np.load(m_full / "correspondence" / f"{name}.npz"), np.load(m_short / "correspondence" / f"{name}.npz")
+        assert np.array_equal(a["valid"], b["valid"]) and np.array_equal(a["points"], b["points"], equal_nan=True)
+    a, b = np.load(m_full / "correspondence" / "f2.npz"), np.load(m_short / "correspondence" / "f2.npz")
+    assert not np.array_equal(a["points"], b["points"], equal_nan=True) and b["landmark_residuals"].shape == (21,)
+    # the short scan: correspond() with the reference's landmarks of its names, on the cleaned scans
+    ref = load_mesh(m_short / "cleaned" / "f0.ply")
+    ref_lm = Landmarks(torch.from_numpy(np.load(m_short / "cleaned" / "f0_landmarks.npy")).float(), names)
+    have = [n for n in names if n not in lacks["f2"]]            # the cache holds them in the build's order
+    scan_lm = Landmarks(torch.from_numpy(np.load(m_short / "cleaned" / "f2_landmarks.npy")).float(), tuple(have))
+    c = correspond(ref, ref_lm.select(have), load_mesh(m_short / "cleaned" / "f2.ply"), scan_lm.select(have),
+                   relative_threshold=0.02, target="surface", refine=RefineConfig(seed=0))
+    assert torch.equal(c.valid, torch.from_numpy(b["valid"]))
+    assert torch.allclose(c.points[c.valid], torch.from_numpy(b["points"])[c.valid], atol=1e-5)
+    # the model keeps all the reference's landmarks
+    assert set(load_model(m_short / "model.pt").landmark_names) == set(names)
+    # control points by name, some of them not on the reference (left out) or on a scan (it goes without)
+    pick = ["nose_tip", "chin", *names[10:18]]
+    assert main(["build", "--scans", str(short), "--out", str(tmp_path / "m_pick"), "--reference", "f1",
+                 "--control-points", ",".join(pick), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "control points not on the reference f1, left out: ['nose_tip']" in out
+    metrics = json.loads((tmp_path / "m_pick" / "metrics.json").read_text())
+    assert metrics["landmarks_missing"] == {"f2": ["chin"]} and metrics["skipped"] == {}
+    assert np.load(tmp_path / "m_pick" / "correspondence" / "f3.npz")["landmark_residuals"].shape == (9,)
+    assert np.load(tmp_path / "m_pick" / "correspondence" / "f2.npz")["landmark_residuals"].shape == (8,)
+    assert set(load_model(tmp_path / "m_pick" / "model.pt").landmark_names) == set(names) - {"nose_tip"}
+
+
+@pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 4 scans: imputation may not settle
 def test_build_lists_suspect_landmarks_also_when_resumed(tmp_path, capsys):
     """A scan whose landmark file swaps a left / right pair: ``build`` names it on stderr and in
     ``metrics.json``, and again when it reuses that correspondence."""
@@ -559,18 +619,32 @@ def test_match_landmarks_rules():
 
     from torchmorph import Landmarks
     from torchmorph.errors import LandmarkError
-    from torchmorph.workflow import match_landmarks
+    from torchmorph.workflow import landmark_lines, match_landmarks, on_every_scan
 
     p = torch.arange(18.0).reshape(6, 3)
     a = Landmarks(p, ("a", "b", "c", "d", "e", "f"))
     b = Landmarks(p.flip(0), ("f", "e", "d", "c", "b", "a"))
-    got = match_landmarks(["x", "y"], [a, b], log=lambda *_: None)
+    got = match_landmarks(["x", "y"], [a, b])
     assert torch.equal(got[1].points, p) and got[1].names == a.names
     with pytest.raises(LandmarkError, match="only 4 landmark names are on every scan .*: 'e' is not on y .*; 'f'"):
-        match_landmarks(["x", "y"], [a, b.select(["a", "b", "c", "d"])], log=lambda *_: None)
-    lines = []                                      # one line per name left out, naming the scans without it
-    match_landmarks(list("stuvw"), [a.select(["a", "b", "c", "d", "e"])] * 4 + [a], log=lines.append)
-    assert lines == ["landmark left out: 'f' is not on s, t, u and 1 more (on 1 of 5 scans)"]
+        match_landmarks(["x", "y"], [a, b.select(["a", "b", "c", "d"])])
+    # each scan keeps its own names, in one order (the first scan's, then the names others add);
+    # the scans are compared on the names on all of them
+    q = torch.arange(24.0).reshape(8, 3)
+    x, y = Landmarks(q[:6], tuple("abcdef")), Landmarks(q[:7].flip(0), tuple("gfedcba"))
+    z = Landmarks(q[[6, 1, 0, 2, 3, 4, 7]], tuple("gbacdeh"))
+    got = match_landmarks(list("xyz"), [x, y, z])
+    assert [lm.names for lm in got] == [tuple("abcdef"), tuple("abcdefg"), tuple("abcdegh")]
+    assert torch.equal(got[1].points, q[:7]) and torch.equal(got[2].points, q[[0, 1, 2, 3, 4, 6, 7]])
+    assert [lm.names for lm in on_every_scan(got)] == [tuple("abcde")] * 3
+    assert all(torch.equal(lm.points, q[:5]) for lm in on_every_scan(got))
+    lines = landmark_lines(list("xyz"), got, 1)     # one line per name not on every scan, naming the scans without it
+    assert lines == ["landmark not on every scan: 'f' is not on z (on 2 of 3 scans); they are corresponded without it",
+                     "landmark not on every scan: 'g' is not on x (on 2 of 3 scans); they are corresponded without it",
+                     "landmark left out: 'h' is not on x, y (on 1 of 3 scans), the reference y among them"]
+    many = match_landmarks(list("stuvw"), [a.select(["a", "b", "c", "d", "e"])] * 4 + [a])
+    assert landmark_lines(list("stuvw"), many, 0) == [
+        "landmark left out: 'f' is not on s, t, u and 1 more (on 1 of 5 scans), the reference s among them"]
     with pytest.raises(LandmarkError, match="y has 5 landmarks, x has 6"):
         match_landmarks(["x", "y"], [Landmarks(p), Landmarks(p[:5])])
     assert match_landmarks(["x", "y", "z"], [a, Landmarks(p), a])[1].names is None      # mixed: by order

@@ -503,6 +503,7 @@ class _CorrespondJob(BatchJob):
         from .align import row_labels
         from .correspond import correspond
         from .io import load_landmarks, load_mesh
+        from .workflow import landmarks_in_common
 
         a, ref_lm = self.args, self.ref_lm
         scan = load_mesh(p)
@@ -514,9 +515,7 @@ class _CorrespondJob(BatchJob):
                                     f"(unnamed landmarks are matched by order; --control-points picks rows of both)")
             lm = lm.select(self.rows)
         with reported_warnings(p, LandmarkWarning), _units_said_once():     # the threshold's: by _correspond
-            ref_lm, missing = _reference_landmarks_on(ref_lm, lm, lm_file)
-            lm = lm.matched_to(ref_lm.names, f"{lm_file}: lacks the reference's landmarks (named landmarks are "
-                                             f"matched by name; unnamed ones by order): ")
+            ref_lm, lm, missing = landmarks_in_common(ref_lm, lm, lm_file)
             check_spread(lm.points, str(lm_file))
             t = time.perf_counter()
             c = correspond(self.ref_dev, ref_lm.to(self.device) if missing else self.ref_lm_dev, scan.to(self.device),
@@ -534,31 +533,6 @@ class _CorrespondJob(BatchJob):
                 "landmark_rms_tps": c.diagnostics["landmark_rms_tps"], "suspect_landmarks": suspects,
                 "swapped_landmarks": swapped,
                 "mean_match_distance": float(c.distances[c.valid].mean()) if c.valid.any() else None}
-
-
-def _reference_landmarks_on(ref_lm, lm, lm_file) -> tuple:
-    """``(the reference's landmarks this scan's file names, the names it lacks)``. A named file
-    may hold only some (a scan annotated where its landmarks are visible, as the Bosphorus
-    database's files are): at least :data:`~torchmorph.align.tps.MIN_CONTROL_POINTS`, the others named in a
-    :class:`~torchmorph.errors.LandmarkWarning`. Unnamed files, or one holding them all: the
-    reference's own, nothing missing."""
-    import warnings
-
-    from .align.tps import MIN_CONTROL_POINTS                    # what a thin-plate spline needs
-
-    if not (lm.names and ref_lm.names):
-        return ref_lm, []
-    missing = [n for n in ref_lm.names if n not in lm.names]
-    if not missing:
-        return ref_lm, []
-    have = [n for n in ref_lm.names if n in lm.names]
-    if len(have) < MIN_CONTROL_POINTS:
-        raise LandmarkError(f"{lm_file}: lacks the reference's landmarks (named landmarks are matched by name): it "
-                            f"names {len(have)} of them {have}, the thin-plate spline needs {MIN_CONTROL_POINTS} or "
-                            f"more; missing {missing}")
-    warnings.warn(f"{lm_file}: {len(missing)} of the reference's {len(ref_lm.names)} landmarks are not in the file; "
-                  f"corresponded with the other {len(have)}: missing {missing}", LandmarkWarning)
-    return ref_lm.select(have), missing
 
 
 def _correspond(args) -> int:

@@ -57,13 +57,17 @@ class BuildOptions:
     control_points: Optional[tuple] = None       # the landmarks the correspondence uses (parse_control_points)
 
 
-def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: Callable = print) -> list:
+def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks]) -> list:
     """The scans' landmarks in one order, so that row ``i`` is the same point on every scan.
 
-    Named landmarks are matched by name: the names on every scan, in the first scan's order (a
-    name missing from some scan is left out, logged with the scans that lack it). Unnamed ones
-    are taken in file order, and their counts must agree; where some scans' are named and
-    others' not, all are taken in order, and the named ones must agree on names and order.
+    Named landmarks are matched by name: every scan keeps the names it has, in one order (the
+    first scan's, then the names the others add, in the order they come). A scan may lack some
+    (an occluded ear, a file of the landmarks visible on it): it is corresponded with the
+    reference's landmarks it has (:func:`landmarks_in_common`), and the scans are compared
+    (units, mirroring, the reference's choice) on the names that are on every scan
+    (:func:`on_every_scan`), of which there must be 5. Unnamed ones are taken in file order, and
+    their counts must agree; where some scans' are named and others' not, all are taken in
+    order, and the named ones must agree on names and order.
 
     Raises:
         LandmarkError: fewer than 5 names common to all scans, (unnamed) counts that differ, or
@@ -72,21 +76,15 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: C
     if not landmarks:
         return []
     if all(lm.names for lm in landmarks):
-        common = [n for n in landmarks[0].names if all(n in lm.names for lm in landmarks[1:])]
-        left_out = dict.fromkeys(n for lm in landmarks for n in lm.names if n not in common)
-
-        def lacking(n: str) -> str:                       # the scans without landmark n
-            lack = [name for name, lm in zip(names, landmarks) if n not in lm.names]
-            who = ", ".join(map(str, lack[:3])) + (f" and {len(lack) - 3} more" if len(lack) > 3 else "")
-            return f"{n!r} is not on {who} (on {len(landmarks) - len(lack)} of {len(landmarks)} scans)"
-
+        order = list(dict.fromkeys(n for lm in landmarks for n in lm.names))
+        common = [n for n in order if all(n in lm.names for lm in landmarks)]
         if len(common) < 5:
-            raise LandmarkError(f"only {len(common)} landmark names are on every scan (at least 5 needed): "
-                                + "; ".join(lacking(n) for n in list(left_out)[:5])
+            left_out = [n for n in order if n not in common]
+            raise LandmarkError(f"only {len(common)} landmark names are on every scan (at least 5 needed: the "
+                                f"scans are compared on them): "
+                                + "; ".join(_lacking(n, names, landmarks) for n in left_out[:5])
                                 + (f"; and {len(left_out) - 5} more names" if len(left_out) > 5 else ""))
-        for n in left_out:                              # one line per name, naming the scans that lack it
-            log(f"landmark left out: {lacking(n)}")
-        return [lm.select(common) for lm in landmarks]
+        return [lm.select([n for n in order if n in lm.names]) for lm in landmarks]
     named = [(name, lm.names) for name, lm in zip(names, landmarks) if lm.names]
     if named:                       # some named, some not: all by order, which the names must then agree on
         plain = next(name for name, lm in zip(names, landmarks) if not lm.names)
@@ -101,6 +99,72 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks], log: C
             raise LandmarkError(f"{name} has {n} landmarks, {names[0]} has {counts[0]} (unnamed landmarks are "
                                 f"matched by order, so their counts must agree; name them to match by name)")
     return list(landmarks)
+
+
+def _lacking(n: str, names: Sequence[str], landmarks: Sequence[Landmarks]) -> str:
+    """Which of the scans ``names`` lack landmark ``n`` (the first three, and how many in all)."""
+    lack = [name for name, lm in zip(names, landmarks) if n not in lm.names]
+    who = ", ".join(map(str, lack[:3])) + (f" and {len(lack) - 3} more" if len(lack) > 3 else "")
+    return f"{n!r} is not on {who} (on {len(landmarks) - len(lack)} of {len(landmarks)} scans)"
+
+
+def on_every_scan(landmarks: Sequence[Landmarks]) -> list:
+    """The scans' landmarks (:func:`match_landmarks`' rows) restricted to the names on every
+    scan, row for row (unnamed ones as they are): what the scans are compared on."""
+    if not landmarks or not all(lm.names for lm in landmarks):
+        return list(landmarks)
+    common = [n for n in landmarks[0].names if all(n in lm.names for lm in landmarks[1:])]
+    return [lm.select(common) for lm in landmarks]
+
+
+def landmark_lines(names: Sequence[str], landmarks: Sequence[Landmarks], ref_i: int) -> list:
+    """The log lines of named landmarks not on every scan (:func:`match_landmarks`' rows), given
+    the reference ``ref_i``: left out where the reference lacks it, else which scans go without."""
+    if not all(lm.names for lm in landmarks):
+        return []
+    ref = landmarks[ref_i]
+    order = list(dict.fromkeys(n for lm in landmarks for n in lm.names))
+    lines = []
+    for n in order:
+        if all(n in lm.names for lm in landmarks):
+            continue
+        if n not in ref.names:
+            lines.append(f"landmark left out: {_lacking(n, names, landmarks)}, the reference {names[ref_i]} "
+                         f"among them")
+        else:
+            lines.append(f"landmark not on every scan: {_lacking(n, names, landmarks)}; they are corresponded "
+                         f"without it")
+    return lines
+
+
+def landmarks_in_common(ref_lm: Landmarks, lm: Landmarks, what) -> tuple:
+    """``(the reference's landmarks, the scan's, the reference's names the scan lacks)``, row for
+    row. A named file may hold only some of the reference's landmarks (a scan annotated where
+    they are visible, as the Bosphorus database's files are): then the reference's that it names
+    (in the reference's order, at least :data:`~torchmorph.align.tps.MIN_CONTROL_POINTS`) and
+    the scan's of those names, the others named in a :class:`~torchmorph.errors.LandmarkWarning`
+    starting with ``what`` (the scan's file or name); the scan's names the reference lacks are
+    dropped. Unnamed on either side: both as they are (matched by order).
+
+    Raises:
+        LandmarkError: fewer than ``MIN_CONTROL_POINTS`` in common, starting with ``what``.
+    """
+    import warnings
+
+    from .align.tps import MIN_CONTROL_POINTS                    # what a thin-plate spline needs
+
+    if not (lm.names and ref_lm.names):
+        return ref_lm, lm, []
+    have = [n for n in ref_lm.names if n in lm.names]
+    missing = [n for n in ref_lm.names if n not in lm.names]
+    if len(have) < MIN_CONTROL_POINTS:
+        raise LandmarkError(f"{what}: lacks the reference's landmarks (named landmarks are matched by name): it "
+                            f"names {len(have)} of them {have}, the thin-plate spline needs {MIN_CONTROL_POINTS} or "
+                            f"more; missing {missing}")
+    if missing:
+        warnings.warn(f"{what}: {len(missing)} of the reference's {len(ref_lm.names)} landmarks are not in the "
+                      f"file; corresponded with the other {len(have)}: missing {missing}", LandmarkWarning)
+    return (ref_lm.select(have) if missing else ref_lm), lm.matched_to(have), missing
 
 
 #: Named subsets of iBUG-68 landmark files (0-based rows) for ``control_points``: ``ibug23`` the
@@ -341,9 +405,9 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     if opt.jobs > 1 and torch.device(opt.device).type != "cpu":
         raise ValueError(f"jobs {opt.jobs} with device {opt.device}: worker processes run on the CPU")
     out = Path(out)
-    landmarks = match_landmarks(names, landmarks, log)
+    landmarks = match_landmarks(names, landmarks)
     if landmarks:                        # a bad selection: before any work (rows of the matched order)
-        control_rows(landmarks[0], opt.control_points, names[0])
+        _check_control_points(names, landmarks, opt.control_points)
     (out / "cleaned").mkdir(parents=True, exist_ok=True)
     (out / "correspondence").mkdir(exist_ok=True)
     with _one_build_at_a_time(out):
@@ -375,12 +439,12 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
                                                                  progress, log, skipped)
     # a scan in m among mm would pass for a giant (its own first mode); its landmarks are on its
     # surface by now (cleaning checks them), so the scan as a whole is in other units
-    units = {} if opt.keep_size_outliers else unit_outliers(names, lms)
+    units = {} if opt.keep_size_outliers else unit_outliers(names, on_every_scan(lms))
     reasons = {n: (f"its landmarks span {r:.3g} times the median scan's (other units? a scan in m among mm is 0.001): "
                    f"left out; rescale it and its landmarks to the others' units, or keep it (--keep-size-outliers)")
                for n, r in units.items()}
     names, cleaned, lms = _left_out(reasons, names, cleaned, lms, skipped, log)
-    mirrored = mirrored_scans(names, lms)          # before the reference is chosen: it could be one of them
+    mirrored = mirrored_scans(names, on_every_scan(lms))    # before the reference is chosen: it could be one of them
     reasons = {n: (f"its landmarks are a mirror image of the other scans' (a reflection fits them in {r:.2f} of a "
                    f"rotation's RMS residual): the scan is mirrored (an axis flipped on export) or its landmarks' "
                    f"left and right are exchanged: left out") for n, r in mirrored.items()}
@@ -388,12 +452,14 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
     if len(names) < 3:
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "
                               f"after cleaning")
-    ref_i = select_reference(cleaned, opt.reference, landmarks=[l.points for l in lms])    # 2. reference
+    ref_i = select_reference(cleaned, opt.reference, landmarks=[lm.points for lm in on_every_scan(lms)])  # 2.
     ref, ref_lm = cleaned[ref_i].mesh(), lms[ref_i]
     log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, rule {opt.reference!r})")
+    for line in landmark_lines(names, lms, ref_i):
+        log(line)
     with _timed(timings, "correspond"):                         # 3. correspond every scan (resumable)
-        pts, masks, scales, suspects, kept = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt, stamps,
-                                                               clean_stamp, progress, log, skipped)
+        pts, masks, scales, suspects, missing, kept = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt,
+                                                                        stamps, clean_stamp, progress, log, skipped)
     if len(kept) < 3:
         raise TorchmorphError(f"a model needs at least 3 scans; {len(kept)} of {given} given are left "
                               f"after correspondence")
@@ -408,7 +474,8 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
     shapes = torch.stack(pts).to(ref.vertices.dtype)
     mask = torch.stack(masks)
     head = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "coverage_outliers": sparse,
-            "suspect_landmarks": suspects, "reference": names[ref_i], "reference_vertices": ref.num_vertices}
+            "suspect_landmarks": suspects, "landmarks_missing": missing, "reference": names[ref_i],
+            "reference_vertices": ref.num_vertices}
     score = None if ground_truth is None else (lambda: _score(ground_truth, names, ref_i, ref, cleaned, shapes, mask))
     return _model_outputs(out, ref, ref_lm, names, shapes, mask, opt, head, timings, t0, score)
 
@@ -722,8 +789,7 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
     if opt.control_points is not None:          # (absent otherwise: the stamps of earlier builds hold)
         corr_options["control_points"] = list(opt.control_points)
     # the control points of the correspondence (the model keeps all the reference's landmarks)
-    rows = control_rows(lms[ref_i], opt.control_points, names[ref_i])
-    lms = lms if rows is None else [lm.select(rows) for lm in lms]
+    ref_lm, lms = _control_landmarks(names, lms, ref_i, opt.control_points, log)
     results, todo = {}, []
     with _progress(len(names), "correspond", progress) as bar:
         for i, (name, scan, lm) in enumerate(zip(names, cleaned, lms)):
@@ -732,7 +798,7 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             if path.is_file() and not opt.overwrite and stamps.matches("correspond", name, stamp):
                 d = np.load(path)
                 results[i] = (torch.from_numpy(d["points"]), torch.from_numpy(d["valid"]),
-                              float(d["scale"].reshape(-1)[0]), _recheck_landmarks(name, lms[ref_i], lm))
+                              float(d["scale"].reshape(-1)[0]), *_recheck_landmarks(name, ref_lm, lm))
                 bar.update()
             else:
                 todo.append((i, name, None if i == ref_i else scan, lm, stamp))
@@ -744,23 +810,74 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
                 log(f"skipped {name}: {skipped[name]}")
             else:
                 stamps.record("correspond", name, stamp)      # after its file
-                pts, valid, scale, rows = result[1:]
-                results[i] = (torch.from_numpy(pts), torch.from_numpy(valid), scale, rows)
+                pts, valid, scale, labels, missing = result[1:]
+                results[i] = (torch.from_numpy(pts), torch.from_numpy(valid), scale, labels, missing)
             bar.update()
 
-        job = _CorrespondJob(dict(ref=ref, ref_lm=lms[ref_i], out=out, opt=opt))
+        job = _CorrespondJob(dict(ref=ref, ref_lm=ref_lm, out=out, opt=opt))
         map_items(job, todo, opt.jobs, done, label=lambda it: it[1])
     kept = sorted(results)
-    suspects = {names[i]: row_labels(results[i][3], lms[ref_i].names) for i in kept if results[i][3]}
+    suspects = {names[i]: results[i][3] for i in kept if results[i][3]}
+    missing = {names[i]: results[i][4] for i in kept if results[i][4]}
     return ([results[i][0] for i in kept], [results[i][1] for i in kept], [results[i][2] for i in kept], suspects,
-            kept)
+            missing, kept)
+
+
+def _union_landmarks(landmarks: Sequence[Landmarks]) -> Landmarks:
+    """Placeholder landmarks named as all of ``landmarks`` together (:func:`match_landmarks`'
+    order; positions zero): what control points given by row or name refer to in a build."""
+    order = tuple(dict.fromkeys(n for lm in landmarks for n in lm.names))
+    return Landmarks(torch.zeros(len(order), 3), order)
+
+
+def _check_control_points(names: Sequence[str], landmarks: Sequence[Landmarks], keys: Optional[tuple]) -> None:
+    """``keys`` (:func:`parse_control_points`) select landmarks the scans (matched) have: named,
+    of all their names (rows of :func:`match_landmarks`' order); unnamed, of the first scan's rows.
+
+    Raises:
+        LandmarkError: as :func:`control_rows`.
+    """
+    if all(lm.names for lm in landmarks):
+        control_rows(_union_landmarks(landmarks), keys, "the scans' landmarks")
+    else:
+        control_rows(landmarks[0], keys, names[0])
+
+
+def _control_landmarks(names: Sequence[str], lms: Sequence[Landmarks], ref_i: int, keys: Optional[tuple],
+                       log: Callable) -> tuple:
+    """``(the reference's control points, the scans' landmarks to match them)`` for ``keys``
+    (:func:`parse_control_points`; None: all the reference's landmarks). Named: the control points
+    the reference has (those it lacks logged), which each scan's are matched to by name in its
+    correspondence; unnamed: the same rows of every scan.
+
+    Raises:
+        LandmarkError: the reference has fewer than 5 of the control points.
+    """
+    from .align.tps import MIN_CONTROL_POINTS
+
+    ref_lm = lms[ref_i]
+    if keys is None:
+        return ref_lm, list(lms)
+    if not all(lm.names for lm in lms):
+        rows = control_rows(ref_lm, keys, names[ref_i])
+        return ref_lm.select(rows), [lm.select(rows) for lm in lms]
+    union = _union_landmarks(lms)
+    wanted = [union.names[r] for r in control_rows(union, keys, "the scans' landmarks")]
+    have = [n for n in wanted if n in ref_lm.names]
+    if len(have) < len(wanted):
+        log(f"control points not on the reference {names[ref_i]}, left out: {[n for n in wanted if n not in have]}")
+    if len(have) < MIN_CONTROL_POINTS:
+        raise LandmarkError(f"{names[ref_i]} (the reference) has {len(have)} of the control points {wanted}; the "
+                            f"thin-plate spline needs {MIN_CONTROL_POINTS} or more")
+    return ref_lm.select(have), list(lms)
 
 
 class _CorrespondJob(BatchJob):
     """One scan of :func:`_correspond_stage`, an item ``(index, name, _Scan or None for the
     reference itself, landmarks, stamp)``: its correspondence written to
-    ``out/correspondence/<name>.npz``; ``("done", points, valid, scale, suspect rows)`` or
-    ``("skipped", reason)``. The reference is moved to the device and prepared once per process."""
+    ``out/correspondence/<name>.npz``; ``("done", points, valid, scale, suspect landmarks, the
+    reference's control points the scan lacks (:func:`landmarks_in_common`))`` or ``("skipped",
+    reason)``. The reference is moved to the device and prepared once per process."""
 
     def setup(self) -> None:
         a = self.args
@@ -776,9 +893,10 @@ class _CorrespondJob(BatchJob):
             self.prepared = prepare_reference(self.ref.vertices, self.ref.faces, self.ref_lm.points, self.cfg)
         try:
             with reported_warnings(name, LandmarkWarning):
-                c = correspond(self.ref, self.ref_lm, self.ref if scan is None else scan.mesh().to(self.dev),
-                               lm.to(self.dev), relative_threshold=opt.relative_threshold, target=opt.target,
-                               refine=self.cfg, prepared=self.prepared).to("cpu")
+                ref_lm, lm, missing = landmarks_in_common(self.ref_lm, lm.to(self.dev), "its landmarks")
+                c = correspond(self.ref, ref_lm, self.ref if scan is None else scan.mesh().to(self.dev), lm,
+                               relative_threshold=opt.relative_threshold, target=opt.target, refine=self.cfg,
+                               prepared=self.prepared).to("cpu")
         except TorchmorphError as e:
             if scan is None:                           # the reference onto itself: nothing can go on
                 raise
@@ -786,19 +904,22 @@ class _CorrespondJob(BatchJob):
         save_correspondence(self.args["out"] / "correspondence" / f"{name}.npz", c)
         # plain arrays back from a worker (a tensor would travel as shared memory)
         return ("done", c.points.numpy(), c.valid.numpy(), float(c.transform.scale[0]),
-                c.diagnostics["suspect_landmarks"])
+                row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names), missing)
 
 
-def _recheck_landmarks(name: str, ref_lm: Landmarks, scan_lm: Landmarks) -> list:
+def _recheck_landmarks(name: str, ref_lm: Landmarks, scan_lm: Landmarks) -> tuple:
     """:func:`~torchmorph.align.check_landmarks` of a reused correspondence: ``correspond``'s
-    own step again (the scan's landmarks aligned onto the reference's by the similarity
-    Procrustes; cheap, and it needs nothing from the file), swaps named. Returns the suspect rows."""
-    pts, ref = scan_lm.points.detach().cpu().double(), ref_lm.points.detach().cpu().double()
-    if pts.shape != ref.shape:
-        return []
-    res = aligned_residuals(pts, ref)
+    own step again (the scan's landmarks, matched to the reference's (:func:`landmarks_in_common`),
+    aligned onto them by the similarity Procrustes; cheap, and it needs nothing from the file),
+    swaps named. Returns ``(the suspect landmarks, the reference's the scan lacks)``."""
     with reported_warnings(name, LandmarkWarning):
-        return check_landmarks(res, ref, ref_lm.names or None, landmarks=pts)["suspect_landmarks"]
+        ref_lm, scan_lm, missing = landmarks_in_common(ref_lm, scan_lm, "its landmarks")
+        pts, ref = scan_lm.points.detach().cpu().double(), ref_lm.points.detach().cpu().double()
+        if pts.shape != ref.shape:
+            return [], missing
+        res = aligned_residuals(pts, ref)
+        rows = check_landmarks(res, ref, ref_lm.names or None, landmarks=pts)["suspect_landmarks"]
+    return row_labels(rows, ref_lm.names), missing
 
 
 def model_from_correspondences(reference: Mesh, shapes: torch.Tensor, mask: torch.Tensor, n_components=0.98,

@@ -519,15 +519,15 @@ def test_frgc_abs_range_images_read_as_the_grid_s_triangles(tmp_path):
         save_mesh(tmp_path / "out.abs", m)
 
 
-def _frontal_range_scan():
-    """``(faces, scan, xyz (3, R, C), valid (R, C))``: a simulated frontal range scan of
-    procedural face 1 of 2 and its grid, as a range image file holds it."""
+def _frontal_range_scan(pop=None, i: int = 1):
+    """``(faces, scan, xyz (3, R, C), valid (R, C))``: a simulated frontal range scan of face
+    ``i`` of ``pop`` (procedural face 1 of 2) and its grid, as a range image file holds it."""
     from torchmorph.data import frontal_view, procedural_faces, simulate_scan
 
-    pop = procedural_faces(2, seed=5)
-    view = frontal_view(pop.vertices[1], 120)
-    sim = simulate_scan(pop.mesh(1), pop.landmarks(1), axis=view["axis"], n_angles=view["n_angles"], n_heights=140,
-                        seed=1, range_noise=0.1, holes=2)
+    pop = procedural_faces(2, seed=5) if pop is None else pop
+    view = frontal_view(pop.vertices[i], 120)
+    sim = simulate_scan(pop.mesh(i), pop.landmarks(i), axis=view["axis"], n_angles=view["n_angles"], n_heights=140,
+                        seed=i, range_noise=0.1, holes=2)
     g = (sim.grid_index - sim.grid_index.min(0).values).numpy()
     R, C = g.max(0) + 1
     xyz, valid = np.zeros((3, R, C)), np.zeros((R, C), dtype=bool)
@@ -780,6 +780,43 @@ def test_bu3dfe_bnd_landmarks(tmp_path):
         save_landmarks(tmp_path / "out.bnd", lm)
 
 
+def _write_lm3(path, landmarks, without=()):
+    """``landmarks`` as a Bosphorus ``.lm3`` file, in a shuffled order, without the names ``without``."""
+    order = [r for r in np.random.default_rng(0).permutation(len(landmarks)) if landmarks.names[r] not in without]
+    body = "".join(f"{landmarks.names[r]}\n{' '.join(repr(float(c)) for c in landmarks.points[r])}\n" for r in order)
+    path.write_text(f"# Landmark Points File (3D)\n\n{len(order)} landmarks:\n{body}")
+
+
+def test_a_bosphorus_folder_builds_a_model_through_the_cli(tmp_path):
+    """``torchmorph build`` on a Bosphorus-style folder: gzip-compressed .bnt range scans, each with
+    an .lm3 of its visible landmarks, two lacking one each. Every scan is corresponded with the
+    reference's landmarks it has, the missing ones listed per scan; the model keeps them all."""
+    import gzip
+
+    from torchmorph.cli import main
+    from torchmorph.data import procedural_faces
+    from torchmorph.io import load_model
+
+    pop = procedural_faces(3, seed=7)
+    scans = tmp_path / "bosphorus"
+    scans.mkdir()
+    lacks = {"bs001": ["chin"], "bs002": ["left_ear"]}
+    for i in range(3):
+        _, sim, xyz, valid = _frontal_range_scan(pop, i)
+        _write_bnt(tmp_path / "x.bnt", xyz, valid)
+        (scans / f"bs00{i}.bnt.gz").write_bytes(gzip.compress((tmp_path / "x.bnt").read_bytes()))
+        _write_lm3(scans / f"bs00{i}.lm3", sim.landmarks, lacks.get(f"bs00{i}", []))
+    assert main(["build", "--scans", str(scans), "--out", str(tmp_path / "model"), "--reference", "bs000",
+                 "--no-progress"]) == 0
+    metrics = json.loads((tmp_path / "model" / "metrics.json").read_text())
+    assert metrics["scans"] == 3 and metrics["skipped"] == {} and metrics["landmarks_missing"] == lacks
+    assert min(metrics["coverage_per_scan"]) > 0.8
+    residuals = {n: np.load(tmp_path / "model" / "correspondence" / f"{n}.npz")["landmark_residuals"].shape[0]
+                 for n in ("bs000", "bs001", "bs002")}
+    assert residuals == {"bs000": 23, "bs001": 22, "bs002": 22}
+    assert set(load_model(tmp_path / "model" / "model.pt").landmark_names) == set(pop.landmarks(0).names)
+
+
 def test_a_bosphorus_folder_corresponds_through_the_cli(tmp_path):
     """A Bosphorus-style folder (a frontal range scan as a gzip-compressed .bnt, its visible
     landmarks in an .lm3 in another order, one left out) corresponds through ``torchmorph
@@ -793,9 +830,7 @@ def test_a_bosphorus_folder_corresponds_through_the_cli(tmp_path):
     scans.mkdir()
     _write_bnt(tmp_path / "bs001.bnt", xyz, valid)
     (scans / "bs001.bnt.gz").write_bytes(gzip.compress((tmp_path / "bs001.bnt").read_bytes()))
-    order = [r for r in np.random.default_rng(0).permutation(len(sim.landmarks)) if sim.landmarks.names[r] != "chin"]
-    body = "".join(f"{sim.landmarks.names[r]}\n{' '.join(repr(float(c)) for c in sim.landmarks.points[r])}\n" for r in order)
-    (scans / "bs001.lm3").write_text(f"# Landmark Points File (3D)\n\n{len(order)} landmarks:\n{body}")
+    _write_lm3(scans / "bs001.lm3", sim.landmarks, ["chin"])
     save_mesh(tmp_path / "ref.ply", pop.mesh(0))
     save_landmarks(tmp_path / "ref.json", pop.landmarks(0))
     assert main(["correspond", "--reference", str(tmp_path / "ref.ply"), "--scans", str(scans), "--out",

@@ -585,6 +585,29 @@ def test_build_corresponds_each_scan_with_the_landmarks_it_has(tmp_path, capsys)
 
 
 @pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 4 scans: imputation may not settle
+def test_build_takes_landmark_files_without_a_name_on_every_scan(tmp_path, capsys):
+    """No landmark is on every scan (each file lacks a different third): the scans are compared
+    pair by pair and each corresponded with the reference's landmarks it has; a scan holding 4
+    of them is left out, saying so (before, the build stopped: no name on every scan)."""
+    pop = procedural_faces(5, seed=8, resolution=40)
+    d = tmp_path / "scans"
+    sims = write_scan_folder(d, pop, range(5))
+    names = sims[0].landmarks.names
+    thirds = {"f1": names[:8], "f2": names[8:16], "f3": names[16:]}
+    for i in range(1, 4):
+        save_landmarks(d / f"f{i}.json", sims[i].landmarks.select([n for n in names if n not in thirds[f"f{i}"]]))
+    save_landmarks(d / "f4.json", sims[4].landmarks.select(list(names[:4])))
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--reference", "f0", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
+    assert metrics["scans"] == 4 and set(metrics["skipped"]) == {"f4"}
+    assert "its landmarks: lacks the reference's landmarks (named landmarks are matched by name): it names 4" \
+        in metrics["skipped"]["f4"] and "skipped f4: LandmarkError: its landmarks: lacks" in out
+    assert metrics["landmarks_missing"] == {k: list(v) for k, v in thirds.items()}
+    assert min(metrics["coverage_per_scan"]) > 0.9
+
+
+@pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 4 scans: imputation may not settle
 def test_build_lists_suspect_landmarks_also_when_resumed(tmp_path, capsys):
     """A scan whose landmark file swaps a left / right pair: ``build`` names it on stderr and in
     ``metrics.json``, and again when it reuses that correspondence."""
@@ -619,15 +642,13 @@ def test_match_landmarks_rules():
 
     from torchmorph import Landmarks
     from torchmorph.errors import LandmarkError
-    from torchmorph.workflow import landmark_lines, match_landmarks, on_every_scan
+    from torchmorph.workflow import landmark_lines, match_landmarks, shared_rows
 
     p = torch.arange(18.0).reshape(6, 3)
     a = Landmarks(p, ("a", "b", "c", "d", "e", "f"))
     b = Landmarks(p.flip(0), ("f", "e", "d", "c", "b", "a"))
     got = match_landmarks(["x", "y"], [a, b])
     assert torch.equal(got[1].points, p) and got[1].names == a.names
-    with pytest.raises(LandmarkError, match="only 4 landmark names are on every scan .*: 'e' is not on y .*; 'f'"):
-        match_landmarks(["x", "y"], [a, b.select(["a", "b", "c", "d"])])
     # each scan keeps its own names, in one order (the first scan's, then the names others add);
     # the scans are compared on the names on all of them
     q = torch.arange(24.0).reshape(8, 3)
@@ -636,8 +657,9 @@ def test_match_landmarks_rules():
     got = match_landmarks(list("xyz"), [x, y, z])
     assert [lm.names for lm in got] == [tuple("abcdef"), tuple("abcdefg"), tuple("abcdegh")]
     assert torch.equal(got[1].points, q[:7]) and torch.equal(got[2].points, q[[0, 1, 2, 3, 4, 6, 7]])
-    assert [lm.names for lm in on_every_scan(got)] == [tuple("abcde")] * 3
-    assert all(torch.equal(lm.points, q[:5]) for lm in on_every_scan(got))
+    x_on_z, z_on_x = shared_rows(got[0], got[2])                  # compared on the names both have, z's order
+    assert torch.equal(x_on_z, q[:5]) and torch.equal(z_on_x, q[:5])
+    assert [r.shape[0] for r in shared_rows(got[2], got[1])] == [6, 6]
     lines = landmark_lines(list("xyz"), got, 1)     # one line per name not on every scan, naming the scans without it
     assert lines == ["landmark not on every scan: 'f' is not on z (on 2 of 3 scans); they are corresponded without it",
                      "landmark not on every scan: 'g' is not on x (on 2 of 3 scans); they are corresponded without it",
@@ -722,6 +744,7 @@ def test_correspond_cli_matches_landmarks_by_name(tmp_path, capsys):
 
 def test_unit_outliers_are_scans_whose_landmarks_span_other_sizes():
     from torchmorph.structures import Landmarks
+    from torchmorph.align import landmark_size
     from torchmorph.workflow import UNIT_FACTOR, unit_outliers
 
     base = torch.randn(23, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 40
@@ -732,6 +755,20 @@ def test_unit_outliers_are_scans_whose_landmarks_span_other_sizes():
     assert set(got) == {"metres", "cm", "inch"}                       # the median span is c's
     assert got["metres"] == pytest.approx(1e-3 / 0.9) and got["inch"] == pytest.approx(1 / 2.54 / 0.9)
     assert 1 / UNIT_FACTOR < 0.6 / 0.9 and unit_outliers(["a", "metres"], lms[:1] + lms[6:7]) == {}   # no median of 2
+    # named sets that differ: each scan against the one with the most landmarks, on the names both
+    # have; a scan holding only the landmarks of one side of the face spans less, but is in mm
+    names = tuple(f"p{k}" for k in range(23))
+    side = [k for k in range(23) if base[k, 0] < 0]
+    named = [Landmarks(lm.points, names) for lm in lms]
+    named[1] = named[1].select([names[k] for k in side])                 # "b": one side, in mm
+    named[6] = named[6].select([names[k] for k in side])                 # "metres": one side, in m
+    spread = landmark_size(named[1].points.double()) / landmark_size(lms[1].points.double())
+    assert spread < 1 / 1.1 and len(side) >= 5                          # alone, its span would look smaller
+    got = unit_outliers(list(sizes), named)
+    assert set(got) == {"metres", "cm", "inch"} and got["metres"] == pytest.approx(1e-3 / 0.9)
+    named[3] = named[3].select(list(names[:4]))                          # "d": 4 shared, not judged
+    got = unit_outliers(list(sizes), named[:3] + [named[3].with_points(named[3].points * 1e-3)] + named[4:])
+    assert "d" not in got and {"metres", "cm"} <= set(got)             # (the median is of the 8 judged)
 
 
 def test_build_leaves_out_a_mirrored_scan_even_the_one_that_would_be_the_reference(tmp_path, capsys):
@@ -768,6 +805,12 @@ def test_build_leaves_out_a_mirrored_scan_even_the_one_that_would_be_the_referen
         got = mirrored_scans([f"f{i}" for i in order], [lms[i] for i in order])
         assert set(got) == {"f0"} and got["f0"] < 0.5
     assert mirrored_scans(["a", "b"], lms[:2]) == {} and mirrored_scans(["a", "b", "c"], lms[1:4]) == {}
+    # files that each lack some landmarks: compared on the names both scans have
+    names = lms[0].names
+    partial = [lm.select([n for k, n in enumerate(names) if (k + i) % 4]) for i, lm in enumerate(lms)]
+    for order in (range(5), [1, 0, 2, 3, 4]):
+        got = mirrored_scans([f"f{i}" for i in order], [partial[i] for i in order])
+        assert set(got) == {"f0"} and got["f0"] < 0.5
 
 
 def test_size_outliers_flag_scans_in_other_units():

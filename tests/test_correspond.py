@@ -624,6 +624,36 @@ def test_select_reference(face):
         select_reference(meshes, "medoid")
 
 
+def test_medoid_reference_of_landmark_files_that_lack_some():
+    """Named landmark sets that differ: the medoid is the scan with the least mean Procrustes
+    distance to the others, each pair compared on the names both have (a per-pair loop here)."""
+    from torchmorph.align import procrustes
+    from torchmorph.data import procedural_faces
+
+    pop = procedural_faces(7, seed=4, resolution=30)
+    meshes = [pop.mesh(i) for i in range(7)]
+    full = [pop.landmarks(i) for i in range(7)]
+    names = full[0].names
+    assert select_reference(meshes, "medoid", landmarks=full) == select_reference(
+        meshes, "medoid", landmarks=[lm.points for lm in full])                # named alike: as the arrays
+    g = torch.Generator().manual_seed(0)
+    sets = [lm.select([n for n in names if torch.rand(1, generator=g) > 0.3]) for lm in full]
+    sets[5] = sets[5].select(list(sets[5].names[:2]))                          # comparable with none
+
+    def distance(a, b):                                                        # on the rows both have
+        both = [n for n in a.names if n in b.names]
+        if len(both) < 3:
+            return float("nan")
+        x, y = (lm.select(both).points.double() for lm in (a, b))
+        x, y = ((p - p.mean(0)) / (p - p.mean(0)).norm() for p in (x, y))
+        return float((procrustes(x, y, scaling=False).apply(x[None])[0] - y).square().sum() / len(both))
+
+    pairs = [[d for d in (distance(a, b) for b in sets) if not np.isnan(d)] for a in sets]
+    score = [sum(d) / len(d) if d else float("nan") for d in pairs]
+    want = int(np.nanargmin(score))
+    assert np.isnan(score[5]) and select_reference(meshes, "medoid", landmarks=sets) == want
+
+
 def test_correspondence_to_another_device_and_back(face):
     c = correspond(face.mesh(0), face.landmarks(0), face.mesh(1), face.landmarks(1), refine="tps")
     before = tensors_of(c)

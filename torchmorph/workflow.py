@@ -22,6 +22,7 @@ from ._checks import available_device
 from .clean import clean_mesh
 from .align import aligned_residuals, check_landmarks, landmark_size, mirror_ratio, row_labels
 from .align.outliers import MIRROR_RMS_SHARE
+from .align.tps import MIN_CONTROL_POINTS
 from .data.sfm import IBUG_CONTROL_23
 from .correspond import RefineConfig, correspond, prepare_reference, select_reference
 from .evaluate import compactness, generalization, specificity
@@ -63,27 +64,20 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks]) -> lis
     Named landmarks are matched by name: every scan keeps the names it has, in one order (the
     first scan's, then the names the others add, in the order they come). A scan may lack some
     (an occluded ear, a file of the landmarks visible on it): it is corresponded with the
-    reference's landmarks it has (:func:`landmarks_in_common`), and the scans are compared
-    (units, mirroring, the reference's choice) on the names that are on every scan
-    (:func:`on_every_scan`), of which there must be 5. Unnamed ones are taken in file order, and
-    their counts must agree; where some scans' are named and others' not, all are taken in
-    order, and the named ones must agree on names and order.
+    reference's landmarks it has (:func:`landmarks_in_common`), and compared with the other
+    scans (:func:`unit_outliers`, :func:`mirrored_scans`, the medoid reference) on the names
+    both have. Unnamed ones are taken in file order, and their counts must agree; where some
+    scans' are named and others' not, all are taken in order, and the named ones must agree on
+    names and order.
 
     Raises:
-        LandmarkError: fewer than 5 names common to all scans, (unnamed) counts that differ, or
-        named ones that disagree among unnamed ones, naming the first scan that differs.
+        LandmarkError: (unnamed) counts that differ, or named ones that disagree among unnamed
+        ones, naming the first scan that differs.
     """
     if not landmarks:
         return []
     if all(lm.names for lm in landmarks):
         order = list(dict.fromkeys(n for lm in landmarks for n in lm.names))
-        common = [n for n in order if all(n in lm.names for lm in landmarks)]
-        if len(common) < 5:
-            left_out = [n for n in order if n not in common]
-            raise LandmarkError(f"only {len(common)} landmark names are on every scan (at least 5 needed: the "
-                                f"scans are compared on them): "
-                                + "; ".join(_lacking(n, names, landmarks) for n in left_out[:5])
-                                + (f"; and {len(left_out) - 5} more names" if len(left_out) > 5 else ""))
         return [lm.select([n for n in order if n in lm.names]) for lm in landmarks]
     named = [(name, lm.names) for name, lm in zip(names, landmarks) if lm.names]
     if named:                       # some named, some not: all by order, which the names must then agree on
@@ -108,13 +102,18 @@ def _lacking(n: str, names: Sequence[str], landmarks: Sequence[Landmarks]) -> st
     return f"{n!r} is not on {who} (on {len(landmarks) - len(lack)} of {len(landmarks)} scans)"
 
 
-def on_every_scan(landmarks: Sequence[Landmarks]) -> list:
-    """The scans' landmarks (:func:`match_landmarks`' rows) restricted to the names on every
-    scan, row for row (unnamed ones as they are): what the scans are compared on."""
-    if not landmarks or not all(lm.names for lm in landmarks):
-        return list(landmarks)
-    common = [n for n in landmarks[0].names if all(n in lm.names for lm in landmarks[1:])]
-    return [lm.select(common) for lm in landmarks]
+def shared_rows(landmarks: Landmarks, other: Landmarks) -> tuple:
+    """``(points, other's points)`` row for row on the names both sets have, in ``other``'s
+    order; unnamed on either side: both as they are (matched by order)."""
+    if not (landmarks.names and other.names):
+        return landmarks.points, other.points
+    both = [n for n in other.names if n in landmarks.names]
+    return landmarks.select(both).points, other.select(both).points
+
+
+def _anchor(landmarks: Sequence[Landmarks]) -> int:
+    """The scan the others are compared with: the first of those with the most landmarks."""
+    return max(range(len(landmarks)), key=lambda i: (len(landmarks[i]), -i))
 
 
 def landmark_lines(names: Sequence[str], landmarks: Sequence[Landmarks], ref_i: int) -> list:
@@ -151,7 +150,6 @@ def landmarks_in_common(ref_lm: Landmarks, lm: Landmarks, what) -> tuple:
     """
     import warnings
 
-    from .align.tps import MIN_CONTROL_POINTS                    # what a thin-plate spline needs
 
     if not (lm.names and ref_lm.names):
         return ref_lm, lm, []
@@ -247,31 +245,47 @@ def unit_outliers(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
     """Scans whose landmarks (matched rows, :func:`match_landmarks`) span more than
     :data:`UNIT_FACTOR` times more or less than the median scan's (the RMS distance to their
     centroid): ``{name: span / median span}``; a scan in metres among millimetres is 0.001.
-    None among fewer than 3 scans."""
+    Named sets that differ are compared through the scan with the most landmarks, each scan on
+    the names it shares with it (at least 5; a scan with fewer is not judged). None among fewer
+    than 3 scans."""
     if len(landmarks) < 3:
         return {}
-    spans = [landmark_size(lm.points.double()) for lm in landmarks]
-    med = float(np.median(spans))
-    return {n: s / med for n, s in zip(names, spans) if med > 0 and not 1 / UNIT_FACTOR <= s / med <= UNIT_FACTOR}
+    anchor = landmarks[_anchor(landmarks)]
+    spans = []                                          # each scan's span over the anchor's, on their shared rows
+    for lm in landmarks:
+        x, y = shared_rows(lm, anchor)
+        base = landmark_size(y.double()) if x.shape[0] >= MIN_CONTROL_POINTS else 0.0
+        spans.append(landmark_size(x.double()) / base if base > 0 else float("nan"))
+    med = float(np.nanmedian(spans)) if not all(np.isnan(spans)) else 0.0
+    return {n: s / med for n, s in zip(names, spans)
+            if med > 0 and np.isfinite(s) and not 1 / UNIT_FACTOR <= s / med <= UNIT_FACTOR}
 
 
 def mirrored_scans(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
     """Scans whose landmarks (matched rows) are a mirror image of most scans' (the scan mirrored,
     or its left and right labels exchanged): :func:`~torchmorph.align.mirror_ratio` against the
-    first scan sorts the scans into two sides, and the smaller side's are returned as
-    ``{name: ratio against a scan of the larger side}``. None among fewer than 3 scans, or where
-    the sides are even (then the reference decides, in each correspondence)."""
+    first scan with the most landmarks sorts the scans into two sides, and the smaller side's are
+    returned as ``{name: ratio against a scan of the larger side}``. Named sets that differ are
+    compared on the names both scans have (a pair with fewer than 5 counts as not mirrored). None
+    among fewer than 3 scans, or where the sides are even (then the reference decides, in each
+    correspondence)."""
     if len(landmarks) < 3:
         return {}
-    ratios = [mirror_ratio(lm.points, landmarks[0].points) for lm in landmarks]
+
+    def ratio(lm: Landmarks, other: Landmarks) -> float:
+        x, y = shared_rows(lm, other)
+        return mirror_ratio(x, y) if x.shape[0] >= MIN_CONTROL_POINTS else 1.0
+
+    first = landmarks[_anchor(landmarks)]
+    ratios = [ratio(lm, first) for lm in landmarks]
     flipped = [r < MIRROR_RMS_SHARE for r in ratios]
     n = sum(flipped)
     if n == 0 or 2 * n == len(flipped):
         return {}
     if 2 * n < len(flipped):                    # the first scan is on the larger side: its ratios stand
         return {name: r for name, r, f in zip(names, ratios, flipped) if f}
-    right = landmarks[flipped.index(True)].points
-    return {name: mirror_ratio(lm.points, right) for name, lm, f in zip(names, landmarks, flipped) if not f}
+    right = landmarks[flipped.index(True)]
+    return {name: ratio(lm, right) for name, lm, f in zip(names, landmarks, flipped) if not f}
 
 
 #: A scan that covers less of the reference than this fraction of the median scan's share is
@@ -439,12 +453,12 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
                                                                  progress, log, skipped)
     # a scan in m among mm would pass for a giant (its own first mode); its landmarks are on its
     # surface by now (cleaning checks them), so the scan as a whole is in other units
-    units = {} if opt.keep_size_outliers else unit_outliers(names, on_every_scan(lms))
+    units = {} if opt.keep_size_outliers else unit_outliers(names, lms)
     reasons = {n: (f"its landmarks span {r:.3g} times the median scan's (other units? a scan in m among mm is 0.001): "
                    f"left out; rescale it and its landmarks to the others' units, or keep it (--keep-size-outliers)")
                for n, r in units.items()}
     names, cleaned, lms = _left_out(reasons, names, cleaned, lms, skipped, log)
-    mirrored = mirrored_scans(names, on_every_scan(lms))    # before the reference is chosen: it could be one of them
+    mirrored = mirrored_scans(names, lms)          # before the reference is chosen: it could be one of them
     reasons = {n: (f"its landmarks are a mirror image of the other scans' (a reflection fits them in {r:.2f} of a "
                    f"rotation's RMS residual): the scan is mirrored (an axis flipped on export) or its landmarks' "
                    f"left and right are exchanged: left out") for n, r in mirrored.items()}
@@ -452,7 +466,7 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
     if len(names) < 3:
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "
                               f"after cleaning")
-    ref_i = select_reference(cleaned, opt.reference, landmarks=[lm.points for lm in on_every_scan(lms)])  # 2.
+    ref_i = select_reference(cleaned, opt.reference, landmarks=lms)                   # 2. reference
     ref, ref_lm = cleaned[ref_i].mesh(), lms[ref_i]
     log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, rule {opt.reference!r})")
     for line in landmark_lines(names, lms, ref_i):
@@ -853,8 +867,6 @@ def _control_landmarks(names: Sequence[str], lms: Sequence[Landmarks], ref_i: in
     Raises:
         LandmarkError: the reference has fewer than 5 of the control points.
     """
-    from .align.tps import MIN_CONTROL_POINTS
-
     ref_lm = lms[ref_i]
     if keys is None:
         return ref_lm, list(lms)

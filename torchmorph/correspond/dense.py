@@ -438,9 +438,11 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
     Args:
         meshes: the scans.
         rule: ``"fewest_vertices"`` (the paper), ``"medoid"`` (the scan whose landmarks have
-            the smallest summed Procrustes distance to all others; needs ``landmarks``), or an
+            the smallest mean Procrustes distance to all others; needs ``landmarks``), or an
             index.
-        landmarks: per-scan ``(L, 3)`` landmarks (for ``"medoid"``).
+        landmarks: per-scan ``(L, 3)`` landmarks (for ``"medoid"``), or :class:`Landmarks`:
+            named sets that differ are compared pair by pair on the names both have (the mean
+            squared distance over those rows; a pair with fewer than 3 is not compared).
 
     Raises:
         ValueError: unknown rule, empty list, or an index out of range.
@@ -456,16 +458,42 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
     if rule == "medoid":
         if landmarks is None or len(landmarks) != len(meshes):
             raise ValueError("rule 'medoid' needs one landmark set per mesh")
-        P = torch.stack([_landmark_points(l, "landmarks").double() for l in landmarks])      # (S, L, 3)
-        P = P - P.mean(1, keepdim=True)
-        P = P / P.norm(dim=(1, 2), keepdim=True)
+        P, M = _landmark_table(landmarks)                       # (S, L, 3), (S, L): which rows each scan has
         S = P.shape[0]
-        a = P.repeat_interleave(S, 0)
-        b = P.repeat(S, 1, 1)
-        Tr = procrustes(a, b, scaling=False)
-        d = (Tr.apply(a) - b).square().sum((1, 2)).reshape(S, S)
-        return int(d.sum(1).argmin())
+        w = M.repeat_interleave(S, 0) * M.repeat(S, 1)          # each pair on the rows both have
+        ok = w.sum(1) >= 3
+        a, b, w = P.repeat_interleave(S, 0)[ok], P.repeat(S, 1, 1)[ok], w[ok]
+        a, b = _normalized(a, w), _normalized(b, w)
+        Tr = procrustes(a, b, weights=w, scaling=False)
+        d = torch.full((S * S,), float("nan"), dtype=P.dtype)
+        d[ok] = (w * (Tr.apply(a) - b).square().sum(-1)).sum(1) / w.sum(1)
+        score = torch.nanmean(d.reshape(S, S), 1)               # a scan comparable with none: never the medoid
+        return int(torch.nan_to_num(score, nan=float("inf")).argmin())
     raise ValueError(f"unknown reference rule {rule!r}")
+
+
+def _landmark_table(landmarks: Sequence[Union[Landmarks, Tensor]]) -> tuple:
+    """``(points (S, L, 3) float64, has (S, L) float64)`` of per-scan landmarks: named sets that
+    differ in rows the union of their names (missing rows zero, ``has`` 0 there), else stacked."""
+    sets = [l for l in landmarks if isinstance(l, Landmarks) and l.names]
+    if len(sets) == len(landmarks) and len({tuple(l.names) for l in sets}) > 1:
+        order = list(dict.fromkeys(n for l in sets for n in l.names))
+        P = torch.zeros(len(sets), len(order), 3, dtype=torch.float64)
+        M = torch.zeros(len(sets), len(order), dtype=torch.float64)
+        for i, l in enumerate(sets):
+            rows = torch.tensor([order.index(n) for n in l.names])
+            P[i, rows] = _landmark_points(l, "landmarks").detach().cpu().double()
+            M[i, rows] = 1.0
+        return P, M
+    P = torch.stack([_landmark_points(l, "landmarks").detach().cpu().double() for l in landmarks])
+    return P, torch.ones(P.shape[:2], dtype=torch.float64)
+
+
+def _normalized(x: Tensor, w: Tensor) -> Tensor:
+    """``x (B, L, 3)`` centred and scaled to unit norm on the rows of weight ``w (B, L)`` (0 elsewhere)."""
+    c = (w[..., None] * x).sum(1, keepdim=True) / w.sum(1)[:, None, None]
+    x = (x - c) * w[..., None]
+    return x / x.norm(dim=(1, 2), keepdim=True)
 
 
 def correspond_batch(reference: Mesh, reference_landmarks, scans: Sequence[Mesh], scan_landmarks: Sequence,

@@ -663,10 +663,12 @@ def test_match_landmarks_rules():
     lines = landmark_lines(list("xyz"), got, 1)     # one line per name not on every scan, naming the scans without it
     assert lines == ["landmark not on every scan: 'f' is not on z (on 2 of 3 scans); they are corresponded without it",
                      "landmark not on every scan: 'g' is not on x (on 2 of 3 scans); they are corresponded without it",
-                     "landmark left out: 'h' is not on x, y (on 1 of 3 scans), the reference y among them"]
+                     "landmark left out: 'h' is not on x, y (on 1 of 3 scans), the reference y among them (a "
+                     "reference with it: --reference STEM)"]
     many = match_landmarks(list("stuvw"), [a.select(["a", "b", "c", "d", "e"])] * 4 + [a])
     assert landmark_lines(list("stuvw"), many, 0) == [
-        "landmark left out: 'f' is not on s, t, u and 1 more (on 1 of 5 scans), the reference s among them"]
+        "landmark left out: 'f' is not on s, t, u and 1 more (on 1 of 5 scans), the reference s among them (a reference "
+        "with it: --reference STEM)"]
     with pytest.raises(LandmarkError, match="y has 5 landmarks, x has 6"):
         match_landmarks(["x", "y"], [Landmarks(p), Landmarks(p[:5])])
     assert match_landmarks(["x", "y", "z"], [a, Landmarks(p), a])[1].names is None      # mixed: by order

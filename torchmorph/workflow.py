@@ -129,7 +129,7 @@ def landmark_lines(names: Sequence[str], landmarks: Sequence[Landmarks], ref_i: 
             continue
         if n not in ref.names:
             lines.append(f"landmark left out: {_lacking(n, names, landmarks)}, the reference {names[ref_i]} "
-                         f"among them")
+                         f"among them (a reference with it: --reference STEM)")
         else:
             lines.append(f"landmark not on every scan: {_lacking(n, names, landmarks)}; they are corresponded "
                          f"without it")

@@ -994,31 +994,19 @@ def _summary(m: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_demo(out: Path, scans: int = 20, resolution: int = 320, face_resolution: int = 96, seed: int = 0,
-             overwrite: bool = False, progress: bool = True, log: Callable = print, device: str = "cpu",
-             jobs: int = 1) -> dict:
-    """The main job on generated data: procedural faces -> simulated raw scans (written to
-    ``out/raw_scans``) -> :func:`build_model` (its correspondence on ``device``), scored against
-    the simulator's ground truth."""
+def demo_scans(scans: int = 20, resolution: int = 320, face_resolution: int = 96, seed: int = 0) -> tuple:
+    """The demo's data: ``(names, simulated scans, ground_truth)``, ``scans`` Cyberware-style
+    scans (``resolution`` x ``resolution`` rays) of procedural faces, with range noise, holes,
+    spikes, floating pieces, random poses and 1 mm landmark picking noise; ``ground_truth`` as
+    :func:`build_model` takes it (the true correspondents of a cleaned reference's vertices)."""
     from .data import procedural_faces, sampled_points, simulate_scan
     from .ops import nearest_neighbors
 
-    out = Path(out)
     pop = procedural_faces(scans, seed=seed, resolution=face_resolution)
-    sims, names = [], []
-    raw = out / "raw_scans"
-    for i in range(scans):
-        s = simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=resolution, n_heights=resolution,
+    sims = [simulate_scan(pop.mesh(i), pop.landmarks(i), n_angles=resolution, n_heights=resolution,
                           range_noise=0.1, holes=3, spikes=0.001, floating_pieces=2, rotation_deg=15,
-                          translation=30, landmark_noise=1.0, seed=seed * 1000 + i)
-        name = f"face_{i:03d}"
-        if overwrite or not (raw / f"{name}.ply").is_file():
-            save_mesh(raw / f"{name}.ply", s.mesh)
-            save_landmarks(raw / f"{name}.json", s.landmarks)
-        sims.append(s)
-        names.append(name)
-    log(f"demo: {scans} simulated scans of procedural faces in {raw} "
-        f"({min(s.mesh.num_vertices for s in sims)}-{max(s.mesh.num_vertices for s in sims)} vertices)")
+                          translation=30, landmark_noise=1.0, seed=seed * 1000 + i) for i in range(scans)]
+    names = [f"face_{i:03d}" for i in range(scans)]
 
     def ground_truth(ref_name, ref_mesh, scan_name, scan_mesh):
         ref_i, i = names.index(ref_name), names.index(scan_name)
@@ -1027,6 +1015,24 @@ def run_demo(out: Path, scans: int = 20, resolution: int = 320, face_resolution:
         face, bary = raw_ref.source_face[nn.indices], raw_ref.barycentric[nn.indices]
         return sampled_points(pop.mesh(i), face, bary, sims[i].transform)
 
+    return names, sims, ground_truth
+
+
+def run_demo(out: Path, scans: int = 20, resolution: int = 320, face_resolution: int = 96, seed: int = 0,
+             overwrite: bool = False, progress: bool = True, log: Callable = print, device: str = "cpu",
+             jobs: int = 1) -> dict:
+    """The main job on generated data: procedural faces -> simulated raw scans
+    (:func:`demo_scans`, written to ``out/raw_scans``) -> :func:`build_model` (its
+    correspondence on ``device``), scored against the simulator's ground truth."""
+    out = Path(out)
+    names, sims, ground_truth = demo_scans(scans, resolution, face_resolution, seed)
+    raw = out / "raw_scans"
+    for name, s in zip(names, sims):
+        if overwrite or not (raw / f"{name}.ply").is_file():
+            save_mesh(raw / f"{name}.ply", s.mesh)
+            save_landmarks(raw / f"{name}.json", s.landmarks)
+    log(f"demo: {scans} simulated scans of procedural faces in {raw} "
+        f"({min(s.mesh.num_vertices for s in sims)}-{max(s.mesh.num_vertices for s in sims)} vertices)")
     opts = BuildOptions(seed=seed, overwrite=overwrite, device=str(device), jobs=jobs)
     return build_model(names, [s.mesh for s in sims], [s.landmarks for s in sims], out, opts,
                        ground_truth=ground_truth, progress=progress, log=log)

@@ -638,7 +638,7 @@ def test_medoid_reference_of_landmark_files_that_lack_some():
         meshes, "medoid", landmarks=[lm.points for lm in full])                # named alike: as the arrays
     g = torch.Generator().manual_seed(0)
     sets = [lm.select([n for n in names if torch.rand(1, generator=g) > 0.3]) for lm in full]
-    sets[5] = sets[5].select(list(sets[5].names[:2]))                          # comparable with none
+    sets[5] = Landmarks(sets[5].points[:3], ("x", "y", "z"))                  # comparable with none
 
     def distance(a, b):                                                        # on the rows both have
         both = [n for n in a.names if n in b.names]
@@ -648,7 +648,7 @@ def test_medoid_reference_of_landmark_files_that_lack_some():
         x, y = ((p - p.mean(0)) / (p - p.mean(0)).norm() for p in (x, y))
         return float((procrustes(x, y, scaling=False).apply(x[None])[0] - y).square().sum() / len(both))
 
-    pairs = [[d for d in (distance(a, b) for b in sets) if not np.isnan(d)] for a in sets]
+    pairs = [[d for d in (distance(a, b) for b in sets if b is not a) if not np.isnan(d)] for a in sets]
     score = [sum(d) / len(d) if d else float("nan") for d in pairs]
     want = int(np.nanargmin(score))
     assert np.isnan(score[5]) and select_reference(meshes, "medoid", landmarks=sets) == want

@@ -438,7 +438,7 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
     Args:
         meshes: the scans.
         rule: ``"fewest_vertices"`` (the paper), ``"medoid"`` (the scan whose landmarks have
-            the smallest mean Procrustes distance to all others; needs ``landmarks``), or an
+            the smallest mean Procrustes distance to the others; needs ``landmarks``), or an
             index.
         landmarks: per-scan ``(L, 3)`` landmarks (for ``"medoid"``), or :class:`Landmarks`:
             named sets that differ are compared pair by pair on the names both have (the mean
@@ -461,7 +461,7 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
         P, M = _landmark_table(landmarks)                       # (S, L, 3), (S, L): which rows each scan has
         S = P.shape[0]
         w = M.repeat_interleave(S, 0) * M.repeat(S, 1)          # each pair on the rows both have
-        ok = w.sum(1) >= 3
+        ok = (w.sum(1) >= 3) & ~torch.eye(S, dtype=torch.bool).reshape(-1)          # (a scan with itself: 0)
         a, b, w = P.repeat_interleave(S, 0)[ok], P.repeat(S, 1, 1)[ok], w[ok]
         a, b = _normalized(a, w), _normalized(b, w)
         Tr = procrustes(a, b, weights=w, scaling=False)

@@ -815,6 +815,37 @@ def test_build_leaves_out_a_mirrored_scan_even_the_one_that_would_be_the_referen
         assert set(got) == {"f0"} and got["f0"] < 0.5
 
 
+@pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 4 scans: imputation may not settle
+def test_build_keeps_the_reference_given_when_scans_before_it_are_left_out(tmp_path, capsys):
+    """``--reference f3`` is f3 even where a scan before it is left out (the index of the input
+    used to point at the next scan then); a reference given that is itself left out stops the
+    build, saying why, instead of another scan taking its place."""
+    from torchmorph.workflow import BuildOptions, build_model
+
+    pop = procedural_faces(5, seed=9, resolution=40)
+    d = tmp_path / "scans"
+    sims = write_scan_folder(d, pop, range(5))
+    flip = torch.tensor([-1.0, 1.0, 1.0])
+    m, lm = sims[1].mesh, sims[1].landmarks                            # f1 mirrored: left out before the reference
+    save_mesh(d / "f1.ply", Mesh(m.vertices * flip, m.faces.flip(-1)))
+    save_landmarks(d / "f1.json", lm.with_points(lm.points * flip))
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--reference", "f3", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
+    assert metrics["reference"] == "f3" and set(metrics["skipped"]) == {"f1"} and "reference: f3 (" in out
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m1"), "--reference", "f1", "--no-progress"]) != 0
+    err = capsys.readouterr().err
+    assert "the reference f1 was left out of the build (its landmarks are a mirror image" in err
+    assert not (tmp_path / "m1" / "model.pt").exists()
+    scans = [load_mesh(d / f"f{i}.ply") for i in range(5)]
+    lms = [load_landmarks(d / f"f{i}.json") for i in range(5)]
+    for bad, says in ((7, "reference index 7 out of range for 5 scans"), ("f9", "'f9' is neither a rule"),
+                      (None, "reference None: a rule")):
+        with pytest.raises(ValueError, match=re.escape(says)):
+            build_model([f"f{i}" for i in range(5)], scans, lms, tmp_path / "x", BuildOptions(reference=bad))
+    assert not (tmp_path / "x").exists()                                 # before any work
+
+
 def test_size_outliers_flag_scans_in_other_units():
     from torchmorph.workflow import size_outliers
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Callable, Optional, Sequence, Union
@@ -41,7 +41,7 @@ class BuildOptions:
 
     clean: bool = True
     clean_steps: dict = field(default_factory=dict)
-    reference: object = "fewest_vertices"        # rule or index (see select_reference)
+    reference: object = "fewest_vertices"        # rule (see select_reference), a scan's name, or its index
     refine: bool = True
     relative_threshold: float = 0.02
     target: str = "surface"
@@ -407,9 +407,11 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
         The metrics dict (also written to ``metrics.json``).
 
     Raises:
-        ValueError: ``options.device`` is not a device of this machine, or ``options.jobs`` is
-            below 1 or above 1 with a GPU (before any work).
-        TorchmorphError: fewer than 3 scans are left after cleaning or correspondence, or
+        ValueError: ``options.device`` is not a device of this machine, ``options.jobs`` is
+            below 1 or above 1 with a GPU, or ``options.reference`` is neither a rule nor a scan
+            (before any work).
+        TorchmorphError: fewer than 3 scans are left after cleaning or correspondence, the
+            reference given is left out (it fails cleaning, or is in other units or mirrored), or
             another build is writing into ``out`` now (before any work).
     """
     opt = options or BuildOptions()
@@ -419,6 +421,7 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     if opt.jobs > 1 and torch.device(opt.device).type != "cpu":
         raise ValueError(f"jobs {opt.jobs} with device {opt.device}: worker processes run on the CPU")
     out = Path(out)
+    opt = replace(opt, reference=_reference_name(opt.reference, names))      # by name: scans may be left out
     landmarks = match_landmarks(names, landmarks)
     if landmarks:                        # a bad selection: before any work (rows of the matched order)
         _check_control_points(names, landmarks, opt.control_points)
@@ -426,6 +429,28 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
     (out / "correspondence").mkdir(exist_ok=True)
     with _one_build_at_a_time(out):
         return _build_locked(names, meshes, landmarks, out, opt, ground_truth, progress, log, skipped)
+
+
+#: The rules :func:`~torchmorph.correspond.select_reference` picks a build's reference by.
+REFERENCE_RULES = ("fewest_vertices", "medoid")
+
+
+def _reference_name(reference, names: Sequence[str]) -> str:
+    """``BuildOptions.reference`` as a rule or a scan's name (an index is one into ``names``).
+
+    Raises:
+        ValueError: an index out of range, or a name that is neither a rule nor a scan's.
+    """
+    if isinstance(reference, bool) or not isinstance(reference, (int, str)):
+        raise ValueError(f"reference {reference!r}: a rule ({', '.join(REFERENCE_RULES)}), a scan's name or its index")
+    if isinstance(reference, int):
+        if not 0 <= reference < len(names):
+            raise ValueError(f"reference index {reference} out of range for {len(names)} scans")
+        return str(names[reference])
+    if reference not in REFERENCE_RULES and reference not in names:
+        raise ValueError(f"reference {reference!r} is neither a rule ({', '.join(REFERENCE_RULES)}) nor one of the "
+                         f"{len(names)} scans' names")
+    return reference
 
 
 def _one_build_at_a_time(out: Path):
@@ -466,9 +491,16 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
     if len(names) < 3:
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "
                               f"after cleaning")
-    ref_i = select_reference(cleaned, opt.reference, landmarks=lms)                   # 2. reference
+    if opt.reference in REFERENCE_RULES:                                              # 2. reference
+        ref_i = select_reference(cleaned, opt.reference, landmarks=lms)
+    elif opt.reference in names:
+        ref_i = names.index(opt.reference)
+    else:
+        raise TorchmorphError(f"the reference {opt.reference} was left out of the build ({skipped[opt.reference]}); "
+                              f"choose another (--reference)")
     ref, ref_lm = cleaned[ref_i].mesh(), lms[ref_i]
-    log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, rule {opt.reference!r})")
+    log(f"reference: {names[ref_i]} ({ref.num_vertices} vertices, "
+        + (f"rule {opt.reference!r})" if opt.reference in REFERENCE_RULES else "given)"))
     for line in landmark_lines(names, lms, ref_i):
         log(line)
     with _timed(timings, "correspond"):                         # 3. correspond every scan (resumable)

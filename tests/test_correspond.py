@@ -652,6 +652,11 @@ def test_medoid_reference_of_landmark_files_that_lack_some():
     score = [sum(d) / len(d) if d else float("nan") for d in pairs]
     want = int(np.nanargmin(score))
     assert np.isnan(score[5]) and select_reference(meshes, "medoid", landmarks=sets) == want
+    sets[want] = sets[want].with_points(torch.zeros(len(sets[want]), 3))      # all at one point: not comparable
+    assert select_reference(meshes, "medoid", landmarks=sets) != want
+    with pytest.raises(ValueError, match="no two scans have 3 landmarks in common"):
+        select_reference(meshes, "medoid", landmarks=[Landmarks(torch.randn(3, 3), (f"a{i}", f"b{i}", f"c{i}"))
+                                                      for i in range(7)])
 
 
 def test_correspondence_to_another_device_and_back(face):

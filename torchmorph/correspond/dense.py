@@ -445,7 +445,8 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
             squared distance over those rows; a pair with fewer than 3 is not compared).
 
     Raises:
-        ValueError: unknown rule, empty list, or an index out of range.
+        ValueError: unknown rule, empty list, an index out of range, or (medoid) no two scans
+            with 3 landmarks in common.
     """
     if not meshes:
         raise ValueError("select_reference needs at least one mesh")
@@ -461,9 +462,12 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
         P, M = _landmark_table(landmarks)                       # (S, L, 3), (S, L): which rows each scan has
         S = P.shape[0]
         w = M.repeat_interleave(S, 0) * M.repeat(S, 1)          # each pair on the rows both have
-        ok = (w.sum(1) >= 3) & ~torch.eye(S, dtype=torch.bool).reshape(-1)          # (a scan with itself: 0)
-        a, b, w = P.repeat_interleave(S, 0)[ok], P.repeat(S, 1, 1)[ok], w[ok]
-        a, b = _normalized(a, w), _normalized(b, w)
+        a, b = _centred(P.repeat_interleave(S, 0), w), _centred(P.repeat(S, 1, 1), w)
+        na, nb = a.norm(dim=(1, 2)), b.norm(dim=(1, 2))
+        ok = (w.sum(1) >= 3) & (na > 0) & (nb > 0) & ~torch.eye(S, dtype=torch.bool).reshape(-1)  # (itself: 0)
+        if not bool(ok.any()):
+            raise ValueError("rule 'medoid': no two scans have 3 landmarks in common (not all at one point)")
+        a, b, w = a[ok] / na[ok, None, None], b[ok] / nb[ok, None, None], w[ok]
         Tr = procrustes(a, b, weights=w, scaling=False)
         d = torch.full((S * S,), float("nan"), dtype=P.dtype)
         d[ok] = (w * (Tr.apply(a) - b).square().sum(-1)).sum(1) / w.sum(1)
@@ -489,11 +493,10 @@ def _landmark_table(landmarks: Sequence[Union[Landmarks, Tensor]]) -> tuple:
     return P, torch.ones(P.shape[:2], dtype=torch.float64)
 
 
-def _normalized(x: Tensor, w: Tensor) -> Tensor:
-    """``x (B, L, 3)`` centred and scaled to unit norm on the rows of weight ``w (B, L)`` (0 elsewhere)."""
-    c = (w[..., None] * x).sum(1, keepdim=True) / w.sum(1)[:, None, None]
-    x = (x - c) * w[..., None]
-    return x / x.norm(dim=(1, 2), keepdim=True)
+def _centred(x: Tensor, w: Tensor) -> Tensor:
+    """``x (B, L, 3)`` centred on the rows of weight ``w (B, L)``, 0 elsewhere (0 where all weigh 0)."""
+    c = (w[..., None] * x).sum(1, keepdim=True) / w.sum(1).clamp_min(1e-300)[:, None, None]
+    return (x - c) * w[..., None]
 
 
 def correspond_batch(reference: Mesh, reference_landmarks, scans: Sequence[Mesh], scan_landmarks: Sequence,

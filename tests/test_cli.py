@@ -588,7 +588,9 @@ def test_build_corresponds_each_scan_with_the_landmarks_it_has(tmp_path, capsys)
 def test_build_takes_landmark_files_without_a_name_on_every_scan(tmp_path, capsys):
     """No landmark is on every scan (each file lacks a different third): the scans are compared
     pair by pair and each corresponded with the reference's landmarks it has; a scan holding 4
-    of them is left out, saying so (before, the build stopped: no name on every scan)."""
+    of them is left out, saying so (before, the build stopped: no name on every scan). The
+    reference rule picks among the scans with the most landmarks: the paper's rule alone would
+    take the 4-landmark scan, the smallest, and every other scan would fail against it."""
     pop = procedural_faces(5, seed=8, resolution=40)
     d = tmp_path / "scans"
     sims = write_scan_folder(d, pop, range(5))
@@ -596,11 +598,15 @@ def test_build_takes_landmark_files_without_a_name_on_every_scan(tmp_path, capsy
     thirds = {"f1": names[:8], "f2": names[8:16], "f3": names[16:]}
     for i in range(1, 4):
         save_landmarks(d / f"f{i}.json", sims[i].landmarks.select([n for n in names if n not in thirds[f"f{i}"]]))
-    save_landmarks(d / "f4.json", sims[4].landmarks.select(list(names[:4])))
-    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--reference", "f0", "--no-progress"]) == 0
+    small = simulate_scan(pop.mesh(4), pop.landmarks(4), n_angles=90, n_heights=128, seed=4)
+    save_mesh(d / "f4.ply", small.mesh)
+    save_landmarks(d / "f4.json", small.landmarks.select(list(names[:4])))
+    assert small.mesh.num_vertices < min(s.mesh.num_vertices for s in sims[:4])
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--no-progress"]) == 0
     out = capsys.readouterr().out
+    assert "reference rule 'fewest_vertices' among the 1 scans with the most landmarks (23)" in out
     metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
-    assert metrics["scans"] == 4 and set(metrics["skipped"]) == {"f4"}
+    assert metrics["reference"] == "f0" and metrics["scans"] == 4 and set(metrics["skipped"]) == {"f4"}
     assert "its landmarks: lacks the reference's landmarks (named landmarks are matched by name): it names 4" \
         in metrics["skipped"]["f4"] and "skipped f4: LandmarkError: its landmarks: lacks" in out
     assert metrics["landmarks_missing"] == {k: list(v) for k, v in thirds.items()}

@@ -622,6 +622,11 @@ def test_select_reference(face):
     assert select_reference(meshes, "medoid", landmarks=lms) in (0, 1)
     with pytest.raises(ValueError):
         select_reference(meshes, "medoid")
+    assert select_reference(meshes, among=[0, 2]) == min((0, 2), key=lambda i: meshes[i].num_vertices)
+    assert select_reference(meshes, "medoid", landmarks=lms, among=[2]) == 2
+    for bad in ([], [3]):
+        with pytest.raises(ValueError, match="among"):
+            select_reference(meshes, among=bad)
 
 
 def test_medoid_reference_of_landmark_files_that_lack_some():

@@ -492,7 +492,12 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "
                               f"after cleaning")
     if opt.reference in REFERENCE_RULES:                                              # 2. reference
-        ref_i = select_reference(cleaned, opt.reference, landmarks=lms)
+        # among the scans with the most landmarks: a reference's missing ones are missing for all
+        most = max(len(lm) for lm in lms)
+        among = [i for i, lm in enumerate(lms) if len(lm) == most]
+        if len(among) < len(lms):
+            log(f"reference rule {opt.reference!r} among the {len(among)} scans with the most landmarks ({most})")
+        ref_i = select_reference(cleaned, opt.reference, landmarks=lms, among=among)
     elif opt.reference in names:
         ref_i = names.index(opt.reference)
     else:

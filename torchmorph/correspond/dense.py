@@ -432,7 +432,8 @@ def _correspond_refined(reference, ref_lm, scan, S, lm_g, T, tps, thr, reject_bo
 
 
 def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_vertices",
-                     landmarks: Optional[Sequence[Union[Landmarks, Tensor]]] = None) -> int:
+                     landmarks: Optional[Sequence[Union[Landmarks, Tensor]]] = None,
+                     among: Optional[Sequence[int]] = None) -> int:
     """Index of the reference scan.
 
     Args:
@@ -443,10 +444,12 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
         landmarks: per-scan ``(L, 3)`` landmarks (for ``"medoid"``), or :class:`Landmarks`:
             named sets that differ are compared pair by pair on the names both have (the mean
             squared distance over those rows; a pair with fewer than 3 is not compared).
+        among: the indices a rule picks from (the medoid still measured against all scans);
+            None: all.
 
     Raises:
-        ValueError: unknown rule, empty list, an index out of range, or (medoid) no two scans
-            with 3 landmarks in common.
+        ValueError: unknown rule, empty list, an index out of range (``among`` too), or
+            (medoid) no two scans with 3 landmarks in common.
     """
     if not meshes:
         raise ValueError("select_reference needs at least one mesh")
@@ -454,8 +457,11 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
         if not 0 <= rule < len(meshes):
             raise ValueError(f"reference index {rule} out of range for {len(meshes)} meshes")
         return rule
+    pick = list(range(len(meshes)) if among is None else among)
+    if not pick or not all(0 <= i < len(meshes) for i in pick):
+        raise ValueError(f"among {pick}: no indices, or one out of range for {len(meshes)} meshes")
     if rule == "fewest_vertices":
-        return min(range(len(meshes)), key=lambda i: meshes[i].num_vertices)
+        return min(pick, key=lambda i: meshes[i].num_vertices)
     if rule == "medoid":
         if landmarks is None or len(landmarks) != len(meshes):
             raise ValueError("rule 'medoid' needs one landmark set per mesh")
@@ -471,8 +477,8 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
         Tr = procrustes(a, b, weights=w, scaling=False)
         d = torch.full((S * S,), float("nan"), dtype=P.dtype)
         d[ok] = (w * (Tr.apply(a) - b).square().sum(-1)).sum(1) / w.sum(1)
-        score = torch.nanmean(d.reshape(S, S), 1)               # a scan comparable with none: never the medoid
-        return int(torch.nan_to_num(score, nan=float("inf")).argmin())
+        score = torch.nan_to_num(torch.nanmean(d.reshape(S, S), 1), nan=float("inf"))   # comparable with none: never
+        return min(pick, key=lambda i: float(score[i]))
     raise ValueError(f"unknown reference rule {rule!r}")
 
 

@@ -604,7 +604,8 @@ def test_build_takes_landmark_files_without_a_name_on_every_scan(tmp_path, capsy
     assert small.mesh.num_vertices < min(s.mesh.num_vertices for s in sims[:4])
     assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--no-progress"]) == 0
     out = capsys.readouterr().out
-    assert "reference rule 'fewest_vertices' among the 1 scans with the most landmarks (23)" in out
+    assert ("reference rule 'fewest_vertices' among the 1 of 5 scans whose landmarks the others share most (at least "
+            "90% of the best)") in out
     metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
     assert metrics["reference"] == "f0" and metrics["scans"] == 4 and set(metrics["skipped"]) == {"f4"}
     assert "its landmarks: lacks the reference's landmarks (named landmarks are matched by name): it names 4" \
@@ -648,7 +649,7 @@ def test_match_landmarks_rules():
 
     from torchmorph import Landmarks
     from torchmorph.errors import LandmarkError
-    from torchmorph.workflow import landmark_lines, match_landmarks, shared_rows
+    from torchmorph.workflow import landmark_lines, match_landmarks, reference_candidates, shared_rows
 
     p = torch.arange(18.0).reshape(6, 3)
     a = Landmarks(p, ("a", "b", "c", "d", "e", "f"))
@@ -671,6 +672,12 @@ def test_match_landmarks_rules():
                      "landmark not on every scan: 'g' is not on x (on 2 of 3 scans); they are corresponded without it",
                      "landmark left out: 'h' is not on x, y (on 1 of 3 scans), the reference y among them (a "
                      "reference with it: --reference STEM)"]
+    # the reference rules pick among the scans whose landmarks the others share most
+    assert reference_candidates(got) == [0, 1, 2]              # the others share 11, 12, 11 of x's, y's, z's
+    extra = Landmarks(torch.cat([q[:7], q[:1] + 1]), tuple("abcdefgz"))
+    assert reference_candidates([y, y, extra]) == [0, 1, 2]    # a name no other scan has gains nothing
+    assert reference_candidates([y, y, y, y.select(list("abcd"))]) == [0, 1, 2]
+    assert reference_candidates([Landmarks(q), Landmarks(q)]) == [0, 1]
     many = match_landmarks(list("stuvw"), [a.select(["a", "b", "c", "d", "e"])] * 4 + [a])
     assert landmark_lines(list("stuvw"), many, 0) == [
         "landmark left out: 'f' is not on s, t, u and 1 more (on 1 of 5 scans), the reference s among them (a reference "

@@ -435,6 +435,25 @@ def build_model(names: Sequence[str], meshes: Sequence[Union[Mesh, Callable[[], 
 REFERENCE_RULES = ("fewest_vertices", "medoid")
 
 
+#: A build's reference rule picks among the scans whose landmarks the others share at least this
+#: share of the best scan's (:func:`reference_candidates`).
+REFERENCE_LANDMARK_SHARE = 0.9
+
+
+def reference_candidates(landmarks: Sequence[Landmarks]) -> list:
+    """The scans (indices) a reference rule may pick: those whose landmarks the other scans share
+    (the sum over them of the names both have) at least :data:`REFERENCE_LANDMARK_SHARE` of the
+    best scan's. A reference's missing landmarks are missing from every correspondence: a scan
+    holding 4 would fail every other; one with a name no other scan has gains nothing. All where
+    the files name the same landmarks, or none."""
+    if not all(lm.names for lm in landmarks):
+        return list(range(len(landmarks)))
+    sets = [set(lm.names) for lm in landmarks]
+    shared = [sum(len(a & b) for j, b in enumerate(sets) if j != i) for i, a in enumerate(sets)]
+    best = max(shared)
+    return [i for i, n in enumerate(shared) if n >= REFERENCE_LANDMARK_SHARE * best]
+
+
 def _reference_name(reference, names: Sequence[str]) -> str:
     """``BuildOptions.reference`` as a rule or a scan's name (an index is one into ``names``).
 
@@ -492,11 +511,10 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
         raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "
                               f"after cleaning")
     if opt.reference in REFERENCE_RULES:                                              # 2. reference
-        # among the scans with the most landmarks: a reference's missing ones are missing for all
-        most = max(len(lm) for lm in lms)
-        among = [i for i, lm in enumerate(lms) if len(lm) == most]
+        among = reference_candidates(lms)     # a reference's missing landmarks are missing for every scan
         if len(among) < len(lms):
-            log(f"reference rule {opt.reference!r} among the {len(among)} scans with the most landmarks ({most})")
+            log(f"reference rule {opt.reference!r} among the {len(among)} of {len(lms)} scans whose landmarks the "
+                f"others share most (at least {REFERENCE_LANDMARK_SHARE:.0%} of the best)")
         ref_i = select_reference(cleaned, opt.reference, landmarks=lms, among=among)
     elif opt.reference in names:
         ref_i = names.index(opt.reference)

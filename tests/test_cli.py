@@ -612,6 +612,12 @@ def test_build_takes_landmark_files_without_a_name_on_every_scan(tmp_path, capsy
         in metrics["skipped"]["f4"] and "skipped f4: LandmarkError: its landmarks: lacks" in out
     assert metrics["landmarks_missing"] == {k: list(v) for k, v in thirds.items()}
     assert min(metrics["coverage_per_scan"]) > 0.9
+    # given as the reference, the 4-landmark scan stops the build, naming it; a stem without a landmark file too
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m4"), "--reference", "f4", "--no-progress"]) == 2
+    assert "f4 (the reference) has 4 landmarks; the thin-plate spline needs 5 or more" in capsys.readouterr().err
+    (d / "f3.json").unlink()
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m5"), "--reference", "f3", "--no-progress"]) == 2
+    assert "f3: --reference: not among the 4 scans with landmark files in" in capsys.readouterr().err
 
 
 @pytest.mark.filterwarnings("ignore:missing-data PCA stopped")   # 4 scans: imputation may not settle

@@ -962,7 +962,9 @@ def _build(args) -> int:
     if ref not in (None, "fewest_vertices", "medoid"):
         stems = [scan_stem(p) for p in files]
         if ref not in stems:
-            raise MissingFileError(ref, f"reference scan among {len(stems)} scans")
+            why = " (its landmark file is missing, or it could not be read)" if ref in skipped else ""
+            raise MissingFileError(ref, message=f"--reference: not among the {len(stems)} scans with landmark files "
+                                                f"in {folder}{why}")
         ref = stems.index(ref)
     opts = BuildOptions(clean=not args.no_clean, reference="fewest_vertices" if ref is None else ref,
                         refine=not args.no_refine,

@@ -111,9 +111,20 @@ def shared_rows(landmarks: Landmarks, other: Landmarks) -> tuple:
     return landmarks.select(both).points, other.select(both).points
 
 
+def _shared_counts(landmarks: Sequence[Landmarks]) -> list:
+    """Per scan, how many of its landmark names the other scans have (summed over them); unnamed
+    landmarks count as shared in full."""
+    if not all(lm.names for lm in landmarks):
+        return [len(landmarks[0]) * (len(landmarks) - 1)] * len(landmarks)
+    sets = [set(lm.names) for lm in landmarks]
+    return [sum(len(a & b) for j, b in enumerate(sets) if j != i) for i, a in enumerate(sets)]
+
+
 def _anchor(landmarks: Sequence[Landmarks]) -> int:
-    """The scan the others are compared with: the first of those with the most landmarks."""
-    return max(range(len(landmarks)), key=lambda i: (len(landmarks[i]), -i))
+    """The scan the others are compared with: the first of those whose landmarks the others
+    share most (the first scan, where all files name the same landmarks)."""
+    shared = _shared_counts(landmarks)
+    return shared.index(max(shared))
 
 
 def landmark_lines(names: Sequence[str], landmarks: Sequence[Landmarks], ref_i: int) -> list:
@@ -149,7 +160,6 @@ def landmarks_in_common(ref_lm: Landmarks, lm: Landmarks, what) -> tuple:
         LandmarkError: fewer than ``MIN_CONTROL_POINTS`` in common, starting with ``what``.
     """
     import warnings
-
 
     if not (lm.names and ref_lm.names):
         return ref_lm, lm, []
@@ -245,9 +255,9 @@ def unit_outliers(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
     """Scans whose landmarks (matched rows, :func:`match_landmarks`) span more than
     :data:`UNIT_FACTOR` times more or less than the median scan's (the RMS distance to their
     centroid): ``{name: span / median span}``; a scan in metres among millimetres is 0.001.
-    Named sets that differ are compared through the scan with the most landmarks, each scan on
-    the names it shares with it (at least 5; a scan with fewer is not judged). None among fewer
-    than 3 scans."""
+    Named sets that differ are compared through the scan whose landmarks the others share most,
+    each scan on the names it shares with it (at least 5; a scan with fewer is not judged). None
+    among fewer than 3 scans."""
     if len(landmarks) < 3:
         return {}
     anchor = landmarks[_anchor(landmarks)]
@@ -264,11 +274,11 @@ def unit_outliers(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
 def mirrored_scans(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict:
     """Scans whose landmarks (matched rows) are a mirror image of most scans' (the scan mirrored,
     or its left and right labels exchanged): :func:`~torchmorph.align.mirror_ratio` against the
-    first scan with the most landmarks sorts the scans into two sides, and the smaller side's are
-    returned as ``{name: ratio against a scan of the larger side}``. Named sets that differ are
-    compared on the names both scans have (a pair with fewer than 5 counts as not mirrored). None
-    among fewer than 3 scans, or where the sides are even (then the reference decides, in each
-    correspondence)."""
+    scan whose landmarks the others share most sorts the scans into two sides, and the smaller
+    side's are returned as ``{name: ratio against a scan of the larger side}``. Named sets that
+    differ are compared on the names both scans have (a pair with fewer than 5 counts as not
+    mirrored). None among fewer than 3 scans, or where the sides are even (then the reference
+    decides, in each correspondence)."""
     if len(landmarks) < 3:
         return {}
 
@@ -446,10 +456,7 @@ def reference_candidates(landmarks: Sequence[Landmarks]) -> list:
     best scan's. A reference's missing landmarks are missing from every correspondence: a scan
     holding 4 would fail every other; one with a name no other scan has gains nothing. All where
     the files name the same landmarks, or none."""
-    if not all(lm.names for lm in landmarks):
-        return list(range(len(landmarks)))
-    sets = [set(lm.names) for lm in landmarks]
-    shared = [sum(len(a & b) for j, b in enumerate(sets) if j != i) for i, a in enumerate(sets)]
+    shared = _shared_counts(landmarks)
     best = max(shared)
     return [i for i, n in enumerate(shared) if n >= REFERENCE_LANDMARK_SHARE * best]
 
@@ -923,6 +930,9 @@ def _control_landmarks(names: Sequence[str], lms: Sequence[Landmarks], ref_i: in
         LandmarkError: the reference has fewer than 5 of the control points.
     """
     ref_lm = lms[ref_i]
+    if len(ref_lm) < MIN_CONTROL_POINTS:
+        raise LandmarkError(f"{names[ref_i]} (the reference) has {len(ref_lm)} landmarks; the thin-plate spline needs "
+                            f"{MIN_CONTROL_POINTS} or more: choose another reference (--reference)")
     if keys is None:
         return ref_lm, list(lms)
     if not all(lm.names for lm in lms):

@@ -589,8 +589,8 @@ def test_build_takes_landmark_files_without_a_name_on_every_scan(tmp_path, capsy
     """No landmark is on every scan (each file lacks a different third): the scans are compared
     pair by pair and each corresponded with the reference's landmarks it has; a scan holding 4
     of them is left out, saying so (before, the build stopped: no name on every scan). The
-    reference rule picks among the scans with the most landmarks: the paper's rule alone would
-    take the 4-landmark scan, the smallest, and every other scan would fail against it."""
+    reference rule picks among the scans whose landmarks the others share most: the paper's rule
+    alone would take the 4-landmark scan, the smallest, and every other scan would fail against it."""
     pop = procedural_faces(5, seed=8, resolution=40)
     d = tmp_path / "scans"
     sims = write_scan_folder(d, pop, range(5))

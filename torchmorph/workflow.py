@@ -292,7 +292,7 @@ def mirrored_scans(names: Sequence[str], landmarks: Sequence[Landmarks]) -> dict
     n = sum(flipped)
     if n == 0 or 2 * n == len(flipped):
         return {}
-    if 2 * n < len(flipped):                    # the first scan is on the larger side: its ratios stand
+    if 2 * n < len(flipped):                    # the anchor is on the larger side: its ratios stand
         return {name: r for name, r, f in zip(names, ratios, flipped) if f}
     right = landmarks[flipped.index(True)]
     return {name: ratio(lm, right) for name, lm, f in zip(names, landmarks, flipped) if not f}
@@ -461,7 +461,7 @@ def reference_candidates(landmarks: Sequence[Landmarks]) -> list:
     return [i for i, n in enumerate(shared) if n >= REFERENCE_LANDMARK_SHARE * best]
 
 
-def _reference_name(reference, names: Sequence[str]) -> str:
+def _reference_name(reference, names: Sequence[str]):
     """``BuildOptions.reference`` as a rule or a scan's name (an index is one into ``names``).
 
     Raises:
@@ -472,7 +472,7 @@ def _reference_name(reference, names: Sequence[str]) -> str:
     if isinstance(reference, int):
         if not 0 <= reference < len(names):
             raise ValueError(f"reference index {reference} out of range for {len(names)} scans")
-        return str(names[reference])
+        return names[reference]
     if reference not in REFERENCE_RULES and reference not in names:
         raise ValueError(f"reference {reference!r} is neither a rule ({', '.join(REFERENCE_RULES)}) nor one of the "
                          f"{len(names)} scans' names")

@@ -839,6 +839,7 @@ def test_build_keeps_the_reference_given_when_scans_before_it_are_left_out(tmp_p
     """``--reference f3`` is f3 even where a scan before it is left out (the index of the input
     used to point at the next scan then); a reference given that is itself left out stops the
     build, saying why, instead of another scan taking its place."""
+    from torchmorph.errors import TorchmorphError
     from torchmorph.workflow import BuildOptions, build_model
 
     pop = procedural_faces(5, seed=9, resolution=40)
@@ -863,6 +864,11 @@ def test_build_keeps_the_reference_given_when_scans_before_it_are_left_out(tmp_p
         with pytest.raises(ValueError, match=re.escape(says)):
             build_model([f"f{i}" for i in range(5)], scans, lms, tmp_path / "x", BuildOptions(reference=bad))
     assert not (tmp_path / "x").exists()                                 # before any work
+    with pytest.raises(TorchmorphError, match=re.escape("a model needs at least 3 scans; 2 of 4 given are left after "
+                                                        "cleaning and the checks of units and mirroring (left out: "
+                                                        "f3, f1; the reasons are above)")):
+        build_model(["f0", "f1", "f2"], scans[:3], lms[:3], tmp_path / "y", skipped={"f3": "unreadable"},
+                    log=lambda *a: None, progress=False)
 
 
 def test_size_outliers_flag_scans_in_other_units():

@@ -479,6 +479,14 @@ def _reference_name(reference, names: Sequence[str]):
     return reference
 
 
+def _too_few(left: int, given: int, after: str, skipped: dict) -> TorchmorphError:
+    """The error of a build with fewer than 3 scans left, naming the scans left out (their
+    reasons were logged as they were left out)."""
+    who = ", ".join(map(str, list(skipped)[:6])) + (f" and {len(skipped) - 6} more" if len(skipped) > 6 else "")
+    return TorchmorphError(f"a model needs at least 3 scans; {left} of {given} given are left after {after}"
+                           + (f" (left out: {who}; the reasons are above)" if skipped else ""))
+
+
 def _one_build_at_a_time(out: Path):
     """Hold ``out/.build.lock`` for a build (or ``model``) into ``out``: two at once would overwrite
     each other's cache, stamps and model; the second stops at once, naming the folder."""
@@ -489,7 +497,7 @@ def _one_build_at_a_time(out: Path):
 def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground_truth, progress, log,
                   skipped) -> dict:
     """:func:`build_model`'s work, under the folder's lock."""
-    given = len(landmarks)
+    given = len(landmarks) + len(skipped or {})                 # with those the caller left out
     t0 = time.perf_counter()
     timings = {}
     stamps = _Stamps(out)
@@ -515,8 +523,7 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
                    f"left and right are exchanged: left out") for n, r in mirrored.items()}
     names, cleaned, lms = _left_out(reasons, names, cleaned, lms, skipped, log)
     if len(names) < 3:
-        raise TorchmorphError(f"a model needs at least 3 scans; {len(names)} of {given} given are left "
-                              f"after cleaning")
+        raise _too_few(len(names), given, "cleaning and the checks of units and mirroring", skipped)
     if opt.reference in REFERENCE_RULES:                                              # 2. reference
         among = reference_candidates(lms)     # a reference's missing landmarks are missing for every scan
         if len(among) < len(lms):
@@ -537,8 +544,7 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
         pts, masks, scales, suspects, missing, kept = _correspond_stage(names, cleaned, lms, ref_i, ref, out, opt,
                                                                         stamps, clean_stamp, progress, log, skipped)
     if len(kept) < 3:
-        raise TorchmorphError(f"a model needs at least 3 scans; {len(kept)} of {given} given are left "
-                              f"after correspondence")
+        raise _too_few(len(kept), given, "correspondence", skipped)
     ref_i = kept.index(ref_i)                                  # the scans a correspondence failed for: left out
     names, cleaned, lms = [names[k] for k in kept], [cleaned[k] for k in kept], [lms[k] for k in kept]
     # the model keeps each scan's size: a scan in other units (m among mm) would pass for a giant

@@ -8,7 +8,7 @@ floating pieces, random poses and 1 mm landmark picking noise; no data download)
 landmarks, drawn at random per scan (the reference's too). Two ways are compared:
 
 * per scan (what ``build`` does): each scan is corresponded with the reference's landmarks it
-  has, and the scans are compared pair by pair on the names both have;
+  has, and the scans are compared on the names each two have;
 * common names only (what ``build`` did before): every file cut to the names on every scan;
   with fewer than 5 of those the build cannot run (the thin-plate spline needs 5).
 

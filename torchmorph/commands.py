@@ -930,7 +930,7 @@ def _build(args) -> int:
     from ._batch import mesh_files, refuse_inputs_in, require_landmark_file, unique_stems
     from .io import load_landmarks, load_mesh
     from .io.meshes import check_mesh_file
-    from .workflow import BuildOptions, build_model
+    from .workflow import REFERENCE_RULES, BuildOptions, build_model
 
     folder = Path(args.scans)
     files = unique_stems(mesh_files(folder))
@@ -958,20 +958,18 @@ def _build(args) -> int:
         raise MissingFileError(folder, message=f"a model needs at least 3 readable scans with landmark files, found "
                                                f"{len(kept)} of {len(files)}")
     files = kept
-    ref = args.reference
-    if ref not in (None, "fewest_vertices", "medoid"):
-        stems = [scan_stem(p) for p in files]
-        if ref not in stems:
-            why = " (its landmark file is missing, or it could not be read)" if ref in skipped else ""
-            raise MissingFileError(ref, message=f"--reference: not among the {len(stems)} scans with landmark files "
-                                                f"in {folder}{why}")
-        ref = stems.index(ref)
-    opts = BuildOptions(clean=not args.no_clean, reference="fewest_vertices" if ref is None else ref,
+    ref = args.reference or "fewest_vertices"       # a rule, or a scan's stem (build_model keeps it by name)
+    stems = [scan_stem(p) for p in files]
+    if ref not in REFERENCE_RULES and ref not in stems:
+        why = " (its landmark file is missing, or it could not be read)" if ref in skipped else ""
+        raise MissingFileError(ref, message=f"--reference: not among the {len(stems)} scans with landmark files "
+                                            f"in {folder}{why}")
+    opts = BuildOptions(clean=not args.no_clean, reference=ref,
                         refine=not args.no_refine,
                         n_components=args.components, overwrite=args.overwrite, device=str(device),
                         jobs=jobs, keep_size_outliers=args.keep_size_outliers,
                         control_points=args.control_points)
-    build_model([scan_stem(p) for p in files], meshes, lms, Path(args.out), opts, progress=not args.no_progress,
+    build_model(stems, meshes, lms, Path(args.out), opts, progress=not args.no_progress,
                 skipped=skipped)
     print((Path(args.out) / "summary.txt").read_text())
     return 0

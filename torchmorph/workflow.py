@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from functools import partial
@@ -77,7 +78,7 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks]) -> lis
     if not landmarks:
         return []
     if all(lm.names for lm in landmarks):
-        order = list(dict.fromkeys(n for lm in landmarks for n in lm.names))
+        order = _name_order(landmarks)
         return [lm.select([n for n in order if n in lm.names]) for lm in landmarks]
     named = [(name, lm.names) for name, lm in zip(names, landmarks) if lm.names]
     if named:                       # some named, some not: all by order, which the names must then agree on
@@ -93,6 +94,12 @@ def match_landmarks(names: Sequence[str], landmarks: Sequence[Landmarks]) -> lis
             raise LandmarkError(f"{name} has {n} landmarks, {names[0]} has {counts[0]} (unnamed landmarks are "
                                 f"matched by order, so their counts must agree; name them to match by name)")
     return list(landmarks)
+
+
+def _name_order(landmarks: Sequence[Landmarks]) -> list:
+    """All the names of named ``landmarks``, each once: the first set's order, then the names
+    the others add, in the order they come (:func:`match_landmarks`' order)."""
+    return list(dict.fromkeys(n for lm in landmarks for n in lm.names))
 
 
 def _lacking(n: str, names: Sequence[str], landmarks: Sequence[Landmarks]) -> str:
@@ -116,8 +123,8 @@ def _shared_counts(landmarks: Sequence[Landmarks]) -> list:
     landmarks count as shared in full."""
     if not all(lm.names for lm in landmarks):
         return [len(landmarks[0]) * (len(landmarks) - 1)] * len(landmarks)
-    sets = [set(lm.names) for lm in landmarks]
-    return [sum(len(a & b) for j, b in enumerate(sets) if j != i) for i, a in enumerate(sets)]
+    on = Counter(n for lm in landmarks for n in lm.names)            # how many scans have each name
+    return [sum(on[n] - 1 for n in lm.names) for lm in landmarks]    # O(scans x names), not pairs
 
 
 def _anchor(landmarks: Sequence[Landmarks]) -> int:
@@ -133,9 +140,8 @@ def landmark_lines(names: Sequence[str], landmarks: Sequence[Landmarks], ref_i: 
     if not all(lm.names for lm in landmarks):
         return []
     ref = landmarks[ref_i]
-    order = list(dict.fromkeys(n for lm in landmarks for n in lm.names))
     lines = []
-    for n in order:
+    for n in _name_order(landmarks):
         if all(n in lm.names for lm in landmarks):
             continue
         if n not in ref.names:
@@ -905,11 +911,16 @@ def _correspond_stage(names, cleaned, lms, ref_i: int, ref: Mesh, out: Path, opt
             missing, kept)
 
 
-def _union_landmarks(landmarks: Sequence[Landmarks]) -> Landmarks:
-    """Placeholder landmarks named as all of ``landmarks`` together (:func:`match_landmarks`'
-    order; positions zero): what control points given by row or name refer to in a build."""
-    order = tuple(dict.fromkeys(n for lm in landmarks for n in lm.names))
-    return Landmarks(torch.zeros(len(order), 3), order)
+def _control_names(landmarks: Sequence[Landmarks], keys: tuple) -> list:
+    """The names ``keys`` (:func:`parse_control_points`) select among all the names of named
+    ``landmarks`` (rows: of :func:`match_landmarks`' order).
+
+    Raises:
+        LandmarkError: as :func:`control_rows`.
+    """
+    order = _name_order(landmarks)
+    every = Landmarks(torch.zeros(len(order), 3), tuple(order))   # control_rows reads names and count only
+    return [order[r] for r in control_rows(every, keys, "the scans' landmarks")]
 
 
 def _check_control_points(names: Sequence[str], landmarks: Sequence[Landmarks], keys: Optional[tuple]) -> None:
@@ -919,8 +930,10 @@ def _check_control_points(names: Sequence[str], landmarks: Sequence[Landmarks], 
     Raises:
         LandmarkError: as :func:`control_rows`.
     """
+    if keys is None:
+        return
     if all(lm.names for lm in landmarks):
-        control_rows(_union_landmarks(landmarks), keys, "the scans' landmarks")
+        _control_names(landmarks, keys)
     else:
         control_rows(landmarks[0], keys, names[0])
 
@@ -944,8 +957,7 @@ def _control_landmarks(names: Sequence[str], lms: Sequence[Landmarks], ref_i: in
     if not all(lm.names for lm in lms):
         rows = control_rows(ref_lm, keys, names[ref_i])
         return ref_lm.select(rows), [lm.select(rows) for lm in lms]
-    union = _union_landmarks(lms)
-    wanted = [union.names[r] for r in control_rows(union, keys, "the scans' landmarks")]
+    wanted = _control_names(lms, keys)
     have = [n for n in wanted if n in ref_lm.names]
     if len(have) < len(wanted):
         log(f"control points not on the reference {names[ref_i]}, left out: {[n for n in wanted if n not in have]}")

@@ -863,6 +863,9 @@ def test_build_keeps_the_reference_given_when_scans_before_it_are_left_out(tmp_p
                       (None, "reference None: a rule")):
         with pytest.raises(ValueError, match=re.escape(says)):
             build_model([f"f{i}" for i in range(5)], scans, lms, tmp_path / "x", BuildOptions(reference=bad))
+    with pytest.raises(ValueError, match=re.escape("'medoid' is both a rule and a scan's name: rename that scan's "
+                                                   "file, or give the scan by its index (2)")):
+        build_model(["f0", "f1", "medoid", "f3", "f4"], scans, lms, tmp_path / "x", BuildOptions(reference="medoid"))
     assert not (tmp_path / "x").exists()                                 # before any work
     with pytest.raises(TorchmorphError, match=re.escape("a model needs at least 3 scans; 2 of 4 given are left after "
                                                         "cleaning and the checks of units and mirroring (left out: "

@@ -653,6 +653,14 @@ def test_medoid_reference_of_landmark_files_that_lack_some():
         x, y = ((p - p.mean(0)) / (p - p.mean(0)).norm() for p in (x, y))
         return float((procrustes(x, y, scaling=False).apply(x[None])[0] - y).square().sum() / len(both))
 
+    from torchmorph.correspond.dense import _landmark_table, _pairwise_landmark_distances
+
+    loop = np.array([[distance(a, b) if b is not a else np.nan for b in sets] for a in sets])
+    for block_bytes in (1, 4000, 1 << 26):                         # one row, a few rows, all in one block
+        d = _pairwise_landmark_distances(*_landmark_table(sets), block_bytes=block_bytes).numpy()
+        np.testing.assert_allclose(d, loop, rtol=1e-9, atol=1e-12)    # NaN where the loop has NaN
+    far = [Landmarks(lm.points.double() + 1e6, lm.names) for lm in sets]    # far from the origin: as exact
+    np.testing.assert_allclose(_pairwise_landmark_distances(*_landmark_table(far)).numpy(), loop, rtol=1e-9)
     pairs = [[d for d in (distance(a, b) for b in sets if b is not a) if not np.isnan(d)] for a in sets]
     score = [sum(d) / len(d) if d else float("nan") for d in pairs]
     want = int(np.nanargmin(score))

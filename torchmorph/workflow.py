@@ -471,7 +471,7 @@ def _reference_name(reference, names: Sequence[str]):
     """``BuildOptions.reference`` as a rule or a scan's name (an index is one into ``names``).
 
     Raises:
-        ValueError: an index out of range, or a name that is neither a rule nor a scan's.
+        ValueError: an index out of range, a name that is neither a rule nor a scan's, or both.
     """
     if isinstance(reference, bool) or not isinstance(reference, (int, str)):
         raise ValueError(f"reference {reference!r}: a rule ({', '.join(REFERENCE_RULES)}), a scan's name or its index")
@@ -479,6 +479,9 @@ def _reference_name(reference, names: Sequence[str]):
         if not 0 <= reference < len(names):
             raise ValueError(f"reference index {reference} out of range for {len(names)} scans")
         return names[reference]
+    if reference in REFERENCE_RULES and reference in names:
+        raise ValueError(f"reference {reference!r} is both a rule and a scan's name: rename that scan's file, or "
+                         f"give the scan by its index ({names.index(reference)})")
     if reference not in REFERENCE_RULES and reference not in names:
         raise ValueError(f"reference {reference!r} is neither a rule ({', '.join(REFERENCE_RULES)}) nor one of the "
                          f"{len(names)} scans' names")

@@ -465,21 +465,50 @@ def select_reference(meshes: Sequence[Mesh], rule: Union[str, int] = "fewest_ver
     if rule == "medoid":
         if landmarks is None or len(landmarks) != len(meshes):
             raise ValueError("rule 'medoid' needs one landmark set per mesh")
-        P, M = _landmark_table(landmarks)                       # (S, L, 3), (S, L): which rows each scan has
-        S = P.shape[0]
-        w = M.repeat_interleave(S, 0) * M.repeat(S, 1)          # each pair on the rows both have
-        a, b = _centred(P.repeat_interleave(S, 0), w), _centred(P.repeat(S, 1, 1), w)
-        na, nb = a.norm(dim=(1, 2)), b.norm(dim=(1, 2))
-        ok = (w.sum(1) >= 3) & (na > 0) & (nb > 0) & ~torch.eye(S, dtype=torch.bool).reshape(-1)  # (itself: 0)
-        if not bool(ok.any()):
+        d = _pairwise_landmark_distances(*_landmark_table(landmarks))
+        if not bool(torch.isfinite(d).any()):
             raise ValueError("rule 'medoid': no two scans have 3 landmarks in common (not all at one point)")
-        a, b, w = a[ok] / na[ok, None, None], b[ok] / nb[ok, None, None], w[ok]
-        Tr = procrustes(a, b, weights=w, scaling=False)
-        d = torch.full((S * S,), float("nan"), dtype=P.dtype)
-        d[ok] = (w * (Tr.apply(a) - b).square().sum(-1)).sum(1) / w.sum(1)
-        score = torch.nan_to_num(torch.nanmean(d.reshape(S, S), 1), nan=float("inf"))   # comparable with none: never
+        score = torch.nan_to_num(torch.nanmean(d, 1), nan=float("inf"))   # comparable with none: never
         return min(pick, key=lambda i: float(score[i]))
     raise ValueError(f"unknown reference rule {rule!r}")
+
+
+def _pairwise_landmark_distances(P: Tensor, M: Tensor, block_bytes: int = 1 << 26) -> Tensor:
+    """``(S, S)`` mean squared distance between each pair of landmark sets ``P (S, L, 3)``, each
+    centred and scaled to unit size on the rows both have (``M (S, L)``, 0 or 1) and one rotated
+    onto the other; NaN for a scan with itself and for a pair sharing fewer than 3 rows or with
+    those at one point.
+
+    In closed form (Kabsch): for unit-size centred ``a, b`` with ``H = a^T b = U D V^T``, the least
+    ``|R a - b|^2`` over rotations is ``2 - 2 (d1 + d2 + sign(det H) d3)``; ``H`` and the sizes of
+    every pair come from sums over the shared rows, which are matrix products of the masked
+    points. Row blocks of about ``block_bytes`` each: memory grows as S x S, not S x S x L."""
+    S, L = M.shape
+    d = torch.full((S, S), float("nan"), dtype=P.dtype)
+    P = _centred(P, M)                  # each on its own rows first: the sums below cancel little then
+    A = P * M[..., None]                                                  # (S, L, 3): missing rows 0
+    Q = (A.square().sum(-1))                                              # (S, L): |p|^2 where present
+    Aj = A.permute(1, 0, 2).reshape(L, S * 3)
+    rows = max(1, block_bytes // max(1, S * 12 * P.element_size()))
+    for i0 in range(0, S, rows):
+        i = torch.arange(i0, min(S, i0 + rows))
+        b = len(i)
+        n = M[i] @ M.T                                                    # (b, S): rows both have
+        si = torch.einsum("ila,jl->ija", A[i], M)                         # sums of i's points on them
+        sj = (M[i] @ Aj).reshape(b, S, 3)                                 # and of j's
+        H = (A[i].permute(0, 2, 1).reshape(b * 3, L) @ Aj).reshape(b, 3, S, 3).permute(0, 2, 1, 3)
+        m = n.clamp_min(1.0)[..., None]
+        H = H - si[..., :, None] * sj[..., None, :] / m[..., None]       # centred: sum (p_i - c_i)(p_j - c_j)^T
+        qi, qj = Q[i] @ M.T, M[i] @ Q.T                                  # sums of |p|^2 on the shared rows
+        va = (qi - si.square().sum(-1) / m[..., 0]).clamp_min(0.0)       # centred sizes^2
+        vb = (qj - sj.square().sum(-1) / m[..., 0]).clamp_min(0.0)
+        ok = (n >= 3) & (va > 1e-12 * qi) & (vb > 1e-12 * qj) & (va > 0) & (vb > 0)
+        ok &= i[:, None] != torch.arange(S)
+        sv = torch.linalg.svdvals(H)                                      # (b, S, 3)
+        sv[..., 2] *= torch.where(torch.linalg.det(H) < 0, -1.0, 1.0).to(sv.dtype)   # a rotation, not a reflection
+        fit = sv.sum(-1) / (va * vb).sqrt().clamp_min(1e-300)
+        d[i] = ((2.0 - 2.0 * fit).clamp_min(0.0) / n.clamp_min(1.0)).masked_fill(~ok, float("nan"))
+    return d
 
 
 def _landmark_table(landmarks: Sequence[Union[Landmarks, Tensor]]) -> tuple:

@@ -867,6 +867,11 @@ def test_build_keeps_the_reference_given_when_scans_before_it_are_left_out(tmp_p
                                                    "file, or give the scan by its index (2)")):
         build_model(["f0", "f1", "medoid", "f3", "f4"], scans, lms, tmp_path / "x", BuildOptions(reference="medoid"))
     assert not (tmp_path / "x").exists()                                 # before any work
+    (d / "f4.ply").rename(d / "medoid.ply")
+    (d / "f4.json").rename(d / "medoid.json")
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "x"), "--reference", "medoid"]) == 2
+    assert f"--reference medoid: both a rule and the name of the scan {d / 'medoid.ply'}; rename that file" in \
+        capsys.readouterr().err and not (tmp_path / "x").exists()
     with pytest.raises(TorchmorphError, match=re.escape("a model needs at least 3 scans; 2 of 4 given are left after "
                                                         "cleaning and the checks of units and mirroring (left out: "
                                                         "f3, f1; the reasons are above)")):

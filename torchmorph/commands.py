@@ -960,6 +960,9 @@ def _build(args) -> int:
     files = kept
     ref = args.reference or "fewest_vertices"       # a rule, or a scan's stem (build_model keeps it by name)
     stems = [scan_stem(p) for p in files]
+    if ref in REFERENCE_RULES and ref in stems:
+        raise TorchmorphError(f"--reference {ref}: both a rule and the name of the scan {files[stems.index(ref)]}; "
+                              f"rename that file")
     if ref not in REFERENCE_RULES and ref not in stems:
         why = " (its landmark file is missing, or it could not be read)" if ref in skipped else ""
         raise MissingFileError(ref, message=f"--reference: not among the {len(stems)} scans with landmark files "

@@ -879,6 +879,34 @@ def test_build_keeps_the_reference_given_when_scans_before_it_are_left_out(tmp_p
                     log=lambda *a: None, progress=False)
 
 
+def test_build_passes_over_a_partial_scan_as_the_reference(tmp_path, capsys):
+    """The paper's rule takes the scan with the fewest vertices, which a partial scan (its
+    forehead missing, its landmarks all there) has: its surface would be the model's. build
+    passes over it, saying so, and keeps it in the model; --reference takes it anyway."""
+    from torchmorph.workflow import REFERENCE_SURFACE_SHARE, surface_area, surface_share
+
+    pop = procedural_faces(5, seed=9, resolution=40)
+    d = tmp_path / "scans"
+    sims = write_scan_folder(d, pop, range(5))
+    v, f = sims[2].mesh.vertices, sims[2].mesh.faces
+    cut = Mesh(v, f[(v[f][:, :, 1] < 40).all(1)])                       # the forehead above the brows gone
+    save_mesh(d / "f2.ply", cut)
+    others = [(surface_area(s.mesh), s.landmarks) for j, s in enumerate(sims) if j != 2]
+    share = surface_share(surface_area(cut), sims[2].landmarks, others)
+    assert 0.7 < share < REFERENCE_SURFACE_SHARE <= surface_share(surface_area(sims[2].mesh), sims[2].landmarks, others)
+    lm = sims[0].landmarks                                               # sizes are relative: units do not matter
+    assert surface_share(surface_area(sims[0].mesh) * 1e6, lm.with_points(lm.points * 1e3),
+                         [(surface_area(sims[0].mesh), lm)]) == pytest.approx(1.0, rel=1e-6)
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
+    fewest = min(range(5), key=lambda i: load_mesh(tmp_path / "m" / "cleaned" / f"f{i}.ply").num_vertices)
+    assert fewest == 2 and metrics["reference"] != "f2" and metrics["scans"] == 5 and not metrics["skipped"]
+    assert "reference rule 'fewest_vertices' passed over f2 (its surface 0." in out and "partial model" in out
+    assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m2"), "--reference", "f2", "--no-progress"]) == 0
+    assert json.loads((tmp_path / "m2" / "metrics.json").read_text())["reference"] == "f2"
+
+
 def test_size_outliers_flag_scans_in_other_units():
     from torchmorph.workflow import size_outliers
 

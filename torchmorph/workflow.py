@@ -33,7 +33,7 @@ from .io import atomic_write_text, load_mesh, save_correspondence, save_landmark
 from .io.meshes import mesh_file_counts
 from .model import align_shapes, fit_pca
 from .ops import nearest_neighbors
-from .structures import Landmarks, Mesh
+from .structures import Landmarks, Mesh, compute_face_normals
 
 
 @dataclass
@@ -467,6 +467,67 @@ def reference_candidates(landmarks: Sequence[Landmarks]) -> list:
     return [i for i, n in enumerate(shared) if n >= REFERENCE_LANDMARK_SHARE * best]
 
 
+#: The fewest-vertices rule passes over a scan whose surface is under this share of the others'
+#: (each relative to its landmarks' spread: :func:`surface_share`), a partial scan.
+REFERENCE_SURFACE_SHARE = 0.85
+
+
+def surface_share(area: float, landmarks: Landmarks, others: Sequence[tuple]) -> float:
+    """How much surface a scan of surface ``area`` has for its size against ``others`` (``(area,
+    landmarks)`` pairs): the median over them of the ratio of the two areas, each divided by the
+    squared RMS spread of its landmarks on the names both sets have. About 1 for scans cropped
+    alike; a scan with half its face missing, about 0.5. NaN: no set shares 3 names."""
+    def spread2(x: torch.Tensor) -> float:
+        x = x.double()
+        return float((x - x.mean(0)).square().sum(-1).mean())
+
+    ratios = []
+    for other_area, lm in others:
+        a, b = shared_rows(landmarks, lm)
+        if len(a) >= 3 and spread2(a) > 0 and spread2(b) > 0 and other_area > 0:
+            ratios.append((area / spread2(a)) / (other_area / spread2(b)))
+    return float(np.median(ratios)) if ratios else float("nan")
+
+
+def surface_area(mesh: Mesh) -> float:
+    """The total area of a mesh's triangles."""
+    return float(compute_face_normals(mesh.vertices.double(), mesh.faces, normalize=False).norm(dim=-1).sum()) / 2
+
+
+def whole_candidates(names: Sequence[str], scans: Sequence, landmarks: Sequence[Landmarks], among: Sequence[int],
+                     log: Callable = print, sample: int = 15, tries: int = 20) -> list:
+    """``among`` without the scans the fewest-vertices rule would pick that are partial: their
+    :func:`surface_share` against up to ``sample`` other scans spread over the folder is under
+    :data:`REFERENCE_SURFACE_SHARE`. The reference's surface is the model's, so a partial
+    reference makes a partial model. ``scans``: objects with ``num_vertices`` and ``mesh()``.
+    Tried in order of vertex count until one passes (those passed over are logged); all of
+    ``among`` where none of the first ``tries`` does (logged)."""
+    areas: dict = {}
+
+    def area(k: int) -> float:
+        if k not in areas:
+            areas[k] = surface_area(scans[k].mesh())
+        return areas[k]
+
+    step = max(1.0, (len(scans) - 1) / sample)
+    spread_out = sorted({round(k * step) for k in range(sample + 1)} & set(range(len(scans))))
+    passed_over = {}
+    for i in sorted(among, key=lambda k: scans[k].num_vertices)[:tries]:
+        others = [(area(k), landmarks[k]) for k in spread_out if k != i][:sample]
+        share = surface_share(area(i), landmarks[i], others)
+        if not share < REFERENCE_SURFACE_SHARE:                              # (NaN: nothing to compare with)
+            if passed_over:
+                log("reference rule 'fewest_vertices' passed over " + ", ".join(
+                    f"{names[k]} (its surface {v:.2f} of the others' for its landmarks' size)"
+                    for k, v in passed_over.items()) + ": a partial scan makes a partial model (--reference STEM "
+                    "takes one anyway)")
+            return [k for k in among if k not in passed_over]
+        passed_over[i] = share
+    log(f"reference rule 'fewest_vertices': the {len(passed_over)} scans with the fewest vertices all have less "
+        f"surface than the others for their landmarks' size; the rule picks among all scans")
+    return list(among)
+
+
 def _reference_name(reference, names: Sequence[str]):
     """``BuildOptions.reference`` as a rule or a scan's name (an index is one into ``names``).
 
@@ -538,6 +599,8 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
         if len(among) < len(lms):
             log(f"reference rule {opt.reference!r} among the {len(among)} of {len(lms)} scans whose landmarks the "
                 f"others share most (at least {REFERENCE_LANDMARK_SHARE:.0%} of the best)")
+        if opt.reference == "fewest_vertices":      # the fewest vertices: also what a partial scan has
+            among = whole_candidates(names, cleaned, lms, among, log)
         ref_i = select_reference(cleaned, opt.reference, landmarks=lms, among=among)
     elif opt.reference in names:
         ref_i = names.index(opt.reference)

@@ -449,6 +449,34 @@ def test_fit_cli_landmark_errors_name_the_file(tmp_path, capsys):
     assert rc == 2 and "bare.pt" in capsys.readouterr().err and not (tmp_path / "o2").exists()
 
 
+def test_correspond_and_fit_name_the_landmark_file_that_is_wrong(tmp_path, capsys):
+    """Landmarks in other units than their scan (metres on mm, cm on mm): the failure names the
+    landmark file, not "scan landmarks"."""
+    from torchmorph.io import save_model
+    from torchmorph.model import fit_pca
+
+    pop = procedural_faces(5, seed=4, resolution=24)
+    t = pop.topology
+    save_model(tmp_path / "named.pt", fit_pca(pop.vertices[:4], t.faces, landmark_ids=torch.as_tensor(t.landmark_ids),
+                                              landmark_names=t.landmark_names))
+    save_mesh(tmp_path / "ref" / "r.ply", pop.mesh(0))
+    save_landmarks(tmp_path / "ref" / "r.json", pop.landmarks(0))
+    s, lm = tmp_path / "s", pop.landmarks(4)
+    save_mesh(s / "metres.ply", pop.mesh(4))
+    save_landmarks(s / "metres.json", lm.with_points(lm.points / 1000))
+    save_mesh(s / "cm.ply", pop.mesh(4))
+    tip = lm.points[lm.names.index("nose_tip")]
+    save_landmarks(s / "cm.json", lm.with_points(tip + (lm.points - tip) / 10))  # shrunk about a point on it
+    assert main(["correspond", "--reference", str(tmp_path / "ref" / "r.ply"), "--scans", str(s), "--out",
+                 str(tmp_path / "c"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert f"{s / 'metres.ply'}: LandmarkError: the landmarks of {s / 'metres.json'}: landmark " in err
+    assert f"{s / 'cm.ply'}: LandmarkError: the landmarks of {s / 'cm.json'} lie off their mesh's surface" in err
+    assert main(["fit", str(s / "metres.ply"), "--model", str(tmp_path / "named.pt"), "--out", str(tmp_path / "f"),
+                 "--no-progress"]) == 1
+    assert f"LandmarkError: the landmarks of {s / 'metres.json'} span " in capsys.readouterr().err
+
+
 def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):
     from torchmorph.io import load_model
 
@@ -902,9 +930,11 @@ def test_build_passes_over_a_partial_scan_as_the_reference(tmp_path, capsys):
     metrics = json.loads((tmp_path / "m" / "metrics.json").read_text())
     fewest = min(range(5), key=lambda i: load_mesh(tmp_path / "m" / "cleaned" / f"f{i}.ply").num_vertices)
     assert fewest == 2 and metrics["reference"] != "f2" and metrics["scans"] == 5 and not metrics["skipped"]
+    assert list(metrics["reference_passed_over"]) == ["f2"] and metrics["reference_passed_over"]["f2"] < 0.85
     assert "reference rule 'fewest_vertices' passed over f2 (its surface 0." in out and "partial model" in out
     assert main(["build", "--scans", str(d), "--out", str(tmp_path / "m2"), "--reference", "f2", "--no-progress"]) == 0
-    assert json.loads((tmp_path / "m2" / "metrics.json").read_text())["reference"] == "f2"
+    given = json.loads((tmp_path / "m2" / "metrics.json").read_text())
+    assert given["reference"] == "f2" and given["reference_passed_over"] == {}
 
 
 def test_size_outliers_flag_scans_in_other_units():

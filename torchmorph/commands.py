@@ -455,6 +455,20 @@ def _units_said_once():
         yield
 
 
+@contextmanager
+def _landmark_file_named(lm_file):
+    """A :class:`~torchmorph.errors.LandmarkError` of the library about "scan landmarks" or "the
+    scan's landmarks" names the landmark file instead (the command's failure line names the scan)."""
+    try:
+        yield
+    except LandmarkError as e:
+        text = str(e)
+        said = next((w for w in ("scan landmarks", "the scan's landmarks") if text.startswith(w)), None)
+        if type(e) is not LandmarkError or lm_file is None or said is None:
+            raise
+        raise LandmarkError(f"the landmarks of {lm_file}{text[len(said):]}") from e
+
+
 class _CorrespondJob(BatchJob):
     """``correspond``'s work on one scan (see :class:`~torchmorph._batch.BatchJob`): the reference
     loaded, checked and prepared once per process."""
@@ -518,10 +532,11 @@ class _CorrespondJob(BatchJob):
             ref_lm, lm, missing = landmarks_in_common(ref_lm, lm, lm_file)
             check_spread(lm.points, str(lm_file))
             t = time.perf_counter()
-            c = correspond(self.ref_dev, ref_lm.to(self.device) if missing else self.ref_lm_dev, scan.to(self.device),
-                           lm.to(self.device), threshold=a.threshold, relative_threshold=a.relative_threshold,
-                           kernel=a.kernel, regularization=a.regularization, target=a.target, localize=a.localize,
-                           refine=self.cfg, prepared=self.prepare()).to("cpu")
+            with _landmark_file_named(lm_file):
+                c = correspond(self.ref_dev, ref_lm.to(self.device) if missing else self.ref_lm_dev,
+                               scan.to(self.device), lm.to(self.device), threshold=a.threshold, relative_threshold=a.relative_threshold,
+                               kernel=a.kernel, regularization=a.regularization, target=a.target,
+                               localize=a.localize, refine=self.cfg, prepared=self.prepare()).to("cpu")
         dt = time.perf_counter() - t
         _save_correspondence_outputs(self.out, scan_stem(p), c, self.ref)
         suspects = row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names)
@@ -699,7 +714,7 @@ class _FitJob(BatchJob):
             lm, ids, lm_file = ((None, None, None) if not self.has_lm or a.no_landmarks
                                 else _fit_landmarks(p, scan, model, self.lm_dir))
             t = time.perf_counter()
-            with _units_said_once():
+            with _units_said_once(), _landmark_file_named(lm_file):
                 r = fit_scan(model, scan.to(device), None if lm is None else lm.points.to(device),
                              None if ids is None else ids.to(device), noise_std=self.noise_std, max_iter=a.max_iter,
                              outlier_threshold=self.outlier_threshold).to("cpu")

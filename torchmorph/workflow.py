@@ -501,7 +501,8 @@ def whole_candidates(names: Sequence[str], scans: Sequence, landmarks: Sequence[
     :data:`REFERENCE_SURFACE_SHARE`. The reference's surface is the model's, so a partial
     reference makes a partial model. ``scans``: objects with ``num_vertices`` and ``mesh()``.
     Tried in order of vertex count until one passes (those passed over are logged); all of
-    ``among`` where none of the first ``tries`` does (logged)."""
+    ``among`` where none of the first ``tries`` does (logged). Returns ``(candidates, {name of
+    a scan passed over: its share})``."""
     areas: dict = {}
 
     def area(k: int) -> float:
@@ -521,11 +522,11 @@ def whole_candidates(names: Sequence[str], scans: Sequence, landmarks: Sequence[
                     f"{names[k]} (its surface {v:.2f} of the others' for its landmarks' size)"
                     for k, v in passed_over.items()) + ": a partial scan makes a partial model (--reference STEM "
                     "takes one anyway)")
-            return [k for k in among if k not in passed_over]
+            return [k for k in among if k not in passed_over], {names[k]: round(v, 4) for k, v in passed_over.items()}
         passed_over[i] = share
     log(f"reference rule 'fewest_vertices': the {len(passed_over)} scans with the fewest vertices all have less "
         f"surface than the others for their landmarks' size; the rule picks among all scans")
-    return list(among)
+    return list(among), {}
 
 
 def _reference_name(reference, names: Sequence[str]):
@@ -594,13 +595,14 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
     names, cleaned, lms = _left_out(reasons, names, cleaned, lms, skipped, log)
     if len(names) < 3:
         raise _too_few(len(names), given, "cleaning and the checks of units and mirroring", skipped)
+    passed_over: dict = {}
     if opt.reference in REFERENCE_RULES:                                              # 2. reference
         among = reference_candidates(lms)     # a reference's missing landmarks are missing for every scan
         if len(among) < len(lms):
             log(f"reference rule {opt.reference!r} among the {len(among)} of {len(lms)} scans whose landmarks the "
                 f"others share most (at least {REFERENCE_LANDMARK_SHARE:.0%} of the best)")
         if opt.reference == "fewest_vertices":      # the fewest vertices: also what a partial scan has
-            among = whole_candidates(names, cleaned, lms, among, log)
+            among, passed_over = whole_candidates(names, cleaned, lms, among, log)
         ref_i = select_reference(cleaned, opt.reference, landmarks=lms, among=among)
     elif opt.reference in names:
         ref_i = names.index(opt.reference)
@@ -629,7 +631,7 @@ def _build_locked(names, meshes, landmarks, out: Path, opt: BuildOptions, ground
     mask = torch.stack(masks)
     head = {"scans": shapes.shape[0], "skipped": skipped, "size_outliers": odd, "coverage_outliers": sparse,
             "suspect_landmarks": suspects, "landmarks_missing": missing, "reference": names[ref_i],
-            "reference_vertices": ref.num_vertices}
+            "reference_vertices": ref.num_vertices, "reference_passed_over": passed_over}
     score = None if ground_truth is None else (lambda: _score(ground_truth, names, ref_i, ref, cleaned, shapes, mask))
     return _model_outputs(out, ref, ref_lm, names, shapes, mask, opt, head, timings, t0, score)
 

@@ -449,7 +449,7 @@ def test_fit_cli_landmark_errors_name_the_file(tmp_path, capsys):
     assert rc == 2 and "bare.pt" in capsys.readouterr().err and not (tmp_path / "o2").exists()
 
 
-def test_correspond_and_fit_name_the_landmark_file_that_is_wrong(tmp_path, capsys):
+def test_correspond_fit_and_clean_name_the_landmark_file_that_is_wrong(tmp_path, capsys):
     """Landmarks in other units than their scan (metres on mm, cm on mm): the failure names the
     landmark file, not "scan landmarks"."""
     from torchmorph.io import save_model
@@ -475,6 +475,8 @@ def test_correspond_and_fit_name_the_landmark_file_that_is_wrong(tmp_path, capsy
     assert main(["fit", str(s / "metres.ply"), "--model", str(tmp_path / "named.pt"), "--out", str(tmp_path / "f"),
                  "--no-progress"]) == 1
     assert f"LandmarkError: the landmarks of {s / 'metres.json'} span " in capsys.readouterr().err
+    assert main(["clean", str(s / "cm.ply"), "--out", str(tmp_path / "k")]) == 1
+    assert f"{s / 'cm.ply'}: LandmarkError: {s / 'cm.json'}: the landmarks lie off" in capsys.readouterr().err
 
 
 def test_build_cli_reports_and_leaves_out_unreadable_scans(tmp_path, capsys):

@@ -132,7 +132,7 @@ def test_bad_mesh_files(tmp_path):
         m = load_mesh(tmp_path / name)
         assert m.num_faces == 0 and m.vertices.tolist() == pts
     (tmp_path / "nan.obj").write_text("v 0 0 0\nv 1 0 nan\nv 0 1 0\nf 1 2 3\n")
-    with pytest.raises(FileFormatError, match=re.escape("nan.obj: 1 of its 3 vertices have NaN/inf coordinates, "
+    with pytest.raises(FileFormatError, match=re.escape("nan.obj: 1 of its 3 vertices has NaN/inf coordinates, "
                                                          "the first vertex 1: [1.0, 0.0, nan]")):
         load_mesh(tmp_path / "nan.obj")
     (tmp_path / "range.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n")

@@ -317,7 +317,8 @@ class _CleanJob(BatchJob):
         mesh = load_mesh(p)
         lm_file = find_landmark_file(p, self.lm_dir)
         lm = load_landmarks(lm_file, mesh=mesh) if lm_file else None
-        res = clean_mesh(mesh, lm, **self.steps)
+        with _landmark_file_named(lm_file, every=True):
+            res = clean_mesh(mesh, lm, **self.steps)
         save_mesh(self.out / f"{scan_stem(p)}.ply", res.mesh)
         named, unnamed = self.landmark_outputs(p)
         lm_out = None if res.landmarks is None else named if res.landmarks.names else unnamed
@@ -456,17 +457,18 @@ def _units_said_once():
 
 
 @contextmanager
-def _landmark_file_named(lm_file):
+def _landmark_file_named(lm_file, every: bool = False):
     """A :class:`~torchmorph.errors.LandmarkError` of the library about "scan landmarks" or "the
-    scan's landmarks" names the landmark file instead (the command's failure line names the scan)."""
+    scan's landmarks" names the landmark file instead (the command's failure line names the scan);
+    ``every``: any other starts with the file too (all the work's landmarks are that file's)."""
     try:
         yield
     except LandmarkError as e:
         text = str(e)
         said = next((w for w in ("scan landmarks", "the scan's landmarks") if text.startswith(w)), None)
-        if type(e) is not LandmarkError or lm_file is None or said is None:
+        if type(e) is not LandmarkError or lm_file is None or (said is None and not every) or str(lm_file) in text:
             raise
-        raise LandmarkError(f"the landmarks of {lm_file}{text[len(said):]}") from e
+        raise LandmarkError(f"the landmarks of {lm_file}{text[len(said):]}" if said else f"{lm_file}: {text}") from e
 
 
 class _CorrespondJob(BatchJob):
@@ -534,9 +536,10 @@ class _CorrespondJob(BatchJob):
             t = time.perf_counter()
             with _landmark_file_named(lm_file):
                 c = correspond(self.ref_dev, ref_lm.to(self.device) if missing else self.ref_lm_dev,
-                               scan.to(self.device), lm.to(self.device), threshold=a.threshold, relative_threshold=a.relative_threshold,
-                               kernel=a.kernel, regularization=a.regularization, target=a.target,
-                               localize=a.localize, refine=self.cfg, prepared=self.prepare()).to("cpu")
+                               scan.to(self.device), lm.to(self.device), threshold=a.threshold,
+                               relative_threshold=a.relative_threshold, kernel=a.kernel,
+                               regularization=a.regularization, target=a.target, localize=a.localize,
+                               refine=self.cfg, prepared=self.prepare()).to("cpu")
         dt = time.perf_counter() - t
         _save_correspondence_outputs(self.out, scan_stem(p), c, self.ref)
         suspects = row_labels(c.diagnostics["suspect_landmarks"], ref_lm.names)

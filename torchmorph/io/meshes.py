@@ -251,9 +251,9 @@ def load_mesh(path, dtype: torch.dtype = torch.float32) -> Mesh:
     vertices, faces = _read_gzipped(path, ext) if _compressed(path, ext) else _read(path, ext)
     bad = ~np.isfinite(vertices).all(axis=-1) if vertices.ndim == 2 else np.zeros(0, dtype=bool)
     if bad.any():
-        first = int(np.argmax(bad))
-        raise FileFormatError(path, f"{int(bad.sum())} of its {len(vertices)} vertices have NaN/inf coordinates, "
-                                    f"the first vertex {first}: {vertices[first].tolist()}")
+        first, n = int(np.argmax(bad)), int(bad.sum())
+        raise FileFormatError(path, f"{n} of its {len(vertices)} vertices {'has' if n == 1 else 'have'} NaN/inf "
+                                    f"coordinates, the first vertex {first}: {vertices[first].tolist()}")
     try:
         return Mesh(torch.from_numpy(vertices).to(dtype), torch.from_numpy(faces.reshape(-1, 3)))
     except TorchmorphError as e:

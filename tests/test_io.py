@@ -467,6 +467,13 @@ def test_correspondence_and_fit_files_load_back_as_what_was_saved(tmp_path):
     assert f.converged == r.converged and f.history == r.history and len(f.history) == len(r.history) > 0
     with pytest.raises(FileFormatError, match=r"f\.npz: is not a correspondence file: it lacks points"):
         load_correspondence(tmp_path / "f.npz")
+    a = dict(np.load(tmp_path / "c.npz"))
+    found = int(np.flatnonzero(a["valid"])[3])
+    a["points"][found, 1] = np.nan                                      # found, yet no point: corrupt
+    np.savez(tmp_path / "nan.npz", **a)
+    with pytest.raises(FileFormatError, match=rf"nan\.npz: 1 vertex marked found has NaN/inf points \(the first "
+                                              rf"{found}\): the file is corrupt"):
+        load_correspondence(tmp_path / "nan.npz")
     (tmp_path / "bad.npz").write_bytes(b"PK\x03\x04 cut")
     with pytest.raises(FileFormatError, match=r"bad\.npz: cannot read as a fit"):
         load_fit(tmp_path / "bad.npz")

@@ -119,6 +119,12 @@ def load_correspondence(path):
     if a["points"].shape != (n, 3) or a["valid"].shape != (n,) or a["barycentric"].shape != (n, 3):
         raise FileFormatError(path, f"is not a correspondence file: points {a['points'].shape}, valid "
                                     f"{a['valid'].shape}, barycentric {a['barycentric'].shape} do not agree")
+    bad = a["valid"].astype(bool) & ~np.isfinite(a["points"]).all(-1)
+    if bad.any():
+        n = int(bad.sum())
+        raise FileFormatError(path, f"{n} {'vertex' if n == 1 else 'vertices'} marked found "
+                                    f"{'has' if n == 1 else 'have'} NaN/inf points (the first {int(np.argmax(bad))}): "
+                                    f"the file is corrupt; correspond the scan again")
     t = {k: torch.from_numpy(a[k]) for k in a if a[k].dtype.kind in "fiub"}
     diagnostics = _json_from(a, "diagnostics_json", {"landmark_residuals": a.get("landmark_residuals",
                                                                                   np.zeros(0)).tolist()})

@@ -939,6 +939,34 @@ def test_build_passes_over_a_partial_scan_as_the_reference(tmp_path, capsys):
     assert given["reference"] == "f2" and given["reference_passed_over"] == {}
 
 
+def test_build_crops_its_scans_as_clean_does(tmp_path, capsys):
+    """build --crop-radius R --crop-center nose_tip keeps each scan within R of its nose tip (as
+    clean does); a radius without a centre, or with --no-clean, is an error before any work."""
+    pop = procedural_faces(4, seed=9, resolution=40)
+    d = tmp_path / "scans"
+    sims = write_scan_folder(d, pop, range(4))
+    argv = ["build", "--scans", str(d), "--out", str(tmp_path / "m"), "--no-progress"]
+    assert main(argv + ["--crop-radius", "110", "--crop-center", "nose_tip"]) == 0
+    for i, s in enumerate(sims):
+        tip = s.landmarks.points[s.landmarks.names.index("nose_tip")]
+        kept = load_mesh(tmp_path / "m" / "cleaned" / f"f{i}.ply").vertices
+        far = (s.mesh.vertices - tip).norm(dim=-1) > 110
+        assert far.any() and float((kept - tip).norm(dim=-1).max()) <= 110 + 1e-3          # cropped, and only that
+    capsys.readouterr()
+    for extra, says in ((["--crop-radius", "110"], "--crop-radius and --crop-center go together"),
+                        (["--crop-center", "nose_tip"], "--crop-radius and --crop-center go together"),
+                        (["--crop-radius", "110", "--crop-center", "nose_tip", "--no-clean"],
+                         "--crop-radius crops as the scans are cleaned")):
+        out = tmp_path / "x"
+        assert main(argv[:4] + [str(out), "--no-progress"] + extra) == 2
+        assert says in capsys.readouterr().err and not out.exists()
+    assert main(["clean", str(d / "f0.ply"), "--out", str(tmp_path / "c"), "--crop-radius", "50"]) == 2
+    assert "--crop-radius and --crop-center go together" in capsys.readouterr().err and not (tmp_path / "c").exists()
+    from torchmorph.clean import clean_mesh
+    with pytest.raises(ValueError, match="crop_radius needs crop_center"):
+        clean_mesh(sims[0].mesh, sims[0].landmarks, crop_radius=50.0)
+
+
 def test_size_outliers_flag_scans_in_other_units():
     from torchmorph.workflow import size_outliers
 

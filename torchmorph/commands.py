@@ -275,6 +275,23 @@ command("convert", "write a model, mesh or landmark file in another format (a mo
                    ".h5, optionally with landmarks; a scan as PLY; landmarks for MeshLab or 3D Slicer)")(_convert)
 
 
+def _crop_options(p) -> None:
+    """``--crop-radius`` / ``--crop-center`` (``clean``, ``build``): cropping away ears, hair, neck."""
+    p.add_argument("--crop-radius", type=_number(float, 0), default=None,
+                   help="keep the scan within this radius (scan units) of --crop-center: ears, hair, neck cropped")
+    p.add_argument("--crop-center", default=None,
+                   help="with --crop-radius: a landmark name or 0-based index (e.g. nose_tip), or x,y,z")
+
+
+def _crop_steps(a) -> dict:
+    """The cleaning steps of ``--crop-radius`` / ``--crop-center``; a radius without a centre, or
+    a centre without a radius, is an error before any work."""
+    if (a.crop_radius is None) != (a.crop_center is None):
+        raise TorchmorphError("--crop-radius and --crop-center go together: the radius around the centre (a "
+                              "landmark name or index, e.g. nose_tip, or x,y,z) is kept")
+    return dict(crop_radius=a.crop_radius, crop_center=_parse_center(a.crop_center))
+
+
 def _parse_center(text):
     if text is None:
         return None
@@ -297,7 +314,7 @@ class _CleanJob(BatchJob):
                           min_component_faces=a.min_component_faces or None,
                           min_component_diameter=a.min_component_diameter or None, fill_holes=a.fill_holes,
                           target_vertices=a.target_vertices, remesh=a.remesh, smooth_steps=a.smooth_steps,
-                          crop_radius=a.crop_radius, crop_center=_parse_center(a.crop_center))
+                          **_crop_steps(a))
 
     def report_path(self, p):
         return self.out / f"{scan_stem(p)}.report.json"
@@ -369,9 +386,7 @@ def _clean_configure(p):
     p.add_argument("--remesh", choices=["decimate", "isotropic"], default="decimate",
                    help="how --target-vertices is reached (default decimate)")
     p.add_argument("--smooth-steps", type=_number(int, 0, True), default=0, help="Taubin smoothing steps")
-    p.add_argument("--crop-radius", type=_number(float, 0), default=None,
-                   help="keep within this radius of --crop-center")
-    p.add_argument("--crop-center", default=None, help="landmark name or index, or x,y,z")
+    _crop_options(p)
     p.add_argument("--overwrite", action="store_true", help="redo files already done")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _jobs_option(p)
@@ -953,6 +968,10 @@ def _build(args) -> int:
     folder = Path(args.scans)
     files = unique_stems(mesh_files(folder))
     device = _device(args.device)                      # before any work
+    crop = _crop_steps(args)
+    if args.no_clean and crop["crop_radius"] is not None:
+        raise TorchmorphError("--crop-radius crops as the scans are cleaned: drop --no-clean, or crop them first "
+                              "(torchmorph clean --crop-radius)")
     jobs = _jobs(args)
     lm_dir = _landmark_folder(args)
     # the build's cleaned copies go to OUT/cleaned, its correspondences to OUT/correspondence
@@ -985,7 +1004,7 @@ def _build(args) -> int:
         why = " (its landmark file is missing, or it could not be read)" if ref in skipped else ""
         raise MissingFileError(ref, message=f"--reference: not among the {len(stems)} scans with landmark files "
                                             f"in {folder}{why}")
-    opts = BuildOptions(clean=not args.no_clean, reference=ref,
+    opts = BuildOptions(clean=not args.no_clean, reference=ref, clean_steps=crop if crop["crop_radius"] else {},
                         refine=not args.no_refine,
                         n_components=args.components, overwrite=args.overwrite, device=str(device),
                         jobs=jobs, keep_size_outliers=args.keep_size_outliers,
@@ -1038,6 +1057,7 @@ def _build_configure(p):
     p.add_argument("--components", type=_components, default=0.98,
                    help="number of components, or a variance fraction below 1 (default 0.98)")
     p.add_argument("--no-clean", action="store_true", help="use the scans as they are (cleaned already)")
+    _crop_options(p)
     p.add_argument("--no-refine", action="store_true", help="the paper's landmark TPS only")
     _control_points_option(p, "; the model keeps all the reference's landmarks")
     p.add_argument("--keep-size-outliers", action="store_true",

@@ -246,6 +246,7 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
 
     Raises:
         MeshError: a step removed the whole mesh. LandmarkError: a landmark was removed.
+        ValueError: an option no scan can use (before any work), e.g. a crop radius without a centre.
     """
     t0 = time.perf_counter()
     if target_vertices and remesh not in ("decimate", "isotropic"):     # before any work
@@ -256,6 +257,8 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
                         target_vertices=target_vertices, smooth_steps=smooth_steps,
                         landmark_tolerance=landmark_tolerance),
                    dict(crop_radius=crop_radius, landmark_max_offset=landmark_max_offset))
+    if crop_radius is not None and crop_center is None:
+        raise ValueError("crop_radius needs crop_center: a landmark name or index (e.g. the nose tip), or a point")
     v = mesh.vertices.detach().cpu().double().numpy()
     f = mesh.faces.detach().cpu().numpy().astype(np.int64)
     if len(f) == 0:

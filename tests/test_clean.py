@@ -205,7 +205,10 @@ def test_an_unknown_remesh_fails_before_any_work(monkeypatch, dirty_scan):
     for kw, says in ((dict(spike_threshold=-3.0), "spike_threshold must be at least 0 (0 or None: off), got -3.0"),
                      (dict(crop_radius=-3.0, crop_center=(0.0, 0.0, 0.0)), "crop_radius must be positive, got -3.0"),
                      (dict(smooth_steps=-1, min_component_diameter=float("nan")),
-                      "min_component_diameter must be at least 0 (0 or None: off), got nan; smooth_steps must be")):
+                      "min_component_diameter must be at least 0 (0 or None: off), got nan; smooth_steps must be"),
+                     (dict(min_component_diameter=1.5), "min_component_diameter is a share of the largest piece's "
+                                                        "diameter, at most 1 (above, the largest piece goes too)"),
+                     (dict(crop_radius=50.0), "crop_radius needs crop_center")):
         with pytest.raises(ValueError, match=re.escape(says)):
             clean_mesh(dirty_scan.mesh, **kw)
 

@@ -222,6 +222,8 @@ def test_a_folder_without_scans_or_a_bad_output_fails_before_any_work(tmp_path, 
     (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--max-iter", "2.5"], "argument --max-iter: not an integer"),
     (["fit", "s.ply", "--model", "m.pt", "--out", "o", "--components", "0"],
      "argument --components: must be at least 1"),
+    (["clean", "s.ply", "--out", "o", "--min-component-diameter", "1.5"],
+     "argument --min-component-diameter: must be at most 1, got 1.5"),
     (["build", "--scans", "s", "--out", "o", "--components", "0"],
      "argument --components: must be a number of components (1, 2, ...) or a variance fraction in (0, 1), got 0"),
 ])

@@ -378,8 +378,8 @@ def _clean_configure(p):
     p.add_argument("--spike-threshold", type=_number(float, 0, True), default=6.0,
                    help="in median edge lengths (0: off)")
     p.add_argument("--min-component-faces", type=_number(int, 0, True), default=25, help="(0: off)")
-    p.add_argument("--min-component-diameter", type=_number(float, 0, True), default=0.2,
-                   help="relative to the largest component (0: off)")
+    p.add_argument("--min-component-diameter", type=_number(float, 0, True, high=1), default=0.2,
+                   help="relative to the largest component, at most 1 (0: off)")
     p.add_argument("--fill-holes", type=_number(int, 0, True), default=None, help="max hole size in edges")
     p.add_argument("--target-vertices", type=_number(int, 0, True), default=None,
                    help="decimate/remesh to about this many")
@@ -396,10 +396,10 @@ _clean.configure = _clean_configure
 command("clean", "clean raw scans (duplicates, non-manifold parts, spikes, small pieces, cropping)")(_clean)
 
 
-def _number(kind, low, inclusive: bool = False, finite: bool = True):
-    """An argparse type: a ``kind`` above ``low`` (at least ``low`` with ``inclusive``), finite
-    unless ``finite`` is False (a threshold of inf: none), so that a value no scan can use stops
-    the command before any work, naming the option."""
+def _number(kind, low, inclusive: bool = False, finite: bool = True, high=None):
+    """An argparse type: a ``kind`` above ``low`` (at least ``low`` with ``inclusive``), at most
+    ``high`` where given, finite unless ``finite`` is False (a threshold of inf: none), so that a
+    value no scan can use stops the command before any work, naming the option."""
     import math
 
     def parse(text: str):
@@ -409,6 +409,8 @@ def _number(kind, low, inclusive: bool = False, finite: bool = True):
             raise argparse.ArgumentTypeError(f"not {'an integer' if kind is int else 'a number'}: {text!r}") from None
         if math.isnan(v) or (finite and math.isinf(v)) or (v < low if inclusive else v <= low):
             raise argparse.ArgumentTypeError(f"must be {'at least' if inclusive else 'above'} {low}, got {text}")
+        if high is not None and v > high:
+            raise argparse.ArgumentTypeError(f"must be at most {high}, got {text}")
         return v
     return parse
 

@@ -257,6 +257,9 @@ def clean_mesh(mesh: Mesh, landmarks: Optional[Landmarks] = None, *,
                         target_vertices=target_vertices, smooth_steps=smooth_steps,
                         landmark_tolerance=landmark_tolerance),
                    dict(crop_radius=crop_radius, landmark_max_offset=landmark_max_offset))
+    if min_component_diameter is not None and min_component_diameter > 1:
+        raise ValueError(f"min_component_diameter is a share of the largest piece's diameter, at most 1 (above, the "
+                         f"largest piece goes too), got {min_component_diameter}")
     if crop_radius is not None and crop_center is None:
         raise ValueError("crop_radius needs crop_center: a landmark name or index (e.g. the nose tip), or a point")
     v = mesh.vertices.detach().cpu().double().numpy()

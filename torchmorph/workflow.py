@@ -495,7 +495,7 @@ def surface_area(mesh: Mesh) -> float:
 
 
 def whole_candidates(names: Sequence[str], scans: Sequence, landmarks: Sequence[Landmarks], among: Sequence[int],
-                     log: Callable = print, sample: int = 15, tries: int = 20) -> list:
+                     log: Callable = print, sample: int = 15, tries: int = 20) -> tuple:
     """``among`` without the scans the fewest-vertices rule would pick that are partial: their
     :func:`surface_share` against up to ``sample`` other scans spread over the folder is under
     :data:`REFERENCE_SURFACE_SHARE`. The reference's surface is the model's, so a partial

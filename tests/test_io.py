@@ -254,6 +254,10 @@ def test_bad_landmark_files(tmp_path):
         load_landmarks(tmp_path / "w.npy")
     with pytest.raises(MissingFileError):
         load_landmarks(tmp_path / "none.pp")
+    with pytest.raises(MissingFileError, match="gone"):                 # absent: said so, whatever its extension
+        load_landmarks(tmp_path / "gone")
+    with pytest.raises(FileFormatError, match="is a folder, not a landmark file"):
+        load_landmarks(tmp_path)
     (tmp_path / "a.lmk").write_text("")
     with pytest.raises(FileFormatError, match="unknown landmark extension"):
         load_landmarks(tmp_path / "a.lmk")

@@ -341,11 +341,13 @@ def load_landmarks(path, mesh: Union[None, Mesh, Callable[[], Mesh]] = None,
     """
     path = Path(path)
     ext = path.suffix.lower()
+    if path.is_dir():
+        raise FileFormatError(path, "is a folder, not a landmark file")
+    if not path.is_file():                  # first: a mistyped path is more likely than an unknown format
+        raise MissingFileError(path, "landmark file")
     if ext not in _READERS:
         raise FileFormatError(path, f"unknown landmark extension {ext!r}; expected one of "
                                     f"{', '.join(LANDMARK_EXTENSIONS)}")
-    if not path.is_file():
-        raise MissingFileError(path, "landmark file")
     try:
         if ext == ".npy":
             arr = np.load(str(path), allow_pickle=False)

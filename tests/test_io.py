@@ -110,6 +110,10 @@ def test_written_files_get_ordinary_permissions(tmp_path, gen, monkeypatch):
 def test_bad_mesh_files(tmp_path):
     with pytest.raises(MissingFileError, match="nope.obj"):
         load_mesh(tmp_path / "nope.obj")
+    with pytest.raises(MissingFileError, match="nope.xyz: mesh file does not exist"):   # whatever its extension
+        load_mesh(tmp_path / "nope.xyz")
+    with pytest.raises(FileFormatError, match="is a folder, not a mesh file"):
+        load_mesh(tmp_path)
     (tmp_path / "a.xyz").write_text("1 2 3\n")
     with pytest.raises(FileFormatError, match="unknown extension"):
         load_mesh(tmp_path / "a.xyz")

@@ -312,6 +312,9 @@ def test_bad_model_npz_files_name_the_file(tmp_path, gen):
     with pytest.raises(ModelFileError, match=r"other.npz: neither a torchmorph model file .* nor the Surrey Face "
                                              r"Model's .npz \(missing arrays \['components'"):
         load_any_model(tmp_path / "other.npz")                    # what `torchmorph fit --model` reads
+    for f in (load_model, load_any_model):
+        with pytest.raises(ModelFileError, match="is a folder, not a model file"):
+            f(tmp_path)
     (tmp_path / "junk.npz").write_bytes(b"not a zip at all")
     with pytest.raises(ModelFileError, match="junk.npz: cannot read as .npz"):
         load_model(tmp_path / "junk.npz")

@@ -200,12 +200,12 @@ def check_mesh_file(path) -> str:
     path = Path(path)
     if path.is_dir():
         raise FileFormatError(path, "is a folder, not a mesh file")
+    if not path.is_file():                  # first: a mistyped path is more likely than an unknown format
+        raise MissingFileError(path, "mesh file")
     ext = mesh_suffix(path)
     if ext not in MESH_EXTENSIONS:
         raise FileFormatError(path, f"unknown extension {ext!r}; expected one of {', '.join(MESH_EXTENSIONS)} "
                                     f"(or one of them {GZIP_SUFFIX}-compressed)")
-    if not path.is_file():
-        raise MissingFileError(path, "mesh file")
     if path.stat().st_size == 0:
         raise FileFormatError(path, "file is empty")
     if _gzipped_name(path) and not _is_gzip(path):

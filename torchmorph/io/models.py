@@ -96,6 +96,8 @@ def load_model(path, map_location=None):
     from .statismo import STATISMO_EXTENSIONS, load_statismo
 
     path = Path(path)
+    if path.is_dir():
+        raise ModelFileError(path, "is a folder, not a model file")
     if not path.is_file():
         raise MissingFileError(path, "model file")
     if path.suffix.lower() in (".npz", *STATISMO_EXTENSIONS):

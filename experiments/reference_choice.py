@@ -5,7 +5,7 @@
 Part 1, a partial scan (no data download): the demo's scans (procedural faces, Cyberware-style
 simulation with noise, holes, spikes, floating pieces, random poses, 1 mm landmark picking
 noise), where the scan the paper's rule picks (the fewest vertices once cleaned) has its forehead
-cut away (scan points whose source lies above ``--cut`` mm on the procedural face; its landmark
+cut away (its triangles above ``--cut`` mm on the procedural face, in the face's frame; its landmark
 file is untouched), so it has fewer vertices still. Built twice with ``build_model``: by the
 rule (which passes over a scan with under 0.85 of the others' surface for its landmarks' size),
 and with the cut scan given as the reference (what the rule picked before). Prints the
@@ -27,14 +27,12 @@ import torch
 from _common import PeakMemory, mb
 from torchmorph import Landmarks, Mesh
 from torchmorph.correspond import select_reference
-from torchmorph.data import procedural_faces, sampled_points
 from torchmorph.io import load_model
 from torchmorph.workflow import BuildOptions, build_model, demo_scans, surface_area
 
 
 def partial_reference(n_scans: int, cut: float, seed: int) -> None:
     names, sims, ground_truth = demo_scans(n_scans, seed=seed)
-    pop = procedural_faces(n_scans, seed=seed, resolution=96)
     quiet = lambda *a, **k: None                                     # noqa: E731
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
@@ -43,7 +41,7 @@ def partial_reference(n_scans: int, cut: float, seed: int) -> None:
         whole_s = time.perf_counter() - t
         k = names.index(whole["reference"])                          # the rule's pick, made partial
         s = sims[k]
-        src = sampled_points(pop.mesh(k), s.source_face, s.barycentric)
+        src = s.transform.inverse().apply(s.mesh.vertices)            # the scan in the face's frame (y up)
         f = s.mesh.faces
         keep = (src[f][:, :, 1] < cut).all(1)
         meshes = [x.mesh for x in sims]

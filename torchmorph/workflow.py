@@ -478,8 +478,7 @@ def surface_share(area: float, landmarks: Landmarks, others: Sequence[tuple]) ->
     squared RMS spread of its landmarks on the names both sets have. About 1 for scans cropped
     alike; a scan with half its face missing, about 0.5. NaN: no set shares 3 names."""
     def spread2(x: torch.Tensor) -> float:
-        x = x.double()
-        return float((x - x.mean(0)).square().sum(-1).mean())
+        return landmark_size(x.double()) ** 2
 
     ratios = []
     for other_area, lm in others:

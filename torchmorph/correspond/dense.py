@@ -485,11 +485,10 @@ def _pairwise_landmark_distances(P: Tensor, M: Tensor, block_bytes: int = 1 << 2
     points. Row blocks of about ``block_bytes`` each: memory grows as S x S, not S x S x L."""
     S, L = M.shape
     d = torch.full((S, S), float("nan"), dtype=P.dtype)
-    P = _centred(P, M)                  # each on its own rows first: the sums below cancel little then
-    A = P * M[..., None]                                                  # (S, L, 3): missing rows 0
-    Q = (A.square().sum(-1))                                              # (S, L): |p|^2 where present
+    A = _centred(P, M)          # (S, L, 3), each on its own rows first (the sums below cancel little), missing 0
+    Q = A.square().sum(-1)                                                # (S, L): |p|^2 where present
     Aj = A.permute(1, 0, 2).reshape(L, S * 3)
-    rows = max(1, block_bytes // max(1, S * 12 * P.element_size()))
+    rows = max(1, block_bytes // max(1, S * 12 * A.element_size()))
     for i0 in range(0, S, rows):
         i = torch.arange(i0, min(S, i0 + rows))
         b = len(i)
